@@ -1,0 +1,21 @@
+"""Errors that name the file and the problem, so a user can fix their input."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class XmodalError(Exception):
+    """Base class of every error the toolkit raises on purpose."""
+
+
+class InputError(XmodalError, ValueError):
+    """An input file is missing, truncated or malformed."""
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = None if path is None else Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if path is not None else problem)
+
+
+class StoreError(XmodalError, RuntimeError):
+    """A label store is missing, incomplete, of another format version, or does not match."""

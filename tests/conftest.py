@@ -1,0 +1,47 @@
+"""Shared fixtures: real KITTI samples (skipped where ../shared is absent) and small synthetic sequences."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("XMODAL_SHARED", REPO.parent / "shared"))
+KITTI_SAMPLES = SHARED / "kitti-samples"
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(
+            f"real KITTI samples not found at {path}: they ship only beside the project's own checkout "
+            f"(../shared/kitti-samples); set XMODAL_SHARED=/path/to/shared to run these tests"
+        )
+    return path
+
+
+@pytest.fixture(scope="session")
+def kitti_samples() -> Path:
+    return _need(KITTI_SAMPLES)
+
+
+@pytest.fixture(scope="session")
+def kitti_raw_drive(kitti_samples) -> Path:
+    return _need(kitti_samples / "raw" / "2011_09_26")
+
+
+@pytest.fixture(scope="session")
+def kitti_odometry(kitti_samples) -> Path:
+    return _need(kitti_samples / "odometry")
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """A small synthetic KITTI-format sequence "00" (default route with a revisit), made once per test process."""
+    from kitti_xmodal.synth import generate
+
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, seq="00", frames=60, seed=7, progress=False)
+    return root
