@@ -45,3 +45,14 @@ def synth_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synth")
     generate(root, seq="00", frames=60, seed=7, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def prep_store(synth_root, tmp_path_factory) -> Path:
+    """A label store prepared from `synth_root` with default settings (format version 1)."""
+    from kitti_xmodal.config import PrepConfig
+    from kitti_xmodal.prep import prepare
+
+    out = tmp_path_factory.mktemp("store") / "synth.zarr"
+    prepare(synth_root, seqs=["00"], out=out, config=PrepConfig(), workers=1, progress=False)
+    return out
