@@ -16,6 +16,11 @@ class InputError(XmodalError, ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if path is not None else problem)
 
+    def __reduce__(self):
+        # Errors raised in process-pool or Dask workers travel back pickled; the default
+        # reduction replays only the message and would fail on the two-argument constructor.
+        return (type(self), (self.path, self.problem), self.__dict__)
+
 
 class StoreError(XmodalError, RuntimeError):
     """A label store is missing, incomplete, of another format version, or does not match."""

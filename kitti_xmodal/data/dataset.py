@@ -1,0 +1,293 @@
+"""Torch Dataset over the label store: one training item per image t1.
+
+Each item holds image t1, a positive cloud t2 within τd+ (a pair with pixel correspondences)
+with its per-view similarities for the training view setting, n_s sampled correspondences,
+and a far cloud t3 (> τd- from t1) for the scene term. The batch layout is the one in
+docs/CONTRACTS.md ("Training batch").
+
+Determinism: every random choice of item `index` in epoch `e` comes from a generator seeded by
+(seed, e, index), never from worker-local state, so batches do not depend on `num_workers`.
+
+Workers: the store handle is opened lazily inside each process and dropped on pickling; only
+small numpy index arrays travel to the workers.
+
+Resizing: when the model's input sizes differ from the stored ones, the image is resized
+bilinearly (antialiased) and the range image by nearest-exact sampling (averaging would
+invent ranges between a surface and an empty pixel); the correspondences are rescaled here,
+so the coordinates in a batch always refer to the batch's own image and range grids.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from ..errors import StoreError
+from . import labels_from_store as L
+
+FORMAT_VERSION = 1
+
+
+def _open_store(path: Path):
+    from ..store import open_store
+
+    return open_store(path)
+
+
+def _arr(seq_store, name: str):
+    """A zarr array of a sequence group, whether the reader exposes it as attribute or item."""
+    try:
+        return getattr(seq_store, name)
+    except AttributeError:
+        pass
+    try:
+        return seq_store[name]
+    except (KeyError, TypeError) as exc:
+        raise StoreError(f"the store has no array {name!r}") from exc
+
+
+@dataclass
+class _SeqIndex:
+    """The small per-sequence arrays the sampler needs, read once at construction."""
+
+    name: str
+    positions: np.ndarray  # (N, 3) camera centres
+    frame_ok: np.ndarray  # (N,) bool
+    pairs: np.ndarray  # (P, 2) int64
+    pair_corr: np.ndarray  # (P,) int64
+    camera_points: np.ndarray  # (N,) int64
+    pos_rows: np.ndarray  # (K,) pair rows that are positives, grouped by t1
+    range_shape: tuple[int, int]
+    image_shape: tuple[int, int]
+
+
+class XModalDataset(Dataset):
+    """Training items over one or more sequences of a label store.
+
+    Args:
+        store: path of the store (opened lazily per process).
+        seqs: sequences to use (default: all in the store).
+        view_width, view_stride: L and Δ in columns of the *stored* range image (the paper's
+            200 / 10 on 900 columns); the model sees them scaled to its own range width, see
+            `model_view_width` / `model_view_stride`.
+        n_s: sampled correspondences per item.
+        positive_distance: τd+ (m); far_distance: τd- (m).
+        image_size, range_size: (h, w) / (H, W) of the model inputs; None keeps the stored size.
+        seed: base seed; items depend on (seed, epoch, index) only.
+        include_self: whether the pair (t1, t1) counts as a positive.
+        min_correspondences: positives need at least this many stored correspondences.
+        limit: use only the first `limit` items (a fixed small subset, for tests and demos).
+    """
+
+    def __init__(
+        self,
+        store: str | Path,
+        seqs: Sequence[str] | None = None,
+        *,
+        view_width: int = 200,
+        view_stride: int = 10,
+        n_s: int = 512,
+        positive_distance: float = 3.0,
+        far_distance: float = 20.0,
+        image_size: tuple[int, int] | None = None,
+        range_size: tuple[int, int] | None = None,
+        seed: int = 0,
+        include_self: bool = True,
+        min_correspondences: int = 1,
+        limit: int | None = None,
+    ):
+        self.path = Path(store)
+        if n_s <= 0:
+            raise ValueError(f"n_s must be positive, got {n_s}")
+        if far_distance <= positive_distance:
+            raise ValueError(f"far_distance ({far_distance}) must exceed positive_distance ({positive_distance})")
+        self.view_width, self.view_stride = int(view_width), int(view_stride)
+        self.n_s = int(n_s)
+        self.positive_distance = float(positive_distance)
+        self.far_distance = float(far_distance)
+        self.seed = int(seed)
+        self.epoch = 0
+        self._store = None
+
+        store_h = _open_store(self.path)
+        available = list(store_h.sequences)
+        self.seqs = list(seqs) if seqs else available
+        missing = [s for s in self.seqs if s not in available]
+        if missing:
+            raise StoreError(f"{self.path}: no sequence {missing} (the store holds {available})")
+
+        self._index: list[_SeqIndex] = []
+        items: list[tuple[int, int, int, int]] = []  # (seq, t1, first pos row, end pos row)
+        no_far = 0
+        for si, name in enumerate(self.seqs):
+            idx = self._build_index(store_h[name], name, include_self, min_correspondences)
+            self._index.append(idx)
+            t1s = idx.pairs[idx.pos_rows, 0]
+            if len(t1s) == 0:
+                continue
+            starts = np.flatnonzero(np.r_[True, t1s[1:] != t1s[:-1]])
+            ends = np.r_[starts[1:], len(t1s)]
+            ok_pos = idx.positions[idx.frame_ok]
+            for a, b in zip(starts, ends):
+                t1 = int(t1s[a])
+                # A far cloud must exist for the scene term; frames without one are dropped.
+                if not np.any(np.linalg.norm(ok_pos - idx.positions[t1], axis=1) > self.far_distance):
+                    no_far += 1
+                    continue
+                items.append((si, t1, int(a), int(b)))
+        if not items:
+            raise StoreError(
+                f"{self.path}: empty split for sequences {self.seqs}: no image has both a positive "
+                f"cloud within {self.positive_distance} m (with correspondences) and a cloud farther "
+                f"than {self.far_distance} m ({no_far} images had a positive but no far cloud)"
+            )
+        if limit is not None:
+            if limit <= 0:
+                raise ValueError(f"limit must be positive, got {limit}")
+            items = items[:limit]
+        self._items = np.asarray(items, np.int64)
+        self.dropped_no_far = no_far
+
+        shapes = {i.range_shape for i in self._index}
+        ishapes = {i.image_shape for i in self._index}
+        if len(shapes) > 1 or len(ishapes) > 1:
+            raise StoreError(f"{self.path}: sequences differ in range or image size ({shapes}, {ishapes})")
+        self.stored_range_size = shapes.pop()
+        self.stored_image_size = ishapes.pop()
+        L.check_view_setting(self.stored_range_size[1], self.view_width, self.view_stride)
+        self.image_size = tuple(image_size) if image_size else self.stored_image_size
+        self.range_size = tuple(range_size) if range_size else self.stored_range_size
+        ratio = self.range_size[1] / self.stored_range_size[1]
+        mw, ms = self.view_width * ratio, self.view_stride * ratio
+        if abs(mw - round(mw)) > 1e-9 or abs(ms - round(ms)) > 1e-9 or round(ms) == 0:
+            raise ValueError(
+                f"view L={self.view_width}, Δ={self.view_stride} on {self.stored_range_size[1]} stored columns "
+                f"do not scale to whole columns of the model's {self.range_size[1]}-column range image"
+            )
+        self.model_view_width, self.model_view_stride = int(round(mw)), int(round(ms))
+        self.num_views = L.num_views(self.stored_range_size[1], self.view_stride)
+
+    # ---------------------------------------------------------------- construction
+    def _build_index(self, sq, name: str, include_self: bool, min_corr: int) -> _SeqIndex:
+        for req in ("corr_pair", "pair_corr", "corr_count", "corr_image_uv", "corr_range_rc"):
+            try:
+                _arr(sq, req)
+            except StoreError:
+                raise StoreError(
+                    f"{self.path}: sequence {name} has no pixel correspondences (array {req!r} missing); "
+                    f"prepare it with correspondences for pairs within {self.positive_distance} m"
+                ) from None
+        pose = np.asarray(_arr(sq, "pose")[...])
+        positions = L.camera_positions(pose)
+        frame_ok = np.asarray(_arr(sq, "frame_ok")[...]).astype(bool)
+        pairs = np.asarray(_arr(sq, "pairs")[...]).astype(np.int64)
+        pair_distance = np.asarray(_arr(sq, "pair_distance")[...])
+        pair_corr = np.asarray(_arr(sq, "pair_corr")[...]).astype(np.int64)
+        corr_count = np.asarray(_arr(sq, "corr_count")[...]).astype(np.int64)
+        camera_points = np.asarray(_arr(sq, "camera_points")[...]).astype(np.int64)
+        if len(corr_count) == 0 or corr_count.sum() == 0:
+            raise StoreError(
+                f"{self.path}: sequence {name} holds no pixel correspondences; training needs pairs "
+                f"within {self.positive_distance} m with correspondences"
+            )
+        if len(pair_corr) != len(pairs):
+            raise StoreError(f"{self.path}: sequence {name}: pair_corr has {len(pair_corr)} rows for {len(pairs)} pairs")
+        if np.any(np.diff(pairs[:, 0]) < 0):
+            # Grouping positives by t1 below relies on the (t1, t2) order the store promises.
+            order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+            raise StoreError(f"{self.path}: sequence {name}: pairs are not sorted by t1 (first offender at row {int(order[0])})")
+        pos_rows = L.positive_pairs(
+            pairs, pair_distance, pair_corr, corr_count, frame_ok,
+            self.positive_distance, min_corr, include_self,
+        )
+        rng_shape = tuple(int(x) for x in _arr(sq, "range").shape[1:3])
+        img_shape = tuple(int(x) for x in _arr(sq, "image").shape[1:3])
+        return _SeqIndex(name, positions, frame_ok, pairs, pair_corr, camera_points, pos_rows, rng_shape, img_shape)
+
+    # ---------------------------------------------------------------- worker-side
+    def __getstate__(self) -> dict[str, Any]:
+        # zarr handles (and whatever the store reader caches) stay in the process that opened them.
+        state = self.__dict__.copy()
+        state["_store"] = None
+        return state
+
+    def _seq(self, si: int):
+        if self._store is None:
+            self._store = _open_store(self.path)
+        return self._store[self.seqs[si]]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def item_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
+        """The generator of item `index` in `epoch` (default: the current epoch)."""
+        e = self.epoch if epoch is None else int(epoch)
+        return np.random.default_rng([self.seed, e, int(index)])
+
+    def choose(self, index: int, epoch: int | None = None) -> tuple[int, int, int, int, np.random.Generator]:
+        """(seq index, t1, positive pair row, t3, rng) of an item, without reading any image."""
+        if not 0 <= index < len(self._items):
+            raise IndexError(f"item {index} out of range for {len(self._items)} items")
+        si, t1, a, b = (int(x) for x in self._items[index])
+        idx = self._index[si]
+        rng = self.item_rng(index, epoch)
+        prow = int(idx.pos_rows[a + rng.integers(b - a)])
+        far = np.flatnonzero(L.far_mask(idx.positions, t1, self.far_distance, idx.frame_ok))
+        t3 = int(far[rng.integers(len(far))])
+        return si, t1, prow, t3, rng
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        si, t1, prow, t3, rng = self.choose(index)
+        idx = self._index[si]
+        sq = self._seq(si)
+        t2 = int(idx.pairs[prow, 1])
+        q = int(idx.pair_corr[prow])
+
+        image = np.asarray(_arr(sq, "image")[t1])  # (h, w, 3) uint8
+        rng_pos = np.asarray(_arr(sq, "range")[t2], np.float32)
+        rng_neg = np.asarray(_arr(sq, "range")[t3], np.float32)
+        vis = np.asarray(_arr(sq, "visible_columns")[prow])
+        view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
+        n = int(_arr(sq, "corr_count")[q])
+        uv = np.asarray(_arr(sq, "corr_image_uv")[q, :n], np.float32)
+        rc = np.asarray(_arr(sq, "corr_range_rc")[q, :n])
+
+        sh, sw = self.stored_image_size
+        H0, W0 = self.stored_range_size
+        uv_s, rc_s, valid = L.sample_correspondences(
+            uv, rc, self.n_s, rng,
+            image_scale=(self.image_size[1] / sw, self.image_size[0] / sh),
+            range_scale=(self.range_size[0] / H0, self.range_size[1] / W0),
+            image_size=self.image_size, range_size=self.range_size,
+        )
+        img = torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0)
+        if tuple(img.shape[1:]) != self.image_size:
+            img = F.interpolate(img[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True)[0]
+            img = img.clamp_(0.0, 1.0)
+        return {
+            "image": img.contiguous(),
+            "range_pos": self._resize_range(rng_pos),
+            "range_neg": self._resize_range(rng_neg),
+            "view_sim": torch.from_numpy(view_sim),
+            "corr_image_uv": torch.from_numpy(uv_s),
+            "corr_range_rc": torch.from_numpy(rc_s),
+            "corr_valid": torch.from_numpy(valid),
+            "t1": torch.tensor(t1, dtype=torch.int64),
+            "t2": torch.tensor(t2, dtype=torch.int64),
+            "t3": torch.tensor(t3, dtype=torch.int64),
+            "seq": self.seqs[si],
+        }
+
+    def _resize_range(self, r: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(np.ascontiguousarray(r))[None]  # (1, H, W)
+        if tuple(t.shape[1:]) != self.range_size:
+            t = F.interpolate(t[None], size=self.range_size, mode="nearest-exact")[0]
+        return t.contiguous()

@@ -1,0 +1,184 @@
+"""Plain label functions over arrays read from the store (no torch, no zarr).
+
+Everything a training method needs beyond the stored arrays themselves is derived here, so
+that other methods reuse one definition: per-view similarities for any view setting (paper
+Eq. 9 in the per-point reading of paper-notes point 5), positive and far-negative candidates
+from the pair table and the poses, and the subsampling and rescaling of pixel
+correspondences.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def num_views(width: int, view_stride: int) -> int:
+    """n_v = W // Δ (paper-notes point 3)."""
+    return int(width) // int(view_stride)
+
+
+def check_view_setting(width: int, view_width: int, view_stride: int) -> None:
+    """Reject view settings that cannot tile a W-column panorama."""
+    if view_stride <= 0 or view_width <= 0:
+        raise ValueError(f"view width and stride must be positive, got L={view_width}, Δ={view_stride}")
+    if view_width > width:
+        raise ValueError(f"view width L={view_width} exceeds the range image width W={width}")
+    if width % view_stride:
+        # A stride that does not divide W would make the last view overlap the first by a
+        # different amount than the others, and a yaw shift would no longer only reorder views.
+        raise ValueError(f"view stride Δ={view_stride} does not divide the range image width W={width}")
+
+
+def view_similarity_from_columns(
+    visible_columns: np.ndarray, camera_points: np.ndarray | int, view_width: int, view_stride: int
+) -> np.ndarray:
+    """Per-view similarity S of each circular view from per-column visible-point counts.
+
+    Args:
+        visible_columns: (..., W) counts of visible camera points of t1 per range column of t2.
+        camera_points: (...) or scalar, |P'_t1| for each row.
+        view_width: L, columns per view; view_stride: Δ, columns between view starts.
+    Returns:
+        (..., W // Δ) float32; view j covers columns Δ·j … Δ·j + L - 1 modulo W, and
+        S_j = (visible points in those columns) / |P'_t1| (0 where |P'_t1| = 0).
+    """
+    cols = np.asarray(visible_columns)
+    if cols.ndim < 1:
+        raise ValueError("visible_columns needs a trailing column axis")
+    W = cols.shape[-1]
+    check_view_setting(W, view_width, view_stride)
+    counts = cols.astype(np.int64)
+    # A circular window sum is a difference of prefix sums over the columns repeated once,
+    # which is exact in integers (no float drift for long panoramas).
+    wrapped = np.concatenate([counts, counts[..., : view_width]], axis=-1)
+    prefix = np.concatenate([np.zeros(cols.shape[:-1] + (1,), np.int64), np.cumsum(wrapped, axis=-1)], axis=-1)
+    starts = np.arange(num_views(W, view_stride)) * view_stride
+    window = prefix[..., starts + view_width] - prefix[..., starts]
+    denom = np.asarray(camera_points, dtype=np.float64)
+    if np.any(denom < 0):
+        raise ValueError("camera_points must be non-negative")
+    denom = np.broadcast_to(denom, cols.shape[:-1])[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sim = np.where(denom > 0, window / np.where(denom > 0, denom, 1.0), 0.0)
+    return sim.astype(np.float32)
+
+
+def camera_positions(poses: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) T_W_C2 -> (N, 3) camera centres in the world frame."""
+    poses = np.asarray(poses)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be (N, 4, 4), got {poses.shape}")
+    return poses[:, :3, 3].astype(np.float64)
+
+
+def positive_pairs(
+    pairs: np.ndarray,
+    pair_distance: np.ndarray,
+    pair_corr: np.ndarray,
+    corr_count: np.ndarray,
+    frame_ok: np.ndarray,
+    max_distance: float,
+    min_correspondences: int = 1,
+    include_self: bool = True,
+) -> np.ndarray:
+    """Row indices into `pairs` usable as (t1, positive t2) training pairs.
+
+    A positive lies within `max_distance` (τd+ = 3 m), has at least `min_correspondences`
+    stored pixel correspondences, and both frames are valid. Self pairs (t2 = t1) are the
+    image's own scan; `include_self=False` drops them for methods that want a displaced cloud.
+
+    Args: pairs (P, 2) int, pair_distance (P,), pair_corr (P,) index into the correspondence
+    rows or -1, corr_count (Q,), frame_ok (N,) bool.
+    Returns: (K,) int64 pair rows in increasing order (so grouped by t1 when pairs are sorted).
+    """
+    pairs = np.asarray(pairs)
+    pc = np.asarray(pair_corr).astype(np.int64)
+    counts = np.asarray(corr_count).astype(np.int64)
+    ok = np.asarray(frame_ok).astype(bool)
+    has = pc >= 0
+    n_corr = np.zeros(len(pc), np.int64)
+    n_corr[has] = counts[pc[has]]
+    keep = has & (n_corr >= max(1, int(min_correspondences)))
+    keep &= np.asarray(pair_distance) <= max_distance
+    keep &= ok[pairs[:, 0]] & ok[pairs[:, 1]]
+    if not include_self:
+        keep &= pairs[:, 0] != pairs[:, 1]
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def far_mask(positions: np.ndarray, t1: int, min_distance: float, frame_ok: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: frames whose camera lies more than `min_distance` (τd- = 20 m) from camera t1."""
+    d = np.linalg.norm(positions - positions[t1], axis=1)
+    mask = d > min_distance
+    if frame_ok is not None:
+        mask &= np.asarray(frame_ok, bool)
+    return mask
+
+
+def sample_correspondences(
+    image_uv: np.ndarray,
+    range_rc: np.ndarray,
+    n_s: int,
+    rng: np.random.Generator,
+    image_scale: tuple[float, float] = (1.0, 1.0),
+    range_scale: tuple[float, float] = (1.0, 1.0),
+    image_size: tuple[int, int] | None = None,
+    range_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rescale the correspondences of one pair to the network grids and draw n_s of them.
+
+    Pixel centres sit at integer coordinates (docs/CONTRACTS.md), so a coordinate x in a grid
+    scaled by s maps to (x + 0.5)·s - 0.5; range pixels take the resized pixel that contains
+    the old pixel's centre. Downscaling can land several correspondences on one range pixel
+    (or one image pixel); only one per pixel is kept, because the pixel loss treats every other
+    sampled pixel as a negative of an anchor and a duplicate would be its own negative.
+
+    Args:
+        image_uv: (Q, 2) float (u, v) in stored network-image pixels.
+        range_rc: (Q, 2) int (row, col) in stored range pixels.
+        n_s: number of anchors; fewer available ones are padded and marked invalid.
+        image_scale: (sx, sy) new/old image size; range_scale: (s_row, s_col) new/old range size.
+        image_size, range_size: (h, w) / (H, W) of the output grids, for clipping.
+    Returns:
+        uv (n_s, 2) float32, rc (n_s, 2) int64, valid (n_s,) bool.
+    """
+    if n_s <= 0:
+        raise ValueError(f"n_s must be positive, got {n_s}")
+    uv = np.asarray(image_uv, np.float64).reshape(-1, 2)
+    rc = np.asarray(range_rc, np.int64).reshape(-1, 2)
+    if len(uv) != len(rc):
+        raise ValueError(f"{len(uv)} image points but {len(rc)} range points")
+    if image_scale != (1.0, 1.0):
+        uv = (uv + 0.5) * np.asarray(image_scale, np.float64) - 0.5
+    if range_scale != (1.0, 1.0):
+        rc = np.floor((rc + 0.5) * np.asarray(range_scale, np.float64)).astype(np.int64)
+    if image_size is not None:
+        uv[:, 0] = np.clip(uv[:, 0], 0, image_size[1] - 1)
+        uv[:, 1] = np.clip(uv[:, 1], 0, image_size[0] - 1)
+    if range_size is not None:
+        rc[:, 0] = np.clip(rc[:, 0], 0, range_size[0] - 1)
+        rc[:, 1] = np.clip(rc[:, 1], 0, range_size[1] - 1)
+
+    order = rng.permutation(len(uv))
+    uv, rc = uv[order], rc[order]
+    if len(uv):
+        # After the random permutation, np.unique's first occurrence is a random representative.
+        ipix = np.floor(uv + 0.5).astype(np.int64)
+        _, first_r = np.unique(rc[:, 0] * (1 << 32) + rc[:, 1], return_index=True)
+        keep = np.zeros(len(uv), bool)
+        keep[first_r] = True
+        key_i = ipix[:, 1] * (1 << 32) + ipix[:, 0]
+        _, first_i = np.unique(np.where(keep, key_i, -1 - np.arange(len(uv))), return_index=True)
+        keep2 = np.zeros(len(uv), bool)
+        keep2[first_i] = True
+        sel = np.flatnonzero(keep & keep2)
+        sel = np.sort(sel)[:n_s]  # sorted positions in the permuted order: still a random subset
+        uv, rc = uv[sel], rc[sel]
+
+    out_uv = np.zeros((n_s, 2), np.float32)
+    out_rc = np.zeros((n_s, 2), np.int64)
+    valid = np.zeros(n_s, bool)
+    k = len(uv)
+    out_uv[:k] = uv
+    out_rc[:k] = rc
+    valid[:k] = True
+    return out_uv, out_rc, valid

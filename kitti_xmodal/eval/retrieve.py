@@ -1,0 +1,254 @@
+"""Descriptors of a sequence and the chunked multi-view search.
+
+Search: a query's score for a cloud is the best inner product (cosine, descriptors are
+L2-normalised) over the cloud's views. The database is visited in blocks of clouds, and queries in
+blocks of images, so that the largest temporary is (query block) x (cloud block x n_v) floats,
+whatever the map size: a map of a million view descriptors (33k clouds x 30 views x 256 floats
+= 1 GB of descriptors) is searched with about 64 MB of scratch at the default block sizes. A
+running top-k per query is merged block by block with the tie rule of
+:mod:`kitti_xmodal.eval.recall` (descending score, then ascending cloud index), so the chunked
+result equals the dense ranking exactly.
+
+Descriptors: images and range images are read from the store in contiguous batches, encoded
+under ``torch.no_grad``, and timed per item for the speed figure.
+"""
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from typing import Callable
+
+import numpy as np
+
+__all__ = [
+    "search",
+    "dense_cloud_scores",
+    "random_yaw_shifts",
+    "roll_columns",
+    "encode_images",
+    "encode_clouds",
+    "view_roll_change",
+]
+
+
+def dense_cloud_scores(query: np.ndarray, views: np.ndarray) -> np.ndarray:
+    """(Q, D) best-view inner products of query descriptors (Q, d) against views (D, n_v, d)."""
+    q = np.asarray(query, dtype=np.float32)
+    v = np.asarray(views, dtype=np.float32)
+    return np.einsum("qc,dvc->qdv", q, v).max(axis=2)
+
+
+def _merge_topk(idx_a, s_a, idx_b, s_b, k):
+    idx = np.concatenate([idx_a, idx_b], axis=1)
+    s = np.concatenate([s_a, s_b], axis=1)
+    # lexsort's last key is primary: descending score, then ascending cloud index.
+    order = np.lexsort((idx, -s), axis=1)[:, :k]
+    return np.take_along_axis(idx, order, axis=1), np.take_along_axis(s, order, axis=1)
+
+
+def search(
+    query: np.ndarray,
+    views: np.ndarray,
+    k: int,
+    query_frame_id: np.ndarray | None = None,
+    db_frame_id: np.ndarray | None = None,
+    query_block: int = 256,
+    cloud_block: int = 2048,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k clouds for every query by chunked matrix products.
+
+    Args:
+        query: (Q, d) query descriptors.
+        views: (D, n_v, d) view descriptors of every cloud (an ``np.memmap`` works too).
+        k: list length; clipped to D.
+        query_frame_id, db_frame_id: when given, the cloud with the query's frame id is removed.
+        query_block, cloud_block: block sizes; they change memory, not results.
+
+    Returns:
+        (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
+    """
+    query = np.asarray(query, dtype=np.float32)
+    if query.ndim != 2 or views.ndim != 3 or views.shape[2] != query.shape[1]:
+        raise ValueError(f"expected query (Q, d) and views (D, n_v, d), got {query.shape} and {views.shape}")
+    nq, d = query.shape
+    nd, nv, _ = views.shape
+    k = min(int(k), nd)
+    if k < 1:
+        raise ValueError("search needs k >= 1 and a non-empty database")
+    exclude = query_frame_id is not None and db_frame_id is not None
+    if exclude:
+        query_frame_id = np.asarray(query_frame_id)
+        db_frame_id = np.asarray(db_frame_id)
+    best_i = np.full((nq, 0), -1, dtype=np.int64)
+    best_s = np.full((nq, 0), -np.inf, dtype=np.float32)
+    best_i = [best_i[q0:q0 + query_block] for q0 in range(0, nq, query_block)]
+    best_s = [best_s[q0:q0 + query_block] for q0 in range(0, nq, query_block)]
+    for c0 in range(0, nd, cloud_block):
+        block = np.asarray(views[c0:c0 + cloud_block], dtype=np.float32)
+        nc = len(block)
+        flat = block.reshape(nc * nv, d)
+        cols = np.arange(c0, c0 + nc, dtype=np.int64)
+        for b, q0 in enumerate(range(0, nq, query_block)):
+            qb = query[q0:q0 + query_block]
+            s = (qb @ flat.T).reshape(len(qb), nc, nv).max(axis=2)
+            if exclude:
+                s[query_frame_id[q0:q0 + query_block, None] == db_frame_id[None, c0:c0 + nc]] = -np.inf
+            cand_i = np.broadcast_to(cols, s.shape)
+            best_i[b], best_s[b] = _merge_topk(best_i[b], best_s[b], cand_i, s, k)
+    idx = np.concatenate(best_i, axis=0)
+    sc = np.concatenate(best_s, axis=0)
+    idx = np.where(np.isneginf(sc), -1, idx)
+    return idx, sc
+
+
+def random_yaw_shifts(n: int, width: int, seed: int) -> np.ndarray:
+    """(n,) seeded column shifts in [0, width) for the random-yaw test (paper Table II).
+
+    A shift of s columns (``np.roll(range_image, s, axis=-1)``) is exactly the range image of the
+    cloud rotated about the LiDAR z axis by -s·360°/W: the projection's column is
+    floor(0.5 (yaw/π + 1) W) with yaw = -atan2(y, x), so adding a multiple of 2π/W to the azimuth
+    moves every point by a whole number of columns and leaves its row, its range and the
+    nearest-wins choice inside a pixel unchanged. The store keeps only range images, so column
+    multiples are the yaws we can apply without the raw scans; shifts are drawn uniformly over
+    all W columns, not only multiples of the view stride, so the views are also misaligned with
+    the original view grid, the harder case.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A3]))
+    return rng.integers(0, width, size=n, dtype=np.int64)
+
+
+def roll_columns(range_images: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """Circularly shift each range image (B, ..., W) by its own number of columns."""
+    out = np.empty_like(range_images)
+    for i, s in enumerate(np.asarray(shifts)):
+        out[i] = np.roll(range_images[i], int(s), axis=-1)
+    return out
+
+
+def _progress(progress: bool, description: str, total: int):
+    if not progress:
+        return nullcontext(None)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    return _Bar(p, description, total)
+
+
+class _Bar:
+    def __init__(self, p, description, total):
+        self.p, self.description, self.total = p, description, total
+
+    def __enter__(self):
+        self.p.__enter__()
+        self.task = self.p.add_task(self.description, total=self.total)
+        return self
+
+    def advance(self, n):
+        self.p.advance(self.task, n)
+
+    def __exit__(self, *exc):
+        return self.p.__exit__(*exc)
+
+
+def _batches(n: int, batch: int):
+    for s0 in range(0, n, batch):
+        yield s0, min(n, s0 + batch)
+
+
+def encode_images(
+    model, images, batch: int = 16, device: str = "cpu", progress: bool = True,
+    description: str = "query images",
+) -> tuple[np.ndarray, float]:
+    """Global descriptors (N, d_g) float32 of uint8 images (N, h, w, 3) and the seconds spent in the model.
+
+    ``images`` may be a zarr array; it is read in contiguous slices of ``batch`` frames.
+    """
+    import torch
+
+    n = images.shape[0]
+    out = None
+    model_time = 0.0
+    with _progress(progress, description, n) as bar, torch.no_grad():
+        for s0, s1 in _batches(n, batch):
+            arr = np.asarray(images[s0:s1])
+            x = torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+            t0 = time.perf_counter()
+            g = model.encode_image(x)["global"]
+            model_time += time.perf_counter() - t0
+            g = g.float().cpu().numpy()
+            if out is None:
+                out = np.empty((n, g.shape[1]), dtype=np.float32)
+            out[s0:s1] = g
+            if bar is not None:
+                bar.advance(s1 - s0)
+    return out, model_time
+
+
+def encode_clouds(
+    model, ranges, view_width: int, view_stride: int, batch: int = 16, device: str = "cpu",
+    shifts: np.ndarray | None = None, progress: bool = True, description: str = "database clouds",
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, float]:
+    """View descriptors (N, n_v, d_g) float32 of range images (N, H, W) and the model seconds.
+
+    ``shifts`` (N,) rolls each range image by that many columns first (the random-yaw test).
+    """
+    import torch
+
+    n = ranges.shape[0]
+    out = None
+    model_time = 0.0
+    with _progress(progress, description, n) as bar, torch.no_grad():
+        for s0, s1 in _batches(n, batch):
+            arr = np.asarray(ranges[s0:s1], dtype=np.float32)
+            if shifts is not None:
+                arr = roll_columns(arr, shifts[s0:s1])
+            if transform is not None:
+                arr = transform(arr)
+            x = torch.from_numpy(np.ascontiguousarray(arr)).to(device)[:, None]
+            t0 = time.perf_counter()
+            v = model.encode_range(x, view_width=view_width, view_stride=view_stride)["views"]
+            model_time += time.perf_counter() - t0
+            v = v.float().cpu().numpy()
+            if out is None:
+                out = np.empty((n,) + v.shape[1:], dtype=np.float32)
+            out[s0:s1] = v
+            if bar is not None:
+                bar.advance(s1 - s0)
+    return out, model_time
+
+
+def view_roll_change(
+    model, ranges: np.ndarray, view_width: int, view_stride: int, ks=(1, 5), batch: int = 16,
+    device: str = "cpu", views: np.ndarray | None = None,
+) -> dict:
+    """How much view descriptors change when a cloud is rotated by k·Δ columns (paper-notes point 10).
+
+    Rolling a range image by s = k·Δ columns moves the content of view j - k to view j (views wrap
+    around, point 3), so an exactly yaw-equivariant network gives views'[j] == views[(j - k) mod n_v].
+    We report the mean cosine distance 1 - <views'[j], views[(j - k) mod n_v]> over clouds and views,
+    and, as a yardstick, the mean cosine distance between views of different clouds at the same
+    index (what "unrelated" looks like for this model).
+
+    Args:
+        ranges: (N, H, W) range images (a small sample suffices).
+        views: their unrolled view descriptors, when already computed.
+    """
+    ranges = np.asarray(ranges, dtype=np.float32)
+    n = len(ranges)
+    if views is None:
+        views, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, progress=False)
+    nv = views.shape[1]
+    out = {"clouds": int(n), "view_stride": int(view_stride), "n_views": int(nv), "by_k": {}}
+    for k in ks:
+        shifts = np.full(n, k * view_stride, dtype=np.int64)
+        rolled, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, shifts=shifts, progress=False)
+        matched = np.roll(views, k, axis=1)  # matched[:, j] = views[:, (j - k) mod n_v]
+        cos = (rolled * matched).sum(-1)
+        out["by_k"][int(k)] = float(np.mean(1.0 - cos))
+    if n >= 2:
+        other = np.roll(views, 1, axis=0)
+        out["unrelated"] = float(np.mean(1.0 - (views * other).sum(-1)))
+    else:
+        out["unrelated"] = None
+    return out

@@ -1,0 +1,153 @@
+"""Pinhole camera: the network crop, its resize, adjusted intrinsics, projection and the FOV filter.
+
+Pixel convention (docs/CONTRACTS.md): OpenCV's. (u, v) = (column, row), pixel centres at
+integer coordinates, the top-left pixel's centre at (0, 0), so pixel (i, j) covers
+u in [i - 0.5, i + 0.5) and the integer pixel of u is floor(u + 0.5).
+
+The crop (paper-notes point 9) is a band of the raw image with the aspect of the network input
+(w/h, 5:1 by default) at full width, anchored at the bottom (or centre). Resizing the crop by
+s_x = w / crop_w, s_y = h / crop_h with cv2.INTER_AREA maps a raw pixel centre u to
+(u - x0 + 0.5) s_x - 0.5, hence fx' = fx s_x, cx' = (cx - x0 + 0.5) s_x - 0.5 (same for y).
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from numba import njit
+
+
+def crop_box(raw_height: int, raw_width: int, net_height: int, net_width: int,
+             anchor: str = "bottom") -> tuple[int, int, int, int]:
+    """Crop (x0, y0, x1, y1) in raw pixels, x1/y1 exclusive, with the network aspect.
+
+    Full width when the image is wide enough (KITTI: 1241x376 -> (0, 128, 1241, 376));
+    otherwise full height, centred horizontally.
+    """
+    if min(raw_height, raw_width, net_height, net_width) <= 0:
+        raise ValueError(f"image sizes must be positive, got raw {raw_width}x{raw_height}, net {net_width}x{net_height}")
+    if anchor not in ("bottom", "center"):
+        raise ValueError(f"image anchor must be 'bottom' or 'center', got {anchor!r}")
+    crop_h = int(round(raw_width * net_height / net_width))
+    if crop_h <= raw_height:
+        x0, x1 = 0, raw_width
+        y0 = raw_height - crop_h if anchor == "bottom" else (raw_height - crop_h) // 2
+        return x0, y0, x1, y0 + crop_h
+    crop_w = int(round(raw_height * net_width / net_height))
+    x0 = (raw_width - crop_w) // 2
+    return x0, 0, x0 + crop_w, raw_height
+
+
+def crop_and_resize(image: np.ndarray, box: tuple[int, int, int, int], net_height: int,
+                    net_width: int) -> np.ndarray:
+    """(Hr, Wr, 3) uint8 raw image -> (h, w, 3) uint8 network image (crop, then INTER_AREA)."""
+    x0, y0, x1, y1 = box
+    crop = image[y0:y1, x0:x1]
+    return cv2.resize(np.ascontiguousarray(crop), (net_width, net_height), interpolation=cv2.INTER_AREA)
+
+
+def adjust_intrinsics(K: np.ndarray, box: tuple[int, int, int, int], net_height: int,
+                      net_width: int) -> np.ndarray:
+    """(3, 3) float64 intrinsics of the network image, from raw intrinsics K and the crop box."""
+    x0, y0, x1, y1 = box
+    sx = net_width / (x1 - x0)
+    sy = net_height / (y1 - y0)
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[0, 0] = K[0, 0] * sx
+    out[0, 1] = K[0, 1] * sx
+    out[0, 2] = (K[0, 2] - x0 + 0.5) * sx - 0.5
+    out[1, 1] = K[1, 1] * sy
+    out[1, 2] = (K[1, 2] - y0 + 0.5) * sy - 0.5
+    return out
+
+
+@njit(cache=True)
+def project_pinhole(xyz_cam: np.ndarray, K: np.ndarray):
+    """Project camera-frame points.
+
+    xyz_cam: (N, 3) float32/float64, camera frame (x right, y down, z forward), metres.
+    K: (3, 3) float64 (skew allowed).
+    Returns uv (N, 2) float64 pixels and z (N,) float64 metres; uv is NaN where z <= 0.
+    """
+    n = xyz_cam.shape[0]
+    uv = np.empty((n, 2), np.float64)
+    zz = np.empty(n, np.float64)
+    for i in range(n):
+        x = float(xyz_cam[i, 0])
+        y = float(xyz_cam[i, 1])
+        z = float(xyz_cam[i, 2])
+        zz[i] = z
+        if z > 0.0:
+            uv[i, 0] = (K[0, 0] * x + K[0, 1] * y) / z + K[0, 2]
+            uv[i, 1] = K[1, 1] * y / z + K[1, 2]
+        else:
+            uv[i, 0] = np.nan
+            uv[i, 1] = np.nan
+    return uv, zz
+
+
+@njit(cache=True, inline="always")
+def in_image(u: float, v: float, height: int, width: int) -> bool:
+    """u in [-0.5, w - 0.5) and v in [-0.5, h - 0.5): the pixel floor(u + 0.5) exists."""
+    return u >= -0.5 and u < width - 0.5 and v >= -0.5 and v < height - 0.5
+
+
+@njit(cache=True)
+def fov_mask(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N,) bool: in front of the camera (z > 0) and inside the (network) image bounds."""
+    n = uv.shape[0]
+    out = np.zeros(n, np.bool_)
+    for i in range(n):
+        out[i] = z[i] > 0.0 and in_image(uv[i, 0], uv[i, 1], height, width)
+    return out
+
+
+@njit(cache=True)
+def camera_fov_points(xyz_lidar: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, height: int, width: int,
+                      min_range: float, max_range: float):
+    """The camera FOV filter F_p (paper Eq. 6) and the camera's z-buffer, in one pass.
+
+    xyz_lidar: (N, 3) LiDAR-frame points, metres; T_C_L: (4, 4) LiDAR -> camera;
+    K: (3, 3) intrinsics of the image of size (height, width) the filter is for (the network image).
+    Points whose LiDAR range lies outside [min_range, max_range] are dropped, as they are from
+    the range image (the vehicle body and ghosts would otherwise count as unseen points).
+    Returns
+      cam_points (M, 3) float32, camera frame, in scan order;
+      index (M,) int32, their rows in ``xyz_lidar``;
+      depth (height, width) float32 z-buffer: smallest camera z per pixel, 0 = none.
+    """
+    n = xyz_lidar.shape[0]
+    keep = np.empty(n, np.int32)
+    pts = np.empty((n, 3), np.float32)
+    depth = np.zeros((height, width), np.float32)
+    m = 0
+    for i in range(n):
+        x = float(xyz_lidar[i, 0])
+        y = float(xyz_lidar[i, 1])
+        z = float(xyz_lidar[i, 2])
+        r = math.sqrt(x * x + y * y + z * z)
+        if not (r >= min_range and r <= max_range):
+            continue
+        X = T_C_L[0, 0] * x + T_C_L[0, 1] * y + T_C_L[0, 2] * z + T_C_L[0, 3]
+        Y = T_C_L[1, 0] * x + T_C_L[1, 1] * y + T_C_L[1, 2] * z + T_C_L[1, 3]
+        Z = T_C_L[2, 0] * x + T_C_L[2, 1] * y + T_C_L[2, 2] * z + T_C_L[2, 3]
+        if not Z > 0.0:
+            continue
+        u = (K[0, 0] * X + K[0, 1] * Y) / Z + K[0, 2]
+        v = K[1, 1] * Y / Z + K[1, 2]
+        if not in_image(u, v, height, width):
+            continue
+        keep[m] = i
+        pts[m, 0] = X
+        pts[m, 1] = Y
+        pts[m, 2] = Z
+        m += 1
+        pu = int(math.floor(u + 0.5))
+        pv = int(math.floor(v + 0.5))
+        zf = np.float32(Z)
+        d = depth[pv, pu]
+        if d == 0.0 or zf < d:
+            depth[pv, pu] = zf
+    return pts[:m].copy(), keep[:m].copy(), depth

@@ -1,0 +1,39 @@
+"""Rigid transforms of point sets, and the pair transform of paper Eq. 7.
+
+Naming: T_A_B maps coordinates in frame B to frame A (p_A = T_A_B p_B), 4x4 float64.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..readers.calib import invert_se3
+
+__all__ = ["invert_se3", "transform_points", "lidar_t2_from_camera_t1", "camera_t1_from_lidar_t2"]
+
+
+@njit(cache=True)
+def transform_points(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """p' = R p + t for (N, 3) float32/float64 points; T (4, 4) float64. Returns (N, 3) float32.
+
+    Computed in float64 and rounded once, so chaining transforms does not pile up float32 error.
+    """
+    n = xyz.shape[0]
+    out = np.empty((n, 3), np.float32)
+    for i in range(n):
+        x = float(xyz[i, 0])
+        y = float(xyz[i, 1])
+        z = float(xyz[i, 2])
+        for k in range(3):
+            out[i, k] = T[k, 0] * x + T[k, 1] * y + T[k, 2] * z + T[k, 3]
+    return out
+
+
+def lidar_t2_from_camera_t1(T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, T_L_C2: np.ndarray) -> np.ndarray:
+    """T_L2_C1 = T_L_C2 · inv(T_W_C2_t2) · T_W_C2_t1 (paper Eq. 7): camera-2 frame at t1 -> LiDAR at t2."""
+    return np.asarray(T_L_C2, np.float64) @ invert_se3(T_W_C2_t2) @ np.asarray(T_W_C2_t1, np.float64)
+
+
+def camera_t1_from_lidar_t2(T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, T_L_C2: np.ndarray) -> np.ndarray:
+    """T_C1_L2 = inv(T_W_C2_t1) · T_W_C2_t2 · inv(T_L_C2): LiDAR at t2 -> camera-2 frame at t1."""
+    return invert_se3(lidar_t2_from_camera_t1(T_W_C2_t1, T_W_C2_t2, T_L_C2))

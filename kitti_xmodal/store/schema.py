@@ -1,0 +1,110 @@
+"""Names, dtypes, shapes and chunking of the label store, format version 1.
+
+This module is the single source of truth for the layout; ``data_spec.md`` documents the same
+table for people, and ``xmodal-info --check`` verifies stores against it.
+
+Arrays come in three families, each chunked by the block size of its work unit so that two
+workers never write into one chunk (the measured zarr trap: concurrent writers of one chunk or
+shard silently lose data):
+
+- frame arrays, first axis N (frames), chunk ``frames_per_block``;
+- pair arrays, first axis P (pairs), chunk ``pairs_per_block``;
+- correspondence arrays, first axis Q (pairs within ``corr_distance``), chunk ``corr_pairs_per_block``.
+
+The done-masks hold one element per block, each element its own chunk, for the same reason.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import zarr.codecs
+
+from ..config import PrepConfig
+
+FORMAT = "kitti-xmodal"
+FORMAT_VERSION = 1
+SEQUENCES_GROUP = "kitti"  # sequences live at STORE/kitti/<seq>
+
+#: Root attribute written last, by the driver only, once every block of every sequence is done.
+COMPLETE_ATTR = "complete"
+
+#: ``visible_columns`` is stored as uint16; a count never comes near this on KITTI (a range column
+#: spans 0.4° of azimuth), but the writer saturates rather than wrapping around if it ever does.
+VISIBLE_COLUMNS_MAX = np.iinfo(np.uint16).max
+
+#: Padding of the fixed-capacity correspondence rows beyond ``corr_count``.
+CORR_PAD_UV = -1.0
+CORR_PAD_RC = -1
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    name: str
+    family: str  # "frame" | "pair" | "corr" | "done"
+    dtype: str
+    tail: Callable[[PrepConfig], tuple[int, ...]]  # shape after the first axis
+    fill: object
+    writer: str  # "driver" (written once before workers start) | "worker" (one block per unit)
+    units: str
+
+
+def _none(cfg: PrepConfig) -> tuple[int, ...]:
+    return ()
+
+
+ARRAYS: tuple[ArraySpec, ...] = (
+    ArraySpec("frame_id", "frame", "int32", _none, -1, "driver", "KITTI frame number (file stem)"),
+    ArraySpec("pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres"),
+    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return"),
+    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB"),
+    ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)"),
+    ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points"),
+    ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2"),
+    ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres"),
+    ArraySpec("pair_corr", "pair", "int32", _none, -1, "driver", "row in the corr_* arrays, -1 = none"),
+    ArraySpec("visible_columns", "pair", "uint16", lambda c: (c.range.width,), 0, "worker", "points"),
+    ArraySpec("view_similarity", "pair", "float32", lambda c: (c.range.width // c.view.stride,), 0.0, "worker", "ratio in [0, 1]"),
+    ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays"),
+    ArraySpec("corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc"),
+    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)"),
+    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)"),
+)
+DONE_FRAMES = "done_frame_blocks"
+DONE_PAIRS = "done_pair_blocks"
+DONE_ARRAYS = (DONE_FRAMES, DONE_PAIRS)
+
+BY_NAME = {a.name: a for a in ARRAYS}
+FRAME_ARRAYS = tuple(a for a in ARRAYS if a.family == "frame")
+PAIR_ARRAYS = tuple(a for a in ARRAYS if a.family == "pair")
+CORR_ARRAYS = tuple(a for a in ARRAYS if a.family == "corr")
+#: The names of CONTRACTS.md, in a fixed order (for readers and checks).
+ARRAY_NAMES = tuple(a.name for a in ARRAYS)
+
+
+def block_size(cfg: PrepConfig, family: str) -> int:
+    return {"frame": cfg.frames_per_block, "pair": cfg.pairs_per_block, "corr": cfg.corr_pairs_per_block}[family]
+
+
+def n_blocks(length: int, size: int) -> int:
+    return -(-int(length) // int(size))
+
+
+def compressors_for(dtype: str):
+    """Blosc-zstd: level 3 costs little CPU next to the label kernels and halves float range images.
+
+    Byte shuffle helps the multi-byte arrays; images (uint8) and masks gain nothing from it.
+    """
+    itemsize = np.dtype(dtype).itemsize
+    shuffle = "shuffle" if itemsize > 1 else "noshuffle"
+    return (zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle=shuffle),)
+
+
+def expected_shape(spec: ArraySpec, cfg: PrepConfig, n: int, p: int, q: int) -> tuple[int, ...]:
+    first = {"frame": n, "pair": p, "corr": q}[spec.family]
+    return (first, *spec.tail(cfg))
+
+
+def expected_chunks(spec: ArraySpec, cfg: PrepConfig) -> tuple[int, ...]:
+    return (block_size(cfg, spec.family), *spec.tail(cfg))
