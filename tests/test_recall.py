@@ -103,16 +103,15 @@ def test_r_at_1pct_on_a_small_map_equals_r_at_1():
     db = _line(n)
     fid = np.arange(n)
     q = db[[5]]
-    scores = np.linspace(0, 1, n)[None, :].copy()
-    scores[0, 5] = 0.5  # rank 1 is cloud 29 (80 m away), then cloud 5 (right place)
-    scores[0, 29] = 2.0
-    scores[0, 28] = 0.0
+    scores = np.zeros((1, n))
+    scores[0, 29] = 2.0  # rank 1: cloud 29, 480 m away
+    scores[0, 5] = 1.0   # rank 2: cloud 5, the right place
     ranked, _ = rank_clouds(scores, np.array([-1]), fid, k=n)
     assert ranked[0, 0] == 29
     r = recall_at_n(scores, q, db, np.array([-1]), fid, ns=(1, 5))
     assert r["n_1pct"] == 1
     assert r["R@1%"] == r["recall"][1] == 0.0
-    assert r["hit_rank"][0] > 1
+    assert r["hit_rank"][0] == 2 and r["recall"][5] == 1.0
 
 
 def test_r_at_1pct_uses_rounded_n_on_a_larger_map():
@@ -181,3 +180,19 @@ def test_bad_inputs_give_clear_errors():
         cloud_scores(np.zeros(3))
     with pytest.raises(ValueError, match="database of 3"):
         recall_at_n(np.zeros((1, 3)), db[:1], db, fid[:1], fid, ns=(10,))
+
+
+def test_chance_recall_matches_the_hypergeometric_formula():
+    from kitti_xmodal.eval.recall import chance_recall
+
+    # 10 clouds on a line 20 m apart; queries at cloud 0 and cloud 1 positions + 1 m, not in the
+    # database. Query 0 has p = 1 positive of c = 10; query 1 also 1 of 10.
+    db = _line(10)
+    q = db[:2] + [1.0, 0, 0]
+    r = chance_recall(q, db, np.array([-1, -2]), np.arange(10), max_n=10)
+    # P(hit in top N) = N / 10 for p = 1.
+    np.testing.assert_allclose(r["curve"], np.arange(1, 11) / 10)
+    # With its own frame removed and two positives: c = 9, p = 2: R@1 = 2/9, R@2 = 1 - (7/9)(6/8).
+    db2 = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]] + [[20.0 * i, 0, 0] for i in range(1, 8)])
+    r2 = chance_recall(db2[:1], db2, np.array([0]), np.arange(10), max_n=3)
+    np.testing.assert_allclose(r2["curve"][:2], [2 / 9, 1 - (7 / 9) * (6 / 8)])

@@ -13,11 +13,14 @@ small numpy index arrays travel to the workers.
 
 Resizing: when the model's input sizes differ from the stored ones, the image is resized
 bilinearly (antialiased) and the range image by nearest-exact sampling (averaging would
-invent ranges between a surface and an empty pixel); the correspondences are rescaled here,
-so the coordinates in a batch always refer to the batch's own image and range grids.
+invent ranges between a surface and an empty pixel). Correspondences (`corr_image_uv`,
+`corr_range_rc`) and the view setting stay in *store* units: the model config records the store
+sizes (`store_image_size`, `store_range_width`) and the model and loss rescale, so one batch
+format serves every preset. `view_sim` has n_v = W_store / Δ entries whatever the model size.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -51,6 +54,38 @@ def _arr(seq_store, name: str):
         raise StoreError(f"the store has no array {name!r}") from exc
 
 
+class _ChunkCache:
+    """Rows of zarr arrays served from whole decoded chunks, least recently used ones evicted.
+
+    A zarr read decodes every chunk it touches, so reading one frame out of a 64-frame chunk costs
+    as much as reading all 64; keeping the decoded chunk makes the neighbours of a frame (its
+    positives lie within a few frames) and repeated reads nearly free. Where a store's chunks
+    are single rows (sharded layouts), this degenerates to plain row reads.
+    """
+
+    def __init__(self, max_chunks: int):
+        self.max_chunks = int(max_chunks)
+        self._blocks: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+
+    def row(self, arr, name: str, i: int) -> np.ndarray:
+        if self.max_chunks <= 0:
+            return np.asarray(arr[i])
+        c = int(arr.chunks[0])
+        key = (name, i // c)
+        block = self._blocks.get(key)
+        if block is None:
+            start = key[1] * c
+            block = np.asarray(arr[start:min(start + c, arr.shape[0])])  # one contiguous, chunk-aligned read
+            self._blocks[key] = block
+            # The budget is per array, so a large image chunk cannot evict every small label chunk.
+            same = [k for k in self._blocks if k[0] == name]
+            if len(same) > self.max_chunks:
+                del self._blocks[same[0]]
+        else:
+            self._blocks.move_to_end(key)
+        return block[i - key[1] * c]
+
+
 @dataclass
 class _SeqIndex:
     """The small per-sequence arrays the sampler needs, read once at construction."""
@@ -61,6 +96,7 @@ class _SeqIndex:
     pairs: np.ndarray  # (P, 2) int64
     pair_corr: np.ndarray  # (P,) int64
     camera_points: np.ndarray  # (N,) int64
+    corr_count: np.ndarray  # (Q,) int64
     pos_rows: np.ndarray  # (K,) pair rows that are positives, grouped by t1
     range_shape: tuple[int, int]
     image_shape: tuple[int, int]
@@ -82,6 +118,8 @@ class XModalDataset(Dataset):
         include_self: whether the pair (t1, t1) counts as a positive.
         min_correspondences: positives need at least this many stored correspondences.
         limit: use only the first `limit` items (a fixed small subset, for tests and demos).
+        cache_chunks: decoded chunks kept per array and process (0 = none); changes speed and
+            memory only, never the items.
     """
 
     def __init__(
@@ -100,6 +138,7 @@ class XModalDataset(Dataset):
         include_self: bool = True,
         min_correspondences: int = 1,
         limit: int | None = None,
+        cache_chunks: int = 4,
     ):
         self.path = Path(store)
         if n_s <= 0:
@@ -113,6 +152,10 @@ class XModalDataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self._store = None
+        self.cache_chunks = int(cache_chunks)
+        self._cache: _ChunkCache | None = None
+        self._arrays: dict = {}
+        self._seq_handles: dict = {}
 
         store_h = _open_store(self.path)
         available = list(store_h.sequences)
@@ -207,19 +250,36 @@ class XModalDataset(Dataset):
         )
         rng_shape = tuple(int(x) for x in _arr(sq, "range").shape[1:3])
         img_shape = tuple(int(x) for x in _arr(sq, "image").shape[1:3])
-        return _SeqIndex(name, positions, frame_ok, pairs, pair_corr, camera_points, pos_rows, rng_shape, img_shape)
+        return _SeqIndex(name, positions, frame_ok, pairs, pair_corr, camera_points, corr_count, pos_rows,
+                         rng_shape, img_shape)
 
     # ---------------------------------------------------------------- worker-side
     def __getstate__(self) -> dict[str, Any]:
         # zarr handles (and whatever the store reader caches) stay in the process that opened them.
         state = self.__dict__.copy()
         state["_store"] = None
+        state["_cache"] = None
+        state["_arrays"] = {}
+        state["_seq_handles"] = {}
         return state
 
     def _seq(self, si: int):
         if self._store is None:
             self._store = _open_store(self.path)
-        return self._store[self.seqs[si]]
+            self._cache = _ChunkCache(self.cache_chunks)
+            self._arrays = {}
+            self._seq_handles = {}
+        if si not in self._seq_handles:
+            self._seq_handles[si] = self._store[self.seqs[si]]
+        return self._seq_handles[si]
+
+    def _array(self, si: int, sq, name: str):
+        # Looking an array up in a zarr group costs a metadata round trip; do it once per process.
+        key = (si, name)
+        a = self._arrays.get(key)
+        if a is None:
+            a = self._arrays[key] = _arr(sq, name)
+        return a
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -251,24 +311,23 @@ class XModalDataset(Dataset):
         t2 = int(idx.pairs[prow, 1])
         q = int(idx.pair_corr[prow])
 
-        image = np.asarray(_arr(sq, "image")[t1])  # (h, w, 3) uint8
-        rng_pos = np.asarray(_arr(sq, "range")[t2], np.float32)
-        rng_neg = np.asarray(_arr(sq, "range")[t3], np.float32)
-        vis = np.asarray(_arr(sq, "visible_columns")[prow])
+        row = lambda name, i: self._cache.row(self._array(si, sq, name), f"{si}/{name}", i)
+        image = row("image", t1)  # (h, w, 3) uint8
+        rng_pos = np.asarray(row("range", t2), np.float32)
+        rng_neg = np.asarray(row("range", t3), np.float32)
+        vis = row("visible_columns", prow)
         view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
-        n = int(_arr(sq, "corr_count")[q])
-        uv = np.asarray(_arr(sq, "corr_image_uv")[q, :n], np.float32)
-        rc = np.asarray(_arr(sq, "corr_range_rc")[q, :n])
+        n = int(idx.corr_count[q])
+        uv = np.asarray(row("corr_image_uv", q)[:n], np.float32)
+        rc = np.asarray(row("corr_range_rc", q)[:n])
 
-        sh, sw = self.stored_image_size
-        H0, W0 = self.stored_range_size
+        # Coordinates stay in store units: the model config records the store sizes and its
+        # loss rescales (ModelConfig.store_image_size / store_range_width).
         uv_s, rc_s, valid = L.sample_correspondences(
-            uv, rc, self.n_s, rng,
-            image_scale=(self.image_size[1] / sw, self.image_size[0] / sh),
-            range_scale=(self.range_size[0] / H0, self.range_size[1] / W0),
-            image_size=self.image_size, range_size=self.range_size,
+            uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
-        img = torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0)
+        # Transposing the uint8 array before the float conversion keeps the conversion contiguous.
+        img = torch.from_numpy(np.ascontiguousarray(np.asarray(image).transpose(2, 0, 1))).float().div_(255.0)
         if tuple(img.shape[1:]) != self.image_size:
             img = F.interpolate(img[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True)[0]
             img = img.clamp_(0.0, 1.0)

@@ -35,6 +35,7 @@ __all__ = [
     "positives_within",
     "recall_from_ranking",
     "recall_at_n",
+    "chance_recall",
 ]
 
 
@@ -221,3 +222,46 @@ def recall_at_n(
         ranked, query_pos, db_pos, ns=ns, threshold=threshold,
         query_frame_id=query_frame_id, db_frame_id=db_frame_id, db_size=d,
     )
+
+
+def chance_recall(
+    query_pos: np.ndarray,
+    db_pos: np.ndarray,
+    query_frame_id: np.ndarray,
+    db_frame_id: np.ndarray,
+    max_n: int = 50,
+    threshold: float = 10.0,
+    chunk: int = 2048,
+) -> dict:
+    """Expected Recall@N (N = 1..max_n) of a uniformly random ranking: the floor any model must beat.
+
+    A query with p admissible positives among c candidates misses with a random top-N list with
+    probability C(c - p, N) / C(c, N) = prod_{i<N} (c - p - i) / (c - i). On small maps with
+    revisits this floor is high (every neighbour within 10 m counts), which is why a number
+    without it is hard to read. Queries without positives are left out, as in the metric.
+    """
+    qp = np.asarray(query_pos, dtype=np.float64)
+    dp = np.asarray(db_pos, dtype=np.float64)
+    qf, df = np.asarray(query_frame_id), np.asarray(db_frame_id)
+    p = np.zeros(len(qp))
+    c = np.zeros(len(qp))
+    for s0 in range(0, len(qp), chunk):
+        near = ((qp[s0:s0 + chunk, None, :] - dp[None]) ** 2).sum(-1) <= threshold * threshold
+        admissible = ~_exclusion_mask(qf[s0:s0 + chunk], df)
+        p[s0:s0 + chunk] = (near & admissible).sum(1)
+        c[s0:s0 + chunk] = admissible.sum(1)
+    keep = p > 0
+    p, c = p[keep], c[keep]
+    max_n = int(min(max_n, c.min())) if len(c) else 0
+    miss = np.ones(len(p))
+    curve = []
+    for i in range(max_n):
+        miss *= np.clip((c - p - i) / (c - i), 0.0, 1.0)
+        curve.append(float(1.0 - miss.mean()) if len(p) else float("nan"))
+    n1 = one_percent_n(len(dp))
+
+    def at(n):
+        return curve[n - 1] if n <= len(curve) else None
+
+    return {"R@1": at(1), "R@5": at(5), "R@10": at(10), "R@1%": at(n1), "n_1pct": n1, "curve": curve,
+            "queries": int(keep.sum())}

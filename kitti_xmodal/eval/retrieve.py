@@ -150,54 +150,99 @@ class _Bar:
         return self.p.__exit__(*exc)
 
 
+class _Clock:
+    """Model time per item, leaving out the first batch when there are others: the first call pays
+    one-off costs (allocator growth, lazy kernel set-up) that are no part of the per-item speed."""
+
+    def __init__(self):
+        self.calls, self.seconds, self.items = 0, 0.0, 0
+        self.first = (0.0, 0)
+
+    def add(self, seconds: float, items: int) -> None:
+        if self.calls == 0:
+            self.first = (seconds, items)
+        else:
+            self.seconds += seconds
+            self.items += items
+        self.calls += 1
+
+    def per_item(self) -> float:
+        if self.items == 0:
+            return self.first[0] / max(1, self.first[1])
+        return self.seconds / self.items
+
+
 def _batches(n: int, batch: int):
     for s0 in range(0, n, batch):
         yield s0, min(n, s0 + batch)
 
 
+def _resize_images(x, size):
+    """As the training data pipeline does (kitti_xmodal.data.dataset): bilinear, antialiased, clamped."""
+    import torch.nn.functional as F
+
+    if size is None or tuple(x.shape[2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True).clamp_(0.0, 1.0)
+
+
+def _resize_ranges(x, size):
+    """As the training data pipeline does: nearest-exact, since averaging would invent ranges at edges."""
+    import torch.nn.functional as F
+
+    if size is None or tuple(x.shape[2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=tuple(size), mode="nearest-exact")
+
+
 def encode_images(
     model, images, batch: int = 16, device: str = "cpu", progress: bool = True,
-    description: str = "query images",
+    description: str = "query images", size: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Global descriptors (N, d_g) float32 of uint8 images (N, h, w, 3) and the seconds spent in the model.
+    """Global descriptors (N, d_g) float32 of uint8 images (N, h, w, 3) and model seconds per image.
 
     ``images`` may be a zarr array; it is read in contiguous slices of ``batch`` frames.
+    ``size``: the model's input size (h, w); images are resized to it like the training data.
     """
     import torch
 
     n = images.shape[0]
     out = None
-    model_time = 0.0
+    clock = _Clock()
     with _progress(progress, description, n) as bar, torch.no_grad():
         for s0, s1 in _batches(n, batch):
             arr = np.asarray(images[s0:s1])
-            x = torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+            x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
+            x = _resize_images(x, size).to(device)
             t0 = time.perf_counter()
             g = model.encode_image(x)["global"]
-            model_time += time.perf_counter() - t0
+            clock.add(time.perf_counter() - t0, s1 - s0)
             g = g.float().cpu().numpy()
             if out is None:
                 out = np.empty((n, g.shape[1]), dtype=np.float32)
             out[s0:s1] = g
             if bar is not None:
                 bar.advance(s1 - s0)
-    return out, model_time
+    return out, clock.per_item()
 
 
 def encode_clouds(
     model, ranges, view_width: int, view_stride: int, batch: int = 16, device: str = "cpu",
     shifts: np.ndarray | None = None, progress: bool = True, description: str = "database clouds",
-    transform: Callable[[np.ndarray], np.ndarray] | None = None,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None, size: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, float]:
-    """View descriptors (N, n_v, d_g) float32 of range images (N, H, W) and the model seconds.
+    """View descriptors (N, n_v, d_g) float32 of range images (N, H, W) and model seconds per cloud.
 
-    ``shifts`` (N,) rolls each range image by that many columns first (the random-yaw test).
+    ``view_width`` / ``view_stride`` are in stored range columns (the model rescales them).
+    ``shifts`` (N,) rolls each range image by that many stored columns first (the random-yaw
+    test), before the resize to the model's ``size`` (H, W): the cloud is rotated, then projected,
+    then seen by the model, as on a real rotated scan.
     """
     import torch
 
     n = ranges.shape[0]
     out = None
-    model_time = 0.0
+    clock = _Clock()
     with _progress(progress, description, n) as bar, torch.no_grad():
         for s0, s1 in _batches(n, batch):
             arr = np.asarray(ranges[s0:s1], dtype=np.float32)
@@ -205,22 +250,22 @@ def encode_clouds(
                 arr = roll_columns(arr, shifts[s0:s1])
             if transform is not None:
                 arr = transform(arr)
-            x = torch.from_numpy(np.ascontiguousarray(arr)).to(device)[:, None]
+            x = _resize_ranges(torch.from_numpy(np.ascontiguousarray(arr))[:, None], size).to(device)
             t0 = time.perf_counter()
             v = model.encode_range(x, view_width=view_width, view_stride=view_stride)["views"]
-            model_time += time.perf_counter() - t0
+            clock.add(time.perf_counter() - t0, s1 - s0)
             v = v.float().cpu().numpy()
             if out is None:
                 out = np.empty((n,) + v.shape[1:], dtype=np.float32)
             out[s0:s1] = v
             if bar is not None:
                 bar.advance(s1 - s0)
-    return out, model_time
+    return out, clock.per_item()
 
 
 def view_roll_change(
     model, ranges: np.ndarray, view_width: int, view_stride: int, ks=(1, 5), batch: int = 16,
-    device: str = "cpu", views: np.ndarray | None = None,
+    device: str = "cpu", views: np.ndarray | None = None, size: tuple[int, int] | None = None,
 ) -> dict:
     """How much view descriptors change when a cloud is rotated by k·Δ columns (paper-notes point 10).
 
@@ -237,12 +282,13 @@ def view_roll_change(
     ranges = np.asarray(ranges, dtype=np.float32)
     n = len(ranges)
     if views is None:
-        views, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, progress=False)
+        views, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, progress=False, size=size)
     nv = views.shape[1]
     out = {"clouds": int(n), "view_stride": int(view_stride), "n_views": int(nv), "by_k": {}}
     for k in ks:
         shifts = np.full(n, k * view_stride, dtype=np.int64)
-        rolled, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, shifts=shifts, progress=False)
+        rolled, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, shifts=shifts,
+                                  progress=False, size=size)
         matched = np.roll(views, k, axis=1)  # matched[:, j] = views[:, (j - k) mod n_v]
         cos = (rolled * matched).sum(-1)
         out["by_k"][int(k)] = float(np.mean(1.0 - cos))

@@ -43,23 +43,22 @@ _A8 = 0.0024682234263997613
 _GUARD_PX = 1e-3
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def atan2_fast(y: float, x: float) -> float:
-    """atan2(y, x) by polynomial, |error| < 1e-8 rad (float64 in, float64 out)."""
+    """atan2(y, x) by polynomial, |error| < 1e-8 rad (float64 in, float64 out).
+
+    Branch-free (selects only), so that loops calling it vectorise.
+    """
     ax = abs(x)
     ay = abs(y)
     mx = max(ax, ay)
-    if mx == 0.0:
-        return 0.0
-    t = min(ax, ay) / mx
+    # max(.., tiny) keeps 0/0 out: atan2(0, 0) -> 0 like libm, without a branch.
+    t = min(ax, ay) / max(mx, 1e-300)
     s = t * t
     a = t * (_A0 + s * (_A1 + s * (_A2 + s * (_A3 + s * (_A4 + s * (_A5 + s * (_A6 + s * (_A7 + s * _A8))))))))
-    if ay > ax:
-        a = 0.5 * math.pi - a
-    if x < 0.0:
-        a = math.pi - a
-    if y < 0.0:
-        a = -a
+    a = 0.5 * math.pi - a if ay > ax else a
+    a = math.pi - a if x < 0.0 else a
+    a = -a if y < 0.0 else a
     return a
 
 
@@ -70,25 +69,87 @@ def _near_integer(v: float) -> bool:
 
 
 @njit(cache=True, inline="always")
+def _exact_col(x: float, y: float, width: int) -> float:
+    return 0.5 * (-math.atan2(y, x) / math.pi + 1.0) * width
+
+
+@njit(cache=True, inline="always")
+def _exact_row(z: float, r: float, height: int, fov_up: float, fov_down: float) -> float:
+    s = min(max(z / r, -1.0), 1.0)
+    return (1.0 - (math.asin(s) - fov_down) / (fov_up - fov_down)) * height
+
+
+@njit(cache=True, inline="always")
 def spherical_pixel(x: float, y: float, z: float, r: float, height: int, width: int,
                     fov_up: float, fov_down: float):
-    """(row, col) of a LiDAR-frame point with range r > 0; fov_up/fov_down in radians.
+    """(row, col) of one LiDAR-frame point with range r > 0; fov_up/fov_down in radians.
 
-    Returns int64 (row, col), clipped to the image.
+    Returns int64 (row, col), clipped to the image. The batched `project_block` is faster.
     """
-    fov = fov_up - fov_down
-    cv = 0.5 * (-atan2_fast(y, x) / math.pi + 1.0) * width
+    cv = 0.5 * width - atan2_fast(y, x) * (width / (2.0 * math.pi))
     if _near_integer(cv):
-        cv = 0.5 * (-math.atan2(y, x) / math.pi + 1.0) * width
-    rv = (1.0 - (atan2_fast(z, math.sqrt(x * x + y * y)) - fov_down) / fov) * height
+        cv = _exact_col(x, y, width)
+    rv = height - (atan2_fast(z, math.sqrt(x * x + y * y)) - fov_down) * (height / (fov_up - fov_down))
     if _near_integer(rv):
-        s = min(max(z / r, -1.0), 1.0)
-        rv = (1.0 - (math.asin(s) - fov_down) / fov) * height
-    col = int(math.floor(cv))
-    row = int(math.floor(rv))
-    col = min(max(col, 0), width - 1)
-    row = min(max(row, 0), height - 1)
+        rv = _exact_row(z, r, height, fov_up, fov_down)
+    col = min(max(int(math.floor(cv)), 0), width - 1)
+    row = min(max(int(math.floor(rv)), 0), height - 1)
     return row, col
+
+
+#: Points per block in the batched kernels: the block's temporaries stay in L1 cache.
+BLOCK = 512
+
+
+@njit(cache=True, error_model="numpy")
+def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, cv, rv, r):
+    # A loop of its own, over plain 1-D arrays and without branches, so LLVM vectorises it
+    # (AVX2: 4 points at a time); the exceptional cases are settled afterwards in `project_block`.
+    cs = width / (2.0 * math.pi)
+    rs = height / (fov_up - fov_down)
+    for k in range(n):
+        x = X[k]
+        y = Y[k]
+        z = Z[k]
+        rxy2 = x * x + y * y
+        r[k] = math.sqrt(rxy2 + z * z)
+        cv[k] = 0.5 * width - atan2_fast(y, x) * cs
+        rv[k] = height - (atan2_fast(z, math.sqrt(rxy2)) - fov_down) * rs
+
+
+@njit(cache=True)
+def project_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, cv, rv):
+    """Pixels of the first n points of the float64 blocks X, Y, Z (LiDAR frame, metres).
+
+    fov_up/fov_down in radians. Writes rows/cols (int64, clipped; -1 where r = 0) and r
+    (range, metres); cv/rv are scratch blocks of the same size.
+    """
+    _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, cv, rv, r)
+    for k in range(n):
+        if not r[k] > 0.0:
+            rows[k] = -1
+            cols[k] = -1
+            continue
+        c = cv[k]
+        if _near_integer(c):
+            c = _exact_col(X[k], Y[k], width)
+        v = rv[k]
+        if _near_integer(v):
+            v = _exact_row(Z[k], r[k], height, fov_up, fov_down)
+        cols[k] = min(max(int(math.floor(c)), 0), width - 1)
+        rows[k] = min(max(int(math.floor(v)), 0), height - 1)
+
+
+@njit(cache=True, inline="always")
+def load_block(points, T, s0, n, X, Y, Z):
+    """X, Y, Z[:n] = T · points[s0:s0 + n] in float64 (T (4, 4) float64; points (N, 3))."""
+    for k in range(n):
+        x = float(points[s0 + k, 0])
+        y = float(points[s0 + k, 1])
+        z = float(points[s0 + k, 2])
+        X[k] = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        Y[k] = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+        Z[k] = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
 
 
 @njit(cache=True)
@@ -105,19 +166,23 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
     rr = np.empty(n, np.float64)
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
-    for i in range(n):
-        x = float(xyz[i, 0])
-        y = float(xyz[i, 1])
-        z = float(xyz[i, 2])
-        r = math.sqrt(x * x + y * y + z * z)
-        rr[i] = r
-        if r > 0.0:
-            row, col = spherical_pixel(x, y, z, r, height, width, fu, fd)
-            rows[i] = row
-            cols[i] = col
-        else:
-            rows[i] = -1
-            cols[i] = -1
+    eye = np.eye(4)
+    X = np.empty(BLOCK)
+    Y = np.empty(BLOCK)
+    Z = np.empty(BLOCK)
+    cv = np.empty(BLOCK)
+    rv = np.empty(BLOCK)
+    rb = np.empty(BLOCK)
+    rowb = np.empty(BLOCK, np.int64)
+    colb = np.empty(BLOCK, np.int64)
+    for s0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - s0)
+        load_block(xyz, eye, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, cv, rv)
+        for k in range(m):
+            rows[s0 + k] = rowb[k]
+            cols[s0 + k] = colb[k]
+            rr[s0 + k] = rb[k]
     return rows, cols, rr
 
 
@@ -138,17 +203,29 @@ def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float
     # float64 ranges decide "nearest", so the winner does not depend on float32 rounding.
     best = np.full((height, width), np.inf)
     index = np.full((height, width), -1, np.int32)
-    for i in range(xyz.shape[0]):
-        x = float(xyz[i, 0])
-        y = float(xyz[i, 1])
-        z = float(xyz[i, 2])
-        r = math.sqrt(x * x + y * y + z * z)
-        if not (r >= min_range and r <= max_range) or r == 0.0:
-            continue
-        row, col = spherical_pixel(x, y, z, r, height, width, fu, fd)
-        if r < best[row, col]:
-            best[row, col] = r
-            index[row, col] = i
+    eye = np.eye(4)
+    X = np.empty(BLOCK)
+    Y = np.empty(BLOCK)
+    Z = np.empty(BLOCK)
+    cv = np.empty(BLOCK)
+    rv = np.empty(BLOCK)
+    rb = np.empty(BLOCK)
+    rowb = np.empty(BLOCK, np.int64)
+    colb = np.empty(BLOCK, np.int64)
+    n = xyz.shape[0]
+    for s0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - s0)
+        load_block(xyz, eye, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, cv, rv)
+        for k in range(m):
+            r = rb[k]
+            if not (r >= min_range and r <= max_range) or r == 0.0:
+                continue
+            row = rowb[k]
+            col = colb[k]
+            if r < best[row, col]:
+                best[row, col] = r
+                index[row, col] = s0 + k
     rng = np.zeros((height, width), np.float32)
     pts = np.zeros((height, width, 3), np.float32)
     for row in range(height):

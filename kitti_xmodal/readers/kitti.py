@@ -53,14 +53,20 @@ def read_scan_file(path: str | Path, check_coverage: bool = True) -> np.ndarray:
     pts = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
     if len(pts) == 0:
         raise InputError(path, "empty scan (0 points)")
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
+    # Fast path first: the per-point count is only needed for the message (prep reads every scan,
+    # and the per-row reduction costs as much as the file read).
+    if not np.isfinite(pts).all():
+        bad = ~np.isfinite(pts).all(axis=1)
         raise InputError(path, f"{int(bad.sum())} of {len(pts)} points are NaN or infinite")
     if check_coverage:
-        r = np.linalg.norm(pts[:, :3], axis=1)
+        # pitch < LOWER_BLOCK_DEG  <=>  z < sin(LOWER_BLOCK_DEG)·r  (asin is monotone): same test,
+        # without an arcsin per point.
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        r = np.sqrt(x * x + y * y + z * z)
         ok = r > 1e-6
-        pitch = np.degrees(np.arcsin(np.clip(pts[ok, 2] / r[ok], -1, 1)))
-        share = float(np.mean(pitch < LOWER_BLOCK_DEG)) if ok.any() else 0.0
+        n_ok = int(ok.sum())
+        below = (z < np.float32(np.sin(np.radians(LOWER_BLOCK_DEG))) * r) & ok
+        share = float(below.sum()) / n_ok if n_ok else 0.0
         if share < LOWER_BLOCK_MIN_SHARE:
             raise InputError(
                 path,
@@ -125,7 +131,8 @@ class KittiOdometrySequence:
     """
 
     def __init__(self, root: str | Path, seq: str, poses: str | Path | None = None,
-                 start: int | None = None, stop: int | None = None, check_coverage: bool = True):
+                 start: int | None = None, stop: int | None = None, check_coverage: bool = True,
+                 require_images: bool = True):
         self.root = Path(root)
         self.name = str(seq)
         self.seq_dir = self.root / "sequences" / self.name
@@ -164,7 +171,9 @@ class KittiOdometrySequence:
             raise InputError(self.velo_dir, f"no frames in range [{start}, {stop})")
         self._poses_cam0 = all_poses[self._ids]
         self._all_pose_count = len(all_poses)
-        for i in self._ids:
+        # require_images=False (prep --skip-bad) defers a missing image to load_image, which
+        # raises InputError for that frame alone, so the frame can be recorded as skipped.
+        for i in (self._ids if require_images else ()):
             img = self.image_path(int(i))
             if not img.is_file():
                 raise InputError(img, f"image missing for scan {self.scan_path(int(i)).name}")
@@ -214,5 +223,6 @@ class KittiOdometrySequence:
         h.update(np.ascontiguousarray(self._poses_cam0).tobytes())
         for i in self._ids:
             for p in (self.scan_path(int(i)), self.image_path(int(i))):
-                h.update(f"{p.name}:{p.stat().st_size};".encode())
+                size = p.stat().st_size if p.is_file() else -1  # -1: missing (only with require_images=False)
+                h.update(f"{p.name}:{size};".encode())
         return h.hexdigest()

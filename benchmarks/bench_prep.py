@@ -1,0 +1,138 @@
+"""KITTI-00-sized prep run: time, throughput, store size and peak memory.
+
+The sequence follows the real poses of KITTI odometry 00 (4541 frames, ~394k pairs within 20 m,
+~54k within 3 m) with the real calibration of 00; its frames are hard links to the ten real
+scans and images of ``../shared/kitti-samples/raw`` (real sizes and point counts, so the kernels
+cost what they cost on KITTI; the labels themselves are meaningless, since the scans do not
+match the poses). This measures the pipeline, not the synthetic world. Without ../shared, a
+small synthetic sequence is linked instead (and the numbers are not comparable).
+
+    python benchmarks/bench_prep.py [--frames 4541] [--workers 2] [--compare 1500]
+
+``--compare N`` also runs the first N frames, to show that peak memory does not grow with length.
+Page cache: ten distinct input files stay cached, so this excludes disk reads of real inputs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+SHARED = Path(os.environ.get("XMODAL_SHARED", REPO.parent / "shared")) / "kitti-samples"
+
+
+def _du(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def build_inputs(root: Path, frames: int) -> str:
+    import numpy as np
+
+    from kitti_xmodal.prep.testing import link_sequence, write_sequence
+    from kitti_xmodal.readers import load_poses
+
+    poses_file = SHARED / "odometry" / "poses" / "00.txt"
+    raw = SHARED / "raw" / "2011_09_26"
+    if poses_file.is_file() and raw.is_dir():
+        poses = load_poses(poses_file)[:frames]
+        scans = [raw / "velodyne_points" / "data" / f"{i:010d}.bin" for i in range(10)]
+        images = [raw / "image_02" / "data" / f"{i:010d}.png" for i in range(10)]
+        calib = (SHARED / "odometry" / "sequences" / "00" / "calib.txt").read_text()
+        link_sequence(root, "00", poses, scans, images, calib)
+        return "real KITTI scans/images (raw 2011_09_26, 10 frames linked) along poses/00.txt"
+    src = root / "_src"
+    write_sequence(src, "00", n=10, seed=0, image_size=(376, 1241), rays=(64, 1800))
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    poses[:, 2, 3] = np.arange(frames) * 0.9
+    seq = src / "sequences" / "00"
+    link_sequence(root, "00", poses, sorted((seq / "velodyne").glob("*.bin")), sorted((seq / "image_2").glob("*.png")),
+                  (seq / "calib.txt").read_text())
+    return "SYNTHETIC fallback (../shared missing): straight route, 10 synthetic frames linked"
+
+
+def run_once(frames: int, workers: int, work: Path) -> dict:
+    """One prep run in a fresh child process, so its peak memory is its own."""
+    import subprocess
+
+    out_json = work / f"result_{frames}.json"
+    code = f"""
+import json, os, resource, sys, time
+sys.path.insert(0, {str(REPO)!r})
+from kitti_xmodal.config import PrepConfig
+from kitti_xmodal.prep import prepare
+stats = {{}}
+t = time.perf_counter()
+prepare({str(work / 'root')!r}, ['00'], {str(work / f'store_{frames}.zarr')!r}, config=PrepConfig(), workers={workers},
+        stop={frames}, progress=False, stats=stats)
+stats['wall_s'] = time.perf_counter() - t
+stats['driver_maxrss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+stats['worker_maxrss_mb'] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+json.dump(stats, open({str(out_json)!r}, 'w'))
+"""
+    subprocess.run([sys.executable, "-c", code], check=True)
+    stats = json.loads(out_json.read_text())
+    store = work / f"store_{frames}.zarr"
+    from kitti_xmodal.store import open_store
+
+    q = open_store(store)["00"]
+    stats.update({"frames": q.n_frames, "pairs": q.n_pairs, "corr_pairs": q.n_corr_pairs, "store_bytes": _du(store),
+                  "workers": workers})
+    # Peak of the whole run, counted generously: the driver plus every worker at its own peak.
+    stats["peak_total_mb"] = stats["driver_maxrss_mb"] + workers * stats["worker_maxrss_mb"]
+    return stats
+
+
+def report(s: dict) -> None:
+    print(f"  frames {s['frames']}, pairs {s['pairs']}, corr pairs {s['corr_pairs']}, workers {s['workers']}")
+    print(f"  wall {s['wall_s']:.1f} s  (plan {s['plan_s']:.1f}, frame blocks {s['frames_s']:.1f}, "
+          f"pair blocks {s['pairs_s']:.1f}, finalise {s['finalise_s']:.1f})")
+    print(f"  {s['frames'] / s['wall_s']:.1f} frames/s, {s['pairs'] / s['wall_s']:.0f} pairs/s overall; "
+          f"pair phase {s['pairs'] / max(s['pairs_s'], 1e-9):.0f} pairs/s")
+    print(f"  frames recomputed by pair blocks: {s['frames_computed_in_pair_blocks']} "
+          f"({s['frames_computed_in_pair_blocks'] / s['frames']:.2f} per frame)")
+    print(f"  store {s['store_bytes'] / 2**30:.2f} GiB; peak RSS driver {s['driver_maxrss_mb']:.0f} MB, "
+          f"worker {s['worker_maxrss_mb']:.0f} MB, total <= {s['peak_total_mb']:.0f} MB")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=4541)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--compare", type=int, default=0, help="also run the first N frames (memory vs length)")
+    ap.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one, removed)")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_prep_"))
+    try:
+        t = time.perf_counter()
+        what = build_inputs(work / "root", args.frames)
+        print(f"inputs: {what}; {args.frames} frames written in {time.perf_counter() - t:.1f} s")
+        print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
+        results = {}
+        for n in ([args.compare] if args.compare else []) + [args.frames]:
+            print(f"run: first {n} frames")
+            results[n] = run_once(n, args.workers, work)
+            report(results[n])
+        full = results[args.frames]
+        ok_time = full["wall_s"] < 300
+        ok_mem = full["peak_total_mb"] < 4096
+        print(f"KITTI-00 target: < 300 s ({'met' if ok_time else 'MISSED'}), < 4 GB peak ({'met' if ok_mem else 'MISSED'})")
+        if args.json:
+            args.json.write_text(json.dumps({"inputs": what, "results": results}, indent=2))
+    finally:
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""`xmodal-demo`: the whole pipeline on two synthetic towns -> DEMO_OUT/report.md (thin: parse, call, print)."""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__)
+
+
+@app.command()
+def demo_cmd(
+    out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/)"),
+    quick: bool = typer.Option(False, "--quick", help="a tiny smoke run (seconds to a few minutes; numbers mean nothing)"),
+    train_frames: Optional[int] = typer.Option(None, "--train-frames", help="frames of the training town"),
+    test_frames: Optional[int] = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
+    steps: Optional[int] = typer.Option(None, "--steps", help="training steps"),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="training batch size"),
+    lr: Optional[float] = typer.Option(None, "--lr", help="learning rate"),
+    workers: Optional[int] = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
+    fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+) -> None:
+    """Synthesise a training and a held-out town, prepare, train `tiny`, evaluate, write the report."""
+    from kitti_xmodal.demo import DemoConfig, run_demo
+    from kitti_xmodal.errors import XmodalError
+
+    cfg = DemoConfig.quick() if quick else DemoConfig()
+    given = {"train_frames": train_frames, "test_frames": test_frames, "steps": steps, "batch_size": batch_size,
+             "lr": lr, "workers": workers, "seed": seed}
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None})
+    try:
+        run_demo(out, cfg, fresh=fresh, progress=not quiet)
+    except (XmodalError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"wrote {out / 'report.md'}")
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    app(args=list(sys.argv[1:] if argv is None else argv), prog_name="xmodal-demo")
+
+
+if __name__ == "__main__":
+    main()

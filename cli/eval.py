@@ -1,0 +1,77 @@
+"""`xmodal-eval`: Recall@N of checkpoints on a prepared sequence (thin: parse, call, print)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__)
+
+
+@app.command()
+def eval_cmd(
+    store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
+    seq: List[str] = typer.Option(..., "--seq", help="sequence(s) to evaluate (repeat for several)"),
+    checkpoint: List[str] = typer.Option([], "--checkpoint", help="checkpoint .pt file(s); repeat or list several"),
+    out: Path = typer.Option(..., "--out", help="output directory (results.json, results.md, plots, cache)"),
+    view_stride: int = typer.Option(30, "--view-stride", help="Δ at test time, in stored range columns"),
+    random_yaw: bool = typer.Option(False, "--random-yaw", help="also rotate every database cloud by a seeded random yaw"),
+    seed: int = typer.Option(0, "--seed", help="seed of the random yaws, example picks and untrained weights"),
+    batch: int = typer.Option(16, "--batch", help="images / clouds per forward pass"),
+    threshold: float = typer.Option(10.0, "--threshold", help="success radius, metres"),
+    untrained: List[str] = typer.Option([], "--untrained", help="also evaluate seeded random weights of this preset (chance level)"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+) -> None:
+    """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
+    from kitti_xmodal.errors import XmodalError
+    from kitti_xmodal.eval import UNTRAINED_PREFIX, evaluate
+
+    specs = [c for c in checkpoint] + [UNTRAINED_PREFIX + p for p in untrained]
+    if not specs:
+        typer.echo("error: give --checkpoint CKPT and/or --untrained PRESET", err=True)
+        raise typer.Exit(2)
+    try:
+        evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
+                 batch=batch, threshold=threshold, device=device, progress=not quiet)
+    except (XmodalError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    typer.echo((out / "results.md").read_text())
+    typer.echo(f"wrote {out / 'results.json'}, {out / 'results.md'} and the plots in {out}")
+
+
+_LIST_FLAGS = ("--checkpoint", "--seq", "--untrained")
+
+
+def _expand_checkpoint_lists(argv: list[str]) -> list[str]:
+    """Let ``--checkpoint A B C`` mean three checkpoints, as the usage line promises (Typer takes one
+    value per flag); the same for ``--seq`` and ``--untrained``."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        out.append(a)
+        if a in _LIST_FLAGS:
+            j = i + 1
+            first = True
+            while j < len(argv) and not argv[j].startswith("-"):
+                if not first:
+                    out.append(a)
+                out.append(argv[j])
+                first = False
+                j += 1
+            i = j
+            continue
+        i += 1
+    return out
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    args = _expand_checkpoint_lists(list(sys.argv[1:] if argv is None else argv))
+    app(args=args, prog_name="xmodal-eval")
+
+
+if __name__ == "__main__":
+    main()

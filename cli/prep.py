@@ -1,0 +1,123 @@
+"""`xmodal-prep`: compute every label of KITTI-format sequences into one zarr store (thin: parse, call, print)."""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__, no_args_is_help=True)
+
+
+@app.callback()
+def _root() -> None:
+    """Prepare label stores (see data_spec.md for what they hold)."""
+    # A callback keeps `kitti` a named subcommand: Typer collapses a one-command app otherwise,
+    # and other datasets get their own subcommand later.
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1024 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TB"
+
+
+@app.command()
+def kitti(
+    root: Optional[Path] = typer.Option(None, "--root", help="KITTI odometry folder (holds sequences/ and poses/); default $KITTI_ROOT"),
+    seq: List[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
+    out: Optional[Path] = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti.zarr)"),
+    workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
+    dask: Optional[str] = typer.Option(None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
+    poses: Optional[Path] = typer.Option(None, "--poses", help="poses file (e.g. SemanticKITTI poses for 11-21); one sequence only"),
+    start: Optional[int] = typer.Option(None, "--start", help="first frame (index into the sequence)"),
+    stop: Optional[int] = typer.Option(None, "--stop", help="stop before this frame index"),
+    set_: List[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5 range.width=1024"),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+) -> None:
+    """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from kitti_xmodal.config import PrepConfig
+    from kitti_xmodal.errors import XmodalError
+    from kitti_xmodal.prep import plan_only, prepare
+
+    console = Console(stderr=False)
+    if root is None:
+        env = os.environ.get("KITTI_ROOT")
+        if not env:
+            typer.echo("error: give --root or set KITTI_ROOT", err=True)
+            raise typer.Exit(2)
+        root = Path(env)
+    try:
+        cfg = PrepConfig().with_overrides(set_)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    try:
+        if dry_run:
+            plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+            table = Table(title=f"plan for {root}")
+            for col in ("sequence", "frames", "pairs", "corr pairs", "frame blocks", "pair blocks", "corr chunks",
+                        "raw image", "size (uncompressed)"):
+                table.add_column(col, justify="right")
+            for e in est:
+                table.add_row(e["sequence"], str(e["frames"]), str(e["pairs"]), str(e["corr_pairs"]),
+                              str(e["frame_blocks"]), str(e["pair_blocks"]), str(e["corr_chunks"]),
+                              f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}", _fmt_bytes(e["bytes_uncompressed"]))
+            console.print(table)
+            console.print(f"settings: {cfg.to_json()}")
+            return
+        if out is None:
+            typer.echo("error: give --out STORE", err=True)
+            raise typer.Exit(2)
+        stats: dict = {}
+        path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
+                       stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats)
+    except (XmodalError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    if stats.get("state") == "complete":
+        console.print(f"{path}: already complete with these settings and inputs; nothing to do")
+    else:
+        console.print(f"wrote {path} in {stats.get('total_s', 0):.1f} s ({stats.get('executor')}, "
+                      f"{stats.get('workers')} worker(s)); inspect it with: xmodal-info {path}")
+
+
+_LIST_FLAGS = ("--seq", "--set")
+
+
+def expand_list_flags(argv: list[str]) -> list[str]:
+    """Let ``--seq 00 01`` and ``--set a=1 b=2`` take several values, as the usage line promises
+    (Typer takes one value per flag)."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        out.append(a)
+        i += 1
+        if a in _LIST_FLAGS:
+            first = True
+            while i < len(argv) and not argv[i].startswith("-"):
+                if not first:
+                    out.append(a)
+                out.append(argv[i])
+                first = False
+                i += 1
+    return out
+
+
+def main() -> None:
+    sys.argv[1:] = expand_list_flags(sys.argv[1:])
+    app()
+
+
+if __name__ == "__main__":
+    main()

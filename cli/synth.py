@@ -1,0 +1,61 @@
+"""`xmodal-synth`: write a synthetic sequence in the KITTI odometry layout."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help=(
+        "Synthesise a KITTI-format sequence: a town of streets, buildings, trees, poles and parked cars, "
+        "seen by an HDL-64E-like LiDAR and KITTI's colour camera (real KITTI-00 calibration).\n\n"
+        "Writes ROOT/sequences/SEQ/{velodyne/*.bin, image_2/*.png, calib.txt, times.txt} and "
+        "ROOT/poses/SEQ.txt, exactly like the KITTI odometry benchmark, so every other xmodal command "
+        "reads it as it reads real KITTI.\n\n"
+        "Example: xmodal-synth --out data/synth --seq 00 --frames 300 --seed 0"
+    ),
+)
+console = Console(stderr=True)
+
+
+@app.callback(invoke_without_command=True)
+def synth(
+    out: Path = typer.Option(..., "--out", help="KITTI root folder to write (created if missing; other sequences in it are kept)."),
+    seq: str = typer.Option("00", "--seq", help="Sequence name, e.g. 00: the folder sequences/SEQ and poses/SEQ.txt."),
+    frames: Optional[int] = typer.Option(
+        None, "--frames", help="Number of frames (10 Hz, about 1 m apart). Default: 200, or every pose of --trajectory."),
+    seed: int = typer.Option(0, "--seed", help="Town layout, lighting and noise. The same arguments give byte-identical files."),
+    trajectory: Optional[Path] = typer.Option(
+        None, "--trajectory",
+        help="Drive a KITTI poses file (12 numbers a line, T_W_C0) instead of the default route; the town is built along it."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace sequence SEQ if ROOT already holds it, or write into a non-empty folder."),
+) -> None:
+    """The default route drives a street out and back (longer sequences first drive around a block),
+    so every place is seen again, at least once from the opposite direction."""
+    from kitti_xmodal.errors import XmodalError
+    from kitti_xmodal.synth import generate
+
+    if frames is None and trajectory is None:
+        frames = 200
+    t0 = time.perf_counter()
+    try:
+        root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True)
+    except XmodalError as e:
+        console.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    dt = time.perf_counter() - t0
+    n = len(list((root / "sequences" / seq / "velodyne").glob("*.bin")))
+    console.print(f"wrote {n} frames of sequence {seq} to {root} in {dt:.1f} s ({n / dt:.2f} frames/s, scene building included)")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,359 @@
+"""The end-to-end demonstration behind `make demo` / `xmodal-demo`.
+
+    synthesise a training town and a held-out test town (other seed, other route)
+      -> prepare both label stores -> train the `tiny` preset on the training town
+      -> evaluate trained and untrained weights on the held-out town, with and without random yaw
+      -> DEMO_OUT/report.md (table, recall plot, retrieval examples, loss curve, stage times)
+
+Every stage writes into its own folder of ``out`` and leaves a stamp holding the settings it ran
+with; a rerun with the same settings reuses finished stages (their time is then reported as
+reused), a rerun with other settings refuses unless ``fresh=True``, so a stale town can never be
+mixed into a new report.
+
+Routes: the training town follows the synthesiser's default route (out along a street, U-turn,
+back in the other lane; a block loop first when it is long enough). The test town follows a
+route built here: a straight, a left-hand bend onto a second street, a U-turn and back. So the
+test places differ from the training places both in what stands there (seed) and in the shape of
+the road.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import XmodalError
+
+__all__ = ["DemoConfig", "run_demo", "held_out_route", "DemoError"]
+
+
+class DemoError(XmodalError, RuntimeError):
+    """The demo's output folder holds a run made with other settings."""
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    train_frames: int = 360
+    test_frames: int = 200
+    train_seed: int = 11
+    test_seed: int = 29  # another town: other buildings, colours, lighting
+    preset: str = "tiny"
+    steps: int = 240
+    batch_size: int = 8
+    lr: float = 1e-3  # 10x the paper's: a few hundred steps instead of tens of epochs
+    n_s: int = 256
+    eval_batch: int = 16
+    view_stride: int = 30
+    seed: int = 0
+    workers: int = 2  # xmodal-prep process pool
+    threshold: float = 10.0
+
+    @classmethod
+    def quick(cls) -> "DemoConfig":
+        """A smoke run (tests): tiny towns, a handful of steps; the numbers mean nothing."""
+        return cls(train_frames=36, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------- the test route
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def held_out_route(frames: int, lane: float = 3.5, step: float = 1.0) -> np.ndarray:
+    """(frames, 4, 4) KITTI camera-0 poses T_W_C0: straight, 90° left bend, straight, U-turn, and
+    back the same way in the other lane.
+
+    KITTI's world frame is camera 0 at frame 0: x right, y down, z forward, so driving is motion
+    in the x-z plane and a heading ψ (from +z towards +x) is the rotation R_y(ψ); a left turn
+    lowers ψ. The way back runs one lane (``lane`` m) to the left of the way out (right-hand
+    traffic, like the synthesiser's own route), through a half circle of radius lane / 2 at 0.4 m
+    per frame.
+    """
+    if frames < 8:
+        raise ValueError(f"the test route needs at least 8 frames, got {frames}")
+    r_u = lane / 2
+    u_frames = int(np.ceil(np.pi * r_u / 0.4))
+    out_len = max(4.0, (frames - u_frames) / 2 * step)
+    straight1, bend, straight2 = 0.5 * out_len, 0.2 * out_len, 0.3 * out_len
+    r_bend = bend / (np.pi / 2)
+    pts: list[tuple[np.ndarray, float]] = []
+    p, psi = np.zeros(2), 0.0  # (x, z), heading
+
+    def fwd(psi):
+        return np.array([np.sin(psi), np.cos(psi)])
+
+    def drive(length, ds, curvature):
+        nonlocal p, psi
+        s = 0.0
+        while s < length - 1e-9 and len(pts) < frames:
+            pts.append((p.copy(), psi))
+            d = min(ds, length - s)
+            if curvature == 0:
+                p = p + d * fwd(psi)
+            else:  # exact arc: chord along the mean heading
+                dpsi = d * curvature
+                chord = 2.0 / curvature * np.sin(dpsi / 2) if abs(curvature) > 1e-12 else d
+                p = p + abs(chord) * fwd(psi + dpsi / 2)
+                psi = psi + dpsi
+            s += d
+
+    drive(straight1, step, 0.0)
+    drive(bend, step, -1.0 / r_bend)  # left
+    drive(straight2, step, 0.0)
+    drive(np.pi * r_u, 0.4, -1.0 / r_u)  # U-turn to the left, into the oncoming lane
+    drive(straight2, step, 0.0)
+    r_back = r_bend - lane  # the way back takes the bend on its inside lane, turning right
+    if r_back > 1.0:
+        drive(r_back * np.pi / 2, step, 1.0 / r_back)
+    drive(1e9, step, 0.0)
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    for k, (pk, pk_psi) in enumerate(pts):
+        T[k, :3, :3] = _rot_y(pk_psi)
+        T[k, :3, 3] = [pk[0], 0.0, pk[1]]
+    return T
+
+
+def _write_poses(path: Path, T: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, T[:, :3, :].reshape(len(T), 12), fmt="%.9e")
+    return path
+
+
+# ----------------------------------------------------------------------------- stages
+
+class _Stages:
+    """Times the stages, prints progress, and reuses a stage whose stamp matches its settings."""
+
+    def __init__(self, out: Path, progress: bool):
+        self.out, self.progress = out, progress
+        self.times: dict[str, tuple[float, bool]] = {}
+        from rich.console import Console
+
+        self.console = Console(stderr=True, quiet=not progress)
+        self.t_start = time.perf_counter()
+
+    def run(self, name: str, title: str, settings: dict, fn, folder: Path):
+        stamp = self.out / ".stages" / f"{name}.json"
+        key = json.dumps(settings, sort_keys=True, default=str)
+        if stamp.exists():
+            if stamp.read_text() == key:
+                self.console.print(f"[bold cyan]▶ {title}[/]: reused (finished earlier with the same settings)")
+                self.times[name] = (0.0, True)
+                return
+            raise DemoError(f"{self.out}: stage {name!r} was run with other settings; use --fresh (or another --out)")
+        if folder.exists():  # an interrupted stage: start it again from scratch
+            shutil.rmtree(folder)
+        self.console.rule(f"[bold cyan]{title}")
+        t0 = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t0
+        self.times[name] = (dt, False)
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(key)
+        self.console.print(f"[green]✓ {title}[/] in {dt:.1f} s (total {time.perf_counter() - self.t_start:.0f} s)")
+
+
+def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, quick: bool = False,
+             fresh: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Run the whole demonstration into ``out``; returns a summary (also in ``out/summary.json``).
+
+    Args:
+        config: frame counts, steps and seeds (``DemoConfig``); default the full demo, or
+            ``DemoConfig.quick()`` with ``quick=True``.
+        fresh: delete ``out`` first.
+    """
+    import torch
+
+    from .config import PrepConfig
+    from .eval import evaluate
+    from .model import ModelConfig
+    from .prep import prepare
+    from .synth import generate
+    from .train.config import TrainConfig
+    from .train.loop import train
+
+    cfg = config or (DemoConfig.quick() if quick else DemoConfig())
+    out = Path(out)
+    if fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    st = _Stages(out, progress)
+    t_all = time.perf_counter()
+    st.console.print(f"[bold]kitti-xmodal demo[/] -> {out}  ({json.dumps(cfg.to_dict())})")
+
+    train_root, test_root = out / "towns" / "train", out / "towns" / "test"
+    train_store, test_store = out / "stores" / "train.zarr", out / "stores" / "test.zarr"
+    run_dir, eval_dir = out / "run", out / "eval"
+    route_file = out / "routes" / "held_out_route.txt"
+    train_seq, test_seq = "00", "01"
+
+    st.run("synth_train", f"1/6 synthesise the training town ({cfg.train_frames} frames, seed {cfg.train_seed})",
+           {"frames": cfg.train_frames, "seed": cfg.train_seed},
+           lambda: generate(train_root, seq=train_seq, frames=cfg.train_frames, seed=cfg.train_seed,
+                            progress=progress), train_root)
+
+    def synth_test():
+        _write_poses(route_file, held_out_route(cfg.test_frames))
+        generate(test_root, seq=test_seq, frames=cfg.test_frames, seed=cfg.test_seed, trajectory=route_file,
+                 progress=progress)
+
+    st.run("synth_test", f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, "
+                         f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed}, synth_test, test_root)
+    prep_cfg = PrepConfig()
+    st.run("prep_train", "3/6 prepare the training store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+           lambda: prepare(train_root, [train_seq], train_store, config=prep_cfg, workers=cfg.workers,
+                           progress=progress), train_store)
+    st.run("prep_test", "4/6 prepare the test store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+           lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
+                           progress=progress), test_store)
+
+    model_cfg = ModelConfig.preset(cfg.preset)
+    train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed,
+                            ckpt_every=max(1, cfg.steps))
+    st.run("train", f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
+           {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
+           lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir)
+    ckpt = run_dir / "last.pt"
+
+    results: dict[str, Any] = {}
+
+    def do_eval():
+        results.update(evaluate(test_store, test_seq, [ckpt, f"untrained:{cfg.preset}"], eval_dir,
+                                view_stride=cfg.view_stride, random_yaw=True, seed=cfg.seed, batch=cfg.eval_batch,
+                                threshold=cfg.threshold, progress=progress))
+
+    st.run("eval", "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
+           {"demo": cfg.to_dict()}, do_eval, eval_dir)
+    if not results:
+        results.update(json.loads((eval_dir / "results.json").read_text()))
+
+    loss_png = _plot_loss(run_dir / "log.csv", out / "loss.png")
+    total = time.perf_counter() - t_all
+    summary = _write_report(out, cfg, results, st.times, total, test_seq, loss_png, torch.get_num_threads())
+    st.console.rule("[bold green]done")
+    st.console.print(f"report: {out / 'report.md'}  ({total:.0f} s in all)")
+    tr, un = summary["trained"], summary["untrained"]
+    st.console.print(f"held-out town: trained R@1 {100 * tr['R@1']:.1f}%  vs  untrained {100 * un['R@1']:.1f}%  "
+                     f"(random ranking {100 * summary['chance']['R@1']:.1f}%)")
+    return summary
+
+
+def _plot_loss(log_csv: Path, png: Path) -> Path | None:
+    if not log_csv.exists():
+        return None
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    with open(log_csv) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    steps = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6.0, 3.2), dpi=110)
+    for key in ("total", "pixel", "view"):
+        if key in rows[0]:
+            ax.plot(steps, [float(r[key]) for r in rows], label=key, lw=1)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("training loss (tiny preset, training town)")
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return png
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{cpu}, {n} CPU cores available, Python {platform.python_version()}, {platform.system()}"
+
+
+def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total: float, seq: str,
+                  loss_png: Path | None, threads: int) -> dict[str, Any]:
+    from .eval.report import markdown_table
+
+    by = results["sequences"][seq]
+    labels = list(by)
+    trained_label, untrained_label = labels[0], labels[1]
+    tr, un = by[trained_label], by[untrained_label]
+    chance = results["chance"][seq]
+    names = {
+        "synth_train": "synthesise training town", "synth_test": "synthesise test town",
+        "prep_train": "prepare training store", "prep_test": "prepare test store",
+        "train": "train", "eval": "evaluate",
+    }
+    lines = [
+        "# kitti-xmodal demo report",
+        "",
+        f"Machine: {_machine()}; torch {__import__('torch').__version__}, {threads} threads.",
+        "",
+        "Training town: synthetic sequence 00, "
+        f"{cfg.train_frames} frames, seed {cfg.train_seed}, the synthesiser's default route. "
+        f"Held-out test town: sequence 01, {cfg.test_frames} frames, seed {cfg.test_seed}, "
+        "a route with a left-hand bend (see `routes/held_out_route.txt`). "
+        f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}.",
+        "",
+        "## Recall on the held-out town",
+        "",
+        markdown_table(results),
+        f"Trained vs untrained weights: R@1 {100 * tr['standard']['R@1']:.1f}% vs {100 * un['standard']['R@1']:.1f}%, "
+        f"R@5 {100 * tr['standard']['R@5']:.1f}% vs {100 * un['standard']['R@5']:.1f}% "
+        f"(random ranking: R@1 {100 * chance['R@1']:.1f}%, R@5 {100 * chance['R@5']:.1f}%).",
+        "",
+        f"![Recall@N](eval/recall-{seq}.png)",
+        "",
+        "## Retrieval examples (trained model)",
+        "",
+        "Each row: the query image, then the range images of its three best clouds "
+        "(title green when the cloud lies within the threshold of the query camera).",
+        "",
+        f"![examples, trained](eval/{tr.get('examples_png', '')})",
+        "",
+        "The same queries with untrained weights:",
+        "",
+        f"![examples, untrained](eval/{un.get('examples_png', '')})",
+        "",
+    ]
+    if loss_png is not None:
+        lines += ["## Training loss", "", "![loss](loss.png)", ""]
+    lines += ["## Time per stage", "", "| stage | seconds |", "|---|---|"]
+    for k, (dt, reused) in times.items():
+        lines.append(f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} |")
+    lines += [f"| **total** | **{total:.1f}** |", "",
+              "Full results: `eval/results.json`; settings: `summary.json`.", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    summary = {
+        "config": cfg.to_dict(), "machine": _machine(), "total_seconds": total,
+        "stage_seconds": {k: (None if r else dt) for k, (dt, r) in times.items()},
+        "trained": tr["standard"], "untrained": un["standard"],
+        "trained_random_yaw": tr.get("random_yaw"), "untrained_random_yaw": un.get("random_yaw"),
+        "chance": {k: chance[k] for k in ("R@1", "R@5", "R@10", "R@1%")},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary

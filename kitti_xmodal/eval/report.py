@@ -1,0 +1,164 @@
+"""Tables, recall plots and retrieval examples from the results of :func:`kitti_xmodal.eval.evaluate`."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["markdown_table", "plot_recall_curves", "plot_examples", "colourise_range"]
+
+
+def _pct(v) -> str:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "–"
+    return f"{100.0 * v:.1f}"
+
+
+def markdown_table(results: dict[str, Any]) -> str:
+    """One row per (sequence, checkpoint): recalls in %, random-yaw recalls beside them when measured."""
+    seqs = results["sequences"]
+    any_yaw = any("random_yaw" in r for s in seqs.values() for r in s.values())
+    head = ["seq", "model", "views", "R@1", "R@5", "R@10", "R@1%"]
+    if any_yaw:
+        head += ["yaw R@1", "yaw R@5", "yaw R@10", "yaw R@1%", "roll Δcos (k=1)", "unrelated Δcos"]
+    head += ["ms/image", "ms/cloud"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for seq, by_model in seqs.items():
+        for label, r in by_model.items():
+            st = r["standard"]
+            row = [seq, label, str(r["n_views"]), _pct(st["R@1"]), _pct(st["R@5"]), _pct(st["R@10"]),
+                   f"{_pct(st['R@1%'])} (N={st['n_1pct']})"]
+            if any_yaw:
+                y = r.get("random_yaw")
+                if y is None:
+                    row += ["–"] * 6
+                else:
+                    rc = r.get("roll_change") or {}
+                    k1 = (rc.get("by_k") or {})
+                    first = k1[min(k1)] if k1 else None
+                    row += [_pct(y["R@1"]), _pct(y["R@5"]), _pct(y["R@10"]), _pct(y["R@1%"]),
+                            "–" if first is None else f"{first:.3g}",
+                            "–" if rc.get("unrelated") is None else f"{rc['unrelated']:.3g}"]
+            sp = r["speed"]
+            row += [f"{sp['ms_per_image']:.1f}", f"{sp['ms_per_cloud']:.1f}"]
+            lines.append("| " + " | ".join(row) + " |")
+        ch = results.get("chance", {}).get(seq)
+        if ch:
+            row = [seq, "*random ranking*", "–", _pct(ch["R@1"]), _pct(ch["R@5"]), _pct(ch["R@10"]),
+                   f"{_pct(ch['R@1%'])} (N={ch['n_1pct']})"]
+            row += ["–"] * (len(head) - len(row))
+            lines.append("| " + " | ".join(row) + " |")
+    q = next(iter(next(iter(seqs.values())).values()))["standard"]
+    lines.append("")
+    lines.append(
+        f"Recall in % of {q['queries']} queries (query's own cloud removed; success = a top-N cloud within "
+        f"{results['settings']['threshold']:g} m; {q['queries_without_positive']} queries without any "
+        f"cloud in range left out). Views: per cloud at stride {results['settings']['view_stride']} columns. "
+        f"*Random ranking*: the expected recall of a uniformly random order (the chance floor). "
+        f"ms: model time per query image and per database cloud (all its views), batch "
+        f"{results['settings']['batch']}, {results['settings']['device']}, {results['settings']['torch_threads']} threads."
+    )
+    if any_yaw:
+        lines.append(
+            "yaw: database clouds rotated by a seeded random yaw (whole range columns), queries unchanged. "
+            "roll Δcos: mean cosine distance between a view and the same content after rolling the cloud by one view "
+            "stride (0 = exactly yaw-equivariant); unrelated Δcos: the same between different clouds, for scale."
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_recall_curves(results: dict[str, Any], path: str | Path, seq: str | None = None) -> Path:
+    """Recall@N for N = 1..50, one curve per checkpoint (dashed: random yaw), PNG via the Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    seqs = results["sequences"]
+    seq = seq or next(iter(seqs))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, r) in enumerate(seqs[seq].items()):
+        c = colours[i % len(colours)]
+        curve = np.asarray(r["standard"]["curve"], dtype=float) * 100
+        ax.plot(np.arange(1, len(curve) + 1), curve, color=c, label=label)
+        if "random_yaw" in r:
+            cy = np.asarray(r["random_yaw"]["curve"], dtype=float) * 100
+            ax.plot(np.arange(1, len(cy) + 1), cy, color=c, ls="--", label=f"{label} (random yaw)")
+    ch = results.get("chance", {}).get(seq)
+    if ch and ch["curve"]:
+        cc = np.asarray(ch["curve"], dtype=float) * 100
+        ax.plot(np.arange(1, len(cc) + 1), cc, color="grey", ls=":", label="random ranking")
+    ax.set_xlabel("N (number of top clouds)")
+    ax.set_ylabel("Recall@N (%)")
+    ax.set_ylim(0, 100)
+    ax.set_xlim(1, None)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"Image-to-LiDAR Recall@N, sequence {seq}")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def colourise_range(rng: np.ndarray, max_range: float = 50.0) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) float RGB, near = bright, no return = black."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    from matplotlib import colormaps
+
+    v = np.clip(1.0 - np.asarray(rng) / max_range, 0.0, 1.0)
+    rgb = colormaps["turbo"](v)[..., :3]
+    rgb[np.asarray(rng) <= 0] = 0.0
+    return rgb
+
+
+def plot_examples(
+    images, ranges, query_rows, ranked, scores, query_pos, db_pos, threshold, path,
+    top: int = 3, frame_ids=None,
+) -> Path:
+    """A grid: each row a query image, then its top clouds' range images (green title = within threshold).
+
+    Args:
+        images: (N, h, w, 3) uint8 (zarr or numpy); ranges: (D, H, W) metres.
+        query_rows: which queries to show; ranked / scores: (Q, K) search results.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    rows = list(query_rows)
+    if not rows:
+        raise ValueError("no queries to show")
+    top = min(top, ranked.shape[1])
+    fig, axes = plt.subplots(len(rows), 1 + top, figsize=(3.0 * (1 + top) + 1.5, 1.25 * len(rows) + 0.6),
+                             dpi=110, squeeze=False,
+                             gridspec_kw={"width_ratios": [1.4] + [2.2] * top})
+    for r, qi in enumerate(rows):
+        ax = axes[r, 0]
+        ax.imshow(np.asarray(images[qi]))
+        fid = "" if frame_ids is None else f" (frame {int(frame_ids[qi])})"
+        ax.set_title(f"query {qi}{fid}", fontsize=7)
+        ax.axis("off")
+        for j in range(top):
+            ax = axes[r, 1 + j]
+            ax.axis("off")
+            ci = int(ranked[qi, j])
+            if ci < 0:
+                continue
+            dist = float(np.linalg.norm(np.asarray(db_pos[ci]) - np.asarray(query_pos[qi])))
+            ok = dist <= threshold
+            ax.imshow(colourise_range(np.asarray(ranges[ci])), aspect="auto", interpolation="nearest")
+            ax.set_title(f"#{j + 1} cloud {ci}: {dist:.1f} m, s={float(scores[qi, j]):.2f}",
+                         fontsize=7, color="green" if ok else "red")
+    fig.suptitle(f"Top-{top} clouds per query (green: within {threshold:g} m)", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,88 @@
+"""Visible-point test of paper Eq. 8, counted per point (paper-notes point 5).
+
+A point of P'_t1 (camera-2 frame at t1), moved into the LiDAR frame at t2, is visible when its
+pixel in the range image D_t2 holds a return (D > 0) and |D - r| < ε, r its range at t2.
+Counting points (not pixels of a second range image D'_t2) is what lets S reach 1 for a
+cloud taken where the image was taken.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .spherical import BLOCK, load_block, project_block
+
+
+@njit(cache=True)
+def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, out_cols):
+    """out_cols[i] = range column of point i if visible, else -1."""
+    height = range_t2.shape[0]
+    width = range_t2.shape[1]
+    fu = math.radians(fov_up_deg)
+    fd = math.radians(fov_down_deg)
+    X = np.empty(BLOCK)
+    Y = np.empty(BLOCK)
+    Z = np.empty(BLOCK)
+    cv = np.empty(BLOCK)
+    rv = np.empty(BLOCK)
+    rb = np.empty(BLOCK)
+    rows = np.empty(BLOCK, np.int64)
+    cols = np.empty(BLOCK, np.int64)
+    n = points.shape[0]
+    for s0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - s0)
+        load_block(points, T, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, cv, rv)
+        for k in range(m):
+            col = -1
+            if rows[k] >= 0:
+                d = range_t2[rows[k], cols[k]]
+                if d > 0.0 and abs(d - rb[k]) < epsilon:
+                    col = cols[k]
+            out_cols[s0 + k] = col
+
+
+@njit(cache=True)
+def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
+                 fov_down_deg: float, epsilon: float) -> np.ndarray:
+    """(M,) bool: which points are visible in range_t2.
+
+    points: (M, 3) float32 (e.g. P'_t1 in the camera frame at t1); T: (4, 4) float64 from the
+    points' frame to the LiDAR frame at t2 (T_L2_C1); range_t2: (H, W) float32 metres, 0 = none;
+    epsilon: metres.
+    """
+    cols = np.empty(points.shape[0], np.int64)
+    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, cols)
+    return cols >= 0
+
+
+@njit(cache=True)
+def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
+                          fov_down_deg: float, epsilon: float) -> np.ndarray:
+    """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
+    height = range_t2.shape[0]
+    width = range_t2.shape[1]
+    fu = math.radians(fov_up_deg)
+    fd = math.radians(fov_down_deg)
+    counts = np.zeros(width, np.int32)
+    X = np.empty(BLOCK)
+    Y = np.empty(BLOCK)
+    Z = np.empty(BLOCK)
+    cv = np.empty(BLOCK)
+    rv = np.empty(BLOCK)
+    rb = np.empty(BLOCK)
+    rows = np.empty(BLOCK, np.int64)
+    cols = np.empty(BLOCK, np.int64)
+    n = points.shape[0]
+    for s0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - s0)
+        load_block(points, T, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, cv, rv)
+        for k in range(m):
+            if rows[k] >= 0:
+                d = range_t2[rows[k], cols[k]]
+                if d > 0.0 and abs(d - rb[k]) < epsilon:
+                    counts[cols[k]] += 1
+    return counts

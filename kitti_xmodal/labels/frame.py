@@ -1,0 +1,65 @@
+"""Per-frame labels: range image, network image, intrinsics and the camera's points P'_t."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import PrepConfig
+from ..geometry.pinhole import adjust_intrinsics, camera_fov_points, crop_and_resize, crop_box
+from ..geometry.spherical import range_projection
+from ..readers.calib import Calibration
+
+
+@dataclass
+class FrameData:
+    """What one (scan, image) frame contributes to every pair it takes part in.
+
+    range: (H, W) float32 metres, 0 = no return, nearest return per pixel.
+    range_xyz: (H, W, 3) float32, LiDAR frame, the point behind each range pixel (0 where none).
+    image: (h, w, 3) uint8 RGB network image (crop, then resize).
+    K_net: (3, 3) float64 camera-2 intrinsics of the network image.
+    crop_box: (x0, y0, x1, y1) raw pixels, x1/y1 exclusive.
+    cam_points: (M, 3) float32, P'_t in the camera-2 frame: points in front of camera 2 whose
+        projection lands in the network image (and whose LiDAR range is within the range limits).
+    cam_depth: (h, w) float32 metres, z-buffer of cam_points in the network image, 0 = none.
+    camera_points: M = |P'_t|.
+    """
+
+    range: np.ndarray
+    range_xyz: np.ndarray
+    image: np.ndarray
+    K_net: np.ndarray
+    crop_box: tuple[int, int, int, int]
+    cam_points: np.ndarray
+    cam_depth: np.ndarray
+    camera_points: int
+
+
+def _points_of(scan: np.ndarray) -> np.ndarray:
+    scan = np.asarray(scan)
+    if scan.ndim != 2 or scan.shape[1] < 3:
+        raise ValueError(f"scan must be (N, 3) or (N, 4), got shape {scan.shape}")
+    return np.ascontiguousarray(scan[:, :3], dtype=np.float32)
+
+
+def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig) -> FrameData:
+    """Labels of one frame.
+
+    scan: (N, 4) float32 [x, y, z, reflectance] (or (N, 3)), LiDAR frame, metres.
+    image: (Hr, Wr, 3) uint8 raw RGB image of camera 2.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got shape {image.shape} dtype {image.dtype}")
+    xyz = _points_of(scan)
+    rc, ic = cfg.range, cfg.image
+    rng, rng_xyz, _ = range_projection(xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
+                                       rc.min_range, rc.max_range)
+    box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
+    net = crop_and_resize(image, box, ic.height, ic.width)
+    K_net = adjust_intrinsics(calib.K, box, ic.height, ic.width)
+    cam_points, _, cam_depth = camera_fov_points(xyz, np.ascontiguousarray(calib.T_C2_L), K_net, ic.height,
+                                                 ic.width, rc.min_range, rc.max_range)
+    return FrameData(range=rng, range_xyz=rng_xyz, image=net, K_net=K_net, crop_box=box, cam_points=cam_points,
+                     cam_depth=cam_depth, camera_points=int(cam_points.shape[0]))

@@ -1,0 +1,80 @@
+"""Pair mining and the labels of one (image t1, cloud t2) pair."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..config import PrepConfig
+from ..geometry.correspondences import correspondences
+from ..geometry.transforms import camera_t1_from_lidar_t2, lidar_t2_from_camera_t1
+from ..geometry.visibility import count_visible_columns
+from ..readers.calib import Calibration
+from .frame import FrameData
+
+
+@dataclass
+class PairLabels:
+    """Labels of (image t1, cloud t2).
+
+    visible_columns: (W,) int32, points of P'_t1 visible in D_t2, per range column of t2.
+    corr_image_uv: (Q, 2) float32 (u, v) network-image pixels of image t1, or None.
+    corr_range_rc: (Q, 2) int32 (row, col) pixels of range image t2, or None.
+    """
+
+    visible_columns: np.ndarray
+    corr_image_uv: np.ndarray | None = None
+    corr_range_rc: np.ndarray | None = None
+
+
+def subsample(q: int, cap: int, seed: int) -> np.ndarray | None:
+    """Sorted indices of at most ``cap`` of ``q`` items, drawn without replacement from ``seed``; None = keep all."""
+    if q <= cap:
+        return None
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(q, size=cap, replace=False))
+
+
+def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, calib: Calibration,
+                cfg: PrepConfig, with_correspondences: bool = False, seed: int = 0) -> PairLabels:
+    """Labels of image t1 (frame f1) against cloud t2 (frame f2).
+
+    T_W_C2_t1, T_W_C2_t2: (4, 4) poses of camera 2. ``seed`` fixes which correspondences are kept
+    when there are more than cfg.pair.corr_cap (the pipeline derives it from cfg.seed and the pair).
+    """
+    rc, pc = cfg.range, cfg.pair
+    T_L_C2 = calib.T_L_C2
+    T_L2_C1 = lidar_t2_from_camera_t1(T_W_C2_t1, T_W_C2_t2, T_L_C2)
+    vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon)
+    if not with_correspondences:
+        return PairLabels(visible_columns=vis)
+    T_C1_L2 = camera_t1_from_lidar_t2(T_W_C2_t1, T_W_C2_t2, T_L_C2)
+    uv, rcs = correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
+                              pc.occlusion_window)
+    keep = subsample(len(uv), pc.corr_cap, seed)
+    if keep is not None:
+        uv, rcs = uv[keep], rcs[keep]
+    return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
+
+
+def mine_pairs(positions: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (t1, t2) with |positions[t1] - positions[t2]| <= max_distance.
+
+    positions: (N, 3) camera centres, metres. Both orders are listed (image t1 with cloud t2 is
+    not the same label as image t2 with cloud t1), self pairs included.
+    Returns pairs (P, 2) int32 sorted by (t1, t2) and distance (P,) float32 metres.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"positions must be (N, 3), got shape {pos.shape}")
+    n = len(pos)
+    if n == 0:
+        return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)
+    half = cKDTree(pos).query_pairs(float(max_distance), output_type="ndarray").astype(np.int64).reshape(-1, 2)
+    diag = np.repeat(np.arange(n, dtype=np.int64)[:, None], 2, axis=1)
+    pairs = np.concatenate([half, half[:, ::-1], diag], axis=0)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    pairs = pairs[order]
+    dist = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1)
+    return pairs.astype(np.int32), dist.astype(np.float32)

@@ -1,0 +1,119 @@
+"""`ModelConfig`: every setting of the dual pyramid, xNetVLAD and the joint loss, in one frozen dataclass.
+
+The loss settings live here too (``loss_*``, ``pixel_*``, ``view_*``), so that one resolved
+config, dumped next to a run, says both what was built and how it was trained; `joint_loss`
+takes this config. Sizes are (height, width).
+
+Stage strides are per modality. The range pyramid's width strides are chosen so that their
+running products (2, 6, 30, 30 for `paper`) divide the test view stride (30 columns): every
+convolution then commutes with a yaw roll by k·30 columns (paper-notes point 10); only the
+SSM scans, which start at column 0, do not.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any, Iterable
+
+from kitti_xmodal.config import apply_overrides
+
+
+def _tuplify(v: Any) -> Any:
+    return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "paper"
+    # Inputs. The data pipeline resizes to these; view widths/strides and correspondences arrive
+    # in store units (store_image_size, store_range_size) and are rescaled by the model/loss.
+    image_size: tuple = (120, 600)
+    range_size: tuple = (48, 900)
+    store_image_size: tuple = (120, 600)
+    store_range_size: tuple = (48, 900)
+    range_scale: float = 50.0  # metres -> network input (range / range_scale, plus a return mask)
+
+    # Backbone: "vmamba" (VSS blocks) or "cnn" (residual conv blocks, Table VI), same pyramid.
+    backbone: str = "vmamba"
+    dims: tuple = (96, 192, 384, 768)
+    depths: tuple = (2, 2, 4, 2)
+    image_strides: tuple = ((4, 4), (2, 2), (2, 2), (2, 2))  # stage 0 is the stem
+    range_strides: tuple = ((4, 2), (2, 3), (2, 5), (3, 1))
+    circular_range: bool = True  # wrap-around padding along the range width
+    d_state: int = 1  # VMamba v2 setting; Mamba/VMamba v1 used 16
+    ssm_ratio: float = 1.0
+    mlp_ratio: float = 4.0
+    scan_backend: str = "auto"  # see model/scan.py
+    d_fuse: int = 64  # per-stage channels before the multi-scale concatenation
+
+    # xNetVLAD
+    d_f: int = 64
+    clusters: int = 48
+    d_g: int = 256
+    mlp_hidden: int = 512
+    geo_compensation: bool = True  # Table IV "GEOC"
+    geo_channels: int = 64
+    geo_kernel: int = 5
+    geo_layers: int = 2
+    geo_bins: int = 8  # horizontal bins of the conv branch: its output keeps the left-to-right layout
+    efficient_views: bool = True  # Table IV "EFFI": windowed column sums; False crops every view
+
+    # Joint loss (paper Eq. 10-15)
+    loss_pixel: bool = True
+    loss_view: bool = True
+    loss_scene: bool = True  # far cloud t3 as extra negatives of both terms
+    loss_scale: float = 24.0  # λ of Eq. 10 (not given by the paper; GeoTransformer's value for these margins)
+    pixel_margins: tuple = (0.1, 1.4)  # Δ+, Δ-
+    pixel_radii: tuple = (2.0, 8.0)  # store image px: positive within, negative beyond
+    view_margins: tuple = (0.4, 1.2)
+    view_thresholds: tuple = (0.6, 0.2)  # τs+, τs-
+
+    def __post_init__(self):
+        for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable
+            object.__setattr__(self, f.name, _tuplify(getattr(self, f.name)))
+        if self.backbone not in ("vmamba", "cnn"):
+            raise ValueError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
+        n = len(self.dims)
+        if not (len(self.depths) == len(self.image_strides) == len(self.range_strides) == n):
+            raise ValueError("dims, depths, image_strides and range_strides need one entry per stage")
+        width_stride = 1
+        for _, sw in self.range_strides:
+            width_stride *= sw
+        if self.range_size[1] % width_stride:
+            raise ValueError(f"range width {self.range_size[1]} is not divisible by the width strides' product {width_stride}")
+
+    @classmethod
+    def preset(cls, name: str) -> "ModelConfig":
+        if name == "paper":
+            return cls()
+        if name == "tiny":
+            # Half the input size, a few channels, one block per stage: a training step with
+            # batch 4 takes well under a second on 2 CPU cores (see benchmarks/bench_forward.py).
+            return cls(
+                name="tiny", image_size=(60, 300), range_size=(24, 450), dims=(16, 32, 48, 64), depths=(1, 1, 1, 1),
+                image_strides=((4, 4), (2, 2), (2, 2), (2, 2)), range_strides=((2, 5), (2, 3), (2, 1), (3, 1)),
+                d_fuse=16, d_f=32, clusters=16, d_g=64, mlp_hidden=128, geo_channels=16, geo_bins=4,
+            )
+        raise ValueError(f"unknown model preset {name!r}; choose 'tiny' or 'paper'")
+
+    def with_overrides(self, assignments: Iterable[str]) -> "ModelConfig":
+        """Apply ``key=value`` strings, e.g. ``backbone=cnn``, ``loss_scene=false``, ``dims=[8,16,24,32]``."""
+        return apply_overrides(self, assignments)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model settings {sorted(unknown)}")
+        return cls(**d)
+
+    def view_geometry(self, view_width: int, view_stride: int) -> tuple[int, int]:
+        """(L, Δ) in store columns -> in this preset's range columns (both must stay whole)."""
+        w, ws = self.range_size[1], self.store_range_size[1]
+        if (view_width * w) % ws or (view_stride * w) % ws:
+            raise ValueError(f"views ({view_width}, {view_stride}) of a {ws}-wide store do not scale to width {w}")
+        return view_width * w // ws, view_stride * w // ws

@@ -1,0 +1,707 @@
+"""The prep pipeline: plan -> blocks -> finalise.
+
+1. **Plan** (driver): open every sequence through its reader (which validates calibration, poses
+   and the file list), fingerprint the inputs, and open the store: new, resumed (same signature)
+   or refused (another signature, unless ``overwrite``).
+2. **Frame blocks** (workers): each block of ``frames_per_block`` frames reads its scans and
+   images, runs ``compute_frame`` and writes its chunks of ``range``, ``image``, ``frame_ok`` and
+   ``camera_points``, then its done-mask element.
+3. **Pairs** (driver): mine every (t1, t2) within ``max_distance`` among the frames that loaded
+   (so pairs never point at a skipped frame), sorted by (t1, t2), and write the pair index arrays.
+4. **Pair blocks** (workers): each block of ``pairs_per_block`` pairs recomputes the FrameData it
+   needs from the raw inputs (an LRU cache per process; pairs sorted by t1 touch few frames),
+   writes ``visible_columns`` and ``view_similarity``, and the correspondence chunks it owns
+   (a chunk belongs to the pair block holding its first row, so every chunk has one writer).
+5. **Finalise** (driver): check every done-mask, record counts and skipped frames, then the
+   completion flag, then consolidated metadata.
+
+No step holds more than a few blocks in memory, so peak memory does not grow with the length of
+a sequence; only the per-pair index (a few bytes per pair) lives in the driver.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+import zlib
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .. import __version__ as TOOLKIT_VERSION
+from ..config import PrepConfig
+from ..errors import InputError, StoreError, XmodalError
+from ..readers import KittiOdometrySequence
+from ..store import schema, writer
+
+#: FrameData kept per process between pair blocks (about 1.2 MB each at default sizes). A block
+#: first drops the frames it does not need down to this many, then loads what it needs, so a
+#: block's own working set (at most ~320 frames on KITTI-00 with 4096 pairs a block, set by how
+#: often the route revisits a place, not by its length) never thrashes the cache.
+DEFAULT_FRAME_CACHE = 160
+
+
+# --------------------------------------------------------------------------------------- plan
+@dataclass
+class SequencePlan:
+    name: str
+    reader_args: dict[str, Any]  # how a worker rebuilds the reader (paths as strings)
+    frame_ids: np.ndarray
+    poses: np.ndarray  # (N, 4, 4) T_W_C2
+    fingerprint: str
+    raw_image_size: tuple[int, int]  # (height, width)
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_ids)
+
+
+@dataclass
+class Plan:
+    out: Path
+    config: PrepConfig
+    sequences: list[SequencePlan]
+    skip_bad: bool
+
+    @property
+    def signature(self) -> dict[str, Any]:
+        """What a resumed run must match exactly: settings, inputs, toolkit and format version."""
+        return {
+            "format_version": schema.FORMAT_VERSION,
+            "toolkit_version": TOOLKIT_VERSION,
+            "config": self.config.to_dict(),
+            "sequences": [s.name for s in self.sequences],
+            "fingerprints": {s.name: s.fingerprint for s in self.sequences},
+            "skip_bad": bool(self.skip_bad),
+        }
+
+
+def check_config(cfg: PrepConfig) -> None:
+    """Refuse settings the store layout cannot represent, before any work starts."""
+    W = cfg.range.width
+    problems = []
+    if cfg.view.stride <= 0 or W % cfg.view.stride:
+        problems.append(f"view.stride={cfg.view.stride} must divide range.width={W} (views tile the circle)")
+    if not 0 < cfg.view.width <= W:
+        problems.append(f"view.width={cfg.view.width} must lie in 1..range.width={W}")
+    if W > np.iinfo(np.int16).max or cfg.range.height > np.iinfo(np.int16).max:
+        problems.append("range image larger than 32767 px: corr_range_rc is int16")
+    for name in ("frames_per_block", "pairs_per_block", "corr_pairs_per_block"):
+        if getattr(cfg, name) < 1:
+            problems.append(f"{name} must be at least 1")
+    if cfg.pair.corr_cap < 1:
+        problems.append("pair.corr_cap must be at least 1")
+    if cfg.pair.corr_distance > cfg.pair.max_distance:
+        problems.append("pair.corr_distance must not exceed pair.max_distance (correspondences are for mined pairs)")
+    if problems:
+        raise ValueError("invalid settings: " + "; ".join(problems))
+
+
+def _poses_for(poses: Any, seq: str, n_seqs: int) -> str | None:
+    if poses is None:
+        return None
+    if isinstance(poses, dict):
+        p = poses.get(seq)
+        return None if p is None else str(p)
+    if n_seqs > 1:
+        raise ValueError("one poses file given for several sequences: pass a dict {seq: file} or one sequence")
+    return str(poses)
+
+
+def make_reader(args: dict[str, Any], check_coverage: bool = True) -> KittiOdometrySequence:
+    return KittiOdometrySequence(args["root"], args["seq"], poses=args["poses"], start=args["start"],
+                                 stop=args["stop"], check_coverage=check_coverage,
+                                 **({"require_images": False} if args.get("skip_bad") else {}))
+
+
+def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, start=None, stop=None,
+              skip_bad: bool = False) -> Plan:
+    check_config(config)
+    if not seqs:
+        raise ValueError("no sequences given")
+    if len(set(seqs)) != len(seqs):
+        raise ValueError(f"a sequence is named twice: {list(seqs)}")
+    plans = []
+    for seq in seqs:
+        args = {"root": str(root), "seq": str(seq), "poses": _poses_for(poses, str(seq), len(seqs)),
+                "start": start, "stop": stop, "skip_bad": bool(skip_bad)}
+        reader = make_reader(args)
+        raw_size, fd = _first_frame(reader, config, skip_bad)
+        sp = SequencePlan(name=str(seq), reader_args=args, frame_ids=np.asarray(reader.frame_ids),
+                          poses=reader.poses, fingerprint=reader.fingerprint(), raw_image_size=raw_size)
+        sp.attrs = _sequence_attrs(sp, reader, config, fd)
+        plans.append(sp)
+    return Plan(out=Path(out), config=config, sequences=plans, skip_bad=bool(skip_bad))
+
+
+def _first_frame(reader, cfg: PrepConfig, skip_bad: bool):
+    """The first frame that loads: it fixes the raw image size, the crop and K_net of the sequence.
+
+    Every later image must have the same size (checked per frame), since the crop and the
+    intrinsics are recorded once per sequence.
+    """
+    from ..labels import compute_frame
+
+    last: Exception | None = None
+    for i in range(len(reader)):
+        try:
+            scan, img = reader.load_scan(i), reader.load_image(i)
+        except InputError as exc:
+            if not skip_bad:
+                raise
+            last = exc
+            continue
+        return (int(img.shape[0]), int(img.shape[1])), compute_frame(scan, img, reader.calib, cfg)
+    raise InputError(reader.seq_dir, f"no frame of the sequence can be read (last problem: {last})")
+
+
+def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, Any]:
+    h, w = sp.raw_image_size
+    return {
+        "format": schema.FORMAT,
+        "format_version": schema.FORMAT_VERSION,
+        "toolkit_version": TOOLKIT_VERSION,
+        "sequence": sp.name,
+        "config": cfg.to_dict(),
+        "crop_box_raw_px": [int(v) for v in fd.crop_box],
+        "raw_image_size": [h, w],
+        "K_net": np.asarray(fd.K_net, dtype=float).tolist(),
+        "K_raw": reader.calib.K.tolist(),
+        "P2": reader.calib.P2.tolist(),
+        "T_L_C2": reader.calib.T_L_C2.tolist(),
+        "T_C0_C2": reader.calib.T_C0_C2.tolist(),
+        "fingerprint": sp.fingerprint,
+        "poses_file": str(reader.poses_path),
+        "frame_range": [sp.reader_args["start"], sp.reader_args["stop"]],
+        "n_frames": sp.n_frames,
+        "skip_bad": bool(sp.reader_args["skip_bad"]),
+    }
+
+
+# ------------------------------------------------------------------------------ worker state
+# Per-process caches. A process-pool or Dask worker runs many tasks; rebuilding the reader (which
+# stats every input file) or recomputing frames for each would dominate small blocks.
+_READERS: dict[str, KittiOdometrySequence] = {}
+_FRAMES: "OrderedDict[tuple[str, int], Any]" = OrderedDict()
+_FRAME_STATS = {"computed": 0, "hits": 0}
+
+
+def _reader(args: dict[str, Any], validated: bool = False) -> tuple[str, KittiOdometrySequence]:
+    """The reader of a sequence, built once per process. ``validated``: every scan already passed
+    the full checks in the frame phase of this run, so the pair phase skips the coverage test."""
+    key = json.dumps(args, sort_keys=True) + ("|validated" if validated else "")
+    if key not in _READERS:
+        if len(_READERS) > 8:
+            _READERS.clear()
+        _READERS[key] = make_reader(args, check_coverage=not validated)
+    return key, _READERS[key]
+
+
+def _load_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
+    from ..labels import compute_frame
+
+    scan = reader.load_scan(row)
+    image = reader.load_image(row)
+    if tuple(image.shape[:2]) != tuple(raw_size):
+        raise InputError(reader.image_path(int(reader.frame_ids[row])),
+                         f"image is {image.shape[1]}x{image.shape[0]} px, the sequence's images are "
+                         f"{raw_size[1]}x{raw_size[0]} (the crop and intrinsics are per sequence)")
+    try:
+        fd = compute_frame(scan, image, reader.calib, cfg)
+    except XmodalError:
+        raise
+    except Exception as exc:
+        exc.add_note(f"while computing frame {int(reader.frame_ids[row])} ({reader.scan_path(int(reader.frame_ids[row]))})")
+        raise
+    _check_frame(fd, cfg)
+    return fd
+
+
+def _check_frame(fd, cfg: PrepConfig) -> None:
+    # Cheap guard against drift of the labels contract: a wrong shape would otherwise surface as
+    # a confusing zarr broadcast error far from its cause.
+    want = {"range": (cfg.range.height, cfg.range.width), "image": (cfg.image.height, cfg.image.width, 3)}
+    for name, shape in want.items():
+        got = tuple(np.shape(getattr(fd, name)))
+        if got != shape:
+            raise RuntimeError(f"compute_frame returned {name} of shape {got}, the store expects {shape}")
+
+
+_BLANK: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
+    """FrameData for pair labels: computed from the scan and a blank image of the raw size.
+
+    Pair labels use only geometry (cam_points, cam_depth, K_net, range, range_xyz), which depends
+    on the image's size, never its pixels; decoding the PNG would be 40 % of a frame's cost, paid
+    again for every frame a pair block recomputes. The network image is dropped from the cache.
+    (tests/test_prep.py::test_labels_equal_the_kernels checks the labels against real images.)
+    """
+    from ..labels import compute_frame
+
+    blank = _BLANK.get(tuple(raw_size))
+    if blank is None:
+        blank = _BLANK[tuple(raw_size)] = np.zeros((raw_size[0], raw_size[1], 3), np.uint8)
+    fid = int(reader.frame_ids[row])
+    try:
+        fd = compute_frame(reader.load_scan(row), blank, reader.calib, cfg)
+    except XmodalError:
+        raise
+    except Exception as exc:
+        exc.add_note(f"while computing frame {fid} ({reader.scan_path(fid)})")
+        raise
+    return dataclasses.replace(fd, image=None)
+
+
+def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size):
+    k = (key, int(row))
+    fd = _FRAMES.get(k)
+    if fd is not None:
+        _FRAMES.move_to_end(k)
+        _FRAME_STATS["hits"] += 1
+        return fd
+    fd = _geometry_frame(reader, row, cfg, raw_size)
+    _FRAME_STATS["computed"] += 1
+    _FRAMES[k] = fd
+    return fd
+
+
+def _prune_frames(key: str, keep: set[int], capacity: int) -> None:
+    """Drop least recently used frames that the next block does not need, down to ``capacity``."""
+    if len(_FRAMES) <= capacity:
+        return
+    for k in list(_FRAMES):
+        if len(_FRAMES) <= capacity:
+            break
+        if k[0] != key or k[1] not in keep:
+            del _FRAMES[k]
+
+
+def _open_group(out: str, seq: str):
+    import zarr
+
+    return zarr.open_group(out, mode="r+", use_consolidated=False)[schema.SEQUENCES_GROUP][seq]
+
+
+def pair_seed(seed: int, seq: str, frame_id1: int, frame_id2: int) -> int:
+    """Seed of one pair's correspondence subsampling: the same whatever block or worker runs it."""
+    ss = np.random.SeedSequence([int(seed), zlib.crc32(seq.encode()), int(frame_id1), int(frame_id2)])
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+# ------------------------------------------------------------------------------ frame blocks
+@dataclass
+class FrameTask:
+    out: str
+    seq: str
+    reader_args: dict[str, Any]
+    config: dict[str, Any]
+    raw_image_size: tuple[int, int]
+    blocks: list[int]
+    skip_bad: bool
+
+
+def run_frame_task(task: FrameTask) -> dict[str, Any]:
+    cfg = PrepConfig.from_dict(task.config)
+    key, reader = _reader(task.reader_args)
+    g = _open_group(task.out, task.seq)
+    t0 = time.perf_counter()
+    n = len(reader)
+    frames = bad = 0
+    for b in task.blocks:
+        s, e = b * cfg.frames_per_block, min((b + 1) * cfg.frames_per_block, n)
+        data = {
+            "range": np.zeros((e - s, cfg.range.height, cfg.range.width), np.float32),
+            "image": np.zeros((e - s, cfg.image.height, cfg.image.width, 3), np.uint8),
+            "frame_ok": np.zeros(e - s, bool),
+            "camera_points": np.zeros(e - s, np.int32),
+        }
+        for j, row in enumerate(range(s, e)):
+            try:
+                fd = _load_frame(reader, row, cfg, task.raw_image_size)
+            except InputError:
+                if not task.skip_bad:
+                    raise
+                bad += 1
+                continue
+            data["range"][j] = fd.range
+            data["image"][j] = fd.image
+            data["frame_ok"][j] = True
+            data["camera_points"][j] = fd.camera_points
+        writer.write_frame_block(g, cfg, b, data)
+        frames += e - s
+    return {"kind": "frames", "seq": task.seq, "blocks": list(task.blocks), "frames": frames, "bad": bad,
+            "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------- pair blocks
+@dataclass
+class PairTask:
+    out: str
+    seq: str
+    reader_args: dict[str, Any]
+    config: dict[str, Any]
+    raw_image_size: tuple[int, int]
+    blocks: list[int]
+    owned_corr_chunks: dict[int, list[int]]  # pair block -> correspondence chunk indices it writes
+    frame_cache: int = DEFAULT_FRAME_CACHE
+
+
+def run_pair_task(task: PairTask) -> dict[str, Any]:
+    from ..labels import pair_labels, view_similarity
+
+    cfg = PrepConfig.from_dict(task.config)
+    key, reader = _reader(task.reader_args, validated=True)
+    poses = reader.poses
+    fids = reader.frame_ids
+    g = _open_group(task.out, task.seq)
+    P, Q = g["pairs"].shape[0], g["corr_pair"].shape[0]
+    PB, CB, cap, W = cfg.pairs_per_block, cfg.corr_pairs_per_block, cfg.pair.corr_cap, cfg.range.width
+    t0 = time.perf_counter()
+    computed0 = _FRAME_STATS["computed"]
+    n_pairs = n_corr = 0
+
+    def frame(row):
+        return _frame(key, reader, int(row), cfg, task.raw_image_size)
+
+    def labels(t1, t2, with_corr):
+        seed = pair_seed(cfg.seed, task.seq, fids[t1], fids[t2]) if with_corr else 0
+        try:
+            return pair_labels(frame(t1), frame(t2), poses[t1], poses[t2], reader.calib, cfg, with_corr, seed)
+        except XmodalError:
+            raise
+        except Exception as exc:
+            exc.add_note(f"while labelling pair (t1 frame {int(fids[t1])}, t2 frame {int(fids[t2])}) of sequence {task.seq}")
+            raise
+
+    for b in task.blocks:
+        s, e = b * PB, min((b + 1) * PB, P)
+        pairs = np.asarray(g["pairs"][s:e])
+        chunks = task.owned_corr_chunks.get(b, [])
+        corr_of: dict[int, Any] = {}  # pair row -> (uv, rc) for the correspondence rows this block owns
+        need = np.zeros(0, np.int64)
+        if chunks:
+            need = np.concatenate([np.asarray(g["corr_pair"][c * CB:min((c + 1) * CB, Q)]) for c in chunks]).astype(np.int64)
+        need_set = set(need.tolist())
+        spill = need[(need < s) | (need >= e)]
+        spill_pairs = np.zeros((0, 2), np.int64)
+        lo = 0
+        if len(spill):
+            lo, hi = int(spill.min()), int(spill.max()) + 1
+            spill_pairs = np.asarray(g["pairs"][lo:hi])
+        _prune_frames(key, set(np.unique(pairs).tolist()) | set(np.unique(spill_pairs).tolist()), task.frame_cache)
+        vc = np.zeros((e - s, W), np.int32)
+        cam = np.zeros(e - s, np.int64)
+        for j, (t1, t2) in enumerate(pairs):
+            row = s + j
+            with_corr = row in need_set
+            lab = labels(int(t1), int(t2), with_corr)
+            vc[j] = lab.visible_columns
+            cam[j] = frame(int(t1)).camera_points
+            if with_corr:
+                corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
+        # Rows of owned chunks that lie in later pair blocks: their correspondences only.
+        if len(spill):
+            for row in spill.tolist():
+                t1, t2 = spill_pairs[row - lo]
+                lab = labels(int(t1), int(t2), True)
+                corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
+        vs = view_similarity(vc, cam, cfg.view.width, cfg.view.stride) if len(vc) else np.zeros((0, W // cfg.view.stride), np.float32)
+        corr_rows = {}
+        for c in chunks:
+            cs, ce = c * CB, min((c + 1) * CB, Q)
+            rows = np.asarray(g["corr_pair"][cs:ce])
+            count = np.zeros(ce - cs, np.int32)
+            uv = np.full((ce - cs, cap, 2), schema.CORR_PAD_UV, np.float32)
+            rc = np.full((ce - cs, cap, 2), schema.CORR_PAD_RC, np.int16)
+            for k, prow in enumerate(rows.tolist()):
+                u, r = corr_of[prow]
+                m = min(len(u), cap)
+                count[k] = m
+                uv[k, :m] = u[:m]
+                rc[k, :m] = r[:m]
+            corr_rows[cs] = (count, uv, rc)
+            n_corr += ce - cs
+        writer.write_pair_block(g, cfg, b, vc, vs, corr_rows)
+        n_pairs += e - s
+    return {"kind": "pairs", "seq": task.seq, "blocks": list(task.blocks), "pairs": n_pairs, "corr_pairs": n_corr,
+            "frames_computed": _FRAME_STATS["computed"] - computed0, "seconds": time.perf_counter() - t0}
+
+
+def corr_chunk_owners(corr_pair: np.ndarray, cfg: PrepConfig) -> np.ndarray:
+    """Pair block that writes each correspondence chunk: the one holding the chunk's first row."""
+    first_rows = np.asarray(corr_pair[::cfg.corr_pairs_per_block], dtype=np.int64)
+    return first_rows // cfg.pairs_per_block
+
+
+def mine(poses: np.ndarray, ok: np.ndarray, cfg: PrepConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs among the frames that loaded, as rows of the sequence; and which get correspondences."""
+    from ..labels import mine_pairs
+
+    rows = np.flatnonzero(ok)
+    if len(rows) == 0:
+        return np.zeros((0, 2), np.int32), np.zeros(0, np.float32), np.zeros(0, np.int32)
+    sub, dist = mine_pairs(np.ascontiguousarray(poses[rows, :3, 3]), cfg.pair.max_distance)
+    pairs = rows[np.asarray(sub, dtype=np.int64)].astype(np.int32).reshape(-1, 2)
+    dist = np.asarray(dist, dtype=np.float32)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    if not np.array_equal(order, np.arange(len(order))):
+        pairs, dist = pairs[order], dist[order]  # the block layout relies on (t1, t2) order
+    corr_pair = np.flatnonzero(dist <= cfg.pair.corr_distance).astype(np.int32)
+    return pairs, dist, corr_pair
+
+
+def _runs(blocks: list[int], workers: int) -> list[list[int]]:
+    """Group consecutive blocks into tasks: one block per task inline; with several workers, a few
+    runs per worker, so consecutive blocks (which share frames) meet the same frame cache."""
+    if not blocks:
+        return []
+    if workers <= 1:
+        return [[b] for b in blocks]
+    size = max(1, math.ceil(len(blocks) / (4 * workers)))
+    runs, cur = [], [blocks[0]]
+    for b in blocks[1:]:
+        if b == cur[-1] + 1 and len(cur) < size:
+            cur.append(b)
+        else:
+            runs.append(cur)
+            cur = [b]
+    runs.append(cur)
+    return runs
+
+
+# --------------------------------------------------------------------------------- summaries
+def estimate(plan: Plan) -> list[dict[str, Any]]:
+    """Per sequence: frames, pairs, correspondence pairs, blocks and uncompressed bytes (for --dry-run)."""
+    cfg = plan.config
+    out = []
+    for sp in plan.sequences:
+        pairs, dist, corr = mine(sp.poses, np.ones(sp.n_frames, bool), cfg)
+        N, P, Q = sp.n_frames, len(pairs), len(corr)
+        nbytes = 0
+        for spec in schema.ARRAYS:
+            first = {"frame": N, "pair": P, "corr": Q}[spec.family]
+            nbytes += first * int(np.prod(spec.tail(cfg), dtype=np.int64)) * np.dtype(spec.dtype).itemsize
+        out.append({
+            "sequence": sp.name, "frames": N, "pairs": P, "corr_pairs": Q,
+            "frame_blocks": schema.n_blocks(N, cfg.frames_per_block),
+            "pair_blocks": schema.n_blocks(P, cfg.pairs_per_block),
+            "corr_chunks": schema.n_blocks(Q, cfg.corr_pairs_per_block),
+            "bytes_uncompressed": int(nbytes),
+            "raw_image_size": sp.raw_image_size,
+        })
+    return out
+
+
+# -------------------------------------------------------------------------------------- run
+class _Progress:
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._p = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                               TimeElapsedColumn(), TimeRemainingColumn())
+            self._p.__enter__()
+        return self
+
+    def add(self, description: str, total: int, completed: int = 0):
+        return None if self._p is None else self._p.add_task(description, total=total, completed=completed)
+
+    def advance(self, task, n: int):
+        if self._p is not None and task is not None:
+            self._p.advance(task, n)
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.__exit__(*exc)
+
+
+def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1, overwrite: bool = False,
+            poses=None, start: int | None = None, stop: int | None = None, skip_bad: bool = False,
+            dask_address: str | None = None, dask_client=None, progress: bool = True,
+            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None) -> Path:
+    """Prepare the label store ``out`` for sequences ``seqs`` of the KITTI-layout folder ``root``.
+
+    Resumes an interrupted run of the same signature (settings, inputs, toolkit version), returns
+    at once for a finished one, and refuses a store made otherwise unless ``overwrite``. With
+    ``skip_bad`` a frame whose input is bad is recorded as skipped (``frame_ok`` False, the reason
+    in the attributes) instead of stopping the run. ``stats``, if given, receives timings.
+    """
+    t_start = time.perf_counter()
+    if isinstance(seqs, str):
+        seqs = [seqs]
+    seqs = [str(s) for s in seqs]
+    plan = make_plan(root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+    with _driver_lock(plan.out):
+        return _prepare(plan, workers, overwrite, dask_address, dask_client, progress, frame_cache, stats, t_start)
+
+
+def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress, frame_cache, stats, t_start) -> Path:
+    from .executors import make_executor
+
+    cfg = plan.config
+    out = plan.out
+    root_group, state = writer.open_for_writing(out, plan.signature, overwrite)
+    if stats is not None:
+        stats.update({"state": state, "plan_s": time.perf_counter() - t_start})
+    if state == "complete":
+        return out
+    groups = {sp.name: writer.init_sequence(root_group, sp.name, sp.attrs, cfg, sp.frame_ids, sp.poses)
+              for sp in plan.sequences}
+    executor = make_executor(workers, dask_address, dask_client)
+    cfg_dict = cfg.to_dict()
+    try:
+        with _Progress(progress) as bars:
+            # Frame blocks of every sequence in one go: they are independent.
+            t0 = time.perf_counter()
+            frame_tasks, bar = [], {}
+            for sp in plan.sequences:
+                done = writer.done_blocks(groups[sp.name], schema.DONE_FRAMES)
+                todo = [int(b) for b in np.flatnonzero(~done)]
+                bar[sp.name] = bars.add(f"frames {sp.name}", total=len(done), completed=int(done.sum()))
+                for run in _runs(todo, executor.workers):
+                    frame_tasks.append(FrameTask(str(out), sp.name, sp.reader_args, cfg_dict, sp.raw_image_size,
+                                                 run, plan.skip_bad))
+            for res in executor.map_unordered(run_frame_task, frame_tasks):
+                bars.advance(bar[res["seq"]], len(res["blocks"]))
+            t_frames = time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            pair_tasks, counts = [], {}
+            for sp in plan.sequences:
+                g = groups[sp.name]
+                ok = np.asarray(g["frame_ok"][:], dtype=bool)
+                if schema.DONE_PAIRS not in g:
+                    pairs, dist, corr_pair = mine(sp.poses, ok, cfg)
+                    writer.init_pairs(g, cfg, pairs, dist, corr_pair)
+                corr_pair = np.asarray(g["corr_pair"][:])
+                owners = corr_chunk_owners(corr_pair, cfg)
+                owned: dict[int, list[int]] = {}
+                for c, b in enumerate(owners.tolist()):
+                    owned.setdefault(int(b), []).append(c)
+                done = writer.done_blocks(g, schema.DONE_PAIRS)
+                todo = [int(b) for b in np.flatnonzero(~done)]
+                bar[sp.name] = bars.add(f"pairs  {sp.name}", total=len(done), completed=int(done.sum()))
+                counts[sp.name] = (int(ok.sum()), int(g["pairs"].shape[0]), len(corr_pair))
+                for run in _runs(todo, executor.workers):
+                    pair_tasks.append(PairTask(str(out), sp.name, sp.reader_args, cfg_dict, sp.raw_image_size, run,
+                                               {b: owned.get(b, []) for b in run}, frame_cache))
+            results = []
+            for res in executor.map_unordered(run_pair_task, pair_tasks):
+                results.append(res)
+                bars.advance(bar[res["seq"]], len(res["blocks"]))
+            t_pairs = time.perf_counter() - t0
+    finally:
+        executor.close()
+
+    t0 = time.perf_counter()
+    final = {}
+    for sp in plan.sequences:
+        g = groups[sp.name]
+        for mask in schema.DONE_ARRAYS:
+            d = writer.done_blocks(g, mask)
+            if not d.all():
+                raise StoreError(f"{out}: sequence {sp.name}: {int((~d).sum())} blocks of {mask} not done after the run")
+        n_ok, P, Q = counts[sp.name]
+        final[sp.name] = {
+            "counts": {"frames": sp.n_frames, "frames_ok": n_ok, "frames_skipped": sp.n_frames - n_ok,
+                       "pairs": P, "corr_pairs": Q},
+            "skipped_frames": _skip_reasons(sp, g, cfg),
+        }
+    writer.finalise(out, final)
+    if stats is not None:
+        stats.update({"frames_s": t_frames, "pairs_s": t_pairs, "finalise_s": time.perf_counter() - t0,
+                      "total_s": time.perf_counter() - t_start,
+                      "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in results),
+                      "executor": executor.name, "workers": executor.workers})
+    return out
+
+
+@contextmanager
+def _driver_lock(out: Path):
+    """One driver per store: a second one would create arrays under the first one's workers.
+
+    The lock file sits beside the store (not in it, so zarr never sees it) and holds the
+    driver's host and pid; a lock left by a dead process on this host is taken over.
+    """
+    import os
+    import socket
+
+    lock = out.with_name(out.name + ".lock")
+    me = f"{socket.gethostname()} {os.getpid()}"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                host, pid = lock.read_text().split()
+                alive = host != socket.gethostname() or _pid_alive(int(pid))
+            except (OSError, ValueError):
+                alive = False
+            if alive:
+                raise StoreError(f"{out}: another xmodal-prep ({lock.read_text().strip()}) is writing this store; "
+                                 f"if it is gone, remove {lock}") from None
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        break
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
+    """Why each skipped frame was skipped, found again by loading it (bad frames are few).
+
+    Re-deriving the reason keeps workers from writing attributes, and survives a resumed run.
+    """
+    ok = np.asarray(g["frame_ok"][:], dtype=bool)
+    bad_rows = np.flatnonzero(~ok)
+    if len(bad_rows) == 0:
+        return []
+    reader = make_reader(sp.reader_args)
+    out = []
+    for row in bad_rows.tolist():
+        try:
+            _load_frame(reader, row, cfg, sp.raw_image_size)
+            reason = "input could not be read during the run but loads now (changed while running?)"
+        except InputError as exc:
+            reason = str(exc)
+        out.append({"row": int(row), "frame_id": int(sp.frame_ids[row]), "reason": reason})
+    return out
+
+
+def plan_only(root, seqs, config: PrepConfig = PrepConfig(), poses=None, start=None, stop=None,
+              skip_bad: bool = False) -> tuple[Plan, list[dict[str, Any]]]:
+    """The plan and its estimate without touching any store (``--dry-run``)."""
+    if isinstance(seqs, str):
+        seqs = [seqs]
+    plan = make_plan(root, [str(s) for s in seqs], Path("."), config, poses=poses, start=start, stop=stop,
+                     skip_bad=skip_bad)
+    return plan, estimate(plan)

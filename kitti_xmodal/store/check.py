@@ -1,0 +1,170 @@
+"""Verification of a label store against its specification (``xmodal-info --check``).
+
+Every check reads the arrays block by block, so checking a KITTI-00 store needs no more memory
+than writing it did.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from ..config import PrepConfig
+from ..errors import StoreError
+from . import schema
+from .reader import open_store
+from .writer import quiet_consolidated, read_root_attrs
+
+
+def check_store(path: str | Path, deep: bool = True) -> list[str]:
+    """Problems found in the store at ``path`` (an empty list means it is complete and consistent)."""
+    path = Path(path)
+    problems: list[str] = []
+    try:
+        store = open_store(path, require_complete=False)
+    except StoreError as exc:
+        return [str(exc)]
+    attrs = read_root_attrs(path) or {}
+    if attrs.get(schema.COMPLETE_ATTR) is not True:
+        problems.append("store is not marked complete (an interrupted or failed run)")
+    try:
+        with quiet_consolidated():
+            cons = zarr.open_group(path, mode="r", use_consolidated=True)
+        if cons.attrs.get(schema.COMPLETE_ATTR) is not True:
+            problems.append("consolidated metadata is stale (does not carry the completion flag)")
+    except ValueError:
+        problems.append("no consolidated metadata (finalisation did not run)")
+    sig = attrs.get("signature") or {}
+    listed = sig.get("sequences", [])
+    if sorted(listed) != store.sequences:
+        problems.append(f"sequences {store.sequences} differ from the run record {listed}")
+    for seq in store.sequences:
+        problems.extend(f"sequence {seq}: {p}" for p in _check_sequence(store, seq, deep))
+    return problems
+
+
+def _check_sequence(store, seq: str, deep: bool) -> list[str]:
+    g = store.root[schema.SEQUENCES_GROUP][seq]
+    attrs = dict(g.attrs)
+    out: list[str] = []
+    if attrs.get("format_version") != schema.FORMAT_VERSION:
+        out.append(f"group format_version {attrs.get('format_version')!r}, expected {schema.FORMAT_VERSION}")
+    try:
+        cfg = PrepConfig.from_dict(attrs["config"])
+    except (KeyError, ValueError, TypeError) as exc:
+        return out + [f"parameters (attribute 'config') missing or unreadable: {exc}"]
+    for key in ("crop_box_raw_px", "K_net", "K_raw", "T_L_C2", "raw_image_size", "fingerprint", "toolkit_version"):
+        if key not in attrs:
+            out.append(f"attribute {key!r} missing")
+    missing = [n for n in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS) if n not in g]
+    if missing:
+        return out + [f"arrays missing: {', '.join(missing)}"]
+    N, P, Q = g["frame_id"].shape[0], g["pairs"].shape[0], g["corr_pair"].shape[0]
+    for spec in schema.ARRAYS:
+        a = g[spec.name]
+        want = schema.expected_shape(spec, cfg, N, P, Q)
+        if tuple(a.shape) != want:
+            out.append(f"{spec.name}: shape {tuple(a.shape)}, expected {want}")
+        if np.dtype(a.dtype) != np.dtype(spec.dtype):
+            out.append(f"{spec.name}: dtype {a.dtype}, expected {spec.dtype}")
+        if tuple(a.chunks) != schema.expected_chunks(spec, cfg):
+            out.append(f"{spec.name}: chunks {tuple(a.chunks)}, expected {schema.expected_chunks(spec, cfg)} (one block per chunk)")
+    for name, length, size in ((schema.DONE_FRAMES, N, cfg.frames_per_block), (schema.DONE_PAIRS, P, cfg.pairs_per_block)):
+        d = np.asarray(g[name][:], dtype=bool)
+        if len(d) != schema.n_blocks(length, size):
+            out.append(f"{name}: {len(d)} elements for {schema.n_blocks(length, size)} blocks")
+        if not d.all():
+            out.append(f"{name}: {int((~d).sum())} of {len(d)} blocks not done")
+    counts = attrs.get("counts") or {}
+    ok = np.asarray(g["frame_ok"][:], dtype=bool)
+    expect = {"frames": N, "pairs": P, "corr_pairs": Q, "frames_ok": int(ok.sum()), "frames_skipped": int((~ok).sum())}
+    for k, v in expect.items():
+        if counts.get(k) != v:
+            out.append(f"count {k}: attribute says {counts.get(k)!r}, arrays hold {v}")
+    skipped = attrs.get("skipped_frames", [])
+    if sorted(int(s["row"]) for s in skipped) != np.flatnonzero(~ok).tolist():
+        out.append("skipped_frames does not list exactly the frames with frame_ok False")
+    if out or not deep:
+        return out
+    return _check_values(g, cfg, ok)
+
+
+def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
+    out: list[str] = []
+    N = len(ok)
+    pose = np.asarray(g["pose"][:])
+    pos = pose[:, :3, 3]
+    if not np.isfinite(pose).all():
+        out.append("pose holds NaN or infinite numbers")
+    fid = np.asarray(g["frame_id"][:])
+    if (np.diff(fid) <= 0).any():
+        out.append("frame_id is not strictly increasing")
+    cam = np.asarray(g["camera_points"][:])
+    if (cam < 0).any() or (cam[~ok] != 0).any():
+        out.append("camera_points negative, or non-zero for a skipped frame")
+    FB = cfg.frames_per_block
+    for s in range(0, N, FB):
+        r = np.asarray(g["range"][s:s + FB])
+        if not np.isfinite(r).all() or (r < 0).any() or (r > cfg.range.max_range * 1.001).any():
+            out.append(f"range rows {s}..{s + len(r) - 1}: values outside [0, max_range] or not finite")
+        if (r[~ok[s:s + FB]] != 0).any():
+            out.append(f"range rows {s}..{s + len(r) - 1}: a skipped frame holds returns")
+    PB = cfg.pairs_per_block
+    pairs = np.asarray(g["pairs"][:])
+    P = len(pairs)
+    dist = np.asarray(g["pair_distance"][:])
+    if P:
+        if pairs.min() < 0 or pairs.max() >= N:
+            return out + ["pairs point outside the frames"]
+        key = pairs[:, 0].astype(np.int64) * N + pairs[:, 1]
+        if (np.diff(key) <= 0).any():
+            out.append("pairs are not sorted by (t1, t2) without repeats")
+        if not ok[pairs].all():
+            out.append("a pair uses a skipped frame")
+        d_ref = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1)
+        if not np.allclose(dist, d_ref, atol=1e-3):
+            out.append("pair_distance differs from the distance of the stored poses")
+        if (dist > cfg.pair.max_distance + 1e-4).any():
+            out.append("a pair is farther apart than pair.max_distance")
+    corr_pair = np.asarray(g["corr_pair"][:])
+    pair_corr = np.asarray(g["pair_corr"][:])
+    if not np.array_equal(corr_pair, np.flatnonzero(dist <= cfg.pair.corr_distance)):
+        out.append("corr_pair is not exactly the pairs within pair.corr_distance")
+    inv = np.full(P, -1, np.int64)
+    inv[corr_pair] = np.arange(len(corr_pair))
+    if not np.array_equal(inv, pair_corr):
+        out.append("pair_corr is not the inverse of corr_pair")
+    from ..labels import view_similarity
+
+    for s in range(0, P, PB):
+        vc = np.asarray(g["visible_columns"][s:s + PB]).astype(np.int64)
+        vs = np.asarray(g["view_similarity"][s:s + PB])
+        t1 = pairs[s:s + PB, 0]
+        if (vc.sum(1) > cam[t1]).any():
+            out.append(f"pairs {s}..: more visible points than camera points of t1")
+        if not (np.isfinite(vs).all() and (vs >= 0).all() and (vs <= 1 + 1e-6).all()):
+            out.append(f"pairs {s}..: view_similarity outside [0, 1]")
+        ref = view_similarity(vc, cam[t1], cfg.view.width, cfg.view.stride)
+        if not np.allclose(ref, vs, atol=1e-5):
+            out.append(f"pairs {s}..: view_similarity does not follow from visible_columns")
+    CB, cap = cfg.corr_pairs_per_block, cfg.pair.corr_cap
+    for s in range(0, len(corr_pair), CB):
+        cnt = np.asarray(g["corr_count"][s:s + CB])
+        uv = np.asarray(g["corr_image_uv"][s:s + CB])
+        rc = np.asarray(g["corr_range_rc"][s:s + CB])
+        if (cnt < 0).any() or (cnt > cap).any():
+            out.append(f"corr rows {s}..: corr_count outside [0, corr_cap]")
+            continue
+        valid = np.arange(cap)[None, :] < cnt[:, None]
+        if (uv[~valid] != schema.CORR_PAD_UV).any() or (rc[~valid] != schema.CORR_PAD_RC).any():
+            out.append(f"corr rows {s}..: padding beyond corr_count is not {schema.CORR_PAD_UV} / {schema.CORR_PAD_RC}")
+        u, r = uv[valid], rc[valid]
+        h, w = cfg.image.height, cfg.image.width
+        if len(u) and ((u[:, 0] < -0.5) | (u[:, 0] >= w - 0.5) | (u[:, 1] < -0.5) | (u[:, 1] >= h - 0.5)).any():
+            out.append(f"corr rows {s}..: an image pixel lies outside the network image")
+        if len(r) and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any():
+            out.append(f"corr rows {s}..: a range pixel lies outside the range image")
+    return out

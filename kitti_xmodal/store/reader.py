@@ -1,0 +1,148 @@
+"""Reading a finished label store (for training, evaluation and ``xmodal-info``)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import zarr
+
+from ..config import PrepConfig
+from ..errors import StoreError
+from . import schema
+from .writer import check_format, quiet_consolidated, read_root_attrs
+
+
+class SequenceStore:
+    """One prepared sequence: the arrays of CONTRACTS.md as zarr arrays, plus its parameters."""
+
+    def __init__(self, group: zarr.Group, name: str, path: Path):
+        self.group = group
+        self.name = name
+        self.path = path
+        self.attrs: dict[str, Any] = dict(group.attrs)
+
+    def __getitem__(self, name: str) -> zarr.Array:
+        if name not in schema.ARRAY_NAMES and name not in schema.DONE_ARRAYS:
+            raise KeyError(f"{name!r} is not an array of the label store (see data_spec.md)")
+        try:
+            return self.group[name]
+        except KeyError:
+            raise StoreError(f"{self.path}/{schema.SEQUENCES_GROUP}/{self.name}: array {name!r} is missing") from None
+
+    def __getattr__(self, name: str):
+        if name in schema.ARRAY_NAMES:
+            return self[name]
+        raise AttributeError(name)
+
+    def __repr__(self) -> str:
+        return f"SequenceStore({self.name!r}, frames={self.n_frames}, pairs={self.n_pairs}, corr_pairs={self.n_corr_pairs})"
+
+    @property
+    def config(self) -> PrepConfig:
+        return PrepConfig.from_dict(self.attrs["config"])
+
+    @property
+    def K_net(self) -> np.ndarray:
+        return np.asarray(self.attrs["K_net"], dtype=np.float64)
+
+    @property
+    def K_raw(self) -> np.ndarray:
+        return np.asarray(self.attrs["K_raw"], dtype=np.float64)
+
+    @property
+    def T_L_C2(self) -> np.ndarray:
+        return np.asarray(self.attrs["T_L_C2"], dtype=np.float64)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.group["frame_id"].shape[0])
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.group["pairs"].shape[0])
+
+    @property
+    def n_corr_pairs(self) -> int:
+        return int(self.group["corr_pair"].shape[0])
+
+    def pair(self, i: int) -> dict[str, Any]:
+        """Every label of pair row ``i`` (correspondences trimmed to their count, or None)."""
+        t1, t2 = (int(v) for v in self.group["pairs"][i])
+        out: dict[str, Any] = {
+            "t1": t1, "t2": t2,
+            "distance": float(self.group["pair_distance"][i]),
+            "visible_columns": np.asarray(self.group["visible_columns"][i]),
+            "view_similarity": np.asarray(self.group["view_similarity"][i]),
+            "camera_points": int(self.group["camera_points"][t1]),
+            "corr_image_uv": None, "corr_range_rc": None,
+        }
+        q = int(self.group["pair_corr"][i])
+        if q >= 0:
+            n = int(self.group["corr_count"][q])
+            out["corr_image_uv"] = np.asarray(self.group["corr_image_uv"][q, :n])
+            out["corr_range_rc"] = np.asarray(self.group["corr_range_rc"][q, :n])
+        return out
+
+    def views(self, rows: slice | np.ndarray, view_width: int, stride: int) -> np.ndarray:
+        """View similarities of pair ``rows`` for another view setting (L, Δ), from visible_columns."""
+        from ..labels import view_similarity
+
+        rows_idx = np.arange(self.n_pairs)[rows] if isinstance(rows, slice) else np.asarray(rows)
+        vc = np.asarray(self.group["visible_columns"].get_orthogonal_selection((rows_idx, slice(None))), dtype=np.int32)
+        t1 = np.asarray(self.group["pairs"].get_orthogonal_selection((rows_idx, 0)))
+        cam = np.asarray(self.group["camera_points"][:])[t1]
+        return view_similarity(vc, cam, view_width, stride)
+
+
+class Store:
+    """A finished label store (``open_store``)."""
+
+    def __init__(self, path: Path, root: zarr.Group):
+        self.path = path
+        self.root = root
+        self.attrs: dict[str, Any] = dict(root.attrs)
+        self._seqs = root[schema.SEQUENCES_GROUP]
+        self.sequences: list[str] = sorted(name for name, _ in self._seqs.groups())
+
+    def __getitem__(self, seq: str) -> SequenceStore:
+        if seq not in self.sequences:
+            raise StoreError(f"{self.path}: no sequence {seq!r} (holds: {', '.join(self.sequences) or 'none'})")
+        return SequenceStore(self._seqs[seq], seq, self.path)
+
+    def __iter__(self) -> Iterator[SequenceStore]:
+        return (self[s] for s in self.sequences)
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.path)!r}, sequences={self.sequences})"
+
+
+def open_store(path: str | Path, require_complete: bool = True) -> Store:
+    """Open a label store for reading.
+
+    Raises StoreError when nothing is there, when it is not a kitti-xmodal store, when its format
+    version differs from this toolkit's, or (unless ``require_complete=False``, used by
+    ``xmodal-info --check`` to report on half-written stores) when it is not finished.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"{path}: no label store here")
+    attrs = read_root_attrs(path)
+    if attrs is None:
+        raise StoreError(f"{path}: not a zarr v3 store (no zarr.json)")
+    check_format(path, attrs)
+    if require_complete and attrs.get(schema.COMPLETE_ATTR) is not True:
+        raise StoreError(f"{path}: store is incomplete (an interrupted or failed run); rerun the same "
+                         f"xmodal-prep command to resume it")
+    try:
+        with quiet_consolidated():
+            root = zarr.open_group(path, mode="r", use_consolidated=True if require_complete else None)
+    except ValueError:
+        raise StoreError(f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
+                         f"rerun the same xmodal-prep command to finish it") from None
+    if schema.SEQUENCES_GROUP not in root:
+        raise StoreError(f"{path}: store holds no '{schema.SEQUENCES_GROUP}' group")
+    return Store(path, root)

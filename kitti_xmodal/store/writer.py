@@ -1,0 +1,239 @@
+"""Writing the label store: init (driver), one block per work unit (workers), finalise (driver).
+
+Who writes what is the whole safety story of the store:
+
+- the driver creates every array and writes the arrays it alone knows (frame ids, poses, pairs,
+  the pair <-> correspondence index) *before* any worker starts on them;
+- a worker writes only the chunks of its own block and then that block's done-mask element
+  (each element is its own chunk), never attributes;
+- the driver writes attributes, then the completion flag, then consolidated metadata, last.
+
+A run killed at any point therefore leaves either a store whose done-masks say exactly which
+blocks to redo, or a finished one; never a store that says it is complete but is not.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from .. import __version__ as TOOLKIT_VERSION
+from ..config import PrepConfig
+from ..errors import StoreError
+from . import schema
+
+
+@contextmanager
+def quiet_consolidated():
+    """zarr warns on every consolidated open that v3 has no formal spec for it yet; we rely on it
+    only as the "finished" marker and a fast open, and say so in data_spec.md."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+        yield
+
+
+def _is_zarr_dir(path: Path) -> bool:
+    return (path / "zarr.json").is_file() or (path / ".zgroup").is_file()
+
+
+def read_root_attrs(path: Path) -> dict[str, Any] | None:
+    """Root attributes straight from ``zarr.json`` (no consolidated copy), or None if no store."""
+    meta = path / "zarr.json"
+    if not meta.is_file():
+        return None
+    try:
+        return json.loads(meta.read_text()).get("attributes", {}) or {}
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{meta}: unreadable store metadata ({exc})") from None
+
+
+def check_format(path: Path, attrs: dict[str, Any]) -> None:
+    if attrs.get("format") != schema.FORMAT:
+        raise StoreError(f"{path}: not a {schema.FORMAT} label store (root attribute 'format' is {attrs.get('format')!r})")
+    version = attrs.get("format_version")
+    if version != schema.FORMAT_VERSION:
+        raise StoreError(
+            f"{path}: store has format version {version!r}, this toolkit ({TOOLKIT_VERSION}) reads and writes "
+            f"version {schema.FORMAT_VERSION}; prepare it again (with --overwrite) or use a matching toolkit"
+        )
+
+
+def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool) -> tuple[zarr.Group, str]:
+    """Open (or create) the store for a run with this signature.
+
+    Returns the root group and one of ``"new"``, ``"resume"``, ``"complete"``. A store made with
+    another signature (settings, inputs, toolkit or format version) is refused unless
+    ``overwrite``; a directory that is not a zarr store is never deleted.
+    """
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise StoreError(f"{out}: exists and is not a directory")
+        if any(out.iterdir()) and not _is_zarr_dir(out):
+            raise StoreError(f"{out}: exists, is not empty and is not a zarr store; refusing to write into it")
+        attrs = read_root_attrs(out)
+        if attrs is not None and not overwrite:
+            check_format(out, attrs)
+            old = attrs.get("signature")
+            if old != json.loads(json.dumps(signature)):
+                raise StoreError(f"{out}: store was made with other settings or inputs ({describe_difference(old, signature)}); "
+                                 f"pass --overwrite to replace it")
+            state = "complete" if attrs.get(schema.COMPLETE_ATTR) is True else "resume"
+            return zarr.open_group(out, mode="r+", use_consolidated=False), state
+        if overwrite and _is_zarr_dir(out):
+            shutil.rmtree(out)
+    root = zarr.open_group(out, mode="w", attributes={
+        "format": schema.FORMAT,
+        "format_version": schema.FORMAT_VERSION,
+        "toolkit_version": TOOLKIT_VERSION,
+        schema.COMPLETE_ATTR: False,
+        "signature": signature,
+    })
+    return root, "new"
+
+
+def describe_difference(old: Any, new: dict[str, Any]) -> str:
+    if not isinstance(old, dict):
+        return "no run record found"
+    diffs = []
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != json.loads(json.dumps(new.get(key))):
+            if key == "config":
+                diffs.extend(_flat_diff(old.get(key) or {}, new.get(key) or {}, "config"))
+            elif key == "fingerprints":
+                diffs.append("input files changed (fingerprint)")
+            else:
+                diffs.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r}")
+    return "; ".join(diffs[:6]) or "unknown difference"
+
+
+def _flat_diff(a: dict, b: dict, prefix: str) -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out.extend(_flat_diff(va, vb, f"{prefix}.{k}"))
+        elif va != vb:
+            out.append(f"{prefix}.{k}: {va!r} -> {vb!r}")
+    return out
+
+
+def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepConfig) -> zarr.Array:
+    return group.create_array(
+        spec.name,
+        shape=(length, *spec.tail(cfg)),
+        chunks=schema.expected_chunks(spec, cfg),
+        dtype=spec.dtype,
+        fill_value=spec.fill,
+        compressors=schema.compressors_for(spec.dtype),
+        overwrite=True,
+    )
+
+
+def _done_mask(group: zarr.Group, name: str, n: int) -> zarr.Array:
+    # One element per chunk: each worker flips only its own element.
+    return group.create_array(name, shape=(n,), chunks=(1,), dtype="bool", fill_value=False,
+                              compressors=None, overwrite=True)
+
+
+def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepConfig,
+                  frame_id: np.ndarray, pose: np.ndarray) -> zarr.Group:
+    """Create (or finish creating) a sequence group and its frame arrays.
+
+    The done-mask is created last, so its presence proves the frame arrays are complete.
+    """
+    seqs = root.require_group(schema.SEQUENCES_GROUP)
+    if seq in seqs and schema.DONE_FRAMES in seqs[seq]:
+        return seqs[seq]
+    g = seqs.create_group(seq, attributes=attrs, overwrite=True)
+    n = len(frame_id)
+    for spec in schema.FRAME_ARRAYS:
+        _create(g, spec, n, cfg)
+    g["frame_id"][:] = frame_id.astype(np.int32)
+    g["pose"][:] = pose.astype(np.float64)
+    _done_mask(g, schema.DONE_FRAMES, schema.n_blocks(n, cfg.frames_per_block))
+    return g
+
+
+def init_pairs(g: zarr.Group, cfg: PrepConfig, pairs: np.ndarray, distance: np.ndarray,
+               corr_pair: np.ndarray) -> None:
+    """Create the pair and correspondence arrays once the frames (and so the good frames) are known."""
+    if schema.DONE_PAIRS in g:
+        return
+    P, Q = len(pairs), len(corr_pair)
+    for spec in schema.PAIR_ARRAYS:
+        _create(g, spec, P, cfg)
+    for spec in schema.CORR_ARRAYS:
+        _create(g, spec, Q, cfg)
+    pair_corr = np.full(P, -1, dtype=np.int32)
+    pair_corr[corr_pair] = np.arange(Q, dtype=np.int32)
+    if P:
+        g["pairs"][:] = pairs.astype(np.int32)
+        g["pair_distance"][:] = distance.astype(np.float32)
+        g["pair_corr"][:] = pair_corr
+    if Q:
+        g["corr_pair"][:] = corr_pair.astype(np.int32)
+    _done_mask(g, schema.DONE_PAIRS, schema.n_blocks(P, cfg.pairs_per_block))
+
+
+def done_blocks(g: zarr.Group, name: str) -> np.ndarray:
+    """The done-mask as a bool array; an unreadable element (a write cut short) counts as not done."""
+    arr = g[name]
+    try:
+        return np.asarray(arr[:], dtype=bool)
+    except Exception:
+        out = np.zeros(arr.shape[0], dtype=bool)
+        for i in range(arr.shape[0]):
+            try:
+                out[i] = bool(arr[i])
+            except Exception:
+                out[i] = False
+        return out
+
+
+def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str, np.ndarray]) -> None:
+    s = block * cfg.frames_per_block
+    for name in ("range", "image", "frame_ok", "camera_points"):
+        g[name][s:s + len(data[name])] = data[name]
+    g[schema.DONE_FRAMES][block] = True
+
+
+def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns: np.ndarray,
+                     view_similarity: np.ndarray, corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]]) -> None:
+    """Write one pair block and the correspondence chunks it owns, then its done-mask element.
+
+    ``corr_rows`` maps each owned correspondence chunk to ``(start_row, uv, rc)`` with uv/rc of shape
+    (rows, cap, 2) already padded, and counts encoded by the caller in ``counts``.
+    """
+    s = block * cfg.pairs_per_block
+    g["visible_columns"][s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
+    g["view_similarity"][s:s + len(view_similarity)] = view_similarity.astype(np.float32)
+    for start, (count, uv, rc) in corr_rows.items():
+        e = start + len(count)
+        g["corr_count"][start:e] = count
+        g["corr_image_uv"][start:e] = uv
+        g["corr_range_rc"][start:e] = rc
+    g[schema.DONE_PAIRS][block] = True
+
+
+def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
+    """Write the final per-sequence attributes, then the completion flag, then consolidate.
+
+    Called by the driver alone, after every block is done. The consolidated copy is made from a
+    fresh read of the metadata on disk, after the last attribute write, so no earlier handle can
+    make it stale.
+    """
+    root = zarr.open_group(out, mode="r+", use_consolidated=False)
+    seqs = root[schema.SEQUENCES_GROUP]
+    for seq, extra in seq_attrs.items():
+        seqs[seq].attrs.update(extra)
+    root.attrs[schema.COMPLETE_ATTR] = True
+    del root, seqs
+    with quiet_consolidated():
+        zarr.consolidate_metadata(str(out))

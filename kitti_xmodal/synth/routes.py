@@ -1,0 +1,143 @@
+"""Driven routes: the default route with revisits, or a KITTI poses file, as T_W_C0 poses.
+
+Frames: W is KITTI's world (camera 0 at frame 0; x right, y down, z forward); S is the z-up scene
+frame the town is built in, with ``p_S = R_S_W p_W`` (forward -> +x, left -> +y, up -> +z).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..readers.calib import invert_se3
+from ..readers.kitti import load_poses
+from .sensors import CAMERA_HEIGHT
+
+R_S_W = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_S_W = np.eye(4)
+T_S_W[:3, :3] = R_S_W
+
+LANE = 3.5  # m between the two directions' lanes: the return pass drives the other lane
+UTURN_RADIUS = LANE / 2
+CORNER_RADIUS = 8.0
+
+
+def _segments(frames: int) -> list[tuple]:
+    """Plan of ("line", length) / ("arc", radius, signed angle) pieces long enough for ``frames``.
+
+    Short sequences: out, U-turn, back past the start (every place seen twice, opposite ways).
+    Long ones first drive a block (right turns) back onto the first street, which they then
+    drive again in the same direction, before the U-turn brings them back the other way.
+    """
+    uturn = ("arc", UTURN_RADIUS, np.pi)
+    uturn_frames = int(np.ceil(np.pi * UTURN_RADIUS / 0.4))
+    L1, L2 = 100.0, 70.0
+    loop = [("line", L1), ("arc", CORNER_RADIUS, -np.pi / 2), ("line", L2), ("arc", CORNER_RADIUS, -np.pi / 2),
+            ("line", L1), ("arc", CORNER_RADIUS, -np.pi / 2), ("line", L2), ("arc", CORNER_RADIUS, -np.pi / 2)]
+    loop_frames = 2 * L1 + 2 * L2 + int(np.ceil(4 * (np.pi / 2 * CORNER_RADIUS) / 0.8))
+    if frames >= loop_frames + uturn_frames + 2 * (L1 + 20):
+        rest = frames - loop_frames - uturn_frames
+        return loop + [("line", max(L1 + 10, 0.45 * rest)), uturn, ("line", 1e9)]
+    out = max(4.0, 0.45 * (frames - uturn_frames))
+    return [("line", out), uturn, ("line", 1e9)]
+
+
+def _step(kind: str, radius: float) -> float:
+    """Metres per frame: about 1 m (10 m/s at 10 Hz) on straights, slower in tight turns."""
+    return 1.0 if kind == "line" else float(np.clip(radius / 10.0, 0.4, 1.0))
+
+
+def default_route(frames: int) -> np.ndarray:
+    """(frames, 4, 4) T_W_C0 of the default route; the first pose is the identity."""
+    if frames <= 0:
+        raise ValueError(f"frames must be positive, got {frames}")
+    xy, yaw = np.array([0.0, -LANE / 2]), 0.0
+    out = []
+    for seg in _segments(frames):
+        kind = seg[0]
+        ds = _step(kind, seg[1] if kind == "arc" else 0.0)
+        length = seg[1] if kind == "line" else abs(seg[2]) * seg[1]
+        s = 0.0
+        while s < length - 1e-9 and len(out) < frames:
+            out.append((xy.copy(), yaw))
+            s_new = min(s + ds, length)
+            if kind == "line":
+                xy = xy + (s_new - s) * np.array([np.cos(yaw), np.sin(yaw)])
+            else:
+                r, sign = seg[1], np.sign(seg[2])
+                centre = xy + sign * r * np.array([-np.sin(yaw), np.cos(yaw)])
+                yaw = yaw + sign * (s_new - s) / r
+                xy = centre - sign * r * np.array([-np.sin(yaw), np.cos(yaw)])
+            s = s_new
+        if len(out) >= frames:
+            break
+    i = np.arange(frames)
+    # A little body roll and pitch, so poses are not pure yaw rotations and every axis of the
+    # pose convention is exercised.
+    roll = np.radians(0.3) * np.sin(i / 7.3)
+    pitch = np.radians(0.3) * np.sin(i / 11.1)  # zero at frame 0: W stays level
+    T_S_C0 = np.tile(np.eye(4), (frames, 1, 1))
+    for k, ((p, psi), r, th) in enumerate(zip(out, roll, pitch)):
+        T_S_C0[k, :3, :3] = _rot_z(psi) @ _rot_y(-th) @ _rot_x(r) @ R_S_W
+        T_S_C0[k, :3, 3] = [p[0], p[1], CAMERA_HEIGHT]
+    T_W_C0 = invert_se3(T_S_C0[0]) @ T_S_C0  # rebased: first pose = identity
+    return T_W_C0
+
+
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def load_trajectory(path: str | Path, frames: int | None) -> np.ndarray:
+    """First ``frames`` poses (all if None) of a KITTI poses file, rebased so the first is the identity."""
+    T = load_poses(path)  # names the file and the line on any malformed input
+    if frames is not None and frames > len(T):
+        raise InputError(path, f"holds {len(T)} poses, fewer than the {frames} frames asked for")
+    T = T[: frames or len(T)]
+    return invert_se3(T[0]) @ T
+
+
+def scene_frame_poses(T_W_C0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T_S_W (4, 4), ground points (N, 3) in S): where the road is under each camera-0 pose.
+
+    The scene frame is W rotated to z-up around the first camera, so for any trajectory the town
+    is built level with the first frame's camera; the road lies CAMERA_HEIGHT below each camera
+    along that camera's own down axis (its y axis).
+    """
+    T_S_C0 = T_S_W @ T_W_C0
+    ground = T_S_C0[:, :3, 3] + CAMERA_HEIGHT * T_S_C0[:, :3, 1]
+    return T_S_W.copy(), ground
+
+
+def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) -> np.ndarray:
+    """Ground path continued straight for ``length`` m before its start and after its end.
+
+    The town is built along this longer road, so that the first and last frames look down a
+    street of houses instead of at the edge of the world.
+    """
+    g = np.asarray(ground, dtype=np.float64)
+
+    def direction(a, b):
+        for k in range(1, len(g)):
+            d = g[b(k)] - g[a]
+            if np.linalg.norm(d[:2]) > 0.5:
+                return d / np.linalg.norm(d[:2])
+        return np.array([1.0, 0.0, 0.0])
+
+    s = np.arange(1, int(length / step) + 1)[:, None] * step
+    back = direction(0, lambda k: k)
+    fwd = direction(len(g) - 1, lambda k: len(g) - 1 - k)
+    back[2] = fwd[2] = 0.0  # level extensions: they only carry the town, nobody drives them
+    return np.concatenate([(g[0] - s * back)[::-1], g, g[-1] - s * fwd])

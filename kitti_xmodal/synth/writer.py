@@ -1,0 +1,311 @@
+"""The synthetic world as a whole (`SynthWorld`) and its writer in the KITTI odometry layout (`generate`).
+
+Output, exactly as KITTI's odometry benchmark lays it out::
+
+    ROOT/sequences/SEQ/velodyne/%06d.bin   float32 x, y, z, reflectance (LiDAR frame)
+    ROOT/sequences/SEQ/image_2/%06d.png    1241x376 RGB, camera 2
+    ROOT/sequences/SEQ/calib.txt           P0..P3, Tr (KITTI-00's numbers)
+    ROOT/sequences/SEQ/times.txt           seconds, 10 Hz
+    ROOT/poses/SEQ.txt                     3x4 T_W_C0 per line, first = identity
+
+Everything is written into a hidden folder inside ROOT and moved into place only when every
+frame is done, so a failed or interrupted run leaves nothing half-written behind.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError, XmodalError
+from ..readers.calib import format_odometry_calib, invert_se3
+from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
+from .scene import build_town, epoch_of
+from .sensors import (IMAGE_HEIGHT, IMAGE_WIDTH, Appearance, LidarModel, cast_lidar, kitti_rig, pixel_rays,
+                      render_camera, t_c2_c0)
+
+TMP_PREFIX = ".xmodal-synth-"
+#: Parked-car layouts over a sequence: frame i of N sees layout floor(i * EPOCHS / N).
+EPOCHS = 3
+
+
+class SynthError(XmodalError, ValueError):
+    """Bad arguments or an output folder that cannot be used; names the path and the problem."""
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = None if path is None else Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if path is not None else problem)
+
+
+def _seq_salt(seq: str) -> int:
+    return zlib.crc32(seq.encode())  # stable across runs, unlike hash()
+
+
+class SynthWorld:
+    """A town built once along a route, and the KITTI rig driving it.
+
+    Parameters
+    ----------
+    T_W_C0: (N, 4, 4) camera-0 poses (KITTI world frame), first = identity.
+    seed: town layout and sensor noise; ``seq`` also selects the lighting, so two sequences with
+        the same seed and route show the same town under different light.
+    """
+
+    def __init__(self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS):
+        self.T_W_C0 = np.asarray(T_W_C0, dtype=np.float64)
+        self.seed, self.seq = int(seed), str(seq)
+        self.P, self.Tr = kitti_rig()
+        self.K = self.P[2][:, :3].copy()
+        self.T_C0_C2 = invert_se3(t_c2_c0(self.P[2]))
+        self.T_S_W, ground = scene_frame_poses(self.T_W_C0)
+        self.scene = build_town(extend_path(ground), self.seed, epochs=epochs)
+        self.appearance = Appearance.random(np.random.default_rng([self.seed, _seq_salt(self.seq), 0xA99]))
+        self.lidar = LidarModel()
+        self._rays = None
+
+    def __len__(self) -> int:
+        return len(self.T_W_C0)
+
+    def epoch(self, i: int) -> int:
+        return epoch_of(i, len(self), self.scene.epochs)
+
+    def T_S_L(self, i: int) -> np.ndarray:
+        """LiDAR pose of frame i in the scene frame: T_S_W · T_W_C0 · Tr."""
+        return self.T_S_W @ self.T_W_C0[i] @ self.Tr
+
+    def T_S_C2(self, i: int) -> np.ndarray:
+        """Camera-2 pose of frame i in the scene frame: T_S_W · T_W_C0 · T_C0_C2."""
+        return self.T_S_W @ self.T_W_C0[i] @ self.T_C0_C2
+
+    def render(self, i: int) -> dict:
+        """Frame i: ``points`` (N, 4) float32, ``point_object`` (N,), ``rgb`` (376, 1241, 3) uint8,
+        ``image_object`` (376, 1241) int32 (-1 sky), ``image_distance`` (376, 1241) float32 metres."""
+        rng = np.random.default_rng([self.seed, _seq_salt(self.seq), int(i)])
+        e = self.epoch(i)
+        scan = cast_lidar(self.scene, self.T_S_L(i), rng, self.lidar, epoch=e)
+        if self._rays is None:
+            self._rays = pixel_rays(self.K, IMAGE_WIDTH, IMAGE_HEIGHT)
+        cam = render_camera(self.scene, self.T_S_C2(i), self.K, self.appearance, rng=rng, epoch=e, rays=self._rays)
+        return {"points": scan["points"], "point_object": scan["object"], "rgb": cam["rgb"],
+                "image_object": cam["object"], "image_distance": cam["distance"]}
+
+
+def build_world(seq: str = "00", frames: int | None = 200, seed: int = 0,
+                trajectory: str | Path | None = None) -> SynthWorld:
+    """The world `generate` would write, without writing it (tests and notebooks use this)."""
+    frames = _check_frames(frames, trajectory)
+    poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
+    return SynthWorld(poses, seed=seed, seq=seq)
+
+
+def _check_frames(frames, trajectory) -> int | None:
+    if frames is None:
+        if trajectory is None:
+            raise SynthError(None, "frames must be given for the default route (e.g. frames=200)")
+        return None
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)):
+        raise SynthError(None, f"frames must be a whole number, got {frames!r}")
+    if frames <= 0:
+        raise SynthError(None, f"frames must be at least 1, got {frames}")
+    return int(frames)
+
+
+def _check_seq(seq: str) -> str:
+    seq = str(seq)
+    if not seq or seq in (".", "..") or any(c in seq for c in "/\\\0") or seq.startswith("."):
+        raise SynthError(None, f"sequence name {seq!r} is not a plain folder name (e.g. '00')")
+    return seq
+
+
+def _check_output(root: Path, seq: str, overwrite: bool) -> None:
+    """Refuse unusable or occupied outputs before any work is done."""
+    if root.exists() and not root.is_dir():
+        raise SynthError(root, "output exists and is not a folder")
+    probe = root
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise SynthError(root, f"cannot create the output folder: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise SynthError(root, f"output is not writable (no write permission on {probe})")
+    if not root.exists() or overwrite:
+        return
+    mine = [p for p in (root / "sequences" / seq, root / "poses" / f"{seq}.txt") if p.exists()]
+    if mine:
+        raise SynthError(root, f"output already holds sequence {seq} ({mine[0]}); pass --overwrite to replace it")
+    other = sorted(p.name for p in root.iterdir() if p.name not in ("sequences", "poses") and not p.name.startswith(TMP_PREFIX))
+    if other:
+        raise SynthError(root, f"output folder is not empty and is not a KITTI odometry root (it holds {other[0]!r}"
+                               f"{' and more' if len(other) > 1 else ''}); choose an empty folder or pass --overwrite")
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    ok = cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise OSError(f"{path}: PNG could not be written")
+
+
+def _format_poses(T: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.12e}" for v in Ti[:3, :].reshape(-1)) + "\n" for Ti in T)
+
+
+def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0, trajectory=None,
+             overwrite: bool = False, progress: bool = True, workers: int = 1) -> Path:
+    """Synthesise one sequence in the KITTI odometry layout under ``out_root``; returns ``out_root``.
+
+    Parameters
+    ----------
+    out_root: KITTI root folder (created if missing). Other sequences already in it are kept.
+    seq: sequence name, e.g. "00".
+    frames: number of frames (10 Hz, about 1 m apart); None = every pose of ``trajectory``.
+    seed: town layout, lighting and sensor noise. Same arguments give byte-identical files.
+    trajectory: optional KITTI poses file to drive (the town is built along it).
+    overwrite: replace this sequence if ``out_root`` already holds it, or write into a folder
+        that holds other things.
+    progress: show a progress bar.
+    workers: processes rendering frames (each builds its own ray casters); the files do not depend
+        on it.
+
+    Raises `SynthError` for bad arguments or an unusable output, `InputError` for a malformed
+    trajectory; in both cases before anything is written.
+    """
+    root = Path(out_root)
+    seq = _check_seq(seq)
+    frames = _check_frames(frames, trajectory)
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise SynthError(None, f"seed must be a non-negative whole number, got {seed!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise SynthError(None, f"workers must be at least 1, got {workers!r}")
+    _check_output(root, seq, overwrite)
+    poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
+    world = SynthWorld(poses, seed=seed, seq=seq)
+
+    created: list[Path] = []
+    for d in reversed([root, *root.parents]):
+        if not d.exists():
+            try:
+                d.mkdir()
+            except OSError as e:
+                _remove_empty(created)
+                raise SynthError(root, f"cannot create the output folder: {e.strerror or e}") from None
+            created.append(d)
+    tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        seq_tmp = tmp / "sequences" / seq
+        (seq_tmp / "velodyne").mkdir(parents=True)
+        (seq_tmp / "image_2").mkdir()
+        (tmp / "poses").mkdir()
+        (seq_tmp / "calib.txt").write_text(format_odometry_calib(list(world.P), world.Tr))
+        (seq_tmp / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(len(world))))
+        (tmp / "poses" / f"{seq}.txt").write_text(_format_poses(world.T_W_C0))
+        _write_frames(world, seq_tmp, progress, int(workers))
+        _install(tmp, root, seq)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty([root / "sequences", root / "poses"] if created else [])
+        _remove_empty(created)
+        if isinstance(e, OSError):
+            raise SynthError(root, f"writing failed: {e}") from e
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def _render_frames(world: SynthWorld, seq_dir: Path, start: int, stop: int) -> int:
+    """Render and write frames [start, stop). Files are written by a helper thread while the next
+    frame is cast (PNG encoding and ray casting both release the GIL)."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = []
+        for i in range(start, stop):
+            f = world.render(i)
+            pending.append(pool.submit(f["points"].tofile, seq_dir / "velodyne" / f"{i:06d}.bin"))
+            pending.append(pool.submit(_write_png, seq_dir / "image_2" / f"{i:06d}.png", f["rgb"]))
+            while len(pending) > 4:
+                pending.pop(0).result()  # surfaces write errors early and bounds memory
+        for p in pending:
+            p.result()
+    return stop - start
+
+
+_WORKER_WORLD: SynthWorld | None = None
+
+
+def _worker_init(world: SynthWorld) -> None:
+    global _WORKER_WORLD
+    _WORKER_WORLD = world  # arrives pickled, without ray casters: each process builds its own
+
+
+def _worker_chunk(seq_dir: str, start: int, stop: int) -> int:
+    return _render_frames(_WORKER_WORLD, Path(seq_dir), start, stop)
+
+
+def _write_frames(world: SynthWorld, seq_dir: Path, progress: bool, workers: int = 1) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    n = len(world)
+    bar = Progress(TextColumn("[bold]xmodal-synth[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), disable=not progress, transient=False)
+    start = time.perf_counter()
+    # Chunks in frame order: parked-car epochs are consecutive, so a process rebuilds its caster rarely.
+    chunk = 1 if workers == 1 else 8
+    spans = [(a, min(a + chunk, n)) for a in range(0, n, chunk)]
+    with bar:
+        task = bar.add_task(f"sequence {world.seq}", total=n, rate="")
+
+        def advance(k):
+            bar.update(task, advance=k)
+            done = bar.tasks[0].completed
+            bar.update(task, rate=f"{done / (time.perf_counter() - start):.2f} frames/s")
+
+        if workers == 1:
+            for a, b in spans:
+                advance(_render_frames(world, seq_dir, a, b))
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: open3d and OpenMP/TBB thread pools do not survive a fork reliably.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(world,)) as pool:
+            futures = [pool.submit(_worker_chunk, str(seq_dir), a, b) for a, b in spans]
+            try:
+                for fut in as_completed(futures):
+                    advance(fut.result())
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+
+
+def _install(tmp: Path, root: Path, seq: str) -> None:
+    """Move the finished sequence into place, replacing an old copy only now."""
+    for sub in ("sequences", "poses"):
+        (root / sub).mkdir(exist_ok=True)
+    targets = [(tmp / "sequences" / seq, root / "sequences" / seq), (tmp / "poses" / f"{seq}.txt", root / "poses" / f"{seq}.txt")]
+    old = tmp / "old"
+    old.mkdir()
+    for k, (_, dst) in enumerate(targets):
+        if dst.exists() or dst.is_symlink():
+            os.replace(dst, old / str(k))
+    for src, dst in targets:
+        os.replace(src, dst)
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    for d in reversed(dirs):
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
+__all__ = ["SynthError", "SynthWorld", "build_world", "generate", "InputError"]

@@ -1,0 +1,1 @@
+"""Training: losses (the joint circle loss) and the loop."""

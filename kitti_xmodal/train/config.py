@@ -1,0 +1,78 @@
+"""Training settings (paper "Experimental settings"), dumped into every run directory."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+from ..config import _from_dict, apply_overrides
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    # length: `steps` > 0 wins over `epochs`; an epoch is one pass over the items (per rank)
+    epochs: int = 10
+    steps: int = 0
+    batch_size: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 1e-2  # AdamW's default; the paper gives none
+    lr_step_epochs: int = 5  # lr x lr_gamma every this many epochs (StepLR)
+    lr_gamma: float = 0.8
+    grad_clip: float = 0.0  # 0 = off; max global gradient norm otherwise
+    # data
+    n_s: int = 512  # sampled pixel correspondences per item
+    view_width: int = 200  # L, in columns of the stored range image
+    view_stride: int = 10  # Δ at training time, in stored columns (testing uses 30)
+    positive_distance: float = 3.0  # τd+, metres
+    far_distance: float = 20.0  # τd-, metres
+    include_self: bool = True  # whether (t1, t1) is a positive
+    min_correspondences: int = 16  # positives need this many stored correspondences
+    limit: int = 0  # 0 = all items; otherwise the first `limit` (a fixed small subset)
+    shuffle: bool = True
+    num_workers: int = 0
+    cache_chunks: int = 4  # decoded store chunks kept per array and worker (speed/memory only)
+    # run
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    amp: bool = True  # mixed precision where the device is a GPU; ignored on CPU
+    log_every: int = 1  # CSV row every this many steps
+    ckpt_every: int = 100  # steps between checkpoints (one is always written at the end)
+    deterministic: bool = False  # torch.use_deterministic_algorithms (slower on GPU)
+
+    def __post_init__(self):
+        checks = [
+            (self.epochs >= 0 and self.steps >= 0 and (self.epochs > 0 or self.steps > 0), "epochs or steps must be positive"),
+            (self.batch_size > 0, "batch_size must be positive"),
+            (self.lr > 0, "lr must be positive"),
+            (self.lr_step_epochs > 0, "lr_step_epochs must be positive"),
+            (0 < self.lr_gamma <= 1, "lr_gamma must lie in (0, 1]"),
+            (self.n_s > 0, "n_s must be positive"),
+            (self.view_width > 0 and self.view_stride > 0, "view_width and view_stride must be positive"),
+            (self.far_distance > self.positive_distance > 0, "need 0 < positive_distance < far_distance"),
+            (self.num_workers >= 0, "num_workers must be >= 0"),
+            (self.cache_chunks >= 0, "cache_chunks must be >= 0"),
+            (self.limit >= 0, "limit must be >= 0"),
+            (self.log_every > 0 and self.ckpt_every > 0, "log_every and ckpt_every must be positive"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"TrainConfig: {msg}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        return _from_dict(cls, d)
+
+    def with_overrides(self, assignments: Iterable[str]) -> "TrainConfig":
+        """Apply ``key=value`` strings such as ``batch_size=4``."""
+        return apply_overrides(self, assignments)
+
+    @classmethod
+    def field_names(cls) -> set[str]:
+        return {f.name for f in dataclasses.fields(cls)}

@@ -1,0 +1,549 @@
+"""The training loop behind `xmodal-train`, its run directory and its checkpoints.
+
+Run directory (RUN_DIR):
+- ``config.json``: the resolved model and training configs, the store's fingerprint, the
+  world size and device, written before the first step;
+- ``log.csv``: one row per logged step with every loss term (averaged over ranks), the learning
+  rate, the epoch and the wall time;
+- ``last.pt``: the checkpoint (see `save_checkpoint`), rewritten atomically every
+  ``ckpt_every`` steps and at the end.
+
+Checkpoint format (a dict saved with `torch.save`, loadable with ``weights_only=True``):
+``format`` = "kitti-xmodal-checkpoint", ``version`` = 1, ``model_config`` (ModelConfig as a
+plain dict), ``model`` (state dict), ``optimizer``, ``scheduler``, ``scaler`` (or None),
+``step`` (steps done), ``epoch`` (epoch of the next step), ``train_config``, ``store`` (path,
+sequences, fingerprints), ``rng`` (torch, CUDA, numpy, python states), ``toolkit_version``.
+`load_checkpoint` rebuilds the model from it for evaluation.
+
+Resume: the data order depends only on (seed, epoch, index) and the sampler skips the batches an
+epoch has already run, so a resumed run sees the same batches as an uninterrupted one, and the
+optimiser, scheduler and RNG states continue from the checkpoint.
+
+Multi-process: run under ``torchrun --nproc_per_node K``; each rank takes its stride of the
+epoch's permutation, DDP averages the gradients (gloo on CPU, NCCL on GPU), rank 0 writes.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader
+
+from .. import __version__
+from ..errors import StoreError, XmodalError
+from .config import TrainConfig
+
+CKPT_FORMAT = "kitti-xmodal-checkpoint"
+CKPT_VERSION = 1
+CKPT_NAME = "last.pt"
+CONFIG_NAME = "config.json"
+LOG_NAME = "log.csv"
+
+# Settings that may change between a run and its resumption without changing what it computes.
+_RESUME_FREE = {"epochs", "steps", "num_workers", "cache_chunks", "log_every", "ckpt_every", "device"}
+
+
+class CheckpointError(XmodalError, ValueError):
+    """A checkpoint is missing, truncated, of another format, or does not fit the run."""
+
+
+# ---------------------------------------------------------------------------- model config glue
+def _model_api():
+    from ..model import ModelConfig, build_model
+
+    return ModelConfig, build_model
+
+
+def model_config_to_dict(cfg) -> dict[str, Any]:
+    if hasattr(cfg, "to_dict"):
+        return cfg.to_dict()
+    return dataclasses.asdict(cfg)
+
+
+def model_config_from_dict(d: dict[str, Any]):
+    ModelConfig, _ = _model_api()
+    if hasattr(ModelConfig, "from_dict"):
+        return ModelConfig.from_dict(d)
+    return ModelConfig(**d)
+
+
+def _size(cfg, name: str) -> tuple[int, int] | None:
+    v = getattr(cfg, name, None)
+    return None if v is None else (int(v[0]), int(v[1]))
+
+
+# ---------------------------------------------------------------------------- the step module
+class _TrainStep(nn.Module):
+    """Runs both encoders in one `forward`, so DDP sees (and synchronises) every parameter."""
+
+    def __init__(self, model: nn.Module, view_width: int, view_stride: int, with_far: bool = True):
+        super().__init__()
+        self.model = model
+        self.view_width, self.view_stride = view_width, view_stride
+        self.with_far = with_far
+
+    def forward(self, image, range_pos, range_neg):
+        out_img = self.model.encode_image(image)
+        if not self.with_far:  # the scene term is off: t3 would be encoded for nothing
+            return out_img, self.model.encode_range(range_pos, self.view_width, self.view_stride), None
+        # One encoder call for both clouds halves the per-call overhead and keeps batch
+        # statistics (if the backbone has any) shared between positive and negative clouds.
+        B = range_pos.shape[0]
+        out_r = self.model.encode_range(torch.cat([range_pos, range_neg]), self.view_width, self.view_stride)
+        out_pos = {k: v[:B] for k, v in out_r.items()}
+        out_neg = {k: v[B:] for k, v in out_r.items()}
+        return out_img, out_pos, out_neg
+
+
+# ---------------------------------------------------------------------------- helpers
+def _dist_env() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", str(rank)))
+    return world, rank, local
+
+
+def pick_device(spec: str, local_rank: int = 0) -> torch.device:
+    """'auto' takes the GPU when there is one, else the CPU."""
+    if spec == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    dev = torch.device(spec)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {spec!r} asked for, but no CUDA GPU is available")
+    return dev
+
+
+def worker_start_method() -> str | None:
+    """How DataLoader workers start: fork, unless a Numba parallel kernel already ran here.
+
+    A forked child inherits the parent's OpenMP/TBB thread pool in a broken state and dies on
+    its first parallel call (shared/architecture.md); the workqueue layer survives fork. Spawned
+    workers cost an interpreter start each, so they are used only when needed.
+    """
+    numba = sys.modules.get("numba")
+    if numba is None:
+        return None
+    try:
+        layer = numba.threading_layer()
+    except ValueError:  # no parallel kernel has run in this process
+        return None
+    return None if layer == "workqueue" else "spawn"
+
+
+def store_fingerprint(store_path: Path, seqs: Sequence[str]) -> dict[str, Any]:
+    """What identifies the training data: path, sequences, format version and a hash of the
+    store's run signature (its settings and the fingerprints of its inputs)."""
+    import hashlib
+
+    from ..data.dataset import _open_store
+
+    st = _open_store(store_path)
+    attrs = dict(getattr(st, "attrs", {}) or {})
+    sig = json.dumps(attrs.get("signature"), sort_keys=True, default=str)
+    return {
+        "path": str(Path(store_path).resolve()),
+        "sequences": list(seqs),
+        "format_version": attrs.get("format_version"),
+        "toolkit_version": attrs.get("toolkit_version"),
+        "signature_sha256": hashlib.sha256(sig.encode()).hexdigest()[:16],
+    }
+
+
+def _rng_state() -> dict[str, Any]:
+    st = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": [st[0], torch.from_numpy(st[1].astype(np.int64)), int(st[2]), int(st[3]), float(st[4])],
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(s: dict[str, Any]) -> None:
+    torch.set_rng_state(s["torch"])
+    if s.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+    n = s["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    random.setstate(_tuplify(s["python"]))
+
+
+def _tuplify(x):
+    return tuple(_tuplify(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)  # a crash mid-write leaves the previous checkpoint intact
+
+
+def _read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no checkpoint there")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
+        raise CheckpointError(f"{path}: not a kitti-xmodal checkpoint")
+    if ck.get("version") != CKPT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {ck.get('version')}, this toolkit reads {CKPT_VERSION}")
+    for key in ("model_config", "model", "step"):
+        if key not in ck:
+            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
+    return ck
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
+    """Rebuild a trained model from a checkpoint.
+
+    Returns:
+        (model in eval mode, ModelConfig, meta) where meta holds ``step``, ``epoch``,
+        ``train_config`` (dict), ``store`` (path, sequences, fingerprints) and
+        ``toolkit_version``.
+    Raises:
+        CheckpointError for a missing, truncated or foreign file, or weights that do not fit
+        the recorded model config.
+    """
+    ck = _read_checkpoint(Path(path), map_location)
+    _, build_model = _model_api()
+    try:
+        cfg = model_config_from_dict(ck["model_config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: its model config is not valid here: {exc}") from None
+    model = build_model(cfg)
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit its model config: {exc}") from None
+    model.to(map_location).eval()
+    meta = {k: ck.get(k) for k in ("step", "epoch", "train_config", "store", "toolkit_version")}
+    return model, cfg, meta
+
+
+def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
+    train = {k: v for k, v in cfg["train"].items() if k not in _RESUME_FREE}
+    store = {k: v for k, v in cfg["store"].items() if k != "path"}  # a moved store is the same data
+    return {"model": cfg["model"], "train": train, "store": store, "world_size": cfg.get("world_size")}
+
+
+# ---------------------------------------------------------------------------- the loop
+def build_dataset(store: Path, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
+    from ..data import XModalDataset
+
+    return XModalDataset(
+        store, seqs,
+        view_width=train_cfg.view_width, view_stride=train_cfg.view_stride, n_s=train_cfg.n_s,
+        positive_distance=train_cfg.positive_distance, far_distance=train_cfg.far_distance,
+        image_size=_size(model_cfg, "image_size"), range_size=_size(model_cfg, "range_size"),
+        seed=train_cfg.seed, include_self=train_cfg.include_self,
+        min_correspondences=train_cfg.min_correspondences, limit=train_cfg.limit or None,
+        cache_chunks=train_cfg.cache_chunks,
+    )
+
+
+def fit_model_to_store(model_cfg, dataset):
+    """Record the store's image and range sizes in the model config (its loss rescales by them)."""
+    want = {"store_image_size": tuple(dataset.stored_image_size), "store_range_size": tuple(dataset.stored_range_size),
+            "store_range_width": int(dataset.stored_range_size[1])}
+    names = {f.name for f in dataclasses.fields(model_cfg)}
+    change = {k: v for k, v in want.items() if k in names and getattr(model_cfg, k) != v}
+    return dataclasses.replace(model_cfg, **change) if change else model_cfg
+
+
+def train(
+    store: str | Path,
+    out_dir: str | Path,
+    model_cfg,
+    train_cfg: TrainConfig,
+    resume: bool = False,
+    progress: bool = True,
+    seqs: Sequence[str] | None = None,
+) -> Path:
+    """Train `model_cfg` on the store's sequences (default all) and return the path of ``last.pt``.
+
+    Under ``torchrun`` (WORLD_SIZE > 1) it joins the process group and trains with DDP.
+    Raises StoreError for an unusable store, CheckpointError for a bad resume, ValueError for
+    an existing run directory without ``resume``.
+    """
+    from ..data import EpochSampler
+    from .losses import joint_loss
+
+    store, out_dir = Path(store), Path(out_dir)
+    world, rank, local = _dist_env()
+    distributed = world > 1
+    device = pick_device(train_cfg.device, local)
+    owns_group = False
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        owns_group = True
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    try:
+        return _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
+                      world, rank, distributed, EpochSampler, joint_loss)
+    finally:
+        if owns_group:
+            dist.destroy_process_group()
+
+
+def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank, distributed,
+           EpochSampler, joint_loss) -> Path:
+    is_main = rank == 0
+    ckpt_path = out_dir / CKPT_NAME
+    if not resume and ckpt_path.exists():
+        raise ValueError(f"{out_dir} already holds a run ({CKPT_NAME}); pass --resume to continue it or choose another --out")
+    if resume and not ckpt_path.exists():
+        raise CheckpointError(f"{ckpt_path}: nothing to resume (no checkpoint in {out_dir})")
+
+    torch.manual_seed(train_cfg.seed)
+    np.random.seed(train_cfg.seed)
+    random.seed(train_cfg.seed)
+    if train_cfg.deterministic:
+        torch.use_deterministic_algorithms(True)
+
+    dataset = build_dataset(store, model_cfg, train_cfg, seqs)
+    model_cfg = fit_model_to_store(model_cfg, dataset)
+    sampler = EpochSampler(len(dataset), seed=train_cfg.seed, shuffle=train_cfg.shuffle,
+                           num_replicas=world, rank=rank)
+    bpe = sampler.per_rank // train_cfg.batch_size
+    if bpe == 0:
+        raise StoreError(
+            f"{store}: {len(dataset)} training items give {sampler.per_rank} per rank, fewer than batch_size "
+            f"{train_cfg.batch_size}; lower batch_size or use more data"
+        )
+    total = train_cfg.steps if train_cfg.steps > 0 else train_cfg.epochs * bpe
+
+    resolved = {
+        "model": model_config_to_dict(model_cfg),
+        "train": train_cfg.to_dict(),
+        "store": store_fingerprint(store, dataset.seqs),
+        "data": {"items": len(dataset), "batches_per_epoch": bpe, "total_steps": total,
+                 "image_size": list(dataset.image_size), "range_size": list(dataset.range_size),
+                 "model_view_width": dataset.model_view_width, "model_view_stride": dataset.model_view_stride,
+                 "num_views": dataset.num_views, "dropped_no_far": dataset.dropped_no_far},
+        "world_size": world,
+        "device": str(device),
+        "toolkit_version": __version__,
+    }
+
+    _, build_model = _model_api()
+    model = build_model(model_cfg).to(device)
+    # encode_range takes (L, Δ) in store columns and scales them to the preset itself.
+    step_mod = _TrainStep(model, dataset.view_width, dataset.view_stride,
+                          with_far=bool(getattr(model_cfg, "loss_scene", True)))
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        # Ablations switch whole branches off; unused parameters must not stall the all-reduce.
+        step_mod = DDP(step_mod, device_ids=[device.index] if device.type == "cuda" else None,
+                       find_unused_parameters=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=train_cfg.lr_step_epochs, gamma=train_cfg.lr_gamma)
+    use_amp = train_cfg.amp and device.type == "cuda"
+    amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+
+    step = 0
+    if resume:
+        ck = _read_checkpoint(ckpt_path, "cpu")
+        old_cfg_path = out_dir / CONFIG_NAME
+        if old_cfg_path.exists():
+            old = json.loads(old_cfg_path.read_text())
+            if _comparable(old) != _comparable(json.loads(json.dumps(resolved, default=str))):
+                raise CheckpointError(
+                    f"{out_dir}: the run was started with other model, training or store settings or world size "
+                    f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
+                )
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        if scaler is not None and ck.get("scaler"):
+            scaler.load_state_dict(ck["scaler"])
+        _set_rng_state(ck["rng"])
+        step = int(ck["step"])
+
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / CONFIG_NAME).write_text(json.dumps(resolved, indent=2, sort_keys=True, default=str))
+
+    loader_kw: dict[str, Any] = {}
+    if train_cfg.num_workers > 0:
+        ctx = worker_start_method()
+        loader_kw = {"num_workers": train_cfg.num_workers, "persistent_workers": False,
+                     "multiprocessing_context": ctx}
+    # An own generator keeps DataLoader's per-iterator base seed from consuming the global torch
+    # RNG, which would make a resumed run's dropout draws differ from an uninterrupted run's.
+    loader = DataLoader(dataset, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True,
+                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(train_cfg.seed),
+                        **loader_kw)
+
+    logger = _CsvLog(out_dir / LOG_NAME, resume_from=step) if is_main else None
+    bar = _Bar(total, step, enabled=progress and is_main)
+    t0 = time.perf_counter()
+
+    def save(epoch_next: int):
+        if not is_main:
+            return
+        _atomic_save({
+            "format": CKPT_FORMAT, "version": CKPT_VERSION, "toolkit_version": __version__,
+            "model_config": model_config_to_dict(model_cfg), "model": model.state_dict(),
+            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "step": step, "epoch": epoch_next, "train_config": train_cfg.to_dict(),
+            "store": resolved["store"], "rng": _rng_state(),
+        }, ckpt_path)
+
+    step_mod.train()
+    try:
+        while step < total:
+            epoch, offset = divmod(step, bpe)
+            sampler.set_epoch(epoch, skip=offset * train_cfg.batch_size)
+            dataset.set_epoch(epoch)
+            for batch in loader:
+                lr = opt.param_groups[0]["lr"]
+                losses = _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device,
+                                   use_amp, amp_dtype, train_cfg.grad_clip, model)
+                step += 1
+                if step % bpe == 0:
+                    sched.step()  # StepLR counts epochs
+                terms = _reduce_terms(losses, distributed)
+                if logger and (step % train_cfg.log_every == 0 or step == total):
+                    logger.write(step, epoch, lr, terms, time.perf_counter() - t0)
+                bar.update(step, terms, lr, epoch)
+                if step % train_cfg.ckpt_every == 0 or step == total:
+                    save(step // bpe)
+                if step >= total:
+                    break
+        if distributed:
+            _check_in_sync(model)
+    finally:
+        bar.close()
+        if logger:
+            logger.close()
+    if distributed:
+        dist.barrier()
+    return ckpt_path
+
+
+def _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device, use_amp, amp_dtype, grad_clip, model):
+    batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    ctx = torch.autocast(device.type, dtype=amp_dtype) if use_amp else nullcontext()
+    with ctx:
+        out_img, out_pos, out_neg = step_mod(batch["image"], batch["range_pos"], batch["range_neg"])
+    # The circle loss works on exponentials of scaled similarities: keep it in float32.
+    out_img = {k: v.float() for k, v in out_img.items()}
+    out_pos = {k: v.float() for k, v in out_pos.items()}
+    out_neg = None if out_neg is None else {k: v.float() for k, v in out_neg.items()}
+    losses = joint_loss(out_img, out_pos, out_neg, batch, model_cfg)
+    total = losses["total"]
+    if not torch.isfinite(total):
+        raise FloatingPointError(f"loss is {float(total)}; terms: { {k: float(v) for k, v in losses.items()} }")
+    opt.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(total).backward()
+        if grad_clip > 0:
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        scaler.step(opt)
+        scaler.update()
+    else:
+        total.backward()
+        if grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        opt.step()
+    return losses
+
+
+def _reduce_terms(losses: dict[str, torch.Tensor], distributed: bool) -> dict[str, float]:
+    names = sorted(k for k, v in losses.items() if torch.is_tensor(v) and v.numel() == 1)
+    vec = torch.stack([losses[k].detach().float().reshape(()) for k in names]).cpu()
+    if distributed:
+        dev = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+        vec = vec.to(dev)
+        dist.all_reduce(vec)
+        vec = (vec / dist.get_world_size()).cpu()
+    return {k: float(v) for k, v in zip(names, vec)}
+
+
+def _check_in_sync(model: nn.Module) -> None:
+    """DDP keeps replicas equal by construction; a cheap end-of-run check catches a broken setup."""
+    with torch.no_grad():
+        s = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().reshape(1).cpu()
+        dev = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+        lo, hi = s.clone().to(dev), s.clone().to(dev)
+        dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+        dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+        if not torch.allclose(lo.cpu(), hi.cpu(), rtol=1e-6, atol=1e-6):
+            raise RuntimeError(f"DDP replicas diverged (parameter sums {float(lo)} vs {float(hi)})")
+
+
+class _CsvLog:
+    """Appends rows; on resume drops rows past the checkpoint (written after it, then lost)."""
+
+    def __init__(self, path: Path, resume_from: int):
+        self.path = path
+        self.fields: list[str] | None = None
+        kept: list[dict[str, str]] = []
+        if resume_from > 0 and path.exists():
+            with path.open(newline="") as f:
+                reader = csv.DictReader(f)
+                self.fields = reader.fieldnames
+                kept = [r for r in reader if int(r["step"]) <= resume_from]
+        self.f = path.open("w", newline="")
+        self.w: csv.DictWriter | None = None
+        if self.fields:
+            self.w = csv.DictWriter(self.f, fieldnames=self.fields)
+            self.w.writeheader()
+            self.w.writerows(kept)
+
+    def write(self, step: int, epoch: int, lr: float, terms: dict[str, float], elapsed: float) -> None:
+        row = {"step": step, "epoch": epoch, "lr": f"{lr:.6g}", **{k: f"{v:.6g}" for k, v in terms.items()},
+               "elapsed_s": f"{elapsed:.3f}"}
+        if self.w is None:
+            self.fields = list(row)
+            self.w = csv.DictWriter(self.f, fieldnames=self.fields)
+            self.w.writeheader()
+        self.w.writerow({k: row.get(k, "") for k in self.fields})
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class _Bar:
+    def __init__(self, total: int, done: int, enabled: bool):
+        self.enabled = enabled
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          TimeRemainingColumn(), TextColumn("{task.fields[terms]}"))
+        self.p.start()
+        self.task = self.p.add_task("train", total=total, completed=done, terms="")
+
+    def update(self, step: int, terms: dict[str, float], lr: float, epoch: int) -> None:
+        if not self.enabled:
+            return
+        text = " ".join(f"{k}={v:.4f}" for k, v in terms.items()) + f" lr={lr:.2e} ep={epoch}"
+        self.p.update(self.task, completed=step, terms=text)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.p.stop()

@@ -1,0 +1,129 @@
+"""Pixel-view-scene joint circle loss (paper Eq. 10-15).
+
+One function, `circle_loss`, works on a masked distance matrix (anchors x candidates); the
+pixel and view terms only build their matrices and masks. Feature distances are Euclidean
+between L2-normalised vectors (0 … 2). Settings come from `ModelConfig` (``loss_*``,
+``pixel_*``, ``view_*``), so one resolved config describes a run.
+
+Choices the paper leaves open:
+- λ (``loss_scale``) = 24; Eq. 10 is used literally, not divided by λ.
+- A term averages over anchors with at least one positive and one negative; others have no
+  circle loss (their Eq. 10 sum is empty) and are left out, not counted as zero.
+- Pixel positives: candidates whose image pixel lies within ``pixel_radii[0]`` store pixels of
+  the anchor's pixel (the anchor's own correspondence always); negatives: beyond
+  ``pixel_radii[1]``. Between is ignored, since the features of neighbouring pixels come from
+  the same stride-4 cell and cannot be pushed apart.
+- Scene extension of the pixel term: the far cloud t3's features at the same range pixels as
+  t2's correspondences, where t3 has a return, are extra negatives of every anchor; of the view
+  term: all n_v views of t3.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from kitti_xmodal.model.config import ModelConfig
+
+_MASKED = -1e9  # finite: an empty row gives softplus(-1e9) = 0 with zero, not NaN, gradients
+
+
+def circle_loss(dist, pos, neg, margin_pos, margin_neg, scale):
+    """Circle loss of Eq. 10 for each anchor.
+
+    Args:
+        dist: (A, M) feature distances between anchors and candidates.
+        pos, neg: (A, M) bool masks of positives and negatives (disjoint).
+        margin_pos, margin_neg: Δ+ and Δ-; scale: λ.
+    Returns:
+        loss (A,) (0 where an anchor lacks positives or negatives), valid (A,) bool.
+    """
+    dist = dist.to(torch.promote_types(dist.dtype, torch.float32))  # half would overflow exp and -1e9
+    # Adaptive weights θ = λ·[·]_+, treated as constants as in circle loss.
+    theta_pos = scale * (dist - margin_pos).clamp(min=0).detach()
+    theta_neg = scale * (margin_neg - dist).clamp(min=0).detach()
+    lse_pos = torch.where(pos, theta_pos * (dist - margin_pos), _MASKED).logsumexp(-1)
+    lse_neg = torch.where(neg, theta_neg * (margin_neg - dist), _MASKED).logsumexp(-1)
+    valid = pos.any(-1) & neg.any(-1)
+    # log(1 + Σ+ · Σ-) = softplus(log Σ+ + log Σ-)
+    return torch.where(valid, F.softplus(lse_pos + lse_neg), 0.0), valid
+
+
+def feature_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(..., n, C), (..., m, C) -> (..., n, m) Euclidean distances, as one matrix product.
+
+    The full |a|² + |b|² - 2ab (not 2 - 2ab) keeps the gradient of |a - b| for any input.
+    """
+    sq = a.square().sum(-1)[..., :, None] + b.square().sum(-1)[..., None, :] - 2 * a @ b.transpose(-1, -2)
+    return sq.clamp(min=1e-12).sqrt()
+
+
+def sample_features(feat: torch.Tensor, xy: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> torch.Tensor:
+    """Features at pixel positions given in another resolution.
+
+    feat: (B, C, h, w); xy: (B, n, 2) (x=column, y=row) pixels of an image of `size` (H, W), pixel
+    centres at integers. With centres at integers the normalised coordinate 2(x+0.5)/W - 1 names
+    the same point at any resolution, so store pixels need no explicit rescaling.
+    Returns (B, n, C).
+    """
+    scale = xy.new_tensor([size[1], size[0]])
+    grid = (2 * (xy.float() + 0.5) / scale - 1).unsqueeze(1)  # (B, 1, n, 2)
+    out = F.grid_sample(feat, grid.to(feat.dtype), mode=mode, padding_mode="border", align_corners=False)
+    return out[:, :, 0].transpose(1, 2)
+
+
+def _mean_over(loss: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    return (loss * valid).sum() / valid.sum().clamp(min=1)
+
+
+def pixel_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tensor:
+    """L_p (Eq. 11), or L_p^ms with out_neg. Anchors: image features at corr_image_uv (B, n_s, 2)."""
+    uv, rc, ok = batch["corr_image_uv"], batch["corr_range_rc"], batch["corr_valid"]
+    anchor = F.normalize(sample_features(out_img["feat"], uv, cfg.store_image_size), dim=-1)  # (B, n, C)
+    range_xy = rc.flip(-1)  # (row, col) -> (x, y)
+    cand = F.normalize(sample_features(out_pos["feat"], range_xy, cfg.store_range_size), dim=-1)
+    pix = torch.cdist(uv.float(), uv.float())  # (B, n, n) store image px between correspondences
+    both = ok[:, :, None] & ok[:, None, :]
+    pos = both & (pix <= cfg.pixel_radii[0])
+    neg = both & (pix > cfg.pixel_radii[1])
+    dist = feature_distance(anchor, cand)
+    if out_neg is not None:
+        far = F.normalize(sample_features(out_neg["feat"], range_xy, cfg.store_range_size), dim=-1)
+        returns = sample_features((batch["range_neg"] > 0).to(far.dtype), range_xy, cfg.store_range_size, "nearest")
+        far_ok = ok & (returns[..., 0] > 0)  # (B, n)
+        dist = torch.cat([dist, feature_distance(anchor, far)], -1)
+        pos = torch.cat([pos, torch.zeros_like(pos)], -1)
+        neg = torch.cat([neg, ok[:, :, None] & far_ok[:, None, :]], -1)
+    loss, valid = circle_loss(dist.flatten(0, 1), pos.flatten(0, 1), neg.flatten(0, 1), *cfg.pixel_margins, cfg.loss_scale)
+    return _mean_over(loss, valid)
+
+
+def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tensor:
+    """L_v (Eq. 12), or L_v^ms with out_neg: the image descriptor (B, d_g) against t2's views (B, n_v, d_g)."""
+    views, sim = out_pos["views"], batch["view_sim"]
+    if views.shape[:2] != sim.shape:
+        raise ValueError(f"view_sim {tuple(sim.shape)} does not match {views.shape[1]} views: encode t2 with the training stride")
+    pos, neg = sim >= cfg.view_thresholds[0], sim <= cfg.view_thresholds[1]
+    cand = views
+    if out_neg is not None:
+        cand = torch.cat([views, out_neg["views"]], 1)
+        pos = torch.cat([pos, torch.zeros_like(pos[:, : out_neg["views"].shape[1]])], 1)
+        neg = torch.cat([neg, torch.ones_like(neg[:, : out_neg["views"].shape[1]])], 1)
+    dist = feature_distance(out_img["global"][:, None], cand)[:, 0]  # (B, M)
+    loss, valid = circle_loss(dist, pos, neg, *cfg.view_margins, cfg.loss_scale)
+    return _mean_over(loss, valid)
+
+
+def joint_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """L_joint = L_p^ms + L_v^ms (Eq. 15), with each term switchable (Table IV).
+
+    out_img: `encode_image` of t1; out_pos / out_neg: `encode_range` of t2 / t3 at the batch's
+    training stride (out_neg may be None when cfg.loss_scene is off). Returns scalar tensors
+    ``pixel``, ``view``, ``total``; a term switched off is a zero tensor.
+    """
+    scene = out_neg if cfg.loss_scene else None
+    if cfg.loss_scene and out_neg is None:
+        raise ValueError("loss_scene needs the far cloud's outputs (out_neg)")
+    zero = out_img["global"].new_zeros((), dtype=torch.promote_types(out_img["global"].dtype, torch.float32))
+    pixel = pixel_loss(out_img, out_pos, scene, batch, cfg) if cfg.loss_pixel else zero
+    view = view_loss(out_img, out_pos, scene, batch, cfg) if cfg.loss_view else zero
+    return {"pixel": pixel, "view": view, "total": pixel + view}

@@ -1,0 +1,285 @@
+"""Geometry kernels against the NumPy reference, closed-form cases, and real KITTI samples."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import numpy_reference as ref
+from kitti_xmodal.geometry import (adjust_intrinsics, atan2_fast, camera_fov_points, correspondences, crop_and_resize,
+                                   crop_box, depth_test, fov_mask, project_pinhole, range_projection,
+                                   spherical_project, transform_points)
+from kitti_xmodal.geometry.spherical import _GUARD_PX
+
+H, W, FU, FD = 48, 900, 3.0, -25.0
+
+
+def random_cloud(n, seed, spread=30.0):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 3)) * [spread, spread, spread / 8]
+    return pts.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_atan2_fast_error_below_1e8_including_axes_and_signed_zeros():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=20000) * 10.0 ** rng.uniform(-3, 3, 20000)
+    x = rng.normal(size=20000) * 10.0 ** rng.uniform(-3, 3, 20000)
+    specials = [(0.0, 1.0), (1.0, 0.0), (0.0, -1.0), (-1.0, 0.0), (1.0, 1.0), (-1.0, -1.0), (1.0, -1.0),
+                (0.0, 0.0), (1e-30, -1.0), (-1e-30, -1.0)]
+    y = np.concatenate([y, [s[0] for s in specials]])
+    x = np.concatenate([x, [s[1] for s in specials]])
+    got = np.array([atan2_fast(a, b) for a, b in zip(y, x)])
+    err = np.abs(got - np.arctan2(y, x))
+    assert err.max() < 1e-8
+    # The guard band must dwarf the polynomial's error in pixels at any plausible width.
+    assert err.max() * 4096 / (2 * np.pi) < _GUARD_PX / 10
+
+
+def test_spherical_projection_closed_form_directions():
+    pts = np.array([[10, 0, 0], [0, 10, 0], [0, -10, 0], [-10, 0.001, 0], [10, 0, 10 * math.tan(math.radians(2.9))],
+                    [10, 0, -10 * math.tan(math.radians(24.9))], [0, 0, 5], [0, 0, -5]], np.float32)
+    rows, cols, r = spherical_project(pts, H, W, FU, FD)
+    # +x looks into column W/2; +y (left, yaw -90°) into W/4; -y into 3W/4; -x to the wrap (column 0).
+    assert cols[:4].tolist() == [W // 2, W // 4, 3 * W // 4, 0]
+    # 2.9° is in the top row, -24.9° in the bottom row; straight up/down clip to the first/last row.
+    assert rows[4] == 0 and rows[5] == H - 1 and rows[6] == 0 and rows[7] == H - 1
+    # Horizontal rays: pitch 0 lies 3/28 of the fov below the top -> row floor(48 * 3 / 28) = 5.
+    assert rows[0] == 5
+    np.testing.assert_allclose(r[:3], 10.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_spherical_projection_matches_reference_on_random_points(seed):
+    pts = random_cloud(50000, seed)
+    rows, cols, r = spherical_project(pts, H, W, FU, FD)
+    er, ec, rr = ref.spherical(pts, H, W, FU, FD)
+    np.testing.assert_array_equal(rows, er)
+    np.testing.assert_array_equal(cols, ec)
+    np.testing.assert_allclose(r, rr, rtol=1e-12)
+
+
+def test_spherical_projection_exact_on_pixel_boundaries():
+    # Points placed on column and row boundaries take the exact (guarded) path; a polynomial
+    # alone would put about half of them into the neighbouring pixel.
+    k = np.arange(W)
+    yaw = (2.0 * k / W - 1.0) * np.pi
+    rows_b = np.arange(1, H)
+    pitch = math.radians(FD) + (1.0 - rows_b / H) * math.radians(FU - FD)
+    Y, P = np.meshgrid(yaw, pitch)
+    Y, P = Y.ravel(), P.ravel()
+    pts = np.stack([np.cos(P) * np.cos(-Y), np.cos(P) * np.sin(-Y), np.sin(P)], 1) * 20.0
+    rows, cols, _ = spherical_project(pts, H, W, FU, FD)
+    # On a boundary one ulp decides, and NumPy's vectorised arctan2 may differ from libm's by
+    # one ulp, so the expectation here is the formula evaluated with libm (Python's math).
+    fu, fd = math.radians(FU), math.radians(FD)
+    ec, er = [], []
+    for x, y, z in pts.astype(np.float64):
+        r = math.sqrt(x * x + y * y + z * z)
+        ec.append(min(max(math.floor(0.5 * (-math.atan2(y, x) / math.pi + 1.0) * W), 0), W - 1))
+        er.append(min(max(math.floor((1.0 - (math.asin(z / r) - fd) / (fu - fd)) * H), 0), H - 1))
+    np.testing.assert_array_equal(cols, ec)
+    np.testing.assert_array_equal(rows, er)
+    # ... and a good share of these points sit just below their boundary, so a wrong guard shows.
+    assert np.mean(np.asarray(ec) != np.arange(pts.shape[0]) % W) > 0.05
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_range_projection_matches_reference(seed):
+    pts = random_cloud(60000, seed)
+    # Duplicates and exact ties in range exercise "nearest wins, ties to the lower index".
+    pts = np.concatenate([pts, pts[:500], -pts[:200]])
+    got = range_projection(pts, H, W, FU, FD, 0.5, 120.0)
+    exp = ref.range_image(pts, H, W, FU, FD, 0.5, 120.0)
+    for g, e in zip(got, exp):
+        np.testing.assert_array_equal(g, e)
+
+
+def test_range_projection_keeps_nearest_and_drops_out_of_range():
+    pts = np.array([[10, 0, 0], [5, 0, 0], [7, 0, 0], [0.3, 0, 0], [200, 0, 0], [0, 8, 0]], np.float32)
+    rng, xyz, idx = range_projection(pts, H, W, FU, FD, 0.5, 120.0)
+    assert rng[5, W // 2] == 5.0 and idx[5, W // 2] == 1
+    np.testing.assert_array_equal(xyz[5, W // 2], [5, 0, 0])
+    assert rng[5, W // 4] == 8.0
+    assert (rng > 0).sum() == 2  # 0.3 m and 200 m are outside [0.5, 120]
+    assert np.all(idx[rng == 0] == -1) and np.all(xyz[rng == 0] == 0)
+
+
+def test_range_image_of_rotated_cloud_shifts_columns():
+    # Points at pixel centres (yaw and pitch), so a rotation by whole columns cannot push any
+    # point across a boundary through rounding: the range image must shift exactly.
+    rng = np.random.default_rng(5)
+    c = rng.integers(0, W, 20000)
+    rr = rng.integers(0, H, 20000)
+    yaw = (2.0 * (c + 0.5) / W - 1.0) * np.pi
+    pitch = math.radians(FD) + (1.0 - (rr + 0.5) / H) * math.radians(FU - FD)
+    dist = rng.uniform(2, 60, 20000)
+    pts = (np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1) * dist[:, None])
+    D = range_projection(pts, H, W, FU, FD, 0.5, 120.0)[0]
+    for k in (1, 37, 450):
+        a = -2 * np.pi * k / W  # yaw = -atan2: a rotation by -a about z adds k columns
+        Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+        Dk = range_projection(pts @ Rz.T, H, W, FU, FD, 0.5, 120.0)[0]
+        np.testing.assert_allclose(Dk, np.roll(D, k, axis=1), rtol=1e-6)
+
+
+def test_transform_points_matches_numpy():
+    pts = random_cloud(1000, 2)
+    a = 0.3
+    T = np.eye(4)
+    T[:3, :3] = [[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    np.testing.assert_allclose(transform_points(pts, T), ref.apply(T, pts), rtol=1e-6, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("size,box", [((376, 1241), (0, 128, 1241, 376)), ((370, 1226), (0, 125, 1226, 370)),
+                                      ((375, 1242), (0, 127, 1242, 375))])
+def test_crop_box_kitti_sizes(size, box):
+    assert crop_box(size[0], size[1], 120, 600) == box
+    assert crop_box(size[0], size[1], 120, 600) == ref.crop_box(size[0], size[1], 120, 600)
+
+
+def test_crop_box_center_anchor_and_tall_image():
+    x0, y0, x1, y1 = crop_box(376, 1241, 120, 600, "center")
+    assert (x0, x1, y1 - y0) == (0, 1241, 248) and y0 == 64
+    assert crop_box(400, 1000, 120, 600) == (0, 200, 1000, 400)
+    # A network aspect wider than the image (w/h = 100/120): full height, centred horizontally.
+    assert crop_box(200, 500, 120, 100) == (166, 0, 333, 200)
+    with pytest.raises(ValueError):
+        crop_box(376, 1241, 120, 600, "top")
+
+
+def test_adjusted_intrinsics_follow_cv2_resize():
+    # A bright Gaussian blob at a known sub-pixel raw position: after crop + INTER_AREA its
+    # centroid in the network image must sit where K_net projects the same ray.
+    Hr, Wr, h, w = 376, 1241, 120, 600
+    K = np.array([[718.856, 0, 607.19], [0, 718.856, 185.22], [0, 0, 1]])
+    box = crop_box(Hr, Wr, h, w)
+    Kn = adjust_intrinsics(K, box, h, w)
+    p = np.array([[1.3, 0.9, 10.0]])
+    u_raw, v_raw, _ = ref.pinhole(p, K)
+    vv, uu = np.mgrid[0:Hr, 0:Wr]
+    blob = np.exp(-((uu - u_raw[0]) ** 2 + (vv - v_raw[0]) ** 2) / (2 * 6.0 ** 2))
+    img = np.repeat((blob * 255).round().astype(np.uint8)[..., None], 3, axis=2)
+    net = crop_and_resize(img, box, h, w)
+    assert net.shape == (h, w, 3) and net.dtype == np.uint8
+    m = net[..., 0].astype(np.float64)
+    nv, nu = np.mgrid[0:h, 0:w]
+    cu, cv = (m * nu).sum() / m.sum(), (m * nv).sum() / m.sum()
+    u_net, v_net = project_pinhole(p, Kn)[0][0]
+    assert abs(cu - u_net) < 0.05 and abs(cv - v_net) < 0.05
+    np.testing.assert_allclose(Kn, ref.net_intrinsics(K, box, h, w))
+
+
+def test_fov_mask_bounds_are_half_open():
+    uv = np.array([[-0.5, 0.0], [-0.5001, 0.0], [599.4999, 0.0], [599.5, 0.0], [3.0, -0.5], [3.0, 119.5],
+                   [3.0, 119.49], [3.0, 3.0]])
+    z = np.array([1, 1, 1, 1, 1, 1, 1, -1.0])
+    assert fov_mask(uv, z, 120, 600).tolist() == [True, False, True, False, True, False, True, False]
+
+
+def test_camera_fov_points_match_reference():
+    calib = ref.kitti_like_calib()
+    pts = random_cloud(80000, 4)
+    box = crop_box(376, 1241, 120, 600)
+    Kn = adjust_intrinsics(calib.K, box, 120, 600)
+    got = camera_fov_points(pts, calib.T_C2_L, Kn, 120, 600, 0.5, 120.0)
+    exp = ref.camera_points(pts, calib.T_C2_C0 @ calib.T_C0_L, Kn, 120, 600, 0.5, 120.0)
+    np.testing.assert_array_equal(got[1], exp[1])
+    np.testing.assert_allclose(got[0], exp[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(got[2], exp[2])
+    assert len(got[0]) > 1000
+
+
+def test_depth_test_closed_form():
+    depth = np.zeros((20, 20), np.float32)
+    depth[10, 10] = 5.0  # an occluder point
+    depth[10, 13] = 20.0  # a background point
+    uv = np.array([[10.2, 10.1], [11.4, 10.0], [12.6, 10.0], [10.0, 13.5], [0.0, 0.0], [10.0, 10.0]])
+    z = np.array([20.0, 20.0, 20.0, 20.0, 20.0, 5.3])
+    vis = depth_test(uv, z, depth, 0.5, 2)
+    # nearest z-buffer pixel: (10,10) occluder -> hidden; 11.4 still nearer (10,10) -> hidden;
+    # 12.6 nearer the background pixel -> visible; v = 13.5 is 3.5 rows away -> nothing -> visible;
+    # a point within the margin of the occluder itself -> visible.
+    assert vis.tolist() == [False, False, True, True, True, True]
+    assert depth_test(uv, z, depth, 0.5, -1).all()
+    np.testing.assert_array_equal(vis, ref.not_hidden(uv[:, 0], uv[:, 1], z, depth, 0.5, 2))
+
+
+@pytest.mark.parametrize("window", [-1, 0, 2])
+def test_correspondence_kernel_matches_reference(window):
+    calib = ref.kitti_like_calib()
+    boxes = ref.street_scene(1)
+    T_W_L1 = np.eye(4)
+    T_W_L1[:3, 3] = [0, 0, 1.73]
+    T_W_L2 = T_W_L1.copy()
+    T_W_L2[:3, 3] += [2.0, 0.7, 0.0]
+    s1 = ref.raycast_scan(T_W_L1, boxes, azimuths=1000, seed=1)
+    s2 = ref.raycast_scan(T_W_L2, boxes, azimuths=1000, seed=2)
+    box = crop_box(376, 1241, 120, 600)
+    Kn = adjust_intrinsics(calib.K, box, 120, 600)
+    _, _, depth1 = camera_fov_points(s1[:, :3].copy(), calib.T_C2_L, Kn, 120, 600, 0.5, 120.0)
+    D2, X2, _ = range_projection(s2[:, :3].copy(), H, W, FU, FD, 0.5, 120.0)
+    T_C1_L2 = calib.T_C2_L @ np.linalg.inv(T_W_L1) @ T_W_L2
+    uv, rc = correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window)
+    euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window)
+    np.testing.assert_array_equal(rc, erc)
+    np.testing.assert_allclose(uv, euv, atol=1e-4)
+    assert len(rc) > 500
+
+
+# ---------------------------------------------------------------------------------------------
+# real KITTI raw samples
+def _raw(kitti_raw_drive, i):
+    from kitti_xmodal.readers import load_raw_calib, read_image_file, read_scan_file
+    calib = load_raw_calib(kitti_raw_drive)
+    scan = read_scan_file(kitti_raw_drive / "velodyne_points" / "data" / f"{i:010d}.bin")
+    image = read_image_file(kitti_raw_drive / "image_02" / "data" / f"{i:010d}.png")
+    return calib, scan, image
+
+
+def test_real_scan_range_image_fills_the_lidar_band(kitti_raw_drive):
+    calib, scan, _ = _raw(kitti_raw_drive, 0)
+    rng, _, idx = range_projection(scan[:, :3].copy(), H, W, FU, FD, 0.5, 120.0)
+    exp = ref.range_image(scan[:, :3], H, W, FU, FD, 0.5, 120.0)
+    np.testing.assert_array_equal(rng, exp[0])
+    # The HDL-64E covers about +2° ... -24.8° with ~0.4° between beams and ~0.17° between
+    # firings: every 0.58° x 0.4° pixel of that band sees a beam, so most hold a return (the
+    # rest: sky through the upper beams, glass, absorbing surfaces).
+    pitch = np.degrees(np.arcsin(scan[:, 2] / np.linalg.norm(scan[:, :3], axis=1)))
+    band_rows = np.unique(ref.spherical(scan[np.abs(pitch - np.median(pitch)) < 8, :3], H, W, FU, FD)[0])
+    fill = (rng[band_rows] > 0).mean()
+    assert fill > 0.85, fill
+    assert (rng > 0).mean() > 0.7
+    # Every return is one of the scan's points, and the nearest of its pixel.
+    assert np.all(idx[rng > 0] >= 0)
+
+
+def test_real_scan_points_land_in_the_network_image(kitti_raw_drive):
+    calib, scan, image = _raw(kitti_raw_drive, 3)
+    h, w = 120, 600
+    box = crop_box(*image.shape[:2], h, w)
+    assert box == (0, 127, 1242, 375)
+    Kn = adjust_intrinsics(calib.K, box, h, w)
+    cam, idx, depth = camera_fov_points(scan[:, :3].copy(), calib.T_C2_L, Kn, h, w, 0.5, 120.0)
+    # Independent estimate from angles alone (camera 27 cm from the LiDAR, negligible beyond a
+    # few metres): azimuth within the half-FOV atan(cx/fx) to either side, elevation between the
+    # crop's top and bottom rows.
+    K = calib.K
+    x, y, z = scan[:, 0].astype(float), scan[:, 1].astype(float), scan[:, 2].astype(float)
+    az = np.arctan2(y, x)
+    left, right = math.atan((K[0, 2] + 0.5) / K[0, 0]), math.atan((image.shape[1] - 0.5 - K[0, 2]) / K[0, 0])
+    up = math.atan((K[1, 2] - box[1] + 0.5) / K[1, 1])
+    down = math.atan((box[3] - 0.5 - K[1, 2]) / K[1, 1])
+    el = np.arctan2(z, x)  # elevation seen by a pinhole camera: angle in the x-z plane
+    est = ((az < left) & (az > -right) & (el < up) & (el > -down) & (x > 0)).sum()
+    assert abs(len(cam) - est) / est < 0.1, (len(cam), est)
+    assert 0.08 < len(cam) / len(scan) < 0.25
+    # The road fills the bottom of the image, near; the far scene is higher up.
+    assert (depth[60:] > 0).mean() > 0.1
+    med = [np.median(depth[r0:r0 + 10][depth[r0:r0 + 10] > 0]) for r0 in (30, 100)]
+    assert med[1] < med[0]
+    exp = ref.camera_points(scan, calib.T_C2_C0 @ calib.T_C0_L, Kn, h, w, 0.5, 120.0)
+    np.testing.assert_array_equal(idx, exp[1])

@@ -1,0 +1,187 @@
+"""XModalNet: presets, shapes, gradient flow, xNetVLAD's two multi-view paths, ablation switches, yaw rolls."""
+import pytest
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from kitti_xmodal.model import ModelConfig, XModalNet, build_model, view_roll_change
+from kitti_xmodal.model.cnn import ConvBlock
+from kitti_xmodal.model.vmamba import SS2D, cross_merge, cross_scan
+from kitti_xmodal.model.xnetvlad import XNetVLAD
+from kitti_xmodal.train.losses import joint_loss
+
+TINY = ModelConfig.preset("tiny")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only contend on the shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _model(overrides=(), seed=0) -> XModalNet:
+    torch.manual_seed(seed)
+    return build_model(TINY.with_overrides(list(overrides)))
+
+
+def _inputs(cfg, b=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    image = torch.rand(b, 3, *cfg.image_size, generator=g)
+    rng = torch.rand(b, 1, *cfg.range_size, generator=g) * 60
+    rng[rng < 8] = 0  # about 13 % empty pixels
+    return image, rng
+
+
+def test_presets_build_with_the_paper_sizes():
+    paper = ModelConfig.preset("paper")
+    assert (paper.image_size, paper.range_size, paper.d_f, paper.clusters, paper.d_g) == ((120, 600), (48, 900), 64, 48, 256)
+    n = sum(p.numel() for p in build_model(paper).parameters())
+    assert 40e6 < n < 65e6  # the paper's dual pyramid has 50.79 M
+    assert sum(p.numel() for p in build_model("tiny").parameters()) < 1e6
+    with pytest.raises(ValueError, match="unknown model preset"):
+        ModelConfig.preset("huge")
+
+
+def test_config_round_trips_and_overrides():
+    cfg = TINY.with_overrides(["backbone=cnn", "dims=[8,16,24,32]", "loss_scene=false", "pixel_radii=[1.5,6]"])
+    assert cfg.dims == (8, 16, 24, 32) and cfg.backbone == "cnn" and not cfg.loss_scene and cfg.pixel_radii == (1.5, 6)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    hash(cfg)
+    with pytest.raises(ValueError):
+        TINY.with_overrides(["nonsense=1"])
+    with pytest.raises(ValueError, match="divisible"):
+        TINY.with_overrides(["range_size=[24,448]"])
+    assert TINY.view_geometry(200, 30) == (100, 15)
+    with pytest.raises(ValueError, match="do not scale"):
+        TINY.view_geometry(201, 30)
+
+
+def test_encoder_shapes_and_unit_norms():
+    model = _model().eval()
+    image, rng = _inputs(TINY)
+    with torch.no_grad():
+        out_i = model.encode_image(image)
+        out_r = model.encode_range(rng, 200, 10)
+        out_r30 = model.encode_range(rng, 200, 30)
+    assert out_i["feat"].shape == (2, TINY.d_f, *TINY.image_size) and out_i["global"].shape == (2, TINY.d_g)
+    assert out_r["feat"].shape == (2, TINY.d_f, *TINY.range_size)
+    assert out_r["views"].shape == (2, 90, TINY.d_g) and out_r30["views"].shape == (2, 30, TINY.d_g)
+    for t, dim in [(out_i["feat"], 1), (out_i["global"], -1), (out_r["feat"], 1), (out_r["views"], -1)]:
+        torch.testing.assert_close(t.norm(dim=dim), torch.ones_like(t.norm(dim=dim)))
+    # Views at stride 10 include those at stride 30 (view 3j at stride 10 starts where view j does at 30).
+    torch.testing.assert_close(out_r["views"][:, ::3], out_r30["views"], rtol=1e-5, atol=1e-5)
+
+
+def _batch(cfg, b, n_s, seed):
+    g = torch.Generator().manual_seed(seed)
+    image, rng = _inputs(cfg, b, seed)
+    _, far = _inputs(cfg, b, seed + 1)
+    return dict(
+        image=image, range_pos=rng, range_neg=far, view_sim=torch.rand(b, 90, generator=g),
+        corr_image_uv=torch.rand(b, n_s, 2, generator=g) * torch.tensor([599.0, 119.0]),
+        corr_range_rc=(torch.rand(b, n_s, 2, generator=g) * torch.tensor([48.0, 900.0])).long(),
+        corr_valid=torch.rand(b, n_s, generator=g) > 0.1,
+    )
+
+
+@pytest.mark.parametrize("backbone", ["vmamba", "cnn"])
+def test_every_parameter_receives_gradient(backbone):
+    model = _model([f"backbone={backbone}"])
+    batch = _batch(TINY, 2, 128, seed=1)
+    out = joint_loss(model.encode_image(batch["image"]), model.encode_range(batch["range_pos"], 200, 10),
+                     model.encode_range(batch["range_neg"], 200, 10), batch, model.cfg)
+    out["total"].backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().max() == 0]
+    assert not dead, dead
+
+
+def _features(b, d, h, w, seed):
+    g = torch.Generator().manual_seed(seed)
+    return F.normalize(torch.randn(b, d, h, w, generator=g, dtype=torch.float64), dim=1)
+
+
+@pytest.mark.parametrize("geo", [True, False])
+@pytest.mark.parametrize("w,width,stride", [(90, 40, 10), (90, 40, 7), (60, 60, 20), (45, 23, 1)])
+def test_efficient_views_equal_crop_per_view(geo, w, width, stride):
+    torch.manual_seed(0)
+    head = XNetVLAD(8, 5, 16, 32, geo=geo, geo_channels=6, geo_kernel=3, geo_layers=2, geo_bins=3).double()
+    f = _features(2, 8, 6, w, seed=w + stride)
+    fast, naive = head.views(f, width, stride), head.views_naive(f, width, stride)
+    assert fast.shape == (2, w // stride, 16)
+    torch.testing.assert_close(fast, naive, rtol=1e-10, atol=1e-10)
+    # Gradients agree too: training uses the efficient path in place of the naive one.
+    gf = torch.autograd.grad(fast.square().sum(), list(head.parameters()))
+    gn = torch.autograd.grad(naive.square().sum(), list(head.parameters()))
+    for a, e in zip(gf, gn):
+        torch.testing.assert_close(a, e, rtol=1e-8, atol=1e-10)
+
+
+def test_efficient_views_equal_crop_per_view_in_float32_model():
+    model = _model().eval()
+    _, rng = _inputs(TINY)
+    with torch.no_grad():
+        fast = model.encode_range(rng, 200, 10)["views"]
+        model.cfg = TINY.with_overrides(["efficient_views=false"])
+        naive = model.encode_range(rng, 200, 10)["views"]
+    torch.testing.assert_close(fast, naive, rtol=1e-5, atol=2e-6)
+
+
+def test_vlad_residuals_follow_eq3():
+    """With the MLP and the conv branch removed, the descriptor is the normalised Eq. 3 residual sum."""
+    torch.manual_seed(0)
+    head = XNetVLAD(4, 3, 12, 8, geo=False).double()
+    head.mlp = nn.Identity()
+    f = _features(1, 4, 3, 5, seed=2)
+    gamma = torch.softmax(torch.einsum("kd,bdhw->bkhw", head.assign.weight, f) + head.assign.bias[:, None, None], 1)
+    expect = torch.zeros(3, 4, dtype=torch.float64)
+    for k in range(3):
+        for i in range(3):
+            for j in range(5):
+                expect[k] += gamma[0, k, i, j] * (f[0, :, i, j] - head.centroids[k])
+    expect = F.normalize(F.normalize(expect, dim=1).flatten(), dim=0)
+    torch.testing.assert_close(head(f)[0], expect)
+
+
+def test_cross_scan_orders_and_merge_inverts_them():
+    x = torch.arange(6.0).view(1, 1, 2, 3)
+    xs = cross_scan(x)[0, :, 0]
+    assert xs.tolist() == [[0, 1, 2, 3, 4, 5], [0, 3, 1, 4, 2, 5], [5, 4, 3, 2, 1, 0], [5, 2, 4, 1, 3, 0]]
+    torch.testing.assert_close(cross_merge(cross_scan(x), 2, 3), 4 * x)
+
+
+def test_ablation_switches_change_the_architecture():
+    base = _model()
+    assert any(isinstance(m, SS2D) for m in base.modules()) and not any(isinstance(m, ConvBlock) for m in base.modules())
+    cnn = _model(["backbone=cnn"])
+    assert any(isinstance(m, ConvBlock) for m in cnn.modules()) and not any(isinstance(m, SS2D) for m in cnn.modules())
+    nogeo = _model(["geo_compensation=false"])
+    assert nogeo.range_vlad.geo is None and base.range_vlad.geo is not None
+    assert nogeo.range_vlad.mlp[0].in_features == TINY.clusters * TINY.d_f
+    assert base.range_vlad.mlp[0].in_features == TINY.clusters * TINY.d_f + TINY.geo_bins * TINY.geo_channels
+    flat = _model(["circular_range=false"])
+    assert all(not getattr(m, "circular", False) for m in flat.range_backbone.modules())
+    assert any(getattr(m, "circular", False) for m in base.range_backbone.modules())
+    assert all(not getattr(m, "circular", False) for m in base.image_backbone.modules())
+
+
+def test_efficient_switch_selects_the_crop_path(monkeypatch):
+    model = _model(["efficient_views=false"]).eval()
+    called = []
+    monkeypatch.setattr(XNetVLAD, "views", lambda *a: called.append("views"))
+    _, rng = _inputs(TINY, b=1)
+    with torch.no_grad():
+        model.encode_range(rng, 200, 30)
+    assert not called  # the naive path never touches the windowed sums
+
+
+def test_cnn_with_circular_padding_is_exactly_yaw_equivariant_and_vmamba_is_measured():
+    _, rng = _inputs(TINY, b=1)
+    cnn = view_roll_change(_model(["backbone=cnn"]).eval(), rng, 200, 30, shifts=(1, 7))
+    flat = view_roll_change(_model(["backbone=cnn", "circular_range=false"]).eval(), rng, 200, 30, shifts=(1, 7))
+    assert cnn["max"] < 1e-5  # every layer commutes with a roll by whole view strides
+    assert flat["mean"] > 100 * cnn["max"]  # zero padding at the seam breaks it
+    vm = view_roll_change(_model().eval(), rng, 200, 30, shifts=(1,))
+    assert vm["mean"] >= 0 and vm["between_views"] > 0  # the scans start at column 0: only approximate (reported)

@@ -1,0 +1,229 @@
+"""The training loop, its run directory, checkpoints, resume, DDP and the `xmodal-train` CLI."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from kitti_xmodal.config import PairConfig, PrepConfig
+from kitti_xmodal.errors import StoreError
+from kitti_xmodal.model import ModelConfig
+from kitti_xmodal.train.config import TrainConfig
+from kitti_xmodal.train.loop import CheckpointError, load_checkpoint, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_dataset import make_tiny_store  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+# Paper-sized store arrays (so the presets' size ratios hold) with few frames and correspondences.
+SMALL = PrepConfig(pair=PairConfig(corr_cap=96), frames_per_block=16, pairs_per_block=256, corr_pairs_per_block=64)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("trainstore") / "s.zarr"
+    make_tiny_store(path, n=40, cfg=SMALL, seed=3)
+    return path
+
+
+def _cfgs(**train_kw):
+    kw = dict(steps=4, batch_size=2, n_s=48, limit=6, seed=1, log_every=1)
+    kw.update(train_kw)
+    return ModelConfig.preset("tiny"), TrainConfig(**kw)
+
+
+def _read_log(run: Path) -> list[dict[str, str]]:
+    with (run / "log.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _params(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=True)["model"]
+
+
+# ------------------------------------------------------------------ run directory and checkpoint
+def test_run_directory_contents(store, tmp_path):
+    mc, tc = _cfgs(steps=3, ckpt_every=2)
+    ck = train(store, tmp_path / "run", mc, tc, progress=False)
+    assert ck == tmp_path / "run" / "last.pt" and ck.is_file()
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["train"]["lr"] == 1e-4 and cfg["train"]["lr_gamma"] == 0.8 and cfg["train"]["lr_step_epochs"] == 5
+    assert cfg["model"]["name"] == "tiny" and cfg["store"]["sequences"] == ["00"]
+    assert cfg["store"]["format_version"] == 1 and len(cfg["store"]["signature_sha256"]) == 16
+    assert cfg["data"]["num_views"] == 90 and cfg["data"]["batches_per_epoch"] == 3
+    rows = _read_log(tmp_path / "run")
+    assert [int(r["step"]) for r in rows] == [1, 2, 3]
+    assert {"pixel", "view", "total", "lr", "epoch"} <= set(rows[0])
+    for r in rows:
+        assert abs(float(r["total"]) - float(r["pixel"]) - float(r["view"])) < 1e-3 * max(1.0, float(r["total"]))
+
+    model, mcfg, meta = load_checkpoint(ck)
+    assert mcfg == ModelConfig.preset("tiny") and meta["step"] == 3 and meta["epoch"] == 1
+    assert not model.training
+    saved = _params(ck)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+    # trained weights differ from a fresh model's
+    from kitti_xmodal.model import build_model
+
+    torch.manual_seed(1)
+    fresh = build_model(mcfg).state_dict()
+    assert any(not torch.equal(fresh[k], saved[k]) for k in saved if saved[k].is_floating_point())
+
+
+def test_lr_decays_by_epoch(store, tmp_path):
+    # 3 batches per epoch, StepLR(1 epoch, x0.5): the lr halves after every third step.
+    mc, tc = _cfgs(steps=7, lr=1e-3, lr_step_epochs=1, lr_gamma=0.5)
+    train(store, tmp_path / "run", mc, tc, progress=False)
+    lrs = [float(r["lr"]) for r in _read_log(tmp_path / "run")]
+    assert lrs == pytest.approx([1e-3] * 3 + [5e-4] * 3 + [2.5e-4])
+
+
+def test_epochs_mode_runs_whole_epochs(store, tmp_path):
+    mc, tc = _cfgs(steps=0, epochs=2)
+    train(store, tmp_path / "run", mc, tc, progress=False)
+    assert len(_read_log(tmp_path / "run")) == 6
+
+
+def test_refuses_existing_run_and_bad_resume(store, tmp_path):
+    mc, tc = _cfgs(steps=1)
+    run = tmp_path / "run"
+    with pytest.raises(CheckpointError, match="nothing to resume"):
+        train(store, run, mc, tc, resume=True, progress=False)
+    train(store, run, mc, tc, progress=False)
+    with pytest.raises(ValueError, match="--resume"):
+        train(store, run, mc, tc, progress=False)
+    with pytest.raises(CheckpointError, match="other model, training or store settings"):
+        train(store, run, mc.with_overrides(["d_g=32"]), TrainConfig(**{**tc.to_dict(), "steps": 2}),
+              resume=True, progress=False)
+
+
+def test_load_checkpoint_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00not a checkpoint" * 10)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(bad)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(CheckpointError, match="not a kitti-xmodal checkpoint"):
+        load_checkpoint(foreign)
+
+
+def test_load_checkpoint_truncated(store, tmp_path):
+    mc, tc = _cfgs(steps=1)
+    ck = train(store, tmp_path / "run", mc, tc, progress=False)
+    data = ck.read_bytes()
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(cut)
+
+
+def test_store_without_correspondences_is_refused(tmp_path):
+    path = tmp_path / "nocorr.zarr"
+    make_tiny_store(path, n=30, cfg=SMALL, with_corr=False)
+    mc, tc = _cfgs(steps=1)
+    with pytest.raises(StoreError, match="no pixel correspondences"):
+        train(path, tmp_path / "run", mc, tc, progress=False)
+
+
+def test_batch_larger_than_split_is_refused(store, tmp_path):
+    mc, tc = _cfgs(steps=1, batch_size=8, limit=6)
+    with pytest.raises(StoreError, match="fewer than batch_size"):
+        train(store, tmp_path / "run", mc, tc, progress=False)
+
+
+# ------------------------------------------------------------------ resume
+def test_resume_equals_uninterrupted(store, tmp_path):
+    # 4 steps over two epochs (3 batches each) so that resuming crosses an epoch mid-way.
+    mc, _ = _cfgs()
+    straight = train(store, tmp_path / "a", mc, _cfgs(steps=4)[1], progress=False)
+    train(store, tmp_path / "b", mc, _cfgs(steps=2)[1], progress=False)
+    resumed = train(store, tmp_path / "b", mc, _cfgs(steps=4)[1], resume=True, progress=False)
+    pa, pb = _params(straight), _params(resumed)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=1e-5, atol=1e-6, msg=k)
+    la, lb = _read_log(tmp_path / "a"), _read_log(tmp_path / "b")
+    assert [r["step"] for r in lb] == ["1", "2", "3", "4"]
+    for ra, rb in zip(la, lb):
+        assert float(ra["total"]) == pytest.approx(float(rb["total"]), rel=1e-4)
+        assert ra["lr"] == rb["lr"]
+    ca, cb = torch.load(straight, weights_only=True), torch.load(resumed, weights_only=True)
+    assert ca["scheduler"] == cb["scheduler"] and ca["step"] == cb["step"] == 4
+
+
+# ------------------------------------------------------------------ learning
+def test_tiny_training_loss_falls(prep_store, tmp_path):
+    """A fixed subset of the synthetic store: the joint loss falls well within 30 steps."""
+    mc = ModelConfig.preset("tiny")
+    tc = TrainConfig(steps=30, batch_size=4, limit=4, n_s=128, lr=1e-3, seed=0, shuffle=False)
+    train(prep_store, tmp_path / "run", mc, tc, progress=False)
+    total = [float(r["total"]) for r in _read_log(tmp_path / "run")]
+    first, last = sum(total[:5]) / 5, sum(total[-5:]) / 5
+    assert last < 0.8 * first, (first, last, total)
+
+
+# ------------------------------------------------------------------ DDP
+def test_ddp_two_gloo_processes(store, tmp_path):
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "workqueue"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "cli.train", "--store", str(store), "--preset", "tiny", "--out", str(run), "--steps", "3",
+           "--set", "batch_size=2", "--set", "n_s=32", "--set", "limit=6", "--set", "device=cpu", "--quiet"]
+    res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=170)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["world_size"] == 2
+    # 6 items over 2 ranks: 3 per rank, one batch of 2 per epoch
+    assert cfg["data"]["batches_per_epoch"] == 1
+    assert [int(r["step"]) for r in _read_log(run)] == [1, 2, 3]
+    model, _, meta = load_checkpoint(run / "last.pt")
+    assert meta["step"] == 3
+
+
+# ------------------------------------------------------------------ CLI
+def test_cli_smoke_and_errors(store, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli.train import app, resolve_configs
+
+    r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
+                                 "--steps", "2", "--set", "batch_size=2", "--set", "train.n_s=32",
+                                 "--set", "limit=4", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "run" / "last.pt").is_file()
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["train"]["steps"] == 2 and cfg["train"]["n_s"] == 32
+    # resume to 3 steps
+    r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
+                                 "--steps", "3", "--set", "batch_size=2", "--set", "train.n_s=32",
+                                 "--set", "limit=4", "--quiet", "--resume"])
+    assert r.exit_code == 0, r.output
+    assert len(_read_log(tmp_path / "run")) == 3
+
+    r = CliRunner().invoke(app, ["--store", str(tmp_path / "none.zarr"), "--out", str(tmp_path / "x"), "--steps", "1"])
+    assert r.exit_code == 1 and "no label store" in r.output
+    r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--steps", "1", "--epochs", "1"])
+    assert r.exit_code == 1 and "not both" in r.output
+    r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "nonsense=1"])
+    assert r.exit_code == 1 and "nonsense" in r.output
+
+    # settings: preset < file < --set < --steps; bare keys go to training settings when they name one
+    f = tmp_path / "c.json"
+    f.write_text(json.dumps({"model": {"backbone": "cnn"}, "train": {"batch_size": 3, "lr": 5e-4}}))
+    mc, tc = resolve_configs("tiny", f, ["lr=2e-4", "model.d_g=32"], None, 9)
+    assert mc.backbone == "cnn" and mc.d_g == 32 and mc.name == "tiny"
+    assert tc.batch_size == 3 and tc.lr == 2e-4 and tc.steps == 9
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        resolve_configs("tiny", bad, [], None, None)
