@@ -4,8 +4,9 @@
 
 Scans: a synthetic street (HDL-64E-like, ~114k points a scan, KITTI-like calibration), frames
 every metre along it, so pairs within 20 m have real overlap; plus, where ../shared is present,
-the real KITTI raw scans for the per-frame cost. Each timing is the best of several repeats
-(the machine is shared). Prints per-item times, speed-ups, and the projected cost of KITTI-00
+the real KITTI raw scans for the per-frame cost. Times are CPU time of the calling thread
+(time.thread_time, with OpenCV held to one thread), best of several repeats: the machine is
+shared, and wall time there measures the neighbours as much as the code. Prints per-item times, speed-ups, and the projected cost of KITTI-00
 (4541 frames, 394,461 pairs within 20 m, 54,483 within 3 m) on one core.
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 import numpy_reference as ref  # noqa: E402
@@ -33,13 +35,13 @@ KITTI00 = dict(frames=4541, pairs=394_461, corr_pairs=54_483)
 
 
 def best_of(fn, items, repeats):
-    """Smallest mean time per item over `repeats` passes over `items`, seconds."""
+    """Smallest mean CPU time per item over `repeats` passes over `items`, seconds."""
     best = np.inf
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = time.thread_time()
         for it in items:
             fn(it)
-        best = min(best, (time.perf_counter() - t) / len(items))
+        best = min(best, (time.thread_time() - t) / len(items))
     return best
 
 
@@ -48,6 +50,7 @@ def main(argv=None):
     ap.add_argument("--pairs", type=int, default=12, help="pairs timed for the NumPy reference")
     ap.add_argument("--quick", action="store_true", help="fewer frames and repeats (smoke run)")
     args = ap.parse_args(argv)
+    cv2.setNumThreads(1)  # pipeline workers are single-threaded too; and thread_time sees one thread
     cfg = PrepConfig()
     calib = ref.kitti_like_calib()
     n_frames = 6 if args.quick else 21
@@ -146,13 +149,13 @@ def main(argv=None):
 
     rows.append(("kernel count_visible_columns vs cached NumPy", best_of(k_vis, pairs, reps),
                  best_of(n_vis, ref_pairs, 2)))
-    rows.append(("kernel correspondences vs cached NumPy", best_of(k_corr, close, reps),
+    rows.append(("kernel correspondences (all, no cap) vs cached NumPy", best_of(k_corr, close, reps),
                  best_of(n_corr, ref_close, 2)))
 
     print()
-    print(f"{'what':52s} {'numba':>10s} {'numpy':>10s} {'speed-up':>9s}")
+    print(f"{'what':56s} {'numba':>10s} {'numpy':>10s} {'speed-up':>9s}")
     for name, fast, slow in rows:
-        print(f"{name:52s} {fast * 1e3:8.3f}ms {slow * 1e3:8.2f}ms {slow / fast:8.0f}x")
+        print(f"{name:56s} {fast * 1e3:8.3f}ms {slow * 1e3:8.2f}ms {slow / fast:8.0f}x")
     core_s = KITTI00["frames"] * t_frame + KITTI00["pairs"] * t_vis + KITTI00["corr_pairs"] * (t_corr - t_vis)
     print(f"\nKITTI-00 label compute (no I/O): {core_s:.0f} core-seconds, {core_s / 2:.0f} s on 2 cores "
           f"(frames {KITTI00['frames'] * t_frame:.0f} s, pairs {KITTI00['pairs'] * t_vis:.0f} s, "

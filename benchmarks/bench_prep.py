@@ -75,8 +75,10 @@ t = time.perf_counter()
 prepare({str(work / 'root')!r}, ['00'], {str(work / f'store_{frames}.zarr')!r}, config=PrepConfig(), workers={workers},
         stop={frames}, progress=False, stats=stats)
 stats['wall_s'] = time.perf_counter() - t
-stats['driver_maxrss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-stats['worker_maxrss_mb'] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+stats['driver_maxrss_mb'] = me.ru_maxrss / 1024
+stats['worker_maxrss_mb'] = kids.ru_maxrss / 1024
+stats['cpu_s'] = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 json.dump(stats, open({str(out_json)!r}, 'w'))
 """
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -96,6 +98,8 @@ def report(s: dict) -> None:
     print(f"  frames {s['frames']}, pairs {s['pairs']}, corr pairs {s['corr_pairs']}, workers {s['workers']}")
     print(f"  wall {s['wall_s']:.1f} s  (plan {s['plan_s']:.1f}, frame blocks {s['frames_s']:.1f}, "
           f"pair blocks {s['pairs_s']:.1f}, finalise {s['finalise_s']:.1f})")
+    print(f"  CPU {s['cpu_s']:.0f} s in all: {s['cpu_s'] / s['wall_s']:.2f} cores busy on average "
+          f"(2 = the run had both cores to itself; the machine is shared)")
     print(f"  {s['frames'] / s['wall_s']:.1f} frames/s, {s['pairs'] / s['wall_s']:.0f} pairs/s overall; "
           f"pair phase {s['pairs'] / max(s['pairs_s'], 1e-9):.0f} pairs/s")
     print(f"  frames recomputed by pair blocks: {s['frames_computed_in_pair_blocks']} "
@@ -125,6 +129,7 @@ def main() -> None:
             report(results[n])
         full = results[args.frames]
         ok_time = full["wall_s"] < 300
+        print(f"  uncontended 2-core estimate: {full['cpu_s'] / 2:.0f} s (CPU time / 2)")
         ok_mem = full["peak_total_mb"] < 4096
         print(f"KITTI-00 target: < 300 s ({'met' if ok_time else 'MISSED'}), < 4 GB peak ({'met' if ok_mem else 'MISSED'})")
         if args.json:

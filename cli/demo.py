@@ -13,8 +13,9 @@ app = typer.Typer(add_completion=False, help=__doc__)
 
 @app.command()
 def demo_cmd(
-    out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/)"),
-    quick: bool = typer.Option(False, "--quick", help="a tiny smoke run (seconds to a few minutes; numbers mean nothing)"),
+    out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/); "
+                             "finished stages with unchanged settings are reused"),
+    quick: bool = typer.Option(False, "--quick", help="a smoke run at toy sizes (about a minute; the numbers mean nothing)"),
     train_frames: Optional[int] = typer.Option(None, "--train-frames", help="frames of the training town"),
     test_frames: Optional[int] = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
     steps: Optional[int] = typer.Option(None, "--steps", help="training steps"),
@@ -22,6 +23,8 @@ def demo_cmd(
     lr: Optional[float] = typer.Option(None, "--lr", help="learning rate"),
     workers: Optional[int] = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
     seed: Optional[int] = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
+    ablations: str = typer.Option("", "--ablations", help="comma-separated baselines to train and evaluate too: "
+                                  "single-360, no-geoc, cnn (each one more training run)"),
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
@@ -32,8 +35,9 @@ def demo_cmd(
     cfg = DemoConfig.quick() if quick else DemoConfig()
     given = {"train_frames": train_frames, "test_frames": test_frames, "steps": steps, "batch_size": batch_size,
              "lr": lr, "workers": workers, "seed": seed}
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None})
     try:
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
+                                  ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
         run_demo(out, cfg, fresh=fresh, progress=not quiet)
     except (XmodalError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)

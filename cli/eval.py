@@ -14,10 +14,12 @@ app = typer.Typer(add_completion=False, help=__doc__)
 def eval_cmd(
     store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
     seq: List[str] = typer.Option(..., "--seq", help="sequence(s) to evaluate (repeat for several)"),
-    checkpoint: List[str] = typer.Option([], "--checkpoint", help="checkpoint .pt file(s); repeat or list several"),
+    checkpoint: List[str] = typer.Option([], "--checkpoint", help="checkpoint .pt file(s), each optionally LABEL=PATH; repeat or list several"),
     out: Path = typer.Option(..., "--out", help="output directory (results.json, results.md, plots, cache)"),
     view_stride: int = typer.Option(30, "--view-stride", help="Δ at test time, in stored range columns"),
     random_yaw: bool = typer.Option(False, "--random-yaw", help="also rotate every database cloud by a seeded random yaw"),
+    root: Optional[Path] = typer.Option(None, "--root", help="with --random-yaw: KITTI-layout folder the store was made from; "
+                                        "rotate raw scans by continuous yaws and re-project them instead of rolling columns"),
     seed: int = typer.Option(0, "--seed", help="seed of the random yaws, example picks and untrained weights"),
     batch: int = typer.Option(16, "--batch", help="images / clouds per forward pass"),
     threshold: float = typer.Option(10.0, "--threshold", help="success radius, metres"),
@@ -35,7 +37,7 @@ def eval_cmd(
         raise typer.Exit(2)
     try:
         evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
-                 batch=batch, threshold=threshold, device=device, progress=not quiet)
+                 batch=batch, threshold=threshold, device=device, progress=not quiet, root=root)
     except (XmodalError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)

@@ -39,6 +39,28 @@ def _flat(d: dict, prefix: str = "") -> list[tuple[str, object]]:
     return out
 
 
+def _progress_of_unfinished(store: Path) -> None:
+    """For a half-written store, say how far each sequence got (from its done-masks)."""
+    import numpy as np
+
+    from kitti_xmodal.errors import StoreError
+    from kitti_xmodal.store import open_store, schema
+
+    try:
+        s = open_store(store, require_complete=False)
+    except StoreError:
+        return
+    for seq in s:
+        parts = []
+        for name, label in ((schema.DONE_FRAMES, "frame blocks"), (schema.DONE_PAIRS, "pair blocks")):
+            if name in seq.group:
+                d = np.asarray(seq.group[name][:], dtype=bool)
+                parts.append(f"{label} {int(d.sum())}/{len(d)} done")
+            else:
+                parts.append(f"{label} not started")
+        typer.echo(f"sequence {seq.name}: " + ", ".join(parts), err=True)
+
+
 @app.command()
 def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
@@ -68,6 +90,7 @@ def info(
         s = open_store(store)
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
+        _progress_of_unfinished(store)
         raise typer.Exit(1)
     console.print(f"[bold]{store}[/bold]  format {s.attrs.get('format')} v{s.attrs.get('format_version')}, "
                   f"toolkit {s.attrs.get('toolkit_version')}, complete, {_fmt(_du(store))} on disk")

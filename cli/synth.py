@@ -8,22 +8,23 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    help=(
-        "Synthesise a KITTI-format sequence: a town of streets, buildings, trees, poles and parked cars, "
-        "seen by an HDL-64E-like LiDAR and KITTI's colour camera (real KITTI-00 calibration).\n\n"
-        "Writes ROOT/sequences/SEQ/{velodyne/*.bin, image_2/*.png, calib.txt, times.txt} and "
-        "ROOT/poses/SEQ.txt, exactly like the KITTI odometry benchmark, so every other xmodal command "
-        "reads it as it reads real KITTI.\n\n"
-        "Example: xmodal-synth --out data/synth --seq 00 --frames 300 --seed 0"
-    ),
+HELP = (
+    "Synthesise a KITTI-format sequence: a town of streets, buildings, trees, poles and parked cars, "
+    "seen by an HDL-64E-like LiDAR and KITTI's colour camera (real KITTI-00 calibration).\n\n"
+    "Writes ROOT/sequences/SEQ/{velodyne/*.bin, image_2/*.png, calib.txt, times.txt} and "
+    "ROOT/poses/SEQ.txt, exactly like the KITTI odometry benchmark, so every other xmodal command "
+    "reads it as it reads real KITTI.\n\n"
+    "The default route drives a street out and back (longer sequences first drive around a block), "
+    "so every place is seen again, at least once from the opposite direction; parked cars differ "
+    "between the passes. The same --seed with another --seq gives the same town in other light.\n\n"
+    "Example: xmodal-synth --out data/synth --seq 00 --frames 300 --seed 0"
 )
+# One command, so no callback: Typer then runs it directly as `xmodal-synth --out ...`.
+app = typer.Typer(add_completion=False, no_args_is_help=True)
 console = Console(stderr=True)
 
 
-@app.callback(invoke_without_command=True)
+@app.command(help=HELP)
 def synth(
     out: Path = typer.Option(..., "--out", help="KITTI root folder to write (created if missing; other sequences in it are kept)."),
     seq: str = typer.Option("00", "--seq", help="Sequence name, e.g. 00: the folder sequences/SEQ and poses/SEQ.txt."),
@@ -34,9 +35,8 @@ def synth(
         None, "--trajectory",
         help="Drive a KITTI poses file (12 numbers a line, T_W_C0) instead of the default route; the town is built along it."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace sequence SEQ if ROOT already holds it, or write into a non-empty folder."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes rendering frames (2 on an idle 2-core machine). The files do not depend on it."),
 ) -> None:
-    """The default route drives a street out and back (longer sequences first drive around a block),
-    so every place is seen again, at least once from the opposite direction."""
     from kitti_xmodal.errors import XmodalError
     from kitti_xmodal.synth import generate
 
@@ -44,7 +44,8 @@ def synth(
         frames = 200
     t0 = time.perf_counter()
     try:
-        root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True)
+        root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True,
+                        workers=workers)
     except XmodalError as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2)

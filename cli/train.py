@@ -81,7 +81,7 @@ def train_cmd(
     config: Optional[Path] = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
     set_: List[str] = typer.Option([], "--set", help="KEY=VALUE override (model.KEY / train.KEY); repeatable"),
     epochs: Optional[int] = typer.Option(None, "--epochs", help="train this many epochs"),
-    steps: Optional[int] = typer.Option(None, "--steps", help="train this many steps (overrides epochs)"),
+    steps: Optional[int] = typer.Option(None, "--steps", help="train this many steps (instead of --epochs)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
     seq: List[str] = typer.Option([], "--seq", help="sequence(s) to train on (default: all in the store)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),

@@ -7,8 +7,8 @@
 
 Every stage writes into its own folder of ``out`` and leaves a stamp holding the settings it ran
 with; a rerun with the same settings reuses finished stages (their time is then reported as
-reused), a rerun with other settings refuses unless ``fresh=True``, so a stale town can never be
-mixed into a new report.
+reused), a stage whose settings (or whose inputs' settings) changed runs again, so a stale town
+can never be mixed into a new report.
 
 Routes: the training town follows the synthesiser's default route (out along a street, U-turn,
 back in the other lane; a block loop first when it is long enough). The test town follows a
@@ -30,13 +30,17 @@ from typing import Any
 
 import numpy as np
 
-from .errors import XmodalError
-
-__all__ = ["DemoConfig", "run_demo", "held_out_route", "DemoError"]
+__all__ = ["DemoConfig", "ABLATIONS", "run_demo", "held_out_route"]
 
 
-class DemoError(XmodalError, RuntimeError):
-    """The demo's output folder holds a run made with other settings."""
+#: name -> (model overrides, training overrides). "single-360": one global descriptor per cloud
+#: (a view as wide as the range image, so no multi-view matching); "no-geoc": vanilla NetVLAD
+#: (no geometric compensation branch); "cnn": the CNN backbone of Table VI instead of VMamba.
+ABLATIONS: dict[str, tuple[list[str], list[str]]] = {
+    "single-360": ([], ["view_width=900", "view_stride=900"]),
+    "no-geoc": (["geo_compensation=false"], []),
+    "cnn": (["backbone=cnn"], []),
+}
 
 
 @dataclass(frozen=True)
@@ -55,11 +59,20 @@ class DemoConfig:
     seed: int = 0
     workers: int = 2  # xmodal-prep process pool
     threshold: float = 10.0
+    # Baselines of the paper's Tables IV-VI, each trained like the main model and evaluated in
+    # the same table (each costs one more training run): any of ABLATIONS.
+    ablations: tuple = ()
+
+    def __post_init__(self):
+        unknown = set(self.ablations) - set(ABLATIONS)
+        if unknown:
+            raise ValueError(f"unknown ablation(s) {sorted(unknown)}; choose from {sorted(ABLATIONS)}")
 
     @classmethod
     def quick(cls) -> "DemoConfig":
         """A smoke run (tests): tiny towns, a handful of steps; the numbers mean nothing."""
-        return cls(train_frames=36, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
+        # 64 frames: the shortest default route with clouds more than 20 m apart (the far negatives).
+        return cls(train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -134,35 +147,51 @@ def _write_poses(path: Path, T: np.ndarray) -> Path:
 
 # ----------------------------------------------------------------------------- stages
 
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (the prep workers): on a shared
+    machine, wall time says more about the neighbours than about the demo."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 class _Stages:
-    """Times the stages, prints progress, and reuses a stage whose stamp matches its settings."""
+    """Times the stages, prints progress, and reuses a finished stage whose settings are unchanged.
+
+    A stage's key holds its own settings and the keys of the stages it depends on, so a change
+    upstream (say, more training frames) re-runs everything downstream of it and nothing else.
+    """
 
     def __init__(self, out: Path, progress: bool):
         self.out, self.progress = out, progress
         self.times: dict[str, tuple[float, bool]] = {}
+        self.cpu: dict[str, float] = {}
+        self.keys: dict[str, str] = {}
         from rich.console import Console
 
         self.console = Console(stderr=True, quiet=not progress)
         self.t_start = time.perf_counter()
 
-    def run(self, name: str, title: str, settings: dict, fn, folder: Path):
+    def run(self, name: str, title: str, settings: dict, fn, folder: Path, deps: tuple[str, ...] = ()) -> None:
         stamp = self.out / ".stages" / f"{name}.json"
-        key = json.dumps(settings, sort_keys=True, default=str)
+        key = json.dumps({"settings": settings, "after": {d: self.keys[d] for d in deps}}, sort_keys=True, default=str)
+        self.keys[name] = key
+        if stamp.exists() and stamp.read_text() == key:
+            self.console.print(f"[bold cyan]▶ {title}[/]: reused (finished earlier with the same settings)")
+            self.times[name] = (0.0, True)
+            return
         if stamp.exists():
-            if stamp.read_text() == key:
-                self.console.print(f"[bold cyan]▶ {title}[/]: reused (finished earlier with the same settings)")
-                self.times[name] = (0.0, True)
-                return
-            raise DemoError(f"{self.out}: stage {name!r} was run with other settings; use --fresh (or another --out)")
-        if folder.exists():  # an interrupted stage: start it again from scratch
-            shutil.rmtree(folder)
+            self.console.print(f"[yellow]settings of stage {name!r} changed: running it again[/]")
+            stamp.unlink()
+        if folder.exists():  # an interrupted or outdated stage starts again from scratch
+            shutil.rmtree(folder) if folder.is_dir() else folder.unlink()
         self.console.rule(f"[bold cyan]{title}")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         fn()
         dt = time.perf_counter() - t0
         self.times[name] = (dt, False)
+        self.cpu[name] = _cpu_seconds() - c0
         stamp.parent.mkdir(parents=True, exist_ok=True)
-        stamp.write_text(key)
+        stamp.write_text(key)  # written last: a stage without its stamp is unfinished
         self.console.print(f"[green]✓ {title}[/] in {dt:.1f} s (total {time.perf_counter() - self.t_start:.0f} s)")
 
 
@@ -203,46 +232,60 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     st.run("synth_train", f"1/6 synthesise the training town ({cfg.train_frames} frames, seed {cfg.train_seed})",
            {"frames": cfg.train_frames, "seed": cfg.train_seed},
            lambda: generate(train_root, seq=train_seq, frames=cfg.train_frames, seed=cfg.train_seed,
-                            progress=progress), train_root)
+                            progress=progress, overwrite=True), train_root)
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
         generate(test_root, seq=test_seq, frames=cfg.test_frames, seed=cfg.test_seed, trajectory=route_file,
-                 progress=progress)
+                 progress=progress, overwrite=True)
 
     st.run("synth_test", f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, "
                          f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed}, synth_test, test_root)
     prep_cfg = PrepConfig()
     st.run("prep_train", "3/6 prepare the training store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
            lambda: prepare(train_root, [train_seq], train_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress), train_store)
+                           progress=progress), train_store, deps=("synth_train",))
     st.run("prep_test", "4/6 prepare the test store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
            lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress), test_store)
+                           progress=progress), test_store, deps=("synth_test",))
 
     model_cfg = ModelConfig.preset(cfg.preset)
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed,
                             ckpt_every=max(1, cfg.steps))
     st.run("train", f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-           lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir)
+           lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir,
+           deps=("prep_train",))
     ckpt = run_dir / "last.pt"
+    specs = [f"trained-{cfg.preset}={ckpt}", f"untrained:{cfg.preset}"]
+    for name in cfg.ablations:
+        m_set, t_set = ABLATIONS[name]
+        a_model, a_train = model_cfg.with_overrides(m_set), train_cfg.with_overrides(t_set)
+        a_dir = out / f"run-{name}"
+        st.run(f"train_{name}", f"5b/6 train the ablation {name!r} ({cfg.steps} steps)",
+               {"model": a_model.to_dict(), "train": a_train.to_dict()},
+               lambda a_model=a_model, a_train=a_train, a_dir=a_dir: train(train_store, a_dir, a_model, a_train,
+                                                                             progress=progress), a_dir,
+               deps=("prep_train",))
+        specs.append(f"{name}={a_dir / 'last.pt'}")
 
     results: dict[str, Any] = {}
 
     def do_eval():
-        results.update(evaluate(test_store, test_seq, [ckpt, f"untrained:{cfg.preset}"], eval_dir,
+        results.update(evaluate(test_store, test_seq, specs, eval_dir,
                                 view_stride=cfg.view_stride, random_yaw=True, seed=cfg.seed, batch=cfg.eval_batch,
                                 threshold=cfg.threshold, progress=progress))
 
     st.run("eval", "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
-           {"demo": cfg.to_dict()}, do_eval, eval_dir)
+           {"view_stride": cfg.view_stride, "seed": cfg.seed, "batch": cfg.eval_batch, "threshold": cfg.threshold,
+            "specs": specs}, do_eval, eval_dir,
+           deps=("prep_test", "train", *(f"train_{a}" for a in cfg.ablations)))
     if not results:
         results.update(json.loads((eval_dir / "results.json").read_text()))
 
     loss_png = _plot_loss(run_dir / "log.csv", out / "loss.png")
     total = time.perf_counter() - t_all
-    summary = _write_report(out, cfg, results, st.times, total, test_seq, loss_png, torch.get_num_threads())
+    summary = _write_report(out, cfg, results, st.times, total, test_seq, loss_png, torch.get_num_threads(), st.cpu)
     st.console.rule("[bold green]done")
     st.console.print(f"report: {out / 'report.md'}  ({total:.0f} s in all)")
     tr, un = summary["trained"], summary["untrained"]
@@ -295,7 +338,7 @@ def _machine() -> str:
 
 
 def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total: float, seq: str,
-                  loss_png: Path | None, threads: int) -> dict[str, Any]:
+                  loss_png: Path | None, threads: int, cpu: dict | None = None) -> dict[str, Any]:
     from .eval.report import markdown_table
 
     by = results["sequences"][seq]
@@ -307,6 +350,7 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         "synth_train": "synthesise training town", "synth_test": "synthesise test town",
         "prep_train": "prepare training store", "prep_test": "prepare test store",
         "train": "train", "eval": "evaluate",
+        **{f"train_{a}": f"train ablation {a}" for a in ABLATIONS},
     }
     lines = [
         "# kitti-xmodal demo report",
@@ -342,15 +386,26 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
     ]
     if loss_png is not None:
         lines += ["## Training loss", "", "![loss](loss.png)", ""]
-    lines += ["## Time per stage", "", "| stage | seconds |", "|---|---|"]
+    cpu = cpu or {}
+    lines += ["## Time per stage", "",
+              "Wall seconds, and CPU seconds of the demo and its worker processes (on a machine shared with other "
+              "jobs the wall time grows, the CPU time does not).", "",
+              "| stage | wall s | CPU s |", "|---|---|---|"]
     for k, (dt, reused) in times.items():
-        lines.append(f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} |")
-    lines += [f"| **total** | **{total:.1f}** |", "",
+        c = cpu.get(k)
+        lines.append(f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} | "
+                     f"{'–' if reused or c is None else f'{c:.1f}'} |")
+    lines += [f"| **total** | **{total:.1f}** | **{sum(cpu.values()):.1f}** |", ""]
+    if cfg.ablations:
+        lines += ["Ablations (same training): " + "; ".join(
+            f"`{a}`: model {ABLATIONS[a][0] or '-'}, training {ABLATIONS[a][1] or '-'}" for a in cfg.ablations), ""]
+    lines += [
               "Full results: `eval/results.json`; settings: `summary.json`.", ""]
     (out / "report.md").write_text("\n".join(lines))
     summary = {
         "config": cfg.to_dict(), "machine": _machine(), "total_seconds": total,
         "stage_seconds": {k: (None if r else dt) for k, (dt, r) in times.items()},
+        "stage_cpu_seconds": dict(cpu),
         "trained": tr["standard"], "untrained": un["standard"],
         "trained_random_yaw": tr.get("random_yaw"), "untrained_random_yaw": un.get("random_yaw"),
         "chance": {k: chance[k] for k in ("R@1", "R@5", "R@10", "R@1%")},

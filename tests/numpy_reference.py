@@ -150,25 +150,56 @@ def not_hidden(u, v, z, depth, margin, window):
     return ~((nearest > 0) & (nearest < z - margin))
 
 
-def correspondences(range_t2, range_xyz_t2, T_C1_L2, K, depth_t1, margin, window):
-    """(uv (Q,2) float32, rc (Q,2) int32) in row-major range-pixel order, hidden points removed."""
-    h, w = depth_t1.shape
+def correspondence_candidates(range_t2, range_xyz_t2, T_C1_L2, K, h, w):
+    """Returns of D_t2 inside image t1 (z > 0), row-major: u, v, z (float64), rows, cols."""
     rows, cols = np.nonzero(range_t2 > 0)
     u, v, z = pinhole(apply(T_C1_L2, range_xyz_t2[rows, cols]), K)
     ok = (z > 0) & inside(u, v, h, w)
-    rows, cols, u, v, z = rows[ok], cols[ok], u[ok], v[ok], z[ok]
+    return u[ok], v[ok], z[ok], rows[ok], cols[ok]
+
+
+def correspondences(range_t2, range_xyz_t2, T_C1_L2, K, depth_t1, margin, window, corr_cap=None, seed=0):
+    """(uv (Q,2) float32, rc (Q,2) int32) in row-major range-pixel order, hidden points removed,
+    then (if corr_cap is given) at most corr_cap of them drawn as `sample`."""
+    h, w = depth_t1.shape
+    u, v, z, rows, cols = correspondence_candidates(range_t2, range_xyz_t2, T_C1_L2, K, h, w)
     keep = not_hidden(u, v, z, depth_t1, margin, window)
+    if corr_cap is not None:
+        chosen = np.zeros(len(u), bool)
+        chosen[sample(keep, corr_cap, seed)] = True
+        keep = chosen
     uv = np.stack([u[keep], v[keep]], 1).astype(np.float32)
     rc = np.stack([rows[keep], cols[keep]], 1).astype(np.int32)
     return uv, rc
 
 
-def cap(uv, rc, corr_cap, seed):
-    """At most corr_cap of them, a sorted seeded draw without replacement."""
-    if len(uv) <= corr_cap:
-        return uv, rc
-    keep = np.sort(np.random.default_rng(seed).choice(len(uv), size=corr_cap, replace=False))
-    return uv[keep], rc[keep]
+MASK64 = (1 << 64) - 1
+
+
+def splitmix64(state):
+    """One SplitMix64 step on Python ints: (next state, output)."""
+    state = (state + 0x9E3779B97F4A7C15) & MASK64
+    z = state
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return state, z ^ (z >> 31)
+
+
+def sample(visible, corr_cap, seed):
+    """Sorted indices of the first corr_cap visible candidates in a Fisher-Yates order driven by SplitMix64(seed)."""
+    q = len(visible)
+    perm = list(range(q))
+    state = int(seed) & MASK64
+    taken = []
+    for k in range(q):
+        if len(taken) >= corr_cap:
+            break
+        state, out = splitmix64(state)
+        j = k + min(int(math.floor(float(out >> 11) * 2.0 ** -53 * (q - k))), q - k - 1)
+        perm[k], perm[j] = perm[j], perm[k]
+        if visible[perm[k]]:
+            taken.append(perm[k])
+    return np.sort(np.asarray(taken, dtype=np.int64))
 
 
 def view_similarity(vc, n, L, stride):
@@ -215,8 +246,8 @@ def pair_labels_from_scans(scan1, scan2, image_shape, T_W_C2_t1, T_W_C2_t2, cali
     out = dict(visible_columns=vc, camera_points=len(cam1),
                view_similarity=view_similarity(vc, len(cam1), cfg.view.width, cfg.view.stride))
     if with_correspondences:
-        uv, rcs = correspondences(D2, D2_xyz, inv(T_L2_C1), K, depth1, pc.occlusion_margin, pc.occlusion_window)
-        out["corr_image_uv"], out["corr_range_rc"] = cap(uv, rcs, pc.corr_cap, seed)
+        out["corr_image_uv"], out["corr_range_rc"] = correspondences(
+            D2, D2_xyz, inv(T_L2_C1), K, depth1, pc.occlusion_margin, pc.occlusion_window, pc.corr_cap, seed)
     return out
 
 

@@ -269,20 +269,22 @@ def test_dataset_depends_on_seed_epoch_index_only(tiny):
             assert torch.equal(x[k], y[k]), k
 
 
-def _all_batches(ds, workers, epoch):
+def _all_batches(ds, workers, epoch, start=None):
     sampler = EpochSampler(len(ds), seed=5)
     sampler.set_epoch(epoch)
     ds.set_epoch(epoch)
     loader = DataLoader(ds, batch_size=4, sampler=sampler, num_workers=workers,
-                        multiprocessing_context="spawn" if workers else None)
+                        multiprocessing_context=start if workers else None)
     return list(loader)
 
 
-def test_dataset_identical_across_worker_counts(tiny):
+@pytest.mark.parametrize("start", ["fork", "spawn"])
+def test_dataset_identical_across_worker_counts(tiny, start):
     path, _ = tiny
     ds = _ds(path, seed=11, limit=12)
+    _ = ds[0]  # the parent has an open store (and zarr's I/O thread) before the workers start
     b0 = _all_batches(ds, 0, epoch=2)
-    b2 = _all_batches(ds, 2, epoch=2)
+    b2 = _all_batches(ds, 2, epoch=2, start=start)
     assert len(b0) == len(b2) == 3
     for x, y in zip(b0, b2):
         assert x["seq"] == y["seq"]

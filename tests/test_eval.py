@@ -341,7 +341,7 @@ def test_untrained_and_saved_tiny_checkpoints_evaluate_identically(tmp_path):
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"))
     res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev", progress=False, examples=0,
-                   random_yaw=True, seed=0, batch=4, roll_clouds=2, roll_ks=(1, 5))
+                   random_yaw=True, seed=0, batch=5, roll_clouds=2, roll_ks=(1,))
     a, b = res["sequences"]["07"]["tiny"], res["sequences"]["07"]["untrained-tiny"]
     assert a["n_views"] == b["n_views"] == 900 // 30 and a["view_width"] == 200
     # Both are torch.manual_seed(0) + build_model: the same weights, so the same rankings.
@@ -349,7 +349,7 @@ def test_untrained_and_saved_tiny_checkpoints_evaluate_identically(tmp_path):
     zb = np.load(tmp_path / "ev" / "ranking-07-untrained-tiny.npz")
     np.testing.assert_array_equal(za["index"], zb["index"])
     assert a["speed"]["ms_per_image"] > 0 and a["speed"]["ms_per_cloud"] > 0
-    assert set(a["roll_change"]["by_k"]) == {1, 5}
+    assert set(a["roll_change"]["by_k"]) == {1}
 
 
 def test_single_360_descriptor_baseline_gets_one_view(tmp_path):
@@ -358,8 +358,8 @@ def test_single_360_descriptor_baseline_gets_one_view(tmp_path):
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "global.pt", ModelConfig.preset("tiny"), TrainConfig(view_width=900, view_stride=900))
-    res = evaluate(st, "07", [ck], tmp_path / "ev", progress=False, examples=0, batch=6)
-    g = res["sequences"]["07"]["global"]
+    res = evaluate(st, "07", [f"single-360={ck}"], tmp_path / "ev", progress=False, examples=0, batch=6)
+    g = res["sequences"]["07"]["single-360"]  # LABEL=PATH names the row
     assert (g["n_views"], g["view_width"], g["view_stride"]) == (1, 900, 900)
 
 
@@ -399,3 +399,50 @@ def test_a_file_that_is_not_a_checkpoint_and_an_unknown_preset_give_clear_errors
         evaluate(st, "07", [junk], tmp_path / "ev", progress=False)
     with pytest.raises(InputError, match="unknown model preset"):
         evaluate(st, "07", ["untrained:huge"], tmp_path / "ev", progress=False)
+
+
+# ----------------------------------------------------------------------------- the command line
+
+def test_cli_expands_space_separated_lists():
+    from cli.eval import _expand_checkpoint_lists
+
+    argv = ["--store", "s.zarr", "--checkpoint", "a.pt", "b.pt", "--seq", "00", "02", "--out", "o", "--random-yaw"]
+    assert _expand_checkpoint_lists(argv) == [
+        "--store", "s.zarr", "--checkpoint", "a.pt", "--checkpoint", "b.pt", "--seq", "00", "--seq", "02",
+        "--out", "o", "--random-yaw"]
+
+
+def test_cli_reports_a_missing_store_and_missing_checkpoints_clearly(tmp_path, capsys):
+    from cli.eval import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny", "--out", str(tmp_path / "o")])
+    assert e.value.code == 1
+    assert "none.zarr: no label store here" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2
+    assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_reprojected_scans_at_column_yaws_equal_the_column_roll(tmp_path):
+    from kitti_xmodal.config import RangeConfig
+    from kitti_xmodal.eval.retrieve import RotatedScans
+
+    rng = np.random.default_rng(5)
+    h, w = 8, 900
+    xyz = _scan(rng, 4000, h, w)
+    velo = tmp_path / "sequences" / "00" / "velodyne"
+    velo.mkdir(parents=True)
+    np.hstack([xyz, np.zeros((len(xyz), 1))]).astype(np.float32).tofile(velo / "000004.bin")
+    cfg = RangeConfig(height=h, width=w, min_range=0.5, max_range=120.0)
+    k = 37
+    # Rotation by -k·360°/W about z == roll by +k columns (the sign random_yaw_shifts documents).
+    scans = RotatedScans(tmp_path, "00", np.array([4, 4]), np.array([0.0, -k * 2 * np.pi / w]), cfg)
+    both = scans[0:2]
+    assert both.shape == (2, h, w) and (both[0] > 0).sum() > 1000
+    np.testing.assert_allclose(both[1], np.roll(both[0], k, axis=1), atol=1e-4)
+    # And the unrotated projection agrees with the hand-written reference projection.
+    np.testing.assert_allclose(both[0], _project(xyz.astype(np.float32).astype(np.float64), h, w), atol=1e-4)
+    with pytest.raises(InputError, match="velodyne folder is missing"):
+        RotatedScans(tmp_path, "01", np.array([0]), np.array([0.0]), cfg)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 import numpy_reference as ref
-from kitti_xmodal.geometry import (adjust_intrinsics, atan2_fast, camera_fov_points, correspondences, crop_and_resize,
-                                   crop_box, depth_test, fov_mask, project_pinhole, range_projection,
-                                   spherical_project, transform_points)
+from kitti_xmodal.geometry import (adjust_intrinsics, atan2_fast, camera_fov_points, correspondences,
+                                   count_visible_columns, crop_and_resize, crop_box, depth_test, fov_mask,
+                                   project_pinhole, range_projection, sample_correspondences, seed_state,
+                                   spherical_project, transform_points, visible_mask)
 from kitti_xmodal.geometry.spherical import _GUARD_PX
 
 H, W, FU, FD = 48, 900, 3.0, -25.0
@@ -35,6 +36,16 @@ def test_atan2_fast_error_below_1e8_including_axes_and_signed_zeros():
     assert err.max() < 1e-8
     # The guard band must dwarf the polynomial's error in pixels at any plausible width.
     assert err.max() * 4096 / (2 * np.pi) < _GUARD_PX / 10
+
+
+def test_degenerate_points_get_no_pixel():
+    pts = np.array([[0, 0, 0], [np.nan, 1, 1], [np.inf, 0, 0], [1, -np.inf, 0], [3, 4, 0]], np.float32)
+    rows, cols, _ = spherical_project(pts, H, W, FU, FD)
+    assert rows.tolist()[:4] == [-1] * 4 and cols.tolist()[:4] == [-1] * 4 and rows[4] >= 0
+    rng, _, idx = range_projection(pts, H, W, FU, FD, 0.5, 120.0)
+    assert (rng > 0).sum() == 1 and rng[idx >= 0][0] == 5.0
+    D = np.full((H, W), 5.0, np.float32)
+    assert count_visible_columns(pts, np.eye(4), D, FU, FD, 1.0).sum() == 1
 
 
 def test_spherical_projection_closed_form_directions():
@@ -124,6 +135,26 @@ def test_range_image_of_rotated_cloud_shifts_columns():
         np.testing.assert_allclose(Dk, np.roll(D, k, axis=1), rtol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_visibility_kernels_match_reference(seed):
+    rng = np.random.default_rng(seed)
+    scan = random_cloud(60000, seed)
+    D = range_projection(scan, H, W, FU, FD, 0.5, 120.0)[0]
+    # Points near the scan's own returns (some within ε, some not) seen from a moved frame.
+    a = rng.uniform(-0.2, 0.2)
+    T = np.eye(4)
+    T[:3, :3] = [[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = rng.normal(size=3) * 0.5
+    pts = (ref.apply(np.linalg.inv(T), scan[:20000]) + rng.normal(size=(20000, 3)) * 0.1).astype(np.float32)
+    counts = count_visible_columns(pts, T, D, FU, FD, 1.0)
+    np.testing.assert_array_equal(counts, ref.visible_columns(pts, T, D, FU, FD, 1.0))
+    mask = visible_mask(pts, T, D, FU, FD, 1.0)
+    assert mask.sum() == counts.sum() and 0.05 < mask.mean() < 0.95
+    # A strided view (columns of an (N, 4) scan) gives the same answer as a contiguous copy.
+    wide = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
+    np.testing.assert_array_equal(count_visible_columns(wide[:, :3], T, D, FU, FD, 1.0), counts)
+
+
 def test_transform_points_matches_numpy():
     pts = random_cloud(1000, 2)
     a = 0.3
@@ -208,14 +239,10 @@ def test_depth_test_closed_form():
     np.testing.assert_array_equal(vis, ref.not_hidden(uv[:, 0], uv[:, 1], z, depth, 0.5, 2))
 
 
-@pytest.mark.parametrize("window", [-1, 0, 2])
-def test_correspondence_kernel_matches_reference(window):
-    calib = ref.kitti_like_calib()
-    boxes = ref.street_scene(1)
-    T_W_L1 = np.eye(4)
-    T_W_L1[:3, 3] = [0, 0, 1.73]
-    T_W_L2 = T_W_L1.copy()
-    T_W_L2[:3, 3] += [2.0, 0.7, 0.0]
+def _street_pair(calib, window_scene_seed=1):
+    boxes = ref.street_scene(window_scene_seed)
+    T_W_L1 = ref.lidar_pose()
+    T_W_L2 = ref.lidar_pose(2.0, 0.7)
     s1 = ref.raycast_scan(T_W_L1, boxes, azimuths=1000, seed=1)
     s2 = ref.raycast_scan(T_W_L2, boxes, azimuths=1000, seed=2)
     box = crop_box(376, 1241, 120, 600)
@@ -223,11 +250,43 @@ def test_correspondence_kernel_matches_reference(window):
     _, _, depth1 = camera_fov_points(s1[:, :3].copy(), calib.T_C2_L, Kn, 120, 600, 0.5, 120.0)
     D2, X2, _ = range_projection(s2[:, :3].copy(), H, W, FU, FD, 0.5, 120.0)
     T_C1_L2 = calib.T_C2_L @ np.linalg.inv(T_W_L1) @ T_W_L2
+    return D2, X2, T_C1_L2, Kn, depth1
+
+
+@pytest.mark.parametrize("window", [-1, 0, 2])
+def test_correspondence_kernel_matches_reference(window):
+    D2, X2, T_C1_L2, Kn, depth1 = _street_pair(ref.kitti_like_calib())
     uv, rc = correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window)
     euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window)
     np.testing.assert_array_equal(rc, erc)
     np.testing.assert_allclose(uv, euv, atol=1e-4)
     assert len(rc) > 500
+    for cap, seed in ((100, 0), (100, 2 ** 63 + 7), (len(rc) - 1, 3), (10 ** 6, 4)):
+        suv, src = sample_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed_state(seed))
+        euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed)
+        np.testing.assert_array_equal(src, erc)
+        np.testing.assert_allclose(suv, euv, atol=1e-4)
+        assert len(src) == min(cap, len(rc))
+
+
+def test_sampled_correspondences_are_a_uniform_draw_of_the_visible_ones():
+    D2, X2, T_C1_L2, Kn, depth1 = _street_pair(ref.kitti_like_calib())
+    uv, rc = correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2)
+    key_all = rc[:, 0] * W + rc[:, 1]
+    bins = np.array_split(np.arange(len(rc)), 8)  # 8 groups of visible points, in range-pixel order
+    counts = np.zeros(8)
+    cap, draws = 60, 300
+    for seed in range(draws):
+        _, src = sample_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2, cap, seed_state(seed))
+        key = src[:, 0] * W + src[:, 1]
+        assert len(key) == cap and np.all(np.diff(key) > 0)  # no repeats, in order
+        pos = np.searchsorted(key_all, key)
+        assert np.array_equal(key_all[pos], key)  # only visible correspondences
+        for b, idx in enumerate(bins):
+            counts[b] += np.isin(pos, idx).sum()
+    expected = np.array([len(b) for b in bins]) * cap * draws / len(rc)
+    # Each group gets its share: ~2250 draws a group, binomial sd ~45, so 10 % is > 4 sd.
+    np.testing.assert_allclose(counts, expected, rtol=0.1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -66,6 +66,16 @@ def test_compute_frame_matches_reference(calib, street):
     assert f.cam_points.dtype == np.float32 and f.cam_depth.dtype == np.float32 and f.K_net.dtype == np.float64
 
 
+def test_compute_frame_without_network_image_has_the_same_geometry(calib, street):
+    scan = ref.raycast_scan(ref.lidar_pose(), street, azimuths=600, seed=4)
+    a = compute_frame(scan, blank_image(4), calib, CFG)
+    b = compute_frame(scan, blank_image(4), calib, CFG, network_image=False)
+    assert b.image is None
+    for name in ("range", "range_xyz", "K_net", "cam_points", "cam_depth"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.crop_box == b.crop_box and a.camera_points == b.camera_points
+
+
 def test_compute_frame_rejects_bad_shapes(calib):
     with pytest.raises(ValueError, match="scan"):
         compute_frame(np.zeros((10, 2), np.float32), blank_image(), calib, CFG)
@@ -98,6 +108,8 @@ def test_pair_labels_match_the_per_pair_reference(calib, street, dx, dy, yaw):
     assert got.corr_image_uv.dtype == np.float32 and got.corr_range_rc.dtype == np.int32
     assert 0 < got.visible_columns.sum() <= f1.camera_points
     assert len(got.corr_range_rc) <= 700
+    if (dx, dy) == (2.0, 0.5):
+        assert len(got.corr_range_rc) == 700  # the cap (and so the seeded draw) is exercised
 
 
 def test_correspondence_cap_is_seeded_and_keeps_range_pixel_order(calib, street):
@@ -161,11 +173,11 @@ def test_view_facing_the_camera_at_t2_equal_t1_has_S_near_1(calib, street):
 
 def test_similarity_falls_with_distance(calib, street):
     T1 = ref.lidar_pose()
-    _, f1 = frame_at(calib, street, T1, 1)
+    _, f1 = frame_at(calib, street, T1, 1, azimuths=1200)
     best = []
     for back in (0.0, 3.0, 10.0, 25.0, 50.0):
         T2 = ref.lidar_pose(-back)
-        _, f2 = frame_at(calib, street, T2, 10 + int(back))
+        _, f2 = frame_at(calib, street, T2, 10 + int(back), azimuths=1200)
         p = pair_labels(f1, f2, camera_pose(calib, T1), camera_pose(calib, T2), calib, CFG, False, 0)
         best.append(S_of(p, f1).max())
     assert all(a > b for a, b in zip(best, best[1:])), best
@@ -295,6 +307,26 @@ def test_correspondences_hidden_behind_a_nearer_surface_are_removed(calib):
     assert is_kept[clear].mean() > 0.99
     # The pillar's own points and the ground in front of it are visible from both.
     assert is_kept[~on_wall & (p_W[:, 2] > 0.2)].mean() > 0.95
+
+
+def test_real_scan_paired_with_itself(kitti_raw_drive):
+    from kitti_xmodal.readers import load_raw_calib, read_image_file, read_scan_file
+    calib = load_raw_calib(kitti_raw_drive)
+    scan = read_scan_file(kitti_raw_drive / "velodyne_points" / "data" / "0000000003.bin")
+    image = read_image_file(kitti_raw_drive / "image_02" / "data" / "0000000003.png")
+    f = compute_frame(scan, image, calib, CFG)
+    P = np.eye(4)
+    big = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10 ** 6))
+    p = pair_labels(f, f, P, P, calib, big, True, 0)
+    S = S_of(p, f)
+    # S near 1 in the view facing the camera (below 1 only where a camera point lost its range
+    # pixel to a return more than ε nearer: depth edges inside one 0.4° x 0.58° pixel).
+    assert int(np.argmax(S)) == 35 and S[35] > 0.85
+    # Paired with itself, the camera sees what the LiDAR saw (up to the 27 cm between them):
+    # the depth test keeps nearly every correspondence.
+    off = dataclasses.replace(big, pair=dataclasses.replace(big.pair, occlusion_window=-1))
+    everything = pair_labels(f, f, P, P, calib, off, True, 0)
+    assert len(p.corr_range_rc) > 0.97 * len(everything.corr_range_rc) > 3000
 
 
 # ---------------------------------------------------------------------------------------------

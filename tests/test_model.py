@@ -73,6 +73,8 @@ def test_encoder_shapes_and_unit_norms():
         torch.testing.assert_close(t.norm(dim=dim), torch.ones_like(t.norm(dim=dim)))
     # Views at stride 10 include those at stride 30 (view 3j at stride 10 starts where view j does at 30).
     torch.testing.assert_close(out_r["views"][:, ::3], out_r30["views"], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="columns wide"):
+        model.encode_range(rng[..., :300], 200, 30)
 
 
 def _batch(cfg, b, n_s, seed):

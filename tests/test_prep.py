@@ -188,6 +188,14 @@ def test_interrupted_run_resumes_to_the_same_store(serial_store, small_root, tmp
     g = open_store(out, require_complete=False)["00"].group
     mask = schema.DONE_FRAMES if phase == "write_frame_block" else schema.DONE_PAIRS
     assert int(np.asarray(g[mask][:]).sum()) == calls
+    from typer.testing import CliRunner
+
+    from cli import info as info_cli
+
+    res = CliRunner().invoke(info_cli.app, [str(out)])
+    label = "frame blocks" if phase == "write_frame_block" else "pair blocks"
+    assert res.exit_code == 1 and "incomplete" in res.output
+    assert f"{label} {calls}/{g[mask].shape[0]} done" in res.output
     stats: dict = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
     assert stats["state"] == "resume"

@@ -196,3 +196,18 @@ def test_chance_recall_matches_the_hypergeometric_formula():
     db2 = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]] + [[20.0 * i, 0, 0] for i in range(1, 8)])
     r2 = chance_recall(db2[:1], db2, np.array([0]), np.arange(10), max_n=3)
     np.testing.assert_allclose(r2["curve"][:2], [2 / 9, 1 - (7 / 9) * (6 / 8)])
+
+
+def test_positive_counts_equal_brute_force_with_duplicated_and_missing_frame_ids():
+    from kitti_xmodal.eval.recall import _positive_counts
+
+    rng = np.random.default_rng(2)
+    db = rng.uniform(0, 60, (300, 3)) * [1, 1, 0]
+    q = rng.uniform(0, 60, (80, 3)) * [1, 1, 0]
+    dfid = rng.integers(0, 200, 300)  # some ids repeat (two clouds of one frame), some absent
+    qfid = rng.integers(0, 200, 80)
+    p, c = _positive_counts(q, db, 10.0, qfid, dfid)
+    d = np.linalg.norm(q[:, None] - db[None], axis=-1)
+    adm = qfid[:, None] != dfid[None]
+    assert np.array_equal(p, ((d <= 10.0) & adm).sum(1))
+    assert np.array_equal(c, adm.sum(1))

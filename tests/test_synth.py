@@ -290,7 +290,7 @@ def test_determinism_byte_identical(tmp_path):
                 for p in sorted(root.rglob("*")) if p.is_file()}
 
     r1 = generate(tmp_path / "a", seq="03", frames=4, seed=11, progress=False)
-    r2 = generate(tmp_path / "b", seq="03", frames=4, seed=11, progress=False)
+    r2 = generate(tmp_path / "b", seq="03", frames=4, seed=11, progress=False, workers=2)  # processes too
     r3 = generate(tmp_path / "c", seq="03", frames=4, seed=12, progress=False)
     d1, d2, d3 = digest(r1), digest(r2), digest(r3)
     assert len(d1) == 4 * 2 + 3 and d1 == d2
@@ -331,6 +331,11 @@ def test_trajectory_is_followed_and_town_avoids_the_path(tmp_path):
         probe = np.concatenate([T_S_C0[:, :3, 3] + [0, 0, dz] for dz in (-1.2, -0.6, 0.0)]).astype(np.float32)
         assert rc.compute_distance(o3c.Tensor(probe)).numpy().min() > 1.5
     assert (sc.kinds == FACADE).sum() >= 4  # a town was built along it
+
+
+def test_calib_is_byte_identical_to_kitti00(synth_root, kitti_odometry):
+    ours = (synth_root / "sequences" / "00" / "calib.txt").read_bytes()
+    assert ours == (kitti_odometry / "sequences" / "00" / "calib.txt").read_bytes()
 
 
 def test_kitti00_trajectory_builds_a_town(kitti_odometry, tmp_path):

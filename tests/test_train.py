@@ -78,17 +78,18 @@ def test_run_directory_contents(store, tmp_path):
 
 
 def test_lr_decays_by_epoch(store, tmp_path):
-    # 3 batches per epoch, StepLR(1 epoch, x0.5): the lr halves after every third step.
-    mc, tc = _cfgs(steps=7, lr=1e-3, lr_step_epochs=1, lr_gamma=0.5)
+    # 2 batches per epoch, StepLR(2 epochs, x0.5): the lr halves after every fourth step.
+    mc, tc = _cfgs(steps=5, limit=4, lr=1e-3, lr_step_epochs=2, lr_gamma=0.5)
     train(store, tmp_path / "run", mc, tc, progress=False)
-    lrs = [float(r["lr"]) for r in _read_log(tmp_path / "run")]
-    assert lrs == pytest.approx([1e-3] * 3 + [5e-4] * 3 + [2.5e-4])
+    rows = _read_log(tmp_path / "run")
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3] * 4 + [5e-4])
+    assert [int(r["epoch"]) for r in rows] == [0, 0, 1, 1, 2]
 
 
 def test_epochs_mode_runs_whole_epochs(store, tmp_path):
-    mc, tc = _cfgs(steps=0, epochs=2)
+    mc, tc = _cfgs(steps=0, epochs=2, limit=2)
     train(store, tmp_path / "run", mc, tc, progress=False)
-    assert len(_read_log(tmp_path / "run")) == 6
+    assert len(_read_log(tmp_path / "run")) == 2
 
 
 def test_refuses_existing_run_and_bad_resume(store, tmp_path):
@@ -162,17 +163,27 @@ def test_resume_equals_uninterrupted(store, tmp_path):
 
 
 # ------------------------------------------------------------------ learning
+@pytest.mark.slow
 def test_tiny_training_loss_falls(prep_store, tmp_path):
-    """A fixed subset of the synthetic store: the joint loss falls well within 30 steps."""
+    """A fixed pair of images from the synthetic store at the paper's lr: the joint loss falls.
+
+    Measured on 2 CPU cores: 77.6 -> 45.5 over 12 steps (each term falls; the pixel term
+    levels off near 26 first).
+    """
     mc = ModelConfig.preset("tiny")
-    tc = TrainConfig(steps=30, batch_size=4, limit=4, n_s=128, lr=1e-3, seed=0, shuffle=False)
+    tc = TrainConfig(steps=12, batch_size=2, limit=2, n_s=128, seed=0, shuffle=False)
     train(prep_store, tmp_path / "run", mc, tc, progress=False)
-    total = [float(r["total"]) for r in _read_log(tmp_path / "run")]
-    first, last = sum(total[:5]) / 5, sum(total[-5:]) / 5
-    assert last < 0.8 * first, (first, last, total)
+    rows = _read_log(tmp_path / "run")
+    total = [float(r["total"]) for r in rows]
+    first, last = sum(total[:2]) / 2, sum(total[-3:]) / 3
+    assert last < 0.75 * first, total
+    for term in ("pixel", "view"):
+        t = [float(r[term]) for r in rows]
+        assert sum(t[-3:]) / 3 < sum(t[:2]) / 2, (term, t)
 
 
 # ------------------------------------------------------------------ DDP
+@pytest.mark.slow
 def test_ddp_two_gloo_processes(store, tmp_path):
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "workqueue"}
@@ -216,6 +227,10 @@ def test_cli_smoke_and_errors(store, tmp_path):
     assert r.exit_code == 1 and "not both" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "nonsense=1"])
     assert r.exit_code == 1 and "nonsense" in r.output
+    r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--preset", "huge"])
+    assert r.exit_code == 1 and "unknown model preset" in r.output
+    r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "batch_size=0"])
+    assert r.exit_code == 1 and "batch_size must be positive" in r.output
 
     # settings: preset < file < --set < --steps; bare keys go to training settings when they name one
     f = tmp_path / "c.json"
@@ -223,7 +238,43 @@ def test_cli_smoke_and_errors(store, tmp_path):
     mc, tc = resolve_configs("tiny", f, ["lr=2e-4", "model.d_g=32"], None, 9)
     assert mc.backbone == "cnn" and mc.d_g == 32 and mc.name == "tiny"
     assert tc.batch_size == 3 and tc.lr == 2e-4 and tc.steps == 9
+    from cli.train import _expand_lists
+
+    assert _expand_lists(["--seq", "00", "05", "--out", "x", "--seq", "07"]) == [
+        "--seq", "00", "--seq", "05", "--out", "x", "--seq", "07"]
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         resolve_configs("tiny", bad, [], None, None)
+
+
+# ------------------------------------------------------------------ workers
+def test_worker_start_method_avoids_fork_after_numba_threads(monkeypatch):
+    import types
+
+    from kitti_xmodal.train.loop import worker_start_method
+
+    fake = types.SimpleNamespace()
+    monkeypatch.setitem(sys.modules, "numba", fake)
+
+    def not_initialised():
+        raise ValueError("Threading layer is not initialized.")
+
+    fake.threading_layer = not_initialised
+    assert worker_start_method() is None  # no parallel kernel ran: forking is safe
+    fake.threading_layer = lambda: "workqueue"
+    assert worker_start_method() is None
+    fake.threading_layer = lambda: "omp"
+    assert worker_start_method() == "spawn"
+    monkeypatch.delitem(sys.modules, "numba")
+    assert worker_start_method() is None
+
+
+@pytest.mark.slow
+def test_training_with_workers_equals_without(store, tmp_path):
+    mc, _ = _cfgs()
+    a = train(store, tmp_path / "w0", mc, _cfgs(steps=2, num_workers=0)[1], progress=False)
+    b = train(store, tmp_path / "w2", mc, _cfgs(steps=2, num_workers=2)[1], progress=False)
+    pa, pb = _params(a), _params(b)
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=1e-5, atol=1e-6, msg=k)

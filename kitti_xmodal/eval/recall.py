@@ -104,25 +104,44 @@ def rank_clouds(
     return order.astype(np.int64), top
 
 
+def _positive_counts(query_pos, db_pos, threshold, query_frame_id=None, db_frame_id=None):
+    """(p, c): per query, admissible clouds within ``threshold`` (inclusive) and admissible clouds in all.
+
+    A KD-tree keeps this O((Q + D) log D) in time and O(Q + D) in memory, so it scales with the
+    chunked search rather than needing a Q x D distance matrix.
+    """
+    from scipy.spatial import cKDTree
+
+    qp = np.asarray(query_pos, dtype=np.float64)
+    dp = np.asarray(db_pos, dtype=np.float64)
+    if len(dp) == 0:
+        return np.zeros(len(qp), np.int64), np.zeros(len(qp), np.int64)
+    # A hair above the threshold so that "within" is inclusive, as in recall_from_ranking.
+    p = np.asarray(cKDTree(dp).query_ball_point(qp, threshold * (1 + 1e-12), return_length=True), dtype=np.int64)
+    c = np.full(len(qp), len(dp), dtype=np.int64)
+    if query_frame_id is not None and db_frame_id is not None:
+        qf, df = np.asarray(query_frame_id), np.asarray(db_frame_id)
+        order = np.argsort(df, kind="stable")
+        sorted_df = df[order]
+        lo = np.searchsorted(sorted_df, qf, side="left")
+        hi = np.searchsorted(sorted_df, qf, side="right")
+        for i in np.flatnonzero(hi > lo):  # queries whose own frame is in the database
+            own = order[lo[i]:hi[i]]
+            c[i] -= len(own)
+            p[i] -= int((((dp[own] - qp[i]) ** 2).sum(-1) <= threshold * threshold).sum())
+    return p, c
+
+
 def positives_within(
     query_pos: np.ndarray,
     db_pos: np.ndarray,
     threshold: float,
     query_frame_id: np.ndarray | None = None,
     db_frame_id: np.ndarray | None = None,
-    chunk: int = 4096,
 ) -> np.ndarray:
     """(Q,) bool: does the query have at least one admissible cloud within ``threshold`` metres?"""
-    qp = np.asarray(query_pos, dtype=np.float64)
-    dp = np.asarray(db_pos, dtype=np.float64)
-    out = np.zeros(len(qp), dtype=bool)
-    for s0 in range(0, len(qp), chunk):
-        d2 = ((qp[s0:s0 + chunk, None, :] - dp[None, :, :]) ** 2).sum(-1)
-        near = d2 <= threshold * threshold
-        if query_frame_id is not None:
-            near &= ~_exclusion_mask(np.asarray(query_frame_id)[s0:s0 + chunk], db_frame_id)
-        out[s0:s0 + chunk] = near.any(axis=1)
-    return out
+    p, _ = _positive_counts(query_pos, db_pos, threshold, query_frame_id, db_frame_id)
+    return p > 0
 
 
 def recall_from_ranking(
@@ -231,7 +250,6 @@ def chance_recall(
     db_frame_id: np.ndarray,
     max_n: int = 50,
     threshold: float = 10.0,
-    chunk: int = 2048,
 ) -> dict:
     """Expected Recall@N (N = 1..max_n) of a uniformly random ranking: the floor any model must beat.
 
@@ -240,16 +258,9 @@ def chance_recall(
     revisits this floor is high (every neighbour within 10 m counts), which is why a number
     without it is hard to read. Queries without positives are left out, as in the metric.
     """
-    qp = np.asarray(query_pos, dtype=np.float64)
     dp = np.asarray(db_pos, dtype=np.float64)
-    qf, df = np.asarray(query_frame_id), np.asarray(db_frame_id)
-    p = np.zeros(len(qp))
-    c = np.zeros(len(qp))
-    for s0 in range(0, len(qp), chunk):
-        near = ((qp[s0:s0 + chunk, None, :] - dp[None]) ** 2).sum(-1) <= threshold * threshold
-        admissible = ~_exclusion_mask(qf[s0:s0 + chunk], df)
-        p[s0:s0 + chunk] = (near & admissible).sum(1)
-        c[s0:s0 + chunk] = admissible.sum(1)
+    p, c = _positive_counts(query_pos, dp, threshold, query_frame_id, db_frame_id)
+    p, c = p.astype(np.float64), c.astype(np.float64)
     keep = p > 0
     p, c = p[keep], c[keep]
     max_n = int(min(max_n, c.min())) if len(c) else 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from contextlib import nullcontext
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -28,6 +29,8 @@ __all__ = [
     "encode_images",
     "encode_clouds",
     "view_roll_change",
+    "random_yaw_angles",
+    "RotatedScans",
 ]
 
 
@@ -298,3 +301,52 @@ def view_roll_change(
     else:
         out["unrelated"] = None
     return out
+
+
+def random_yaw_angles(n: int, seed: int) -> np.ndarray:
+    """(n,) seeded yaws in [0, 2π) for the re-projection variant of the random-yaw test."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A4]))
+    return rng.uniform(0.0, 2.0 * np.pi, size=n)
+
+
+class RotatedScans:
+    """Range images of raw scans rotated about the LiDAR z axis by any yaw, projected on demand.
+
+    Array-like over rows (``shape``, slices), so it drops into :func:`encode_clouds` in place of
+    the store's ``range`` array. Unlike a column roll this also covers yaws between column
+    multiples, where the projection re-bins points, as it would for a real rotated scan. It needs
+    the KITTI-layout folder the store was prepared from; the projection settings come from the
+    store (``PrepConfig.range``), so an unrotated scan reproduces the stored range image.
+    """
+
+    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg):
+        from ..errors import InputError
+
+        self.dir = Path(root) / "sequences" / str(seq) / "velodyne"
+        if not self.dir.is_dir():
+            raise InputError(self.dir, "velodyne folder is missing (--root must be the KITTI-layout folder the "
+                                       "store was prepared from)")
+        self.frame_ids = np.asarray(frame_ids)
+        self.yaws = np.asarray(yaws, dtype=np.float64)
+        self.cfg = range_cfg
+        self.shape = (len(self.frame_ids), int(range_cfg.height), int(range_cfg.width))
+
+    def __len__(self):
+        return self.shape[0]
+
+    def _one(self, i: int) -> np.ndarray:
+        from ..geometry.spherical import range_projection
+        from ..readers.kitti import read_scan_file
+
+        pts = read_scan_file(self.dir / f"{int(self.frame_ids[i]):06d}.bin", check_coverage=False)
+        c, s = np.cos(self.yaws[i]), np.sin(self.yaws[i])
+        xyz = pts[:, :3].astype(np.float64) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+        c_ = self.cfg
+        rng, _, _ = range_projection(xyz, c_.height, c_.width, c_.fov_up_deg, c_.fov_down_deg, c_.min_range, c_.max_range)
+        return rng
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return np.stack([self._one(k) for k in range(*i.indices(len(self)))]) if len(range(*i.indices(len(self)))) \
+                else np.zeros((0,) + self.shape[1:], np.float32)
+        return self._one(int(i))

@@ -30,7 +30,8 @@ import numpy as np
 from ..errors import InputError, StoreError, XmodalError
 from . import report
 from .recall import chance_recall, one_percent_n, recall_from_ranking
-from .retrieve import encode_clouds, encode_images, random_yaw_shifts, search, view_roll_change
+from .retrieve import (RotatedScans, encode_clouds, encode_images, random_yaw_angles, random_yaw_shifts, search,
+                       view_roll_change)
 
 __all__ = ["evaluate", "CheckpointMismatchError", "UNTRAINED_PREFIX", "load_model", "LoadedModel", "check_compatible"]
 
@@ -74,11 +75,27 @@ def _cfg_dict(cfg) -> dict:
     return dict(cfg)
 
 
+def _split_label(spec_s: str) -> tuple[str | None, str]:
+    """``LABEL=PATH`` names a checkpoint in the tables; a bare path is named after its run directory."""
+    head, sep, tail = spec_s.partition("=")
+    if sep and head and "/" not in head and not head.startswith(UNTRAINED_PREFIX.rstrip(":")):
+        return head, tail
+    return None, spec_s
+
+
 def load_model(spec: str | Path, seed: int = 0, device: str = "cpu") -> LoadedModel:
-    """A checkpoint path, or ``untrained:<preset>`` for seeded random weights (chance level)."""
+    """A checkpoint path (optionally ``LABEL=PATH``), or ``untrained:<preset>`` for seeded random
+    weights (the chance level of the architecture)."""
+    label, spec_s = _split_label(str(spec))
+    lm = _load_model(spec_s, seed, device)
+    if label:
+        lm.label = label
+    return lm
+
+
+def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
     import torch
 
-    spec_s = str(spec)
     if spec_s.startswith(UNTRAINED_PREFIX):
         from ..model import ModelConfig, build_model
 
@@ -217,6 +234,7 @@ def evaluate(
     examples: int = 4,
     roll_ks: Sequence[int] = (1, 5),
     roll_clouds: int = 16,
+    root: str | Path | None = None,
 ) -> dict:
     """Evaluate checkpoints on sequences of a store; writes results.json, results.md and plots in ``out_dir``.
 
@@ -229,6 +247,9 @@ def evaluate(
         random_yaw / seed: also evaluate with database clouds rotated by seeded random yaws.
         batch: images / clouds per forward pass.
         threshold: success radius, metres.
+        root: with ``random_yaw``, the KITTI-layout folder the store was prepared from: rotate
+            the raw scans by continuous random yaws and project them again, instead of rolling the
+            stored range images by whole columns (exact only for column-multiple yaws).
 
     Returns: the dict written to ``results.json``.
     """
@@ -318,15 +339,20 @@ def evaluate(
                                      out / f"examples-{s}-{lm.label}.png", top=3, frame_ids=fid)
                 entry["examples_png"] = f"examples-{s}-{lm.label}.png"
             if random_yaw:
-                shifts = random_yaw_shifts(len(rows), width, seed)
-                y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": seed},
-                                       lambda: encode_clouds(lm.model, ranges, vw, vs, batch, dev, shifts=shifts,
+                if root is None:
+                    shifts, yaw_src, method = random_yaw_shifts(len(rows), width, seed), ranges, "column roll"
+                else:
+                    shifts, method = None, "re-projection"
+                    yaw_src = RotatedScans(root, s, fid, random_yaw_angles(len(rows), seed), ss.config.range)
+                y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": seed,
+                                               "method": method, "root": None if root is None else str(root)},
+                                       lambda: encode_clouds(lm.model, yaw_src, vw, vs, batch, dev, shifts=shifts,
                                                              progress=progress, size=rng_size,
                                                              description=f"{s} {lm.label}: rotated clouds"))
                 yi, _ = search(q_desc, y_desc, k, fid, fid)
                 ry = recall_from_ranking(yi, q_pos, db_pos, ns=ns, threshold=threshold,
                                          query_frame_id=fid, db_frame_id=fid, db_size=len(rows))
-                entry["random_yaw"] = _summary(ry)
+                entry["random_yaw"] = {**_summary(ry), "method": method}
                 sample = np.sort(np.random.default_rng(seed + 1).choice(len(rows), min(roll_clouds, len(rows)), replace=False))
                 if width // vs > 1:
                     entry["roll_change"] = view_roll_change(

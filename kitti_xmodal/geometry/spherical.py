@@ -13,11 +13,12 @@ yaw rotation of the scan by k·360°/W shifts the columns circularly by k. Row 0
 (fov_up). Where several points fall into one pixel the nearest wins (ties: the lower point index).
 
 Speed: atan2 and asin dominate the cost of a projection (about 40 ns a point together), and
-the visibility test runs this projection on ~25k points for each of ~400k pairs. The kernels
-therefore evaluate both angles with a polynomial (error below 1e-8 rad, i.e. below 1e-5 px) and
-call the exact libm functions only for the rare points whose pixel coordinate lies within
-`_GUARD_PX` of a pixel boundary. The pixel returned is therefore the one the exact formula above
-gives (bit for bit in the formula's float64 evaluation), at roughly a third of the cost.
+the visibility test runs this projection on the ~15k camera points of a frame for each of ~400k
+pairs. The kernels therefore evaluate both angles with a vectorised polynomial (error below
+1e-8 rad, i.e. below 1e-5 px) and call the exact libm functions only for the points whose pixel
+coordinate lies within `_GUARD_PX` of a pixel boundary (0.4 % of them). The pixel returned is
+therefore the one the formula above gives when evaluated in float64 with libm, at about a third
+of the cost of evaluating it so for every point.
 """
 from __future__ import annotations
 
@@ -102,9 +103,10 @@ BLOCK = 512
 
 
 @njit(cache=True, error_model="numpy")
-def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, cv, rv, r):
+def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact):
     # A loop of its own, over plain 1-D arrays and without branches, so LLVM vectorises it
-    # (AVX2: 4 points at a time); the exceptional cases are settled afterwards in `project_block`.
+    # (AVX2: 4 points at a time). Points within the guard band of a pixel boundary are flagged
+    # and redone exactly by `project_block`.
     cs = width / (2.0 * math.pi)
     rs = height / (fov_up - fov_down)
     for k in range(n):
@@ -113,43 +115,55 @@ def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, cv, rv, r):
         z = Z[k]
         rxy2 = x * x + y * y
         r[k] = math.sqrt(rxy2 + z * z)
-        cv[k] = 0.5 * width - atan2_fast(y, x) * cs
-        rv[k] = height - (atan2_fast(z, math.sqrt(rxy2)) - fov_down) * rs
+        c = 0.5 * width - atan2_fast(y, x) * cs
+        v = height - (atan2_fast(z, math.sqrt(rxy2)) - fov_down) * rs
+        fc = math.floor(c)
+        fv = math.floor(v)
+        ec = c - fc
+        ev = v - fv
+        exact[k] = (ec < _GUARD_PX) | (ec > 1.0 - _GUARD_PX) | (ev < _GUARD_PX) | (ev > 1.0 - _GUARD_PX)
+        cols[k] = int(min(max(fc, 0.0), width - 1.0))
+        rows[k] = int(min(max(fv, 0.0), height - 1.0))
 
 
 @njit(cache=True)
-def project_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, cv, rv):
+def project_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact):
     """Pixels of the first n points of the float64 blocks X, Y, Z (LiDAR frame, metres).
 
-    fov_up/fov_down in radians. Writes rows/cols (int64, clipped; -1 where r = 0) and r
-    (range, metres); cv/rv are scratch blocks of the same size.
+    fov_up/fov_down in radians. Writes rows/cols (int64, clipped; -1 where r is 0 or not
+    finite) and r (range, metres); ``exact`` (bool) is a scratch block of the same size.
     """
-    _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, cv, rv, r)
+    _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact)
     for k in range(n):
-        if not r[k] > 0.0:
+        # NaN/inf coordinates would give an undefined pixel index: mark them as no pixel.
+        if not (r[k] > 0.0 and r[k] < np.inf):
             rows[k] = -1
             cols[k] = -1
-            continue
-        c = cv[k]
-        if _near_integer(c):
-            c = _exact_col(X[k], Y[k], width)
-        v = rv[k]
-        if _near_integer(v):
-            v = _exact_row(Z[k], r[k], height, fov_up, fov_down)
-        cols[k] = min(max(int(math.floor(c)), 0), width - 1)
-        rows[k] = min(max(int(math.floor(v)), 0), height - 1)
+        elif exact[k]:
+            row, col = spherical_pixel(X[k], Y[k], Z[k], r[k], height, width, fov_up, fov_down)
+            rows[k] = row
+            cols[k] = col
 
 
-@njit(cache=True, inline="always")
-def load_block(points, T, s0, n, X, Y, Z):
-    """X, Y, Z[:n] = T · points[s0:s0 + n] in float64 (T (4, 4) float64; points (N, 3))."""
+@njit(cache=True, error_model="numpy")
+def load_block(flat, T, s0, n, X, Y, Z):
+    """X, Y, Z[:n] = T · points[s0:s0 + n] in float64.
+
+    flat: the (N, 3) points as one C-contiguous 1-D array (``np.ascontiguousarray(p).reshape(-1)``):
+    the constant stride of 3 lets the loop vectorise; T: (4, 4) float64.
+    """
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    base = 3 * s0
     for k in range(n):
-        x = float(points[s0 + k, 0])
-        y = float(points[s0 + k, 1])
-        z = float(points[s0 + k, 2])
-        X[k] = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
-        Y[k] = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
-        Z[k] = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        j = base + 3 * k
+        x = float(flat[j])
+        y = float(flat[j + 1])
+        z = float(flat[j + 2])
+        X[k] = t00 * x + t01 * y + t02 * z + t03
+        Y[k] = t10 * x + t11 * y + t12 * z + t13
+        Z[k] = t20 * x + t21 * y + t22 * z + t23
 
 
 @njit(cache=True)
@@ -157,8 +171,8 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
     """Pixel of every point.
 
     xyz: (N, 3) float32/float64, LiDAR frame, metres.
-    Returns rows (N,) int32, cols (N,) int32, r (N,) float64 metres; points with r = 0 get
-    row = col = -1.
+    Returns rows (N,) int32, cols (N,) int32, r (N,) float64 metres; points with r = 0 (or
+    not finite) get row = col = -1.
     """
     n = xyz.shape[0]
     rows = np.empty(n, np.int32)
@@ -167,18 +181,18 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
     eye = np.eye(4)
+    flat = np.ascontiguousarray(xyz[:, :3]).reshape(-1)
     X = np.empty(BLOCK)
     Y = np.empty(BLOCK)
     Z = np.empty(BLOCK)
-    cv = np.empty(BLOCK)
-    rv = np.empty(BLOCK)
     rb = np.empty(BLOCK)
+    exact = np.empty(BLOCK, np.bool_)
     rowb = np.empty(BLOCK, np.int64)
     colb = np.empty(BLOCK, np.int64)
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(xyz, eye, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, cv, rv)
+        load_block(flat, eye, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, exact)
         for k in range(m):
             rows[s0 + k] = rowb[k]
             cols[s0 + k] = colb[k]
@@ -204,19 +218,19 @@ def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float
     best = np.full((height, width), np.inf)
     index = np.full((height, width), -1, np.int32)
     eye = np.eye(4)
+    flat = np.ascontiguousarray(xyz[:, :3]).reshape(-1)
     X = np.empty(BLOCK)
     Y = np.empty(BLOCK)
     Z = np.empty(BLOCK)
-    cv = np.empty(BLOCK)
-    rv = np.empty(BLOCK)
     rb = np.empty(BLOCK)
+    exact = np.empty(BLOCK, np.bool_)
     rowb = np.empty(BLOCK, np.int64)
     colb = np.empty(BLOCK, np.int64)
     n = xyz.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(xyz, eye, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, cv, rv)
+        load_block(flat, eye, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, exact)
         for k in range(m):
             r = rb[k]
             if not (r >= min_range and r <= max_range) or r == 0.0:

@@ -9,7 +9,7 @@ from numba import njit
 
 from ..readers.calib import invert_se3
 
-__all__ = ["invert_se3", "transform_points", "lidar_t2_from_camera_t1", "camera_t1_from_lidar_t2"]
+__all__ = ["invert_se3", "transform_points", "pair_transforms", "lidar_t2_from_camera_t1", "camera_t1_from_lidar_t2"]
 
 
 @njit(cache=True)
@@ -29,11 +29,34 @@ def transform_points(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def _rigid_inverse(T):
+    out = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T[j, i]
+    for i in range(3):
+        out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
+    return out
+
+
+@njit(cache=True)
+def pair_transforms(T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, T_L_C2: np.ndarray):
+    """(T_L2_C1, T_C1_L2) of a pair; one small kernel, because ~400k pairs each need them and
+    NumPy's per-call overhead on 4x4 matrices (~20 µs) would be a tenth of a pair's cost."""
+    T_L2_C1 = T_L_C2 @ _rigid_inverse(T_W_C2_t2) @ T_W_C2_t1
+    return T_L2_C1, _rigid_inverse(T_L2_C1)
+
+
 def lidar_t2_from_camera_t1(T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, T_L_C2: np.ndarray) -> np.ndarray:
     """T_L2_C1 = T_L_C2 · inv(T_W_C2_t2) · T_W_C2_t1 (paper Eq. 7): camera-2 frame at t1 -> LiDAR at t2."""
-    return np.asarray(T_L_C2, np.float64) @ invert_se3(T_W_C2_t2) @ np.asarray(T_W_C2_t1, np.float64)
+    return pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _f64(T_L_C2))[0]
 
 
 def camera_t1_from_lidar_t2(T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, T_L_C2: np.ndarray) -> np.ndarray:
     """T_C1_L2 = inv(T_W_C2_t1) · T_W_C2_t2 · inv(T_L_C2): LiDAR at t2 -> camera-2 frame at t1."""
-    return invert_se3(lidar_t2_from_camera_t1(T_W_C2_t1, T_W_C2_t2, T_L_C2))
+    return pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _f64(T_L_C2))[1]
+
+
+def _f64(T) -> np.ndarray:
+    return np.ascontiguousarray(T, dtype=np.float64)

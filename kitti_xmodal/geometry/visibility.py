@@ -25,16 +25,16 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
     X = np.empty(BLOCK)
     Y = np.empty(BLOCK)
     Z = np.empty(BLOCK)
-    cv = np.empty(BLOCK)
-    rv = np.empty(BLOCK)
     rb = np.empty(BLOCK)
+    exact = np.empty(BLOCK, np.bool_)
     rows = np.empty(BLOCK, np.int64)
     cols = np.empty(BLOCK, np.int64)
+    flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
     n = points.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(points, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, cv, rv)
+        load_block(flat, T, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, exact)
         for k in range(m):
             col = -1
             if rows[k] >= 0:
@@ -70,16 +70,16 @@ def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarra
     X = np.empty(BLOCK)
     Y = np.empty(BLOCK)
     Z = np.empty(BLOCK)
-    cv = np.empty(BLOCK)
-    rv = np.empty(BLOCK)
     rb = np.empty(BLOCK)
+    exact = np.empty(BLOCK, np.bool_)
     rows = np.empty(BLOCK, np.int64)
     cols = np.empty(BLOCK, np.int64)
+    flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
     n = points.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(points, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, cv, rv)
+        load_block(flat, T, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, exact)
         for k in range(m):
             if rows[k] >= 0:
                 d = range_t2[rows[k], cols[k]]

@@ -1,7 +1,30 @@
 """Labels of the store: per frame (`compute_frame`), per pair (`pair_labels`), pair mining and view similarity."""
 from .frame import FrameData, compute_frame
-from .pairs import PairLabels, mine_pairs, pair_labels, subsample
+from .pairs import PairLabels, mine_pairs, pair_labels
 from .views import view_similarity, view_sums
 
-__all__ = ["FrameData", "PairLabels", "compute_frame", "mine_pairs", "pair_labels", "subsample",
-           "view_similarity", "view_sums"]
+__all__ = ["FrameData", "PairLabels", "compute_frame", "mine_pairs", "pair_labels", "view_similarity", "view_sums",
+           "warmup"]
+
+
+def warmup() -> None:
+    """Compile (or load from Numba's on-disk cache) every kernel the labels use, on a toy frame.
+
+    A cold compile takes 15-30 s; call this once in a driver before starting worker processes,
+    so that the workers load the cache instead of compiling side by side. The kernels are
+    serial (no Numba threading), so calling them before a fork is safe.
+    """
+    import numpy as np
+
+    from ..config import PrepConfig
+    from ..readers.calib import Calibration
+
+    K = np.array([[100.0, 0.0, 60.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
+    T_C0_L = np.eye(4)
+    T_C0_L[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    calib = Calibration(P2=np.hstack([K, np.zeros((3, 1))]), T_C0_L=T_C0_L)
+    rng = np.random.default_rng(0)
+    scan = np.concatenate([rng.normal(size=(500, 3)) * 10, np.zeros((500, 1))], 1).astype(np.float32)
+    f = compute_frame(scan, np.zeros((40, 120, 3), np.uint8), calib, PrepConfig())
+    p = pair_labels(f, f, np.eye(4), np.eye(4), calib, PrepConfig(), with_correspondences=True, seed=0)
+    view_similarity(p.visible_columns, f.camera_points, 200, 10)

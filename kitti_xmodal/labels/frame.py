@@ -17,7 +17,7 @@ class FrameData:
 
     range: (H, W) float32 metres, 0 = no return, nearest return per pixel.
     range_xyz: (H, W, 3) float32, LiDAR frame, the point behind each range pixel (0 where none).
-    image: (h, w, 3) uint8 RGB network image (crop, then resize).
+    image: (h, w, 3) uint8 RGB network image (crop, then resize); None if not asked for.
     K_net: (3, 3) float64 camera-2 intrinsics of the network image.
     crop_box: (x0, y0, x1, y1) raw pixels, x1/y1 exclusive.
     cam_points: (M, 3) float32, P'_t in the camera-2 frame: points in front of camera 2 whose
@@ -28,7 +28,7 @@ class FrameData:
 
     range: np.ndarray
     range_xyz: np.ndarray
-    image: np.ndarray
+    image: np.ndarray | None
     K_net: np.ndarray
     crop_box: tuple[int, int, int, int]
     cam_points: np.ndarray
@@ -43,11 +43,14 @@ def _points_of(scan: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(scan[:, :3], dtype=np.float32)
 
 
-def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig) -> FrameData:
+def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig, *,
+                  network_image: bool = True) -> FrameData:
     """Labels of one frame.
 
     scan: (N, 4) float32 [x, y, z, reflectance] (or (N, 3)), LiDAR frame, metres.
     image: (Hr, Wr, 3) uint8 raw RGB image of camera 2.
+    network_image: False skips the crop and resize (``image`` field None): pair labels need
+        only the image's size, and the resize is a quarter of a frame's cost.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -57,7 +60,7 @@ def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: 
     rng, rng_xyz, _ = range_projection(xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
                                        rc.min_range, rc.max_range)
     box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
-    net = crop_and_resize(image, box, ic.height, ic.width)
+    net = crop_and_resize(image, box, ic.height, ic.width) if network_image else None
     K_net = adjust_intrinsics(calib.K, box, ic.height, ic.width)
     cam_points, _, cam_depth = camera_fov_points(xyz, np.ascontiguousarray(calib.T_C2_L), K_net, ic.height,
                                                  ic.width, rc.min_range, rc.max_range)

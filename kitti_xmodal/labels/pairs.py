@@ -7,8 +7,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import PrepConfig
-from ..geometry.correspondences import correspondences
-from ..geometry.transforms import camera_t1_from_lidar_t2, lidar_t2_from_camera_t1
+from ..geometry.correspondences import sample_correspondences, seed_state
+from ..geometry.transforms import pair_transforms
 from ..geometry.visibility import count_visible_columns
 from ..readers.calib import Calibration
 from .frame import FrameData
@@ -28,33 +28,36 @@ class PairLabels:
     corr_range_rc: np.ndarray | None = None
 
 
-def subsample(q: int, cap: int, seed: int) -> np.ndarray | None:
-    """Sorted indices of at most ``cap`` of ``q`` items, drawn without replacement from ``seed``; None = keep all."""
-    if q <= cap:
-        return None
-    rng = np.random.default_rng(seed)
-    return np.sort(rng.choice(q, size=cap, replace=False))
+_calib_cache: list = [None, None]
+
+
+def _T_L_C2(calib: Calibration) -> np.ndarray:
+    # Calibration derives T_L_C2 afresh on every access (a solve and two inverses, ~10 µs);
+    # a pipeline calls pair_labels ~400k times with one calibration, so remember the last one.
+    if _calib_cache[0] is not calib:
+        _calib_cache[0], _calib_cache[1] = calib, np.ascontiguousarray(calib.T_L_C2, dtype=np.float64)
+    return _calib_cache[1]
+
+
+def _f64(T) -> np.ndarray:
+    return np.ascontiguousarray(T, dtype=np.float64)
 
 
 def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, calib: Calibration,
                 cfg: PrepConfig, with_correspondences: bool = False, seed: int = 0) -> PairLabels:
     """Labels of image t1 (frame f1) against cloud t2 (frame f2).
 
-    T_W_C2_t1, T_W_C2_t2: (4, 4) poses of camera 2. ``seed`` fixes which correspondences are kept
-    when there are more than cfg.pair.corr_cap (the pipeline derives it from cfg.seed and the pair).
+    T_W_C2_t1, T_W_C2_t2: (4, 4) poses of camera 2. ``seed`` (any int) fixes which correspondences
+    are kept when more than cfg.pair.corr_cap are visible (the pipeline derives it from cfg.seed
+    and the pair); the draw is described in `kitti_xmodal.geometry.correspondences`.
     """
     rc, pc = cfg.range, cfg.pair
-    T_L_C2 = calib.T_L_C2
-    T_L2_C1 = lidar_t2_from_camera_t1(T_W_C2_t1, T_W_C2_t2, T_L_C2)
+    T_L2_C1, T_C1_L2 = pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _T_L_C2(calib))
     vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon)
     if not with_correspondences:
         return PairLabels(visible_columns=vis)
-    T_C1_L2 = camera_t1_from_lidar_t2(T_W_C2_t1, T_W_C2_t2, T_L_C2)
-    uv, rcs = correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
-                              pc.occlusion_window)
-    keep = subsample(len(uv), pc.corr_cap, seed)
-    if keep is not None:
-        uv, rcs = uv[keep], rcs[keep]
+    uv, rcs = sample_correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
+                                     pc.occlusion_window, pc.corr_cap, seed_state(seed))
     return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
 
 

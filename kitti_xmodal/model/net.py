@@ -57,6 +57,9 @@ class XModalNet(nn.Module):
         scaled to this preset's width; view j covers columns stride·j … stride·j+width-1 mod W,
         n_v = W // stride (scaled).
         """
+        if range_image.shape[-1] != self.cfg.range_size[1]:
+            # The view scaling assumes the preset's width; another width would silently shift every view.
+            raise ValueError(f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}")
         width, stride = self.cfg.view_geometry(view_width, view_stride)
         x = torch.cat([range_image / self.cfg.range_scale, (range_image > 0).to(range_image.dtype)], 1)
         feat = F.normalize(self.range_backbone(x), dim=1)

@@ -7,9 +7,10 @@ The recurrence, per channel d and state n, over tokens t (Mamba Eq. 2a with ZOH 
 The signature follows `mamba_ssm.ops.selective_scan_interface.selective_scan_fn`, so the CUDA
 kernel drops in where it imports. The pure-PyTorch backends never loop over tokens in Python:
 
-- ``"assoc"``: a Hillis-Steele associative scan of the pairs (a, x) -> (a1 a2, a2 x1 + x2), log2(L)
-  vectorised steps, inside an autograd Function whose backward is the same scan run in reverse
-  (dL/dx_t = g_t + a_{t+1} dL/dx_{t+1}), so training stores only a, h and not every level.
+- ``"assoc"``: an associative scan of the pairs (a, x) -> (a1 a2, a2 x1 + x2): Hillis-Steele
+  doubling inside chunks of 64 tokens and recursively across chunks, inside an autograd
+  Function whose backward is the same scan run in reverse (dL/dx_t = g_t + a_{t+1} dL/dx_{t+1}),
+  so training stores only a and h, not every doubling level.
   Only products of decays in (0, 1] are formed, so it cannot overflow the way a log-space
   cumulative sum with exp(-S) can over long sequences.
 - ``"pscan"``: mambapy's Blelloch scan (work-efficient; pads L to a power of two).
@@ -34,8 +35,8 @@ def cuda_scan_available() -> bool:
     return _cuda_selective_scan is not None and torch.cuda.is_available()
 
 
-def _prefix_scan(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """h_t = a_t h_{t-1} + x_t (h_{-1} = 0) along dim -1, by Hillis-Steele doubling. a, x: (..., L)."""
+def _doubling_scan(a: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hillis-Steele doubling along dim -1: (h, prod) with h_t = a_t h_{t-1} + x_t and prod_t = a_0 ⋯ a_t."""
     a, h = a.clone(), x.clone()
     step, length = 1, h.shape[-1]
     while step < length:
@@ -44,7 +45,25 @@ def _prefix_scan(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         h[..., step:] += a[..., step:] * h[..., :-step]
         a[..., step:] = a[..., step:] * a[..., :-step]
         step *= 2
-    return h
+    return h, a
+
+
+def _prefix_scan(a: torch.Tensor, x: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+    """h_t = a_t h_{t-1} + x_t (h_{-1} = 0) along dim -1. a, x: (..., L).
+
+    Two levels: doubling inside chunks of `chunk` tokens (log2(chunk) steps over all chunks at
+    once), the same recursively over the chunks' end states, then one fix-up h += prod · h_in.
+    About half the passes over memory of doubling over the whole sequence.
+    """
+    length = x.shape[-1]
+    if length <= chunk:
+        return _doubling_scan(a, x)[0]
+    pad = -length % chunk  # padding after the end cannot reach earlier tokens
+    a_blk = F.pad(a, (0, pad), value=1.0).unflatten(-1, (-1, chunk))
+    h_blk, prod = _doubling_scan(a_blk, F.pad(x, (0, pad)).unflatten(-1, (-1, chunk)))
+    h_end = _prefix_scan(prod[..., -1], h_blk[..., -1], chunk)  # true state at each chunk's end
+    h_in = F.pad(h_end[..., :-1], (1, 0))  # state entering each chunk
+    return (h_blk + prod * h_in[..., None]).flatten(-2)[..., :length]
 
 
 class _LinearScan(torch.autograd.Function):

@@ -114,8 +114,13 @@ class SS2D(nn.Module):
 
 
 class Mlp(nn.Sequential):
+    """Pointwise MLP on (B, C, H, W), as Linear layers on channels-last (PyTorch's CPU 1x1 conv takes a slow path)."""
+
     def __init__(self, dim, ratio):
-        super().__init__(nn.Conv2d(dim, int(dim * ratio), 1), nn.GELU(), nn.Conv2d(int(dim * ratio), dim, 1))
+        super().__init__(nn.Linear(dim, int(dim * ratio)), nn.GELU(), nn.Linear(int(dim * ratio), dim))
+
+    def forward(self, x):
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
 class VSSBlock(nn.Module):

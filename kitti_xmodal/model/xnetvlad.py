@@ -4,7 +4,8 @@ One module serves a whole map (the image) and the n_v circular views of a 360° 
 image). For views there are two paths that give the same descriptors:
 
 - naive (`views_naive`): crop each view's L columns and run `forward` on every crop;
-- efficient (`views`, Eq. 6): per-column pre-aggregates computed once, each view a windowed sum.
+- efficient (`views`, Eq. 6): residual sums pre-aggregated once per column (per block of
+  gcd(Δ, L, W) columns), each view a windowed difference of their wrapped prefix sums.
 
 Exact equality decides the shape of the conv branch. It mean-pools each column over the height
 first, then runs 1-D convolutions along the width *without padding*: on a crop of L columns they

@@ -459,21 +459,24 @@ def mine(poses: np.ndarray, ok: np.ndarray, cfg: PrepConfig) -> tuple[np.ndarray
 
 
 def _runs(blocks: list[int], workers: int) -> list[list[int]]:
-    """Group consecutive blocks into tasks: one block per task inline; with several workers, a few
-    runs per worker, so consecutive blocks (which share frames) meet the same frame cache."""
-    if not blocks:
-        return []
+    """Group consecutive pair blocks into tasks, largest first ("guided" scheduling).
+
+    A run of consecutive blocks meets one process's frame cache, so only its first block loads
+    its whole working set; shrinking runs towards the end keep the last worker from finishing
+    alone while the others idle. Inline, one block per task (the cache is shared anyway).
+    """
     if workers <= 1:
         return [[b] for b in blocks]
-    size = max(1, math.ceil(len(blocks) / (4 * workers)))
-    runs, cur = [], [blocks[0]]
-    for b in blocks[1:]:
-        if b == cur[-1] + 1 and len(cur) < size:
-            cur.append(b)
-        else:
-            runs.append(cur)
-            cur = [b]
-    runs.append(cur)
+    runs: list[list[int]] = []
+    i = 0
+    while i < len(blocks):
+        size = max(2, (len(blocks) - i) // (2 * workers))
+        run = [blocks[i]]
+        i += 1
+        while i < len(blocks) and len(run) < size and blocks[i] == run[-1] + 1:
+            run.append(blocks[i])
+            i += 1
+        runs.append(run)
     return runs
 
 
@@ -570,7 +573,9 @@ def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress
                 done = writer.done_blocks(groups[sp.name], schema.DONE_FRAMES)
                 todo = [int(b) for b in np.flatnonzero(~done)]
                 bar[sp.name] = bars.add(f"frames {sp.name}", total=len(done), completed=int(done.sum()))
-                for run in _runs(todo, executor.workers):
+                # One frame block per task: frame blocks share nothing, and small tasks end the
+                # phase evenly across workers.
+                for run in [[b] for b in todo]:
                     frame_tasks.append(FrameTask(str(out), sp.name, sp.reader_args, cfg_dict, sp.raw_image_size,
                                                  run, plan.skip_bad))
             for res in executor.map_unordered(run_frame_task, frame_tasks):

@@ -108,12 +108,12 @@ class Appearance:
             sun_dir=tuple(sun),
             sun_color=tuple(sun_strength * np.array([1.0, 0.93 - 0.15 * warm, 0.85 - 0.3 * warm])),
             ambient=tuple(np.array([0.30, 0.33, 0.40]) * (rng.uniform(1.4, 1.8) if overcast else rng.uniform(0.8, 1.1))),
-            exposure=float(rng.uniform(0.75, 1.3)),
-            haze_distance=float(rng.uniform(120, 700)),
+            exposure=float(rng.uniform(0.65, 1.4)),
+            haze_distance=float(rng.uniform(90, 700)),
             haze_color=tuple(haze_c),
             sky_zenith=tuple(np.array([0.55, 0.58, 0.62]) if overcast else np.array([0.2, 0.4, 0.8]) * rng.uniform(0.8, 1.2)),
             sky_horizon=tuple(haze_c),
-            white_balance=tuple(1.0 + rng.uniform(-0.08, 0.08, 3)),
+            white_balance=tuple(1.0 + rng.uniform(-0.12, 0.12, 3)),
             grass=tuple(np.clip(np.array([0.20, 0.32, 0.10]) + rng.uniform(-0.06, 0.08, 3) * [1.5, 0.6, 0.5], 0, 1)),
         )
 
@@ -321,6 +321,17 @@ _lin = (np.arange(65536) / 65535.0) ** 2 * 8.0
 _TONE_LUT = (np.clip(_lin / (1.0 + 0.25 * _lin), 0, 1) ** (1 / 2.2) * 255).astype(np.float32)
 
 
+_NOISE: dict = {}
+
+
+def _noise_table(n: int) -> np.ndarray:
+    """(2n,) float32 Gaussian noise, sigma = 2 grey levels, the same in every process."""
+    if n not in _NOISE:
+        _NOISE.clear()
+        _NOISE[n] = np.random.default_rng(0x5EED).standard_normal(2 * n, dtype=np.float32) * np.float32(2.0)
+    return _NOISE[n]
+
+
 def pixel_rays(K: np.ndarray, width: int = IMAGE_WIDTH, height: int = IMAGE_HEIGHT) -> np.ndarray:
     """(H*W, 3) unit ray directions in the camera frame through the pixel centres (OpenCV convention)."""
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
@@ -362,7 +373,10 @@ def render_camera(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appearance: Ap
         dm = d_S[m]
         up = np.clip(dm[:, 2], 0, 1)[:, None] ** 0.6
         sky = np.asarray(app.sky_horizon)[None] * (1 - up) + np.asarray(app.sky_zenith)[None] * up
-        sky += 0.5 * np.clip(np.einsum('ij,j->i', dm, sun), 0, 1)[:, None] ** 64 * np.asarray(app.sun_color)[None]
+        glow = np.clip(np.einsum('ij,j->i', dm, sun), 0, 1)
+        for _ in range(6):  # glow ** 64 by squaring: a float power per pixel is slow
+            glow = glow * glow
+        sky += 0.5 * glow[:, None] * np.asarray(app.sun_color)[None]
         col[m] = sky
     col *= (app.exposure * np.asarray(app.white_balance, np.float32))[None]
     # Tone curve (soft shoulder, then sRGB-like gamma) through a table: a power per pixel costs more
@@ -370,7 +384,12 @@ def render_camera(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appearance: Ap
     idx = (np.sqrt(np.clip(col, 0, 8.0) / 8.0) * 65535).astype(np.int32)
     srgb = _TONE_LUT[idx]
     if rng is not None:
-        srgb += rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(2.0)
+        # Sensor noise: a window at a random offset into a fixed noise table, as fresh-looking per
+        # frame as new draws but without generating 1.4M normals each time.
+        n = srgb.size
+        table = _noise_table(n)
+        off = int(rng.integers(0, n))
+        srgb += table[off:off + n].reshape(srgb.shape)
     rgb = np.clip(np.rint(srgb), 0, 255).astype(np.uint8).reshape(height, width, 3)
     obj = np.full(len(d_S), -1, dtype=np.int32)
     obj[h] = hits["object"]

@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError, XmodalError
+from ..errors import XmodalError
 from ..readers.calib import format_odometry_calib, invert_se3
 from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
 from .scene import build_town, epoch_of
@@ -171,7 +171,8 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
         that holds other things.
     progress: show a progress bar.
     workers: processes rendering frames (each builds its own ray casters); the files do not depend
-        on it.
+        on it. Workers are spawned, so a script calling this with workers > 1 needs the usual
+        ``if __name__ == "__main__":`` guard.
 
     Raises `SynthError` for bad arguments or an unusable output, `InputError` for a malformed
     trajectory; in both cases before anything is written.
@@ -308,4 +309,4 @@ def _remove_empty(dirs: list[Path]) -> None:
             pass
 
 
-__all__ = ["SynthError", "SynthWorld", "build_world", "generate", "InputError"]
+__all__ = ["SynthError", "SynthWorld", "build_world", "generate"]

@@ -27,7 +27,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import random
 import sys
@@ -275,7 +274,8 @@ def train(
     progress: bool = True,
     seqs: Sequence[str] | None = None,
 ) -> Path:
-    """Train `model_cfg` on the store's sequences (default all) and return the path of ``last.pt``.
+    """Train `model_cfg` (a ModelConfig or a preset name) on the store's sequences (default all)
+    and return the path of ``last.pt``.
 
     Under ``torchrun`` (WORLD_SIZE > 1) it joins the process group and trains with DDP.
     Raises StoreError for an unusable store, CheckpointError for a bad resume, ValueError for
@@ -285,6 +285,8 @@ def train(
     from .losses import joint_loss
 
     store, out_dir = Path(store), Path(out_dir)
+    if isinstance(model_cfg, str):
+        model_cfg = _model_api()[0].preset(model_cfg)
     world, rank, local = _dist_env()
     distributed = world > 1
     device = pick_device(train_cfg.device, local)
@@ -370,14 +372,19 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
                     f"{out_dir}: the run was started with other model, training or store settings or world size "
                     f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
                 )
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
+        try:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise CheckpointError(f"{ckpt_path}: does not fit this run's model or optimiser ({exc})") from None
         if scaler is not None and ck.get("scaler"):
             scaler.load_state_dict(ck["scaler"])
         _set_rng_state(ck["rng"])
         step = int(ck["step"])
 
+    if distributed:
+        dist.barrier()  # every rank has compared against the old config.json before rank 0 rewrites it
     if is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / CONFIG_NAME).write_text(json.dumps(resolved, indent=2, sort_keys=True, default=str))

@@ -1,0 +1,88 @@
+"""The demo: its held-out route, and a smoke run of the whole pipeline at toy sizes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from kitti_xmodal.demo import DemoConfig, _Stages, held_out_route, run_demo
+
+
+def test_held_out_route_is_a_valid_kitti_trajectory_with_an_opposite_direction_revisit():
+    n = 200
+    T = held_out_route(n)
+    assert T.shape == (n, 4, 4)
+    R = T[:, :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    np.testing.assert_allclose(T[0], np.eye(4))  # KITTI: the first pose is the identity
+    p = T[:, :3, 3]
+    assert np.allclose(p[:, 1], 0.0)  # flat ground: y is down in KITTI's world frame
+    steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    assert steps.max() <= 1.0 + 1e-9
+    forward = R[:, :, 2]  # camera z axis in the world
+    # Every place of the way out is passed again on the way back, one lane (3.5 m) over, facing
+    # the other way.
+    out_idx = np.arange(5, 80)
+    d = np.linalg.norm(p[out_idx, None] - p[None, 110:], axis=-1)
+    back = 110 + d.argmin(axis=1)
+    assert d.min(axis=1).max() < 3.6
+    assert (np.einsum("ij,ij->i", forward[out_idx], forward[back]) < -0.9).all()
+    # A left-hand bend: the heading turns by -90° about y (towards -x) between start and U-turn.
+    assert forward[0] @ [0, 0, 1] > 0.99 and forward[90] @ [-1, 0, 0] > 0.99
+
+
+def test_held_out_route_refuses_too_few_frames():
+    with pytest.raises(ValueError, match="at least 8"):
+        held_out_route(5)
+
+
+@pytest.mark.slow
+def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
+    out = tmp_path / "demo"
+    cfg = DemoConfig.quick()
+    summary = run_demo(out, cfg, progress=False)
+    report = (out / "report.md").read_text()
+    assert "| 01 | trained-tiny |" in report and "| 01 | untrained-tiny |" in report
+    for f in ("eval/recall-01.png", "eval/examples-01-trained-tiny.png", "eval/results.json", "loss.png"):
+        assert (out / f).stat().st_size > 0, f
+    assert set(summary["stage_seconds"]) == {"synth_train", "synth_test", "prep_train", "prep_test", "train", "eval"}
+    res = json.loads((out / "eval" / "results.json").read_text())
+    assert res["sequences"]["01"]["trained-tiny"]["random_yaw"] is not None
+    # A rerun with the same settings reuses every stage.
+    again = run_demo(out, cfg, progress=False)
+    assert all(v is None for v in again["stage_seconds"].values())
+    assert (out / "report.md").read_text().count("reused") == 6
+
+
+def test_stages_rerun_exactly_what_a_changed_setting_reaches(tmp_path):
+    ran = []
+
+    def pipeline(a, b):
+        st = _Stages(tmp_path, progress=False)
+        for name, settings, deps in (("s1", {"a": a}, ()), ("s2", {"b": b}, ()), ("s3", {}, ("s1",)),
+                                     ("s4", {}, ("s2", "s3"))):
+            folder = tmp_path / name
+            st.run(name, name, settings, lambda n=name, f=folder: (ran.append(n), f.mkdir()), folder, deps=deps)
+
+    pipeline(1, 1)
+    assert ran == ["s1", "s2", "s3", "s4"]
+    ran.clear()
+    pipeline(1, 1)
+    assert ran == []  # all reused
+    pipeline(1, 2)
+    assert ran == ["s2", "s4"]  # s2 changed; s4 depends on it; s1 and s3 do not
+    ran.clear()
+    pipeline(5, 2)
+    assert ran == ["s1", "s3", "s4"]
+    # An interrupted stage (folder there, no stamp) starts again from a clean folder.
+    ran.clear()
+    (tmp_path / ".stages" / "s4.json").unlink()
+    pipeline(5, 2)
+    assert ran == ["s4"]
+
+
+def test_unknown_ablation_is_refused():
+    with pytest.raises(ValueError, match="unknown ablation.*choose from"):
+        DemoConfig(ablations=("resnet",))
