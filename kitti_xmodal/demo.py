@@ -50,8 +50,8 @@ class DemoConfig:
     train_seed: int = 11
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
-    steps: int = 240
-    batch_size: int = 8
+    steps: int = 100
+    batch_size: int = 4
     lr: float = 1e-3  # 10x the paper's: a few hundred steps instead of tens of epochs
     n_s: int = 256
     eval_batch: int = 16

@@ -296,7 +296,7 @@ def build_ground_map(ground_xyz: np.ndarray, margin: float, resolution: float = 
 
 
 class _Footprints:
-    """Occupancy raster (1 m) of everything placed, so objects never overlap each other."""
+    """Occupancy raster (0.5 m cells) of every footprint placed, so objects never overlap each other."""
 
     def __init__(self, lo: np.ndarray, hi: np.ndarray, res: float = 0.5):
         self.lo, self.res = lo, res
@@ -380,7 +380,9 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
                  + 0.5 * np.sin(XX.ravel() / 13.0 + phase[2]) * np.cos(YY.ravel() / 17.0 + phase[3]))
         hills = 1.2 * hills * np.clip((d0 - 14.0) / 25.0, 0, 1)
     Z = (base + hills).reshape(XX.shape)
-    keep_cell = (d0.reshape(XX.shape) < margin)
+    # Terrain only within the corridor: cells further than the margin from every part of the path
+    # would never be seen past the buildings, and a full bounding box of a looping route is mostly those.
+    keep_cell = d0.reshape(XX.shape) < margin - 10.0
     ny, nx = XX.shape
     ii, jj = np.nonzero(keep_cell[:-1, :-1] | keep_cell[1:, 1:])
     vid = lambda i, j: i * nx + j  # noqa: E731
