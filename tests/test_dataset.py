@@ -293,6 +293,16 @@ def test_dataset_identical_across_worker_counts(tiny, start):
                 assert torch.equal(x[k], y[k]), k
 
 
+def test_chunk_cache_changes_nothing_but_speed(tiny):
+    path, _ = tiny
+    a, b = _ds(path, cache_chunks=0), _ds(path, cache_chunks=1)  # 1: every other read evicts
+    for i in list(range(len(a))) + [0, len(a) - 1, 3]:
+        x, y = a[i], b[i]
+        for k in x:
+            if torch.is_tensor(x[k]):
+                assert torch.equal(x[k], y[k]), (i, k)
+
+
 def test_dataset_pickles_without_store_handle(tiny):
     import pickle
 
@@ -397,6 +407,13 @@ def test_dataset_on_prepared_store(prep_store):
         _, t1, prow, _, _ = ds2.choose(i)
         got = ds2[i]["view_sim"].numpy()
         np.testing.assert_allclose(got, np.asarray(st["view_similarity"][prow]), atol=1e-6)
+    # Another stride than the stored one: derived from visible_columns, checked by the plain loop.
+    ds3 = XModalDataset(prep_store, n_s=64, view_width=200, view_stride=30)
+    vis_all, cam_all = st["visible_columns"][:], st["camera_points"][:]
+    for i in range(0, len(ds3), max(1, len(ds3) // 4)):
+        _, t1, prow, _, _ = ds3.choose(i)
+        np.testing.assert_allclose(ds3[i]["view_sim"].numpy(), _plain_views(vis_all[prow], cam_all[t1], 200, 30),
+                                   rtol=1e-6)
     pos = st["pose"][:][:, :3, 3]
     for i in range(0, len(ds), max(1, len(ds) // 7)):
         it = ds[i]

@@ -497,3 +497,13 @@ def test_a_second_driver_is_refused_and_a_stale_lock_taken_over(small_root, tmp_
     lock.write_text(f"{socket.gethostname()} 999999999")  # no such process
     prepare(small_root, ["00"], out, config=CFG, progress=False)
     assert not lock.exists() and check_store(out) == []
+
+
+def test_frame_cache_stays_bounded_and_does_not_change_labels(serial_store, small_root, tmp_path):
+    """Memory per worker is the frame cache: bounded by its capacity plus one block's own frames."""
+    pipeline._FRAMES.clear()
+    out = prepare(small_root, ["00"], tmp_path / "tiny.zarr", config=CFG, progress=False, frame_cache=3)
+    q = open_store(out)["00"]
+    last = q.pairs[(q.group[schema.DONE_PAIRS].shape[0] - 1) * CFG.pairs_per_block:]
+    assert 0 < len(pipeline._FRAMES) <= 3 + len(np.unique(last)) < N_FRAMES
+    assert_same_store(serial_store, out)

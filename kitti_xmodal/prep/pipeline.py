@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 import zlib
 from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 

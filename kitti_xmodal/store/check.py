@@ -5,9 +5,7 @@ than writing it did.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import zarr

@@ -92,13 +92,16 @@ def n_blocks(length: int, size: int) -> int:
 
 
 def compressors_for(dtype: str):
-    """Blosc-zstd: level 3 costs little CPU next to the label kernels and halves float range images.
+    """Blosc-zstd with byte shuffle for multi-byte arrays, at level 1; uint8 images at level 3.
 
-    Byte shuffle helps the multi-byte arrays; images (uint8) and masks gain nothing from it.
+    Measured on KITTI blocks: level 1 writes range images and visible_columns twice as fast as
+    level 3 for 1-6 % more bytes, while images lose 10 % of their compression at level 1, so
+    they keep level 3. Shuffle does nothing for one-byte types.
     """
     itemsize = np.dtype(dtype).itemsize
-    shuffle = "shuffle" if itemsize > 1 else "noshuffle"
-    return (zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle=shuffle),)
+    if itemsize > 1:
+        return (zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="shuffle"),)
+    return (zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle"),)
 
 
 def expected_shape(spec: ArraySpec, cfg: PrepConfig, n: int, p: int, q: int) -> tuple[int, ...]:

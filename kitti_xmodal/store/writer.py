@@ -208,8 +208,8 @@ def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns
                      view_similarity: np.ndarray, corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]]) -> None:
     """Write one pair block and the correspondence chunks it owns, then its done-mask element.
 
-    ``corr_rows`` maps each owned correspondence chunk to ``(start_row, uv, rc)`` with uv/rc of shape
-    (rows, cap, 2) already padded, and counts encoded by the caller in ``counts``.
+    ``corr_rows`` maps the first row of each owned correspondence chunk to ``(count, uv, rc)``:
+    counts (rows,) and uv / rc (rows, cap, 2), already padded beyond each count.
     """
     s = block * cfg.pairs_per_block
     g["visible_columns"][s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
