@@ -67,6 +67,10 @@ class ModelConfig:
     pixel_radii: tuple = (2.0, 8.0)  # store image px: positive within, negative beyond
     view_margins: tuple = (0.4, 1.2)
     view_thresholds: tuple = (0.6, 0.2)  # τs+, τs-
+    # Extension (off in `paper`): the other batch items' clouds farther than τd- from an image
+    # are extra negatives of its view term (see losses.view_loss); needs camera positions in the batch.
+    loss_batch_negatives: bool = False
+    batch_negative_distance: float = 20.0  # τd-, metres: keep equal to TrainConfig.far_distance
 
     def __post_init__(self):
         for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable

@@ -250,13 +250,13 @@ def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]
         blank = _BLANK[tuple(raw_size)] = np.zeros((raw_size[0], raw_size[1], 3), np.uint8)
     fid = int(reader.frame_ids[row])
     try:
-        fd = compute_frame(reader.load_scan(row), blank, reader.calib, cfg)
+        fd = compute_frame(reader.load_scan(row), blank, reader.calib, cfg, network_image=False)
     except XmodalError:
         raise
     except Exception as exc:
         exc.add_note(f"while computing frame {fid} ({reader.scan_path(fid)})")
         raise
-    return dataclasses.replace(fd, image=None)
+    return fd
 
 
 def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size):

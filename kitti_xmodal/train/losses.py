@@ -19,6 +19,8 @@ Choices the paper leaves open:
 """
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
 
@@ -97,20 +99,76 @@ def pixel_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tens
     return _mean_over(loss, valid)
 
 
+def _batch_far_clouds(batch, n_img: int, n_clouds: int, min_distance: float, device) -> torch.Tensor | None:
+    """(B, C) bool: cloud c of the batch's pool (t2 of every item, then t3 of every item) lies
+    farther than `min_distance` from image i's camera and in the same sequence. None when the
+    batch carries no camera positions (``xyz_t1``, ``xyz_t2``, ``xyz_t3``)."""
+    if "xyz_t1" not in batch or "xyz_t2" not in batch:
+        return None
+    q = batch["xyz_t1"].to(device, torch.float64)
+    keys = ["xyz_t2", "xyz_t3"][: n_clouds // n_img]
+    if any(k not in batch for k in keys):
+        return None
+    c = torch.cat([batch[k].to(device, torch.float64) for k in keys])
+    far = torch.cdist(q, c) > min_distance
+    seq = batch.get("seq")
+    if seq is not None and len(set(seq)) > 1:
+        # Poses of two sequences live in different world frames (and two synthetic sequences of
+        # one seed are the same town): their distance says nothing, so such pairs are ignored.
+        same = torch.tensor([[a == b for b in list(seq) * (n_clouds // n_img)] for a in seq], device=device)
+        far &= same
+    return far
+
+
 def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tensor:
-    """L_v (Eq. 12), or L_v^ms with out_neg: the image descriptor (B, d_g) against t2's views (B, n_v, d_g)."""
+    """L_v (Eq. 12), or L_v^ms with out_neg: the image descriptor (B, d_g) against t2's views (B, n_v, d_g).
+
+    Candidates of image i are the views of every cloud of the batch, (t2 of all items, then t3
+    of all items with out_neg), masked per anchor:
+    - its own t2: positive where S >= τs+, negative where S <= τs- (Eq. 12);
+    - its own t3 (scene term): all views negative (L_v^ms);
+    - with ``cfg.loss_batch_negatives``, the other items' t2 and t3 whose camera lies farther
+      than ``cfg.batch_negative_distance`` (τd-) from image i's: all views negative, exactly
+      the paper's definition of a far scene. The paper uses one far cloud per image; these are
+      clouds the batch has already encoded, so they cost one (B, C·n_v) distance matrix.
+      Clouds of the other items nearer than τd- carry no labels for image i and are ignored.
+    Without ``loss_batch_negatives`` (or without camera positions in the batch) only the own
+    clouds take part, and the loss is the paper's.
+    """
     views, sim = out_pos["views"], batch["view_sim"]
     if views.shape[:2] != sim.shape:
         raise ValueError(f"view_sim {tuple(sim.shape)} does not match {views.shape[1]} views: encode t2 with the training stride")
-    pos, neg = sim >= cfg.view_thresholds[0], sim <= cfg.view_thresholds[1]
-    cand = views
+    b, n_v = sim.shape
+    clouds = views if out_neg is None else torch.cat([views, out_neg["views"]], 0)  # (C, n_v, d_g), C = B or 2B
+    n_c = clouds.shape[0]
+    own = torch.zeros(b, n_c, dtype=torch.bool, device=views.device)
+    own[torch.arange(b), torch.arange(b)] = True  # own t2 at column block i
+    pos = torch.zeros(b, n_c, n_v, dtype=torch.bool, device=views.device)
+    neg = torch.zeros_like(pos)
+    pos[own] = sim >= cfg.view_thresholds[0]
+    neg[own] = sim <= cfg.view_thresholds[1]
     if out_neg is not None:
-        cand = torch.cat([views, out_neg["views"]], 1)
-        pos = torch.cat([pos, torch.zeros_like(pos[:, : out_neg["views"].shape[1]])], 1)
-        neg = torch.cat([neg, torch.ones_like(neg[:, : out_neg["views"].shape[1]])], 1)
-    dist = feature_distance(out_img["global"][:, None], cand)[:, 0]  # (B, M)
-    loss, valid = circle_loss(dist, pos, neg, *cfg.view_margins, cfg.loss_scale)
+        neg[torch.arange(b), b + torch.arange(b)] = True  # own t3: every view (scene extension)
+    if cfg.loss_batch_negatives and b > 1:
+        far = _batch_far_clouds(batch, b, n_c, cfg.batch_negative_distance, views.device)
+        if far is None:
+            _warn_no_positions()
+        else:
+            neg |= (far & ~own)[..., None]  # own t3 is far by construction; own t2 keeps its labels
+    dist = feature_distance(out_img["global"], clouds.flatten(0, 1))  # (B, C·n_v)
+    loss, valid = circle_loss(dist, pos.flatten(1), neg.flatten(1), *cfg.view_margins, cfg.loss_scale)
     return _mean_over(loss, valid)
+
+
+_warned = False
+
+
+def _warn_no_positions() -> None:
+    global _warned
+    if not _warned:
+        _warned = True
+        warnings.warn("loss_batch_negatives is on but the batch has no camera positions (xyz_t1, xyz_t2, xyz_t3): "
+                      "using only each item's own clouds", RuntimeWarning, stacklevel=3)
 
 
 def joint_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
