@@ -20,7 +20,6 @@ a sequence; only the per-pair index (a few bytes per pair) lives in the driver.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 import zlib
