@@ -151,9 +151,12 @@ def test_check_finds_tampering(store, tmp_path):
 
 def test_chunks_align_with_blocks(store):
     q = open_store(store)["00"]
-    assert q.range.chunks[0] == q.frame_ok.chunks[0] == CFG.frames_per_block
+    # Writers own whole blocks: a block is one chunk, or one shard of one-row chunks.
+    assert q.range.shards[0] == q.image.shards[0] == q.frame_ok.chunks[0] == CFG.frames_per_block
+    assert q.range.chunks[0] == q.image.chunks[0] == 1
     assert q.visible_columns.chunks[0] == q.pairs.chunks[0] == CFG.pairs_per_block
-    assert q.corr_image_uv.chunks == (CFG.corr_pairs_per_block, CFG.pair.corr_cap, 2)
+    assert q.corr_image_uv.shards == (CFG.corr_pairs_per_block, CFG.pair.corr_cap, 2)
+    assert q.corr_image_uv.chunks == (1, CFG.pair.corr_cap, 2)
     assert q.group[schema.DONE_PAIRS].chunks == (1,)
 
 

@@ -69,7 +69,10 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
         if np.dtype(a.dtype) != np.dtype(spec.dtype):
             out.append(f"{spec.name}: dtype {a.dtype}, expected {spec.dtype}")
         if tuple(a.chunks) != schema.expected_chunks(spec, cfg):
-            out.append(f"{spec.name}: chunks {tuple(a.chunks)}, expected {schema.expected_chunks(spec, cfg)} (one block per chunk)")
+            out.append(f"{spec.name}: chunks {tuple(a.chunks)}, expected {schema.expected_chunks(spec, cfg)}")
+        shards = None if a.shards is None else tuple(a.shards)
+        if shards != schema.expected_shards(spec, cfg):
+            out.append(f"{spec.name}: shards {shards}, expected {schema.expected_shards(spec, cfg)} (one block per shard)")
     for name, length, size in ((schema.DONE_FRAMES, N, cfg.frames_per_block), (schema.DONE_PAIRS, P, cfg.pairs_per_block)):
         d = np.asarray(g[name][:], dtype=bool)
         if len(d) != schema.n_blocks(length, size):

@@ -29,7 +29,7 @@ def export_h5(store_path: str | Path, h5_path: str | Path, compression: str | No
                 chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
                 d = grp.create_dataset(name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=chunks,
                                        compression=compression if a.size else None)
-                step = a.chunks[0]
+                step = (a.shards or a.chunks)[0]  # copy a whole block at a time
                 for s in range(0, a.shape[0], step):
                     d[s:s + step] = a[s:s + step]
     return h5_path

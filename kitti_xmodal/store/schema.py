@@ -48,6 +48,10 @@ class ArraySpec:
     fill: object
     writer: str  # "driver" (written once before workers start) | "worker" (one block per unit)
     units: str
+    #: Sharded arrays keep one block per shard (still one writer per shard) but one row per inner
+    #: chunk, so that a training read of one frame or pair decodes that row alone instead of the
+    #: whole block (measured: 51 ms -> 2.9 ms per image, 23 ms -> 2.4 ms per range image).
+    sharded: bool = False
 
 
 def _none(cfg: PrepConfig) -> tuple[int, ...]:
@@ -57,8 +61,8 @@ def _none(cfg: PrepConfig) -> tuple[int, ...]:
 ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec("frame_id", "frame", "int32", _none, -1, "driver", "KITTI frame number (file stem)"),
     ArraySpec("pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres"),
-    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return"),
-    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB"),
+    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return", sharded=True),
+    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB", sharded=True),
     ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)"),
     ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points"),
     ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2"),
@@ -68,8 +72,8 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec("view_similarity", "pair", "float32", lambda c: (c.range.width // c.view.stride,), 0.0, "worker", "ratio in [0, 1]"),
     ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays"),
     ArraySpec("corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc"),
-    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)"),
-    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)"),
+    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)", sharded=True),
+    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)", sharded=True),
 )
 DONE_FRAMES = "done_frame_blocks"
 DONE_PAIRS = "done_pair_blocks"
@@ -110,4 +114,11 @@ def expected_shape(spec: ArraySpec, cfg: PrepConfig, n: int, p: int, q: int) -> 
 
 
 def expected_chunks(spec: ArraySpec, cfg: PrepConfig) -> tuple[int, ...]:
-    return (block_size(cfg, spec.family), *spec.tail(cfg))
+    """The (inner) chunk shape: one row for sharded arrays, one block otherwise."""
+    rows = 1 if spec.sharded else block_size(cfg, spec.family)
+    return (rows, *spec.tail(cfg))
+
+
+def expected_shards(spec: ArraySpec, cfg: PrepConfig) -> tuple[int, ...] | None:
+    """The shard shape (one block) of sharded arrays, None for plain chunked ones."""
+    return (block_size(cfg, spec.family), *spec.tail(cfg)) if spec.sharded else None

@@ -129,6 +129,7 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
         spec.name,
         shape=(length, *spec.tail(cfg)),
         chunks=schema.expected_chunks(spec, cfg),
+        shards=schema.expected_shards(spec, cfg),
         dtype=spec.dtype,
         fill_value=spec.fill,
         compressors=schema.compressors_for(spec.dtype),
