@@ -324,6 +324,22 @@ def _plot_loss(log_csv: Path, png: Path) -> Path | None:
     return png
 
 
+def _verdict(tr: dict, un: dict, chance: dict) -> str:
+    """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
+    t, u = tr["standard"], un["standard"]
+    margin = 0.05  # five points of R@1 and of R@5 count as "clearly"
+    if t["R@1"] >= u["R@1"] + margin and t["R@5"] >= u["R@5"] + margin:
+        msg = "**Verdict: the trained model clearly beats the untrained weights on the held-out town.**"
+    else:
+        msg = ("**Verdict: the trained model does NOT clearly beat the untrained weights here** "
+               "(needed: +5 points of R@1 and R@5).")
+    sp = tr.get("descriptor_spread") or {}
+    if sp.get("images") is not None and sp["images"] < 1e-3:
+        msg += (f" Its image descriptors have collapsed (mean cosine distance between different images "
+                f"{sp['images']:.2g}, between different clouds' views {sp['views']:.2g}), so its ranking is noise.")
+    return msg
+
+
 def _machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -369,6 +385,8 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         f"Trained vs untrained weights: R@1 {100 * tr['standard']['R@1']:.1f}% vs {100 * un['standard']['R@1']:.1f}%, "
         f"R@5 {100 * tr['standard']['R@5']:.1f}% vs {100 * un['standard']['R@5']:.1f}% "
         f"(random ranking: R@1 {100 * chance['R@1']:.1f}%, R@5 {100 * chance['R@5']:.1f}%).",
+        "",
+        _verdict(tr, un, chance),
         "",
         f"![Recall@N](eval/recall-{seq}.png)",
         "",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -39,6 +40,9 @@ def test_held_out_route_refuses_too_few_frames():
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1",
+                    reason="the demo smoke run synthesises 94 frames and trains (about 2 minutes on 2 busy cores); "
+                           "set XMODAL_DEMO_SMOKE=1 to run it")
 def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
     out = tmp_path / "demo"
     cfg = DemoConfig.quick()

@@ -262,6 +262,35 @@ def test_evaluate_on_a_hand_made_world_gives_the_worked_out_recalls(tmp_path):
     assert (z["index"][:, 0] == N_FRAMES - 1 - np.arange(N_FRAMES)).all()
 
 
+class _ConstantModel(_CodeModel):
+    """A collapsed model: the same descriptor for everything."""
+
+    def encode_image(self, img):
+        import torch
+
+        return {"global": torch.nn.functional.one_hot(torch.zeros(len(img), dtype=torch.long), D).float()}
+
+    def encode_range(self, rng, view_width, view_stride):
+        import torch
+
+        n_v = rng.shape[-1] // view_stride
+        return {"views": torch.nn.functional.one_hot(torch.zeros(len(rng), n_v, dtype=torch.long), D).float()}
+
+
+def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path):
+    st = _FakeStore(tmp_path / "fake.zarr")
+    res = evaluate(st, "07", [_lm("flat", _ConstantModel(), "k-flat")], tmp_path / "ev", view_stride=STRIDE,
+                   progress=False, examples=0)
+    r = res["sequences"]["07"]["flat"]
+    # Every score ties, so every query's top cloud is cloud 0 (x = 0), or cloud 1 for query 0.
+    # Within 10 m of x = 0: frames 0, 1, 2 (x = 0, 4, 8) and 21, 22, 23 (x = 9, 5, 1): R@1 = 6/24.
+    assert r["standard"]["R@1"] == pytest.approx(6 / 24)
+    assert r["descriptor_spread"]["images"] == pytest.approx(0.0, abs=1e-7)
+    good = evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / "ev2", view_stride=STRIDE,
+                    progress=False, examples=0)
+    assert good["sequences"]["07"]["good"]["descriptor_spread"]["images"] > 0.5
+
+
 def test_descriptors_are_cached_by_model_key_and_settings(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
     m = _CodeModel()

@@ -332,6 +332,7 @@ def evaluate(
                           "from_cache": bool(q_hit and d_hit)},
                 "model_config": _cfg_dict(lm.model_cfg),
             }
+            entry["descriptor_spread"] = _spread(q_desc, d_desc, seed)
             np.savez(out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=rows, hit_rank=r["hit_rank"])
             if examples:
                 pick = np.random.default_rng(seed).choice(len(rows), size=min(examples, len(rows)), replace=False)
@@ -369,6 +370,23 @@ def evaluate(
     (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
     (out / "results.md").write_text(report.markdown_table(results))
     return results
+
+
+def _spread(q_desc: np.ndarray, d_desc: np.ndarray, seed: int, pairs: int = 2000) -> dict:
+    """Mean cosine distance between descriptors of random different images / clouds' views.
+
+    A collapsed model (every descriptor nearly the same) ranks by noise; near-zero spread tells
+    that apart from a model that is merely wrong, which recall alone cannot.
+    """
+    rng = np.random.default_rng(seed + 2)
+    n = len(q_desc)
+    a, b = rng.integers(0, n, pairs), rng.integers(0, n, pairs)
+    keep = a != b
+    a, b = a[keep], b[keep]
+    v = d_desc.reshape(n, -1, d_desc.shape[-1])
+    j = rng.integers(0, v.shape[1], len(a))
+    return {"images": float(np.mean(1.0 - (q_desc[a] * q_desc[b]).sum(-1))) if len(a) else None,
+            "views": float(np.mean(1.0 - (v[a, j] * v[b, j]).sum(-1))) if len(a) else None}
 
 
 def _json_default(o):
