@@ -174,3 +174,50 @@ def test_scene_negatives_raise_the_loss():
     with_scene = joint_loss(out_img, out_pos, out_neg, batch, _cfg())
     without = joint_loss(out_img, out_pos, out_neg, batch, _cfg(loss_scene=False))
     assert with_scene["view"] > without["view"] and with_scene["pixel"] > without["pixel"]
+
+
+def view_loop_batch(out_img, out_pos, out_neg, batch, cfg):
+    """The view term with the other items' far clouds as extra negatives, anchor by anchor."""
+    b = out_img["global"].shape[0]
+    clouds = [(j, "t2", out_pos["views"][j]) for j in range(b)] + [(j, "t3", out_neg["views"][j]) for j in range(b)]
+    per_anchor = []
+    for i in range(b):
+        ds, ps, ns = [], [], []
+        for j, which, views in clouds:
+            far = (math.dist(batch["xyz_t1"][i].tolist(), batch[f"xyz_{which}"][j].tolist()) > cfg.batch_negative_distance
+                   and batch["seq"][i] == batch["seq"][j])
+            for v in range(views.shape[0]):
+                ds.append(torch.linalg.vector_norm(out_img["global"][i] - views[v]))
+                if j == i and which == "t2":
+                    s = batch["view_sim"][i, v].item()
+                    ps.append(s >= cfg.view_thresholds[0]); ns.append(s <= cfg.view_thresholds[1])
+                else:
+                    ps.append(False); ns.append(j == i or far)
+        if any(ps) and any(ns):
+            per_anchor.append(circle_loop(torch.stack(ds)[None], torch.tensor([ps]), torch.tensor([ns]), *cfg.view_margins, cfg.loss_scale))
+    return torch.stack(per_anchor).mean()
+
+
+def test_batch_negatives_match_loop_and_need_positions():
+    out_img, out_pos, out_neg, batch = _outputs(4, 8, 9, seed=6)
+    g = torch.Generator().manual_seed(7)
+    # Items 0 and 1 close together (not negatives of each other), 2 and 3 far; item 3 in another sequence.
+    batch["xyz_t1"] = torch.tensor([[0.0, 0, 0], [5.0, 0, 0], [100.0, 0, 0], [0.0, 0, 1]], dtype=torch.float64)
+    batch["xyz_t2"] = batch["xyz_t1"] + torch.rand(4, 3, generator=g, dtype=torch.float64)
+    batch["xyz_t3"] = batch["xyz_t1"] + torch.tensor([[30.0, 0, 0]], dtype=torch.float64)
+    batch["seq"] = ["00", "00", "00", "01"]
+    cfg = _cfg(loss_batch_negatives=True, loss_scale=8.0)
+    got = joint_loss(out_img, out_pos, out_neg, batch, cfg)["view"]
+    expect = view_loop_batch(out_img, out_pos, out_neg, batch, cfg)
+    torch.testing.assert_close(got.double(), expect)
+    leaves = [out_img["global"], out_pos["views"], out_neg["views"]]
+    for a, e in zip(torch.autograd.grad(got, leaves), torch.autograd.grad(expect, leaves)):
+        torch.testing.assert_close(a.double(), e, rtol=1e-4, atol=1e-6)
+    # More negatives only add terms; without positions the loss falls back to the paper's (with a warning).
+    assert got > joint_loss(out_img, out_pos, out_neg, batch, _cfg(loss_scale=8.0))["view"]
+    plain = {k: v for k, v in batch.items() if not k.startswith("xyz_")}
+    with pytest.warns(RuntimeWarning, match="camera positions"):
+        import kitti_xmodal.train.losses as losses_mod
+        losses_mod._warned = False
+        fallback = joint_loss(out_img, out_pos, out_neg, plain, cfg)["view"]
+    torch.testing.assert_close(fallback, joint_loss(out_img, out_pos, out_neg, plain, _cfg(loss_scale=8.0))["view"])

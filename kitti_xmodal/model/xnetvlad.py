@@ -56,11 +56,46 @@ class XNetVLAD(nn.Module):
             self.geo = nn.Sequential(*layers)
         d_in = clusters * d_f + (geo_bins * geo_channels if geo else 0)
         self.mlp = nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, d_g))
+        self._init_descriptor()
+
+    @torch.no_grad()
+    def _init_descriptor(self, alpha: float = 20.0) -> None:
+        """Initialise so that the descriptor depends on its input from the first step.
+
+        With PyTorch's default init the untrained descriptor is almost a constant (mean pairwise
+        distance about 0.014 between images of different places, tiny preset), for two reasons:
+        - a 1/sqrt(d_f)-scaled assignment layer on unit features gives logits of about ±0.3, so the
+          soft-assignment is uniform (max probability 0.077 with K = 16) and every cluster's residual
+          is the map's mean feature minus its centroid;
+        - the MLP's input is a unit vector spread over K·d_f + P·c dims (components ~0.04), so the
+          default biases (±1/sqrt(fan_in)) outweigh the input-dependent part about five-fold.
+        A near-constant descriptor lets the loss reduce all cross-modal distances at once by moving
+        the constant (feature collapse), and the discriminative part has to grow from nothing.
+        Remedies, both standard: NetVLAD's own initialisation (Arandjelović et al., Sec. 3.1:
+        w_k = 2α c_k, b_k = -α |c_k|², a softmax over -α |x - c_k|²) with unit centroids, as the
+        features are unit vectors (no k-means data here: random ones); and zero MLP biases (with
+        the input scaling in `_head`). The untrained descriptors then spread about 13x more (0.18
+        mean distance, same test). This removes the collapse at initialisation only; whether
+        training collapses later depends on the loss settings (see train/losses.py).
+        """
+        c = F.normalize(torch.randn_like(self.centroids), dim=-1)
+        self.centroids.copy_(c)
+        self.assign.weight.copy_(2 * alpha * c)
+        self.assign.bias.fill_(-alpha)  # -α|c_k|² with |c_k| = 1
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                nn.init.zeros_(layer.bias)
 
     def _head(self, vlad: torch.Tensor, geo: torch.Tensor | None) -> torch.Tensor:
         """vlad (..., K, d_f) residual sums, geo (..., P·c) bin means -> (..., d_g) L2-normalised."""
         vlad = F.normalize(F.normalize(vlad, dim=-1).flatten(-2), dim=-1)  # intra- then global normalisation
         x = vlad if geo is None else torch.cat([vlad, F.normalize(geo, dim=-1)], -1)
+        # Unit-norm parts spread over ~600 dims have components of ~0.04, far below the unit scale
+        # that the MLP's initialisation (and AdamW's ~lr-sized steps on its biases) assume: its
+        # output was then driven by the biases, i.e. the same for every input (descriptor
+        # collapse). Scaling to unit mean-square components (x·sqrt(dim/parts)) keeps the
+        # descriptor's dependence on the input; the final L2 normalisation removes the scale again.
+        x = x * (x.shape[-1] / (1 if geo is None else 2)) ** 0.5
         return F.normalize(self.mlp(x), dim=-1)
 
     def _soft_assign(self, f):

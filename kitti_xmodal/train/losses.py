@@ -16,6 +16,15 @@ Choices the paper leaves open:
 - Scene extension of the pixel term: the far cloud t3's features at the same range pixels as
   t2's correspondences, where t3 has a return, are extra negatives of every anchor; of the view
   term: all n_v views of t3.
+- Optional extension (``loss_batch_negatives``, off in both presets): the other batch items'
+  clouds farther than τd- from an image are extra negatives of its view term (`view_loss`).
+
+Reading the loss values. Satisfied pairs contribute exp(0) = 1 to their sum (θ = 0), so the
+floor of Eq. 10 is log(1 + n+ · n-), not 0. When every distance is the same d (features that
+do not discriminate), the loss is minimal at d = (Δ+ + Δ-)/2 with value
+log(n+ n-) + 2λ((Δ- - Δ+)/2)²: for the pixel term (λ = 24) 20.3 + log(n+ n-) ≈ 26, for the
+view term 7.7 + log(n+ n-) ≈ 15. A run sitting at these values has collapsed to equidistant
+features, whatever the absolute numbers look like.
 """
 from __future__ import annotations
 
