@@ -216,6 +216,38 @@ def test_dataset_item_contents(tiny):
         assert it["seq"] == "00"
 
 
+def test_dataset_yaw_roll_moves_cloud_and_labels_together(tiny):
+    path, truth = tiny
+    plain, rolled = _ds(path), _ds(path, yaw_roll=True)
+    W, stride = truth["range"].shape[-1], 5
+    shifts = set()
+    for index in range(0, len(plain), 4):
+        a, b = plain[index], rolled[index]
+        t1, t2 = int(a["t1"]), int(a["t2"])
+        assert (t1, t2, int(a["t3"])) == (int(b["t1"]), int(b["t2"]), int(b["t3"]))
+        np.testing.assert_array_equal(a["image"].numpy(), b["image"].numpy())
+        np.testing.assert_array_equal(a["corr_image_uv"].numpy(), b["corr_image_uv"].numpy())
+        # find the shift: the rolled range image is the stored one rolled by a multiple of the stride
+        found = [s for s in range(0, W, stride)
+                 if np.array_equal(b["range_pos"][0].numpy(), np.roll(truth["range"][t2], s, axis=-1))]
+        assert len(found) >= 1
+        s = found[0]
+        shifts.add(s)
+        # the views of the rotated cloud, computed from scratch, are the shifted labels
+        p = int(np.flatnonzero((truth["pairs"][:, 0] == t1) & (truth["pairs"][:, 1] == t2))[0])
+        want = _plain_views(np.roll(truth["vis"][p], s), truth["cam"][t1], 20, stride)
+        np.testing.assert_allclose(b["view_sim"].numpy(), want)
+        v = b["corr_valid"].numpy()
+        rc_a, rc_b = a["corr_range_rc"].numpy(), b["corr_range_rc"].numpy()
+        np.testing.assert_array_equal(rc_b[v, 0], rc_a[v, 0])
+        np.testing.assert_array_equal(rc_b[v, 1], (rc_a[v, 1] + s) % W)
+        np.testing.assert_array_equal(rc_b[~v], rc_a[~v])
+        # each correspondence still points at the same return
+        np.testing.assert_array_equal(b["range_pos"][0].numpy()[rc_b[v, 0], rc_b[v, 1]],
+                                      truth["range"][t2][rc_a[v, 0], rc_a[v, 1]])
+    assert len(shifts) > 1  # the yaw is drawn per item
+
+
 def test_dataset_batch_shapes_and_dtypes(tiny):
     path, _ = tiny
     ds = _ds(path, image_size=(6, 30), range_size=(4, 60))

@@ -5,6 +5,7 @@ from .labels_from_store import (
     far_mask,
     num_views,
     positive_pairs,
+    roll_yaw,
     sample_correspondences,
     view_similarity_from_columns,
 )
@@ -17,6 +18,7 @@ __all__ = [
     "far_mask",
     "num_views",
     "positive_pairs",
+    "roll_yaw",
     "sample_correspondences",
     "view_similarity_from_columns",
 ]

@@ -120,6 +120,11 @@ class XModalDataset(Dataset):
         limit: use only the first `limit` items (a fixed small subset, for tests and demos).
         cache_chunks: decoded chunks kept per array and process (0 = none); changes speed and
             memory only, never the items.
+        yaw_roll: rotate the clouds t2 and t3 by a random yaw (a circular shift of the range
+            image by a whole number of view strides, with view_sim and the correspondences'
+            columns shifted alike). Positives otherwise always sit in the views facing forward,
+            and a backbone that knows its column (VMamba's scans do) can learn that position
+            instead of the content; multi-view retrieval is meant to be yaw-invariant anyway.
     """
 
     def __init__(
@@ -139,8 +144,10 @@ class XModalDataset(Dataset):
         min_correspondences: int = 1,
         limit: int | None = None,
         cache_chunks: int = 4,
+        yaw_roll: bool = False,
     ):
         self.path = Path(store)
+        self.yaw_roll = bool(yaw_roll)
         if n_s <= 0:
             raise ValueError(f"n_s must be positive, got {n_s}")
         if far_distance <= positive_distance:
@@ -326,6 +333,12 @@ class XModalDataset(Dataset):
         uv_s, rc_s, valid = L.sample_correspondences(
             uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
+        if self.yaw_roll:
+            # Drawn after every other choice, so items without the roll stay as they were.
+            n_views = view_sim.shape[-1]
+            k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2))
+            rng_pos, view_sim, rc_s = L.roll_yaw(rng_pos, view_sim, rc_s, valid, k_pos, self.view_stride)
+            rng_neg = np.roll(rng_neg, k_neg * self.view_stride, axis=-1)
         # Transposing the uint8 array before the float conversion keeps the conversion contiguous.
         img = torch.from_numpy(np.ascontiguousarray(np.asarray(image).transpose(2, 0, 1))).float().div_(255.0)
         if tuple(img.shape[1:]) != self.image_size:
@@ -342,6 +355,10 @@ class XModalDataset(Dataset):
             "t1": torch.tensor(t1, dtype=torch.int64),
             "t2": torch.tensor(t2, dtype=torch.int64),
             "t3": torch.tensor(t3, dtype=torch.int64),
+            # camera centres (world frame, metres): what in-batch negatives are chosen by
+            "xyz_t1": torch.from_numpy(idx.positions[t1].astype(np.float32)),
+            "xyz_t2": torch.from_numpy(idx.positions[t2].astype(np.float32)),
+            "xyz_t3": torch.from_numpy(idx.positions[t3].astype(np.float32)),
             "seq": self.seqs[si],
         }
 

@@ -182,3 +182,20 @@ def sample_correspondences(
     out_rc[:k] = rc
     valid[:k] = True
     return out_uv, out_rc, valid
+
+
+def roll_yaw(range_image: np.ndarray, view_sim: np.ndarray, corr_rc: np.ndarray, corr_valid: np.ndarray,
+             k_views: int, view_stride: int):
+    """Rotate a cloud by the yaw of ``k_views`` view strides, with its labels.
+
+    range_image (H, W) shifts circularly by s = k_views · view_stride columns (an exact yaw
+    rotation, paper-notes point 2); view j of the result is view j - k_views of the input, so
+    ``view_sim`` (n_v,) rolls by k_views; correspondence columns (corr_rc[..., 1]) move by s
+    modulo W where ``corr_valid`` holds (padding is left alone).
+    Returns new (range_image, view_sim, corr_rc).
+    """
+    width = range_image.shape[-1]
+    s = int(k_views) * int(view_stride)
+    rc = corr_rc.copy()
+    rc[corr_valid, 1] = (rc[corr_valid, 1] + s) % width
+    return np.roll(range_image, s, axis=-1), np.roll(view_sim, int(k_views), axis=-1), rc
