@@ -167,6 +167,13 @@ def load_block(flat, T, s0, n, X, Y, Z):
 
 
 @njit(cache=True)
+def block_buffers():
+    """Scratch arrays of one block for `load_block` / `project_block`: X, Y, Z, r, exact, rows, cols."""
+    return (np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK),
+            np.empty(BLOCK, np.bool_), np.empty(BLOCK, np.int64), np.empty(BLOCK, np.int64))
+
+
+@njit(cache=True)
 def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float):
     """Pixel of every point.
 
@@ -182,13 +189,7 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
     fd = math.radians(fov_down_deg)
     eye = np.eye(4)
     flat = np.ascontiguousarray(xyz[:, :3]).reshape(-1)
-    X = np.empty(BLOCK)
-    Y = np.empty(BLOCK)
-    Z = np.empty(BLOCK)
-    rb = np.empty(BLOCK)
-    exact = np.empty(BLOCK, np.bool_)
-    rowb = np.empty(BLOCK, np.int64)
-    colb = np.empty(BLOCK, np.int64)
+    X, Y, Z, rb, exact, rowb, colb = block_buffers()
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
         load_block(flat, eye, s0, m, X, Y, Z)
@@ -219,13 +220,7 @@ def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float
     index = np.full((height, width), -1, np.int32)
     eye = np.eye(4)
     flat = np.ascontiguousarray(xyz[:, :3]).reshape(-1)
-    X = np.empty(BLOCK)
-    Y = np.empty(BLOCK)
-    Z = np.empty(BLOCK)
-    rb = np.empty(BLOCK)
-    exact = np.empty(BLOCK, np.bool_)
-    rowb = np.empty(BLOCK, np.int64)
-    colb = np.empty(BLOCK, np.int64)
+    X, Y, Z, rb, exact, rowb, colb = block_buffers()
     n = xyz.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .spherical import BLOCK, load_block, project_block
+from .spherical import BLOCK, block_buffers, load_block, project_block
 
 
 @njit(cache=True)
@@ -22,13 +22,7 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
     width = range_t2.shape[1]
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
-    X = np.empty(BLOCK)
-    Y = np.empty(BLOCK)
-    Z = np.empty(BLOCK)
-    rb = np.empty(BLOCK)
-    exact = np.empty(BLOCK, np.bool_)
-    rows = np.empty(BLOCK, np.int64)
-    cols = np.empty(BLOCK, np.int64)
+    X, Y, Z, rb, exact, rows, cols = block_buffers()
     flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
     n = points.shape[0]
     for s0 in range(0, n, BLOCK):
@@ -62,27 +56,10 @@ def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up
 def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
                           fov_down_deg: float, epsilon: float) -> np.ndarray:
     """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
-    height = range_t2.shape[0]
-    width = range_t2.shape[1]
-    fu = math.radians(fov_up_deg)
-    fd = math.radians(fov_down_deg)
-    counts = np.zeros(width, np.int32)
-    X = np.empty(BLOCK)
-    Y = np.empty(BLOCK)
-    Z = np.empty(BLOCK)
-    rb = np.empty(BLOCK)
-    exact = np.empty(BLOCK, np.bool_)
-    rows = np.empty(BLOCK, np.int64)
-    cols = np.empty(BLOCK, np.int64)
-    flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
-    n = points.shape[0]
-    for s0 in range(0, n, BLOCK):
-        m = min(BLOCK, n - s0)
-        load_block(flat, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, exact)
-        for k in range(m):
-            if rows[k] >= 0:
-                d = range_t2[rows[k], cols[k]]
-                if d > 0.0 and abs(d - rb[k]) < epsilon:
-                    counts[cols[k]] += 1
+    cols = np.empty(points.shape[0], np.int64)
+    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, cols)
+    counts = np.zeros(range_t2.shape[1], np.int32)
+    for c in cols:
+        if c >= 0:
+            counts[c] += 1
     return counts
