@@ -50,9 +50,15 @@ class DemoConfig:
     train_seed: int = 11
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
-    steps: int = 100
+    steps: int = 300
     batch_size: int = 4
-    lr: float = 1e-3  # 10x the paper's: a few hundred steps instead of tens of epochs
+    lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
+    # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
+    # λ and margins were tuned for long GPU training): a softer circle-loss scale, the other
+    # batch items' far clouds as extra view negatives, and random yaw rolls of the training
+    # clouds, which take away the "positives face forward" shortcut.
+    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true")
+    train_set: tuple = ("yaw_roll=true",)
     n_s: int = 256
     eval_batch: int = 16
     view_stride: int = 30
@@ -249,9 +255,9 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
            lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
                            progress=progress), test_store, deps=("synth_test",))
 
-    model_cfg = ModelConfig.preset(cfg.preset)
+    model_cfg = ModelConfig.preset(cfg.preset).with_overrides(list(cfg.model_set))
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed,
-                            ckpt_every=max(1, cfg.steps))
+                            ckpt_every=max(1, cfg.steps)).with_overrides(list(cfg.train_set))
     st.run("train", f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
            lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir,
