@@ -63,7 +63,7 @@ class DemoConfig:
     eval_batch: int = 16
     view_stride: int = 30
     seed: int = 0
-    workers: int = 2  # xmodal-prep process pool
+    workers: int = 2  # processes for xmodal-synth and the xmodal-prep pool (same output for any count)
     threshold: float = 10.0
     # Baselines of the paper's Tables IV-VI, each trained like the main model and evaluated in
     # the same table (each costs one more training run): any of ABLATIONS.
@@ -238,12 +238,12 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     st.run("synth_train", f"1/6 synthesise the training town ({cfg.train_frames} frames, seed {cfg.train_seed})",
            {"frames": cfg.train_frames, "seed": cfg.train_seed},
            lambda: generate(train_root, seq=train_seq, frames=cfg.train_frames, seed=cfg.train_seed,
-                            progress=progress, overwrite=True), train_root)
+                            progress=progress, overwrite=True, workers=cfg.workers), train_root)
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
         generate(test_root, seq=test_seq, frames=cfg.test_frames, seed=cfg.test_seed, trajectory=route_file,
-                 progress=progress, overwrite=True)
+                 progress=progress, overwrite=True, workers=cfg.workers)
 
     st.run("synth_test", f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, "
                          f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed}, synth_test, test_root)
