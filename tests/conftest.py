@@ -22,6 +22,17 @@ def _need(path: Path) -> Path:
     return path
 
 
+@pytest.fixture
+def one_torch_thread():
+    """Small tensors: torch's intra-op threads only contend on a 2-core machine running 2 test processes."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def kitti_samples() -> Path:
     return _need(KITTI_SAMPLES)

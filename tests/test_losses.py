@@ -11,13 +11,7 @@ from kitti_xmodal.train.losses import circle_loss, joint_loss, sample_features
 CFG = ModelConfig.preset("tiny")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only contend on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def circle_loop(dist, pos, neg, mp, mn, lam):

@@ -13,13 +13,7 @@ from kitti_xmodal.train.losses import joint_loss
 TINY = ModelConfig.preset("tiny")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only contend on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _model(overrides=(), seed=0) -> XModalNet:

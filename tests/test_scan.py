@@ -6,13 +6,7 @@ import torch.nn.functional as F
 from kitti_xmodal.model.scan import _prefix_scan, cuda_scan_available, selective_scan
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only contend on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def sequential_scan(u, delta, A, B, C, D=None, delta_bias=None, delta_softplus=False):
