@@ -7,6 +7,8 @@ from typing import List, Optional
 
 import typer
 
+from cli._args import expand_list_flags
+
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
@@ -49,25 +51,8 @@ _LIST_FLAGS = ("--checkpoint", "--seq", "--untrained")
 
 
 def _expand_checkpoint_lists(argv: list[str]) -> list[str]:
-    """Let ``--checkpoint A B C`` mean three checkpoints, as the usage line promises (Typer takes one
-    value per flag); the same for ``--seq`` and ``--untrained``."""
-    out, i = [], 0
-    while i < len(argv):
-        a = argv[i]
-        out.append(a)
-        if a in _LIST_FLAGS:
-            j = i + 1
-            first = True
-            while j < len(argv) and not argv[j].startswith("-"):
-                if not first:
-                    out.append(a)
-                out.append(argv[j])
-                first = False
-                j += 1
-            i = j
-            continue
-        i += 1
-    return out
+    """``--checkpoint A B C`` means three checkpoints; the same for ``--seq`` and ``--untrained``."""
+    return expand_list_flags(argv, _LIST_FLAGS)
 
 
 def main(argv: Optional[list[str]] = None) -> None:

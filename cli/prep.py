@@ -8,6 +8,8 @@ from typing import List, Optional
 
 import typer
 
+from cli._args import expand_list_flags
+
 app = typer.Typer(add_completion=False, help=__doc__, no_args_is_help=True)
 
 
@@ -95,27 +97,8 @@ def kitti(
 _LIST_FLAGS = ("--seq", "--set")
 
 
-def expand_list_flags(argv: list[str]) -> list[str]:
-    """Let ``--seq 00 01`` and ``--set a=1 b=2`` take several values, as the usage line promises
-    (Typer takes one value per flag)."""
-    out, i = [], 0
-    while i < len(argv):
-        a = argv[i]
-        out.append(a)
-        i += 1
-        if a in _LIST_FLAGS:
-            first = True
-            while i < len(argv) and not argv[i].startswith("-"):
-                if not first:
-                    out.append(a)
-                out.append(argv[i])
-                first = False
-                i += 1
-    return out
-
-
 def main() -> None:
-    sys.argv[1:] = expand_list_flags(sys.argv[1:])
+    sys.argv[1:] = expand_list_flags(sys.argv[1:], _LIST_FLAGS)
     app()
 
 

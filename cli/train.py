@@ -15,6 +15,8 @@ from typing import Any, List, Optional
 
 import typer
 
+from cli._args import expand_list_flags
+
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
@@ -106,18 +108,8 @@ _LIST_FLAGS = ("--seq",)
 
 
 def _expand_lists(argv: list[str]) -> list[str]:
-    """Let ``--seq 00 05`` mean two sequences, as the usage line promises (Typer takes one value per flag)."""
-    out: list[str] = []
-    flag = None
-    for a in argv:
-        if a.startswith("-"):
-            flag = a if a in _LIST_FLAGS else None
-            out.append(a)
-        elif flag is not None and out and out[-1] != flag:
-            out.extend([flag, a])
-        else:
-            out.append(a)
-    return out
+    """``--seq 00 05`` means two sequences."""
+    return expand_list_flags(argv, _LIST_FLAGS)
 
 
 def main() -> None:

@@ -390,7 +390,8 @@ def test_cli_prep_dry_run_info_and_check(small_root, tmp_path, monkeypatch):
 
     runner = CliRunner()
     monkeypatch.setenv("KITTI_ROOT", str(small_root))
-    args = prep_cli.expand_list_flags(["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24", "view.stride=20"])
+    args = prep_cli.expand_list_flags(["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24", "view.stride=20"],
+                                     prep_cli._LIST_FLAGS)
     assert args.count("--set") == 2
     res = runner.invoke(prep_cli.app, args)
     assert res.exit_code == 0, res.output
