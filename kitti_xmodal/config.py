@@ -12,6 +12,24 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Iterable
 
 
+class Settings:
+    """What every typed settings dataclass offers: dict/JSON round trip and ``key=value`` overrides."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        return _from_dict(cls, d)
+
+    def with_overrides(self, assignments: Iterable[str]):
+        """Apply ``dotted.key=value`` strings such as ``range.width=1024`` or ``pair.epsilon=0.5``."""
+        return apply_overrides(self, assignments)
+
+
 @dataclass(frozen=True)
 class RangeConfig:
     """Spherical projection of a 360° scan (SemanticKITTI convention, paper-notes point 2)."""
@@ -60,7 +78,7 @@ class PairConfig:
 
 
 @dataclass(frozen=True)
-class PrepConfig:
+class PrepConfig(Settings):
     range: RangeConfig = field(default_factory=RangeConfig)
     image: ImageConfig = field(default_factory=ImageConfig)
     view: ViewConfig = field(default_factory=ViewConfig)
@@ -70,20 +88,6 @@ class PrepConfig:
     corr_pairs_per_block: int = 256  # correspondence-array chunks
     seed: int = 0  # the subsampling of correspondences above corr_cap
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PrepConfig":
-        return _from_dict(cls, d)
-
-    def with_overrides(self, assignments: Iterable[str]) -> "PrepConfig":
-        """Apply ``key=value`` strings such as ``range.width=1024`` or ``pair.epsilon=0.5``."""
-        return apply_overrides(self, assignments)
-
 
 def _from_dict(cls, d: dict[str, Any]):
     kwargs = {}
@@ -91,7 +95,6 @@ def _from_dict(cls, d: dict[str, Any]):
     for key, value in d.items():
         if key not in known:
             raise ValueError(f"unknown setting {cls.__name__}.{key}")
-        sub = known[key].type
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = _from_dict(type(default), value)

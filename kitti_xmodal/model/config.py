@@ -11,11 +11,10 @@ SSM scans, which start at column 0, do not.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, fields
-from typing import Any, Iterable
+from typing import Any
 
-from kitti_xmodal.config import apply_overrides
+from kitti_xmodal.config import Settings
 
 
 def _tuplify(v: Any) -> Any:
@@ -23,7 +22,7 @@ def _tuplify(v: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Settings):
     name: str = "paper"
     # Inputs. The data pipeline resizes to these; view widths/strides and correspondences arrive
     # in store units (store_image_size, store_range_size) and are rescaled by the model/loss.
@@ -99,13 +98,6 @@ class ModelConfig:
                 d_fuse=16, d_f=32, clusters=16, d_g=64, mlp_hidden=128, geo_channels=16, geo_bins=4,
             )
         raise ValueError(f"unknown model preset {name!r}; choose 'tiny' or 'paper'")
-
-    def with_overrides(self, assignments: Iterable[str]) -> "ModelConfig":
-        """Apply ``key=value`` strings, e.g. ``backbone=cnn``, ``loss_scene=false``, ``dims=[8,16,24,32]``."""
-        return apply_overrides(self, assignments)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":

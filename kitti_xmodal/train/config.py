@@ -2,15 +2,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
-from typing import Any, Iterable
 
-from ..config import _from_dict, apply_overrides
+from ..config import Settings
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Settings):
     # length: `steps` > 0 wins over `epochs`; an epoch is one pass over the items (per rank)
     epochs: int = 10
     steps: int = 0
@@ -59,20 +57,6 @@ class TrainConfig:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"TrainConfig: {msg}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        return _from_dict(cls, d)
-
-    def with_overrides(self, assignments: Iterable[str]) -> "TrainConfig":
-        """Apply ``key=value`` strings such as ``batch_size=4``."""
-        return apply_overrides(self, assignments)
 
     @classmethod
     def field_names(cls) -> set[str]:
