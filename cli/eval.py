@@ -27,6 +27,8 @@ def eval_cmd(
     threshold: float = typer.Option(10.0, "--threshold", help="success radius, metres"),
     untrained: List[str] = typer.Option([], "--untrained", help="also evaluate seeded random weights of this preset (chance level)"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    index: str = typer.Option("chunked", "--index", help="top-K search: chunked (NumPy) | faiss (exact FAISS flat "
+                              "index, needs faiss-cpu; same rankings)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
@@ -39,8 +41,8 @@ def eval_cmd(
         raise typer.Exit(2)
     try:
         evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
-                 batch=batch, threshold=threshold, device=device, progress=not quiet, root=root)
-    except (XmodalError, ValueError) as exc:
+                 batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
+    except (XmodalError, ValueError, ImportError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
     typer.echo((out / "results.md").read_text())

@@ -7,7 +7,8 @@ whatever the map size: a map of a million view descriptors (33k clouds x 30 view
 = 1 GB of descriptors) is searched with about 64 MB of scratch at the default block sizes. A
 running top-k per query is merged block by block with the tie rule of
 :mod:`kitti_xmodal.eval.recall` (descending score, then ascending cloud index), so the chunked
-result equals the dense ranking exactly.
+result equals the dense ranking exactly. :func:`search_faiss` returns the same ranking from a FAISS
+exact inner-product index (optional ``faiss-cpu``).
 
 Descriptors: images and range images are read from the store in contiguous batches, encoded
 under ``torch.no_grad``, and timed per item for the speed figure.
@@ -23,6 +24,8 @@ import numpy as np
 
 __all__ = [
     "search",
+    "search_faiss",
+    "SEARCH_INDEXES",
     "dense_cloud_scores",
     "random_yaw_shifts",
     "roll_columns",
@@ -100,6 +103,148 @@ def search(
             best_i[b], best_s[b] = _merge_topk(best_i[b], best_s[b], cand_i, s, k)
     idx = np.concatenate(best_i, axis=0)
     sc = np.concatenate(best_s, axis=0)
+    idx = np.where(np.isneginf(sc), -1, idx)
+    return idx, sc
+
+
+SEARCH_INDEXES = ("chunked", "faiss")
+
+
+def _import_faiss():
+    try:
+        import faiss
+    except ImportError as exc:
+        raise ImportError("the faiss search index needs the faiss-cpu package (pip install faiss-cpu); "
+                          "or use the default chunked index") from exc
+    return faiss
+
+
+def _clouds_from_views(s, v, nd, nv, k, q_fid, db_fid):
+    """Best view per cloud from FAISS view lists (r, k') sorted by descending score.
+
+    Returns the (r, k) top clouds by (descending score, ascending cloud), padded with -1 / -inf,
+    and for each row whether the list is final: the k-th cloud scores strictly above the last
+    returned view, so no cloud with an unreturned view can equal or beat it.
+    """
+    r, kv = s.shape
+    row = np.repeat(np.arange(r, dtype=np.int64), kv)
+    cloud = v.ravel() // nv
+    sc = s.ravel()
+    keep = v.ravel() >= 0
+    if q_fid is not None:
+        keep &= db_fid[np.maximum(cloud, 0)] != q_fid[row]
+    row, cloud, sc = row[keep], cloud[keep], sc[keep]
+    # One entry per (row, cloud): its best view. A stable sort by (row, cloud) keeps each group in
+    # FAISS's order, descending score, so the group's first entry is the best.
+    o = np.argsort(row * nd + cloud, kind="stable")
+    row, cloud, sc = row[o], cloud[o], sc[o]
+    first = np.ones(len(row), dtype=bool)
+    first[1:] = (row[1:] != row[:-1]) | (cloud[1:] != cloud[:-1])
+    row, cloud, sc = row[first], cloud[first], sc[first]
+    # Rank clouds within each row by the tie rule of kitti_xmodal.eval.recall.
+    o = np.lexsort((cloud, -sc, row))
+    row, cloud, sc = row[o], cloud[o], sc[o]
+    start = np.searchsorted(row, np.arange(r))
+    rank = np.arange(len(row)) - start[row]
+    top = rank < k
+    idx = np.full((r, k), -1, dtype=np.int64)
+    out = np.full((r, k), -np.inf, dtype=np.float32)
+    idx[row[top], rank[top]] = cloud[top]
+    out[row[top], rank[top]] = sc[top]
+    final = out[:, k - 1] > s[:, kv - 1]
+    return idx, out, final
+
+
+def search_faiss(
+    query: np.ndarray,
+    views: np.ndarray,
+    k: int,
+    query_frame_id: np.ndarray | None = None,
+    db_frame_id: np.ndarray | None = None,
+    query_block: int = 256,
+    cloud_block: int = 2048,
+    first_views: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k clouds for every query from a FAISS exact inner-product index; same result as :func:`search`.
+
+    Why: for maps too large for the chunked path's time (its memory is already bounded). Both
+    pay the same exact (Q x D·n_v) product; FAISS then selects the top views in multithreaded
+    C++ where the chunked path merges blocks in single-threaded NumPy, and its index is the
+    usual starting point for faster (GPU or approximate) searches. On one thread it is not
+    faster: measured on this project's machine with OMP_NUM_THREADS=1, 2000 queries x 8000
+    clouds x 30 views x 256 floats took 5.3 s against 4.4 s for :func:`search`; any gain needs
+    more cores and was not measured. It needs the optional ``faiss-cpu`` package and holds a
+    float32 copy of all D·n_v view descriptors in memory (``views`` may be an ``np.memmap``; it is
+    read in blocks of ``cloud_block`` clouds).
+
+    Exact, not approximate: an ``IndexFlatIP`` over every view returns the top k' views per query;
+    views map to clouds (a cloud's first, i.e. best, returned view is its score), the query's own
+    frame is removed, and clouds rank by descending score then ascending cloud index. A query's
+    list is final once its k-th cloud scores strictly above the last returned view (an unreturned
+    view scores at most that, so it can neither beat nor tie the list); otherwise k' doubles, per
+    query block and only for the queries still lacking, until that holds or all views were
+    returned. Many top views of one cloud, or heavy ties (a collapsed model), only make k' grow.
+
+    Scores come from FAISS, so they may differ from :func:`search`'s in the last float32 bits,
+    and clouds whose scores differ by that little may then swap; on exactly representable
+    descriptors the two results are identical.
+
+    Args:
+        query, views, k, query_frame_id, db_frame_id: as :func:`search`.
+        query_block: queries per FAISS call (fewer once k' is large, so a call returns at most
+            ``query_block * cloud_block`` results).
+        cloud_block: clouds added to the index per step.
+        first_views: the first k'; by default (k + 1) n_v + 1, which always holds k clouds other
+            than the query's own, so k' grows only where scores tie at the last returned view.
+
+    Returns:
+        (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
+    """
+    faiss = _import_faiss()
+    query = np.ascontiguousarray(query, dtype=np.float32)
+    if query.ndim != 2 or views.ndim != 3 or views.shape[2] != query.shape[1]:
+        raise ValueError(f"expected query (Q, d) and views (D, n_v, d), got {query.shape} and {views.shape}")
+    nq, d = query.shape
+    nd, nv, _ = views.shape
+    k = min(int(k), nd)
+    if k < 1 or nv < 1:
+        raise ValueError("search needs k >= 1 and a non-empty database")
+    exclude = query_frame_id is not None and db_frame_id is not None
+    q_fid = np.asarray(query_frame_id) if exclude else None
+    db_fid = np.asarray(db_frame_id) if exclude else None
+    index = faiss.IndexFlatIP(d)
+    for c0 in range(0, nd, cloud_block):
+        index.add(np.ascontiguousarray(views[c0:c0 + cloud_block], dtype=np.float32).reshape(-1, d))
+    n = nd * nv
+    # (k + 1) n_v + 1 views hold at least k + 2 clouds, so k others than the query's own.
+    k0 = min(n, max(1, (k + 1) * nv + 1 if first_views is None else int(first_views)))
+    budget = max(1, int(query_block) * int(cloud_block))
+    idx = np.full((nq, k), -1, dtype=np.int64)
+    sc = np.full((nq, k), -np.inf, dtype=np.float32)
+    # faiss-cpu 1.16 scores batches of fewer than distance_compute_blas_threshold (128000) queries
+    # by per-query dot products, here about 6x slower on one thread than its BLAS path; ask for
+    # the BLAS path (the same exact product, up to rounding) for this call only.
+    blas_threshold = faiss.cvar.distance_compute_blas_threshold
+    faiss.cvar.distance_compute_blas_threshold = min(blas_threshold, 20)
+    try:
+        for q0 in range(0, nq, query_block):
+            pending = np.arange(q0, min(nq, q0 + query_block))
+            kv = k0
+            while len(pending):
+                rows = max(1, min(len(pending), budget // kv))
+                left = []
+                for r0 in range(0, len(pending), rows):
+                    p = pending[r0:r0 + rows]
+                    s, v = index.search(query[p], kv)
+                    bi, bs, final = _clouds_from_views(s, v, nd, nv, k, None if q_fid is None else q_fid[p], db_fid)
+                    if kv >= n:
+                        final[:] = True
+                    idx[p[final]], sc[p[final]] = bi[final], bs[final]
+                    left.append(p[~final])
+                pending = np.concatenate(left)
+                kv = min(n, 2 * kv)
+    finally:
+        faiss.cvar.distance_compute_blas_threshold = blas_threshold
     idx = np.where(np.isneginf(sc), -1, idx)
     return idx, sc
 

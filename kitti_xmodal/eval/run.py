@@ -30,8 +30,8 @@ import numpy as np
 from ..errors import InputError, StoreError, XmodalError
 from . import report
 from .recall import chance_recall, one_percent_n, recall_from_ranking
-from .retrieve import (RotatedScans, encode_clouds, encode_images, random_yaw_angles, random_yaw_shifts, search,
-                       view_roll_change)
+from .retrieve import (SEARCH_INDEXES, RotatedScans, _import_faiss, encode_clouds, encode_images, random_yaw_angles,
+                       random_yaw_shifts, search, search_faiss, view_roll_change)
 
 __all__ = ["evaluate", "CheckpointMismatchError", "UNTRAINED_PREFIX", "load_model", "LoadedModel", "check_compatible"]
 
@@ -235,6 +235,7 @@ def evaluate(
     roll_ks: Sequence[int] = (1, 5),
     roll_clouds: int = 16,
     root: str | Path | None = None,
+    index: str = "chunked",
 ) -> dict:
     """Evaluate checkpoints on sequences of a store; writes results.json, results.md and plots in ``out_dir``.
 
@@ -250,6 +251,8 @@ def evaluate(
         root: with ``random_yaw``, the KITTI-layout folder the store was prepared from: rotate
             the raw scans by continuous random yaws and project them again, instead of rolling the
             stored range images by whole columns (exact only for column-multiple yaws).
+        index: the top-K search, ``chunked`` (NumPy, :func:`retrieve.search`) or ``faiss`` (an exact
+            FAISS flat index, :func:`retrieve.search_faiss`, needs ``faiss-cpu``); same rankings.
 
     Returns: the dict written to ``results.json``.
     """
@@ -257,6 +260,11 @@ def evaluate(
 
     if not checkpoints:
         raise ValueError("give at least one checkpoint (or untrained:<preset>)")
+    if index not in SEARCH_INDEXES:
+        raise ValueError(f"unknown search index {index!r}; choose one of {', '.join(SEARCH_INDEXES)}")
+    if index == "faiss":
+        _import_faiss()  # fail before the encoding, not after it
+    find = search_faiss if index == "faiss" else search
     st = open_store(store) if isinstance(store, (str, Path)) else store
     seqs = [seq] if isinstance(seq, str) else list(seq)
     for s in seqs:
@@ -281,7 +289,7 @@ def evaluate(
 
     results: dict[str, Any] = {
         "settings": {"view_stride": view_stride, "random_yaw": random_yaw, "seed": seed, "batch": batch,
-                     "threshold": threshold, "device": dev, "torch_threads": torch.get_num_threads(),
+                     "threshold": threshold, "index": index, "device": dev, "torch_threads": torch.get_num_threads(),
                      "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
                      "store": str(st.path)},
         "sequences": {},
@@ -319,7 +327,7 @@ def evaluate(
                 lm.model, ranges, vw, vs, batch, dev, progress=progress, description=f"{s} {lm.label}: database clouds",
                 size=rng_size))
             t0 = time.perf_counter()
-            idx, sc = search(q_desc, d_desc, k, fid, fid)
+            idx, sc = find(q_desc, d_desc, k, fid, fid)
             search_s = time.perf_counter() - t0
             ns = [n for n in (1, 5, 10) if n <= idx.shape[1]]
             r = recall_from_ranking(idx, q_pos, db_pos, ns=ns, threshold=threshold,
@@ -350,7 +358,7 @@ def evaluate(
                                        lambda: encode_clouds(lm.model, yaw_src, vw, vs, batch, dev, shifts=shifts,
                                                              progress=progress, size=rng_size,
                                                              description=f"{s} {lm.label}: rotated clouds"))
-                yi, _ = search(q_desc, y_desc, k, fid, fid)
+                yi, _ = find(q_desc, y_desc, k, fid, fid)
                 ry = recall_from_ranking(yi, q_pos, db_pos, ns=ns, threshold=threshold,
                                          query_frame_id=fid, db_frame_id=fid, db_size=len(rows))
                 entry["random_yaw"] = {**_summary(ry), "method": method}
