@@ -286,6 +286,9 @@ def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path)
     # Within 10 m of x = 0: frames 0, 1, 2 (x = 0, 4, 8) and 21, 22, 23 (x = 9, 5, 1): R@1 = 6/24.
     assert r["standard"]["R@1"] == pytest.approx(6 / 24)
     assert r["descriptor_spread"]["images"] == pytest.approx(0.0, abs=1e-7)
+    # ... and nearly the same ten clouds fill every top-10 list (hubs by construction): cloud 1
+    # is in every list but its own frame's, 23 of 24; uniform lists would give top_share 5/24.
+    assert r["hubness"]["max_query_share"] == pytest.approx(23 / 24) and r["hubness"]["top_share"] >= 0.45
     good = evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / "ev2", view_stride=STRIDE,
                     progress=False, examples=0)
     assert good["sequences"]["07"]["good"]["descriptor_spread"]["images"] > 0.5
@@ -475,3 +478,19 @@ def test_reprojected_scans_at_column_yaws_equal_the_column_roll(tmp_path):
     np.testing.assert_allclose(both[0], _project(xyz.astype(np.float32).astype(np.float64), h, w), atol=1e-4)
     with pytest.raises(InputError, match="velodyne folder is missing"):
         RotatedScans(tmp_path, "01", np.array([0]), np.array([0.0]), cfg)
+
+
+def test_hubness_counts_the_clouds_that_top_every_list():
+    from kitti_xmodal.eval.run import hubness
+
+    # 4 queries over 10 clouds, top 3: clouds 7 and 8 sit in every list, the rest vary.
+    idx = np.array([[7, 8, 0], [8, 7, 1], [7, 2, 8], [3, 8, 7]])
+    h = hubness(idx, n_db=10, n=3, top=2)
+    assert h["top_share"] == pytest.approx(8 / 12)  # 7 and 8 hold 8 of the 12 slots
+    assert h["max_query_share"] == 1.0 and h["uniform_share"] == pytest.approx(0.2)
+    # every list different: the two most frequent clouds hold 2 of 12 slots
+    h = hubness(np.arange(12).reshape(4, 3), n_db=12, n=3, top=2)
+    assert h["top_share"] == pytest.approx(2 / 12) and h["max_query_share"] == 0.25
+    # padding (-1) is not a cloud; nothing ranked at all gives None
+    assert hubness(np.array([[5, -1], [5, -1]]), n_db=6, n=2, top=1)["top_share"] == 1.0
+    assert hubness(np.full((2, 3), -1), n_db=6)["top_share"] is None

@@ -22,7 +22,7 @@ def markdown_table(results: dict[str, Any]) -> str:
     head = ["seq", "model", "views", "R@1", "R@5", "R@10", "R@1%"]
     if any_yaw:
         head += ["yaw R@1", "yaw R@5", "yaw R@10", "yaw R@1%", "roll Δcos (k=1)", "unrelated Δcos"]
-    head += ["spread", "ms/image", "ms/cloud"]
+    head += ["spread", "hubs", "ms/image", "ms/cloud"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for seq, by_model in seqs.items():
         for label, r in by_model.items():
@@ -42,7 +42,9 @@ def markdown_table(results: dict[str, Any]) -> str:
                             "–" if rc.get("unrelated") is None else f"{rc['unrelated']:.3g}"]
             sp = r["speed"]
             spread = (r.get("descriptor_spread") or {}).get("images")
-            row += ["–" if spread is None else f"{spread:.2g}", f"{sp['ms_per_image']:.1f}", f"{sp['ms_per_cloud']:.1f}"]
+            hub = (r.get("hubness") or {}).get("top_share")
+            row += ["–" if spread is None else f"{spread:.2g}", _pct(hub),
+                    f"{sp['ms_per_image']:.1f}", f"{sp['ms_per_cloud']:.1f}"]
             lines.append("| " + " | ".join(row) + " |")
         ch = results.get("chance", {}).get(seq)
         if ch:
@@ -58,6 +60,8 @@ def markdown_table(results: dict[str, Any]) -> str:
         f"cloud in range left out). Views: per cloud at stride {results['settings']['view_stride']} columns. "
         f"*Random ranking*: the expected recall of a uniformly random order (the chance floor). "
         f"spread: mean cosine distance between the descriptors of different query images (near 0 = collapsed). "
+        f"hubs: share of all top-10 slots held by the 5 most frequent clouds (a ranking that favours no cloud gives "
+        f"about 5 / database size; high values are hub clouds that top every list and pull R@5 and R@10 down). "
         f"ms: model time per query image and per database cloud (all its views), batch "
         f"{results['settings']['batch']}, {results['settings']['device']}, {results['settings']['torch_threads']} threads."
     )

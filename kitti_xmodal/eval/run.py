@@ -341,6 +341,7 @@ def evaluate(
                 "model_config": _cfg_dict(lm.model_cfg),
             }
             entry["descriptor_spread"] = _spread(q_desc, d_desc, seed)
+            entry["hubness"] = hubness(idx, len(rows))
             np.savez(out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=rows, hit_rank=r["hit_rank"])
             if examples:
                 pick = np.random.default_rng(seed).choice(len(rows), size=min(examples, len(rows)), replace=False)
@@ -395,6 +396,24 @@ def _spread(q_desc: np.ndarray, d_desc: np.ndarray, seed: int, pairs: int = 2000
     j = rng.integers(0, v.shape[1], len(a))
     return {"images": float(np.mean(1.0 - (q_desc[a] * q_desc[b]).sum(-1))) if len(a) else None,
             "views": float(np.mean(1.0 - (v[a, j] * v[b, j]).sum(-1))) if len(a) else None}
+
+
+def hubness(idx: np.ndarray, n_db: int, n: int = 10, top: int = 5) -> dict:
+    """How much a few clouds dominate the top-n lists (idx: (Q, >=n) ranked clouds, -1 = none).
+
+    A model whose scores depend mostly on the cloud rather than on the query puts the same
+    "hub" clouds at the top of every list: R@5 and R@10 then fall below the chance level even
+    when R@1 rises. ``top_share`` is the share of all top-n slots held by the `top` most frequent
+    clouds (about top/n_db for a ranking that does not favour any cloud, 1 when every list is
+    the same), ``max_query_share`` the largest share of queries with one cloud in their top n.
+    """
+    idx = np.asarray(idx)[:, :n]
+    hits = idx[idx >= 0]
+    if not len(hits):
+        return {"n": n, "top": top, "top_share": None, "max_query_share": None, "uniform_share": None}
+    counts = np.bincount(hits, minlength=n_db)
+    return {"n": n, "top": top, "top_share": float(np.sort(counts)[::-1][:top].sum() / len(hits)),
+            "max_query_share": float(counts.max() / len(idx)), "uniform_share": min(1.0, top / n_db)}
 
 
 def _json_default(o):
