@@ -90,3 +90,19 @@ def test_stages_rerun_exactly_what_a_changed_setting_reaches(tmp_path):
 def test_unknown_ablation_is_refused():
     with pytest.raises(ValueError, match="unknown ablation.*choose from"):
         DemoConfig(ablations=("resnet",))
+
+
+def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
+    from kitti_xmodal.demo import _verdict
+
+    chance = {"R@1": 0.19, "R@5": 0.64}
+    un = {"standard": {"R@1": 0.20, "R@5": 0.57}}
+    hubby = {"standard": {"R@1": 0.30, "R@5": 0.45}, "descriptor_spread": {"images": 0.4, "views": 0.3},
+             "hubness": {"n": 10, "top": 5, "top_share": 0.6, "max_query_share": 0.9, "uniform_share": 0.025}}
+    v = _verdict(hubby, un, chance)
+    assert "NOT clearly" in v and "hub clouds" in v and "60% of all top-10 slots" in v and "90% of the queries" in v
+    # the same recall with lists that favour no cloud: no hub sentence; a clear win: the positive verdict
+    spread_out = {**hubby, "hubness": {**hubby["hubness"], "top_share": 0.05}}
+    assert "hub" not in _verdict(spread_out, un, chance)
+    win = {**spread_out, "standard": {"R@1": 0.40, "R@5": 0.75}}
+    assert _verdict(win, un, chance).startswith("**Verdict: the trained model clearly beats")
