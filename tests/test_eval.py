@@ -66,6 +66,12 @@ def test_search_k_larger_than_database_pads_with_minus_one():
     assert idx[0].tolist() == [1, 2, -1]  # own cloud removed; 1 and 2 tie at 0, index order
 
 
+def test_search_of_no_queries_gives_empty_lists():
+    views = np.eye(3, dtype=np.float32)[:, None, :]
+    idx, sc = search(np.zeros((0, 3), np.float32), views, 2)
+    assert idx.shape == (0, 2) and sc.shape == (0, 2) and idx.dtype == np.int64
+
+
 def test_search_rejects_mismatched_dimensions():
     with pytest.raises(ValueError, match="views"):
         search(np.zeros((2, 8), np.float32), np.zeros((3, 2, 4), np.float32), 1)

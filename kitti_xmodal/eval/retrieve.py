@@ -101,6 +101,8 @@ def search(
                 s[query_frame_id[q0:q0 + query_block, None] == db_frame_id[None, c0:c0 + nc]] = -np.inf
             cand_i = np.broadcast_to(cols, s.shape)
             best_i[b], best_s[b] = _merge_topk(best_i[b], best_s[b], cand_i, s, k)
+    if not nq:  # no query blocks at all; concatenate needs at least one
+        return np.empty((0, k), dtype=np.int64), np.empty((0, k), dtype=np.float32)
     idx = np.concatenate(best_i, axis=0)
     sc = np.concatenate(best_s, axis=0)
     idx = np.where(np.isneginf(sc), -1, idx)
