@@ -345,8 +345,8 @@ def _verdict(tr: dict, un: dict, chance: dict) -> str:
                 f"{sp['images']:.2g}, between different clouds' views {sp['views']:.2g}), so its ranking is noise.")
     hub = tr.get("hubness") or {}
     if hub.get("top_share") is not None and hub["top_share"] >= 3 * hub["uniform_share"] and t["R@5"] < chance["R@5"]:
-        # R@5 under the random ranking with R@1 above it is the signature of hub clouds, not of noise.
-        msg += (f" Its R@5 lies below the random ranking because a few hub clouds top most lists: the "
+        # Recall below the random ranking needs a ranking that favours some clouds: say which.
+        msg += (f" Its R@5 lies below the random ranking, and a few hub clouds top most lists: the "
                 f"{hub['top']} most frequent clouds hold {100 * hub['top_share']:.0f}% of all top-{hub['n']} "
                 f"slots (about {100 * hub['uniform_share']:.0f}% if no cloud were favoured), one of them in the "
                 f"top {hub['n']} of {100 * hub['max_query_share']:.0f}% of the queries.")

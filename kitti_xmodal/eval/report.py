@@ -61,7 +61,7 @@ def markdown_table(results: dict[str, Any]) -> str:
         f"*Random ranking*: the expected recall of a uniformly random order (the chance floor). "
         f"spread: mean cosine distance between the descriptors of different query images (near 0 = collapsed). "
         f"hubs: share of all top-10 slots held by the 5 most frequent clouds (a ranking that favours no cloud gives "
-        f"about 5 / database size; high values are hub clouds that top every list and pull R@5 and R@10 down). "
+        f"about 5 / database size; high values: a few hub clouds top most lists, near the query or not). "
         f"ms: model time per query image and per database cloud (all its views), batch "
         f"{results['settings']['batch']}, {results['settings']['device']}, {results['settings']['torch_threads']} threads."
     )
