@@ -52,6 +52,20 @@ def _merge_topk(idx_a, s_a, idx_b, s_b, k):
     return np.take_along_axis(idx, order, axis=1), np.take_along_axis(s, order, axis=1)
 
 
+def _search_inputs(query, views, k, query_frame_id, db_frame_id):
+    """Checked inputs of both searches: contiguous float32 queries, k clipped to the database,
+    and the frame ids as arrays (both None unless both are given: no own-frame removal)."""
+    query = np.ascontiguousarray(query, dtype=np.float32)
+    if query.ndim != 2 or views.ndim != 3 or views.shape[2] != query.shape[1]:
+        raise ValueError(f"expected query (Q, d) and views (D, n_v, d), got {query.shape} and {views.shape}")
+    k = min(int(k), views.shape[0])
+    if k < 1 or views.shape[1] < 1:
+        raise ValueError("search needs k >= 1 and a non-empty database")
+    if query_frame_id is None or db_frame_id is None:
+        return query, k, None, None
+    return query, k, np.asarray(query_frame_id), np.asarray(db_frame_id)
+
+
 def search(
     query: np.ndarray,
     views: np.ndarray,
@@ -73,18 +87,10 @@ def search(
     Returns:
         (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
     """
-    query = np.asarray(query, dtype=np.float32)
-    if query.ndim != 2 or views.ndim != 3 or views.shape[2] != query.shape[1]:
-        raise ValueError(f"expected query (Q, d) and views (D, n_v, d), got {query.shape} and {views.shape}")
+    query, k, query_frame_id, db_frame_id = _search_inputs(query, views, k, query_frame_id, db_frame_id)
+    exclude = query_frame_id is not None
     nq, d = query.shape
     nd, nv, _ = views.shape
-    k = min(int(k), nd)
-    if k < 1:
-        raise ValueError("search needs k >= 1 and a non-empty database")
-    exclude = query_frame_id is not None and db_frame_id is not None
-    if exclude:
-        query_frame_id = np.asarray(query_frame_id)
-        db_frame_id = np.asarray(db_frame_id)
     best_i = np.full((nq, 0), -1, dtype=np.int64)
     best_s = np.full((nq, 0), -np.inf, dtype=np.float32)
     best_i = [best_i[q0:q0 + query_block] for q0 in range(0, nq, query_block)]
@@ -203,17 +209,9 @@ def search_faiss(
         (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
     """
     faiss = _import_faiss()
-    query = np.ascontiguousarray(query, dtype=np.float32)
-    if query.ndim != 2 or views.ndim != 3 or views.shape[2] != query.shape[1]:
-        raise ValueError(f"expected query (Q, d) and views (D, n_v, d), got {query.shape} and {views.shape}")
+    query, k, q_fid, db_fid = _search_inputs(query, views, k, query_frame_id, db_frame_id)
     nq, d = query.shape
     nd, nv, _ = views.shape
-    k = min(int(k), nd)
-    if k < 1 or nv < 1:
-        raise ValueError("search needs k >= 1 and a non-empty database")
-    exclude = query_frame_id is not None and db_frame_id is not None
-    q_fid = np.asarray(query_frame_id) if exclude else None
-    db_fid = np.asarray(db_frame_id) if exclude else None
     index = faiss.IndexFlatIP(d)
     for c0 in range(0, nd, cloud_block):
         index.add(np.ascontiguousarray(views[c0:c0 + cloud_block], dtype=np.float32).reshape(-1, d))
