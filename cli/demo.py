@@ -1,4 +1,4 @@
-"""`xmodal-demo`: the whole pipeline on two synthetic towns -> DEMO_OUT/report.md (thin: parse, call, print)."""
+"""`xmodal-demo`: the whole pipeline on synthetic towns -> DEMO_OUT/report.md (thin: parse, call, print)."""
 from __future__ import annotations
 
 import dataclasses
@@ -16,7 +16,8 @@ def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/); "
                              "finished stages with unchanged settings are reused"),
     quick: bool = typer.Option(False, "--quick", help="a smoke run at toy sizes (about a minute; the numbers mean nothing)"),
-    train_frames: Optional[int] = typer.Option(None, "--train-frames", help="frames of the training town"),
+    train_towns: Optional[int] = typer.Option(None, "--train-towns", help="number of training towns (one seed each)"),
+    train_frames: Optional[int] = typer.Option(None, "--train-frames", help="frames of each training town"),
     test_frames: Optional[int] = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
     steps: Optional[int] = typer.Option(None, "--steps", help="training steps"),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="training batch size"),
@@ -28,12 +29,12 @@ def demo_cmd(
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
-    """Synthesise a training and a held-out town, prepare, train `tiny`, evaluate, write the report."""
+    """Synthesise training towns and a held-out town, prepare, train `tiny`, evaluate, write the report."""
     from kitti_xmodal.demo import DemoConfig, run_demo
     from kitti_xmodal.errors import XmodalError
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
-    given = {"train_frames": train_frames, "test_frames": test_frames, "steps": steps, "batch_size": batch_size,
+    given = {"train_towns": train_towns, "train_frames": train_frames, "test_frames": test_frames, "steps": steps, "batch_size": batch_size,
              "lr": lr, "workers": workers, "seed": seed}
     try:
         cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},

@@ -1,7 +1,7 @@
 """The end-to-end demonstration behind `make demo` / `xmodal-demo`.
 
-    synthesise a training town and a held-out test town (other seed, other route)
-      -> prepare both label stores -> train the `tiny` preset on the training town
+    synthesise several small training towns and a longer held-out test town (other seeds, other route)
+      -> prepare both label stores -> train the `tiny` preset on the training towns
       -> evaluate trained and untrained weights on the held-out town, with and without random yaw
       -> DEMO_OUT/report.md (table, recall plot, retrieval examples, loss curve, stage times)
 
@@ -10,7 +10,16 @@ with; a rerun with the same settings reuses finished stages (their time is then 
 reused), a stage whose settings (or whose inputs' settings) changed runs again, so a stale town
 can never be mixed into a new report.
 
-Routes: the training town follows the synthesiser's default route (out along a street, U-turn,
+Towns: the training towns are sequences 00, 01, ... of one KITTI-layout folder, one seed each
+(seeds train_seed, train_seed + 1, ...), so each has its own buildings, cars and light. Many
+small towns teach more than one long town of the same frame count: a model trained on one town
+learns that town (measured in docs/learning-gap.md). Because the towns are different places,
+training counts every other town's clouds as far negatives (``loss_distinct_sequences``), which
+would be wrong for real KITTI. The test town is longer than a training town so that the random
+ranking's recall stays low: in a 200-frame town a fifth of all clouds lie within 10 m of a query,
+and random lists already reach R@10 near 90%.
+
+Routes: the training towns follow the synthesiser's default route (out along a street, U-turn,
 back in the other lane; a block loop first when it is long enough). The test town follows a
 route built here: a straight, a left-hand bend onto a second street, a U-turn and back. So the
 test places differ from the training places both in what stands there (seed) and in the shape of
@@ -45,19 +54,20 @@ ABLATIONS: dict[str, tuple[list[str], list[str]]] = {
 
 @dataclass(frozen=True)
 class DemoConfig:
-    train_frames: int = 360
-    test_frames: int = 200
-    train_seed: int = 11
+    train_towns: int = 6
+    train_frames: int = 80  # per training town
+    test_frames: int = 600
+    train_seed: int = 11  # town i has seed train_seed + i
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
-    steps: int = 300
+    steps: int = 800
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
     # λ and margins were tuned for long GPU training): a softer circle-loss scale, the other
     # batch items' far clouds as extra view negatives, and random yaw rolls of the training
     # clouds, which take away the "positives face forward" shortcut.
-    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true")
+    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true")
     train_set: tuple = ("yaw_roll=true",)
     n_s: int = 256
     eval_batch: int = 16
@@ -70,15 +80,38 @@ class DemoConfig:
     ablations: tuple = ()
 
     def __post_init__(self):
+        if self.train_towns < 1:
+            raise ValueError(f"train_towns must be at least 1, got {self.train_towns}")
+        if self.test_seed in self.train_seeds:
+            raise ValueError(f"test_seed {self.test_seed} is also a training town's seed: the test town would not be held out")
         unknown = set(self.ablations) - set(ABLATIONS)
         if unknown:
             raise ValueError(f"unknown ablation(s) {sorted(unknown)}; choose from {sorted(ABLATIONS)}")
+
+    @property
+    def train_seeds(self) -> list[int]:
+        return [self.train_seed + i for i in range(self.train_towns)]
+
+    @property
+    def train_seqs(self) -> list[str]:
+        return [f"{i:02d}" for i in range(self.train_towns)]
+
+    @property
+    def test_seq(self) -> str:
+        """The number after the training towns', so that no two towns share a sequence name."""
+        return f"{self.train_towns:02d}"
+
+    def towns_text(self) -> str:
+        seqs, seeds = self.train_seqs, self.train_seeds
+        if len(seqs) == 1:
+            return f"sequence {seqs[0]}, seed {seeds[0]}"
+        return f"sequences {seqs[0]}-{seqs[-1]}, seeds {seeds[0]}-{seeds[-1]}"
 
     @classmethod
     def quick(cls) -> "DemoConfig":
         """A smoke run (tests): tiny towns, a handful of steps; the numbers mean nothing."""
         # 64 frames: the shortest default route with clouds more than 20 m apart (the far negatives).
-        return cls(train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
+        return cls(train_towns=2, train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -233,12 +266,16 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     train_store, test_store = out / "stores" / "train.zarr", out / "stores" / "test.zarr"
     run_dir, eval_dir = out / "run", out / "eval"
     route_file = out / "routes" / "held_out_route.txt"
-    train_seq, test_seq = "00", "01"
+    train_seqs, test_seq = cfg.train_seqs, cfg.test_seq
 
-    st.run("synth_train", f"1/6 synthesise the training town ({cfg.train_frames} frames, seed {cfg.train_seed})",
-           {"frames": cfg.train_frames, "seed": cfg.train_seed},
-           lambda: generate(train_root, seq=train_seq, frames=cfg.train_frames, seed=cfg.train_seed,
-                            progress=progress, overwrite=True, workers=cfg.workers), train_root)
+    def synth_train():
+        for seq, seed in zip(train_seqs, cfg.train_seeds):
+            generate(train_root, seq=seq, frames=cfg.train_frames, seed=seed, progress=progress, overwrite=True,
+                     workers=cfg.workers)
+
+    st.run("synth_train", f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, "
+                          f"{cfg.towns_text()})",
+           {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}, synth_train, train_root)
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
@@ -246,10 +283,11 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
                  progress=progress, overwrite=True, workers=cfg.workers)
 
     st.run("synth_test", f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, "
-                         f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed}, synth_test, test_root)
+                         f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed, "seq": test_seq},
+           synth_test, test_root)
     prep_cfg = PrepConfig()
     st.run("prep_train", "3/6 prepare the training store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-           lambda: prepare(train_root, [train_seq], train_store, config=prep_cfg, workers=cfg.workers,
+           lambda: prepare(train_root, train_seqs, train_store, config=prep_cfg, workers=cfg.workers,
                            progress=progress), train_store, deps=("synth_train",))
     st.run("prep_test", "4/6 prepare the test store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
            lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
@@ -323,7 +361,7 @@ def _plot_loss(log_csv: Path, png: Path) -> Path | None:
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title("training loss (tiny preset, training town)")
+    ax.set_title("training loss (tiny preset, training towns)")
     fig.tight_layout()
     fig.savefig(png)
     plt.close(fig)
@@ -334,11 +372,15 @@ def _verdict(tr: dict, un: dict, chance: dict) -> str:
     """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
     t, u = tr["standard"], un["standard"]
     margin = 0.05  # five points of R@1 and of R@5 count as "clearly"
-    if t["R@1"] >= u["R@1"] + margin and t["R@5"] >= u["R@5"] + margin:
-        msg = "**Verdict: the trained model clearly beats the untrained weights on the held-out town.**"
+    # Untrained weights can rank below chance (hub clouds), so beating them alone proves little:
+    # the bar is the better of the two.
+    short = [k for k in ("R@1", "R@5") if t[k] < max(u[k], chance[k]) + margin]
+    if not short:
+        msg = ("**Verdict: the trained model clearly beats the untrained weights and the random ranking on the "
+               "held-out town** (by at least 5 points of R@1 and of R@5).")
     else:
-        msg = ("**Verdict: the trained model does NOT clearly beat the untrained weights here** "
-               "(needed: +5 points of R@1 and R@5).")
+        msg = ("**Verdict: the trained model does NOT clearly beat the untrained weights and the random ranking "
+               f"here** (needed: +5 points of R@1 and R@5 over the better of the two; short at {', '.join(short)}).")
     sp = tr.get("descriptor_spread") or {}
     if sp.get("images") is not None and sp["images"] < 1e-3:
         msg += (f" Its image descriptors have collapsed (mean cosine distance between different images "
@@ -376,7 +418,7 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
     tr, un = by[trained_label], by[untrained_label]
     chance = results["chance"][seq]
     names = {
-        "synth_train": "synthesise training town", "synth_test": "synthesise test town",
+        "synth_train": "synthesise training towns", "synth_test": "synthesise test town",
         "prep_train": "prepare training store", "prep_test": "prepare test store",
         "train": "train", "eval": "evaluate",
         **{f"train_{a}": f"train ablation {a}" for a in ABLATIONS},
@@ -386,9 +428,9 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         "",
         f"Machine: {_machine()}; torch {__import__('torch').__version__}, {threads} threads.",
         "",
-        "Training town: synthetic sequence 00, "
-        f"{cfg.train_frames} frames, seed {cfg.train_seed}, the synthesiser's default route. "
-        f"Held-out test town: sequence 01, {cfg.test_frames} frames, seed {cfg.test_seed}, "
+        f"Training towns: {cfg.train_towns} synthetic {cfg.towns_text()}, "
+        f"{cfg.train_frames} frames each, the synthesiser's default route. "
+        f"Held-out test town: sequence {seq}, {cfg.test_frames} frames, seed {cfg.test_seed}, "
         "a route with a left-hand bend (see `routes/held_out_route.txt`). "
         f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}.",
         "",

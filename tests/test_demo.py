@@ -41,19 +41,23 @@ def test_held_out_route_refuses_too_few_frames():
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1",
-                    reason="the demo smoke run synthesises 94 frames and trains (about 2 minutes on 2 busy cores); "
+                    reason="the demo smoke run synthesises 158 frames and trains (about 2 minutes on 2 busy cores); "
                            "set XMODAL_DEMO_SMOKE=1 to run it")
 def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
     out = tmp_path / "demo"
     cfg = DemoConfig.quick()
     summary = run_demo(out, cfg, progress=False)
     report = (out / "report.md").read_text()
-    assert "| 01 | trained-tiny |" in report and "| 01 | untrained-tiny |" in report
-    for f in ("eval/recall-01.png", "eval/examples-01-trained-tiny.png", "eval/results.json", "loss.png"):
+    # Two training towns (sequences 00 and 01, one store), so the held-out town is sequence 02.
+    assert "| 02 | trained-tiny |" in report and "| 02 | untrained-tiny |" in report
+    assert "sequences 00-01, seeds 11-12" in report
+    from kitti_xmodal.store import open_store
+    assert sorted(open_store(out / "stores" / "train.zarr").sequences) == ["00", "01"]
+    for f in ("eval/recall-02.png", "eval/examples-02-trained-tiny.png", "eval/results.json", "loss.png"):
         assert (out / f).stat().st_size > 0, f
     assert set(summary["stage_seconds"]) == {"synth_train", "synth_test", "prep_train", "prep_test", "train", "eval"}
     res = json.loads((out / "eval" / "results.json").read_text())
-    assert res["sequences"]["01"]["trained-tiny"]["random_yaw"] is not None
+    assert res["sequences"]["02"]["trained-tiny"]["random_yaw"] is not None
     # A rerun with the same settings reuses every stage.
     again = run_demo(out, cfg, progress=False)
     assert all(v is None for v in again["stage_seconds"].values())
@@ -92,6 +96,15 @@ def test_unknown_ablation_is_refused():
         DemoConfig(ablations=("resnet",))
 
 
+def test_training_towns_get_their_own_seeds_and_the_test_town_stays_out():
+    cfg = DemoConfig(train_towns=3, train_seed=5, test_seed=9)
+    assert cfg.train_seqs == ["00", "01", "02"] and cfg.train_seeds == [5, 6, 7] and cfg.test_seq == "03"
+    with pytest.raises(ValueError, match="test_seed 6 is also a training town"):
+        DemoConfig(train_towns=3, train_seed=5, test_seed=6)
+    with pytest.raises(ValueError, match="train_towns must be at least 1"):
+        DemoConfig(train_towns=0)
+
+
 def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
     from kitti_xmodal.demo import _verdict
 
@@ -106,3 +119,7 @@ def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
     assert "hub" not in _verdict(spread_out, un, chance)
     win = {**spread_out, "standard": {"R@1": 0.40, "R@5": 0.75}}
     assert _verdict(win, un, chance).startswith("**Verdict: the trained model clearly beats")
+    # Beating untrained weights that rank below chance is not enough: R@5 0.66 < random 0.64 + 5 points.
+    below_chance = {**spread_out, "standard": {"R@1": 0.40, "R@5": 0.66}}
+    v = _verdict(below_chance, {"standard": {"R@1": 0.10, "R@5": 0.30}}, chance)
+    assert "NOT clearly" in v and "short at R@5" in v

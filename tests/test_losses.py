@@ -178,8 +178,9 @@ def view_loop_batch(out_img, out_pos, out_neg, batch, cfg):
     for i in range(b):
         ds, ps, ns = [], [], []
         for j, which, views in clouds:
-            far = (math.dist(batch["xyz_t1"][i].tolist(), batch[f"xyz_{which}"][j].tolist()) > cfg.batch_negative_distance
-                   and batch["seq"][i] == batch["seq"][j])
+            same_seq = batch["seq"][i] == batch["seq"][j]
+            far = ((math.dist(batch["xyz_t1"][i].tolist(), batch[f"xyz_{which}"][j].tolist()) > cfg.batch_negative_distance
+                    and same_seq) or (cfg.loss_distinct_sequences and not same_seq))
             for v in range(views.shape[0]):
                 ds.append(torch.linalg.vector_norm(out_img["global"][i] - views[v]))
                 if j == i and which == "t2":
@@ -215,3 +216,29 @@ def test_batch_negatives_match_loop_and_need_positions():
         losses_mod._warned = False
         fallback = joint_loss(out_img, out_pos, out_neg, plain, cfg)["view"]
     torch.testing.assert_close(fallback, joint_loss(out_img, out_pos, out_neg, plain, _cfg(loss_scale=8.0))["view"])
+
+
+def _far(batch, distinct):
+    """The (4, 8) far-cloud mask of a 4-item batch (t2 then t3 of each item), τd- = 20 m."""
+    from kitti_xmodal.train.losses import _batch_far_clouds
+    return _batch_far_clouds(batch, 4, 8, 20.0, "cpu", distinct)
+
+
+def test_distinct_sequences_make_other_sequences_negatives():
+    out_img, out_pos, out_neg, batch = _outputs(4, 8, 9, seed=6)
+    # Item 3 lies 1 m from item 0 in its own world frame, but in another sequence (another town).
+    batch["xyz_t1"] = torch.tensor([[0.0, 0, 0], [5.0, 0, 0], [100.0, 0, 0], [0.0, 0, 1]], dtype=torch.float64)
+    batch["xyz_t2"] = batch["xyz_t1"] + 0.5
+    batch["xyz_t3"] = batch["xyz_t1"] + torch.tensor([[30.0, 0, 0]], dtype=torch.float64)
+    batch["seq"] = ["00", "00", "00", "01"]
+    far = _far(batch, distinct=False)
+    assert not far[0, 3] and not far[3, 0] and not far[3, 4 + 0]  # other sequence: no label
+    assert far[0, 2] and not far[0, 1]  # same sequence: by distance
+    far_d = _far(batch, distinct=True)
+    assert far_d[0, 3] and far_d[3, 0] and far_d[3, 1] and far_d[3, 4 + 0]  # other sequence: always far
+    assert (far_d[:3, :3] == far[:3, :3]).all() and not far_d[0, 1]  # within a sequence nothing changes
+    cfg = _cfg(loss_batch_negatives=True, loss_distinct_sequences=True, loss_scale=8.0)
+    got = joint_loss(out_img, out_pos, out_neg, batch, cfg)["view"]
+    torch.testing.assert_close(got.double(), view_loop_batch(out_img, out_pos, out_neg, batch, cfg))
+    assert got > joint_loss(out_img, out_pos, out_neg, batch, _cfg(loss_batch_negatives=True, loss_scale=8.0))["view"]
+

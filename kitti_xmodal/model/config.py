@@ -70,6 +70,11 @@ class ModelConfig(Settings):
     # are extra negatives of its view term (see losses.view_loss); needs camera positions in the batch.
     loss_batch_negatives: bool = False
     batch_negative_distance: float = 20.0  # τd-, metres: keep equal to TrainConfig.far_distance
+    # With loss_batch_negatives: every sequence is a different place (synthetic towns of different
+    # seeds), so the other sequences' clouds are far negatives too. Off by default and wrong for
+    # real KITTI, whose sequences can cross the same streets (and poses of two sequences live in
+    # different world frames, so their distance says nothing either way).
+    loss_distinct_sequences: bool = False
 
     def __post_init__(self):
         for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable

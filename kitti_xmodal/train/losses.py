@@ -17,7 +17,8 @@ Choices the paper leaves open:
   t2's correspondences, where t3 has a return, are extra negatives of every anchor; of the view
   term: all n_v views of t3.
 - Optional extension (``loss_batch_negatives``, off in both presets): the other batch items'
-  clouds farther than τd- from an image are extra negatives of its view term (`view_loss`).
+  clouds farther than τd- from an image are extra negatives of its view term (`view_loss`);
+  with ``loss_distinct_sequences`` also those of other sequences (distinct synthetic towns).
 
 Reading the loss values. Satisfied pairs contribute exp(0) = 1 to their sum (θ = 0), so the
 floor of Eq. 10 is log(1 + n+ · n-), not 0. When every distance is the same d (features that
@@ -108,10 +109,12 @@ def pixel_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tens
     return _mean_over(loss, valid)
 
 
-def _batch_far_clouds(batch, n_img: int, n_clouds: int, min_distance: float, device) -> torch.Tensor | None:
+def _batch_far_clouds(batch, n_img: int, n_clouds: int, min_distance: float, device,
+                      distinct_sequences: bool = False) -> torch.Tensor | None:
     """(B, C) bool: cloud c of the batch's pool (t2 of every item, then t3 of every item) lies
-    farther than `min_distance` from image i's camera and in the same sequence. None when the
-    batch carries no camera positions (``xyz_t1``, ``xyz_t2``, ``xyz_t3``)."""
+    farther than `min_distance` from image i's camera and in the same sequence, or, with
+    `distinct_sequences`, in another sequence at any distance. None when the batch carries no
+    camera positions (``xyz_t1``, ``xyz_t2``, ``xyz_t3``)."""
     if "xyz_t1" not in batch or "xyz_t2" not in batch:
         return None
     q = batch["xyz_t1"].to(device, torch.float64)
@@ -123,9 +126,10 @@ def _batch_far_clouds(batch, n_img: int, n_clouds: int, min_distance: float, dev
     seq = batch.get("seq")
     if seq is not None and len(set(seq)) > 1:
         # Poses of two sequences live in different world frames (and two synthetic sequences of
-        # one seed are the same town): their distance says nothing, so such pairs are ignored.
+        # one seed are the same town): their distance says nothing, so such pairs are ignored
+        # unless the caller knows the sequences are different places.
         same = torch.tensor([[a == b for b in list(seq) * (n_clouds // n_img)] for a in seq], device=device)
-        far &= same
+        far = (far | ~same) if distinct_sequences else (far & same)
     return far
 
 
@@ -140,7 +144,9 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
       than ``cfg.batch_negative_distance`` (τd-) from image i's: all views negative, exactly
       the paper's definition of a far scene. The paper uses one far cloud per image; these are
       clouds the batch has already encoded, so they cost one (B, C·n_v) distance matrix.
-      Clouds of the other items nearer than τd- carry no labels for image i and are ignored.
+      Clouds of the other items nearer than τd- carry no labels for image i and are ignored, and
+      so are those of another sequence, unless ``cfg.loss_distinct_sequences`` says every
+      sequence is a different place (then they are negatives).
     Without ``loss_batch_negatives`` (or without camera positions in the batch) only the own
     clouds take part, and the loss is the paper's.
     """
@@ -159,7 +165,8 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
     if out_neg is not None:
         neg[torch.arange(b), b + torch.arange(b)] = True  # own t3: every view (scene extension)
     if cfg.loss_batch_negatives and b > 1:
-        far = _batch_far_clouds(batch, b, n_c, cfg.batch_negative_distance, views.device)
+        far = _batch_far_clouds(batch, b, n_c, cfg.batch_negative_distance, views.device,
+                                cfg.loss_distinct_sequences)
         if far is None:
             _warn_no_positions()
         else:
