@@ -34,8 +34,8 @@ def demo_cmd(
     from kitti_xmodal.errors import XmodalError
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
-    given = {"train_towns": train_towns, "train_frames": train_frames, "test_frames": test_frames, "steps": steps, "batch_size": batch_size,
-             "lr": lr, "workers": workers, "seed": seed}
+    given = {"train_towns": train_towns, "train_frames": train_frames, "test_frames": test_frames, "steps": steps,
+             "batch_size": batch_size, "lr": lr, "workers": workers, "seed": seed}
     try:
         cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
                                   ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
