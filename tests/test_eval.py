@@ -357,8 +357,9 @@ def _default_sized_store(tmp_path, n=5):
     return st
 
 
-def _save_checkpoint(path, cfg, train_cfg=None):
-    """A checkpoint in the format of kitti_xmodal.train.loop (what `load_checkpoint` reads)."""
+def _save_checkpoint(path, cfg, train_cfg=None, ema_seed=None):
+    """A checkpoint in the format of kitti_xmodal.train.loop (what `load_checkpoint` reads);
+    with ``ema_seed``, its moving average holds the weights that seed builds."""
     import torch
 
     from kitti_xmodal.model import build_model
@@ -367,8 +368,12 @@ def _save_checkpoint(path, cfg, train_cfg=None):
 
     torch.manual_seed(0)
     model = build_model(cfg)
+    ema = None
+    if ema_seed is not None:
+        torch.manual_seed(ema_seed)
+        ema = build_model(cfg).state_dict()
     torch.save({"format": CKPT_FORMAT, "version": CKPT_VERSION, "model_config": cfg.to_dict(),
-                "model": model.state_dict(), "step": 0, "epoch": 0,
+                "model": model.state_dict(), "step": 0, "epoch": 0, "model_ema": ema,
                 "train_config": (train_cfg or TrainConfig()).to_dict()}, path)
     return path
 
@@ -388,6 +393,23 @@ def test_untrained_and_saved_tiny_checkpoints_evaluate_identically(tmp_path):
     np.testing.assert_array_equal(za["index"], zb["index"])
     assert a["speed"]["ms_per_image"] > 0 and a["speed"]["ms_per_cloud"] > 0
     assert set(a["roll_change"]["by_k"]) == {1}
+
+
+def test_evaluation_uses_the_moving_average_where_the_checkpoint_has_one(tmp_path):
+    from kitti_xmodal.model import ModelConfig
+
+    st = _default_sized_store(tmp_path)
+    ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"), ema_seed=1)
+    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev", progress=False, examples=0, seed=1, batch=5)
+    a, b = res["sequences"]["07"]["tiny"], res["sequences"]["07"]["untrained-tiny"]
+    assert a["weights"] == "ema" and a["step"] == 0
+    # The average was built like the untrained model of seed 1, the last weights with seed 0.
+    za = np.load(tmp_path / "ev" / "ranking-07-tiny.npz")
+    zb = np.load(tmp_path / "ev" / "ranking-07-untrained-tiny.npz")
+    np.testing.assert_array_equal(za["index"], zb["index"])
+    # ... and the last weights (seed 0) rank differently, so the equality above is not a given.
+    evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev0", progress=False, examples=0, seed=0, batch=5)
+    assert not np.array_equal(np.load(tmp_path / "ev0" / "ranking-07-untrained-tiny.npz")["score"], za["score"])
 
 
 def test_single_360_descriptor_baseline_gets_one_view(tmp_path):

@@ -162,6 +162,52 @@ def test_resume_equals_uninterrupted(store, tmp_path):
     assert ca["scheduler"] == cb["scheduler"] and ca["step"] == cb["step"] == 4
 
 
+def test_ema_is_the_moving_average_and_survives_resume(store, tmp_path):
+    """ema_decay d: after the first step the average is the weights themselves, after step k
+    it is d * average + (1 - d) * weights (checked against the raw weights each step left)."""
+    mc, _ = _cfgs()
+    d = 0.7
+    one = train(store, tmp_path / "b", mc, _cfgs(steps=1, ema_decay=d)[1], progress=False)
+    raw1 = _params(one)
+    ck1 = torch.load(one, weights_only=True)
+    for k in raw1:
+        torch.testing.assert_close(ck1["model_ema"][k], raw1[k], msg=k)
+    resumed = train(store, tmp_path / "b", mc, _cfgs(steps=2, ema_decay=d)[1], resume=True, progress=False)
+    ck2 = torch.load(resumed, weights_only=True)
+    straight = torch.load(train(store, tmp_path / "a", mc, _cfgs(steps=2, ema_decay=d)[1], progress=False),
+                          weights_only=True)
+    moved = 0
+    for k, raw2 in ck2["model"].items():
+        want = d * raw1[k] + (1 - d) * raw2
+        torch.testing.assert_close(ck2["model_ema"][k], want, rtol=1e-5, atol=1e-6, msg=k)
+        torch.testing.assert_close(straight["model_ema"][k], ck2["model_ema"][k], rtol=1e-5, atol=1e-6, msg=k)
+        moved += int(not torch.equal(raw1[k], raw2))
+    assert moved > 0  # the second step changed weights, so the average differs from both
+    model, _, meta = load_checkpoint(resumed)
+    assert meta["weights"] == "ema"
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, ck2["model_ema"][k], msg=k)
+    model, _, meta = load_checkpoint(resumed, weights="last")
+    assert meta["weights"] == "last"
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, ck2["model"][k], msg=k)
+
+
+def test_ema_errors(store, tmp_path):
+    mc, _ = _cfgs()
+    plain = train(store, tmp_path / "p", mc, _cfgs(steps=1)[1], progress=False)
+    assert torch.load(plain, weights_only=True)["model_ema"] is None
+    assert load_checkpoint(plain)[2]["weights"] == "last"
+    with pytest.raises(CheckpointError, match="no moving average"):
+        load_checkpoint(plain, weights="ema")
+    with pytest.raises(ValueError, match="weights must be"):
+        load_checkpoint(plain, weights="best")
+    with pytest.raises(CheckpointError, match="other model, training or store settings"):
+        train(store, tmp_path / "p", mc, _cfgs(steps=2, ema_decay=0.9)[1], resume=True, progress=False)
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(steps=1, ema_decay=1.0)
+
+
 # ------------------------------------------------------------------ learning
 @pytest.mark.slow
 def test_tiny_training_loss_falls(prep_store, tmp_path):

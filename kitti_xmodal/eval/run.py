@@ -333,7 +333,8 @@ def evaluate(
             r = recall_from_ranking(idx, q_pos, db_pos, ns=ns, threshold=threshold,
                                     query_frame_id=fid, db_frame_id=fid, db_size=len(rows))
             entry = {
-                "checkpoint": lm.source, "model_hash": lm.key[:16], "view_width": vw, "view_stride": vs,
+                "checkpoint": lm.source, "model_hash": lm.key[:16], "weights": lm.meta.get("weights"),
+                "step": lm.meta.get("step"), "view_width": vw, "view_stride": vs,
                 "n_views": width // vs, "database": len(rows), "standard": _summary(r),
                 "speed": {"ms_per_image": 1000 * q_sec, "ms_per_cloud": 1000 * d_sec,
                           "ms_search_per_query": 1000 * search_s / len(rows), "batch": batch,

@@ -18,6 +18,10 @@ class TrainConfig(Settings):
     lr_step_epochs: int = 5  # lr x lr_gamma every this many epochs (StepLR)
     lr_gamma: float = 0.8
     grad_clip: float = 0.0  # 0 = off; max global gradient norm otherwise
+    # 0 = off; otherwise the checkpoint also holds an exponential moving average of the weights
+    # (this decay per step), which evaluation uses: short runs on little data end wherever the
+    # last few noisy batches left them, the average smooths that out.
+    ema_decay: float = 0.0
     # data
     n_s: int = 512  # sampled pixel correspondences per item
     view_width: int = 200  # L, in columns of the stored range image
@@ -46,6 +50,7 @@ class TrainConfig(Settings):
             (self.lr > 0, "lr must be positive"),
             (self.lr_step_epochs > 0, "lr_step_epochs must be positive"),
             (0 < self.lr_gamma <= 1, "lr_gamma must lie in (0, 1]"),
+            (0 <= self.ema_decay < 1, "ema_decay must lie in [0, 1)"),
             (self.n_s > 0, "n_s must be positive"),
             (self.view_width > 0 and self.view_stride > 0, "view_width and view_stride must be positive"),
             (self.far_distance > self.positive_distance > 0, "need 0 < positive_distance < far_distance"),

@@ -12,8 +12,10 @@ Checkpoint format (a dict saved with `torch.save`, loadable with ``weights_only=
 ``format`` = "kitti-xmodal-checkpoint", ``version`` = 1, ``model_config`` (ModelConfig as a
 plain dict), ``model`` (state dict), ``optimizer``, ``scheduler``, ``scaler`` (or None),
 ``step`` (steps done), ``epoch`` (epoch of the next step), ``train_config``, ``store`` (path,
-sequences, fingerprints), ``rng`` (torch, CUDA, numpy, python states), ``toolkit_version``.
-`load_checkpoint` rebuilds the model from it for evaluation.
+sequences, fingerprints), ``rng`` (torch, CUDA, numpy, python states), ``toolkit_version``, and
+``model_ema`` (state dict of the weights' exponential moving average, or None when
+``ema_decay`` is 0). `load_checkpoint` rebuilds the model from it for evaluation, from the
+averaged weights where there are any.
 
 Resume: the data order depends only on (seed, epoch, index) and the sampler skips the batches an
 epoch has already run, so a resumed run sees the same batches as an uninterrupted one, and the
@@ -208,18 +210,27 @@ def _read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
     return ck
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", weights: str = "auto"):
     """Rebuild a trained model from a checkpoint.
 
+    Args:
+        weights: "auto" (the moving average where the run kept one, else the last weights),
+            "last" or "ema" (an error if the run kept no average).
     Returns:
         (model in eval mode, ModelConfig, meta) where meta holds ``step``, ``epoch``,
-        ``train_config`` (dict), ``store`` (path, sequences, fingerprints) and
-        ``toolkit_version``.
+        ``train_config`` (dict), ``store`` (path, sequences, fingerprints),
+        ``toolkit_version`` and ``weights`` ("ema" or "last": which were loaded).
     Raises:
         CheckpointError for a missing, truncated or foreign file, or weights that do not fit
         the recorded model config.
     """
+    if weights not in ("auto", "last", "ema"):
+        raise ValueError(f"weights must be 'auto', 'last' or 'ema', got {weights!r}")
     ck = _read_checkpoint(Path(path), map_location)
+    ema = ck.get("model_ema")
+    if weights == "ema" and ema is None:
+        raise CheckpointError(f"{path}: holds no moving average of the weights (trained with ema_decay=0)")
+    use_ema = ema is not None and weights != "last"
     _, build_model = _model_api()
     try:
         cfg = model_config_from_dict(ck["model_config"])
@@ -227,11 +238,12 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
         raise CheckpointError(f"{path}: its model config is not valid here: {exc}") from None
     model = build_model(cfg)
     try:
-        model.load_state_dict(ck["model"])
+        model.load_state_dict(ema if use_ema else ck["model"])
     except RuntimeError as exc:
         raise CheckpointError(f"{path}: weights do not fit its model config: {exc}") from None
     model.to(map_location).eval()
     meta = {k: ck.get(k) for k in ("step", "epoch", "train_config", "store", "toolkit_version")}
+    meta["weights"] = "ema" if use_ema else "last"
     return model, cfg, meta
 
 
@@ -360,6 +372,11 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
     use_amp = train_cfg.amp and device.type == "cuda"
     amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+    ema = None
+    if train_cfg.ema_decay > 0:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(train_cfg.ema_decay), use_buffers=True)
 
     step = 0
     if resume:
@@ -380,6 +397,11 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
             raise CheckpointError(f"{ckpt_path}: does not fit this run's model or optimiser ({exc})") from None
         if scaler is not None and ck.get("scaler"):
             scaler.load_state_dict(ck["scaler"])
+        if ema is not None:
+            if ck.get("model_ema") is None:
+                raise CheckpointError(f"{ckpt_path}: holds no moving average of the weights to resume")
+            ema.module.load_state_dict(ck["model_ema"])
+            ema.n_averaged.fill_(int(ck["step"]))
         _set_rng_state(ck["rng"])
         step = int(ck["step"])
 
@@ -414,6 +436,7 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
             "scaler": scaler.state_dict() if scaler is not None else None,
             "step": step, "epoch": epoch_next, "train_config": train_cfg.to_dict(),
             "store": resolved["store"], "rng": _rng_state(),
+            "model_ema": ema.module.state_dict() if ema is not None else None,
         }, ckpt_path)
 
     step_mod.train()
@@ -426,6 +449,8 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
                 lr = opt.param_groups[0]["lr"]
                 losses = _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device,
                                    use_amp, amp_dtype, train_cfg.grad_clip, model)
+                if ema is not None:
+                    ema.update_parameters(model)
                 step += 1
                 if step % bpe == 0:
                     sched.step()  # StepLR counts epochs
