@@ -401,7 +401,7 @@ def test_evaluation_uses_the_moving_average_where_the_checkpoint_has_one(tmp_pat
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"), ema_seed=1)
     res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev", progress=False, examples=0, seed=1, batch=5)
-    a, b = res["sequences"]["07"]["tiny"], res["sequences"]["07"]["untrained-tiny"]
+    a = res["sequences"]["07"]["tiny"]
     assert a["weights"] == "ema" and a["step"] == 0
     # The average was built like the untrained model of seed 1, the last weights with seed 0.
     za = np.load(tmp_path / "ev" / "ranking-07-tiny.npz")
