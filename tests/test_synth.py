@@ -231,7 +231,7 @@ def test_lidar_and_camera_agree_through_written_calibration(synth_root, world, f
     near = (pts[:, 2] > -1.3) & (np.linalg.norm(pts[:, :3], axis=1) < 25)
     args = (f["image_object"], f["image_distance"])
     n, same_obj, same_depth = _projection_agreement(pts[near], obj[near], *args, P2, Tr)
-    assert n > 1000
+    assert n > 500  # enough for the shares below to mean something (frame 5 sees a few hundred)
     assert same_obj > 0.95 and same_depth > 0.9
     n_all, same_obj_all, _ = _projection_agreement(pts, obj, *args, P2, Tr)
     assert n_all > 10_000 and same_obj_all > 0.95
@@ -245,8 +245,12 @@ def test_lidar_and_camera_agree_through_written_calibration(synth_root, world, f
 
 
 def _overlap(a, b, T_W_a, T_W_b, perturb=np.eye(4)):
-    """Share of b's above-ground points within 10 cm of a's, both moved into the world."""
-    a, b = a[a[:, 2] > -1.3, :3], b[b[:, 2] > -1.3, :3]
+    """Share of b's above-ground points within 10 cm of a's, both moved into the world.
+
+    Only points within 40 m count: further out the beams lie more than 10 cm apart, so even
+    exact poses would not find a neighbour that close."""
+    a = a[(a[:, 2] > -1.3) & (np.linalg.norm(a[:, :3], axis=1) < 40), :3]
+    b = b[(b[:, 2] > -1.3) & (np.linalg.norm(b[:, :3], axis=1) < 40), :3]
     sel = np.random.default_rng(0).choice(len(b), min(4000, len(b)), replace=False)
     A = a @ T_W_a[:3, :3].T + T_W_a[:3, 3]
     Tb = T_W_b @ perturb
@@ -466,3 +470,65 @@ def test_scene_pickles_without_its_ray_casters(world):
     a = cast_lidar(world.scene, T, rng=None, model=LidarModel().noiseless(), epoch=0)
     b = cast_lidar(clone, T, rng=None, model=LidarModel().noiseless(), epoch=0)
     np.testing.assert_array_equal(a["points"], b["points"])
+
+
+# --- the street goes on past a U-turn ---------------------------------------------------------
+
+def _out_and_back(straight: float, radius: float, arc_step: float = 0.4) -> np.ndarray:
+    """Ground path (N, 3), scene frame: +x for ``straight`` m, a left half circle, back along -x."""
+    out = np.c_[np.arange(0.0, straight + 1e-9, 1.0), np.zeros(int(straight) + 1)]
+    a = np.arange(arc_step / radius, np.pi, arc_step / radius)
+    arc = np.c_[straight + radius * np.sin(a), radius - radius * np.cos(a)]
+    back = np.c_[np.arange(straight, -1e-9, -1.0), np.full(int(straight) + 1, 2 * radius)]
+    return np.c_[np.vstack([out, arc, back]), np.zeros(len(out) + len(arc) + len(back))]
+
+
+def test_turnarounds_finds_a_u_turn_and_no_corner():
+    from kitti_xmodal.synth.routes import turnarounds
+
+    g = _out_and_back(30.0, 1.75)
+    assert turnarounds(g) == [(30, 30 + 14)]  # the last sample heading +x, the first heading -x
+    np.testing.assert_allclose(g[30, :2], [30.0, 0.0])
+    np.testing.assert_allclose(g[44, :2], [30.0, 3.5])
+    # A right-angle corner, an S-bend and a straight are not turnarounds.
+    corner = np.c_[np.r_[np.arange(30.0), np.full(30, 29.0)], np.r_[np.zeros(30), -np.arange(30.0)], np.zeros(60)]
+    s = np.linspace(0, 60, 61)
+    s_bend = np.c_[s, 6 * np.sin(s / 10), np.zeros_like(s)]
+    assert turnarounds(corner) == turnarounds(s_bend) == turnarounds(g[:31]) == []
+    # A wide loop that comes back 40 m to the side is a block, not a U-turn.
+    assert turnarounds(_out_and_back(30.0, 20.0)) == []
+
+
+def test_extend_path_continues_both_lanes_past_a_u_turn():
+    from kitti_xmodal.synth.routes import extend_path
+
+    g = _out_and_back(30.0, 1.75)
+    e = extend_path(g, length=100.0)
+    # In order: 100 m before the start, the way out, 100 m on past the turn in the way-out lane,
+    # 100 m back in the return lane, the turn, the way back, 100 m past the end.
+    assert len(e) == 100 + 31 + 100 + 100 + (len(g) - 31) + 100
+    np.testing.assert_allclose(e[100:131], g[:31])
+    np.testing.assert_allclose(e[131:231, :2], np.c_[30.0 + np.arange(1, 101), np.zeros(100)], atol=1e-9)
+    np.testing.assert_allclose(e[231:331, :2], np.c_[30.0 + np.arange(100, 0, -1), np.full(100, 3.5)], atol=1e-9)
+    np.testing.assert_allclose(e[331:-100], g[31:])
+
+
+def test_town_goes_on_past_the_u_turn(world):
+    """The fixture route turns round after ~21 m: ahead of the turn there is road and there are houses."""
+    from kitti_xmodal.synth.routes import scene_frame_poses, turnarounds
+    from kitti_xmodal.synth.scene import ROAD_HALF_WIDTH
+
+    _, g = scene_frame_poses(world.T_W_C0)
+    (entry, _), = turnarounds(g)
+    ahead = g[entry, :2] - g[entry - 1, :2]
+    ahead /= np.linalg.norm(ahead)
+    p = g[entry, :2] + np.arange(10.0, 91.0, 10.0)[:, None] * ahead
+    lateral, _ = world.scene.ground.lookup(p)
+    np.testing.assert_allclose(lateral, 0.0, atol=0.05)  # the way-out lane goes on: asphalt ahead
+    left = np.array([-ahead[1], ahead[0]])
+    lateral, _ = world.scene.ground.lookup(p + (ROAD_HALF_WIDTH - 1.0 + 1.75) * left)
+    assert np.all(np.abs(lateral) < ROAD_HALF_WIDTH)  # and so does the return lane, 3.5 m to the left
+    sc = world.scene
+    facades = np.nonzero(sc.kinds == FACADE)[0]
+    beyond = (sc.frames[facades, :2] - g[entry, :2]) @ ahead
+    assert (beyond > 40.0).sum() >= 3  # past anything a house beside the turn itself could reach

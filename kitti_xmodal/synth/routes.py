@@ -2,6 +2,10 @@
 
 Frames: W is KITTI's world (camera 0 at frame 0; x right, y down, z forward); S is the z-up scene
 frame the town is built in, with ``p_S = R_S_W p_W`` (forward -> +x, left -> +y, up -> +z).
+
+The town is built along `extend_path` of the driven path, not the path itself: a town that ended
+where the car turned round would show every frame before a U-turn a field at the end of the road,
+and a model trained on such frames learns dead ends (docs/learning-gap.md, fifth session).
 """
 from __future__ import annotations
 
@@ -121,11 +125,60 @@ def scene_frame_poses(T_W_C0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T_S_W.copy(), ground
 
 
-def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) -> np.ndarray:
-    """Ground path continued straight for ``length`` m before its start and after its end.
+def _headings(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit xy heading of each step g[k] -> g[k+1], arclength at each sample); still steps get the previous heading."""
+    d = np.diff(g[:, :2], axis=0)
+    n = np.linalg.norm(d, axis=1)
+    h = np.zeros_like(d)
+    last = np.array([1.0, 0.0])
+    for k in range(len(d)):  # a few hundred steps: a loop is clearer than a forward-fill
+        if n[k] > 1e-6:
+            last = d[k] / n[k]
+        h[k] = last
+    return h, np.r_[0.0, np.cumsum(n)]
 
-    The town is built along this longer road, so that the first and last frames look down a
-    street of houses instead of at the edge of the world.
+
+def turnarounds(ground: np.ndarray, within: float = 30.0, width: float = 12.0) -> list[tuple[int, int]]:
+    """(entry, exit) sample indices of every U-turn of a driven path in the scene frame.
+
+    A U-turn is where the heading reverses (to within 18°) over at most ``within`` metres of path
+    and comes back at most ``width`` metres to the side of the way in. ``entry`` is the last sample still
+    heading the old way (within 3°), ``exit`` the first heading back. A street does not end where
+    a car turns round on it, so the town is built on past these points (see `extend_path`).
+    """
+    g = np.asarray(ground, dtype=np.float64)
+    if len(g) < 3:
+        return []
+    h, arc = _headings(g)
+    out, i = [], 0
+    while i < len(h):
+        ahead = np.nonzero((arc[1:] > arc[i]) & (arc[1:] - arc[i] <= within))[0]
+        d = g[ahead + 1, :2] - g[i, :2]
+        lateral = np.abs(h[i, 0] * d[:, 1] - h[i, 1] * d[:, 0])
+        rev = ahead[(h[ahead] @ h[i] < -0.95) & (lateral <= width)]
+        if not len(rev):
+            i += 1
+            continue
+        entry = i
+        while entry + 1 < len(h) and h[entry + 1] @ h[i] > np.cos(np.radians(3)):
+            entry += 1
+        exit_ = int(rev[0])
+        while exit_ < len(h) and h[exit_] @ h[i] > -np.cos(np.radians(3)):
+            exit_ += 1
+        exit_ = min(exit_, len(g) - 1)
+        out.append((entry + 1, exit_))  # samples: the step entry -> entry + 1 still heads the old way
+        i = max(exit_, i + 1)
+    return out
+
+
+def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) -> np.ndarray:
+    """Ground path continued straight for ``length`` m before its start, after its end and past
+    every U-turn (`turnarounds`), in an order that the town builder can walk.
+
+    The town is built along this longer road, so that the first and last frames, and the frames
+    before a U-turn, look down a street of houses instead of at the edge of the world. Past a
+    U-turn the road goes on in both lanes: out along the entry lane, back along the exit lane,
+    then the turn itself.
     """
     g = np.asarray(ground, dtype=np.float64)
 
@@ -140,4 +193,11 @@ def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) ->
     back = direction(0, lambda k: k)
     fwd = direction(len(g) - 1, lambda k: len(g) - 1 - k)
     back[2] = fwd[2] = 0.0  # level extensions: they only carry the town, nobody drives them
-    return np.concatenate([(g[0] - s * back)[::-1], g, g[-1] - s * fwd])
+    pieces, start = [(g[0] - s * back)[::-1]], 0
+    h, _ = _headings(g)
+    for entry, exit_ in turnarounds(g):
+        ahead = np.r_[h[entry - 1], 0.0]
+        pieces += [g[start:entry + 1], g[entry] + s * ahead, (g[exit_] + s * ahead)[::-1]]
+        start = entry + 1
+    pieces += [g[start:], g[-1] - s * fwd]
+    return np.concatenate(pieces)
