@@ -248,6 +248,62 @@ def test_dataset_yaw_roll_moves_cloud_and_labels_together(tiny):
     assert len(shifts) > 1  # the yaw is drawn per item
 
 
+def test_mirror_pair_is_the_spherical_projection_of_the_mirrored_scan():
+    """Column c of a range image holds yaw bin c; y -> -y must land every point in bin W - 1 - c."""
+    from kitti_xmodal.data.labels_from_store import mirror_pair
+
+    W = 900
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(5000, 2))
+    col = lambda x, y: np.floor(0.5 * (-np.arctan2(y, x) / np.pi + 1) * W).astype(int)  # data_spec §3.2
+    c, c_m = col(p[:, 0], p[:, 1]), col(p[:, 0], -p[:, 1])
+    rimg = np.zeros((1, W))
+    rimg[0, c] = np.hypot(p[:, 0], p[:, 1])
+    vis = np.bincount(c, minlength=W)
+    image = rng.integers(0, 255, (4, 10, 3), dtype=np.uint8)
+    uv = np.array([[0.0, 1.0], [2.5, 3.0], [-1.0, -1.0]])
+    rc = np.array([[0, c[0]], [0, c[1]], [-1, -1]])
+    valid = np.array([True, True, False])
+    im_m, uv_m, rc_m, r_m, vis_m = mirror_pair(image, uv, rc, valid, rimg, vis)
+    np.testing.assert_array_equal(r_m[0, c_m], rimg[0, c])  # each return sits where the mirrored point projects
+    np.testing.assert_array_equal(vis_m, np.bincount(c_m, minlength=W))
+    np.testing.assert_array_equal(rc_m, [[0, c_m[0]], [0, c_m[1]], [-1, -1]])
+    np.testing.assert_array_equal(im_m[:, 9 - 2], image[:, 2])
+    np.testing.assert_allclose(uv_m, [[9.0, 1.0], [6.5, 3.0], [-1.0, -1.0]])  # padding untouched
+    # twice is the identity
+    back = mirror_pair(im_m, uv_m, rc_m, valid, r_m, vis_m)
+    for a, b in zip(back, (image, uv, rc, rimg, vis)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_dataset_mirror_flips_image_clouds_and_labels_together(tiny):
+    path, truth = tiny
+    plain, mirrored = _ds(path), _ds(path, mirror=True)
+    W, w = truth["range"].shape[-1], truth["images"].shape[2]
+    flipped = 0
+    for index in range(len(plain)):
+        a, b = plain[index], mirrored[index]
+        t1, t2, t3 = int(a["t1"]), int(a["t2"]), int(a["t3"])
+        assert (t1, t2, t3) == (int(b["t1"]), int(b["t2"]), int(b["t3"]))
+        if np.array_equal(a["image"].numpy(), b["image"].numpy()):
+            np.testing.assert_array_equal(a["range_pos"].numpy(), b["range_pos"].numpy())
+            continue
+        flipped += 1
+        np.testing.assert_array_equal(b["image"].numpy(), a["image"].numpy()[..., ::-1])
+        np.testing.assert_array_equal(b["range_pos"][0].numpy(), truth["range"][t2][:, ::-1])
+        np.testing.assert_array_equal(b["range_neg"][0].numpy(), truth["range"][t3][:, ::-1])
+        p = int(np.flatnonzero((truth["pairs"][:, 0] == t1) & (truth["pairs"][:, 1] == t2))[0])
+        np.testing.assert_allclose(b["view_sim"].numpy(), _plain_views(truth["vis"][p][::-1], truth["cam"][t1], 20, 5))
+        v = b["corr_valid"].numpy()
+        np.testing.assert_allclose(b["corr_image_uv"].numpy()[v, 0], (w - 1) - a["corr_image_uv"].numpy()[v, 0])
+        np.testing.assert_array_equal(b["corr_range_rc"].numpy()[v, 1], (W - 1) - a["corr_range_rc"].numpy()[v, 1])
+        # each correspondence still pairs the same image content with the same return
+        rc = b["corr_range_rc"].numpy()[v]
+        np.testing.assert_array_equal(b["range_pos"][0].numpy()[rc[:, 0], rc[:, 1]],
+                                      a["range_pos"][0].numpy()[a["corr_range_rc"].numpy()[v, 0], a["corr_range_rc"].numpy()[v, 1]])
+    assert 0.25 * len(plain) < flipped < 0.75 * len(plain)  # about half the items, drawn per item
+
+
 def test_dataset_batch_shapes_and_dtypes(tiny):
     path, _ = tiny
     ds = _ds(path, image_size=(6, 30), range_size=(4, 60))

@@ -125,6 +125,9 @@ class XModalDataset(Dataset):
             columns shifted alike). Positives otherwise always sit in the views facing forward,
             and a backbone that knows its column (VMamba's scans do) can learn that position
             instead of the content; multi-view retrieval is meant to be yaw-invariant anyway.
+        mirror: with probability 1/2, mirror the image and its positive cloud left-right
+            together (`labels_from_store.mirror_pair`), the far cloud t3 too: twice the street
+            layouts from the same frames, and no "traffic keeps right" shortcut.
     """
 
     def __init__(
@@ -145,9 +148,11 @@ class XModalDataset(Dataset):
         limit: int | None = None,
         cache_chunks: int = 4,
         yaw_roll: bool = False,
+        mirror: bool = False,
     ):
         self.path = Path(store)
         self.yaw_roll = bool(yaw_roll)
+        self.mirror = bool(mirror)
         if n_s <= 0:
             raise ValueError(f"n_s must be positive, got {n_s}")
         if far_distance <= positive_distance:
@@ -333,10 +338,14 @@ class XModalDataset(Dataset):
         uv_s, rc_s, valid = L.sample_correspondences(
             uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
+        n_views = view_sim.shape[-1]
+        # Drawn after every other choice (the roll, then the mirror), so items without them stay as they were.
+        k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.yaw_roll else (0, 0)
+        if self.mirror and rng.random() < 0.5:
+            image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, np.asarray(vis))
+            rng_neg = rng_neg[..., ::-1]
+            view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
         if self.yaw_roll:
-            # Drawn after every other choice, so items without the roll stay as they were.
-            n_views = view_sim.shape[-1]
-            k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2))
             rng_pos, view_sim, rc_s = L.roll_yaw(rng_pos, view_sim, rc_s, valid, k_pos, self.view_stride)
             rng_neg = np.roll(rng_neg, k_neg * self.view_stride, axis=-1)
         # Transposing the uint8 array before the float conversion keeps the conversion contiguous.

@@ -199,3 +199,25 @@ def roll_yaw(range_image: np.ndarray, view_sim: np.ndarray, corr_rc: np.ndarray,
     rc = corr_rc.copy()
     rc[corr_valid, 1] = (rc[corr_valid, 1] + s) % width
     return np.roll(range_image, s, axis=-1), np.roll(view_sim, int(k_views), axis=-1), rc
+
+
+def mirror_pair(image: np.ndarray, corr_uv: np.ndarray, corr_rc: np.ndarray, corr_valid: np.ndarray,
+                range_image: np.ndarray, visible_columns: np.ndarray):
+    """Mirror an image and its positive cloud left-right together, with their labels.
+
+    The image's columns reverse (u -> w - 1 - u, pixel centres at integers); the range image
+    mirrors about its forward column: with col = floor((yaw / pi + 1) W / 2), negating the yaw
+    (y -> -y) maps column c to W - 1 - c exactly, and ``visible_columns`` (W,) goes alike, so view
+    similarities recomputed from it are those of the mirrored views. Correspondences still pair
+    the same content. The result is the same street seen in a mirror (traffic on the other side),
+    not a place of the training set: another image of the same geometry, which the camera offset
+    from the LiDAR axis and the principal point off the image centre perturb by a few pixels.
+    image (h, w, 3); corr_uv (n, 2) float (u, v); corr_rc (n, 2) int (row, col); padding (rows where
+    ``corr_valid`` is False) is left alone. Returns new (image, corr_uv, corr_rc, range_image,
+    visible_columns).
+    """
+    w, width = image.shape[1], range_image.shape[-1]
+    uv, rc = corr_uv.copy(), corr_rc.copy()
+    uv[corr_valid, 0] = (w - 1) - uv[corr_valid, 0]
+    rc[corr_valid, 1] = (width - 1) - rc[corr_valid, 1]
+    return image[:, ::-1], uv, rc, range_image[..., ::-1], visible_columns[..., ::-1]

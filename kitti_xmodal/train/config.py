@@ -30,6 +30,7 @@ class TrainConfig(Settings):
     far_distance: float = 20.0  # τd-, metres
     include_self: bool = True  # whether (t1, t1) is a positive
     yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
+    mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
     min_correspondences: int = 16  # positives need this many stored correspondences
     limit: int = 0  # 0 = all items; otherwise the first `limit` (a fixed small subset)
     shuffle: bool = True
