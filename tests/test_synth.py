@@ -486,10 +486,15 @@ def _out_and_back(straight: float, radius: float, arc_step: float = 0.4) -> np.n
 def test_turnarounds_finds_a_u_turn_and_no_corner():
     from kitti_xmodal.synth.routes import turnarounds
 
-    g = _out_and_back(30.0, 1.75)
-    assert turnarounds(g) == [(30, 30 + 14)]  # the last sample heading +x, the first heading -x
-    np.testing.assert_allclose(g[30, :2], [30.0, 0.0])
-    np.testing.assert_allclose(g[44, :2], [30.0, 3.5])
+    g = _out_and_back(30.0, 1.75)  # samples 0-30 out, 31-43 the half circle, 44- back
+    # Headings point 0.5 m ahead: sample 29 (x = 29) is the last one still heading +x (sample 30's
+    # chord reaches into the turn, 13° off); the turn's last sample (a = 2.97 rad) already heads
+    # -x to within 3° because its chord skips sample 44, 0.3 m away, for sample 45.
+    assert turnarounds(g) == [(29, 43)]
+    # Standing still (a thousand samples of millimetre jitter) on the straight is not a turn.
+    rng = np.random.default_rng(0)
+    still = np.vstack([g[:16], g[15] + rng.normal(scale=0.003, size=(1000, 3)), g[16:]])
+    assert turnarounds(still) == [(29 + 1000, 43 + 1000)]
     # A right-angle corner, an S-bend and a straight are not turnarounds.
     corner = np.c_[np.r_[np.arange(30.0), np.full(30, 29.0)], np.r_[np.zeros(30), -np.arange(30.0)], np.zeros(60)]
     s = np.linspace(0, 60, 61)
@@ -499,18 +504,31 @@ def test_turnarounds_finds_a_u_turn_and_no_corner():
     assert turnarounds(_out_and_back(30.0, 20.0)) == []
 
 
+def test_real_kitti_routes_have_no_u_turns(kitti_odometry):
+    """KITTI odometry 00-10 never turn round; 07 and others stand at lights for hundreds of frames,
+    which a heading from one pose to the next would read as turning back and forth."""
+    from kitti_xmodal.synth.routes import load_trajectory, scene_frame_poses, turnarounds
+
+    for seq in [f"{i:02d}" for i in range(11)]:
+        _, g = scene_frame_poses(load_trajectory(kitti_odometry / "poses" / f"{seq}.txt", None))
+        assert turnarounds(g) == [], seq
+
+
 def test_extend_path_continues_both_lanes_past_a_u_turn():
     from kitti_xmodal.synth.routes import extend_path
 
     g = _out_and_back(30.0, 1.75)
     e = extend_path(g, length=100.0)
-    # In order: 100 m before the start, the way out, 100 m on past the turn in the way-out lane,
-    # 100 m back in the return lane, the turn, the way back, 100 m past the end.
-    assert len(e) == 100 + 31 + 100 + 100 + (len(g) - 31) + 100
-    np.testing.assert_allclose(e[100:131], g[:31])
-    np.testing.assert_allclose(e[131:231, :2], np.c_[30.0 + np.arange(1, 101), np.zeros(100)], atol=1e-9)
-    np.testing.assert_allclose(e[231:331, :2], np.c_[30.0 + np.arange(100, 0, -1), np.full(100, 3.5)], atol=1e-9)
-    np.testing.assert_allclose(e[331:-100], g[31:])
+    # In order: 100 m before the start, the way out up to the turn's entry (sample 29), 100 m on
+    # in the way-out lane, 100 m back in the return lane (from the turn's exit, sample 43), the
+    # turn, the way back, 100 m past the end.
+    assert len(e) == 100 + 30 + 100 + 100 + (len(g) - 30) + 100
+    np.testing.assert_allclose(e[:100, :2], np.c_[-np.arange(100, 0, -1), np.zeros(100)], atol=1e-9)
+    np.testing.assert_allclose(e[100:130], g[:30])
+    np.testing.assert_allclose(e[130:230, :2], np.c_[29.0 + np.arange(1, 101), np.zeros(100)], atol=1e-9)
+    np.testing.assert_allclose(e[230:330, :2], g[43, :2] + np.c_[np.arange(100, 0, -1), np.zeros(100)], atol=1e-9)
+    assert abs(g[43, 1] - 3.5) < 0.05  # the return lane
+    np.testing.assert_allclose(e[330:-100], g[30:])
 
 
 def test_town_goes_on_past_the_u_turn(world):

@@ -125,49 +125,59 @@ def scene_frame_poses(T_W_C0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T_S_W.copy(), ground
 
 
-def _headings(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(unit xy heading of each step g[k] -> g[k+1], arclength at each sample); still steps get the previous heading."""
-    d = np.diff(g[:, :2], axis=0)
-    n = np.linalg.norm(d, axis=1)
-    h = np.zeros_like(d)
-    last = np.array([1.0, 0.0])
-    for k in range(len(d)):  # a few hundred steps: a loop is clearer than a forward-fill
-        if n[k] > 1e-6:
-            last = d[k] / n[k]
+def _headings(g: np.ndarray, chord: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """(unit xy heading at each sample, arclength at each sample).
+
+    The heading at sample k points to the first later sample at least ``chord`` metres away, not
+    to the next sample: a car standing at a light jitters by millimetres, and those steps point
+    anywhere (real KITTI poses stand still for hundreds of frames). Samples with nothing that far
+    ahead keep the last heading.
+    """
+    xy = g[:, :2]
+    h = np.zeros_like(xy)
+    last, j = np.array([1.0, 0.0]), 1
+    for k in range(len(xy)):  # one pass with a forward pointer: the first sample `chord` away is never behind
+        j = max(j, k + 1)
+        while j < len(xy) and np.hypot(*(xy[j] - xy[k])) < chord:
+            j += 1
+        if j < len(xy):
+            d = xy[j] - xy[k]
+            last = d / np.linalg.norm(d)
         h[k] = last
-    return h, np.r_[0.0, np.cumsum(n)]
+    return h, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
 
 
 def turnarounds(ground: np.ndarray, within: float = 30.0, width: float = 12.0) -> list[tuple[int, int]]:
     """(entry, exit) sample indices of every U-turn of a driven path in the scene frame.
 
     A U-turn is where the heading reverses (to within 18°) over at most ``within`` metres of path
-    and comes back at most ``width`` metres to the side of the way in. ``entry`` is the last sample still
-    heading the old way (within 3°), ``exit`` the first heading back. A street does not end where
-    a car turns round on it, so the town is built on past these points (see `extend_path`).
+    and comes back at most ``width`` metres to the side of the way in. ``entry`` is the last
+    sample still heading the old way (within 3°), ``exit`` the first heading back. A street does
+    not end where a car turns round on it, so the town is built on past these points (see
+    `extend_path`). Headings come from `_headings`, so standing still is not turning.
     """
     g = np.asarray(ground, dtype=np.float64)
     if len(g) < 3:
         return []
     h, arc = _headings(g)
+    cos3 = np.cos(np.radians(3))
     out, i = [], 0
-    while i < len(h):
-        ahead = np.nonzero((arc[1:] > arc[i]) & (arc[1:] - arc[i] <= within))[0]
-        d = g[ahead + 1, :2] - g[i, :2]
+    while i < len(g):
+        ahead = np.nonzero((arc > arc[i]) & (arc - arc[i] <= within))[0]
+        d = g[ahead, :2] - g[i, :2]
         lateral = np.abs(h[i, 0] * d[:, 1] - h[i, 1] * d[:, 0])
         rev = ahead[(h[ahead] @ h[i] < -0.95) & (lateral <= width)]
         if not len(rev):
             i += 1
             continue
         entry = i
-        while entry + 1 < len(h) and h[entry + 1] @ h[i] > np.cos(np.radians(3)):
+        while entry + 1 < len(g) and h[entry + 1] @ h[i] > cos3:
             entry += 1
         exit_ = int(rev[0])
-        while exit_ < len(h) and h[exit_] @ h[i] > -np.cos(np.radians(3)):
+        while exit_ + 1 < len(g) and h[exit_] @ h[i] > -cos3 and arc[exit_ + 1] - arc[entry] <= within:
             exit_ += 1
-        exit_ = min(exit_, len(g) - 1)
-        out.append((entry + 1, exit_))  # samples: the step entry -> entry + 1 still heads the old way
-        i = max(exit_, i + 1)
+        out.append((entry, exit_))
+        i = exit_ + 1
     return out
 
 
@@ -196,7 +206,7 @@ def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) ->
     pieces, start = [(g[0] - s * back)[::-1]], 0
     h, _ = _headings(g)
     for entry, exit_ in turnarounds(g):
-        ahead = np.r_[h[entry - 1], 0.0]
+        ahead = np.r_[h[entry], 0.0]
         pieces += [g[start:entry + 1], g[entry] + s * ahead, (g[exit_] + s * ahead)[::-1]]
         start = entry + 1
     pieces += [g[start:], g[-1] - s * fwd]
