@@ -327,8 +327,7 @@ class XModalDataset(Dataset):
         image = row("image", t1)  # (h, w, 3) uint8
         rng_pos = np.asarray(row("range", t2), np.float32)
         rng_neg = np.asarray(row("range", t3), np.float32)
-        vis = row("visible_columns", prow)
-        view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
+        vis = np.asarray(row("visible_columns", prow))
         n = int(idx.corr_count[q])
         uv = np.asarray(row("corr_image_uv", q)[:n], np.float32)
         rc = np.asarray(row("corr_range_rc", q)[:n])
@@ -338,13 +337,13 @@ class XModalDataset(Dataset):
         uv_s, rc_s, valid = L.sample_correspondences(
             uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
-        n_views = view_sim.shape[-1]
+        n_views = vis.shape[-1] // self.view_stride  # what view_similarity_from_columns returns
         # Drawn after every other choice (the roll, then the mirror), so items without them stay as they were.
         k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.yaw_roll else (0, 0)
         if self.mirror and rng.random() < 0.5:
-            image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, np.asarray(vis))
+            image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, vis)
             rng_neg = rng_neg[..., ::-1]
-            view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
+        view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
         if self.yaw_roll:
             rng_pos, view_sim, rc_s = L.roll_yaw(rng_pos, view_sim, rc_s, valid, k_pos, self.view_stride)
             rng_neg = np.roll(rng_neg, k_neg * self.view_stride, axis=-1)

@@ -147,23 +147,26 @@ def _headings(g: np.ndarray, chord: float = 0.5) -> tuple[np.ndarray, np.ndarray
     return h, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
 
 
-def turnarounds(ground: np.ndarray, within: float = 30.0, width: float = 12.0) -> list[tuple[int, int]]:
+def turnarounds(ground: np.ndarray, within: float = 30.0, width: float = 12.0,
+                headings: tuple[np.ndarray, np.ndarray] | None = None) -> list[tuple[int, int]]:
     """(entry, exit) sample indices of every U-turn of a driven path in the scene frame.
 
     A U-turn is where the heading reverses (to within 18°) over at most ``within`` metres of path
     and comes back at most ``width`` metres to the side of the way in. ``entry`` is the last
     sample still heading the old way (within 3°), ``exit`` the first heading back. A street does
     not end where a car turns round on it, so the town is built on past these points (see
-    `extend_path`). Headings come from `_headings`, so standing still is not turning.
+    `extend_path`). Headings come from `_headings`, so standing still is not turning; pass
+    ``headings`` = `_headings(ground)` where they are at hand already.
     """
     g = np.asarray(ground, dtype=np.float64)
     if len(g) < 3:
         return []
-    h, arc = _headings(g)
+    h, arc = _headings(g) if headings is None else headings
     cos3 = np.cos(np.radians(3))
     out, i = [], 0
     while i < len(g):
-        ahead = np.nonzero((arc > arc[i]) & (arc - arc[i] <= within))[0]
+        # arc never decreases: the samples after i within `within` metres are one index range
+        ahead = np.arange(np.searchsorted(arc, arc[i], "right"), np.searchsorted(arc, arc[i] + within, "right"))
         d = g[ahead, :2] - g[i, :2]
         lateral = np.abs(h[i, 0] * d[:, 1] - h[i, 1] * d[:, 0])
         rev = ahead[(h[ahead] @ h[i] < -0.95) & (lateral <= width)]
@@ -204,8 +207,8 @@ def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) ->
     fwd = direction(len(g) - 1, lambda k: len(g) - 1 - k)
     back[2] = fwd[2] = 0.0  # level extensions: they only carry the town, nobody drives them
     pieces, start = [(g[0] - s * back)[::-1]], 0
-    h, _ = _headings(g)
-    for entry, exit_ in turnarounds(g):
+    h, arc = _headings(g)
+    for entry, exit_ in turnarounds(g, headings=(h, arc)):
         ahead = np.r_[h[entry], 0.0]
         pieces += [g[start:entry + 1], g[entry] + s * ahead, (g[exit_] + s * ahead)[::-1]]
         start = entry + 1
