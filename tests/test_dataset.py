@@ -304,6 +304,48 @@ def test_dataset_mirror_flips_image_clouds_and_labels_together(tiny):
     assert 0.25 * len(plain) < flipped < 0.75 * len(plain)  # about half the items, drawn per item
 
 
+def test_jitter_colour_matches_a_plain_per_pixel_formula():
+    from kitti_xmodal.data.dataset import jitter_colour
+
+    g = np.random.default_rng(3)
+    img = g.random((3, 5, 7)).astype(np.float32) * 0.8
+    got = jitter_colour(torch.from_numpy(img.copy()), np.random.default_rng(42), 0.4).numpy()
+    # the same draws, in the documented order: brightness, contrast, saturation, then three gains
+    r = np.random.default_rng(42)
+    b, c, s = 1 + 0.4 * (2 * r.random(3) - 1)
+    gain = 1 + 0.4 / 3 * (2 * r.random(3) - 1)
+    want = np.empty_like(img)
+    grey = 0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]
+    sat = np.stack([grey + s * (img[k] - grey) for k in range(3)])
+    m = sat.mean()
+    for k in range(3):
+        want[k] = np.clip((m + c * (sat[k] - m)) * b * gain[k], 0, 1)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    # a grey picture stays grey up to the white balance: saturation cannot colour it
+    grey_img = np.repeat(img[:1], 3, axis=0)
+    out = jitter_colour(torch.from_numpy(grey_img), np.random.default_rng(7), 0.4).numpy()
+    r = np.random.default_rng(7)
+    r.random(3)
+    gain = 1 + 0.4 / 3 * (2 * r.random(3) - 1)
+    np.testing.assert_allclose(out[1] / gain[1] * gain[0], out[0], atol=1e-5)
+
+
+def test_dataset_colour_jitter_changes_pixels_only(tiny):
+    path, _ = tiny
+    plain, jit = _ds(path), _ds(path, colour_jitter=0.3)
+    changed = 0
+    for index in range(len(plain)):
+        a, b = plain[index], jit[index]
+        for k in ("range_pos", "range_neg", "view_sim", "corr_image_uv", "corr_range_rc", "corr_valid", "t1", "t2", "t3"):
+            np.testing.assert_array_equal(a[k].numpy(), b[k].numpy(), err_msg=k)
+        assert 0 <= b["image"].min() and b["image"].max() <= 1
+        changed += not np.allclose(a["image"].numpy(), b["image"].numpy(), atol=1e-3)
+    assert changed == len(plain)
+    np.testing.assert_array_equal(_ds(path, colour_jitter=0.3)[2]["image"].numpy(), jit[2]["image"].numpy())
+    with pytest.raises(ValueError, match="colour_jitter must lie in"):
+        _ds(path, colour_jitter=1.5)
+
+
 def test_dataset_batch_shapes_and_dtypes(tiny):
     path, _ = tiny
     ds = _ds(path, image_size=(6, 30), range_size=(4, 60))

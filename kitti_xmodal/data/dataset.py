@@ -54,6 +54,18 @@ def _arr(seq_store, name: str):
         raise StoreError(f"the store has no array {name!r}") from exc
 
 
+def jitter_colour(img: torch.Tensor, rng: np.random.Generator, strength: float) -> torch.Tensor:
+    """(3, H, W) float image in [0, 1] -> the same with a random brightness, contrast, saturation and
+    white balance of strength ``strength`` (see `XModalDataset`), drawn from ``rng``."""
+    s = float(strength)
+    bright, contrast, sat = (1.0 + s * (2.0 * rng.random(3) - 1.0)).tolist()
+    gain = torch.from_numpy((1.0 + s / 3.0 * (2.0 * rng.random(3) - 1.0)).astype(np.float32))[:, None, None]
+    grey = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2])[None]
+    out = grey + sat * (img - grey)  # saturation: away from or towards the pixel's own grey
+    out = out.mean() + contrast * (out - out.mean())
+    return (out * (bright * gain)).clamp_(0.0, 1.0)
+
+
 class _ChunkCache:
     """Rows of zarr arrays served from whole decoded chunks, least recently used ones evicted.
 
@@ -128,6 +140,11 @@ class XModalDataset(Dataset):
         mirror: with probability 1/2, mirror the image and its positive cloud left-right
             together (`labels_from_store.mirror_pair`), the far cloud t3 too: twice the street
             layouts from the same frames, and no "traffic keeps right" shortcut.
+        colour_jitter: strength s of a random photometric change of every image (`jitter_colour`):
+            brightness, contrast and saturation each scaled by a factor in [1 - s, 1 + s], each
+            channel's gain by one in [1 - s/3, 1 + s/3]. Light and paint are what a town's images
+            share and a new town's do not, so a model trained without it can tell places apart
+            by their colour; 0 = off. The geometry, and so every label, stays as it is.
     """
 
     def __init__(
@@ -149,10 +166,14 @@ class XModalDataset(Dataset):
         cache_chunks: int = 4,
         yaw_roll: bool = False,
         mirror: bool = False,
+        colour_jitter: float = 0.0,
     ):
         self.path = Path(store)
         self.yaw_roll = bool(yaw_roll)
         self.mirror = bool(mirror)
+        if not 0.0 <= colour_jitter < 1.0:
+            raise ValueError(f"colour_jitter must lie in [0, 1), got {colour_jitter}")
+        self.colour_jitter = float(colour_jitter)
         if n_s <= 0:
             raise ValueError(f"n_s must be positive, got {n_s}")
         if far_distance <= positive_distance:
@@ -352,6 +373,8 @@ class XModalDataset(Dataset):
         if tuple(img.shape[1:]) != self.image_size:
             img = F.interpolate(img[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True)[0]
             img = img.clamp_(0.0, 1.0)
+        if self.colour_jitter:
+            img = jitter_colour(img, rng, self.colour_jitter)
         return {
             "image": img.contiguous(),
             "range_pos": self._resize_range(rng_pos),

@@ -31,6 +31,7 @@ class TrainConfig(Settings):
     include_self: bool = True  # whether (t1, t1) is a positive
     yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
     mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
+    colour_jitter: float = 0.0  # strength of random brightness/contrast/saturation/white balance (XModalDataset); 0 = off
     min_correspondences: int = 16  # positives need this many stored correspondences
     limit: int = 0  # 0 = all items; otherwise the first `limit` (a fixed small subset)
     shuffle: bool = True
