@@ -62,7 +62,8 @@ def jitter_colour(img: torch.Tensor, rng: np.random.Generator, strength: float) 
     gain = torch.from_numpy((1.0 + s / 3.0 * (2.0 * rng.random(3) - 1.0)).astype(np.float32))[:, None, None]
     grey = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2])[None]
     out = grey + sat * (img - grey)  # saturation: away from or towards the pixel's own grey
-    out = out.mean() + contrast * (out - out.mean())
+    mean = out.mean()
+    out = mean + contrast * (out - mean)
     return (out * (bright * gain)).clamp_(0.0, 1.0)
 
 
@@ -359,7 +360,8 @@ class XModalDataset(Dataset):
             uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
         n_views = vis.shape[-1] // self.view_stride  # what view_similarity_from_columns returns
-        # Drawn after every other choice (the roll, then the mirror), so items without them stay as they were.
+        # Drawn after every other choice (the roll, then the mirror, then the colour jitter), so items
+        # without them stay as they were.
         k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.yaw_roll else (0, 0)
         if self.mirror and rng.random() < 0.5:
             image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, vis)
