@@ -66,9 +66,12 @@ class DemoConfig:
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
     # λ and margins were tuned for long GPU training): a softer circle-loss scale, the other
     # batch items' far clouds as extra view negatives, and random yaw rolls of the training
-    # clouds, which take away the "positives face forward" shortcut.
+    # clouds, which take away the "positives face forward" shortcut. Splicing 80% of the items
+    # from two frames keeps the image branch from recognising whole training images; it is the
+    # one augmentation that raised held-out R@5 and R@10 over three training seeds on two test
+    # towns (docs/learning-gap.md).
     model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true")
-    train_set: tuple = ("yaw_roll=true",)
+    train_set: tuple = ("yaw_roll=true", "splice=0.8")
     n_s: int = 256
     eval_batch: int = 16
     view_stride: int = 30

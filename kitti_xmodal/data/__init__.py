@@ -4,9 +4,12 @@ from .labels_from_store import (
     camera_positions,
     far_mask,
     num_views,
+    mirror_pair,
     positive_pairs,
+    range_column_of_image_column,
     roll_yaw,
     sample_correspondences,
+    splice_frames,
     view_similarity_from_columns,
 )
 from .sampling import EpochSampler
@@ -17,8 +20,11 @@ __all__ = [
     "camera_positions",
     "far_mask",
     "num_views",
+    "mirror_pair",
     "positive_pairs",
+    "range_column_of_image_column",
     "roll_yaw",
     "sample_correspondences",
+    "splice_frames",
     "view_similarity_from_columns",
 ]

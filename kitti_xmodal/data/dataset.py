@@ -34,6 +34,8 @@ from ..errors import StoreError
 from . import labels_from_store as L
 
 FORMAT_VERSION = 1
+#: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
+_SPLICE_STREAM = 1
 
 
 def _open_store(path: Path):
@@ -113,6 +115,8 @@ class _SeqIndex:
     pos_rows: np.ndarray  # (K,) pair rows that are positives, grouped by t1
     range_shape: tuple[int, int]
     image_shape: tuple[int, int]
+    self_rows: np.ndarray  # (N,) pair row of (t, t) with enough correspondences, -1 where none
+    splice_cols: np.ndarray | None = None  # (w,) range column of the cut before each image column (splicing only)
 
 
 class XModalDataset(Dataset):
@@ -146,6 +150,14 @@ class XModalDataset(Dataset):
             channel's gain by one in [1 - s/3, 1 + s/3]. Light and paint are what a town's images
             share and a new town's do not, so a model trained without it can tell places apart
             by their colour; 0 = off. The geometry, and so every label, stays as it is.
+        splice: probability that an item is spliced from `splice_pieces` frames
+            (`labels_from_store.splice_frames`): the image is cut at random columns in its middle
+            half and the cloud along the same rays, each strip taken from the self pair of another
+            frame (other frames of a sequence lie farther than τd- apart). The positive is then
+            the spliced cloud, t3 stays the first frame's far cloud, and t2 = t1. A training image
+            can then no longer be recognised as a whole, only strip by strip. The choice comes
+            from a generator of its own, so items that are not spliced stay as they were; 0 = off.
+        splice_pieces: frames per spliced item (2 or more).
     """
 
     def __init__(
@@ -168,6 +180,8 @@ class XModalDataset(Dataset):
         yaw_roll: bool = False,
         mirror: bool = False,
         colour_jitter: float = 0.0,
+        splice: float = 0.0,
+        splice_pieces: int = 2,
     ):
         self.path = Path(store)
         self.yaw_roll = bool(yaw_roll)
@@ -175,6 +189,11 @@ class XModalDataset(Dataset):
         if not 0.0 <= colour_jitter < 1.0:
             raise ValueError(f"colour_jitter must lie in [0, 1), got {colour_jitter}")
         self.colour_jitter = float(colour_jitter)
+        if not 0.0 <= splice <= 1.0:
+            raise ValueError(f"splice must lie in [0, 1], got {splice}")
+        if splice_pieces < 2:
+            raise ValueError(f"splice_pieces must be at least 2, got {splice_pieces}")
+        self.splice, self.splice_pieces = float(splice), int(splice_pieces)
         if n_s <= 0:
             raise ValueError(f"n_s must be positive, got {n_s}")
         if far_distance <= positive_distance:
@@ -284,8 +303,30 @@ class XModalDataset(Dataset):
         )
         rng_shape = tuple(int(x) for x in _arr(sq, "range").shape[1:3])
         img_shape = tuple(int(x) for x in _arr(sq, "image").shape[1:3])
+        self_rows = np.full(len(positions), -1, np.int64)
+        own = np.flatnonzero((pairs[:, 0] == pairs[:, 1]) & (pair_corr >= 0))
+        own = own[corr_count[pair_corr[own]] >= max(min_corr, 1)]
+        own = own[frame_ok[pairs[own, 0]]]
+        self_rows[pairs[own, 0]] = own
+        splice_cols = self._splice_columns(sq, name, img_shape, rng_shape) if self.splice else None
         return _SeqIndex(name, positions, frame_ok, pairs, pair_corr, camera_points, corr_count, pos_rows,
-                         rng_shape, img_shape)
+                         rng_shape, img_shape, self_rows, splice_cols)
+
+    def _splice_columns(self, sq, name: str, img_shape, rng_shape) -> np.ndarray:
+        """(w,) range column of the cut before each image column, checked to run left to right."""
+        try:
+            K, T = np.asarray(sq.K_net, np.float64), np.asarray(sq.T_L_C2, np.float64)
+        except (AttributeError, KeyError) as exc:
+            raise StoreError(f"{self.path}: sequence {name} has no K_net / T_L_C2, which splicing needs") from exc
+        w, width = img_shape[1], rng_shape[1]
+        cols = np.floor(L.range_column_of_image_column(np.arange(w) - 0.5, K, T, width) + 0.5).astype(np.int64)
+        mid = cols[w // 4: w - w // 4]
+        if np.any(np.diff(mid) < 0) or mid.min() <= 0 or mid.max() >= width:
+            raise StoreError(
+                f"{self.path}: sequence {name}: the camera's middle columns do not map to increasing range columns "
+                f"inside (0, {width}) (got {int(mid.min())}..{int(mid.max())}); splicing needs a forward-looking camera"
+            )
+        return cols
 
     # ---------------------------------------------------------------- worker-side
     def __getstate__(self) -> dict[str, Any]:
@@ -346,13 +387,19 @@ class XModalDataset(Dataset):
         q = int(idx.pair_corr[prow])
 
         row = lambda name, i: self._cache.row(self._array(si, sq, name), f"{si}/{name}", i)
-        image = row("image", t1)  # (h, w, 3) uint8
-        rng_pos = np.asarray(row("range", t2), np.float32)
+        spliced = self._splice(index, si, t1) if self.splice else None
+        if spliced is None:
+            image = row("image", t1)  # (h, w, 3) uint8
+            rng_pos = np.asarray(row("range", t2), np.float32)
+            vis = np.asarray(row("visible_columns", prow))
+            n = int(idx.corr_count[q])
+            uv = np.asarray(row("corr_image_uv", q)[:n], np.float32)
+            rc = np.asarray(row("corr_range_rc", q)[:n])
+            camera_points = idx.camera_points[t1]
+        else:
+            image, rng_pos, vis, uv, rc, camera_points = spliced
+            t2 = t1
         rng_neg = np.asarray(row("range", t3), np.float32)
-        vis = np.asarray(row("visible_columns", prow))
-        n = int(idx.corr_count[q])
-        uv = np.asarray(row("corr_image_uv", q)[:n], np.float32)
-        rc = np.asarray(row("corr_range_rc", q)[:n])
 
         # Coordinates stay in store units: the model config records the store sizes and its
         # loss rescales (ModelConfig.store_image_size / store_range_width).
@@ -366,7 +413,7 @@ class XModalDataset(Dataset):
         if self.mirror and rng.random() < 0.5:
             image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, vis)
             rng_neg = rng_neg[..., ::-1]
-        view_sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
+        view_sim = L.view_similarity_from_columns(vis, camera_points, self.view_width, self.view_stride)
         if self.yaw_roll:
             rng_pos, view_sim, rc_s = L.roll_yaw(rng_pos, view_sim, rc_s, valid, k_pos, self.view_stride)
             rng_neg = np.roll(rng_neg, k_neg * self.view_stride, axis=-1)
@@ -394,6 +441,60 @@ class XModalDataset(Dataset):
             "xyz_t3": torch.from_numpy(idx.positions[t3].astype(np.float32)),
             "seq": self.seqs[si],
         }
+
+    def splice_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
+        """The generator of item `index`'s splice (a stream apart from `item_rng`'s)."""
+        e = self.epoch if epoch is None else int(epoch)
+        return np.random.default_rng([self.seed, e, int(index), _SPLICE_STREAM])
+
+    def splice_plan(self, index: int, epoch: int | None = None) -> tuple[list[tuple[int, int]], np.ndarray] | None:
+        """([(seq index, frame), ...], image cuts) of item `index`'s splice, its own t1 first; None = not spliced.
+
+        The cuts are k - 1 distinct image columns in the middle half, increasing. Other frames
+        are drawn from the items; one within τd- of a frame already chosen in the same sequence
+        is drawn again (up to 10 times per piece), so that the strips show different places.
+        """
+        si, t1 = (int(x) for x in self._items[index][:2])
+        srng = self.splice_rng(index, epoch)
+        if srng.random() >= self.splice or self._index[si].self_rows[t1] < 0:
+            return None
+        w = self.stored_image_size[1]
+        cut_u = np.sort(srng.choice(np.arange(w // 4 + 1, w - w // 4), self.splice_pieces - 1, replace=False))
+        plan = [(si, t1)]
+        for _ in range(10 * self.splice_pieces):
+            if len(plan) == self.splice_pieces:
+                break
+            sj, tj = (int(x) for x in self._items[srng.integers(len(self._items))][:2])
+            if self._index[sj].self_rows[tj] < 0 or not np.array_equal(self._index[sj].splice_cols, self._index[si].splice_cols):
+                continue  # no self pair, or another camera calibration (its cuts would fall elsewhere)
+            pos = self._index[sj].positions[tj]
+            if any(a == sj and np.linalg.norm(self._index[a].positions[b] - pos) <= self.far_distance for a, b in plan):
+                continue
+            plan.append((sj, tj))
+        return (plan, cut_u) if len(plan) == self.splice_pieces else None
+
+    def _splice(self, index: int, si: int, t1: int):
+        """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item, or None."""
+        chosen = self.splice_plan(index)
+        if chosen is None:
+            return None
+        plan, cut_u = chosen
+        cut_col = self._index[si].splice_cols[cut_u]
+        parts = {k: [] for k in ("image", "range", "vis", "uv", "rc", "cp")}
+        for sj, tj in plan:
+            sq, idx = self._seq(sj), self._index[sj]
+            row = lambda name, i: self._cache.row(self._array(sj, sq, name), f"{sj}/{name}", i)
+            prow = int(idx.self_rows[tj])
+            q = int(idx.pair_corr[prow])
+            n = int(idx.corr_count[q])
+            parts["image"].append(np.asarray(row("image", tj)))
+            parts["range"].append(np.asarray(row("range", tj), np.float32))
+            parts["vis"].append(np.asarray(row("visible_columns", prow)))
+            parts["uv"].append(np.asarray(row("corr_image_uv", q)[:n], np.float32))
+            parts["rc"].append(np.asarray(row("corr_range_rc", q)[:n]))
+            parts["cp"].append(int(idx.camera_points[tj]))
+        return L.splice_frames(parts["image"], parts["range"], parts["vis"], parts["uv"], parts["rc"], parts["cp"],
+                               cut_u, cut_col)
 
     def _resize_range(self, r: np.ndarray) -> torch.Tensor:
         t = torch.from_numpy(np.ascontiguousarray(r))[None]  # (1, H, W)

@@ -221,3 +221,82 @@ def mirror_pair(image: np.ndarray, corr_uv: np.ndarray, corr_rc: np.ndarray, cor
     uv[corr_valid, 0] = (w - 1) - uv[corr_valid, 0]
     rc[corr_valid, 1] = (width - 1) - rc[corr_valid, 1]
     return image[:, ::-1], uv, rc, range_image[..., ::-1], visible_columns[..., ::-1]
+
+
+def range_column_of_image_column(u: np.ndarray | float, K: np.ndarray, T_L_C: np.ndarray, width: int) -> np.ndarray:
+    """Range-image column (continuous, in [0, W)) that the ray of image column u points at.
+
+    The ray goes through the principal row (v = c_y) and is turned into the LiDAR frame by
+    ``T_L_C``'s rotation; its column follows the spherical projection's rule,
+    col = (yaw / pi + 1) W / 2 with yaw = -atan2(y, x). Only the direction counts: the camera sits
+    |t| = 29 cm from the LiDAR axis on KITTI, so a point r metres away can lie up to
+    W |t| / (2 pi r) columns off this column (about 8 of 900 at 5 m, 2 at 20 m). A cut along it
+    therefore splits near objects a few columns differently in the image and in the cloud;
+    `splice_frames` drops the correspondences that fall on different sides.
+    """
+    u = np.asarray(u, np.float64)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], np.zeros_like(u), np.ones_like(u)], -1) @ np.asarray(T_L_C)[:3, :3].T
+    return np.mod(0.5 * (-np.arctan2(d[..., 1], d[..., 0]) / np.pi + 1.0) * width, width)
+
+
+def splice_frames(images, ranges, visible_columns, corr_uv, corr_rc, camera_points, cut_u, cut_col):
+    """One training frame made of column strips of k frames, image and cloud cut along the same rays.
+
+    Each frame comes with its *self* pair (image t, cloud t): the cut that splits the image at
+    column u splits the cloud at the range column the same ray points at
+    (`range_column_of_image_column`), so strip i of the image and sector i of the cloud show one
+    place. A model can no longer recognise a training image as a whole; it has to match what it
+    sees strip by strip.
+
+    Args:
+        images: k arrays (h, w, 3); ranges: k arrays (H, W); visible_columns: k arrays (W,), the
+            self pair's visible camera points per range column.
+        corr_uv, corr_rc: k arrays (n_i, 2) of the self pair's stored correspondences (u, v) float
+            and (row, col) int.
+        camera_points: k values, |P'_t| of each frame.
+        cut_u: (k-1,) increasing image columns; image strip i holds the pixels with
+            cut_u[i-1] <= column < cut_u[i] (cut_u[-1] = 0, cut_u[k-1] = w).
+        cut_col: (k-1,) increasing range columns of the same cuts; sector i holds the range
+            columns with cut_col[i-1] <= column < cut_col[i], where the first sector starts at
+            column 0 (straight behind) and the last one ends at W: the view behind the car is
+            split where it is least looked at.
+    Returns:
+        image (h, w, 3), range (H, W), visible_columns (W,), corr_uv (n, 2), corr_rc (n, 2),
+        camera_points (int). A correspondence is kept where its pixel and its range column lie
+        in the strip and sector of its own frame. |P'| of the result is estimated per strip as
+        the strip's visible count divided by its frame's visible fraction (visible / |P'|),
+        which keeps the view similarities on the scale of the unspliced frames.
+    """
+    k = len(images)
+    cut_u = np.asarray(cut_u, np.int64)
+    cut_col = np.asarray(cut_col, np.int64)
+    if not (len(ranges) == len(visible_columns) == len(corr_uv) == len(corr_rc) == len(camera_points) == k) or k < 1:
+        raise ValueError("splice_frames needs the same number (>= 1) of images, ranges, visible columns, correspondences and camera counts")
+    if cut_u.shape != (k - 1,) or cut_col.shape != (k - 1,):
+        raise ValueError(f"{k} frames need {k - 1} cuts in the image and in the cloud, got {cut_u.shape} and {cut_col.shape}")
+    h, w = images[0].shape[:2]
+    width = ranges[0].shape[-1]
+    if np.any(np.diff(cut_u) <= 0) or np.any(cut_u <= 0) or np.any(cut_u >= w):
+        raise ValueError(f"image cuts must increase strictly inside (0, {w}), got {cut_u.tolist()}")
+    if np.any(np.diff(cut_col) <= 0) or np.any(cut_col <= 0) or np.any(cut_col >= width):
+        raise ValueError(f"range cuts must increase strictly inside (0, {width}), got {cut_col.tolist()}")
+    strip = np.searchsorted(cut_u, np.arange(w), side="right")  # (w,) frame of each image column
+    sector = np.searchsorted(cut_col, np.arange(width), side="right")  # (W,) frame of each range column
+    image = np.stack(images)[strip, :, np.arange(w)].transpose(1, 0, 2)
+    rng = np.stack(ranges)[sector, :, np.arange(width)].T
+    vis_all = np.stack([np.asarray(v) for v in visible_columns])
+    vis = vis_all[sector, np.arange(width)]
+    cp = 0.0
+    uv_out, rc_out = [], []
+    for i in range(k):
+        mine = sector == i
+        total = vis_all[i].sum()
+        if total > 0:
+            cp += vis_all[i][mine].sum() * float(camera_points[i]) / total
+        uv, rc = np.asarray(corr_uv[i]), np.asarray(corr_rc[i])
+        px = np.clip(np.floor(uv[:, 0] + 0.5).astype(np.int64), 0, w - 1)
+        keep = (strip[px] == i) & (sector[np.clip(rc[:, 1], 0, width - 1)] == i)
+        uv_out.append(uv[keep])
+        rc_out.append(rc[keep])
+    return (np.ascontiguousarray(image), np.ascontiguousarray(rng), vis, np.concatenate(uv_out), np.concatenate(rc_out),
+            int(round(cp)))

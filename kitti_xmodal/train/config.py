@@ -32,6 +32,8 @@ class TrainConfig(Settings):
     yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
     mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
     colour_jitter: float = 0.0  # strength of random brightness/contrast/saturation/white balance (XModalDataset); 0 = off
+    splice: float = 0.0  # probability of an item spliced from column strips of several frames (XModalDataset); 0 = off
+    splice_pieces: int = 2  # frames per spliced item
     min_correspondences: int = 16  # positives need this many stored correspondences
     limit: int = 0  # 0 = all items; otherwise the first `limit` (a fixed small subset)
     shuffle: bool = True
@@ -54,6 +56,8 @@ class TrainConfig(Settings):
             (0 < self.lr_gamma <= 1, "lr_gamma must lie in (0, 1]"),
             (0 <= self.ema_decay < 1, "ema_decay must lie in [0, 1)"),
             (self.n_s > 0, "n_s must be positive"),
+            (0 <= self.splice <= 1, "splice must lie in [0, 1]"),
+            (self.splice_pieces >= 2, "splice_pieces must be at least 2"),
             (self.view_width > 0 and self.view_stride > 0, "view_width and view_stride must be positive"),
             (self.far_distance > self.positive_distance > 0, "need 0 < positive_distance < far_distance"),
             (self.num_workers >= 0, "num_workers must be >= 0"),

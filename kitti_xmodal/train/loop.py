@@ -265,7 +265,7 @@ def build_dataset(store: Path, model_cfg, train_cfg: TrainConfig, seqs: Sequence
         seed=train_cfg.seed, include_self=train_cfg.include_self,
         min_correspondences=train_cfg.min_correspondences, limit=train_cfg.limit or None,
         cache_chunks=train_cfg.cache_chunks, yaw_roll=train_cfg.yaw_roll, mirror=train_cfg.mirror,
-        colour_jitter=train_cfg.colour_jitter,
+        colour_jitter=train_cfg.colour_jitter, splice=train_cfg.splice, splice_pieces=train_cfg.splice_pieces,
     )
 
 
