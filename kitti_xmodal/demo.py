@@ -69,9 +69,10 @@ class DemoConfig:
     # clouds, which take away the "positives face forward" shortcut. Splicing 80% of the items
     # from two frames keeps the image branch from recognising whole training images; it is the
     # one augmentation that raised held-out R@5 and R@10 over three training seeds on two test
-    # towns (docs/learning-gap.md).
+    # towns (docs/learning-gap.md). A spliced item reads two frames; one loader process reads
+    # them while the model trains (same batches, about 10% less time a step on 2 cores).
     model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true")
-    train_set: tuple = ("yaw_roll=true", "splice=0.8")
+    train_set: tuple = ("yaw_roll=true", "splice=0.8", "num_workers=1")
     n_s: int = 256
     eval_batch: int = 16
     view_stride: int = 30
