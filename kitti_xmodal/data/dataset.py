@@ -382,24 +382,17 @@ class XModalDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         si, t1, prow, t3, rng = self.choose(index)
         idx = self._index[si]
-        sq = self._seq(si)
         t2 = int(idx.pairs[prow, 1])
-        q = int(idx.pair_corr[prow])
-
-        row = lambda name, i: self._cache.row(self._array(si, sq, name), f"{si}/{name}", i)
-        spliced = self._splice(index, si, t1) if self.splice else None
+        spliced = self._splice(index, si) if self.splice else None
         if spliced is None:
-            image = row("image", t1)  # (h, w, 3) uint8
-            rng_pos = np.asarray(row("range", t2), np.float32)
-            vis = np.asarray(row("visible_columns", prow))
-            n = int(idx.corr_count[q])
-            uv = np.asarray(row("corr_image_uv", q)[:n], np.float32)
-            rc = np.asarray(row("corr_range_rc", q)[:n])
+            image = self._row(si, "image", t1)  # (h, w, 3) uint8
+            rng_pos = np.asarray(self._row(si, "range", t2), np.float32)
+            vis, uv, rc = self._pair_labels(si, prow)
             camera_points = idx.camera_points[t1]
         else:
             image, rng_pos, vis, uv, rc, camera_points = spliced
             t2 = t1
-        rng_neg = np.asarray(row("range", t3), np.float32)
+        rng_neg = np.asarray(self._row(si, "range", t3), np.float32)
 
         # Coordinates stay in store units: the model config records the store sizes and its
         # loss rescales (ModelConfig.store_image_size / store_range_width).
@@ -473,28 +466,29 @@ class XModalDataset(Dataset):
             plan.append((sj, tj))
         return (plan, cut_u) if len(plan) == self.splice_pieces else None
 
-    def _splice(self, index: int, si: int, t1: int):
+    def _row(self, si: int, name: str, i: int) -> np.ndarray:
+        arr = self._array(si, self._seq(si), name)  # opens the store (and the cache) on first use
+        return self._cache.row(arr, f"{si}/{name}", i)
+
+    def _pair_labels(self, si: int, prow: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(visible_columns (W,), corr_uv (n, 2) float32, corr_rc (n, 2)) of pair row `prow`, all its stored correspondences."""
+        q = int(self._index[si].pair_corr[prow])
+        n = int(self._index[si].corr_count[q])
+        return (np.asarray(self._row(si, "visible_columns", prow)),
+                np.asarray(self._row(si, "corr_image_uv", q)[:n], np.float32), np.asarray(self._row(si, "corr_range_rc", q)[:n]))
+
+    def _splice(self, index: int, si: int):
         """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item, or None."""
         chosen = self.splice_plan(index)
         if chosen is None:
             return None
         plan, cut_u = chosen
-        cut_col = self._index[si].splice_cols[cut_u]
-        parts = {k: [] for k in ("image", "range", "vis", "uv", "rc", "cp")}
+        frames = []
         for sj, tj in plan:
-            sq, idx = self._seq(sj), self._index[sj]
-            row = lambda name, i: self._cache.row(self._array(sj, sq, name), f"{sj}/{name}", i)
-            prow = int(idx.self_rows[tj])
-            q = int(idx.pair_corr[prow])
-            n = int(idx.corr_count[q])
-            parts["image"].append(np.asarray(row("image", tj)))
-            parts["range"].append(np.asarray(row("range", tj), np.float32))
-            parts["vis"].append(np.asarray(row("visible_columns", prow)))
-            parts["uv"].append(np.asarray(row("corr_image_uv", q)[:n], np.float32))
-            parts["rc"].append(np.asarray(row("corr_range_rc", q)[:n]))
-            parts["cp"].append(int(idx.camera_points[tj]))
-        return L.splice_frames(parts["image"], parts["range"], parts["vis"], parts["uv"], parts["rc"], parts["cp"],
-                               cut_u, cut_col)
+            vis, uv, rc = self._pair_labels(sj, int(self._index[sj].self_rows[tj]))
+            frames.append((np.asarray(self._row(sj, "image", tj)), np.asarray(self._row(sj, "range", tj), np.float32),
+                           vis, uv, rc, int(self._index[sj].camera_points[tj])))
+        return L.splice_frames(*(list(part) for part in zip(*frames)), cut_u, self._index[si].splice_cols[cut_u])
 
     def _resize_range(self, r: np.ndarray) -> torch.Tensor:
         t = torch.from_numpy(np.ascontiguousarray(r))[None]  # (1, H, W)
