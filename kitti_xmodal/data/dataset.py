@@ -383,7 +383,7 @@ class XModalDataset(Dataset):
         si, t1, prow, t3, rng = self.choose(index)
         idx = self._index[si]
         t2 = int(idx.pairs[prow, 1])
-        spliced = self._splice(index, si) if self.splice else None
+        spliced = self._splice(index) if self.splice else None
         if spliced is None:
             image = self._row(si, "image", t1)  # (h, w, 3) uint8
             rng_pos = np.asarray(self._row(si, "range", t2), np.float32)
@@ -477,7 +477,7 @@ class XModalDataset(Dataset):
         return (np.asarray(self._row(si, "visible_columns", prow)),
                 np.asarray(self._row(si, "corr_image_uv", q)[:n], np.float32), np.asarray(self._row(si, "corr_range_rc", q)[:n]))
 
-    def _splice(self, index: int, si: int):
+    def _splice(self, index: int):
         """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item, or None."""
         chosen = self.splice_plan(index)
         if chosen is None:
@@ -488,6 +488,7 @@ class XModalDataset(Dataset):
             vis, uv, rc = self._pair_labels(sj, int(self._index[sj].self_rows[tj]))
             frames.append((np.asarray(self._row(sj, "image", tj)), np.asarray(self._row(sj, "range", tj), np.float32),
                            vis, uv, rc, int(self._index[sj].camera_points[tj])))
+        si = plan[0][0]  # the cuts follow the first frame's camera (splice_plan mixes no other calibration)
         return L.splice_frames(*(list(part) for part in zip(*frames)), cut_u, self._index[si].splice_cols[cut_u])
 
     def _resize_range(self, r: np.ndarray) -> torch.Tensor:
