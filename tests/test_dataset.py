@@ -423,14 +423,43 @@ def test_dataset_identical_across_worker_counts(tiny, start):
                 assert torch.equal(x[k], y[k]), k
 
 
-def test_chunk_cache_changes_nothing_but_speed(tiny):
-    path, _ = tiny
-    a, b = _ds(path, cache_chunks=0), _ds(path, cache_chunks=1)  # 1: every other read evicts
+@pytest.mark.parametrize("kw", [{"cache_chunks": 1}, {"preload": True}, {"preload": True, "splice": 0.7}])
+def test_chunk_cache_changes_nothing_but_speed(request, kw):
+    # Splicing needs the camera model that only prepared stores hold.
+    path = request.getfixturevalue("prep_store") if "splice" in kw else request.getfixturevalue("tiny")[0]
+    plain = {"splice": kw.get("splice", 0.0)}
+    a, b = _ds(path, cache_chunks=0, **plain), _ds(path, **kw)  # cache_chunks=1: every other read evicts
     for i in list(range(len(a))) + [0, len(a) - 1, 3]:
         x, y = a[i], b[i]
         for k in x:
             if torch.is_tensor(x[k]):
                 assert torch.equal(x[k], y[k]), (i, k)
+
+
+def test_preload_reads_each_array_once(prep_store, monkeypatch):
+    from kitti_xmodal.data import dataset as D
+
+    reads: dict[str, int] = {}
+
+    class Counting:
+        def __init__(self, arr, name):
+            self.arr, self.name = arr, name
+            self.chunks, self.shape = arr.chunks, arr.shape
+
+        def __getitem__(self, key):
+            reads[self.name] = reads.get(self.name, 0) + 1
+            return self.arr[key]
+
+    real = D._arr
+    monkeypatch.setattr(D, "_arr", lambda sq, name: Counting(real(sq, name), name))
+    ds = _ds(prep_store, preload=True, splice=0.5)
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            ds[i]
+    # The index reads the small arrays (poses, pairs, ...) once at construction; items read the rest once.
+    assert {"image", "range", "visible_columns", "corr_image_uv", "corr_range_rc"} <= set(reads)
+    assert max(reads.values()) == 1, reads
 
 
 def test_dataset_pickles_without_store_handle(tiny):

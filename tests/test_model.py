@@ -181,3 +181,41 @@ def test_cnn_with_circular_padding_is_exactly_yaw_equivariant_and_vmamba_is_meas
     assert flat["mean"] > 100 * cnn["max"]  # zero padding at the seam breaks it
     vm = view_roll_change(_model().eval(), rng, 200, 30, shifts=(1,))
     assert vm["mean"] >= 0 and vm["between_views"] > 0  # the scans start at column 0: only approximate (reported)
+
+
+def test_unit_channels_is_f_normalize():
+    from kitti_xmodal.model.net import unit_channels
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 5, 3, 4, generator=g, dtype=torch.float64)
+    x[0, :, 1, 2] = 0.0  # a zero feature stays zero, as with F.normalize's eps
+    x[1, :, 0, 0] = 1e-15
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ya, yb = unit_channels(a), F.normalize(b, dim=1)
+    torch.testing.assert_close(ya, yb, rtol=1e-12, atol=1e-12)
+    norms = ya.norm(dim=1)
+    assert torch.all(norms[0, 1, 2] == 0) and torch.allclose(norms[1, 1:], torch.ones_like(norms[1, 1:]))
+    w = torch.randn(x.shape, generator=g, dtype=torch.float64)
+    (ya * w).sum().backward()
+    (yb * w).sum().backward()
+    keep = x.norm(dim=1, keepdim=True).expand_as(x) > 1e-12  # below eps both scale by 1/eps; their gradients differ there
+    torch.testing.assert_close(a.grad[keep], b.grad[keep], rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("shape,size,circular", [((2, 3, 15, 75), (60, 300), False), ((2, 3, 12, 90), (24, 450), True),
+                                                  ((1, 2, 3, 5), (7, 11), False), ((1, 2, 3, 5), (9, 15), True)])
+def test_upsample_matrices_equal_the_interpolation(shape, size, circular):
+    from kitti_xmodal.model.vmamba import interpolate_bilinear, upsample
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(shape, generator=g, dtype=torch.float64)
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ya, yb = upsample(a, size, circular), interpolate_bilinear(b, size, circular)
+    torch.testing.assert_close(ya, yb, rtol=1e-12, atol=1e-12)
+    w = torch.randn(ya.shape, generator=g, dtype=torch.float64)
+    (ya * w).sum().backward()
+    (yb * w).sum().backward()
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
+    if circular:  # a roll by one coarse column is a roll by one factor's worth of fine ones
+        f = size[1] // shape[-1]
+        torch.testing.assert_close(upsample(torch.roll(x, 1, -1), size, True), torch.roll(ya.detach(), f, -1))

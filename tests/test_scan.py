@@ -37,7 +37,7 @@ def _inputs(b, d, n, l, groups, seed, dtype=torch.float64):
     )
 
 
-@pytest.mark.parametrize("backend", ["assoc", "pscan"])
+@pytest.mark.parametrize("backend", ["assoc", "numba", "pscan"])
 @pytest.mark.parametrize("b,d,n,l,groups", [(2, 8, 4, 37, 4), (1, 6, 1, 64, 2), (2, 4, 3, 1, None), (1, 4, 2, 129, 1)])
 def test_backend_matches_sequential_forward_and_backward(backend, b, d, n, l, groups):
     x = {k: v.requires_grad_() for k, v in _inputs(b, d, n, l, groups, seed=l).items()}
@@ -66,16 +66,31 @@ def test_prefix_scan_matches_loop_and_stays_finite_on_long_sequences():
     torch.testing.assert_close(h, ref, rtol=1e-5, atol=1e-5)
 
 
-def test_float32_inputs_stay_close_to_float64_reference():
+@pytest.mark.parametrize("backend", ["assoc", "numba"])
+def test_float32_inputs_stay_close_to_float64_reference(backend):
     x64 = _inputs(1, 8, 2, 300, 2, seed=3)
-    y = selective_scan(**{k: v.float() for k, v in x64.items()}, delta_softplus=True, backend="assoc")
+    x32 = {k: v.float().requires_grad_() for k, v in x64.items()}
+    y = selective_scan(**x32, delta_softplus=True, backend=backend)
     assert y.dtype == torch.float32
     torch.testing.assert_close(y.double(), sequential_scan(**x64, delta_softplus=True), rtol=1e-4, atol=1e-4)
+    g = torch.autograd.grad(y.sum(), x32["delta"])[0]
+    x64 = {k: v.requires_grad_() for k, v in x64.items()}
+    g_ref = torch.autograd.grad(sequential_scan(**x64, delta_softplus=True).sum(), x64["delta"])[0]
+    torch.testing.assert_close(g.double(), g_ref, rtol=1e-3, atol=1e-3)
 
 
-def test_auto_picks_a_torch_backend_on_cpu_and_unknown_backend_fails():
-    x = _inputs(1, 4, 2, 10, None, seed=0)
-    torch.testing.assert_close(selective_scan(**x, backend="auto"), selective_scan(**x, backend="assoc"))
+def test_auto_picks_the_compiled_loop_on_cpu_and_unknown_backend_fails(monkeypatch):
+    import kitti_xmodal.model.scan as S
+
+    calls = []
+    for name in ("_s6_forward", "_s6_backward"):
+        real = getattr(S, name)
+        monkeypatch.setattr(S, name, lambda *a, _real=real, _name=name: calls.append(_name) or _real(*a))
+    x = {k: v.requires_grad_() for k, v in _inputs(1, 4, 2, 10, None, seed=0).items()}
+    y = selective_scan(**x, backend="auto")
+    y.sum().backward()
+    assert calls == ["_s6_forward", "_s6_backward"]
+    torch.testing.assert_close(y, selective_scan(**x, backend="assoc"))
     with pytest.raises(ValueError, match="unknown scan backend"):
         selective_scan(**x, backend="loop")
     if not cuda_scan_available():
@@ -90,3 +105,20 @@ def test_cuda_backend_matches_assoc():
         selective_scan(**x, delta_softplus=True, backend="cuda"), selective_scan(**x, delta_softplus=True, backend="assoc"),
         rtol=1e-3, atol=1e-3,
     )
+
+
+def test_numba_backend_splits_the_batch_over_threads_without_changing_results():
+    """Several threads share each kernel call, batch items split among them: the result (and the per-item A
+    gradient summed afterwards) must match the sequential reference as in one thread."""
+    x = {k: v.requires_grad_() for k, v in _inputs(3, 8, 2, 50, 4, seed=9).items()}
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        y = selective_scan(**x, delta_softplus=True, backend="numba")
+        g = torch.autograd.grad(y.square().sum(), list(x.values()))
+    finally:
+        torch.set_num_threads(before)
+    y_ref = sequential_scan(**x, delta_softplus=True)
+    torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
+    for name, a, e in zip(x, g, torch.autograd.grad(y_ref.square().sum(), list(x.values()))):
+        torch.testing.assert_close(a, e, rtol=1e-9, atol=1e-9, msg=f"d/d{name}")

@@ -78,11 +78,18 @@ class _ChunkCache:
     are single rows (sharded layouts), this degenerates to plain row reads.
     """
 
-    def __init__(self, max_chunks: int):
+    def __init__(self, max_chunks: int, whole: bool = False):
         self.max_chunks = int(max_chunks)
+        self.whole = bool(whole)
         self._blocks: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
 
     def row(self, arr, name: str, i: int) -> np.ndarray:
+        if self.whole:  # the array read once, whole, and kept: no eviction, no per-row zarr call
+            key = (name, -1)
+            block = self._blocks.get(key)
+            if block is None:
+                block = self._blocks[key] = np.asarray(arr[:])
+            return block[i]
         if self.max_chunks <= 0:
             return np.asarray(arr[i])
         c = int(arr.chunks[0])
@@ -137,6 +144,11 @@ class XModalDataset(Dataset):
         limit: use only the first `limit` items (a fixed small subset, for tests and demos).
         cache_chunks: decoded chunks kept per array and process (0 = none); changes speed and
             memory only, never the items.
+        preload: keep every array an item reads (images, ranges, pair labels) whole in memory,
+            read on first use in each process: about 50 MB per 80-frame synthetic sequence,
+            about 3 GB for KITTI 00 (images and ranges 1.8 GB). A store of single-row chunks
+            otherwise costs one zarr read (about 3 ms) per row, several per item. Changes speed
+            and memory only, never the items; `cache_chunks` is then unused.
         yaw_roll: rotate the clouds t2 and t3 by a random yaw (a circular shift of the range
             image by a whole number of view strides, with view_sim and the correspondences'
             columns shifted alike). Positives otherwise always sit in the views facing forward,
@@ -177,6 +189,7 @@ class XModalDataset(Dataset):
         min_correspondences: int = 1,
         limit: int | None = None,
         cache_chunks: int = 4,
+        preload: bool = False,
         yaw_roll: bool = False,
         mirror: bool = False,
         colour_jitter: float = 0.0,
@@ -206,6 +219,7 @@ class XModalDataset(Dataset):
         self.epoch = 0
         self._store = None
         self.cache_chunks = int(cache_chunks)
+        self.preload = bool(preload)
         self._cache: _ChunkCache | None = None
         self._arrays: dict = {}
         self._seq_handles: dict = {}
@@ -341,7 +355,7 @@ class XModalDataset(Dataset):
     def _seq(self, si: int):
         if self._store is None:
             self._store = _open_store(self.path)
-            self._cache = _ChunkCache(self.cache_chunks)
+            self._cache = _ChunkCache(self.cache_chunks, whole=self.preload)
             self._arrays = {}
             self._seq_handles = {}
         if si not in self._seq_handles:

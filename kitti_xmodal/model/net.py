@@ -34,6 +34,16 @@ def _head(cfg: ModelConfig) -> XNetVLAD:
                     cfg.geo_channels, cfg.geo_kernel, cfg.geo_layers, cfg.geo_bins)
 
 
+def unit_channels(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """x / max(|x|, eps) over dim 1, as F.normalize(x, dim=1).
+
+    F.normalize's channel-dim norm takes a strided reduction on CPU; the sum of squares and one
+    rsqrt is about 3x faster for forward and backward on the full-resolution feature maps,
+    where it was a tenth of a training step.
+    """
+    return x * torch.rsqrt((x * x).sum(1, keepdim=True).clamp_min(eps * eps))
+
+
 class XModalNet(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -47,7 +57,7 @@ class XModalNet(nn.Module):
 
     def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """image: (B, 3, h, w) RGB in [0, 1] -> feat (B, d_f, h, w) per-pixel unit vectors, global (B, d_g) unit."""
-        feat = F.normalize(self.image_backbone((image - self.mean) / self.std), dim=1)
+        feat = unit_channels(self.image_backbone((image - self.mean) / self.std))
         return {"feat": feat, "global": self.image_vlad(feat)}
 
     def encode_range(self, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30) -> dict[str, torch.Tensor]:
@@ -62,7 +72,7 @@ class XModalNet(nn.Module):
             raise ValueError(f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}")
         width, stride = self.cfg.view_geometry(view_width, view_stride)
         x = torch.cat([range_image / self.cfg.range_scale, (range_image > 0).to(range_image.dtype)], 1)
-        feat = F.normalize(self.range_backbone(x), dim=1)
+        feat = unit_channels(self.range_backbone(x))
         views = (self.range_vlad.views if self.cfg.efficient_views else self.range_vlad.views_naive)(feat, width, stride)
         return {"feat": feat, "views": views}
 

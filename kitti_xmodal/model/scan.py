@@ -13,22 +13,31 @@ kernel drops in where it imports. The pure-PyTorch backends never loop over toke
   so training stores only a and h, not every doubling level.
   Only products of decays in (0, 1] are formed, so it cannot overflow the way a log-space
   cumulative sum with exp(-S) can over long sequences.
+- ``"numba"``: the whole S6 (decays, inputs, recurrence and the C readout) fused into one
+  compiled loop over the tokens of each (batch, channel, state) row, and its backward into one
+  reverse loop, on CPU tensors: none of the (b, d, n, l) intermediates of the PyTorch backends
+  but the states, and one pass over memory instead of the doubling's log2(64) + 2.
 - ``"pscan"``: mambapy's Blelloch scan (work-efficient; pads L to a power of two).
 - ``"cuda"``: mamba_ssm's fused kernel (CUDA tensors only).
 
-``"auto"`` picks "cuda" for CUDA tensors when mamba_ssm imports, "assoc" otherwise.
+``"auto"`` picks "cuda" for CUDA tensors when mamba_ssm imports, "numba" for CPU tensors and
+"assoc" otherwise (other devices).
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 
 try:  # the fused kernel exists only where mamba_ssm was built against CUDA
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_selective_scan
 except Exception:  # ImportError, or a CUDA/ABI error raised while loading the extension
     _cuda_selective_scan = None
 
-BACKENDS = ("auto", "assoc", "pscan", "cuda")
+BACKENDS = ("auto", "assoc", "numba", "pscan", "cuda")
 
 
 def cuda_scan_available() -> bool:
@@ -66,6 +75,104 @@ def _prefix_scan(a: torch.Tensor, x: torch.Tensor, chunk: int = 64) -> torch.Ten
     return (h_blk + prod * h_in[..., None]).flatten(-2)[..., :length]
 
 
+@njit(cache=True, nogil=True)
+def _s6_forward(u, delta, A, B, C, group, h, y, b0, b1):
+    """The S6 recurrence of every (batch, channel, state) row of batch items b0 … b1-1, in one pass over its tokens.
+
+    u, delta: (b, d, l); A: (d, n); B, C: (b, g, n, l) with channel c in group c // group.
+    Writes the states h (b, d, n, l) (kept for the backward) and adds C·h into y (b, d, l, zeroed).
+    """
+    for bi in range(b0, b1):
+        for c in range(u.shape[1]):
+            gi = c // group
+            for s in range(A.shape[1]):
+                a = A[c, s]
+                state = h.dtype.type(0)
+                for t in range(u.shape[2]):
+                    dt = delta[bi, c, t]
+                    state = np.exp(dt * a) * state + dt * B[bi, gi, s, t] * u[bi, c, t]
+                    h[bi, c, s, t] = state
+                    y[bi, c, t] += C[bi, gi, s, t] * state
+
+
+@njit(cache=True, nogil=True)
+def _s6_backward(u, delta, A, B, C, group, h, gy, gu, gdelta, gA, gB, gC, b0, b1):
+    """Gradients of `_s6_forward`'s y for batch items b0 … b1-1, accumulated into the zeroed gu,
+    gdelta, gA (b, d, n): one partial sum per item, gB, gC.
+
+    Per row, backwards over the tokens, with dL/dh_t = C_t gy_t + exp(Δ_{t+1} a) dL/dh_{t+1} carried
+    and h_t = exp(Δ_t a) h_{t-1} + Δ_t B_t u_t differentiated term by term.
+    """
+    for bi in range(b0, b1):
+        for c in range(u.shape[1]):
+            gi = c // group
+            for s in range(A.shape[1]):
+                a = A[c, s]
+                carry = h.dtype.type(0)
+                acc_a = 0.0  # float64: a sum over every token of the batch
+                for t in range(u.shape[2] - 1, -1, -1):
+                    dt, ut, bt, g = delta[bi, c, t], u[bi, c, t], B[bi, gi, s, t], gy[bi, c, t]
+                    decay = np.exp(dt * a)
+                    dh = g * C[bi, gi, s, t] + carry
+                    gC[bi, gi, s, t] += g * h[bi, c, s, t]
+                    h_prev = h[bi, c, s, t - 1] if t > 0 else h.dtype.type(0)
+                    g_decay = dh * h_prev * decay  # dL/d(Δ_t a)
+                    gdelta[bi, c, t] += g_decay * a + dh * bt * ut
+                    acc_a += g_decay * dt
+                    gB[bi, gi, s, t] += dh * dt * ut
+                    gu[bi, c, t] += dh * dt * bt
+                    carry = dh * decay
+                gA[bi, c, s] += acc_a
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().numpy()
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _over_batch(kernel, batch: int, *args) -> None:
+    """Run kernel(*args, b0, b1) on torch's thread count of batch slices at once.
+
+    The kernels release the GIL, and the items of a batch write disjoint outputs (gA is kept per
+    item), so threads need no locks; one slice per thread, like the PyTorch ops around them.
+    """
+    global _POOL
+    k = max(1, min(batch, torch.get_num_threads()))
+    if k == 1:
+        kernel(*args, 0, batch)
+        return
+    if _POOL is None or _POOL._max_workers < k:
+        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="s6")
+    edges = np.linspace(0, batch, k + 1).astype(int)
+    for f in [_POOL.submit(kernel, *args, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]:
+        f.result()
+
+
+class _FusedS6(torch.autograd.Function):
+    """y = Σ_n C h of the S6 recurrence, by the compiled loops (CPU tensors); B, C (b, g, n, l)."""
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C):
+        u, delta, A, B, C = (t.contiguous() for t in (u, delta, A, B, C))
+        group = u.shape[1] // B.shape[1]
+        h = torch.empty(u.shape[0], u.shape[1], A.shape[1], u.shape[2], dtype=u.dtype)
+        y = torch.zeros_like(u)
+        _over_batch(_s6_forward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), group, h.numpy(), y.numpy())
+        ctx.save_for_backward(u, delta, A, B, C, h)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        u, delta, A, B, C, h = ctx.saved_tensors
+        gu, gdelta, gB, gC = (torch.zeros_like(t) for t in (u, delta, B, C))
+        gA = torch.zeros(u.shape[0], *A.shape, dtype=A.dtype)
+        _over_batch(_s6_backward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), u.shape[1] // B.shape[1],
+                    _np(h), _np(gy.contiguous()), gu.numpy(), gdelta.numpy(), gA.numpy(), gB.numpy(), gC.numpy())
+        return gu, gdelta, gA.sum(0), gB, gC
+
+
 class _LinearScan(torch.autograd.Function):
     """h = scan(a, x) with an O(L)-memory backward (a reverse scan instead of saved levels)."""
 
@@ -96,6 +203,8 @@ def _expand_groups(m: torch.Tensor, channels: int) -> torch.Tensor:
 def _scan_torch(u, delta, A, B, C, backend: str) -> torch.Tensor:
     """The state recurrence in PyTorch; returns y without the D skip. u, delta: (b, d, l)."""
     d = u.shape[1]
+    if backend == "numba":
+        return _FusedS6.apply(u, delta, A, B if B.dim() == 4 else B[:, None], C if C.dim() == 4 else C[:, None])
     dA = torch.exp(delta.unsqueeze(2) * A[None, :, :, None])  # (b, d, n, l)
     dBu = (delta * u).unsqueeze(2) * _expand_groups(B, d)  # (b, d, n, l)
     if backend == "assoc":
@@ -132,7 +241,12 @@ def selective_scan(
     if backend not in BACKENDS:
         raise ValueError(f"unknown scan backend {backend!r}; choose from {BACKENDS}")
     if backend == "auto":
-        backend = "cuda" if (u.is_cuda and _cuda_selective_scan is not None) else "assoc"
+        if u.is_cuda:
+            backend = "cuda" if _cuda_selective_scan is not None else "assoc"
+        else:
+            backend = "numba" if u.device.type == "cpu" else "assoc"
+    if backend == "numba" and u.device.type != "cpu":
+        raise RuntimeError(f"the 'numba' scan backend runs on CPU tensors only, got {u.device}")
     if backend == "cuda":
         if _cuda_selective_scan is None or not u.is_cuda:
             raise RuntimeError("the 'cuda' scan backend needs mamba_ssm and CUDA tensors")

@@ -39,6 +39,7 @@ class TrainConfig(Settings):
     shuffle: bool = True
     num_workers: int = 0
     cache_chunks: int = 4  # decoded store chunks kept per array and worker (speed/memory only)
+    preload: bool = False  # hold the arrays items read whole in memory, per loader process (speed/memory only; XModalDataset)
     # run
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
