@@ -129,7 +129,7 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().numpy()
 
 
-_POOL: ThreadPoolExecutor | None = None
+_POOL: tuple[ThreadPoolExecutor, int] | None = None  # (pool, its thread count)
 
 
 def _over_batch(kernel, batch: int, *args) -> None:
@@ -143,10 +143,10 @@ def _over_batch(kernel, batch: int, *args) -> None:
     if k == 1:
         kernel(*args, 0, batch)
         return
-    if _POOL is None or _POOL._max_workers < k:
-        _POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="s6")
+    if _POOL is None or _POOL[1] < k:
+        _POOL = (ThreadPoolExecutor(max_workers=k, thread_name_prefix="s6"), k)
     edges = np.linspace(0, batch, k + 1).astype(int)
-    for f in [_POOL.submit(kernel, *args, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]:
+    for f in [_POOL[0].submit(kernel, *args, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]:
         f.result()
 
 
