@@ -161,6 +161,7 @@ class _FusedS6(torch.autograd.Function):
         y = torch.zeros_like(u)
         _over_batch(_s6_forward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), group, h.numpy(), y.numpy())
         ctx.save_for_backward(u, delta, A, B, C, h)
+        ctx.group = group
         return y
 
     @staticmethod
@@ -168,8 +169,8 @@ class _FusedS6(torch.autograd.Function):
         u, delta, A, B, C, h = ctx.saved_tensors
         gu, gdelta, gB, gC = (torch.zeros_like(t) for t in (u, delta, B, C))
         gA = torch.zeros(u.shape[0], *A.shape, dtype=A.dtype)
-        _over_batch(_s6_backward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), u.shape[1] // B.shape[1],
-                    _np(h), _np(gy.contiguous()), gu.numpy(), gdelta.numpy(), gA.numpy(), gB.numpy(), gC.numpy())
+        _over_batch(_s6_backward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), ctx.group, _np(h),
+                    _np(gy.contiguous()), gu.numpy(), gdelta.numpy(), gA.numpy(), gB.numpy(), gC.numpy())
         return gu, gdelta, gA.sum(0), gB, gC
 
 
@@ -203,8 +204,6 @@ def _expand_groups(m: torch.Tensor, channels: int) -> torch.Tensor:
 def _scan_torch(u, delta, A, B, C, backend: str) -> torch.Tensor:
     """The state recurrence in PyTorch; returns y without the D skip. u, delta: (b, d, l)."""
     d = u.shape[1]
-    if backend == "numba":
-        return _FusedS6.apply(u, delta, A, B if B.dim() == 4 else B[:, None], C if C.dim() == 4 else C[:, None])
     dA = torch.exp(delta.unsqueeze(2) * A[None, :, :, None])  # (b, d, n, l)
     dBu = (delta * u).unsqueeze(2) * _expand_groups(B, d)  # (b, d, n, l)
     if backend == "assoc":
@@ -264,7 +263,10 @@ def selective_scan(
         delta = delta + delta_bias.to(work)[:, None]
     if delta_softplus:
         delta = F.softplus(delta)
-    y = _scan_torch(u, delta, A, B, C, backend)
+    if backend == "numba":
+        y = _FusedS6.apply(u, delta, A, B if B.dim() == 4 else B[:, None], C if C.dim() == 4 else C[:, None])
+    else:
+        y = _scan_torch(u, delta, A, B, C, backend)
     if D is not None:
         y = y + D.to(work)[:, None] * u
     return y.to(dtype)
