@@ -60,7 +60,7 @@ class DemoConfig:
     train_seed: int = 11  # town i has seed train_seed + i
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
-    steps: int = 1800
+    steps: int = 2000
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
@@ -71,10 +71,13 @@ class DemoConfig:
     # one augmentation that raised held-out R@5 and R@10 over three training seeds on two test
     # towns (docs/learning-gap.md). With splicing, more steps help, and the weights' moving
     # average (decay 0.995, about the last 200 steps) evens out how far the held-out recall
-    # swings from one checkpoint to the next: with it, the demo's town improved for two training
-    # seeds at every 200 steps up to about 2200; 1800 is what the 15 minutes hold. The store is preloaded: a spliced item reads two
-    # frames, 3 ms from memory against 30 ms from single-row zarr chunks.
-    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true")
+    # swings from one checkpoint to the next. Steps are what the 15 minutes buy, so the paper's
+    # random far cloud t3 is not encoded (loss_scene=false): the other batch items' clouds, far
+    # from each image or in another town, are its far negatives already, and a step costs 0.22 s
+    # instead of 0.31. At equal time (2000 steps against 1400) that was better on both test towns
+    # for both training seeds. The store is preloaded: a spliced item reads two frames, 3 ms
+    # from memory against 30 ms from single-row zarr chunks.
+    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true", "loss_scene=false")
     train_set: tuple = ("yaw_roll=true", "splice=0.8", "preload=true", "ema_decay=0.995")
     n_s: int = 256
     eval_batch: int = 16

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -226,6 +227,29 @@ def test_tiny_training_loss_falls(prep_store, tmp_path):
     for term in ("pixel", "view"):
         t = [float(r[term]) for r in rows]
         assert sum(t[-3:]) / 3 < sum(t[:2]) / 2, (term, t)
+
+
+def test_without_the_scene_term_the_far_cloud_is_not_encoded(store, tmp_path, monkeypatch):
+    """`model.loss_scene=false` (the demo's setting): each range encoding sees the batch's t2 clouds
+    only, the loss has no far-cloud terms, and training still runs and logs finite losses."""
+    from kitti_xmodal.model import net
+
+    seen = []
+    orig = net.XModalNet.encode_range
+
+    def spy(self, rng, *a, **k):
+        seen.append(rng.shape[0])
+        return orig(self, rng, *a, **k)
+
+    monkeypatch.setattr(net.XModalNet, "encode_range", spy)
+    mc, tc = _cfgs(steps=3, batch_size=2)
+    train(store, tmp_path / "scene", mc, tc, progress=False)
+    assert seen and set(seen) == {4}  # t2 and t3 of two items in one call
+    seen.clear()
+    train(store, tmp_path / "noscene", mc.with_overrides(["loss_scene=false"]), tc, progress=False)
+    assert seen and set(seen) == {2}
+    rows = _read_log(tmp_path / "noscene")
+    assert len(rows) == 3 and all(np.isfinite(float(r["total"])) for r in rows)
 
 
 # ------------------------------------------------------------------ DDP
