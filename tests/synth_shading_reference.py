@@ -2,7 +2,9 @@
 formulation `kitti_xmodal.synth.shading` compiled into per-hit loops, kept as its test oracle.
 
 One NumPy pass per texture rule, in the order the rules override each other; dtypes follow
-NumPy 2's promotion (a Python scalar does not widen a float32 array).
+NumPy 2's promotion (a Python scalar does not widen a float32 array). The ground's path
+coordinates come from `GroundMap.lookup`, the kernels' own function, checked on a known street
+in test_synth.py.
 """
 from __future__ import annotations
 

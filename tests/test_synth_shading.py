@@ -136,3 +136,18 @@ def test_ray_array_is_the_rotated_directions_rounded_once():
     assert rays.dtype == np.float32 and rays.shape == (1000, 6)
     np.testing.assert_array_equal(rays[:, 3:], (d @ q.T).astype(np.float32))
     np.testing.assert_array_equal(rays[:, :3], np.broadcast_to(origin.astype(np.float32), (1000, 3)))
+
+
+def test_ground_lookup_on_a_straight_street():
+    """A path along +x from (10, 5): a point's lateral offset is its y - 5 (left positive) and its
+    along-path coordinate x - 10, also where the raster clamps points beyond its margin."""
+    from kitti_xmodal.synth.scene import build_ground_map
+
+    path = np.stack([np.linspace(10, 110, 201), np.full(201, 5.0), np.zeros(201)], axis=1)
+    gm = build_ground_map(path, margin=20.0)
+    rng = np.random.default_rng(0)
+    xy = np.stack([rng.uniform(12, 108, 500), rng.uniform(-12, 22, 500)], axis=1)
+    xy[:3] = [[50.0, 60.0], [50.0, -40.0], [60.0, 5.0]]  # 55 m and 45 m to the side: clamped cells
+    lat, along = gm.lookup(xy.astype(np.float32))
+    np.testing.assert_allclose(lat, np.float32(xy[:, 1]) - 5.0, atol=1e-9)
+    np.testing.assert_allclose(along, np.float32(xy[:, 0]) - 10.0, atol=1e-9)

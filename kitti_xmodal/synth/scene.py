@@ -168,15 +168,15 @@ class GroundMap:
 
     def lookup(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lateral offset, +left, m; along-path coordinate, m) for (K, 2) points."""
-        ij = np.floor((xy - self.origin) / self.resolution).astype(np.int64)
-        ix = np.clip(ij[:, 0], 0, self.nearest.shape[1] - 1)
-        iy = np.clip(ij[:, 1], 0, self.nearest.shape[0] - 1)
-        j = self.nearest[iy, ix]
-        d = xy - self.positions[j]
-        t = self.tangents[j]
-        lateral = t[:, 0] * d[:, 1] - t[:, 1] * d[:, 0]
-        along = self.arclength[j] + (t * d).sum(axis=1)
-        return lateral, along
+        from .shading import path_coords  # the materials kernel inlines the same function
+
+        return path_coords(np.ascontiguousarray(xy, dtype=np.float64), *self.arrays())
+
+    def arrays(self) -> tuple:
+        """(origin, resolution, nearest, positions, tangents, arclength) as the kernels take them."""
+        return (np.asarray(self.origin, np.float64), float(self.resolution), np.ascontiguousarray(self.nearest),
+                np.asarray(self.positions, np.float64), np.asarray(self.tangents, np.float64),
+                np.asarray(self.arclength, np.float64))
 
 
 @dataclass

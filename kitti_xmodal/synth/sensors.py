@@ -176,8 +176,7 @@ def surface(scene: Scene, hits: dict, appearance: Appearance | None = None) -> t
     glass = np.empty(K, dtype=bool)
     g = scene.ground
     if g is not None:
-        ground = (True, np.asarray(g.origin, np.float64), float(g.resolution), np.ascontiguousarray(g.nearest),
-                  np.asarray(g.positions, np.float64), np.asarray(g.tangents, np.float64), np.asarray(g.arclength, np.float64))
+        ground = (True, *g.arrays())
     else:
         ground = (False, np.zeros(2), 1.0, np.zeros((1, 1), np.int32), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1))
     materials(obj, np.ascontiguousarray(hits["point"], np.float32), np.ascontiguousarray(hits["normal"], np.float32),

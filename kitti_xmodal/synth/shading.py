@@ -127,6 +127,27 @@ def compact_hits(t_hit, prim, normals, rays, tri_object):
 # --- materials -----------------------------------------------------------------------------
 
 @njit(cache=True, inline="always")
+def _path_coords(x, y, origin, res, nearest, pos, tan, arc):
+    """(lateral offset, +left; along-path coordinate) of ground point (x, y), metres, from the
+    nearest driven-path sample in the raster (`scene.GroundMap`)."""
+    H, W = nearest.shape
+    ix = min(max(np.int64(np.floor((x - origin[0]) / res)), 0), W - 1)
+    iy = min(max(np.int64(np.floor((y - origin[1]) / res)), 0), H - 1)
+    j = nearest[iy, ix]
+    dx, dy = x - pos[j, 0], y - pos[j, 1]
+    return tan[j, 0] * dy - tan[j, 1] * dx, arc[j] + (tan[j, 0] * dx + tan[j, 1] * dy)
+
+
+@njit(cache=True)
+def path_coords(xy, origin, res, nearest, pos, tan, arc):
+    """`_path_coords` of every row of ``xy`` (K, 2) float64: (lateral (K,), along (K,))."""
+    lat, along = np.empty(xy.shape[0]), np.empty(xy.shape[0])
+    for k in range(xy.shape[0]):
+        lat[k], along[k] = _path_coords(xy[k, 0], xy[k, 1], origin, res, nearest, pos, tan, arc)
+    return lat, along
+
+
+@njit(cache=True, inline="always")
 def _ground(x, y, lat, along, fine, grass, out):
     """Asphalt with patches and lane markings, tiled sidewalk and kerb, grass; returns reflectance."""
     alat = abs(lat)
@@ -165,7 +186,6 @@ def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_
     LiDAR see the same markings, windows and paint.
     """
     c = np.empty(3)
-    H, W = g_nearest.shape
     for k in range(obj.shape[0]):
         o = obj[k]
         albedo[k, 0] = albedo[k, 1] = albedo[k, 2] = 0.0
@@ -179,12 +199,7 @@ def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_
         r = np.float64(params[o, 5])
         if kind == GROUND:
             if has_ground:
-                ix = min(max(np.int64(np.floor((np.float64(px) - g_origin[0]) / g_res)), 0), W - 1)
-                iy = min(max(np.int64(np.floor((np.float64(py) - g_origin[1]) / g_res)), 0), H - 1)
-                j = g_nearest[iy, ix]
-                dx, dy = np.float64(px) - g_pos[j, 0], np.float64(py) - g_pos[j, 1]
-                lat = g_tan[j, 0] * dy - g_tan[j, 1] * dx
-                along = g_arc[j] + (g_tan[j, 0] * dx + g_tan[j, 1] * dy)
+                lat, along = _path_coords(np.float64(px), np.float64(py), g_origin, g_res, g_nearest, g_pos, g_tan, g_arc)
             else:
                 lat, along = 0.0, np.float64(px)
             r = _ground(px, py, lat, along, fine, grass, c)
