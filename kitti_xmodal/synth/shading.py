@@ -1,11 +1,11 @@
-"""Compiled per-hit kernels of the synthetic sensors: ray-hit compaction, materials, camera light.
+"""Compiled kernels of the synthetic sensors: rays, hit compaction, ground coordinates, materials, camera light.
 
 The NumPy formulation of these steps (whole-array passes, one per texture rule) cost four times
 the ray casting itself and two thirds of a synthetic frame; one loop per hit does the same
 arithmetic with one pass over memory. The arithmetic keeps NumPy's precisions step by step
 (float32 where NumPy computed a float32 array with a Python scalar, float64 where it promoted),
 because a material rule that flips at a cell boundary would otherwise flip on different hits:
-``tests/test_synth_shading.py`` holds the whole-array formulation as the reference and compares.
+``tests/synth_shading_reference.py`` holds the whole-array formulation, and test_synth_shading.py compares.
 
 Object kinds and the street cross-section come from `kitti_xmodal.synth.scene`; lighting
 parameters arrive as plain arrays so that the kernels need no Python objects.
