@@ -464,7 +464,7 @@ def test_a_file_that_is_not_a_checkpoint_and_an_unknown_preset_give_clear_errors
 # ----------------------------------------------------------------------------- the command line
 
 def test_cli_expands_space_separated_lists():
-    from cli.eval import _expand_checkpoint_lists
+    from kitti_xmodal.cli.eval import _expand_checkpoint_lists
 
     argv = ["--store", "s.zarr", "--checkpoint", "a.pt", "b.pt", "--seq", "00", "02", "--out", "o", "--random-yaw"]
     assert _expand_checkpoint_lists(argv) == [
@@ -473,7 +473,7 @@ def test_cli_expands_space_separated_lists():
 
 
 def test_cli_reports_a_missing_store_and_missing_checkpoints_clearly(tmp_path, capsys):
-    from cli.eval import main
+    from kitti_xmodal.cli.eval import main
 
     with pytest.raises(SystemExit) as e:
         main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny", "--out", str(tmp_path / "o")])

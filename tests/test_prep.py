@@ -190,7 +190,7 @@ def test_interrupted_run_resumes_to_the_same_store(serial_store, small_root, tmp
     assert int(np.asarray(g[mask][:]).sum()) == calls
     from typer.testing import CliRunner
 
-    from cli import info as info_cli
+    from kitti_xmodal.cli import info as info_cli
 
     res = CliRunner().invoke(info_cli.app, [str(out)])
     label = "frame blocks" if phase == "write_frame_block" else "pair blocks"
@@ -385,8 +385,8 @@ def test_two_sequences_and_frame_range(small_root, tmp_path):
 def test_cli_prep_dry_run_info_and_check(small_root, tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
-    from cli import info as info_cli
-    from cli import prep as prep_cli
+    from kitti_xmodal.cli import info as info_cli
+    from kitti_xmodal.cli import prep as prep_cli
 
     runner = CliRunner()
     monkeypatch.setenv("KITTI_ROOT", str(small_root))

@@ -236,7 +236,7 @@ def test_evaluate_with_the_faiss_index_gives_the_chunked_results(tmp_path):
 def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     from test_eval import _CodeModel, _FakeStore, _lm
 
-    from cli.eval import main
+    from kitti_xmodal.cli.eval import main
     from kitti_xmodal.eval import evaluate
 
     with pytest.raises(ValueError, match="unknown search index 'annoy'.*chunked, faiss"):

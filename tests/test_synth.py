@@ -446,7 +446,7 @@ def test_failure_midway_leaves_nothing(tmp_path, monkeypatch):
 def test_cli_help_and_errors(tmp_path):
     from typer.testing import CliRunner
 
-    from cli.synth import app
+    from kitti_xmodal.cli.synth import app
 
     runner = CliRunner()
     res = runner.invoke(app, ["--help"])

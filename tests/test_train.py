@@ -258,7 +258,7 @@ def test_ddp_two_gloo_processes(store, tmp_path):
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "workqueue"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "cli.train", "--store", str(store), "--preset", "tiny", "--out", str(run), "--steps", "3",
+           "-m", "kitti_xmodal.cli.train", "--store", str(store), "--preset", "tiny", "--out", str(run), "--steps", "3",
            "--set", "batch_size=2", "--set", "n_s=32", "--set", "limit=6", "--set", "device=cpu", "--quiet"]
     res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=170)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
@@ -275,7 +275,7 @@ def test_ddp_two_gloo_processes(store, tmp_path):
 def test_cli_smoke_and_errors(store, tmp_path):
     from typer.testing import CliRunner
 
-    from cli.train import app, resolve_configs
+    from kitti_xmodal.cli.train import app, resolve_configs
 
     r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
                                  "--steps", "2", "--set", "batch_size=2", "--set", "train.n_s=32",
@@ -308,7 +308,7 @@ def test_cli_smoke_and_errors(store, tmp_path):
     mc, tc = resolve_configs("tiny", f, ["lr=2e-4", "model.d_g=32"], None, 9)
     assert mc.backbone == "cnn" and mc.d_g == 32 and mc.name == "tiny"
     assert tc.batch_size == 3 and tc.lr == 2e-4 and tc.steps == 9
-    from cli.train import _expand_lists
+    from kitti_xmodal.cli.train import _expand_lists
 
     assert _expand_lists(["--seq", "00", "05", "--out", "x", "--seq", "07"]) == [
         "--seq", "00", "--seq", "05", "--out", "x", "--seq", "07"]

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from cli._args import expand_list_flags
+from kitti_xmodal.cli._args import expand_list_flags
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
