@@ -1,4 +1,6 @@
 """XModalNet: presets, shapes, gradient flow, xNetVLAD's two multi-view paths, ablation switches, yaw rolls."""
+import dataclasses
+
 import pytest
 import torch
 import torch.nn as nn
@@ -29,14 +31,50 @@ def _inputs(cfg, b=2, seed=0):
     return image, rng
 
 
+def _n_params(cfg) -> int:
+    return sum(p.numel() for p in build_model(cfg).parameters())
+
+
 def test_presets_build_with_the_paper_sizes():
     paper = ModelConfig.preset("paper")
     assert (paper.image_size, paper.range_size, paper.d_f, paper.clusters, paper.d_g) == ((120, 600), (48, 900), 64, 48, 256)
-    n = sum(p.numel() for p in build_model(paper).parameters())
-    assert 40e6 < n < 65e6  # the paper's dual pyramid has 50.79 M
-    assert sum(p.numel() for p in build_model("tiny").parameters()) < 1e6
     with pytest.raises(ValueError, match="unknown model preset"):
         ModelConfig.preset("huge")
+
+
+@pytest.mark.parametrize("preset,backbone,count", [
+    ("paper", "vmamba", 53_977_648),
+    ("paper", "cnn", 81_617_584),
+    ("tiny", "vmamba", 480_888),
+    ("tiny", "cnn", 583_608),
+])
+def test_parameter_count_per_preset(preset, backbone, count):
+    # Exact, so that any change to the architecture shows up here and in docs/paper-notes.md.
+    assert _n_params(ModelConfig.preset(preset).with_overrides([f"backbone={backbone}"])) == count
+
+
+def test_paper_count_differs_from_the_paper_only_by_the_range_strides():
+    """With the image pyramid's isotropic strides the range pyramid gives the paper's 50.8 M.
+
+    A strided conv with stride s has a 2s-1 kernel (3 where s = 1), so the anisotropic range
+    strides widen three downsampling kernels; the closed-form difference is their extra weights.
+    """
+    paper = ModelConfig.preset("paper")
+    # 896 columns: divisible by the isotropic width strides' product (32); the count does not
+    # depend on the input size.
+    iso = dataclasses.replace(paper, range_size=(48, 896), range_strides=paper.image_strides)
+    assert _n_params(iso) == 50_770_480
+
+    def kernel(s):
+        return (2 * s - 1) if s > 1 else 3
+
+    extra = 0
+    for i in range(1, len(paper.dims)):
+        (ah, aw), (ih, iw) = paper.range_strides[i], paper.image_strides[i]
+        extra += paper.dims[i - 1] * paper.dims[i] * (kernel(ah) * kernel(aw) - kernel(ih) * kernel(iw))
+    # The stems agree too: (4, 2) and (4, 4) both start with a stride-2 conv and end with a 3x3 kernel.
+    assert extra == 3_207_168
+    assert _n_params(paper) - _n_params(iso) == extra
 
 
 def test_config_round_trips_and_overrides():
