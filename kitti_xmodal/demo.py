@@ -13,7 +13,7 @@ can never be mixed into a new report.
 Towns: the training towns are sequences 00, 01, ... of one KITTI-layout folder, one seed each
 (seeds train_seed, train_seed + 1, ...), so each has its own buildings, cars and light. Many
 small towns teach more than one long town of the same frame count: a model trained on one town
-learns that town (measured in docs/learning-gap.md). Because the towns are different places,
+learns that town (docs/experiments.md, E3-E4). Because the towns are different places,
 training counts every other town's clouds as far negatives (``loss_distinct_sequences``), which
 would be wrong for real KITTI. The test town is longer than a training town so that the random
 ranking's recall stays low: in a 200-frame town a fifth of all clouds lie within 10 m of a query,
@@ -69,7 +69,7 @@ class DemoConfig:
     # clouds, which take away the "positives face forward" shortcut. Splicing 80% of the items
     # from two frames keeps the image branch from recognising whole training images; it is the
     # one augmentation that raised held-out R@5 and R@10 over three training seeds on two test
-    # towns (docs/learning-gap.md). With splicing, more steps help, and the weights' moving
+    # towns (docs/experiments.md, E8). With splicing, more steps help, and the weights' moving
     # average (decay 0.995, about the last 200 steps) evens out how far the held-out recall
     # swings from one checkpoint to the next. Steps are what the 15 minutes buy, so the paper's
     # random far cloud t3 is not encoded (loss_scene=false): the other batch items' clouds, far

@@ -5,7 +5,7 @@ frame the town is built in, with ``p_S = R_S_W p_W`` (forward -> +x, left -> +y,
 
 The town is built along `extend_path` of the driven path, not the path itself: a town that ended
 where the car turned round would show every frame before a U-turn a field at the end of the road,
-and a model trained on such frames learns dead ends (docs/learning-gap.md, fifth session).
+and a model trained on such frames learns dead ends (docs/experiments.md, E6).
 """
 from __future__ import annotations
 
