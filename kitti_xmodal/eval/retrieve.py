@@ -179,7 +179,7 @@ def search_faiss(
     pay the same exact (Q x D·n_v) product; FAISS then selects the top views in multithreaded
     C++ where the chunked path merges blocks in single-threaded NumPy, and its index is the
     usual starting point for faster (GPU or approximate) searches. On one thread it is not
-    faster: measured on this project's machine with OMP_NUM_THREADS=1, 2000 queries x 8000
+    faster: measured on a 2-core Intel Xeon with OMP_NUM_THREADS=1, 2000 queries x 8000
     clouds x 30 views x 256 floats took 5.3 s against 4.4 s for :func:`search`; any gain needs
     more cores and was not measured. It needs the optional ``faiss-cpu`` package and holds a
     float32 copy of all D·n_v view descriptors in memory (``views`` may be an ``np.memmap``; it is
