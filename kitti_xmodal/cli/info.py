@@ -64,8 +64,8 @@ def _progress_of_unfinished(store: Path) -> None:
 @app.command()
 def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
-    check: bool = typer.Option(False, "--check", help="verify the store; exit 1 if it has problems"),
-    quick: bool = typer.Option(False, "--quick", help="with --check: layout, masks and counts only, not every value"),
+    check: bool = typer.Option(False, "--check", help="verify the store, reading every chunk; exit 1 if it has problems"),
+    quick: bool = typer.Option(False, "--quick", help="with --check: layout, chunk files present, masks and counts; chunks not all decoded, values not checked"),
     export_h5: Optional[Path] = typer.Option(None, "--export-h5", help="also write an HDF5 copy to this file"),
 ) -> None:
     """Print sequences, frames, pairs, parameters and sizes of a label store."""
@@ -81,8 +81,9 @@ def info(
         problems = check_store(store, deep=not quick)
         if problems:
             for p in problems:
-                console.print(f"[red]problem[/red]: {p}", highlight=False)
-            console.print(f"{store}: {len(problems)} problem(s)")
+                # Plain echo: one line per problem whatever the terminal width, for grep and logs.
+                typer.echo(f"problem: {p}")
+            typer.echo(f"{store}: {len(problems)} problem(s)")
             raise typer.Exit(1)
         console.print(f"{store}: OK (complete, format version {schema.FORMAT_VERSION}, every check passed)")
         return

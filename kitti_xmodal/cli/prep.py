@@ -41,6 +41,8 @@ def kitti(
     stop: Optional[int] = typer.Option(None, "--stop", help="stop before this frame index"),
     set_: List[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5 range.width=1024"),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"),
+    repair: bool = typer.Option(False, "--repair", help="re-verify every chunk of the store this command made and "
+                                "recompute exactly the blocks owning a bad or missing one"),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
@@ -83,11 +85,21 @@ def kitti(
             raise typer.Exit(2)
         stats: dict = {}
         path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
-                       stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats)
+                       stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats,
+                       repair=repair)
     except (XmodalError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
-    if stats.get("state") == "complete":
+    if repair:
+        found = stats.get("repair", {}).get("problems", [])
+        for line in found:
+            typer.echo(f"found: {line}")
+        redone = [f"sequence {s}: {len(r.get('frame_blocks', []))} frame block(s), {len(r.get('pair_blocks', []))} pair block(s)"
+                  for s, r in stats.get("repair", {}).get("recomputed", {}).items()]
+        verdict = f"{len(found)} bad or missing chunk(s), recomputed {'; '.join(redone)}" if found else \
+            "every chunk verified, nothing to recompute"
+        typer.echo(f"repaired {path}: {verdict}; inspect it with: xmodal-info --check {path}")
+    elif stats.get("state") == "complete":
         console.print(f"{path}: already complete with these settings and inputs; nothing to do")
     else:
         console.print(f"wrote {path} in {stats.get('total_s', 0):.1f} s ({stats.get('executor')}, "

@@ -36,6 +36,7 @@ from ..config import PrepConfig
 from ..errors import InputError, StoreError, XmodalError
 from ..readers import KittiOdometrySequence
 from ..store import schema, writer
+from ..store.schema import corr_chunk_owners  # noqa: F401 - part of this module's API
 
 #: FrameData kept per process between pair blocks (about 1.2 MB each at default sizes). A block
 #: first drops the frames it does not need down to this many, then loads what it needs, so a
@@ -433,12 +434,6 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
             "frames_computed": _FRAME_STATS["computed"] - computed0, "seconds": time.perf_counter() - t0}
 
 
-def corr_chunk_owners(corr_pair: np.ndarray, cfg: PrepConfig) -> np.ndarray:
-    """Pair block that writes each correspondence chunk: the one holding the chunk's first row."""
-    first_rows = np.asarray(corr_pair[::cfg.corr_pairs_per_block], dtype=np.int64)
-    return first_rows // cfg.pairs_per_block
-
-
 def mine(poses: np.ndarray, ok: np.ndarray, cfg: PrepConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs among the frames that loaded, as rows of the sequence; and which get correspondences."""
     from ..labels import mine_pairs
@@ -531,104 +526,212 @@ class _Progress:
 def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1, overwrite: bool = False,
             poses=None, start: int | None = None, stop: int | None = None, skip_bad: bool = False,
             dask_address: str | None = None, dask_client=None, progress: bool = True,
-            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None) -> Path:
+            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None, repair: bool = False) -> Path:
     """Prepare the label store ``out`` for sequences ``seqs`` of the KITTI-layout folder ``root``.
 
     Resumes an interrupted run of the same signature (settings, inputs, toolkit version), returns
     at once for a finished one, and refuses a store made otherwise unless ``overwrite``. With
     ``skip_bad`` a frame whose input is bad is recorded as skipped (``frame_ok`` False, the reason
-    in the attributes) instead of stopping the run. ``stats``, if given, receives timings.
+    in the attributes) instead of stopping the run. ``repair`` re-verifies every chunk of an
+    existing store of the same signature and recomputes exactly the blocks that own a bad or
+    missing one (data_spec.md §7). ``stats``, if given, receives timings (and, with ``repair``,
+    what was found and recomputed).
     """
     t_start = time.perf_counter()
     if isinstance(seqs, str):
         seqs = [seqs]
     seqs = [str(s) for s in seqs]
+    if repair and overwrite:
+        raise ValueError("--repair keeps the store and --overwrite replaces it: give one of them")
     plan = make_plan(root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+    if repair and writer.read_root_attrs(plan.out) is None:
+        raise StoreError(f"{plan.out}: no label store here to repair")
     with _driver_lock(plan.out):
-        return _prepare(plan, workers, overwrite, dask_address, dask_client, progress, frame_cache, stats, t_start)
+        run = PrepRun(plan, workers=workers, overwrite=overwrite, dask_address=dask_address,
+                      dask_client=dask_client, progress=progress, frame_cache=frame_cache, repair=repair,
+                      stats={} if stats is None else stats, t_start=t_start)
+        return run.run()
 
 
-def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress, frame_cache, stats, t_start) -> Path:
-    from .executors import make_executor
+class PrepRun:
+    """One driver run over a plan: open the store, frame blocks, pair index, pair blocks, finalise.
 
-    cfg = plan.config
-    out = plan.out
-    root_group, state = writer.open_for_writing(out, plan.signature, overwrite)
-    if stats is not None:
-        stats.update({"state": state, "plan_s": time.perf_counter() - t_start})
-    if state == "complete":
-        return out
-    groups = {sp.name: writer.init_sequence(root_group, sp.name, sp.attrs, cfg, sp.frame_ids, sp.poses)
-              for sp in plan.sequences}
-    executor = make_executor(workers, dask_address, dask_client)
-    cfg_dict = cfg.to_dict()
-    try:
-        with _Progress(progress) as bars:
-            # Frame blocks of every sequence in one go: they are independent.
-            t0 = time.perf_counter()
-            frame_tasks, bar = [], {}
+    Each step is one method, in the order the store is written (module docstring); ``repair``
+    adds a verification of the chunks each step owns before the step runs.
+    """
+
+    def __init__(self, plan: Plan, workers: int, overwrite: bool, dask_address, dask_client, progress: bool,
+                 frame_cache: int, repair: bool, stats: dict, t_start: float):
+        self.plan, self.cfg, self.out = plan, plan.config, plan.out
+        self.workers, self.overwrite, self.repair = workers, overwrite, repair
+        self.dask_address, self.dask_client = dask_address, dask_client
+        self.progress, self.frame_cache = progress, frame_cache
+        self.stats, self.t_start = stats, t_start
+        self.cfg_dict = self.cfg.to_dict()
+        self.groups: dict[str, Any] = {}
+        self.counts: dict[str, tuple[int, int, int]] = {}
+        self.pair_results: list[dict[str, Any]] = []
+        self.found: list[str] = []  # repair: the bad or missing chunks, one line each
+        self.redone: dict[str, dict[str, list[int]]] = {}
+
+    def run(self) -> Path:
+        from .executors import make_executor
+
+        state = self._open_store()
+        if state == "complete":
+            return self.out
+        self.executor = make_executor(self.workers, self.dask_address, self.dask_client)
+        try:
+            with _Progress(self.progress) as self.bars:
+                self._frame_blocks()
+                self._pairs()
+                self._pair_blocks()
+        finally:
+            self.executor.close()
+        self._finalise()
+        return self.out
+
+    # ------------------------------------------------------------------------------ init
+    def _open_store(self) -> str:
+        plan = self.plan
+        root_group, state = writer.open_for_writing(self.out, plan.signature, self.overwrite)
+        self.stats.update({"state": state, "plan_s": time.perf_counter() - self.t_start})
+        if self.repair:
+            if state == "complete":
+                writer.uncomplete(self.out)  # before any change: a crash part way leaves it resumable
+            state = self.stats["state"] = "repair"
+        if state == "complete":
+            return state
+        self.groups = {sp.name: writer.init_sequence(root_group, sp.name, sp.attrs, self.cfg, sp.frame_ids, sp.poses)
+                       for sp in plan.sequences}
+        if self.repair:
             for sp in plan.sequences:
-                done = writer.done_blocks(groups[sp.name], schema.DONE_FRAMES)
-                todo = [int(b) for b in np.flatnonzero(~done)]
-                bar[sp.name] = bars.add(f"frames {sp.name}", total=len(done), completed=int(done.sum()))
-                # One frame block per task: frame blocks share nothing, and small tasks end the
-                # phase evenly across workers.
-                for run in [[b] for b in todo]:
-                    frame_tasks.append(FrameTask(str(out), sp.name, sp.reader_args, cfg_dict, sp.raw_image_size,
-                                                 run, plan.skip_bad))
-            for res in executor.map_unordered(run_frame_task, frame_tasks):
-                bars.advance(bar[res["seq"]], len(res["blocks"]))
-            t_frames = time.perf_counter() - t0
+                g = self.groups[sp.name]
+                missing = [n for n in (*[a.name for a in schema.FRAME_ARRAYS], schema.DONE_FRAMES) if n not in g]
+                if missing:
+                    raise StoreError(f"{self.out}: sequence {sp.name}: arrays {', '.join(missing)} are gone (metadata "
+                                     f"lost); --repair recomputes chunks, not arrays: prepare again with --overwrite")
+                writer.write_frame_index(g, sp.frame_ids, sp.poses)
+        return state
 
-            t0 = time.perf_counter()
-            pair_tasks, counts = [], {}
-            for sp in plan.sequences:
-                g = groups[sp.name]
-                ok = np.asarray(g["frame_ok"][:], dtype=bool)
-                if schema.DONE_PAIRS not in g:
-                    pairs, dist, corr_pair = mine(sp.poses, ok, cfg)
-                    writer.init_pairs(g, cfg, pairs, dist, corr_pair)
-                corr_pair = np.asarray(g["corr_pair"][:])
-                owners = corr_chunk_owners(corr_pair, cfg)
-                owned: dict[int, list[int]] = {}
-                for c, b in enumerate(owners.tolist()):
-                    owned.setdefault(int(b), []).append(c)
-                done = writer.done_blocks(g, schema.DONE_PAIRS)
-                todo = [int(b) for b in np.flatnonzero(~done)]
-                bar[sp.name] = bars.add(f"pairs  {sp.name}", total=len(done), completed=int(done.sum()))
-                counts[sp.name] = (int(ok.sum()), int(g["pairs"].shape[0]), len(corr_pair))
-                for run in _runs(todo, executor.workers):
-                    pair_tasks.append(PairTask(str(out), sp.name, sp.reader_args, cfg_dict, sp.raw_image_size, run,
-                                               {b: owned.get(b, []) for b in run}, frame_cache))
-            results = []
-            for res in executor.map_unordered(run_pair_task, pair_tasks):
-                results.append(res)
-                bars.advance(bar[res["seq"]], len(res["blocks"]))
-            t_pairs = time.perf_counter() - t0
-    finally:
-        executor.close()
+    # ---------------------------------------------------------------------- frame blocks
+    def _frame_blocks(self) -> None:
+        """Frame blocks of every sequence in one go: they are independent."""
+        t0 = time.perf_counter()
+        tasks, bar = [], {}
+        for sp in self.plan.sequences:
+            g = self.groups[sp.name]
+            if self.repair:
+                self._unmark(sp.name, g, ("frame",))
+            done = writer.done_blocks(g, schema.DONE_FRAMES)
+            todo = [int(b) for b in np.flatnonzero(~done)]
+            bar[sp.name] = self.bars.add(f"frames {sp.name}", total=len(done), completed=int(done.sum()))
+            # One frame block per task: frame blocks share nothing, and small tasks end the
+            # phase evenly across workers.
+            tasks.extend(FrameTask(str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size,
+                                   [b], self.plan.skip_bad) for b in todo)
+        for res in self.executor.map_unordered(run_frame_task, tasks):
+            self.bars.advance(bar[res["seq"]], len(res["blocks"]))
+        self.stats["frames_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    final = {}
-    for sp in plan.sequences:
-        g = groups[sp.name]
-        for mask in schema.DONE_ARRAYS:
-            d = writer.done_blocks(g, mask)
-            if not d.all():
-                raise StoreError(f"{out}: sequence {sp.name}: {int((~d).sum())} blocks of {mask} not done after the run")
-        n_ok, P, Q = counts[sp.name]
-        final[sp.name] = {
-            "counts": {"frames": sp.n_frames, "frames_ok": n_ok, "frames_skipped": sp.n_frames - n_ok,
-                       "pairs": P, "corr_pairs": Q},
-            "skipped_frames": _skip_reasons(sp, g, cfg),
-        }
-    writer.finalise(out, final)
-    if stats is not None:
-        stats.update({"frames_s": t_frames, "pairs_s": t_pairs, "finalise_s": time.perf_counter() - t0,
-                      "total_s": time.perf_counter() - t_start,
-                      "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in results),
-                      "executor": executor.name, "workers": executor.workers})
-    return out
+    # ------------------------------------------------------------------------------ pairs
+    def _pairs(self) -> None:
+        """Mine the pairs among the frames that loaded and write the pair index (driver only)."""
+        for sp in self.plan.sequences:
+            g = self.groups[sp.name]
+            ok = np.asarray(g["frame_ok"][:], dtype=bool)
+            if schema.DONE_PAIRS not in g:
+                writer.init_pairs(g, self.cfg, *mine(sp.poses, ok, self.cfg))
+            elif self.repair:
+                pairs, dist, corr_pair = mine(sp.poses, ok, self.cfg)
+                if (g["pairs"].shape[0], g["corr_pair"].shape[0]) != (len(pairs), len(corr_pair)):
+                    # The frames that loaded differ from those the pair arrays were made for:
+                    # every pair block is stale, so the pair arrays start afresh.
+                    del g[schema.DONE_PAIRS]
+                    writer.init_pairs(g, self.cfg, pairs, dist, corr_pair)
+                else:
+                    writer.write_pair_index(g, pairs, dist, corr_pair)
+            self.counts[sp.name] = (int(ok.sum()), int(g["pairs"].shape[0]), int(g["corr_pair"].shape[0]))
+
+    # ----------------------------------------------------------------------- pair blocks
+    def _pair_blocks(self) -> None:
+        t0 = time.perf_counter()
+        tasks, bar = [], {}
+        for sp in self.plan.sequences:
+            g = self.groups[sp.name]
+            owners = corr_chunk_owners(np.asarray(g["corr_pair"][:]), self.cfg)
+            if self.repair:
+                self._unmark(sp.name, g, ("pair", "corr"))
+            owned: dict[int, list[int]] = {}
+            for c, b in enumerate(owners.tolist()):
+                owned.setdefault(int(b), []).append(c)
+            done = writer.done_blocks(g, schema.DONE_PAIRS)
+            todo = [int(b) for b in np.flatnonzero(~done)]
+            bar[sp.name] = self.bars.add(f"pairs  {sp.name}", total=len(done), completed=int(done.sum()))
+            for run in _runs(todo, self.executor.workers):
+                tasks.append(PairTask(str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size, run,
+                                      {b: owned.get(b, []) for b in run}, self.frame_cache))
+        for res in self.executor.map_unordered(run_pair_task, tasks):
+            self.pair_results.append(res)
+            self.bars.advance(bar[res["seq"]], len(res["blocks"]))
+        self.stats["pairs_s"] = time.perf_counter() - t0
+
+    # -------------------------------------------------------------------------- finalise
+    def _finalise(self) -> None:
+        """Check every done-mask, record counts and skipped frames, then complete and consolidate."""
+        t0 = time.perf_counter()
+        final = {}
+        for sp in self.plan.sequences:
+            g = self.groups[sp.name]
+            for mask in schema.DONE_ARRAYS:
+                d = writer.done_blocks(g, mask)
+                if not d.all():
+                    raise StoreError(f"{self.out}: sequence {sp.name}: {int((~d).sum())} blocks of {mask} not done after the run")
+            n_ok, P, Q = self.counts[sp.name]
+            final[sp.name] = {
+                "counts": {"frames": sp.n_frames, "frames_ok": n_ok, "frames_skipped": sp.n_frames - n_ok,
+                           "pairs": P, "corr_pairs": Q},
+                "skipped_frames": _skip_reasons(sp, g, self.cfg),
+            }
+        writer.finalise(self.out, final)
+        self.stats.update({"finalise_s": time.perf_counter() - t0, "total_s": time.perf_counter() - self.t_start,
+                           "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in self.pair_results),
+                           "executor": self.executor.name, "workers": self.executor.workers})
+        if self.repair:
+            self.stats["repair"] = {"problems": list(self.found), "recomputed": self.redone}
+
+    # ---------------------------------------------------------------------------- repair
+    def _unmark(self, seq: str, g, families: tuple[str, ...]) -> list[int]:
+        """Mark the blocks owning a bad or missing chunk of ``families`` as not done, and drop those
+        blocks' chunks; returns the blocks.
+
+        Every chunk of a redone block is removed, not only the bad one, so the block is written
+        afresh (a partial last chunk would otherwise be merged into bytes that do not decode).
+        """
+        from ..store.chunks import delete_chunk, scan_sequence
+
+        group_dir = self.out / schema.SEQUENCES_GROUP / seq
+        mask = schema.DONE_MASK_OF[families[0]]
+        problems = scan_sequence(g, group_dir, self.cfg, families)
+        self.found.extend(f"sequence {seq}: {p}" for p in problems)
+        # A bad done-mask element is its own block; worker chunks name theirs. (Driver arrays were
+        # rewritten from the plan before this scan, so any problem there would be a new fault.)
+        blocks = sorted({p.owner[1] for p in problems if p.owner is not None}
+                        | {p.chunk for p in problems if p.array == mask})
+        self.redone.setdefault(seq, {})["frame_blocks" if mask == schema.DONE_FRAMES else "pair_blocks"] = blocks
+        if not blocks:
+            return blocks
+        writer.set_done(g, mask, blocks, False)  # first: a crash from here on leaves them to redo
+        corr_pair = np.asarray(g["corr_pair"][:]) if "corr" in families else None
+        for spec in schema.ARRAYS:
+            if spec.family not in families or spec.writer != "worker":
+                continue
+            arr = g[spec.name]
+            n_chunks = schema.n_blocks(arr.shape[0], arr.shards[0] if arr.shards else arr.chunks[0])
+            owners = schema.chunk_owners(spec, self.cfg, n_chunks, corr_pair)
+            for c in np.flatnonzero(np.isin(owners, blocks)).tolist():
+                delete_chunk(arr, group_dir / spec.name, c)
+        return blocks
 
 
 @contextmanager

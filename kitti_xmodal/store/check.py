@@ -1,7 +1,9 @@
 """Verification of a label store against its specification (``xmodal-info --check``).
 
 Every check reads the arrays block by block, so checking a KITTI-00 store needs no more memory
-than writing it did.
+than writing it did. Every chunk is read (and so its checksum verified) before any value is
+checked: a bad or missing chunk is reported by array and chunk index, and the value checks,
+which would only echo it as a wrong value, are left until the store is repaired.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import zarr
 from ..config import PrepConfig
 from ..errors import StoreError
 from . import schema
+from .chunks import scan_sequence
 from .reader import open_store
 from .writer import quiet_consolidated, read_root_attrs
 
@@ -40,7 +43,11 @@ def check_store(path: str | Path, deep: bool = True) -> list[str]:
     if sorted(listed) != store.sequences:
         problems.append(f"sequences {store.sequences} differ from the run record {listed}")
     for seq in store.sequences:
-        problems.extend(f"sequence {seq}: {p}" for p in _check_sequence(store, seq, deep))
+        try:
+            found = _check_sequence(store, seq, deep)
+        except Exception as exc:  # noqa: BLE001 - a check reports, it never ends in a traceback
+            found = [f"could not be read ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"]
+        problems.extend(f"sequence {seq}: {p}" for p in found)
     return problems
 
 
@@ -73,6 +80,18 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
         shards = None if a.shards is None else tuple(a.shards)
         if shards != schema.expected_shards(spec, cfg):
             out.append(f"{spec.name}: shards {shards}, expected {schema.expected_shards(spec, cfg)} (one block per shard)")
+    for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+        for chain, codecs in schema.codec_chains(g[name]).items():
+            if not codecs or codecs[-1] != "crc32c":
+                out.append(f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 2 store checksums every chunk)")
+    if out:
+        return out
+    group_dir = Path(store.path) / schema.SEQUENCES_GROUP / seq
+    bad = scan_sequence(g, group_dir, cfg, decode=deep)
+    if bad:
+        return [str(p) for p in bad] + [
+            f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
+            f"the store with --repair to recompute them"]
     for name, length, size in ((schema.DONE_FRAMES, N, cfg.frames_per_block), (schema.DONE_PAIRS, P, cfg.pairs_per_block)):
         d = np.asarray(g[name][:], dtype=bool)
         if len(d) != schema.n_blocks(length, size):

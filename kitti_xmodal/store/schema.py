@@ -12,6 +12,10 @@ shard silently lose data):
 - correspondence arrays, first axis Q (pairs within ``corr_distance``), chunk ``corr_pairs_per_block``.
 
 The done-masks hold one element per block, each element its own chunk, for the same reason.
+
+Every chunk (the inner chunks and the index of every shard included) ends with a CRC-32C, and
+every chunk is stored even when it holds only the fill value, so that a chunk that rots fails
+on read and a chunk that goes missing is told apart from one that was never written.
 """
 from __future__ import annotations
 
@@ -95,17 +99,73 @@ def n_blocks(length: int, size: int) -> int:
     return -(-int(length) // int(size))
 
 
-def compressors_for(dtype: str):
-    """Blosc-zstd with byte shuffle for multi-byte arrays, at level 1; uint8 images at level 3.
+def compressors_for(dtype: str, checksum: bool = True) -> tuple:
+    """Blosc-zstd with byte shuffle for multi-byte arrays, at level 1; uint8 images at level 3;
+    then a CRC-32C of the compressed bytes.
 
     Measured on KITTI blocks: level 1 writes range images and visible_columns twice as fast as
     level 3 for 1-6 % more bytes, while images lose 10 % of their compression at level 1, so
-    they keep level 3. Shuffle does nothing for one-byte types.
+    they keep level 3. Shuffle does nothing for one-byte types. The checksum comes last so that
+    it covers exactly the bytes on disk: any zarr v3 reader verifies it on every decode, and a
+    flipped byte raises instead of reading back as other metres (benchmarks/bench_checksum.py).
     """
     itemsize = np.dtype(dtype).itemsize
     if itemsize > 1:
-        return (zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="shuffle"),)
-    return (zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle"),)
+        blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")
+    else:
+        blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
+    return (blosc, zarr.codecs.Crc32cCodec()) if checksum else (blosc,)
+
+
+def done_mask_compressors(checksum: bool = True) -> tuple:
+    """The done-masks stay uncompressed (one byte a chunk) but carry the checksum too: a torn or
+    rotten element must read as an error (counted as not done), never as a stray True."""
+    return (zarr.codecs.Crc32cCodec(),) if checksum else ()
+
+
+def storage_codecs(spec: ArraySpec, cfg: PrepConfig, checksum: bool = True) -> dict:
+    """``create_array`` arguments for the chunking and codec chain of ``spec``.
+
+    Sharded arrays get their sharding codec built here rather than by ``shards=``, so that both
+    checksums are explicit in the format (not inherited from a zarr default): one at the end of
+    each inner chunk's chain and one on the shard index.
+    """
+    compressors = compressors_for(spec.dtype, checksum)
+    if not spec.sharded:
+        return {"chunks": expected_chunks(spec, cfg), "compressors": compressors}
+    index = [zarr.codecs.BytesCodec(), zarr.codecs.Crc32cCodec()] if checksum else [zarr.codecs.BytesCodec()]
+    sharding = zarr.codecs.ShardingCodec(chunk_shape=expected_chunks(spec, cfg),
+                                         codecs=[zarr.codecs.BytesCodec(), *compressors], index_codecs=index)
+    return {"chunks": expected_shards(spec, cfg), "serializer": sharding, "compressors": None}
+
+
+def codec_chains(array) -> dict[str, list[str]]:
+    """Names of the codecs of a stored array, per chain: ``chunk`` (a plain array's chunks, or a
+    shard's inner chunks) and, for sharded arrays, ``index``."""
+    codecs = list(array.metadata.codecs)
+    if len(codecs) == 1 and isinstance(codecs[0], zarr.codecs.ShardingCodec):
+        sh = codecs[0]
+        return {"chunk": [c.to_dict()["name"] for c in sh.codecs],
+                "index": [c.to_dict()["name"] for c in sh.index_codecs]}
+    return {"chunk": [c.to_dict()["name"] for c in codecs]}
+
+
+def corr_chunk_owners(corr_pair: np.ndarray, cfg: PrepConfig) -> np.ndarray:
+    """Pair block that writes each correspondence chunk: the one holding the chunk's first row."""
+    first_rows = np.asarray(corr_pair[::cfg.corr_pairs_per_block], dtype=np.int64)
+    return first_rows // cfg.pairs_per_block
+
+
+def chunk_owners(spec: ArraySpec, cfg: PrepConfig, n_chunks: int, corr_pair: np.ndarray | None = None) -> np.ndarray:
+    """The block (of ``done_frame_blocks`` or ``done_pair_blocks``) that writes each chunk of a
+    worker-written array: frame and pair arrays hold one block per chunk or shard, correspondence
+    chunks belong to the pair block of their first row (``corr_chunk_owners``)."""
+    if spec.family == "corr":
+        return corr_chunk_owners(corr_pair, cfg)
+    return np.arange(n_chunks, dtype=np.int64)
+
+
+DONE_MASK_OF = {"frame": DONE_FRAMES, "pair": DONE_PAIRS, "corr": DONE_PAIRS}
 
 
 def expected_shape(spec: ArraySpec, cfg: PrepConfig, n: int, p: int, q: int) -> tuple[int, ...]:

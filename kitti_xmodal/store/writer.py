@@ -67,7 +67,8 @@ def check_format(path: Path, attrs: dict[str, Any]) -> None:
 def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool) -> tuple[zarr.Group, str]:
     """Open (or create) the store for a run with this signature.
 
-    Returns the root group and one of ``"new"``, ``"resume"``, ``"complete"``. A store made with
+    Returns the root group and one of ``"new"``, ``"resume"``, ``"finalise"`` (marked complete
+    but its consolidated metadata missing: only the finalisation has to run again), ``"complete"``. A store made with
     another signature (settings, inputs, toolkit or format version) is refused unless
     ``overwrite``; a directory that is not a zarr store is never deleted.
     """
@@ -84,7 +85,12 @@ def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool) -> t
             if old != json.loads(json.dumps(signature)):
                 raise StoreError(f"{out}: store was made with other settings or inputs ({describe_difference(old, signature)}); "
                                  f"pass --overwrite to replace it")
-            state = "complete" if attrs.get(schema.COMPLETE_ATTR) is True else "resume"
+            if attrs.get(schema.COMPLETE_ATTR) is not True:
+                state = "resume"
+            elif has_consolidated(out):
+                state = "complete"
+            else:
+                state = "finalise"  # every block was written, the consolidation was cut short
             return zarr.open_group(out, mode="r+", use_consolidated=False), state
         if overwrite and _is_zarr_dir(out):
             shutil.rmtree(out)
@@ -128,11 +134,9 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
     return group.create_array(
         spec.name,
         shape=(length, *spec.tail(cfg)),
-        chunks=schema.expected_chunks(spec, cfg),
-        shards=schema.expected_shards(spec, cfg),
+        **schema.storage_codecs(spec, cfg),
         dtype=spec.dtype,
         fill_value=spec.fill,
-        compressors=schema.compressors_for(spec.dtype),
         overwrite=True,
     )
 
@@ -140,7 +144,42 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
 def _done_mask(group: zarr.Group, name: str, n: int) -> zarr.Array:
     # One element per chunk: each worker flips only its own element.
     return group.create_array(name, shape=(n,), chunks=(1,), dtype="bool", fill_value=False,
-                              compressors=None, overwrite=True)
+                              compressors=schema.done_mask_compressors(), overwrite=True)
+
+
+def _out(g: zarr.Group, name: str) -> zarr.Array:
+    """Array ``name`` of ``g`` for writing: chunks holding only the fill value are stored too.
+
+    zarr skips such chunks by default, and a skipped chunk is indistinguishable from a lost one;
+    storing every chunk lets ``--check`` and ``--repair`` treat any absent chunk as lost.
+    """
+    return g[name].with_config({"write_empty_chunks": True})
+
+
+def write_frame_index(g: zarr.Group, frame_id: np.ndarray, pose: np.ndarray) -> None:
+    """The frame arrays the driver alone knows (from the plan)."""
+    if len(frame_id):
+        _out(g, "frame_id")[:] = frame_id.astype(np.int32)
+        _out(g, "pose")[:] = pose.astype(np.float64)
+
+
+def write_pair_index(g: zarr.Group, pairs: np.ndarray, distance: np.ndarray, corr_pair: np.ndarray) -> None:
+    """The pair and correspondence index the driver alone knows (mined from the frames that loaded)."""
+    P, Q = len(pairs), len(corr_pair)
+    pair_corr = np.full(P, -1, dtype=np.int32)
+    pair_corr[corr_pair] = np.arange(Q, dtype=np.int32)
+    if P:
+        _out(g, "pairs")[:] = pairs.astype(np.int32)
+        _out(g, "pair_distance")[:] = distance.astype(np.float32)
+        _out(g, "pair_corr")[:] = pair_corr
+    if Q:
+        _out(g, "corr_pair")[:] = corr_pair.astype(np.int32)
+
+
+def set_done(g: zarr.Group, name: str, blocks, value: bool) -> None:
+    mask = _out(g, name)
+    for b in blocks:
+        mask[int(b)] = value
 
 
 def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepConfig,
@@ -156,8 +195,7 @@ def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepCo
     n = len(frame_id)
     for spec in schema.FRAME_ARRAYS:
         _create(g, spec, n, cfg)
-    g["frame_id"][:] = frame_id.astype(np.int32)
-    g["pose"][:] = pose.astype(np.float64)
+    write_frame_index(g, frame_id, pose)
     _done_mask(g, schema.DONE_FRAMES, schema.n_blocks(n, cfg.frames_per_block))
     return g
 
@@ -172,14 +210,7 @@ def init_pairs(g: zarr.Group, cfg: PrepConfig, pairs: np.ndarray, distance: np.n
         _create(g, spec, P, cfg)
     for spec in schema.CORR_ARRAYS:
         _create(g, spec, Q, cfg)
-    pair_corr = np.full(P, -1, dtype=np.int32)
-    pair_corr[corr_pair] = np.arange(Q, dtype=np.int32)
-    if P:
-        g["pairs"][:] = pairs.astype(np.int32)
-        g["pair_distance"][:] = distance.astype(np.float32)
-        g["pair_corr"][:] = pair_corr
-    if Q:
-        g["corr_pair"][:] = corr_pair.astype(np.int32)
+    write_pair_index(g, pairs, distance, corr_pair)
     _done_mask(g, schema.DONE_PAIRS, schema.n_blocks(P, cfg.pairs_per_block))
 
 
@@ -201,8 +232,8 @@ def done_blocks(g: zarr.Group, name: str) -> np.ndarray:
 def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str, np.ndarray]) -> None:
     s = block * cfg.frames_per_block
     for name in ("range", "image", "frame_ok", "camera_points"):
-        g[name][s:s + len(data[name])] = data[name]
-    g[schema.DONE_FRAMES][block] = True
+        _out(g, name)[s:s + len(data[name])] = data[name]
+    _out(g, schema.DONE_FRAMES)[block] = True
 
 
 def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns: np.ndarray,
@@ -213,14 +244,14 @@ def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns
     counts (rows,) and uv / rc (rows, cap, 2), already padded beyond each count.
     """
     s = block * cfg.pairs_per_block
-    g["visible_columns"][s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
-    g["view_similarity"][s:s + len(view_similarity)] = view_similarity.astype(np.float32)
+    _out(g, "visible_columns")[s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
+    _out(g, "view_similarity")[s:s + len(view_similarity)] = view_similarity.astype(np.float32)
     for start, (count, uv, rc) in corr_rows.items():
         e = start + len(count)
-        g["corr_count"][start:e] = count
-        g["corr_image_uv"][start:e] = uv
-        g["corr_range_rc"][start:e] = rc
-    g[schema.DONE_PAIRS][block] = True
+        _out(g, "corr_count")[start:e] = count
+        _out(g, "corr_image_uv")[start:e] = uv
+        _out(g, "corr_range_rc")[start:e] = rc
+    _out(g, schema.DONE_PAIRS)[block] = True
 
 
 def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
@@ -229,12 +260,42 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
     Called by the driver alone, after every block is done. The consolidated copy is made from a
     fresh read of the metadata on disk, after the last attribute write, so no earlier handle can
     make it stale.
+
+    Safe to run again on a store it left half-finalised (say a disk that filled while the
+    consolidated copy was written): every step rewrites what it writes, so the rerun of the same
+    command (``open_for_writing`` returns ``"finalise"`` for such a store) finishes it.
     """
+    try:
+        root = zarr.open_group(out, mode="r+", use_consolidated=False)
+        seqs = root[schema.SEQUENCES_GROUP]
+        for seq, extra in seq_attrs.items():
+            seqs[seq].attrs.update(extra)
+        root.attrs[schema.COMPLETE_ATTR] = True
+        del root, seqs
+        with quiet_consolidated():
+            zarr.consolidate_metadata(str(out))
+    except OSError as exc:
+        raise StoreError(f"{out}: finalising failed ({exc.strerror or exc}); every block is written: free the "
+                         f"space (or fix the problem) and rerun the same xmodal-prep command to finish it") from None
+
+
+def has_consolidated(path: Path) -> bool:
+    """Whether the root ``zarr.json`` carries consolidated metadata (written last by ``finalise``)."""
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return bool(meta.get("consolidated_metadata"))
+
+
+def uncomplete(out: Path) -> None:
+    """Withdraw the completion flag (and with it the consolidated copy) before changing a finished
+    store, so that a crash part way leaves a store every reader refuses and a rerun resumes."""
     root = zarr.open_group(out, mode="r+", use_consolidated=False)
-    seqs = root[schema.SEQUENCES_GROUP]
-    for seq, extra in seq_attrs.items():
-        seqs[seq].attrs.update(extra)
-    root.attrs[schema.COMPLETE_ATTR] = True
-    del root, seqs
-    with quiet_consolidated():
-        zarr.consolidate_metadata(str(out))
+    root.attrs[schema.COMPLETE_ATTR] = False
+    meta_path = Path(out) / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    if meta.pop("consolidated_metadata", None) is not None:
+        tmp = meta_path.with_name("zarr.json.tmp")
+        tmp.write_text(json.dumps(meta, indent=2))
+        tmp.replace(meta_path)

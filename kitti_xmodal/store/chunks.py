@@ -1,0 +1,199 @@
+"""Finding bad and missing chunks (``xmodal-info --check``, ``xmodal-prep --repair``).
+
+Every chunk of a store is written, also when it holds only the fill value, and ends with a
+CRC-32C (data_spec.md §1). So a chunk whose file is absent, or a shard whose index has no entry
+for an inner chunk, was lost; a chunk that does not decode (checksum, blosc or shard index) is
+bad. zarr itself reads an absent chunk as fill values without a word, which is why this scan
+looks at the files as well as decoding them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+#: Offset and length of an inner chunk the shard index holds no bytes for (zarr v3 sharding).
+_NO_CHUNK = np.iinfo(np.uint64).max
+_CRC_BYTES = 4
+
+
+@dataclass(frozen=True)
+class ChunkProblem:
+    array: str
+    chunk: int  # index along the first axis of the stored chunks (for shards: the shard)
+    rows: tuple[int, int]  # first and last row of the array that the chunk holds
+    kind: str  # "missing" | "bad"
+    inner: int | None = None  # inner chunk within the shard, when only that one is affected
+    detail: str = ""
+    owner: tuple[str, int] | None = None  # (done-mask, block) of the block that writes the chunk
+
+    def with_owner(self, mask: str, block: int) -> "ChunkProblem":
+        return ChunkProblem(self.array, self.chunk, self.rows, self.kind, self.inner, self.detail, (mask, int(block)))
+
+    def __str__(self) -> str:
+        where = f"{self.array} chunk {self.chunk} (rows {self.rows[0]}..{self.rows[1]})"
+        if self.inner is not None:
+            row = self.rows[0] + self.inner
+            where += f", inner chunk {self.inner} (row {row})"
+        text = f"{where}: {self.kind}"
+        return f"{text} ({self.detail})" if self.detail else text
+
+
+def _describe(exc: BaseException) -> str:
+    msg = str(exc).splitlines()[0] if str(exc) else ""
+    if "checksum" in msg.lower():
+        return "checksum mismatch"
+    return f"{type(exc).__name__}: {msg[:120]}" if msg else type(exc).__name__
+
+
+def _sharding(arr: zarr.Array):
+    codecs = list(arr.metadata.codecs)
+    if len(codecs) == 1 and isinstance(codecs[0], zarr.codecs.ShardingCodec):
+        return codecs[0]
+    return None
+
+
+def scan_array(arr: zarr.Array, array_dir: Path, decode: bool = True) -> list[ChunkProblem]:
+    """Every missing or bad chunk of ``arr`` (stored at ``array_dir``), chunked along axis 0 only.
+
+    ``decode=False`` only looks for absent chunk files (fast, no data read).
+    """
+    n = int(arr.shape[0]) if arr.ndim else 0
+    if n == 0 or any(int(s) == 0 for s in arr.shape):
+        return []
+    sharding = _sharding(arr)
+    rows = int(arr.shards[0]) if sharding is not None else int(arr.chunks[0])
+    tail = (0,) * (arr.ndim - 1)
+    out: list[ChunkProblem] = []
+    for c in range(-(-n // rows)):
+        s, e = c * rows, min((c + 1) * rows, n)
+        span = (s, e - 1)
+        path = array_dir / arr.metadata.encode_chunk_key((c, *tail))
+        if not path.is_file():
+            out.append(ChunkProblem(arr.basename, c, span, "missing"))
+            continue
+        if not decode:
+            continue
+        try:
+            arr[s:e]
+        except Exception as exc:  # noqa: BLE001 - any decode failure is a bad chunk, never a traceback
+            out.extend(_narrow(arr, c, s, e, exc, sharding is not None))
+            continue
+        if sharding is not None:
+            out.extend(_absent_inner(arr, sharding, path, c, s, e))
+    return out
+
+
+def _narrow(arr: zarr.Array, c: int, s: int, e: int, exc: BaseException, sharded: bool) -> list[ChunkProblem]:
+    """Which inner chunks of a shard that failed to decode are bad (the whole chunk, unsharded)."""
+    span = (s, e - 1)
+    if not sharded:
+        return [ChunkProblem(arr.basename, c, span, "bad", detail=_describe(exc))]
+    bad = []
+    for i, row in enumerate(range(s, e)):
+        try:
+            arr[row]
+        except Exception as inner_exc:  # noqa: BLE001
+            bad.append(ChunkProblem(arr.basename, c, span, "bad", inner=i, detail=_describe(inner_exc)))
+    if len(bad) == e - s and e - s > 1:
+        # Every inner chunk failing at once points at the shard index (or a truncated file).
+        return [ChunkProblem(arr.basename, c, span, "bad", detail=f"no inner chunk decodes, shard index damaged? {_describe(exc)}")]
+    return bad or [ChunkProblem(arr.basename, c, span, "bad", detail=_describe(exc))]
+
+
+def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int) -> list[ChunkProblem]:
+    """Inner chunks (within the array's rows) that the shard index has no bytes for.
+
+    Called only after the shard decoded, so its index passed its own checksum.
+    """
+    per_shard = int(arr.shards[0]) // int(arr.chunks[0])
+    index_bytes = per_shard * 16 + (_CRC_BYTES if _index_has_crc(sharding) else 0)
+    with open(path, "rb") as f:
+        if sharding.index_location.value == "start":
+            raw = f.read(index_bytes)
+        else:
+            f.seek(-index_bytes, 2)
+            raw = f.read(index_bytes)
+    index = np.frombuffer(raw[:per_shard * 16], dtype="<u8").reshape(per_shard, 2)
+    out = []
+    for i in range(min(per_shard, e - s)):
+        if index[i, 0] == _NO_CHUNK and index[i, 1] == _NO_CHUNK:
+            out.append(ChunkProblem(arr.basename, c, (s, e - 1), "missing", inner=i))
+    return out
+
+
+def _index_has_crc(sharding) -> bool:
+    return any(isinstance(codec, zarr.codecs.Crc32cCodec) for codec in sharding.index_codecs)
+
+
+def scan_group(g: zarr.Group, group_dir: Path, names, decode: bool = True) -> list[ChunkProblem]:
+    """``scan_array`` for each array ``names`` of group ``g`` (stored at ``group_dir``)."""
+    out: list[ChunkProblem] = []
+    for name in names:
+        out.extend(scan_array(g[name], Path(group_dir) / name, decode))
+    return out
+
+
+def _done(mask: zarr.Array) -> np.ndarray:
+    out = np.zeros(mask.shape[0], dtype=bool)
+    for i in range(len(out)):
+        try:
+            out[i] = bool(mask[i])
+        except Exception:  # noqa: BLE001 - an unreadable element is a block not done
+            out[i] = False
+    return out
+
+
+def scan_sequence(g: zarr.Group, group_dir: Path, cfg, families=("frame", "pair", "corr"),
+                  decode: bool = True) -> list[ChunkProblem]:
+    """The bad or missing chunks of one sequence group among those that must be there.
+
+    Those are every chunk of the driver-written arrays of ``families``, and the chunks of the
+    worker-written ones whose block is marked done (a block not done yet has written nothing).
+    A done-mask chunk that does not decode is reported too (its block reads as not done); an
+    absent one is a block not written yet. Worker chunks come with their ``owner`` block.
+    """
+    from . import schema
+
+    group_dir = Path(group_dir)
+    out: list[ChunkProblem] = []
+    done = {}
+    for fam in families:
+        mask = schema.DONE_MASK_OF[fam]
+        if mask in done or mask not in g:
+            continue
+        done[mask] = _done(g[mask])
+        out.extend(p for p in scan_array(g[mask], group_dir / mask, decode) if p.kind == "bad")
+    corr_pair = None
+    for spec in schema.ARRAYS:
+        if spec.family not in families:
+            continue
+        found = scan_array(g[spec.name], group_dir / spec.name, decode)
+        if spec.writer == "driver":
+            out.extend(found)
+            continue
+        mask = schema.DONE_MASK_OF[spec.family]
+        if mask not in done or not found:
+            continue
+        if spec.family == "corr" and corr_pair is None:
+            try:
+                corr_pair = np.asarray(g["corr_pair"][:])
+            except Exception:  # noqa: BLE001 - reported as corr_pair's own bad chunk; owners unknown
+                out.extend(found)
+                continue
+        owners = schema.chunk_owners(spec, cfg, -(-g[spec.name].shape[0] // _rows(g[spec.name])), corr_pair)
+        out.extend(p.with_owner(mask, owners[p.chunk]) for p in found if done[mask][owners[p.chunk]])
+    return out
+
+
+def _rows(arr: zarr.Array) -> int:
+    return int(arr.shards[0]) if arr.shards is not None else int(arr.chunks[0])
+
+
+def delete_chunk(arr: zarr.Array, array_dir: Path, chunk: int) -> None:
+    """Remove the stored chunk (shard) ``chunk`` of ``arr``, so that its block is written afresh
+    rather than merged into bytes that no longer decode."""
+    tail = (0,) * (arr.ndim - 1)
+    (Path(array_dir) / arr.metadata.encode_chunk_key((int(chunk), *tail))).unlink(missing_ok=True)

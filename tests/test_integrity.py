@@ -1,0 +1,342 @@
+"""A store that cannot rot or lose data silently: a checksum on every chunk, `--check` naming each
+bad or missing chunk, `--repair` recomputing exactly the blocks that own one, and a finalisation
+that a rerun finishes after a full disk."""
+from __future__ import annotations
+
+import errno
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from kitti_xmodal.config import PrepConfig
+from kitti_xmodal.errors import StoreError
+from kitti_xmodal.prep import pipeline, prepare
+from kitti_xmodal.prep.testing import straight_route, write_sequence
+from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store.check import check_store
+
+# Small blocks: 16 frames make 4 frame blocks, several pair blocks and correspondence chunks, and
+# some correspondence chunks are owned by a pair block other than the one of their rows.
+CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
+SETS = ["--set", "frames_per_block=4", "--set", "pairs_per_block=24", "--set", "corr_pairs_per_block=5"]
+N_FRAMES = 16
+SHARDED = ("range", "image", "corr_image_uv", "corr_range_rc")
+
+
+@pytest.fixture(scope="module")
+def small_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("kitti")
+    write_sequence(root, "00", n=N_FRAMES, poses_cam0=straight_route(N_FRAMES, step=3.0), seed=3, rays=(64, 240))
+    return root
+
+
+@pytest.fixture(scope="module")
+def clean(small_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("clean") / "s.zarr"
+    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    return out
+
+
+def _copy(src: Path, tmp_path: Path, name: str = "d.zarr") -> Path:
+    out = tmp_path / name
+    shutil.copytree(src, out)
+    return out
+
+
+def _seq_dir(store: Path) -> Path:
+    return store / "kitti" / "00"
+
+
+def _chunk_file(store: Path, name: str, chunk: int) -> Path:
+    meta = json.loads((_seq_dir(store) / name / "zarr.json").read_text())
+    tail = ["0"] * (len(meta["shape"]) - 1)
+    return _seq_dir(store) / name / "c" / "/".join([str(chunk), *tail])
+
+
+def _inner_chunk_at(path: Path, offset: int, per_shard: int) -> int:
+    """The inner chunk of a shard whose bytes hold ``offset`` (from the index at the shard's end:
+    per inner chunk an offset and a length, little-endian uint64, then a 4-byte CRC-32C)."""
+    raw = path.read_bytes()
+    index = np.frombuffer(raw[-(per_shard * 16 + 4):-4], "<u8").reshape(per_shard, 2)
+    for i, (start, length) in enumerate(index.tolist()):
+        if start <= offset < start + length:
+            return i
+    raise AssertionError(f"offset {offset} is in no inner chunk")
+
+
+def _flip(path: Path, at: int, n: int) -> None:
+    raw = bytearray(path.read_bytes())
+    for k in range(n):
+        raw[at + k] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def assert_same_store(a: Path, b: Path) -> None:
+    sa, sb = open_store(a), open_store(b)
+    assert sa.sequences == sb.sequences
+    for seq in sa.sequences:
+        for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+            x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
+            assert x.shape == y.shape and x.dtype == y.dtype, name
+            assert np.array_equal(x, y), f"{seq}/{name} differs"
+        assert dict(sa[seq].attrs) == dict(sb[seq].attrs)
+
+
+# ------------------------------------------------------------------------------ the format
+def test_every_codec_chain_ends_with_a_checksum(clean):
+    """Read from the zarr.json files, as any zarr v3 reader would: plain chunks, the inner chunks
+    of every shard and every shard index end with crc32c; the done-masks too."""
+    seen = 0
+    for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+        codecs = json.loads((_seq_dir(clean) / name / "zarr.json").read_text())["codecs"]
+        if name in SHARDED:
+            assert [c["name"] for c in codecs] == ["sharding_indexed"], name
+            conf = codecs[0]["configuration"]
+            assert conf["codecs"][-1]["name"] == "crc32c", name
+            assert conf["index_codecs"][-1]["name"] == "crc32c", name
+            assert any(c["name"] == "blosc" for c in conf["codecs"]), name
+        else:
+            assert codecs[-1]["name"] == "crc32c", name
+        seen += 1
+    assert seen == len(schema.ARRAYS) + 2
+
+
+def test_every_chunk_is_stored_even_when_it_holds_the_fill_value(clean):
+    g = zarr.open_group(clean, mode="r")["kitti/00"]
+    for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+        arr = g[name]
+        rows = arr.shards[0] if arr.shards else arr.chunks[0]
+        n_chunks = -(-arr.shape[0] // rows)
+        files = [p for p in (_seq_dir(clean) / name / "c").rglob("*") if p.is_file()]
+        assert len(files) == n_chunks, name
+    # Inner chunks too: the index of every shard has an entry for every row it holds.
+    arr = g["range"]
+    for c in range(-(-N_FRAMES // CFG.frames_per_block)):
+        raw = _chunk_file(clean, "range", c).read_bytes()
+        index = np.frombuffer(raw[-(CFG.frames_per_block * 16 + 4):-4], "<u8").reshape(-1, 2)
+        assert (index != np.iinfo(np.uint64).max).all()
+    assert arr.shape[0] == N_FRAMES
+
+
+def test_a_chunk_of_fill_values_is_stored(tmp_path):
+    """zarr skips chunks that hold only the fill value unless told otherwise; the store keeps them,
+    so that an absent chunk always means a lost one."""
+    from kitti_xmodal.store import writer
+
+    g = zarr.open_group(tmp_path / "w.zarr", mode="w")
+    P = 2 * CFG.pairs_per_block
+    pairs = np.stack([np.arange(P), np.arange(P)], 1)
+    writer.init_pairs(g, CFG, pairs, np.full(P, 10.0), np.zeros(0, np.int64))  # no pair within 3 m
+    assert (np.asarray(g["pair_corr"][:]) == -1).all()  # every chunk is the fill value ...
+    assert sorted(p.name for p in (tmp_path / "w.zarr" / "pair_corr" / "c").iterdir()) == ["0", "1"]  # ... and stored
+
+
+@pytest.mark.parametrize("name", ["range", "image"])
+def test_three_flipped_bytes_in_a_shard_fail_a_plain_zarr_read(clean, tmp_path, name):
+    out = _copy(clean, tmp_path)
+    shard = _chunk_file(out, name, 1)
+    mid = len(shard.read_bytes()) // 2
+    inner = _inner_chunk_at(shard, mid, CFG.frames_per_block)
+    _flip(shard, mid, 3)
+    row = CFG.frames_per_block + inner
+    arr = zarr.open_group(out, mode="r")["kitti/00"][name]
+    with pytest.raises(ValueError, match="checksum"):
+        arr[row]
+    # The other rows of the shard still read, and equal the clean store.
+    ref = zarr.open_group(clean, mode="r")["kitti/00"][name]
+    other = CFG.frames_per_block + (inner + 1) % CFG.frames_per_block
+    assert np.array_equal(arr[other], ref[other])
+    problems = check_store(out)
+    assert f"sequence 00: {name} chunk 1 (rows 4..7), inner chunk {inner} (row {row}): bad (checksum mismatch)" in problems
+
+
+def test_a_flipped_byte_in_a_plain_chunk_fails_a_plain_zarr_read(clean, tmp_path):
+    out = _copy(clean, tmp_path)
+    f = _chunk_file(out, "view_similarity", 0)
+    _flip(f, len(f.read_bytes()) // 2, 1)
+    with pytest.raises(ValueError, match="checksum"):
+        zarr.open_group(out, mode="r")["kitti/00"]["view_similarity"][0]
+    assert any(p.startswith("sequence 00: view_similarity chunk 0 (rows 0..23): bad (checksum mismatch)")
+               for p in check_store(out))
+
+
+def test_a_flipped_byte_in_a_done_mask_reads_as_an_error(clean, tmp_path):
+    out = _copy(clean, tmp_path)
+    _flip(_chunk_file(out, schema.DONE_FRAMES, 2), 0, 1)
+    with pytest.raises(ValueError, match="checksum"):
+        zarr.open_group(out, mode="r")["kitti/00"][schema.DONE_FRAMES][2]
+
+
+def test_check_names_each_bad_or_missing_chunk_in_one_line_without_a_traceback(clean, tmp_path):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import info as info_cli
+
+    out = _copy(clean, tmp_path)
+    _flip(_chunk_file(out, "range", 0), len(_chunk_file(out, "range", 0).read_bytes()) // 2, 3)
+    _chunk_file(out, "corr_image_uv", 1).unlink()
+    # A chunk whose checksum holds but whose blosc payload is garbage: the decoder itself fails.
+    import google_crc32c
+
+    junk = b"\x02\x01\x21\x04" + b"\x00" * 60
+    _chunk_file(out, "camera_points", 3).write_bytes(junk + np.uint32(google_crc32c.value(junk)).tobytes())
+    res = CliRunner().invoke(info_cli.app, ["--check", str(out)])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.output
+    lines = res.output.splitlines()
+    assert any(ln.startswith("problem: sequence 00: range chunk 0 (rows 0..3), inner chunk ") and "checksum" in ln
+               for ln in lines)
+    assert "problem: sequence 00: corr_image_uv chunk 1 (rows 5..9): missing" in lines
+    assert any(ln.startswith("problem: sequence 00: camera_points chunk 3 (rows 12..15): bad (") for ln in lines)
+    assert "outside the network image" not in res.output and "Traceback" not in res.output
+    # --quick reads no chunk but still finds the lost one.
+    res = CliRunner().invoke(info_cli.app, ["--check", "--quick", str(out)])
+    assert res.exit_code == 1 and "corr_image_uv chunk 1 (rows 5..9): missing" in res.output
+
+
+def test_a_missing_inner_chunk_is_reported_as_missing(clean, tmp_path):
+    out = _copy(clean, tmp_path)
+    shard = _chunk_file(out, "corr_range_rc", 0)
+    raw = bytearray(shard.read_bytes())
+    per = CFG.corr_pairs_per_block
+    index = np.frombuffer(bytes(raw[-(per * 16 + 4):-4]), "<u8").reshape(per, 2).copy()
+    index[2] = np.iinfo(np.uint64).max  # the index says: no bytes for inner chunk 2
+    import google_crc32c
+
+    body = index.tobytes()
+    raw[-(per * 16 + 4):] = body + np.uint32(google_crc32c.value(body)).tobytes()
+    shard.write_bytes(bytes(raw))
+    # zarr itself reads the lost row as padding without a word ...
+    assert (zarr.open_group(out, mode="r")["kitti/00"]["corr_range_rc"][2] == schema.CORR_PAD_RC).all()
+    # ... --check does not.
+    assert "sequence 00: corr_range_rc chunk 0 (rows 0..4), inner chunk 2 (row 2): missing" in check_store(out)
+
+
+# --------------------------------------------------------------------------------- repair
+def _damage_three(out: Path) -> None:
+    shard = _chunk_file(out, "range", 1)
+    _flip(shard, len(shard.read_bytes()) // 2, 3)
+    vs = _chunk_file(out, "view_similarity", 2)
+    _flip(vs, len(vs.read_bytes()) // 2, 1)
+    _chunk_file(out, "corr_image_uv", 1).unlink()
+
+
+def _count_block_writes(monkeypatch) -> dict[str, list[int]]:
+    written: dict[str, list[int]] = {"frames": [], "pairs": []}
+    real_f, real_p = pipeline.writer.write_frame_block, pipeline.writer.write_pair_block
+
+    def frame_block(g, cfg, block, *a, **k):
+        written["frames"].append(int(block))
+        return real_f(g, cfg, block, *a, **k)
+
+    def pair_block(g, cfg, block, *a, **k):
+        written["pairs"].append(int(block))
+        return real_p(g, cfg, block, *a, **k)
+
+    monkeypatch.setattr(pipeline.writer, "write_frame_block", frame_block)
+    monkeypatch.setattr(pipeline.writer, "write_pair_block", pair_block)
+    return written
+
+
+def test_repair_recomputes_exactly_the_owning_blocks_and_equals_a_clean_run(clean, small_root, tmp_path, monkeypatch):
+    out = _copy(clean, tmp_path)
+    _damage_three(out)
+    assert len(check_store(out)) == 4  # three chunks, and the note that value checks were skipped
+    corr_pair = np.asarray(zarr.open_group(clean, mode="r")["kitti/00"]["corr_pair"][:])
+    corr_owner = int(corr_pair[1 * CFG.corr_pairs_per_block]) // CFG.pairs_per_block
+    written = _count_block_writes(monkeypatch)
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert sorted(written["frames"]) == [1]
+    assert sorted(written["pairs"]) == sorted({2, corr_owner})
+    assert stats["repair"]["recomputed"] == {"00": {"frame_blocks": [1], "pair_blocks": sorted({2, corr_owner})}}
+    assert len(stats["repair"]["problems"]) == 3
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_repair_of_a_sound_store_changes_no_array(clean, small_root, tmp_path, monkeypatch):
+    out = _copy(clean, tmp_path)
+    written = _count_block_writes(monkeypatch)
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert written == {"frames": [], "pairs": []} and stats["repair"]["problems"] == []
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+class _Interrupt(BaseException):
+    """Stands in for a kill: not an Exception, so nothing on the way catches it."""
+
+
+def test_repair_uncompletes_the_store_first_and_a_cut_repair_resumes(clean, small_root, tmp_path, monkeypatch):
+    out = _copy(clean, tmp_path)
+    _damage_three(out)
+
+    def killed(*a, **k):
+        raise _Interrupt()
+
+    with monkeypatch.context() as m:
+        m.setattr(pipeline.writer, "write_frame_block", killed)
+        with pytest.raises(_Interrupt):
+            prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True)
+    # Cut short: no reader takes it for finished, and the repair's own marks survive.
+    with pytest.raises(StoreError, match="incomplete"):
+        open_store(out)
+    assert "consolidated_metadata" not in json.loads((out / "zarr.json").read_text())
+    assert not np.asarray(zarr.open_group(out, mode="r")["kitti/00"][schema.DONE_FRAMES][1])
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_repair_cli(clean, small_root, tmp_path):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import prep as prep_cli
+
+    out = _copy(clean, tmp_path)
+    _damage_three(out)
+    args = ["kitti", "--root", str(small_root), "--seq", "00", "--out", str(out), "--quiet", *SETS]
+    res = CliRunner().invoke(prep_cli.app, [*args, "--repair"])
+    assert res.exit_code == 0, res.output
+    assert "found: sequence 00: corr_image_uv chunk 1 (rows 5..9): missing" in res.output
+    assert "3 bad or missing chunk(s)" in res.output
+    assert check_store(out) == []
+    res = CliRunner().invoke(prep_cli.app, [*args, "--repair", "--overwrite"])
+    assert res.exit_code == 1 and "--repair" in res.output
+    res = CliRunner().invoke(prep_cli.app, ["kitti", "--root", str(small_root), "--seq", "00", "--out",
+                                            str(tmp_path / "none.zarr"), "--quiet", *SETS, "--repair"])
+    assert res.exit_code == 1 and "no label store here to repair" in res.output
+
+
+# --------------------------------------------------------------------------- finalisation
+def test_a_disk_full_during_finalisation_is_finished_by_the_rerun(clean, small_root, tmp_path, monkeypatch):
+    out = tmp_path / "f.zarr"
+    real = zarr.consolidate_metadata
+    calls = {"n": 0}
+
+    def full_disk(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*a, **k)
+
+    monkeypatch.setattr(pipeline.writer.zarr, "consolidate_metadata", full_disk)
+    with pytest.raises(StoreError, match="No space left on device.*rerun the same xmodal-prep command"):
+        prepare(small_root, ["00"], out, config=CFG, progress=False)
+    assert json.loads((out / "zarr.json").read_text())["attributes"]["complete"] is True
+    with pytest.raises(StoreError, match="rerun the same xmodal-prep command to finish it"):
+        open_store(out)
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    assert stats["state"] == "finalise" and calls["n"] == 2
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+    stats = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    assert stats["state"] == "complete"
