@@ -288,8 +288,12 @@ def test_repair_uncompletes_the_store_first_and_a_cut_repair_resumes(clean, smal
         open_store(out)
     assert "consolidated_metadata" not in json.loads((out / "zarr.json").read_text())
     assert not np.asarray(zarr.open_group(out, mode="r")["kitti/00"][schema.DONE_FRAMES][1])
+    # The rerun goes on repairing, even without --repair: the pair blocks that were not yet
+    # marked when the repair was cut still hold their bad chunks.
     stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    assert stats["state"] == "repair"
+    assert schema.REPAIR_ATTR not in json.loads((out / "zarr.json").read_text())["attributes"]
     assert check_store(out) == []
     assert_same_store(clean, out)
 

@@ -13,7 +13,12 @@
    writes ``visible_columns`` and ``view_similarity``, and the correspondence chunks it owns
    (a chunk belongs to the pair block holding its first row, so every chunk has one writer).
 5. **Finalise** (driver): check every done-mask, record counts and skipped frames, then the
-   completion flag, then consolidated metadata.
+   completion flag, then consolidated metadata. A store left complete without consolidated
+   metadata is finalised again by the rerun.
+
+``PrepRun.run`` is these steps, one method each. ``repair`` withdraws the completion flag first,
+rewrites the driver's arrays, and before steps 2 and 4 marks the blocks owning a bad or missing
+chunk as not done (data_spec.md §7), so the steps recompute exactly those.
 
 No step holds more than a few blocks in memory, so peak memory does not grow with the length of
 a sequence; only the per-pair index (a few bytes per pair) lives in the driver.
@@ -596,9 +601,10 @@ class PrepRun:
         plan = self.plan
         root_group, state = writer.open_for_writing(self.out, plan.signature, self.overwrite)
         self.stats.update({"state": state, "plan_s": time.perf_counter() - self.t_start})
+        if state != "new" and root_group.attrs.get(schema.REPAIR_ATTR):
+            self.repair = True  # a repair cut short: only a repair may finish it
         if self.repair:
-            if state == "complete":
-                writer.uncomplete(self.out)  # before any change: a crash part way leaves it resumable
+            writer.begin_repair(self.out)  # before any change: a crash part way leaves it to the rerun
             state = self.stats["state"] = "repair"
         if state == "complete":
             return state

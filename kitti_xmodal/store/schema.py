@@ -33,6 +33,9 @@ SEQUENCES_GROUP = "kitti"  # sequences live at STORE/kitti/<seq>
 
 #: Root attribute written last, by the driver only, once every block of every sequence is done.
 COMPLETE_ATTR = "complete"
+#: Root attribute present only while ``xmodal-prep --repair`` works on a store (removed by the
+#: finalisation): a rerun of a repair cut short goes on repairing.
+REPAIR_ATTR = "repair_pending"
 
 #: ``visible_columns`` is stored as uint16; a count never comes near this on KITTI (a range column
 #: spans 0.4° of azimuth), but the writer saturates rather than wrapping around if it ever does.

@@ -270,6 +270,7 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
         seqs = root[schema.SEQUENCES_GROUP]
         for seq, extra in seq_attrs.items():
             seqs[seq].attrs.update(extra)
+        root.attrs.pop(schema.REPAIR_ATTR, None)
         root.attrs[schema.COMPLETE_ATTR] = True
         del root, seqs
         with quiet_consolidated():
@@ -288,11 +289,16 @@ def has_consolidated(path: Path) -> bool:
     return bool(meta.get("consolidated_metadata"))
 
 
-def uncomplete(out: Path) -> None:
-    """Withdraw the completion flag (and with it the consolidated copy) before changing a finished
-    store, so that a crash part way leaves a store every reader refuses and a rerun resumes."""
+def begin_repair(out: Path) -> None:
+    """Withdraw the completion flag (and with it the consolidated copy) and record that a repair
+    is under way, before a repair changes anything.
+
+    A repair cut short then leaves a store every reader refuses, and the record makes any rerun
+    of the command (with or without ``--repair``) go on repairing: a plain resume would find
+    every block still marked done and finalise a store whose bad chunks were never recomputed.
+    """
     root = zarr.open_group(out, mode="r+", use_consolidated=False)
-    root.attrs[schema.COMPLETE_ATTR] = False
+    root.attrs.update({schema.COMPLETE_ATTR: False, schema.REPAIR_ATTR: True})
     meta_path = Path(out) / "zarr.json"
     meta = json.loads(meta_path.read_text())
     if meta.pop("consolidated_metadata", None) is not None:
