@@ -216,6 +216,10 @@ def test_a_missing_inner_chunk_is_reported_as_missing(clean, tmp_path):
 
 
 # --------------------------------------------------------------------------------- repair
+class _Interrupt(BaseException):
+    """Stands in for a kill: not an Exception, so nothing on the way catches it."""
+
+
 def _damage_three(out: Path) -> None:
     shard = _chunk_file(out, "range", 1)
     _flip(shard, len(shard.read_bytes()) // 2, 3)
@@ -258,6 +262,49 @@ def test_repair_recomputes_exactly_the_owning_blocks_and_equals_a_clean_run(clea
     assert_same_store(clean, out)
 
 
+def test_repair_rewrites_driver_arrays_and_redoes_a_block_whose_mask_is_bad(clean, small_root, tmp_path, monkeypatch):
+    out = _copy(clean, tmp_path)
+    for name, chunk in (("pairs", 1), ("pose", 0), ("corr_pair", 2)):  # driver arrays: rewritten from the plan
+        f = _chunk_file(out, name, chunk)
+        _flip(f, len(f.read_bytes()) // 2, 2)
+    _flip(_chunk_file(out, schema.DONE_PAIRS, 3), 0, 1)  # reads as not done: its block is redone
+    _chunk_file(out, "frame_ok", 2).unlink()
+    written = _count_block_writes(monkeypatch)
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert sorted(written["frames"]) == [2] and sorted(written["pairs"]) == [3]
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_repair_with_worker_processes(clean, small_root, tmp_path):
+    out = _copy(clean, tmp_path)
+    _damage_three(out)
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, workers=2)
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_check_of_an_interrupted_store_reports_unwritten_blocks_not_missing_chunks(small_root, tmp_path, monkeypatch):
+    out = tmp_path / "cut.zarr"
+    real = pipeline.writer.write_pair_block
+    calls = {"n": 0}
+
+    def cut(*a, **k):
+        if calls["n"] == 1:
+            raise _Interrupt()
+        calls["n"] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(pipeline.writer, "write_pair_block", cut)
+    with pytest.raises(_Interrupt):
+        prepare(small_root, ["00"], out, config=CFG, progress=False)
+    problems = check_store(out)
+    assert any("not marked complete" in p for p in problems)
+    assert any("done_pair_blocks" in p and "blocks not done" in p for p in problems)
+    assert not any("missing" in p or "bad" in p for p in problems), problems
+
+
 def test_repair_of_a_sound_store_changes_no_array(clean, small_root, tmp_path, monkeypatch):
     out = _copy(clean, tmp_path)
     written = _count_block_writes(monkeypatch)
@@ -266,10 +313,6 @@ def test_repair_of_a_sound_store_changes_no_array(clean, small_root, tmp_path, m
     assert written == {"frames": [], "pairs": []} and stats["repair"]["problems"] == []
     assert check_store(out) == []
     assert_same_store(clean, out)
-
-
-class _Interrupt(BaseException):
-    """Stands in for a kill: not an Exception, so nothing on the way catches it."""
 
 
 def test_repair_uncompletes_the_store_first_and_a_cut_repair_resumes(clean, small_root, tmp_path, monkeypatch):
