@@ -184,9 +184,11 @@ def test_check_names_each_bad_or_missing_chunk_in_one_line_without_a_traceback(c
 
     junk = b"\x02\x01\x21\x04" + b"\x00" * 60
     _chunk_file(out, "camera_points", 3).write_bytes(junk + np.uint32(google_crc32c.value(junk)).tobytes())
+    _chunk_file(out, "image", 2).write_bytes(b"")  # a shard cut to nothing (a full disk)
     res = CliRunner().invoke(info_cli.app, ["--check", str(out)])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.output
     lines = res.output.splitlines()
+    assert "problem: sequence 00: image chunk 2 (rows 8..11): bad (truncated: 0 bytes, shorter than its index)" in lines
     assert any(ln.startswith("problem: sequence 00: range chunk 0 (rows 0..3), inner chunk ") and "checksum" in ln
                for ln in lines)
     assert "problem: sequence 00: corr_image_uv chunk 1 (rows 5..9): missing" in lines
@@ -269,6 +271,7 @@ def test_repair_rewrites_driver_arrays_and_redoes_a_block_whose_mask_is_bad(clea
         _flip(f, len(f.read_bytes()) // 2, 2)
     _flip(_chunk_file(out, schema.DONE_PAIRS, 3), 0, 1)  # reads as not done: its block is redone
     _chunk_file(out, "frame_ok", 2).unlink()
+    _chunk_file(out, "image", 2).write_bytes(b"")  # a shard cut to nothing: rewritten, not merged into
     written = _count_block_writes(monkeypatch)
     stats: dict = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)

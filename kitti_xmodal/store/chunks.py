@@ -76,6 +76,11 @@ def scan_array(arr: zarr.Array, array_dir: Path, decode: bool = True) -> list[Ch
             continue
         if not decode:
             continue
+        if sharding is not None and path.stat().st_size < _index_size(arr, sharding):
+            # Named for what it is (a write cut short, a full disk), before a decoder guesses.
+            out.append(ChunkProblem(arr.basename, c, span, "bad",
+                                    detail=f"truncated: {path.stat().st_size} bytes, shorter than its index"))
+            continue
         try:
             arr[s:e]
         except Exception as exc:  # noqa: BLE001 - any decode failure is a bad chunk, never a traceback
@@ -109,7 +114,7 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
     Called only after the shard decoded, so its index passed its own checksum.
     """
     per_shard = int(arr.shards[0]) // int(arr.chunks[0])
-    index_bytes = per_shard * 16 + (_CRC_BYTES if _index_has_crc(sharding) else 0)
+    index_bytes = _index_size(arr, sharding)
     with open(path, "rb") as f:
         if sharding.index_location.value == "start":
             raw = f.read(index_bytes)
@@ -122,6 +127,11 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
         if index[i, 0] == _NO_CHUNK and index[i, 1] == _NO_CHUNK:
             out.append(ChunkProblem(arr.basename, c, (s, e - 1), "missing", inner=i))
     return out
+
+
+def _index_size(arr: zarr.Array, sharding) -> int:
+    per_shard = int(arr.shards[0]) // int(arr.chunks[0])
+    return per_shard * 16 + (_CRC_BYTES if _index_has_crc(sharding) else 0)
 
 
 def _index_has_crc(sharding) -> bool:
