@@ -75,6 +75,14 @@ class PairConfig:
     corr_cap: int = 1024  # at most this many pixel correspondences stored per pair
     occlusion_margin: float = 0.5  # metres: depth-test slack against camera t1's own points
     occlusion_window: int = 2  # half-size in network pixels of the depth-test neighbourhood
+    # Points outside the LiDAR's vertical field of view: "sensor" = not in the range image, not
+    # in P'_t, never visible (what the sensor saw); "clip" = clipped into the border rows on both
+    # sides of Eq. 8 (SemanticKITTI's projection, the paper read literally). data_spec.md §3.2.
+    fov_rule: str = "sensor"
+
+
+#: The values of `PairConfig.fov_rule`.
+FOV_RULES = ("sensor", "clip")
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,12 @@ import numpy as np
 
 # ---------------------------------------------------------------------------------------------
 # spherical projection
-def spherical(xyz, H, W, fov_up_deg, fov_down_deg):
-    """rows, cols (int64, clipped), r (float64) by the SemanticKITTI formulas, exact angles."""
+def spherical(xyz, H, W, fov_up_deg, fov_down_deg, clip=False):
+    """rows, cols (int64), r (float64) by the SemanticKITTI formulas, exact angles.
+
+    Rows outside [0, H) (outside the vertical field of view) are clipped into the image with
+    ``clip``, else those points get row = col = -1; points with r = 0 or NaN get -1 either way.
+    """
     p = np.asarray(xyz, dtype=np.float64)
     r = np.linalg.norm(p, axis=1)
     fu, fd = math.radians(fov_up_deg), math.radians(fov_down_deg)
@@ -28,16 +32,25 @@ def spherical(xyz, H, W, fov_up_deg, fov_down_deg):
         pitch = np.arcsin(np.clip(p[:, 2] / r, -1.0, 1.0))
     col = np.floor(0.5 * (yaw / np.pi + 1.0) * W)
     row = np.floor((1.0 - (pitch - fd) / (fu - fd)) * H)
+    bad = ~((r > 0) & np.isfinite(r))
     col = np.clip(np.nan_to_num(col, nan=-1), 0, W - 1).astype(np.int64)
-    row = np.clip(np.nan_to_num(row, nan=-1), 0, H - 1).astype(np.int64)
+    row = np.nan_to_num(row, nan=-1)
+    out = ~((row >= 0) & (row < H))
+    row = np.clip(row, 0, H - 1).astype(np.int64)
+    none = bad if clip else bad | out
+    row[none] = -1
+    col[none] = -1
     return row, col, r
 
 
-def range_image(xyz, H, W, fov_up_deg, fov_down_deg, min_range, max_range):
-    """(range (H,W) float32, range_xyz (H,W,3) float32, index (H,W) int32): nearest wins, ties to the lower index."""
+def range_image(xyz, H, W, fov_up_deg, fov_down_deg, min_range, max_range, clip=False):
+    """(range (H,W) float32, range_xyz (H,W,3) float32, index (H,W) int32): nearest wins, ties to the lower index.
+
+    Points outside the vertical field of view are dropped, or kept in the border rows with ``clip``.
+    """
     xyz = np.asarray(xyz)
-    row, col, r = spherical(xyz, H, W, fov_up_deg, fov_down_deg)
-    ok = np.flatnonzero((r >= min_range) & (r <= max_range) & (r > 0))
+    row, col, r = spherical(xyz, H, W, fov_up_deg, fov_down_deg, clip)
+    ok = np.flatnonzero((r >= min_range) & (r <= max_range) & (r > 0) & (row >= 0))
     pix = row[ok] * W + col[ok]
     order = np.lexsort((ok, r[ok], pix))  # by pixel, then range, then index
     pix_s = pix[order]
@@ -82,13 +95,19 @@ def z_buffer(u, v, z, h, w):
     return d.reshape(h, w)
 
 
-def camera_points(xyz_lidar, T_C_L, K, h, w, min_range, max_range):
-    """(cam_points (M,3) float32, index (M,), depth (h,w) float32): F_p of paper Eq. 6 in the network image."""
+def camera_points(xyz_lidar, T_C_L, K, h, w, min_range, max_range, fov=None):
+    """(cam_points (M,3) float32, index (M,), depth (h,w) float32): F_p of paper Eq. 6 in the network image.
+
+    fov = (H, fov_up_deg, fov_down_deg): also drop the points outside that range image's
+    vertical field of view (the sensor rule); None keeps them (the clipping rule).
+    """
     xyz_lidar = np.asarray(xyz_lidar)[:, :3]
     r = np.linalg.norm(xyz_lidar.astype(np.float64), axis=1)
     pc = apply(T_C_L, xyz_lidar)
     u, v, z = pinhole(pc, K)
     keep = (r >= min_range) & (r <= max_range) & (z > 0) & inside(u, v, h, w)
+    if fov is not None:
+        keep &= spherical(xyz_lidar, fov[0], 8, fov[1], fov[2])[0] >= 0
     idx = np.flatnonzero(keep)
     pts = pc[idx].astype(np.float32)
     return pts, idx, z_buffer(u[idx], v[idx], pts[:, 2], h, w)
@@ -120,12 +139,17 @@ def inv(T):
     return out
 
 
-def visible_columns(cam_points, T_L2_C1, range_t2, fov_up_deg, fov_down_deg, epsilon):
-    """(W,) int64 visible points per column (per-point visibility, paper-notes point 5)."""
+def visible_columns(cam_points, T_L2_C1, range_t2, fov_up_deg, fov_down_deg, epsilon, clip=False):
+    """(W,) int64 visible points per column (per-point visibility, paper-notes point 5).
+
+    A point outside the vertical field of view at t2 is not visible, unless ``clip`` compares
+    it with the border row it is clipped into (the paper read literally).
+    """
     H, W = range_t2.shape
-    row, col, r = spherical(apply(T_L2_C1, cam_points), H, W, fov_up_deg, fov_down_deg)
-    d = range_t2[row, col].astype(np.float64)
-    vis = (r > 0) & (d > 0) & (np.abs(d - r) < epsilon)
+    row, col, r = spherical(apply(T_L2_C1, cam_points), H, W, fov_up_deg, fov_down_deg, clip)
+    has = row >= 0
+    d = np.where(has, range_t2[row, col], 0.0).astype(np.float64)
+    vis = has & (r > 0) & (d > 0) & (np.abs(d - r) < epsilon)
     return np.bincount(col[vis], minlength=W)
 
 
@@ -233,15 +257,17 @@ def pair_labels_from_scans(scan1, scan2, image_shape, T_W_C2_t1, T_W_C2_t2, cali
     K = net_intrinsics(calib.P2[:, :3], box, ic.height, ic.width)
     T_C2_L = calib.T_C2_C0 @ calib.T_C0_L
     T_L_C2 = inv(T_C2_L)
-    cam1, _, depth1 = camera_points(scan1, T_C2_L, K, ic.height, ic.width, rc.min_range, rc.max_range)
+    clip = pc.fov_rule == "clip"
+    cam1, _, depth1 = camera_points(scan1, T_C2_L, K, ic.height, ic.width, rc.min_range, rc.max_range,
+                                    None if clip else (rc.height, rc.fov_up_deg, rc.fov_down_deg))
     T_L2_C1 = T_L_C2 @ inv(T_W_C2_t2) @ T_W_C2_t1
     D2, D2_xyz, _ = range_image(scan2[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                rc.min_range, rc.max_range)
+                                rc.min_range, rc.max_range, clip)
     # D'_t2, the range image of the moved camera points, as the overlap scripts build it; the
     # label itself counts per point (paper-notes point 5), so D' only says where any landed.
     moved = apply(T_L2_C1, cam1)
-    Dp, _, _ = range_image(moved, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, 0.0, np.inf)
-    vc = visible_columns(cam1, T_L2_C1, D2, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon)
+    Dp, _, _ = range_image(moved, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, 0.0, np.inf, clip)
+    vc = visible_columns(cam1, T_L2_C1, D2, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon, clip)
     assert vc.sum() == 0 or (Dp > 0).any()
     out = dict(visible_columns=vc, camera_points=len(cam1),
                view_similarity=view_similarity(vc, len(cam1), cfg.view.width, cfg.view.stride))

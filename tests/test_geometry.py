@@ -54,18 +54,24 @@ def test_spherical_projection_closed_form_directions():
     rows, cols, r = spherical_project(pts, H, W, FU, FD)
     # +x looks into column W/2; +y (left, yaw -90°) into W/4; -y into 3W/4; -x to the wrap (column 0).
     assert cols[:4].tolist() == [W // 2, W // 4, 3 * W // 4, 0]
-    # 2.9° is in the top row, -24.9° in the bottom row; straight up/down clip to the first/last row.
-    assert rows[4] == 0 and rows[5] == H - 1 and rows[6] == 0 and rows[7] == H - 1
+    # 2.9° is in the top row, -24.9° in the bottom row; straight up/down lie outside the vertical
+    # field of view: no pixel, unless clipped into the first/last row.
+    assert rows[4] == 0 and rows[5] == H - 1 and rows[6:].tolist() == [-1, -1] and cols[6:].tolist() == [-1, -1]
+    crows, ccols, _ = spherical_project(pts, H, W, FU, FD, True)
+    assert crows[6] == 0 and crows[7] == H - 1 and ccols[6] >= 0 and ccols[7] >= 0
+    np.testing.assert_array_equal(crows[:6], rows[:6])
+    np.testing.assert_array_equal(ccols[:6], cols[:6])
     # Horizontal rays: pitch 0 lies 3/28 of the fov below the top -> row floor(48 * 3 / 28) = 5.
     assert rows[0] == 5
     np.testing.assert_allclose(r[:3], 10.0, rtol=1e-6)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_spherical_projection_matches_reference_on_random_points(seed):
+@pytest.mark.parametrize("seed,clip", [(0, False), (1, False), (0, True)])
+def test_spherical_projection_matches_reference_on_random_points(seed, clip):
     pts = random_cloud(50000, seed)
-    rows, cols, r = spherical_project(pts, H, W, FU, FD)
-    er, ec, rr = ref.spherical(pts, H, W, FU, FD)
+    rows, cols, r = spherical_project(pts, H, W, FU, FD, clip)
+    er, ec, rr = ref.spherical(pts, H, W, FU, FD, clip)
+    assert 0.05 < np.mean(ref.spherical(pts, H, W, FU, FD)[0] < 0) < 0.95  # both kinds of point occur
     np.testing.assert_array_equal(rows, er)
     np.testing.assert_array_equal(cols, ec)
     np.testing.assert_allclose(r, rr, rtol=1e-12)
@@ -76,7 +82,7 @@ def test_spherical_projection_exact_on_pixel_boundaries():
     # alone would put about half of them into the neighbouring pixel.
     k = np.arange(W)
     yaw = (2.0 * k / W - 1.0) * np.pi
-    rows_b = np.arange(1, H)
+    rows_b = np.arange(0, H + 1)  # the window's own edges (rows 0 and H) included
     pitch = math.radians(FD) + (1.0 - rows_b / H) * math.radians(FU - FD)
     Y, P = np.meshgrid(yaw, pitch)
     Y, P = Y.ravel(), P.ravel()
@@ -88,23 +94,41 @@ def test_spherical_projection_exact_on_pixel_boundaries():
     ec, er = [], []
     for x, y, z in pts.astype(np.float64):
         r = math.sqrt(x * x + y * y + z * z)
-        ec.append(min(max(math.floor(0.5 * (-math.atan2(y, x) / math.pi + 1.0) * W), 0), W - 1))
-        er.append(min(max(math.floor((1.0 - (math.asin(z / r) - fd) / (fu - fd)) * H), 0), H - 1))
+        c = min(max(math.floor(0.5 * (-math.atan2(y, x) / math.pi + 1.0) * W), 0), W - 1)
+        row = math.floor((1.0 - (math.asin(z / r) - fd) / (fu - fd)) * H)
+        er.append(row if 0 <= row < H else -1)
+        ec.append(c if 0 <= row < H else -1)
     np.testing.assert_array_equal(cols, ec)
     np.testing.assert_array_equal(rows, er)
+    assert 0 < np.sum(np.asarray(er) == -1) < len(er) / 10  # some edge points fall just outside
+    crows, _, _ = spherical_project(pts, H, W, FU, FD, True)
+    np.testing.assert_array_equal(crows, np.clip([e if e >= 0 else (0 if z > 0 else H - 1)
+                                                  for e, z in zip(er, pts[:, 2])], 0, H - 1))
     # ... and a good share of these points sit just below their boundary, so a wrong guard shows.
     assert np.mean(np.asarray(ec) != np.arange(pts.shape[0]) % W) > 0.05
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_range_projection_matches_reference(seed):
+@pytest.mark.parametrize("seed,clip", [(0, False), (3, False), (0, True)])
+def test_range_projection_matches_reference(seed, clip):
     pts = random_cloud(60000, seed)
     # Duplicates and exact ties in range exercise "nearest wins, ties to the lower index".
     pts = np.concatenate([pts, pts[:500], -pts[:200]])
-    got = range_projection(pts, H, W, FU, FD, 0.5, 120.0)
-    exp = ref.range_image(pts, H, W, FU, FD, 0.5, 120.0)
+    got = range_projection(pts, H, W, FU, FD, 0.5, 120.0, clip)
+    exp = ref.range_image(pts, H, W, FU, FD, 0.5, 120.0, clip)
     for g, e in zip(got, exp):
         np.testing.assert_array_equal(g, e)
+
+
+def test_range_projection_drops_returns_outside_the_vertical_fov_unless_clipped():
+    # One column: returns at 2.9° (row 0), 5° (above fov_up) and -24.9° (row H-1), -30° (below).
+    el = np.radians([2.9, 5.0, -24.9, -30.0])
+    d = np.array([20.0, 8.0, 4.0, 3.0])
+    pts = np.stack([d * np.cos(el), np.zeros(4), d * np.sin(el)], 1).astype(np.float32)
+    rng, _, idx = range_projection(pts, H, W, FU, FD, 0.5, 120.0)
+    assert (rng > 0).sum() == 2 and idx[0, W // 2] == 0 and idx[H - 1, W // 2] == 2
+    # Clipped (SemanticKITTI), the nearer out-of-window returns take over the border pixels.
+    rng, _, idx = range_projection(pts, H, W, FU, FD, 0.5, 120.0, True)
+    assert (rng > 0).sum() == 2 and idx[0, W // 2] == 1 and idx[H - 1, W // 2] == 3
 
 
 def test_range_projection_keeps_nearest_and_drops_out_of_range():
@@ -135,8 +159,8 @@ def test_range_image_of_rotated_cloud_shifts_columns():
         np.testing.assert_allclose(Dk, np.roll(D, k, axis=1), rtol=1e-6)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_visibility_kernels_match_reference(seed):
+@pytest.mark.parametrize("seed,clip", [(0, False), (1, False), (0, True), (1, True)])
+def test_visibility_kernels_match_reference(seed, clip):
     rng = np.random.default_rng(seed)
     scan = random_cloud(60000, seed)
     D = range_projection(scan, H, W, FU, FD, 0.5, 120.0)[0]
@@ -146,13 +170,90 @@ def test_visibility_kernels_match_reference(seed):
     T[:3, :3] = [[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]
     T[:3, 3] = rng.normal(size=3) * 0.5
     pts = (ref.apply(np.linalg.inv(T), scan[:20000]) + rng.normal(size=(20000, 3)) * 0.1).astype(np.float32)
-    counts = count_visible_columns(pts, T, D, FU, FD, 1.0)
-    np.testing.assert_array_equal(counts, ref.visible_columns(pts, T, D, FU, FD, 1.0))
-    mask = visible_mask(pts, T, D, FU, FD, 1.0)
+    D = range_projection(scan, H, W, FU, FD, 0.5, 120.0, clip)[0]
+    counts = count_visible_columns(pts, T, D, FU, FD, 1.0, clip)
+    np.testing.assert_array_equal(counts, ref.visible_columns(pts, T, D, FU, FD, 1.0, clip))
+    mask = visible_mask(pts, T, D, FU, FD, 1.0, clip)
     assert mask.sum() == counts.sum() and 0.05 < mask.mean() < 0.95
     # A strided view (columns of an (N, 4) scan) gives the same answer as a contiguous copy.
     wide = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)
-    np.testing.assert_array_equal(count_visible_columns(wide[:, :3], T, D, FU, FD, 1.0), counts)
+    np.testing.assert_array_equal(count_visible_columns(wide[:, :3], T, D, FU, FD, 1.0, clip), counts)
+
+
+def _wall(d, elevations_deg, n_cols=40):
+    """Points of a vertical wall x = d (LiDAR frame), at the centres of range columns W/2 - 20 ...
+    W/2 + 19 and at exact elevations: (n, 3) float64, and the elevation (degrees) of each point."""
+    c = W // 2 - n_cols // 2 + np.arange(n_cols) + 0.5
+    az = -(2.0 * c / W - 1.0) * np.pi  # yaw = -atan2(y, x) at the column centre
+    A, E = np.meshgrid(az, np.radians(elevations_deg))
+    horiz = d / np.cos(A)  # horizontal distance to the wall along azimuth A
+    pts = np.stack([np.full(A.shape, d), d * np.tan(A), horiz * np.tan(E)], -1).reshape(-1, 3)
+    return pts, np.degrees(E).ravel()
+
+
+@pytest.mark.parametrize("d", [4.0, 12.0, 35.0])
+def test_wall_taller_than_the_fov_visible_count_is_the_analytic_count(d):
+    # A wall from -40° to +20° of elevation at t2, points every 0.25° (offset 0.125°, so none
+    # lies on the window's edges), seen from t1 1.5 m behind and 0.4 m to the side. Sensor t2's
+    # own scan of the wall covers only its window, so D_t2 is the wall there, and every point of
+    # the wall inside the window at t2 agrees with its pixel within ε (a pixel spans at most
+    # 0.53 % of d in range here): visible = the points with fov_down < elevation < fov_up.
+    el = -40.0 + 0.125 + 0.25 * np.arange(240)
+    wall_L2, el_deg = _wall(d, el)
+    n_in = int(((el > FD) & (el < FU)).sum())
+    assert n_in == 112  # -24.875° ... 2.875°: (2.875 + 24.875) / 0.25 + 1
+    inside = (el_deg > FD) & (el_deg < FU)
+    D = range_projection(wall_L2[inside], H, W, FU, FD, 0.5, 120.0)[0]
+    T = np.eye(4)  # L2 <- frame of the points (t1), a translation
+    T[:3, 3] = [1.5, 0.4, 0.0]
+    pts_t1 = (wall_L2 - T[:3, 3]).astype(np.float32)
+    counts = count_visible_columns(pts_t1, T, D, FU, FD, 1.0)
+    assert counts.sum() == n_in * 40
+    np.testing.assert_array_equal(counts[W // 2 - 20:W // 2 + 20], n_in)
+    np.testing.assert_array_equal(visible_mask(pts_t1, T, D, FU, FD, 1.0), inside)
+    # The clipping rule compares the points above and below the window with the border rows'
+    # returns; on a near wall those agree within ε, so it counts more than the sensor saw.
+    clipped = count_visible_columns(pts_t1, T, D, FU, FD, 1.0, True).sum()
+    assert clipped == ref.visible_columns(pts_t1, T, D, FU, FD, 1.0, True).sum()
+    if d <= 12.0:
+        assert clipped > n_in * 40
+    # Under either rule the range image of the whole wall (what a sensor with a wider window would
+    # return) keeps the window's returns alone, or clips the rest into the border rows.
+    D_all = range_projection(wall_L2, H, W, FU, FD, 0.5, 120.0)[0]
+    np.testing.assert_array_equal(D_all, D)
+
+
+def test_correspondences_hold_no_return_outside_the_vertical_fov():
+    # A street scan at t2 plus a sign board 8 m ahead at 3.5-5° of elevation, above fov_up (as a
+    # LiDAR with a taller window would return it). The camera's crop reaches above the LiDAR's
+    # window, so with clipped rows these returns take over row 0 and become correspondences on a
+    # row that is not their elevation. Under the sensor rule D_t2 holds none of them, and every
+    # correspondence's return lies in the row of its own elevation.
+    calib = ref.kitti_like_calib()
+    boxes = ref.street_scene(1)
+    T_W_L1, T_W_L2 = ref.lidar_pose(), ref.lidar_pose(2.0, 0.3)
+    s1 = ref.raycast_scan(T_W_L1, boxes, azimuths=1000, seed=1)
+    s2 = ref.raycast_scan(T_W_L2, boxes, azimuths=1000, seed=2)
+    el = np.radians(np.arange(3.5, 5.01, 0.25))
+    az = np.radians(np.arange(-15.0, 15.0, 0.2))
+    A, E = np.meshgrid(az, el)
+    sign = (np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+            * (8.0 / np.cos(A)).reshape(-1, 1))
+    s2 = np.concatenate([sign, s2[:, :3]]).astype(np.float32)
+    box = crop_box(376, 1241, 120, 600)
+    Kn = adjust_intrinsics(calib.K, box, 120, 600)
+    _, _, depth1 = camera_fov_points(s1[:, :3].copy(), calib.T_C2_L, Kn, 120, 600, 0.5, 120.0, H, FU, FD)
+    T_C1_L2 = calib.T_C2_L @ np.linalg.inv(T_W_L1) @ T_W_L2
+    found = {}
+    for clip in (False, True):
+        D2, X2, _ = range_projection(s2, H, W, FU, FD, 0.5, 120.0, clip)
+        uv, rc = correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2)
+        euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2)
+        np.testing.assert_array_equal(rc, erc)
+        true_row = ref.spherical(X2[rc[:, 0], rc[:, 1]], H, W, FU, FD)[0]
+        found[clip] = int((true_row != rc[:, 0]).sum())
+        assert len(rc) > 500
+    assert found[False] == 0 and found[True] > 50
 
 
 def test_transform_points_matches_numpy():
@@ -211,17 +312,22 @@ def test_fov_mask_bounds_are_half_open():
     assert fov_mask(uv, z, 120, 600).tolist() == [True, False, True, False, True, False, True, False]
 
 
-def test_camera_fov_points_match_reference():
+@pytest.mark.parametrize("window", [False, True])
+def test_camera_fov_points_match_reference(window):
     calib = ref.kitti_like_calib()
     pts = random_cloud(80000, 4)
     box = crop_box(376, 1241, 120, 600)
     Kn = adjust_intrinsics(calib.K, box, 120, 600)
-    got = camera_fov_points(pts, calib.T_C2_L, Kn, 120, 600, 0.5, 120.0)
-    exp = ref.camera_points(pts, calib.T_C2_C0 @ calib.T_C0_L, Kn, 120, 600, 0.5, 120.0)
+    fov = (H, FU, FD) if window else None
+    got = camera_fov_points(pts, calib.T_C2_L, Kn, 120, 600, 0.5, 120.0, *((H, FU, FD) if window else ()))
+    exp = ref.camera_points(pts, calib.T_C2_C0 @ calib.T_C0_L, Kn, 120, 600, 0.5, 120.0, fov)
     np.testing.assert_array_equal(got[1], exp[1])
     np.testing.assert_allclose(got[0], exp[0], rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(got[2], exp[2])
     assert len(got[0]) > 1000
+    # The camera's crop reaches ~5° above the LiDAR's horizon: the window test removes points.
+    everything = camera_fov_points(pts, calib.T_C2_L, Kn, 120, 600, 0.5, 120.0)[1]
+    assert (len(got[1]) < len(everything)) == window
 
 
 def test_depth_test_closed_form():

@@ -39,6 +39,12 @@ def _flat(d: dict, prefix: str = "") -> list[tuple[str, object]]:
     return out
 
 
+FOV_RULE_TEXT = {
+    "sensor": "points outside the LiDAR's vertical field of view are not visible",
+    "clip": "points outside the LiDAR's vertical field of view are clipped into the border rows, as in the paper",
+}
+
+
 def _progress_of_unfinished(store: Path) -> None:
     """For a half-written store, say how far each sequence got (from its done-masks)."""
     import numpy as np
@@ -94,6 +100,9 @@ def info(
         raise typer.Exit(1)
     console.print(f"[bold]{store}[/bold]  format {s.attrs.get('format')} v{s.attrs.get('format_version')}, "
                   f"toolkit {s.attrs.get('toolkit_version')}, complete, {_fmt(_du(store))} on disk")
+    rules = sorted({seq.fov_rule for seq in s})
+    console.print(f"field-of-view rule: {', '.join(rules)} ({FOV_RULE_TEXT.get(rules[0], '?') if len(rules) == 1 else 'differs by sequence'})",
+                  highlight=False)
     t = Table(title="sequences")
     for col in ("sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"):
         t.add_column(col, justify="right")

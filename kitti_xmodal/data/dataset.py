@@ -31,9 +31,8 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..errors import StoreError
+from ..store.schema import FORMAT_VERSION  # noqa: F401  (re-exported: the version the Dataset reads)
 from . import labels_from_store as L
-
-FORMAT_VERSION = 1
 #: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
 _SPLICE_STREAM = 1
 

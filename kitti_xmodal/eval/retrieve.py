@@ -461,10 +461,12 @@ class RotatedScans:
     the store's ``range`` array. Unlike a column roll this also covers yaws between column
     multiples, where the projection re-bins points, as it would for a real rotated scan. It needs
     the KITTI-layout folder the store was prepared from; the projection settings come from the
-    store (``PrepConfig.range``), so an unrotated scan reproduces the stored range image.
+    store (``PrepConfig.range``, and ``pair.fov_rule`` for returns outside the vertical field of
+    view), so an unrotated scan reproduces the stored range image. A yaw leaves elevations alone,
+    so the same returns stay inside (or outside) the field of view.
     """
 
-    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg):
+    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg, fov_rule: str = "sensor"):
         from ..errors import InputError
 
         self.dir = Path(root) / "sequences" / str(seq) / "velodyne"
@@ -474,6 +476,9 @@ class RotatedScans:
         self.frame_ids = np.asarray(frame_ids)
         self.yaws = np.asarray(yaws, dtype=np.float64)
         self.cfg = range_cfg
+        if fov_rule not in ("sensor", "clip"):
+            raise ValueError(f"fov_rule must be 'sensor' or 'clip', got {fov_rule!r}")
+        self.fov_clip = fov_rule == "clip"
         self.shape = (len(self.frame_ids), int(range_cfg.height), int(range_cfg.width))
 
     def __len__(self):
@@ -487,7 +492,8 @@ class RotatedScans:
         c, s = np.cos(self.yaws[i]), np.sin(self.yaws[i])
         xyz = pts[:, :3].astype(np.float64) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
         c_ = self.cfg
-        rng, _, _ = range_projection(xyz, c_.height, c_.width, c_.fov_up_deg, c_.fov_down_deg, c_.min_range, c_.max_range)
+        rng, _, _ = range_projection(xyz, c_.height, c_.width, c_.fov_up_deg, c_.fov_down_deg, c_.min_range, c_.max_range,
+                                    self.fov_clip)
         return rng
 
     def __getitem__(self, i):

@@ -354,7 +354,8 @@ def evaluate(
                     shifts, yaw_src, method = random_yaw_shifts(len(rows), width, seed), ranges, "column roll"
                 else:
                     shifts, method = None, "re-projection"
-                    yaw_src = RotatedScans(root, s, fid, random_yaw_angles(len(rows), seed), ss.config.range)
+                    yaw_src = RotatedScans(root, s, fid, random_yaw_angles(len(rows), seed), ss.config.range,
+                                           ss.config.pair.fov_rule)
                 y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": seed,
                                                "method": method, "root": None if root is None else str(root)},
                                        lambda: encode_clouds(lm.model, yaw_src, vw, vs, batch, dev, shifts=shifts,

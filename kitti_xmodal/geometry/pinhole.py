@@ -17,6 +17,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from .spherical import spherical_row
+
 
 def crop_box(raw_height: int, raw_width: int, net_height: int, net_width: int,
              anchor: str = "bottom") -> tuple[int, int, int, int]:
@@ -106,13 +108,19 @@ def fov_mask(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarr
 
 @njit(cache=True)
 def camera_fov_points(xyz_lidar: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, height: int, width: int,
-                      min_range: float, max_range: float):
+                      min_range: float, max_range: float, range_height: int = 0, fov_up_deg: float = 3.0,
+                      fov_down_deg: float = -25.0):
     """The camera FOV filter F_p (paper Eq. 6) and the camera's z-buffer, in one pass.
 
     xyz_lidar: (N, 3) LiDAR-frame points, metres; T_C_L: (4, 4) LiDAR -> camera;
     K: (3, 3) intrinsics of the image of size (height, width) the filter is for (the network image).
     Points whose LiDAR range lies outside [min_range, max_range] are dropped, as they are from
     the range image (the vehicle body and ghosts would otherwise count as unseen points).
+    With range_height > 0, points outside the vertical field of view of that range image
+    (rows outside [0, range_height) for fov_up_deg/fov_down_deg, the row `range_projection`
+    gives) are dropped too, for the same reason: the range image drops them under the store's
+    field-of-view rule. range_height = 0 keeps them (the clipping rule, where the range image
+    keeps them in its border rows).
     Returns
       cam_points (M, 3) float32, camera frame, in scan order;
       index (M,) int32, their rows in ``xyz_lidar``;
@@ -122,6 +130,8 @@ def camera_fov_points(xyz_lidar: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, h
     keep = np.empty(n, np.int32)
     pts = np.empty((n, 3), np.float32)
     depth = np.zeros((height, width), np.float32)
+    fu = math.radians(fov_up_deg)
+    fd = math.radians(fov_down_deg)
     m = 0
     for i in range(n):
         x = float(xyz_lidar[i, 0])
@@ -139,6 +149,10 @@ def camera_fov_points(xyz_lidar: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, h
         v = K[1, 1] * Y / Z + K[1, 2]
         if not in_image(u, v, height, width):
             continue
+        if range_height > 0:
+            row = spherical_row(x, y, z, r, range_height, fu, fd)
+            if row < 0 or row >= range_height:
+                continue
         keep[m] = i
         pts[m, 0] = X
         pts[m, 1] = Y

@@ -6,11 +6,21 @@ Convention (SemanticKITTI), for a point p = (x, y, z) in the LiDAR frame:
     yaw   = -atan2(y, x)                       radians, (-π, π]
     pitch = asin(z / r)                        radians
     col   = floor(0.5 (yaw / π + 1) W)         clipped to [0, W-1]
-    row   = floor((1 - (pitch - fov_down) / fov) H)   clipped to [0, H-1], fov = fov_up - fov_down
+    row   = floor((1 - (pitch - fov_down) / fov) H)   fov = fov_up - fov_down
 
 so column W/2 looks along LiDAR +x, columns grow clockwise seen from above (towards -y), and a
 yaw rotation of the scan by k·360°/W shifts the columns circularly by k. Row 0 is the top
 (fov_up). Where several points fall into one pixel the nearest wins (ties: the lower point index).
+
+Rows outside [0, H) lie above fov_up or below fov_down: outside the sensor's vertical field of
+view. Every kernel says what it does with them through ``fov_clip``:
+
+- ``fov_clip=False`` (the store's default rule, data_spec.md §3.2): such a point has no pixel
+  (row = col = -1, as for a point at r = 0), so it is neither in a range image nor visible;
+- ``fov_clip=True`` (SemanticKITTI's projection, the paper read literally): the row is clipped
+  into row 0 or H-1.
+
+Columns always wrap: every azimuth is inside the 360° image.
 
 Speed: atan2 and asin dominate the cost of a projection (about 40 ns a point together), and
 the visibility test runs this projection on the ~15k camera points of a frame for each of ~400k
@@ -81,20 +91,33 @@ def _exact_row(z: float, r: float, height: int, fov_up: float, fov_down: float) 
 
 
 @njit(cache=True, inline="always")
+def spherical_row(x: float, y: float, z: float, r: float, height: int, fov_up: float, fov_down: float) -> int:
+    """Unclipped row of one LiDAR-frame point with range r > 0 (fov in radians): in [0, height)
+    exactly when the point lies inside the vertical field of view. Same value as `project_block`."""
+    rv = height - (atan2_fast(z, math.sqrt(x * x + y * y)) - fov_down) * (height / (fov_up - fov_down))
+    if _near_integer(rv):
+        rv = _exact_row(z, r, height, fov_up, fov_down)
+    # Clamped to [-1, height] before the cast, so that a ray straight up or down stays an int.
+    return int(min(max(math.floor(rv), -1.0), float(height)))
+
+
+@njit(cache=True, inline="always")
 def spherical_pixel(x: float, y: float, z: float, r: float, height: int, width: int,
-                    fov_up: float, fov_down: float):
+                    fov_up: float, fov_down: float, fov_clip: bool):
     """(row, col) of one LiDAR-frame point with range r > 0; fov_up/fov_down in radians.
 
-    Returns int64 (row, col), clipped to the image. The batched `project_block` is faster.
+    Returns int64 (row, col); outside the vertical field of view clipped into the border row
+    (``fov_clip``) or (-1, -1) (module docstring). The batched `project_block` is faster.
     """
     cv = 0.5 * width - atan2_fast(y, x) * (width / (2.0 * math.pi))
     if _near_integer(cv):
         cv = _exact_col(x, y, width)
-    rv = height - (atan2_fast(z, math.sqrt(x * x + y * y)) - fov_down) * (height / (fov_up - fov_down))
-    if _near_integer(rv):
-        rv = _exact_row(z, r, height, fov_up, fov_down)
     col = min(max(int(math.floor(cv)), 0), width - 1)
-    row = min(max(int(math.floor(rv)), 0), height - 1)
+    row = spherical_row(x, y, z, r, height, fov_up, fov_down)
+    if fov_clip:
+        row = min(max(row, 0), height - 1)
+    elif row < 0 or row >= height:
+        return -1, -1
     return row, col
 
 
@@ -103,12 +126,16 @@ BLOCK = 512
 
 
 @njit(cache=True, error_model="numpy")
-def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact):
+def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, fov_clip, rows, cols, r, exact):
     # A loop of its own, over plain 1-D arrays and without branches, so LLVM vectorises it
     # (AVX2: 4 points at a time). Points within the guard band of a pixel boundary are flagged
     # and redone exactly by `project_block`.
     cs = width / (2.0 * math.pi)
     rs = height / (fov_up - fov_down)
+    # Without clipping, rows above/below the window land on -1 / height, and height becomes -1
+    # below: the same cast and two selects, so the loop still vectorises.
+    lo = 0.0 if fov_clip else -1.0
+    hi = height - 1.0 if fov_clip else float(height)
     for k in range(n):
         x = X[k]
         y = Y[k]
@@ -123,26 +150,32 @@ def _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, ex
         ev = v - fv
         exact[k] = (ec < _GUARD_PX) | (ec > 1.0 - _GUARD_PX) | (ev < _GUARD_PX) | (ev > 1.0 - _GUARD_PX)
         cols[k] = int(min(max(fc, 0.0), width - 1.0))
-        rows[k] = int(min(max(fv, 0.0), height - 1.0))
+        row = int(min(max(fv, lo), hi))
+        rows[k] = -1 if row == height else row
 
 
 @njit(cache=True)
-def project_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact):
+def project_block(X, Y, Z, n, height, width, fov_up, fov_down, fov_clip, rows, cols, r, exact):
     """Pixels of the first n points of the float64 blocks X, Y, Z (LiDAR frame, metres).
 
-    fov_up/fov_down in radians. Writes rows/cols (int64, clipped; -1 where r is 0 or not
-    finite) and r (range, metres); ``exact`` (bool) is a scratch block of the same size.
+    fov_up/fov_down in radians. Writes rows/cols (int64; -1 where r is 0 or not finite, and,
+    unless ``fov_clip``, where the point lies outside the vertical field of view; with
+    ``fov_clip`` such rows are clipped into the image) and r (range, metres); ``exact`` (bool)
+    is a scratch block of the same size. One projection answers both "which pixel" and "inside
+    the field of view", so the visibility test pays nothing for the second question.
     """
-    _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, rows, cols, r, exact)
+    _approx_block(X, Y, Z, n, height, width, fov_up, fov_down, fov_clip, rows, cols, r, exact)
     for k in range(n):
         # NaN/inf coordinates would give an undefined pixel index: mark them as no pixel.
         if not (r[k] > 0.0 and r[k] < np.inf):
             rows[k] = -1
             cols[k] = -1
         elif exact[k]:
-            row, col = spherical_pixel(X[k], Y[k], Z[k], r[k], height, width, fov_up, fov_down)
+            row, col = spherical_pixel(X[k], Y[k], Z[k], r[k], height, width, fov_up, fov_down, fov_clip)
             rows[k] = row
             cols[k] = col
+        elif rows[k] < 0:
+            cols[k] = -1
 
 
 @njit(cache=True, error_model="numpy")
@@ -174,12 +207,14 @@ def block_buffers():
 
 
 @njit(cache=True)
-def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float):
+def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float,
+                      fov_clip: bool = False):
     """Pixel of every point.
 
     xyz: (N, 3) float32/float64, LiDAR frame, metres.
     Returns rows (N,) int32, cols (N,) int32, r (N,) float64 metres; points with r = 0 (or
-    not finite) get row = col = -1.
+    not finite) get row = col = -1, and so do points outside the vertical field of view unless
+    ``fov_clip`` (then clipped into the border row, SemanticKITTI's projection).
     """
     n = xyz.shape[0]
     rows = np.empty(n, np.int32)
@@ -193,7 +228,7 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
         load_block(flat, eye, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, exact)
+        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rowb, colb, rb, exact)
         for k in range(m):
             rows[s0 + k] = rowb[k]
             cols[s0 + k] = colb[k]
@@ -203,11 +238,13 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
 
 @njit(cache=True)
 def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float,
-                     min_range: float, max_range: float):
+                     min_range: float, max_range: float, fov_clip: bool = False):
     """Range image of a scan, nearest return per pixel.
 
     xyz: (N, 3) float32/float64, LiDAR frame, metres. Points with r outside
-    [min_range, max_range] are dropped.
+    [min_range, max_range] are dropped, and so are points outside the vertical field of view
+    unless ``fov_clip`` keeps them in the border rows (SemanticKITTI); data_spec.md §3.2 says why
+    the store drops them.
     Returns
       range (H, W) float32 metres, 0 = no return;
       range_xyz (H, W, 3) float32, the LiDAR-frame point behind each pixel (0 where none);
@@ -225,12 +262,12 @@ def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
         load_block(flat, eye, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rowb, colb, rb, exact)
+        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rowb, colb, rb, exact)
         for k in range(m):
             r = rb[k]
-            if not (r >= min_range and r <= max_range) or r == 0.0:
-                continue
             row = rowb[k]
+            if not (r >= min_range and r <= max_range) or r == 0.0 or row < 0:
+                continue
             col = colb[k]
             if r < best[row, col]:
                 best[row, col] = r

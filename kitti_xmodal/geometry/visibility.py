@@ -4,6 +4,12 @@ A point of P'_t1 (camera-2 frame at t1), moved into the LiDAR frame at t2, is vi
 pixel in the range image D_t2 holds a return (D > 0) and |D - r| < ε, r its range at t2.
 Counting points (not pixels of a second range image D'_t2) is what lets S reach 1 for a
 cloud taken where the image was taken.
+
+Its pixel must exist: a point whose elevation at t2 lies above fov_up or below fov_down was
+never looked at by the sensor at t2 and is not visible (``fov_clip=False``, the store's rule).
+Clipping it into the border row instead (``fov_clip=True``, the paper's projection read
+literally) compares it with a return at another elevation; on a wall nearer than ~70 m the two
+ranges still agree within ε, so S was inflated exactly next to buildings.
 """
 from __future__ import annotations
 
@@ -16,7 +22,7 @@ from .spherical import BLOCK, block_buffers, load_block, project_block
 
 
 @njit(cache=True)
-def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, out_cols):
+def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, fov_clip, out_cols):
     """out_cols[i] = range column of point i if visible, else -1."""
     height = range_t2.shape[0]
     width = range_t2.shape[1]
@@ -28,7 +34,7 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
         load_block(flat, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, rows, cols, rb, exact)
+        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rows, cols, rb, exact)
         for k in range(m):
             col = -1
             if rows[k] >= 0:
@@ -40,24 +46,25 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
 
 @njit(cache=True)
 def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
-                 fov_down_deg: float, epsilon: float) -> np.ndarray:
+                 fov_down_deg: float, epsilon: float, fov_clip: bool = False) -> np.ndarray:
     """(M,) bool: which points are visible in range_t2.
 
     points: (M, 3) float32 (e.g. P'_t1 in the camera frame at t1); T: (4, 4) float64 from the
     points' frame to the LiDAR frame at t2 (T_L2_C1); range_t2: (H, W) float32 metres, 0 = none;
-    epsilon: metres.
+    epsilon: metres; fov_clip: clip rows outside the vertical field of view into the image
+    instead of calling those points not visible (module docstring).
     """
     cols = np.empty(points.shape[0], np.int64)
-    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, cols)
+    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, fov_clip, cols)
     return cols >= 0
 
 
 @njit(cache=True)
 def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
-                          fov_down_deg: float, epsilon: float) -> np.ndarray:
+                          fov_down_deg: float, epsilon: float, fov_clip: bool = False) -> np.ndarray:
     """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
     cols = np.empty(points.shape[0], np.int64)
-    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, cols)
+    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, fov_clip, cols)
     counts = np.zeros(range_t2.shape[1], np.int32)
     for c in cols:
         if c >= 0:

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import PrepConfig
+from ..config import FOV_RULES, PrepConfig
 from ..geometry.pinhole import adjust_intrinsics, camera_fov_points, crop_and_resize, crop_box
 from ..geometry.spherical import range_projection
 from ..readers.calib import Calibration
@@ -36,6 +36,14 @@ class FrameData:
     camera_points: int
 
 
+def fov_clip(cfg: PrepConfig) -> bool:
+    """The kernels' ``fov_clip`` flag for ``cfg.pair.fov_rule`` (see `kitti_xmodal.config.PairConfig`)."""
+    rule = cfg.pair.fov_rule
+    if rule not in FOV_RULES:
+        raise ValueError(f"pair.fov_rule must be one of {', '.join(FOV_RULES)}, got {rule!r}")
+    return rule == "clip"
+
+
 def _points_of(scan: np.ndarray) -> np.ndarray:
     scan = np.asarray(scan)
     if scan.ndim != 2 or scan.shape[1] < 3:
@@ -57,12 +65,16 @@ def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: 
         raise ValueError(f"image must be (H, W, 3) uint8, got shape {image.shape} dtype {image.dtype}")
     xyz = _points_of(scan)
     rc, ic = cfg.range, cfg.image
+    clip = fov_clip(cfg)
     rng, rng_xyz, _ = range_projection(xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                       rc.min_range, rc.max_range)
+                                       rc.min_range, rc.max_range, clip)
     box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
     net = crop_and_resize(image, box, ic.height, ic.width) if network_image else None
     K_net = adjust_intrinsics(calib.K, box, ic.height, ic.width)
+    # Under the sensor rule P'_t holds only what the range image can hold, so that a cloud paired
+    # with its own image can reach S = 1 (data_spec.md §3.2).
     cam_points, _, cam_depth = camera_fov_points(xyz, np.ascontiguousarray(calib.T_C2_L), K_net, ic.height,
-                                                 ic.width, rc.min_range, rc.max_range)
+                                                 ic.width, rc.min_range, rc.max_range, 0 if clip else rc.height,
+                                                 rc.fov_up_deg, rc.fov_down_deg)
     return FrameData(range=rng, range_xyz=rng_xyz, image=net, K_net=K_net, crop_box=box, cam_points=cam_points,
                      cam_depth=cam_depth, camera_points=int(cam_points.shape[0]))

@@ -11,7 +11,7 @@ from ..geometry.correspondences import sample_correspondences, seed_state
 from ..geometry.transforms import pair_transforms
 from ..geometry.visibility import count_visible_columns
 from ..readers.calib import Calibration
-from .frame import FrameData
+from .frame import FrameData, fov_clip
 
 
 @dataclass
@@ -53,7 +53,8 @@ def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: 
     """
     rc, pc = cfg.range, cfg.pair
     T_L2_C1, T_C1_L2 = pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _T_L_C2(calib))
-    vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon)
+    vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon,
+                                fov_clip(cfg))
     if not with_correspondences:
         return PairLabels(visible_columns=vis)
     uv, rcs = sample_correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,

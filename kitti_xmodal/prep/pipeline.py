@@ -32,7 +32,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .. import __version__ as TOOLKIT_VERSION
-from ..config import PrepConfig
+from ..config import FOV_RULES, PrepConfig
 from ..errors import InputError, StoreError, XmodalError
 from ..readers import KittiOdometrySequence
 from ..store import schema, writer
@@ -97,6 +97,8 @@ def check_config(cfg: PrepConfig) -> None:
         problems.append("pair.corr_cap must be at least 1")
     if cfg.pair.corr_distance > cfg.pair.max_distance:
         problems.append("pair.corr_distance must not exceed pair.max_distance (correspondences are for mined pairs)")
+    if cfg.pair.fov_rule not in FOV_RULES:
+        problems.append(f"pair.fov_rule={cfg.pair.fov_rule!r} must be one of {', '.join(map(repr, FOV_RULES))}")
     if problems:
         raise ValueError("invalid settings: " + "; ".join(problems))
 

@@ -43,6 +43,11 @@ class SequenceStore:
         return PrepConfig.from_dict(self.attrs["config"])
 
     @property
+    def fov_rule(self) -> str:
+        """``pair.fov_rule`` the sequence was made with (data_spec.md §3.2)."""
+        return str(self.attrs["config"]["pair"]["fov_rule"])
+
+    @property
     def K_net(self) -> np.ndarray:
         return np.asarray(self.attrs["K_net"], dtype=np.float64)
 

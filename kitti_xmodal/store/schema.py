@@ -1,4 +1,4 @@
-"""Names, dtypes, shapes and chunking of the label store, format version 1.
+"""Names, dtypes, shapes and chunking of the label store, format version 2.
 
 This module is the single source of truth for the layout; ``data_spec.md`` documents the same
 table for people, and ``xmodal-info --check`` verifies stores against it.
@@ -24,7 +24,12 @@ import zarr.codecs
 from ..config import PrepConfig
 
 FORMAT = "kitti-xmodal"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: What changed at each version, for the message that refuses an older store.
+OLDER_VERSIONS = {
+    1: "made with the old clipped-row rule, which counted points outside the LiDAR's vertical field of "
+       "view as visible (data_spec.md §3.3)",
+}
 SEQUENCES_GROUP = "kitti"  # sequences live at STORE/kitti/<seq>
 
 #: Root attribute written last, by the driver only, once every block of every sequence is done.

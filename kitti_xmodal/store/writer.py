@@ -57,6 +57,12 @@ def check_format(path: Path, attrs: dict[str, Any]) -> None:
     if attrs.get("format") != schema.FORMAT:
         raise StoreError(f"{path}: not a {schema.FORMAT} label store (root attribute 'format' is {attrs.get('format')!r})")
     version = attrs.get("format_version")
+    if version in schema.OLDER_VERSIONS:
+        raise StoreError(
+            f"{path}: store has format version {version}, {schema.OLDER_VERSIONS[version]}; this toolkit "
+            f"({TOOLKIT_VERSION}) reads and writes version {schema.FORMAT_VERSION}: rebuild it by rerunning the "
+            f"xmodal-prep command that made it with --overwrite"
+        )
     if version != schema.FORMAT_VERSION:
         raise StoreError(
             f"{path}: store has format version {version!r}, this toolkit ({TOOLKIT_VERSION}) reads and writes "
