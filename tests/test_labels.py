@@ -57,7 +57,7 @@ def test_compute_frame_matches_reference(calib, street):
     Kn = ref.net_intrinsics(calib.P2[:, :3], box, ic.height, ic.width)
     np.testing.assert_allclose(f.K_net, Kn)
     cam, _, depth = ref.camera_points(scan, calib.T_C2_C0 @ calib.T_C0_L, Kn, ic.height, ic.width, rc.min_range,
-                                      rc.max_range)
+                                      rc.max_range, (rc.height, rc.fov_up_deg, rc.fov_down_deg))
     np.testing.assert_allclose(f.cam_points, cam, atol=1e-5)
     np.testing.assert_array_equal(f.cam_depth, depth)
     assert f.camera_points == len(cam) > 5000
@@ -91,12 +91,14 @@ def test_compute_frame_of_an_empty_scan_is_empty(calib):
     assert not S_of(p, f).any()
 
 
-@pytest.mark.parametrize("dx,dy,yaw", [(0.0, 0.0, 0.0), (2.0, 0.5, 0.1), (-8.0, 1.0, -0.3), (15.0, 0.0, math.pi)])
-def test_pair_labels_match_the_per_pair_reference(calib, street, dx, dy, yaw):
+@pytest.mark.parametrize("dx,dy,yaw,rule", [(0.0, 0.0, 0.0, "sensor"), (2.0, 0.5, 0.1, "sensor"), (-8.0, 1.0, -0.3, "sensor"),
+                                            (15.0, 0.0, math.pi, "sensor"), (2.0, 0.5, 0.1, "clip"),
+                                            (-8.0, 1.0, -0.3, "clip")])
+def test_pair_labels_match_the_per_pair_reference(calib, street, dx, dy, yaw, rule):
     T1, T2 = ref.lidar_pose(), ref.lidar_pose(dx, dy, yaw)
-    s1, f1 = frame_at(calib, street, T1, 1)
-    s2, f2 = frame_at(calib, street, T2, 2)
-    cfg = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=700))
+    cfg = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=700, fov_rule=rule))
+    s1, f1 = frame_at(calib, street, T1, 1, cfg)
+    s2, f2 = frame_at(calib, street, T2, 2, cfg)
     P1, P2 = camera_pose(calib, T1), camera_pose(calib, T2)
     got = pair_labels(f1, f2, P1, P2, calib, cfg, True, seed=11)
     exp = ref.pair_labels_from_scans(s1, s2, IMG_SHAPE, P1, P2, calib, cfg, True, seed=11)
@@ -110,6 +112,38 @@ def test_pair_labels_match_the_per_pair_reference(calib, street, dx, dy, yaw):
     assert len(got.corr_range_rc) <= 700
     if (dx, dy) == (2.0, 0.5):
         assert len(got.corr_range_rc) == 700  # the cap (and so the seeded draw) is exercised
+
+
+def test_clip_rule_adds_exactly_the_points_outside_the_fov_that_meet_a_border_row(calib, street):
+    # Scans from HDL-64E beams lie inside the window, so both rules give the same range images
+    # and P'_t; they differ only in the points of P'_t1 outside the window at t2. Moving 8 m
+    # closer to the buildings lifts their upper points above fov_up: the sensor rule drops
+    # exactly those that the clipping rule (the former labels) counted against row 0 or H-1.
+    clip_cfg = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, fov_rule="clip"))
+    T1, T2 = ref.lidar_pose(), ref.lidar_pose(8.0, 1.0, -0.3)
+    s1, f1 = frame_at(calib, street, T1, 1)
+    s2, f2 = frame_at(calib, street, T2, 2)
+    _, g1 = frame_at(calib, street, T1, 1, clip_cfg)
+    _, g2 = frame_at(calib, street, T2, 2, clip_cfg)
+    np.testing.assert_array_equal(f2.range, g2.range)
+    np.testing.assert_array_equal(f1.cam_points, g1.cam_points)
+    P1, P2 = camera_pose(calib, T1), camera_pose(calib, T2)
+    sensor = pair_labels(f1, f2, P1, P2, calib, CFG).visible_columns
+    clipped = pair_labels(g1, g2, P1, P2, calib, clip_cfg).visible_columns
+    rc = CFG.range
+    T_L2_C1 = ref.inv(P2 @ calib.T_C2_L) @ P1
+    moved = ref.apply(T_L2_C1, f1.cam_points)
+    outside = ref.spherical(moved, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg)[0] < 0
+    extra = ref.visible_columns(f1.cam_points[outside], T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg,
+                                CFG.pair.epsilon, clip=True)
+    np.testing.assert_array_equal(clipped - sensor, extra)
+    assert extra.sum() > 0.02 * sensor.sum()  # the inflation the clipping rule caused near buildings
+
+
+def test_fov_rule_must_be_known(calib):
+    bad = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, fov_rule="wide"))
+    with pytest.raises(ValueError, match="fov_rule"):
+        compute_frame(np.zeros((10, 4), np.float32), blank_image(), calib, bad)
 
 
 def test_correspondence_cap_is_seeded_and_keeps_range_pixel_order(calib, street):

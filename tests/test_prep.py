@@ -252,20 +252,43 @@ def test_overwrite_never_deletes_a_foreign_directory(small_root, tmp_path):
 
 
 def test_store_of_another_format_version_is_refused(serial_store, small_root, tmp_path):
-    out = tmp_path / "v2.zarr"
+    out = tmp_path / "v3.zarr"
     shutil.copytree(serial_store, out)
     meta = json.loads((out / "zarr.json").read_text())
-    meta["attributes"]["format_version"] = 2
+    meta["attributes"]["format_version"] = 3
     (out / "zarr.json").write_text(json.dumps(meta))
-    with pytest.raises(StoreError, match="format version 2"):
+    with pytest.raises(StoreError, match="format version 3"):
         prepare(small_root, ["00"], out, config=CFG, progress=False)
-    with pytest.raises(StoreError, match="format version 2"):
+    with pytest.raises(StoreError, match="format version 3"):
         open_store(out)
+
+
+@pytest.mark.parametrize("complete", [False, True])
+def test_version_1_store_is_not_resumed_and_overwrite_rebuilds_it(serial_store, small_root, tmp_path, complete):
+    # A store of the clipped-row rule, finished or interrupted: the new code must neither resume
+    # it (its blocks would mix two rules) nor call it complete; --overwrite rebuilds it.
+    out = tmp_path / "v1.zarr"
+    shutil.copytree(serial_store, out)
+    meta = json.loads((out / "zarr.json").read_text())
+    meta["attributes"].update(format_version=1, complete=complete)
+    meta["attributes"]["signature"]["format_version"] = 1
+    del meta["attributes"]["signature"]["config"]["pair"]["fov_rule"]
+    (out / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match="format version 1, made with the old clipped-row rule.*--overwrite"):
+        prepare(small_root, ["00"], out, config=CFG, progress=False)
+    assert json.loads((out / "zarr.json").read_text())["attributes"]["format_version"] == 1  # left alone
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, overwrite=True, stats=stats)
+    assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 2
+    assert_same_store(serial_store, out)
 
 
 def test_bad_settings_are_refused_before_any_work(small_root, tmp_path):
     with pytest.raises(ValueError, match="view.stride"):
         prepare(small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["view.stride=7"]), progress=False)
+    with pytest.raises(ValueError, match="pair.fov_rule='wide' must be one of 'sensor', 'clip'"):
+        prepare(small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["pair.fov_rule=wide"]),
+                progress=False)
     assert not (tmp_path / "x.zarr").exists()
 
 

@@ -49,9 +49,9 @@ def _set_root_attr(path: Path, key: str, value) -> None:
 def test_reader_api(store, root):
     s = open_store(store)
     assert s.sequences == ["00"] and len(s) == 1
-    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 1
+    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 2
     q = s["00"]
-    assert q.config == CFG
+    assert q.config == CFG and q.fov_rule == "sensor" == q.attrs["config"]["pair"]["fov_rule"]
     calib = load_odometry_calib(root / "sequences" / "00" / "calib.txt")
     np.testing.assert_allclose(q.T_L_C2, calib.T_L_C2)
     np.testing.assert_allclose(q.K_raw, calib.K)
@@ -120,9 +120,44 @@ def test_flag_without_consolidated_metadata_is_incomplete(store, tmp_path):
 def test_other_format_version(store, tmp_path):
     out = _copy(store, tmp_path)
     _set_root_attr(out, "format_version", 99)
-    with pytest.raises(StoreError, match="format version 99.*version 1"):
+    with pytest.raises(StoreError, match="format version 99.*version 2"):
         open_store(out)
     assert any("format version 99" in p for p in check_store(out))
+
+
+def _as_version_1(out: Path) -> None:
+    """Make a copy look like a store of format version 1 (made before the field-of-view rule)."""
+    _set_root_attr(out, "format_version", 1)
+    meta_path = out / "kitti" / "00" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["attributes"]["format_version"] = 1
+    del meta["attributes"]["config"]["pair"]["fov_rule"]
+    meta_path.write_text(json.dumps(meta))
+
+
+def test_version_1_store_is_refused_naming_the_old_rule_and_the_rebuild(store, tmp_path):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import info as info_cli
+    from kitti_xmodal.data import XModalDataset
+
+    out = _copy(store, tmp_path)
+    _as_version_1(out)
+    for read in (open_store, XModalDataset):
+        with pytest.raises(StoreError, match=r"format version 1, made with the old clipped-row rule.*--overwrite"):
+            read(out)
+    assert any("clipped-row rule" in p for p in check_store(out))
+    res = CliRunner().invoke(info_cli.app, [str(out)])
+    assert res.exit_code == 1 and "clipped-row rule" in res.output and "xmodal-prep" in res.output
+
+
+def test_info_names_the_fov_rule(store):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import info as info_cli
+
+    res = CliRunner().invoke(info_cli.app, [str(store)])
+    assert res.exit_code == 0 and "field-of-view rule: sensor (points outside" in res.output
 
 
 def test_check_finds_tampering(store, tmp_path):
@@ -167,7 +202,7 @@ def test_export_h5_equals_store(store, tmp_path):
     out = export_h5(store, tmp_path / "s.h5")
     q = open_store(store)["00"]
     with h5py.File(out, "r") as f:
-        assert json.loads(f.attrs["json"])["format_version"] == 1
+        assert json.loads(f.attrs["json"])["format_version"] == 2
         for name in schema.ARRAY_NAMES:
             np.testing.assert_array_equal(f[f"kitti/00/{name}"][...], q[name][:])
         assert json.loads(f["kitti/00"].attrs["json"])["counts"] == q.attrs["counts"]
