@@ -79,17 +79,21 @@ def test_search_rejects_mismatched_dimensions():
 
 # ----------------------------------------------------------------------------- random yaw
 
-def _project(xyz, h, w, fov_up=3.0, fov_down=-25.0):
-    """Hand-written SemanticKITTI projection (paper-notes point 2), nearest return wins."""
+def _project(xyz, h, w, fov_up=3.0, fov_down=-25.0, clip=False):
+    """Hand-written SemanticKITTI projection (paper-notes point 2), nearest return wins; returns
+    outside the vertical field of view dropped (the store's rule) or clipped into the border rows."""
     r = np.linalg.norm(xyz, axis=1)
     yaw = -np.arctan2(xyz[:, 1], xyz[:, 0])
     pitch = np.arcsin(xyz[:, 2] / r)
     fu, fd = np.radians(fov_up), np.radians(fov_down)
     col = np.clip(np.floor(0.5 * (yaw / np.pi + 1.0) * w), 0, w - 1).astype(int)
-    row = np.clip(np.floor((1.0 - (pitch - fd) / (fu - fd)) * h), 0, h - 1).astype(int)
+    row = np.floor((1.0 - (pitch - fd) / (fu - fd)) * h).astype(int)
+    inside = (row >= 0) & (row < h)
+    row = np.clip(row, 0, h - 1)
     img = np.zeros((h, w))
     for i in np.argsort(-r):  # farthest first, so the nearest is written last and wins
-        img[row[i], col[i]] = r[i]
+        if clip or inside[i]:
+            img[row[i], col[i]] = r[i]
     return img
 
 
@@ -506,6 +510,36 @@ def test_reprojected_scans_at_column_yaws_equal_the_column_roll(tmp_path):
     np.testing.assert_allclose(both[0], _project(xyz.astype(np.float32).astype(np.float64), h, w), atol=1e-4)
     with pytest.raises(InputError, match="velodyne folder is missing"):
         RotatedScans(tmp_path, "01", np.array([0]), np.array([0.0]), cfg)
+
+
+@pytest.mark.parametrize("rule", ["sensor", "clip"])
+def test_reprojected_scans_follow_the_stores_fov_rule(tmp_path, rule):
+    # Near returns above fov_up and below fov_down (as a real HDL-64E gives within a few metres):
+    # the re-projection must drop or clip them as the store's range images did, at any yaw.
+    from kitti_xmodal.config import RangeConfig
+    from kitti_xmodal.eval.retrieve import RotatedScans
+
+    rng = np.random.default_rng(6)
+    h, w = 8, 900
+    xyz = _scan(rng, 3000, h, w)
+    az = rng.uniform(-np.pi, np.pi, 600)
+    el = np.radians(np.r_[rng.uniform(3.3, 8.0, 300), rng.uniform(-35.0, -25.3, 300)])
+    d = rng.uniform(0.6, 1.9, 600)  # nearer than every return of _scan (2 m and more)
+    extra = np.stack([d * np.cos(el) * np.cos(az), d * np.cos(el) * np.sin(az), d * np.sin(el)], 1)
+    xyz = np.concatenate([xyz, extra]).astype(np.float32).astype(np.float64)
+    velo = tmp_path / "sequences" / "00" / "velodyne"
+    velo.mkdir(parents=True)
+    np.hstack([xyz, np.zeros((len(xyz), 1))]).astype(np.float32).tofile(velo / "000004.bin")
+    cfg = RangeConfig(height=h, width=w, min_range=0.5, max_range=120.0)
+    k = 37
+    scans = RotatedScans(tmp_path, "00", np.array([4, 4]), np.array([0.0, -k * 2 * np.pi / w]), cfg, rule)
+    both = scans[0:2]
+    np.testing.assert_allclose(both[0], _project(xyz, h, w, clip=rule == "clip"), atol=1e-4)
+    np.testing.assert_allclose(both[1], np.roll(both[0], k, axis=1), atol=1e-4)
+    near = (both[0] > 0) & (both[0] < 2.0)  # only the out-of-window returns are this near
+    assert near.sum() > 100 if rule == "clip" else near.sum() == 0
+    with pytest.raises(ValueError, match="fov_rule"):
+        RotatedScans(tmp_path, "00", np.array([4]), np.array([0.0]), cfg, "wide")
 
 
 def test_hubness_counts_the_clouds_that_top_every_list():

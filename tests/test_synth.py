@@ -275,6 +275,25 @@ def test_poses_and_scans_agree(synth_root, i, j):
         assert wrong < good - 0.15
 
 
+@pytest.mark.parametrize("frame", [5, 40])
+def test_lidar_returns_lie_inside_the_stores_vertical_fov(world, frame):
+    # The store drops returns outside the range image's window (data_spec.md §3.2); the synthetic
+    # HDL-64E's beams (+2° ... -24.9°) lie inside it, so preparing a synthetic scan drops none.
+    from kitti_xmodal.config import RangeConfig
+    from kitti_xmodal.geometry import range_projection, spherical_project
+
+    rc = RangeConfig()
+    pts = world.render(frame)["points"][:, :3].copy()
+    rows, _, _ = spherical_project(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg)
+    assert len(pts) > 50_000 and (rows >= 0).all()
+    el = np.degrees(np.arcsin(pts[:, 2] / np.linalg.norm(pts, axis=1)))
+    assert el.max() < rc.fov_up_deg and el.min() > rc.fov_down_deg
+    np.testing.assert_array_equal(range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
+                                                   rc.min_range, rc.max_range)[0],
+                                  range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
+                                                   rc.min_range, rc.max_range, True)[0])
+
+
 def test_parked_cars_differ_between_passes(world):
     assert world.scene.epochs >= 2
     first, last = world.epoch(5), world.epoch(55)

@@ -56,6 +56,10 @@ class LidarModel:
 
     Elevations follow the sensor's two laser blocks: 32 upper beams from +2.0° to -8.33° and 32
     lower ones from -8.83° to -24.9°. ``columns`` firings per revolution (2000 = 0.18° apart).
+    Every beam starts at the sensor's centre, so every return lies inside the store's default
+    vertical field of view (+3° ... -25°, data_spec.md §3.2) and the store drops none of them;
+    real HDL-64E scans also hold returns above +3° within a few metres (their lasers sit off the
+    centre), which the store drops.
     """
 
     columns: int = 2000
