@@ -12,6 +12,7 @@ shared, and wall time there measures the neighbours as much as the code. Prints 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -78,7 +79,8 @@ def main(argv=None):
         ref.range_image(s[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range)
         box = ref.crop_box(*img_shape, ic.height, ic.width)
         Kn = ref.net_intrinsics(calib.P2[:, :3], box, ic.height, ic.width)
-        ref.camera_points(s, calib.T_C2_C0 @ calib.T_C0_L, Kn, ic.height, ic.width, rc.min_range, rc.max_range)
+        ref.camera_points(s, calib.T_C2_C0 @ calib.T_C0_L, Kn, ic.height, ic.width, rc.min_range, rc.max_range,
+                          (rc.height, rc.fov_up_deg, rc.fov_down_deg))
 
     t_frame_ref = best_of(ref_frame, scans[:4], max(2, reps // 2))
     rows.append(("compute_frame (range image, crop, P'_t, z-buffer)", t_frame, t_frame_ref))
@@ -152,10 +154,24 @@ def main(argv=None):
     rows.append(("kernel correspondences (all, no cap) vs cached NumPy", best_of(k_corr, close, reps),
                  best_of(n_corr, ref_close, 2)))
 
+    # ---- what the field-of-view rule costs: the store's rule against the clipped projection
+    clip_cfg = dataclasses.replace(cfg, pair=dataclasses.replace(cfg.pair, fov_rule="clip"))
+
+    def k_vis_clip(ij):
+        count_visible_columns(frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg,
+                              rc.fov_down_deg, cfg.pair.epsilon, True)
+
+    fov_rows = [("compute_frame", best_of(lambda s: compute_frame(s, image, calib, cfg), scans, reps),
+                 best_of(lambda s: compute_frame(s, image, calib, clip_cfg), scans, reps)),
+                ("kernel count_visible_columns", best_of(k_vis, pairs, reps), best_of(k_vis_clip, pairs, reps))]
+
     print()
     print(f"{'what':56s} {'numba':>10s} {'numpy':>10s} {'speed-up':>9s}")
     for name, fast, slow in rows:
         print(f"{name:56s} {fast * 1e3:8.3f}ms {slow * 1e3:8.2f}ms {slow / fast:8.0f}x")
+    print(f"\n{'pair.fov_rule':56s} {'sensor':>10s} {'clip':>10s} {'ratio':>9s}")
+    for name, sensor, clip in fov_rows:
+        print(f"{name:56s} {sensor * 1e3:8.3f}ms {clip * 1e3:8.3f}ms {sensor / clip:9.3f}")
     core_s = KITTI00["frames"] * t_frame + KITTI00["pairs"] * t_vis + KITTI00["corr_pairs"] * (t_corr - t_vis)
     print(f"\nKITTI-00 label compute (no I/O): {core_s:.0f} core-seconds, {core_s / 2:.0f} s on 2 cores "
           f"(frames {KITTI00['frames'] * t_frame:.0f} s, pairs {KITTI00['pairs'] * t_vis:.0f} s, "
