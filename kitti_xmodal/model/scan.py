@@ -18,10 +18,12 @@ kernel drops in where it imports. The pure-PyTorch backends never loop over toke
   reverse loop, on CPU tensors: none of the (b, d, n, l) intermediates of the PyTorch backends
   but the states, and one pass over memory instead of the doubling's log2(64) + 2.
 - ``"pscan"``: mambapy's Blelloch scan (work-efficient; pads L to a power of two).
+- ``"triton"``: the numba backend's fused loop as Triton kernels, chunked along the sequence
+  (`scan_triton`): CUDA tensors, or CPU tensors under ``TRITON_INTERPRET=1`` (the tests).
 - ``"cuda"``: mamba_ssm's fused kernel (CUDA tensors only).
 
-``"auto"`` picks "cuda" for CUDA tensors when mamba_ssm imports, "numba" for CPU tensors and
-"assoc" otherwise (other devices).
+``"auto"`` picks, for CUDA tensors, "cuda" when mamba_ssm imports, else "triton" when triton
+is installed, else "assoc"; "numba" for CPU tensors, and "assoc" on other devices.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ try:  # the fused kernel exists only where mamba_ssm was built against CUDA
 except Exception:  # ImportError, or a CUDA/ABI error raised while loading the extension
     _cuda_selective_scan = None
 
-BACKENDS = ("auto", "assoc", "numba", "pscan", "cuda")
+BACKENDS = ("auto", "assoc", "numba", "pscan", "triton", "cuda")
 
 
 def cuda_scan_available() -> bool:
@@ -241,7 +243,9 @@ def selective_scan(
         raise ValueError(f"unknown scan backend {backend!r}; choose from {BACKENDS}")
     if backend == "auto":
         if u.is_cuda:
-            backend = "cuda" if _cuda_selective_scan is not None else "assoc"
+            from .scan_triton import triton_available
+
+            backend = "cuda" if _cuda_selective_scan is not None else "triton" if triton_available() else "assoc"
         else:
             backend = "numba" if u.device.type == "cpu" else "assoc"
     if backend == "numba" and u.device.type != "cpu":
@@ -263,8 +267,14 @@ def selective_scan(
         delta = delta + delta_bias.to(work)[:, None]
     if delta_softplus:
         delta = F.softplus(delta)
-    if backend == "numba":
-        y = _FusedS6.apply(u, delta, A, B if B.dim() == 4 else B[:, None], C if C.dim() == 4 else C[:, None])
+    if backend in ("numba", "triton"):
+        B, C = (m if m.dim() == 4 else m[:, None] for m in (B, C))
+        if backend == "numba":
+            y = _FusedS6.apply(u, delta, A, B, C)
+        else:
+            from .scan_triton import fused_s6  # triton is imported only here, on first use
+
+            y = fused_s6(u, delta, A, B, C)
     else:
         y = _scan_torch(u, delta, A, B, C, backend)
     if D is not None:
