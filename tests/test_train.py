@@ -348,3 +348,82 @@ def test_training_with_workers_equals_without(store, tmp_path):
     pa, pb = _params(a), _params(b)
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+# ------------------------------------------------------------------ mixed precision and compile
+def test_amp_and_compile_settings_are_checked():
+    tc = TrainConfig().with_overrides(["amp=bf16", "compile=true"])
+    assert tc.amp == "bf16" and tc.compile is True
+    assert TrainConfig().amp == "off" and TrainConfig().compile is False
+    for bad in ("fp16", True):
+        with pytest.raises(ValueError, match="amp must be 'off' or 'bf16'"):
+            TrainConfig(amp=bad)
+
+
+@pytest.mark.slow
+def test_amp_bf16_training_is_finite_and_close_to_float32(store, tmp_path):
+    """CPU autocast is applied (accepted there, though measured no faster; docs/gpu.md)."""
+    total = {}
+    for amp, steps in (("off", 1), ("bf16", 2)):
+        mc, tc = _cfgs(steps=steps, amp=amp)
+        train(store, tmp_path / amp, mc, tc, progress=False)
+        total[amp] = [float(r["total"]) for r in _read_log(tmp_path / amp)]
+    assert len(total["bf16"]) == 2 and all(np.isfinite(total["bf16"]))
+    # Step 1 starts from the same weights and batch: bfloat16 only rounds (8 bits of mantissa).
+    assert total["bf16"][0] != total["off"][0]  # autocast really ran
+    assert total["bf16"][0] == pytest.approx(total["off"][0], rel=0.05)
+
+
+def test_amp_bf16_descriptors_match_float32():
+    from kitti_xmodal.model import build_model
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig.preset("tiny")).eval()
+    g = torch.Generator().manual_seed(0)
+    image, rng = torch.rand(2, 3, 60, 300, generator=g), torch.rand(2, 1, 24, 450, generator=g) * 50
+    with torch.no_grad():
+        ref = model.encode_image(image)["global"], model.encode_range(rng, 200, 10)["views"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model.encode_image(image)["global"], model.encode_range(rng, 200, 10)["views"]
+    for r, lo in zip(ref, low):
+        cos = torch.nn.functional.cosine_similarity(r.flatten(1), lo.float().flatten(1))
+        assert not torch.equal(r, lo.float()) and (cos > 0.99).all(), cos
+
+
+def test_compile_flag_compiles_the_step_in_place(store, tmp_path, monkeypatch):
+    """The flag reaches `nn.Module.compile` of the step module, whose checkpoint keeps the eager
+    parameter names. Tracing the whole step, even with dynamo's code-free "eager" backend, took
+    218 s on 2 shared CPU cores, so the compile itself is replaced by a recorder here; the
+    compiled code's values are checked on the smallest module below."""
+    from kitti_xmodal.model.vmamba import Mlp
+
+    m = Mlp(4, 2.0)
+    names = set(m.state_dict())
+    m.compile()  # lazy: nothing is traced before the first call
+    assert set(m.state_dict()) == names  # torch.compile(m) would prefix them with "_orig_mod."
+    compiled = []
+    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, *a, **kw: compiled.append(type(self).__name__))
+    mc, tc = _cfgs(steps=1, compile=True)
+    load_checkpoint(train(store, tmp_path / "run", mc, tc, progress=False))
+    assert compiled == ["_TrainStep"]
+
+
+@pytest.mark.slow
+def test_inductor_compiled_module_matches_eager():
+    """torch.compile's default backend (C++ code on CPU; needs a C compiler) on the smallest module, forward and backward."""
+    import shutil
+
+    from kitti_xmodal.model.vmamba import Mlp
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler: torch.compile's CPU backend cannot build here")
+    torch.manual_seed(0)
+    m = Mlp(8, 2.0)
+    x = torch.randn(2, 8, 3, 5, requires_grad=True)
+    y = m(x)
+    g = torch.autograd.grad(y.square().sum(), [x, m[0].weight])
+    yc = torch.compile(m)(x)
+    gc = torch.autograd.grad(yc.square().sum(), [x, m[0].weight])
+    torch.testing.assert_close(yc, y, rtol=1e-5, atol=1e-5)
+    for a, e in zip(gc, g):
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)

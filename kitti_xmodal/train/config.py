@@ -43,7 +43,10 @@ class TrainConfig(Settings):
     # run
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
-    amp: bool = True  # mixed precision where the device is a GPU; ignored on CPU
+    # "off" | "bf16": autocast to bfloat16 (docs/gpu.md). Applied on CPU too, where it was measured
+    # no faster; bfloat16 keeps float32's exponent range, so no loss scaling is needed.
+    amp: str = "off"
+    compile: bool = False  # torch.compile the step's forward (on CPU it needs a C compiler)
     log_every: int = 1  # CSV row every this many steps
     ckpt_every: int = 100  # steps between checkpoints (one is always written at the end)
     deterministic: bool = False  # torch.use_deterministic_algorithms (slower on GPU)
@@ -64,6 +67,8 @@ class TrainConfig(Settings):
             (self.num_workers >= 0, "num_workers must be >= 0"),
             (self.cache_chunks >= 0, "cache_chunks must be >= 0"),
             (self.limit >= 0, "limit must be >= 0"),
+            (self.amp in ("off", "bf16"), f"amp must be 'off' or 'bf16', got {self.amp!r}"),
+            (isinstance(self.compile, bool), f"compile must be true or false, got {self.compile!r}"),
             (self.log_every > 0 and self.ckpt_every > 0, "log_every and ckpt_every must be positive"),
         ]
         for ok, msg in checks:

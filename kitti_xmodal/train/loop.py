@@ -54,7 +54,8 @@ CONFIG_NAME = "config.json"
 LOG_NAME = "log.csv"
 
 # Settings that may change between a run and its resumption without changing what it computes.
-_RESUME_FREE = {"epochs", "steps", "num_workers", "cache_chunks", "preload", "log_every", "ckpt_every", "device"}
+_RESUME_FREE = {"epochs", "steps", "num_workers", "cache_chunks", "preload", "log_every", "ckpt_every", "device",
+                "compile"}
 
 
 class CheckpointError(XmodalError, ValueError):
@@ -362,6 +363,8 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
     # encode_range takes (L, Δ) in store columns and scales them to the preset itself.
     step_mod = _TrainStep(model, dataset.view_width, dataset.view_stride,
                           with_far=bool(getattr(model_cfg, "loss_scene", True)))
+    if train_cfg.compile:
+        step_mod.compile()  # in place: parameter names, and so checkpoints, stay those of the eager model
     if distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -372,9 +375,10 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
     opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay,
                             fused=device.type in ("cpu", "cuda"))
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=train_cfg.lr_step_epochs, gamma=train_cfg.lr_gamma)
-    use_amp = train_cfg.amp and device.type == "cuda"
-    amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
-    scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+    # bfloat16 keeps float32's exponent range: no GradScaler (the checkpoint's "scaler" stays None).
+    use_amp, amp_dtype, scaler = train_cfg.amp == "bf16", torch.bfloat16, None
+    if use_amp and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ValueError(f"train.amp=bf16: {torch.cuda.get_device_name(device)} has no bfloat16 support; use train.amp=off")
     ema = None
     if train_cfg.ema_decay > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
