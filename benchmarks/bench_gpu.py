@@ -104,17 +104,17 @@ def bench_forward(device, repeats) -> dict:
         model = _paper(device, backend).eval()
         image, rng = _inputs(model.cfg, device)
         for amp in ("off", "bf16"):
-            def fwd():
+            def fwd(model=model, amp=amp, image=image, rng=rng):
                 with torch.no_grad(), _autocast(amp, device):
                     model.encode_image(image)["global"]
                     model.encode_range(rng, 200, 30)["views"]
-            out[f"{backend}/{amp}"] = _guard(lambda: _timed(fwd, repeats, device))
-        del model
+            out[f"{backend}/{amp}"] = _guard(lambda fwd=fwd: _timed(fwd, repeats, device))
     return out
 
 
 def _train_step(device, batch=8, backend="auto", amp="off", compile=False):
     from bench_train_step import _batch
+
     from kitti_xmodal.train.losses import joint_loss
 
     model = _paper(device, backend).train()
@@ -140,12 +140,12 @@ def _train_step(device, batch=8, backend="auto", amp="off", compile=False):
 
 
 def bench_train(device, repeats) -> dict:
-    return {amp: _guard(lambda: _timed(_train_step(device, amp=amp), repeats, device)) for amp in ("off", "bf16")}
+    return {amp: _guard(lambda amp=amp: _timed(_train_step(device, amp=amp), repeats, device)) for amp in ("off", "bf16")}
 
 
 def _record_scan_inputs(device) -> dict:
     """The arguments of the largest selective_scan call in one paper training step at batch 8."""
-    import kitti_xmodal.model.vmamba as vmamba
+    from kitti_xmodal.model import vmamba
 
     real, calls = vmamba.selective_scan, []
 
@@ -174,17 +174,17 @@ def bench_scan(device, repeats) -> dict:
     grads = [k for k in ("u", "delta", "A", "B", "C") if torch.is_tensor(x[k])]
     ref = selective_scan(**x, backend="assoc")
     for backend in _backends(device):
-        def fwd():
+        def fwd(backend=backend):
             with torch.no_grad():
                 selective_scan(**x, backend=backend)
 
-        def fwd_bwd():
+        def fwd_bwd(backend=backend):
             xs = {k: (v.requires_grad_() if k in grads else v) for k, v in
                   ((k, v.detach() if torch.is_tensor(v) else v) for k, v in x.items())}
             y = selective_scan(**xs, backend=backend)
             torch.autograd.grad(y.sum(), [xs[k] for k in grads])
 
-        def one():
+        def one(backend=backend, fwd=fwd, fwd_bwd=fwd_bwd):
             with torch.no_grad():
                 diff = (selective_scan(**x, backend=backend) - ref).abs().max().item()
             return {"forward": _timed(fwd, repeats, device), "forward_backward": _timed(fwd_bwd, repeats, device),
@@ -242,7 +242,7 @@ def main(argv=None) -> int:
             result[name] = {"skipped": f"time budget: {left:.0f} s left"}
         else:
             t = time.perf_counter()
-            result[name] = _guard(lambda: fn(device, args.repeats))
+            result[name] = _guard(lambda fn=fn: fn(device, args.repeats))
             print(f"{name}: {time.perf_counter() - t:.0f} s", flush=True)
         if device.type == "cuda":
             torch.cuda.empty_cache()

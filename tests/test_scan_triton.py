@@ -93,7 +93,7 @@ def test_the_package_does_not_import_triton_until_the_backend_runs():
     code = ("import sys, torch, kitti_xmodal.model, kitti_xmodal.model.scan as S; "
             "S.selective_scan(torch.ones(1, 2, 3), torch.ones(1, 2, 3), -torch.ones(2, 1), torch.ones(1, 1, 3), torch.ones(1, 1, 3)); "
             "print('triton' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
 
