@@ -8,7 +8,8 @@ def expand_list_flags(argv: list[str], flags: Iterable[str]) -> list[str]:
     """Let ``--flag A B C`` mean ``--flag A --flag B --flag C`` for the given flags.
 
     The usage lines promise several values after such a flag, while Typer takes one value per
-    occurrence; values run until the next argument that starts with ``-``.
+    occurrence; values run until the next argument that starts with ``-``. After ``--set`` they
+    also stop at the first one without ``=``, so a positional argument may follow the settings.
     """
     flags = set(flags)
     out, i = [], 0
@@ -18,7 +19,7 @@ def expand_list_flags(argv: list[str], flags: Iterable[str]) -> list[str]:
         i += 1
         if a in flags:
             first = True
-            while i < len(argv) and not argv[i].startswith("-"):
+            while i < len(argv) and not argv[i].startswith("-") and (a != "--set" or first or "=" in argv[i]):
                 if not first:
                     out.append(a)
                 out.append(argv[i])

@@ -2,16 +2,18 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from kitti_xmodal.cli._app import check_out_path, command, run
+
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
 @app.command()
+@command("demo", kept="finished stages are kept in {out}; the same command reuses them")
 def demo_cmd(
     out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/); "
                              "finished stages with unchanged settings are reused"),
@@ -31,23 +33,19 @@ def demo_cmd(
 ) -> None:
     """Synthesise training towns and a held-out town, prepare, train `tiny`, evaluate, write the report."""
     from kitti_xmodal.demo import DemoConfig, run_demo
-    from kitti_xmodal.errors import XmodalError
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
     given = {"train_towns": train_towns, "train_frames": train_frames, "test_frames": test_frames, "steps": steps,
              "batch_size": batch_size, "lr": lr, "workers": workers, "seed": seed}
-    try:
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
-                                  ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
-        run_demo(out, cfg, fresh=fresh, progress=not quiet)
-    except (XmodalError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+    check_out_path(out)
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
+                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
+    run_demo(out, cfg, fresh=fresh, progress=not quiet)
     typer.echo(f"wrote {out / 'report.md'}")
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    app(args=list(sys.argv[1:] if argv is None else argv), prog_name="xmodal-demo")
+    run(app, "demo", argv)
 
 
 if __name__ == "__main__":

@@ -1,18 +1,19 @@
 """`xmodal-eval`: Recall@N of checkpoints on a prepared sequence (thin: parse, call, print)."""
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from kitti_xmodal.cli._app import LIST_FLAGS, check_out_path, command, run, usage_error
 from kitti_xmodal.cli._args import expand_list_flags
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
 @app.command()
+@command("eval", kept="the descriptors computed so far are cached in {out}/cache; the same command reuses them")
 def eval_cmd(
     store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
     seq: List[str] = typer.Option(..., "--seq", help="sequence(s) to evaluate (repeat for several)"),
@@ -20,8 +21,10 @@ def eval_cmd(
     out: Path = typer.Option(..., "--out", help="output directory (results.json, results.md, plots, cache)"),
     view_stride: int = typer.Option(30, "--view-stride", help="Δ at test time, in stored range columns"),
     random_yaw: bool = typer.Option(False, "--random-yaw", help="also rotate every database cloud by a seeded random yaw"),
-    root: Optional[Path] = typer.Option(None, "--root", help="with --random-yaw: KITTI-layout folder the store was made from; "
-                                        "rotate raw scans by continuous yaws and re-project them instead of rolling columns"),
+    root: Optional[Path] = typer.Option(None, "--root", envvar="KITTI_ROOT", show_envvar=True,
+                                        help="with --random-yaw: KITTI-layout folder the store was made from; rotate raw "
+                                        "scans by continuous yaws and re-project them instead of rolling columns; "
+                                        "default $KITTI_ROOT"),
     seed: int = typer.Option(0, "--seed", help="seed of the random yaws, example picks and untrained weights"),
     batch: int = typer.Option(16, "--batch", help="images / clouds per forward pass"),
     threshold: float = typer.Option(10.0, "--threshold", help="success radius, metres"),
@@ -32,19 +35,14 @@ def eval_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
-    from kitti_xmodal.errors import XmodalError
     from kitti_xmodal.eval import UNTRAINED_PREFIX, evaluate
 
     specs = [c for c in checkpoint] + [UNTRAINED_PREFIX + p for p in untrained]
     if not specs:
-        typer.echo("error: give --checkpoint CKPT and/or --untrained PRESET", err=True)
-        raise typer.Exit(2)
-    try:
-        evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
-                 batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
-    except (XmodalError, ValueError, ImportError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        usage_error("give --checkpoint CKPT and/or --untrained PRESET")
+    check_out_path(out)
+    evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
+             batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
     typer.echo((out / "results.md").read_text())
     typer.echo(f"wrote {out / 'results.json'}, {out / 'results.md'} and the plots in {out}")
 
@@ -54,12 +52,11 @@ _LIST_FLAGS = ("--checkpoint", "--seq", "--untrained")
 
 def _expand_checkpoint_lists(argv: list[str]) -> list[str]:
     """``--checkpoint A B C`` means three checkpoints; the same for ``--seq`` and ``--untrained``."""
-    return expand_list_flags(argv, _LIST_FLAGS)
+    return expand_list_flags(argv, (*LIST_FLAGS, *_LIST_FLAGS))
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    args = _expand_checkpoint_lists(list(sys.argv[1:] if argv is None else argv))
-    app(args=args, prog_name="xmodal-eval")
+    run(app, "eval", argv, _LIST_FLAGS)
 
 
 if __name__ == "__main__":

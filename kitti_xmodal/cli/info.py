@@ -1,11 +1,14 @@
 """`xmodal-info STORE`: what a label store holds; `--check` verifies it (thin: parse, call, print)."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Optional
 
 import typer
+
+from kitti_xmodal.cli._app import check_out_path, command, run, usage_error
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
@@ -61,16 +64,106 @@ def _progress_of_unfinished(store: Path) -> None:
         typer.echo(f"sequence {seq.name}: " + ", ".join(parts), err=True)
 
 
+def _describe(path: Path, s) -> dict:
+    """Everything the text output shows, as JSON-ready values (``--json`` prints this)."""
+    from kitti_xmodal.store import schema
+    from kitti_xmodal.store.stats import store_stats
+
+    first = s[s.sequences[0]]
+    return {
+        "store": str(path), "format": s.attrs.get("format"), "format_version": s.attrs.get("format_version"),
+        "toolkit_version": s.attrs.get("toolkit_version"), "complete": True, "bytes_on_disk": _du(path),
+        "sequences": [{"sequence": seq.name, **{k: seq.attrs.get("counts", {}).get(k) for k in
+                                                ("frames", "frames_skipped", "pairs", "corr_pairs")},
+                       "raw_image_size": seq.attrs.get("raw_image_size"),
+                       "crop_box_raw_px": seq.attrs.get("crop_box_raw_px"),
+                       "bytes_on_disk": _du(path / schema.SEQUENCES_GROUP / seq.name),
+                       "skipped_frames": list(seq.attrs.get("skipped_frames", []))} for seq in s],
+        "parameters": {"sequence": first.name, "config": first.attrs["config"], "K_net": first.K_net.tolist()},
+        "arrays": {"sequence": first.name, "arrays": [
+            {"array": name, "dtype": str(first.group[name].dtype), "shape": list(first.group[name].shape),
+             "chunks": list(first.group[name].chunks),
+             "bytes_on_disk": _du(path / schema.SEQUENCES_GROUP / first.name / name)} for name in schema.ARRAY_NAMES]},
+        "statistics": store_stats(s),
+    }
+
+
+def _num(v, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _print_text(console, doc: dict) -> None:
+    from rich.table import Table
+
+    console.print(f"[bold]{doc['store']}[/bold]  format {doc['format']} v{doc['format_version']}, "
+                  f"toolkit {doc['toolkit_version']}, complete, {_fmt(doc['bytes_on_disk'])} on disk")
+    t = Table(title="sequences")
+    for col in ("sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"):
+        t.add_column(col, justify="right")
+    for q in doc["sequences"]:
+        h, w = q["raw_image_size"] or ["?", "?"]
+        t.add_row(q["sequence"], str(q["frames"]), str(q["frames_skipped"]), str(q["pairs"]), str(q["corr_pairs"]),
+                  f"{w}x{h}", str(q["crop_box_raw_px"]), _fmt(q["bytes_on_disk"]))
+    console.print(t)
+    par = doc["parameters"]
+    p = Table(title=f"parameters (sequence {par['sequence']}; every sequence records its own)")
+    p.add_column("setting")
+    p.add_column("value", justify="right")
+    for k, v in _flat(par["config"]):
+        p.add_row(k, str(v))
+    p.add_row("K_net", str([[round(x, 3) for x in r] for r in par["K_net"]]))
+    console.print(p)
+    a = Table(title=f"arrays (sequence {doc['arrays']['sequence']})")
+    for col in ("array", "dtype", "shape", "chunks", "stored"):
+        a.add_column(col, justify="right")
+    for r in doc["arrays"]["arrays"]:
+        a.add_row(r["array"], r["dtype"], str(tuple(r["shape"])), str(tuple(r["chunks"])), _fmt(r["bytes_on_disk"]))
+    console.print(a)
+    st = doc["statistics"]
+    rules = st["rules"]
+    for name, q in st["sequences"].items():
+        v = q["views"]
+        lt = Table(title=f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
+                         f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})")
+        lt.add_column("statistic")
+        for col in ("count", "mean", "median", "min", "max"):
+            lt.add_column(col, justify="right")
+        pi = q["positives_per_image"]
+        lt.add_row(f"positives per image ({pi['images_without_positive']} images without one)", str(pi["count"]),
+                   _num(pi["mean"]), _num(pi["median"]), _num(pi["min"], ".0f"), _num(pi["max"], ".0f"))
+        cp = q["correspondences_per_pair"]
+        lt.add_row(f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})", str(cp["count"]),
+                   _num(cp["mean"]), _num(cp["median"]), _num(cp["min"], ".0f"), _num(cp["max"], ".0f"))
+        for b in q["best_view_similarity_by_distance"]:
+            lo, hi = b["band_m"]
+            frac = "-" if b["positive_fraction"] is None else f"{100 * b['positive_fraction']:.0f}% positive"
+            lt.add_row(f"best-view S, {lo:g}-{hi:g} m ({frac})", str(b["count"]), _num(b["mean"], ".3f"),
+                       _num(b["median"], ".3f"), _num(b["min"], ".3f"), _num(b["max"], ".3f"))
+        console.print(lt)
+        rv = q["revisit_pairs"]
+        console.print(f"sequence {name}: {q['pairs']} pairs, {q['positives']} positive; revisits (frames more than "
+                      f"{rules['revisit_frames']} apart): {rv['pairs']} pairs, {rv['positives']} positive, from "
+                      f"{rv['images']} images", highlight=False)
+    for q in doc["sequences"]:
+        for sk in q["skipped_frames"]:
+            console.print(f"sequence {q['sequence']}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
+
+
 @app.command()
+@command("info", kept="nothing was changed")
 def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
     check: bool = typer.Option(False, "--check", help="verify the store; exit 1 if it has problems"),
     quick: bool = typer.Option(False, "--quick", help="with --check: layout, masks and counts only, not every value"),
     export_h5: Optional[Path] = typer.Option(None, "--export-h5", help="also write an HDF5 copy to this file"),
+    as_json: bool = typer.Option(False, "--json", help="print everything as one JSON document instead of tables"),
+    show_pair: Optional[int] = typer.Option(None, "--show-pair", help="draw pair row I (image, range image, S per "
+                                            "view) into the PNG given by --out"),
+    seq: Optional[str] = typer.Option(None, "--seq", help="with --show-pair: the sequence (default: the only one)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="with --show-pair: the PNG file to write"),
 ) -> None:
-    """Print sequences, frames, pairs, parameters and sizes of a label store."""
+    """Print sequences, frames, pairs, parameters, sizes and label statistics of a label store."""
     from rich.console import Console
-    from rich.table import Table
 
     from kitti_xmodal.errors import StoreError
     from kitti_xmodal.store import open_store, schema
@@ -86,52 +179,38 @@ def info(
             raise typer.Exit(1)
         console.print(f"{store}: OK (complete, format version {schema.FORMAT_VERSION}, every check passed)")
         return
+    if show_pair is not None and out is None:
+        usage_error("--show-pair needs --out FILE.png")
     try:
         s = open_store(store)
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         _progress_of_unfinished(store)
         raise typer.Exit(1)
-    console.print(f"[bold]{store}[/bold]  format {s.attrs.get('format')} v{s.attrs.get('format_version')}, "
-                  f"toolkit {s.attrs.get('toolkit_version')}, complete, {_fmt(_du(store))} on disk")
-    t = Table(title="sequences")
-    for col in ("sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"):
-        t.add_column(col, justify="right")
-    for seq in s:
-        c = seq.attrs.get("counts", {})
-        h, w = seq.attrs.get("raw_image_size", ["?", "?"])
-        t.add_row(seq.name, str(c.get("frames")), str(c.get("frames_skipped")), str(c.get("pairs")),
-                  str(c.get("corr_pairs")), f"{w}x{h}", str(seq.attrs.get("crop_box_raw_px")),
-                  _fmt(_du(store / schema.SEQUENCES_GROUP / seq.name)))
-    console.print(t)
-    first = s[s.sequences[0]]
-    p = Table(title=f"parameters (sequence {first.name}; every sequence records its own)")
-    p.add_column("setting")
-    p.add_column("value", justify="right")
-    for k, v in _flat(first.attrs["config"]):
-        p.add_row(k, str(v))
-    p.add_row("K_net", str([[round(x, 3) for x in r] for r in first.K_net.tolist()]))
-    console.print(p)
-    a = Table(title=f"arrays (sequence {first.name})")
-    for col in ("array", "dtype", "shape", "chunks", "stored"):
-        a.add_column(col, justify="right")
-    for name in schema.ARRAY_NAMES:
-        arr = first.group[name]
-        a.add_row(name, str(arr.dtype), str(tuple(arr.shape)), str(tuple(arr.chunks)),
-                  _fmt(_du(store / schema.SEQUENCES_GROUP / first.name / name)))
-    console.print(a)
-    for seq in s:
-        for sk in seq.attrs.get("skipped_frames", []):
-            console.print(f"sequence {seq.name}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
+    if show_pair is not None:
+        from kitti_xmodal.store.show import show_pair as draw
+
+        if seq is None and len(s) > 1:
+            usage_error(f"{store} holds sequences {', '.join(s.sequences)}; choose one with --seq")
+        check_out_path(out.parent if out.parent != Path("") else Path("."))
+        path = draw(s[seq or s.sequences[0]], show_pair, out)
+        typer.echo(f"wrote {path}")
+        return
+    doc = _describe(store, s)
+    if as_json:
+        typer.echo(json.dumps(doc, indent=1))
+    else:
+        _print_text(console, doc)
     if export_h5 is not None:
         from kitti_xmodal.store.export import export_h5 as _export
 
         _export(store, export_h5)
-        console.print(f"wrote {export_h5} ({_fmt(export_h5.stat().st_size)})")
+        # With --json stdout holds the document alone.
+        (Console(stderr=True) if as_json else console).print(f"wrote {export_h5} ({_fmt(export_h5.stat().st_size)})")
 
 
-def main() -> None:
-    app()
+def main(argv: Optional[list[str]] = None) -> None:
+    run(app, "info", argv)
 
 
 if __name__ == "__main__":

@@ -2,19 +2,19 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from kitti_xmodal.cli._args import expand_list_flags
+from kitti_xmodal.cli._app import check_out_path, command, run, usage_error, version_option
+from kitti_xmodal.cli._args import expand_list_flags  # noqa: F401  (the list expansion tests use it)
 
 app = typer.Typer(add_completion=False, help=__doc__, no_args_is_help=True)
 
 
 @app.callback()
-def _root() -> None:
+def _root(version: bool = version_option("prep")) -> None:
     """Prepare label stores (see data_spec.md for what they hold)."""
     # A callback keeps `kitti` a named subcommand: Typer collapses a one-command app otherwise,
     # and other datasets get their own subcommand later.
@@ -29,6 +29,7 @@ def _fmt_bytes(n: float) -> str:
 
 
 @app.command()
+@command("prep", kept="finished blocks are kept in {out}; rerun the same command to resume")
 def kitti(
     root: Optional[Path] = typer.Option(None, "--root", help="KITTI odometry folder (holds sequences/ and poses/); default $KITTI_ROOT"),
     seq: List[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
@@ -49,44 +50,35 @@ def kitti(
     from rich.table import Table
 
     from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.errors import XmodalError
     from kitti_xmodal.prep import plan_only, prepare
 
+    # Results on stdout, progress and errors on stderr: `> file` captures the results only.
     console = Console(stderr=False)
     if root is None:
         env = os.environ.get("KITTI_ROOT")
         if not env:
-            typer.echo("error: give --root or set KITTI_ROOT", err=True)
-            raise typer.Exit(2)
+            usage_error("give --root or set KITTI_ROOT")
         root = Path(env)
-    try:
-        cfg = PrepConfig().with_overrides(set_)
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
-    try:
-        if dry_run:
-            plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
-            table = Table(title=f"plan for {root}")
-            for col in ("sequence", "frames", "pairs", "corr pairs", "frame blocks", "pair blocks", "corr chunks",
-                        "raw image", "size (uncompressed)"):
-                table.add_column(col, justify="right")
-            for e in est:
-                table.add_row(e["sequence"], str(e["frames"]), str(e["pairs"]), str(e["corr_pairs"]),
-                              str(e["frame_blocks"]), str(e["pair_blocks"]), str(e["corr_chunks"]),
-                              f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}", _fmt_bytes(e["bytes_uncompressed"]))
-            console.print(table)
-            console.print(f"settings: {cfg.to_json()}")
-            return
-        if out is None:
-            typer.echo("error: give --out STORE", err=True)
-            raise typer.Exit(2)
-        stats: dict = {}
-        path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
-                       stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats)
-    except (XmodalError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+    cfg = PrepConfig().with_overrides(set_)
+    if dry_run:
+        plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+        table = Table(title=f"plan for {root}")
+        for col in ("sequence", "frames", "pairs", "corr pairs", "frame blocks", "pair blocks", "corr chunks",
+                    "raw image", "size (uncompressed)"):
+            table.add_column(col, justify="right")
+        for e in est:
+            table.add_row(e["sequence"], str(e["frames"]), str(e["pairs"]), str(e["corr_pairs"]),
+                          str(e["frame_blocks"]), str(e["pair_blocks"]), str(e["corr_chunks"]),
+                          f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}", _fmt_bytes(e["bytes_uncompressed"]))
+        console.print(table)
+        console.print(f"settings: {cfg.to_json()}")
+        return
+    if out is None:
+        usage_error("give --out STORE")
+    check_out_path(out)
+    stats: dict = {}
+    path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
+                   stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats)
     if stats.get("state") == "complete":
         console.print(f"{path}: already complete with these settings and inputs; nothing to do")
     else:
@@ -97,9 +89,8 @@ def kitti(
 _LIST_FLAGS = ("--seq", "--set")
 
 
-def main() -> None:
-    sys.argv[1:] = expand_list_flags(sys.argv[1:], _LIST_FLAGS)
-    app()
+def main(argv: Optional[list[str]] = None) -> None:
+    run(app, "prep", argv, _LIST_FLAGS)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ from typing import Optional
 import typer
 from rich.console import Console
 
+from kitti_xmodal.cli._app import check_out_path, command, run
+
 HELP = (
     "Synthesise a KITTI-format sequence: a town of streets, buildings, trees, poles and parked cars, "
     "seen by an HDL-64E-like LiDAR and KITTI's colour camera (real KITTI-00 calibration).\n\n"
@@ -25,6 +27,8 @@ console = Console(stderr=True)
 
 
 @app.command(help=HELP)
+@command("synth", kept="the frames written so far are kept in {out}; the same command with --overwrite writes "
+                       "the sequence again")
 def synth(
     out: Path = typer.Option(..., "--out", help="KITTI root folder to write (created if missing; other sequences in it are kept)."),
     seq: str = typer.Option("00", "--seq", help="Sequence name, e.g. 00: the folder sequences/SEQ and poses/SEQ.txt."),
@@ -37,25 +41,21 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace sequence SEQ if ROOT already holds it, or write into a non-empty folder."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes rendering frames (2 on an idle 2-core machine). The files do not depend on it."),
 ) -> None:
-    from kitti_xmodal.errors import XmodalError
     from kitti_xmodal.synth import generate
 
     if frames is None and trajectory is None:
         frames = 200
+    check_out_path(out)
     t0 = time.perf_counter()
-    try:
-        root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True,
-                        workers=workers)
-    except XmodalError as e:
-        console.print(f"[red]error:[/] {e}")
-        raise typer.Exit(2)
+    root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True,
+                    workers=workers)
     dt = time.perf_counter() - t0
     n = len(list((root / "sequences" / seq / "velodyne").glob("*.bin")))
     console.print(f"wrote {n} frames of sequence {seq} to {root} in {dt:.1f} s ({n / dt:.2f} frames/s, scene building included)")
 
 
-def main() -> None:
-    app()
+def main(argv: Optional[list[str]] = None) -> None:
+    run(app, "synth", argv)
 
 
 if __name__ == "__main__":

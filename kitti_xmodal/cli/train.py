@@ -9,12 +9,12 @@ names one, else to the model), then --epochs / --steps. Run it under
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any, List, Optional
 
 import typer
 
+from kitti_xmodal.cli._app import LIST_FLAGS, check_out_path, command, run
 from kitti_xmodal.cli._args import expand_list_flags
 
 app = typer.Typer(add_completion=False, help=__doc__)
@@ -76,12 +76,14 @@ def resolve_configs(preset: str, config_file: Optional[Path], assignments: List[
 
 
 @app.command()
+@command("train", kept="the checkpoints written so far are kept in {out}; the same command with --resume "
+                       "continues from the last one")
 def train_cmd(
     store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
     preset: str = typer.Option("tiny", "--preset", help="model preset: tiny | paper"),
     out: Path = typer.Option(..., "--out", help="run directory (config.json, log.csv, last.pt)"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
-    set_: List[str] = typer.Option([], "--set", help="KEY=VALUE override (model.KEY / train.KEY); repeatable"),
+    set_: List[str] = typer.Option([], "--set", help="KEY=VALUE override(s) (model.KEY / train.KEY), e.g. --set model.d_g=32 train.lr=2e-4"),
     epochs: Optional[int] = typer.Option(None, "--epochs", help="train this many epochs"),
     steps: Optional[int] = typer.Option(None, "--steps", help="train this many steps (instead of --epochs)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
@@ -89,16 +91,13 @@ def train_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Train on a label store and write checkpoints, the resolved config and a CSV log to --out."""
-    from kitti_xmodal.errors import XmodalError
+    import os
+
     from kitti_xmodal.train.loop import train
 
-    try:
-        model_cfg, train_cfg = resolve_configs(preset, config, set_, epochs, steps)
-        ckpt = train(store, out, model_cfg, train_cfg, resume=resume, progress=not quiet, seqs=seq or None)
-    except (XmodalError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
-    import os
+    check_out_path(out)
+    model_cfg, train_cfg = resolve_configs(preset, config, set_, epochs, steps)
+    ckpt = train(store, out, model_cfg, train_cfg, resume=resume, progress=not quiet, seqs=seq or None)
 
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(f"wrote {ckpt}, {out / 'config.json'} and {out / 'log.csv'}")
@@ -108,12 +107,12 @@ _LIST_FLAGS = ("--seq",)
 
 
 def _expand_lists(argv: list[str]) -> list[str]:
-    """``--seq 00 05`` means two sequences."""
-    return expand_list_flags(argv, _LIST_FLAGS)
+    """``--seq 00 05`` means two sequences; ``--set A=1 B=2`` two settings."""
+    return expand_list_flags(argv, (*LIST_FLAGS, *_LIST_FLAGS))
 
 
-def main() -> None:
-    app(args=_expand_lists(sys.argv[1:]), prog_name="xmodal-train")
+def main(argv: Optional[list[str]] = None) -> None:
+    run(app, "train", argv, _LIST_FLAGS)
 
 
 if __name__ == "__main__":
