@@ -1,12 +1,24 @@
 # Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
-# Both create .venv, install the pinned CPU torch wheel before anything that depends on torch
-# (an unpinned torch would pull a multi-GB CUDA build), then the package itself.
-VENV   ?= .venv
-PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed
+# Both create .venv, install torch before anything that depends on it, then the package with
+# its optional features (faiss, dask, mamba) and the test tools.
+#
+# Which torch: TORCH_SPEC is the requirement and TORCH_INDEX the package index it comes from.
+# The default (torch==2.13.0 from the default index) is the CPU build wherever that index serves
+# it under this name; where the default index would give the multi-GB CUDA build instead, name
+# the CPU index, e.g.
+#   make test TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# or choose another build: make test TORCH_SPEC='torch==2.13.0' TORCH_INDEX=https://download.pytorch.org/whl/cu128
+VENV        ?= .venv
+PY          := $(VENV)/bin/python
+STAMP       := $(VENV)/.installed
+TORCH_SPEC  ?= torch==2.13.0
+TORCH_INDEX ?=
+EXTRAS      ?= test,faiss,dask,mamba
 export NUMBA_THREADING_LAYER ?= workqueue
 
-.PHONY: setup demo test bench clean
+TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)
+
+.PHONY: setup demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	@# open3d needs libusb at import time; install it when the system lacks it.
@@ -15,9 +27,10 @@ $(STAMP): pyproject.toml
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; }
 	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11) and "kitti-xmodal needs Python 3.11 or newer (zarr 3, tomllib)")'
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q $(TORCH_INDEX_ARG) '$(TORCH_SPEC)'
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -27,6 +40,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

@@ -186,7 +186,7 @@ def info(
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         _progress_of_unfinished(store)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     if show_pair is not None:
         from kitti_xmodal.store.show import show_pair as draw
 

@@ -76,10 +76,22 @@ def markdown_table(results: dict[str, Any]) -> str:
 
 def plot_recall_curves(results: dict[str, Any], path: str | Path, seq: str | None = None) -> Path:
     """Recall@N for N = 1..50, one curve per checkpoint (dashed: random yaw), PNG via the Agg backend."""
+    import matplotlib.pyplot as plt
+
+    fig = recall_figure(results, seq)
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def recall_figure(results: dict[str, Any], seq: str | None = None):
+    """The matplotlib figure of ``plot_recall_curves`` (the caller closes it)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     seqs = results["sequences"]
     seq = seq or next(iter(seqs))
@@ -98,16 +110,17 @@ def plot_recall_curves(results: dict[str, Any], path: str | Path, seq: str | Non
         ax.plot(np.arange(1, len(cc) + 1), cc, color="grey", ls=":", label="random ranking")
     ax.set_xlabel("N (number of top clouds)")
     ax.set_ylabel("Recall@N (%)")
-    ax.set_ylim(0, 100)
+    # A little room beyond 0 and 100: a curve that reaches 100% (or stays at 0%) would otherwise
+    # lie on the frame and vanish; the ticks still end at 100.
+    ax.set_ylim(-1.5, 101.5)
+    ax.set_yticks(np.arange(0, 101, 20))
     ax.set_xlim(1, None)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # N counts clouds
     ax.grid(alpha=0.3)
     ax.set_title(f"Image-to-LiDAR Recall@N, sequence {seq}")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def colourise_range(rng: np.ndarray, max_range: float = 50.0) -> np.ndarray:

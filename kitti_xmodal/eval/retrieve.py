@@ -119,12 +119,9 @@ SEARCH_INDEXES = ("chunked", "faiss")
 
 
 def _import_faiss():
-    try:
-        import faiss
-    except ImportError as exc:
-        raise ImportError("the faiss search index needs the faiss-cpu package (pip install faiss-cpu); "
-                          "or use the default chunked index") from exc
-    return faiss
+    from ..optional import require
+
+    return require("faiss", "the faiss search index (--index faiss; the default chunked index needs nothing)")
 
 
 def _clouds_from_views(s, v, nd, nv, k, q_fid, db_fid):

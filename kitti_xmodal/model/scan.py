@@ -209,7 +209,9 @@ def _scan_torch(u, delta, A, B, C, backend: str) -> torch.Tensor:
     if backend == "assoc":
         h = _LinearScan.apply(dA, dBu)
     else:
-        from mambapy.pscan import pscan  # (b, l, d, n) layout
+        from ..optional import require
+
+        pscan = require("mamba", "the 'pscan' scan backend").pscan  # (b, l, d, n) layout
 
         h = pscan(dA.permute(0, 3, 1, 2).contiguous(), dBu.permute(0, 3, 1, 2).contiguous())
         h = h.permute(0, 2, 3, 1)

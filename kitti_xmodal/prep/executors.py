@@ -86,7 +86,9 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, address: str | None = None, client: Any = None):
-        from distributed import Client
+        from ..optional import require
+
+        Client = require("dask", "running on a Dask cluster (--dask)").Client
 
         self._own = client is None
         self.client = client if client is not None else Client(address)
