@@ -245,5 +245,5 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny",
               "--out", str(tmp_path / "o"), "--index", "annoy"])
-    assert e.value.code == 1
+    assert e.value.code == 2  # a bad setting is bad input
     assert "unknown search index 'annoy'" in capsys.readouterr().err

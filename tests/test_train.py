@@ -294,13 +294,13 @@ def test_cli_smoke_and_errors(store, tmp_path):
     r = CliRunner().invoke(app, ["--store", str(tmp_path / "none.zarr"), "--out", str(tmp_path / "x"), "--steps", "1"])
     assert r.exit_code == 1 and "no label store" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--steps", "1", "--epochs", "1"])
-    assert r.exit_code == 1 and "not both" in r.output
+    assert r.exit_code == 2 and "not both" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "nonsense=1"])
-    assert r.exit_code == 1 and "nonsense" in r.output
+    assert r.exit_code == 2 and "nonsense" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--preset", "huge"])
-    assert r.exit_code == 1 and "unknown model preset" in r.output
+    assert r.exit_code == 2 and "unknown model preset" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "batch_size=0"])
-    assert r.exit_code == 1 and "batch_size must be positive" in r.output
+    assert r.exit_code == 2 and "batch_size must be positive" in r.output
 
     # settings: preset < file < --set < --steps; bare keys go to training settings when they name one
     f = tmp_path / "c.json"

@@ -169,7 +169,7 @@ def info(
     from kitti_xmodal.store import open_store, schema
     from kitti_xmodal.store.check import check_store
 
-    console = Console()
+    console = Console(soft_wrap=True)  # a line of results stays one line in a file
     if check:
         problems = check_store(store, deep=not quick)
         if problems:

@@ -53,7 +53,7 @@ def kitti(
     from kitti_xmodal.prep import plan_only, prepare
 
     # Results on stdout, progress and errors on stderr: `> file` captures the results only.
-    console = Console(stderr=False)
+    console = Console(soft_wrap=True)  # a line of results stays one line in a file
     if root is None:
         env = os.environ.get("KITTI_ROOT")
         if not env:

@@ -273,9 +273,12 @@ def roll_columns(range_images: np.ndarray, shifts: np.ndarray) -> np.ndarray:
 def _progress(progress: bool, description: str, total: int):
     if not progress:
         return nullcontext(None)
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    # stderr: stdout carries results only.
+    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                 console=Console(stderr=True))
     return _Bar(p, description, total)
 
 

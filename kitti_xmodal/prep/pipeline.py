@@ -509,10 +509,12 @@ class _Progress:
 
     def __enter__(self):
         if self.enabled:
+            from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+            # stderr: stdout carries results only (`xmodal-prep ... > file`).
             self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                               TimeElapsedColumn(), TimeRemainingColumn())
+                               TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
             self._p.__enter__()
         return self
 

@@ -250,11 +250,13 @@ def _worker_chunk(seq_dir: str, start: int, stop: int) -> int:
 
 
 def _write_frames(world: SynthWorld, seq_dir: Path, progress: bool, workers: int = 1) -> None:
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     n = len(world)
     bar = Progress(TextColumn("[bold]xmodal-synth[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), disable=not progress, transient=False)
+                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), disable=not progress, transient=False,
+                   console=Console(stderr=True))  # stderr: stdout carries results only
     start = time.perf_counter()
     # Chunks in frame order: parked-car epochs are consecutive, so a process rebuilds its caster rarely.
     chunk = 1 if workers == 1 else 8

@@ -566,10 +566,12 @@ class _Bar:
         self.enabled = enabled
         if not enabled:
             return
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+        # stderr: stdout carries results only.
         self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          TimeRemainingColumn(), TextColumn("{task.fields[terms]}"))
+                          TimeRemainingColumn(), TextColumn("{task.fields[terms]}"), console=Console(stderr=True))
         self.p.start()
         self.task = self.p.add_task("train", total=total, completed=done, terms="")
 
