@@ -3,6 +3,7 @@
 Each optional package is imported only where its feature runs, through ``require``, so that the
 toolkit works without it and a user who asks for the feature learns which extra to install.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -30,4 +31,5 @@ def require(extra: str, feature: str, module: str | None = None) -> ModuleType:
     except ImportError as exc:
         raise MissingExtraError(
             f"{feature} needs the optional package {package}: pip install 'kitti-xmodal[{extra}]' "
-            f"(or pip install '{package}')") from exc
+            f"(or pip install '{package}')"
+        ) from exc

@@ -1,6 +1,7 @@
 """The commands behave alike: --version, --set with several values, exit codes 0/1/2/130 with one
 line on stderr and no traceback, results on stdout and progress on stderr; xmodal-info's label
 statistics (against a plain NumPy count) and its pair picture."""
+
 from __future__ import annotations
 
 import builtins
@@ -69,6 +70,7 @@ def tiny_store(tmp_path_factory) -> tuple[Path, dict]:
 
 # ------------------------------------------------------------------------------------ --version
 
+
 @pytest.mark.parametrize("cmd", COMMANDS)
 def test_version_of_every_command(cmd, capsys):
     code, out, err = _run_main(cmd, ["--version"], capsys)
@@ -77,6 +79,7 @@ def test_version_of_every_command(cmd, capsys):
 
 
 # ------------------------------------------------------------------------------ the wrapper
+
 
 def _app_raising(exc: BaseException | None) -> typer.Typer:
     app = typer.Typer(add_completion=False)
@@ -91,20 +94,32 @@ def _app_raising(exc: BaseException | None) -> typer.Typer:
     return app
 
 
-@pytest.mark.parametrize("exc, code, words", [
-    (InputError("/data/velodyne/000011.bin", "truncated: 12 bytes, not a multiple of 16"), 2,
-     ["/data/velodyne/000011.bin", "truncated"]),
-    (ValueError("unknown setting PrepConfig.nonsense"), 2, ["unknown setting"]),
-    (_app.UsageError("give --out STORE"), 2, ["give --out STORE"]),
-    (StoreError("/s.zarr: made with other settings; pass --overwrite"), 1, ["/s.zarr", "--overwrite"]),
-    (OSError(errno.ENOSPC, "No space left on device", "/full/s.zarr/kitti/00/range/c/0"), 1,
-     ["/full/s.zarr/kitti/00/range/c/0", "no space left on device"]),
-    (PermissionError(errno.EACCES, "Permission denied", "/ro/run"), 1, ["/ro/run", "permission denied"]),
-    (OSError(errno.EROFS, "Read-only file system", "/mnt/ro/x"), 1, ["/mnt/ro/x", "read-only file system"]),
-    (NotADirectoryError(errno.ENOTDIR, "Not a directory", "/a/file/x"), 1, ["/a/file/x", "is a file"]),
-    (BrokenProcessPool("A process in the process pool was terminated abruptly"), 1,
-     ["worker process died", "what was written is kept", "rerun the same command"]),
-])
+@pytest.mark.parametrize(
+    "exc, code, words",
+    [
+        (
+            InputError("/data/velodyne/000011.bin", "truncated: 12 bytes, not a multiple of 16"),
+            2,
+            ["/data/velodyne/000011.bin", "truncated"],
+        ),
+        (ValueError("unknown setting PrepConfig.nonsense"), 2, ["unknown setting"]),
+        (_app.UsageError("give --out STORE"), 2, ["give --out STORE"]),
+        (StoreError("/s.zarr: made with other settings; pass --overwrite"), 1, ["/s.zarr", "--overwrite"]),
+        (
+            OSError(errno.ENOSPC, "No space left on device", "/full/s.zarr/kitti/00/range/c/0"),
+            1,
+            ["/full/s.zarr/kitti/00/range/c/0", "no space left on device"],
+        ),
+        (PermissionError(errno.EACCES, "Permission denied", "/ro/run"), 1, ["/ro/run", "permission denied"]),
+        (OSError(errno.EROFS, "Read-only file system", "/mnt/ro/x"), 1, ["/mnt/ro/x", "read-only file system"]),
+        (NotADirectoryError(errno.ENOTDIR, "Not a directory", "/a/file/x"), 1, ["/a/file/x", "is a file"]),
+        (
+            BrokenProcessPool("A process in the process pool was terminated abruptly"),
+            1,
+            ["worker process died", "what was written is kept", "rerun the same command"],
+        ),
+    ],
+)
 def test_exit_code_and_one_line_per_error_class(exc, code, words):
     res = CliRunner().invoke(_app_raising(exc), [])
     assert res.exit_code == code, res.output
@@ -148,15 +163,29 @@ def test_a_message_with_newlines_stays_one_line():
 
 # --------------------------------------------------------------------------- --set A=1 B=2
 
+
 def test_set_takes_several_values_after_one_flag_everywhere():
     from kitti_xmodal.cli._args import expand_list_flags
 
     argv = ["--set", "model.d_g=32", "train.lr=2e-4", "n_s=8", "--quiet", "STORE"]
     assert expand_list_flags(argv, _app.LIST_FLAGS) == [
-        "--set", "model.d_g=32", "--set", "train.lr=2e-4", "--set", "n_s=8", "--quiet", "STORE"]
+        "--set",
+        "model.d_g=32",
+        "--set",
+        "train.lr=2e-4",
+        "--set",
+        "n_s=8",
+        "--quiet",
+        "STORE",
+    ]
     # A positional argument after the settings is not taken for one.
     assert expand_list_flags(["--set", "a=1", "b=2", "STORE"], _app.LIST_FLAGS) == [
-        "--set", "a=1", "--set", "b=2", "STORE"]
+        "--set",
+        "a=1",
+        "--set",
+        "b=2",
+        "STORE",
+    ]
 
 
 def test_train_set_with_several_values_reaches_both_configs(small_store, tmp_path, monkeypatch, capsys):
@@ -167,14 +196,31 @@ def test_train_set_with_several_values_reaches_both_configs(small_store, tmp_pat
         return out / "last.pt"
 
     monkeypatch.setattr("kitti_xmodal.train.loop.train", fake_train)
-    code, out, err = _run_main("train", ["--store", str(small_store), "--out", str(tmp_path / "run"), "--steps", "5",
-                                         "--set", "model.d_g=32", "train.lr=2e-4", "batch_size=3"], capsys)
+    code, out, err = _run_main(
+        "train",
+        [
+            "--store",
+            str(small_store),
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "5",
+            "--set",
+            "model.d_g=32",
+            "train.lr=2e-4",
+            "batch_size=3",
+        ],
+        capsys,
+    )
     assert code == 0, err
     assert seen["model"].d_g == 32 and seen["train"].lr == 2e-4 and seen["train"].batch_size == 3
     assert seen["train"].steps == 5
     # The second value is read as a setting too: a bad one there is a usage error (exit 2).
-    code, out, err = _run_main("train", ["--store", str(small_store), "--out", str(tmp_path / "run"),
-                                         "--set", "batch_size=3", "model.nonsense=1"], capsys)
+    code, out, err = _run_main(
+        "train",
+        ["--store", str(small_store), "--out", str(tmp_path / "run"), "--set", "batch_size=3", "model.nonsense=1"],
+        capsys,
+    )
     assert code == 2 and "nonsense" in _one_error_line(err)
 
 
@@ -184,13 +230,17 @@ def test_prep_set_with_several_values(tmp_path, capsys, monkeypatch):
     root = tmp_path / "kitti"
     write_sequence(root, "00", n=6, poses_cam0=straight_route(6, step=3.0), seed=1, rays=(32, 120))
     monkeypatch.setenv("KITTI_ROOT", str(root))
-    code, out, err = _run_main("prep", ["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24",
-                                        "view.stride=20", "pair.epsilon=0.5"], capsys)
+    code, out, err = _run_main(
+        "prep",
+        ["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24", "view.stride=20", "pair.epsilon=0.5"],
+        capsys,
+    )
     assert code == 0, err
     assert '"stride": 20' in out and '"epsilon": 0.5' in out and '"pairs_per_block": 24' in out
 
 
 # ------------------------------------------------------------- --out: a file, or read-only
+
 
 def _read_only_under(monkeypatch, top: Path) -> None:
     """Writes under `top` fail as on a read-only mount (root ignores file modes, so chmod cannot show it)."""
@@ -231,10 +281,33 @@ def _read_only_under(monkeypatch, top: Path) -> None:
 def _argv(cmd: str, store: Path, root: Path, out: Path) -> list[str]:
     return {
         "prep": ["kitti", "--root", str(root), "--seq", "00", "--out", str(out), "--quiet"],
-        "train": ["--store", str(store), "--out", str(out), "--steps", "1", "--quiet",
-                  "--set", "batch_size=2", "n_s=16", "limit=2", "device=cpu"],
-        "eval": ["--store", str(store), "--seq", "00", "--untrained", "tiny", "--out", str(out), "--quiet",
-                 "--device", "cpu"],
+        "train": [
+            "--store",
+            str(store),
+            "--out",
+            str(out),
+            "--steps",
+            "1",
+            "--quiet",
+            "--set",
+            "batch_size=2",
+            "n_s=16",
+            "limit=2",
+            "device=cpu",
+        ],
+        "eval": [
+            "--store",
+            str(store),
+            "--seq",
+            "00",
+            "--untrained",
+            "tiny",
+            "--out",
+            str(out),
+            "--quiet",
+            "--device",
+            "cpu",
+        ],
     }[cmd]
 
 
@@ -286,22 +359,53 @@ def test_prep_into_a_folder_without_write_permission(small_root, tmp_path, capsy
 
 # ------------------------------------------------------------ results on stdout, bars on stderr
 
-def test_prep_and_train_and_eval_print_results_to_stdout_and_progress_to_stderr(small_store, small_root, tmp_path,
-                                                                               capsys):
+
+def test_prep_and_train_and_eval_print_results_to_stdout_and_progress_to_stderr(
+    small_store, small_root, tmp_path, capsys
+):
     store = tmp_path / "p.zarr"
     code, out, err = _run_main("prep", ["kitti", "--root", str(small_root), "--seq", "00", "--out", str(store)], capsys)
     assert code == 0, err
     assert out.splitlines() == [ln for ln in out.splitlines() if ln.startswith(f"wrote {store}")] and out
     assert "frame" in err.lower()  # the progress bars
     run = tmp_path / "run"
-    code, out, err = _run_main("train", ["--store", str(small_store), "--out", str(run), "--steps", "1",
-                                         "--set", "batch_size=2", "n_s=16", "limit=2", "device=cpu"], capsys)
+    code, out, err = _run_main(
+        "train",
+        [
+            "--store",
+            str(small_store),
+            "--out",
+            str(run),
+            "--steps",
+            "1",
+            "--set",
+            "batch_size=2",
+            "n_s=16",
+            "limit=2",
+            "device=cpu",
+        ],
+        capsys,
+    )
     assert code == 0, err
     assert out.strip() == f"wrote {run / 'last.pt'}, {run / 'config.json'} and {run / 'log.csv'}"
     assert "train" in err
     ev = tmp_path / "ev"
-    code, out, err = _run_main("eval", ["--store", str(store), "--seq", "00", "--checkpoint", str(run / "last.pt"),
-                                        "--out", str(ev), "--device", "cpu"], capsys)
+    code, out, err = _run_main(
+        "eval",
+        [
+            "--store",
+            str(store),
+            "--seq",
+            "00",
+            "--checkpoint",
+            str(run / "last.pt"),
+            "--out",
+            str(ev),
+            "--device",
+            "cpu",
+        ],
+        capsys,
+    )
     assert code == 0, err
     assert out.startswith((ev / "results.md").read_text().rstrip("\n")[:40]) and "R@1" in out
     assert "━" not in out and "%|" not in out  # no bar in the results
@@ -320,6 +424,7 @@ def test_eval_root_defaults_to_kitti_root(monkeypatch):
 
 
 # ------------------------------------------------------------------------ xmodal-info statistics
+
 
 def _numpy_stats(path: Path, tau: float, revisit: int, bands) -> dict:
     """The same figures by plain loops over pairs, with S recomputed from visible_columns (Eq. 9)."""
@@ -345,8 +450,15 @@ def _numpy_stats(path: Path, tau: float, revisit: int, bands) -> dict:
     for i, (lo, hi) in enumerate(bands):
         inb = used & (dist >= lo) & ((dist <= hi) if i == len(bands) - 1 else (dist < hi))
         band_s.append(best[inb])
-    return dict(pos=int(pos.sum()), per_image=per_image, rev=int(rev.sum()), rev_pos=int((rev & pos).sum()),
-                counts=counts, bands=band_s, pairs=int(used.sum()))
+    return dict(
+        pos=int(pos.sum()),
+        per_image=per_image,
+        rev=int(rev.sum()),
+        rev_pos=int((rev & pos).sum()),
+        counts=counts,
+        bands=band_s,
+        pairs=int(used.sum()),
+    )
 
 
 def test_label_statistics_equal_a_numpy_count(tiny_store):
@@ -368,30 +480,38 @@ def test_label_statistics_equal_a_numpy_count(tiny_store):
     assert got["revisit_pairs"]["positives"] == ref["rev_pos"]
     cp = got["correspondences_per_pair"]
     assert cp["count"] == len(ref["counts"]) > 0
-    assert cp["mean"] == pytest.approx(np.mean(ref["counts"])) and cp["median"] == pytest.approx(np.median(ref["counts"]))
+    assert cp["mean"] == pytest.approx(np.mean(ref["counts"])) and cp["median"] == pytest.approx(
+        np.median(ref["counts"])
+    )
     for row, s in zip(got["best_view_similarity_by_distance"], ref["bands"]):
         assert row["count"] == len(s) > 0
-        assert row["mean"] == pytest.approx(s.mean(), rel=1e-5) and row["median"] == pytest.approx(np.median(s), rel=1e-5)
+        assert row["mean"] == pytest.approx(s.mean(), rel=1e-5) and row["median"] == pytest.approx(
+            np.median(s), rel=1e-5
+        )
         assert row["positive_fraction"] == pytest.approx((s >= 0.45).mean())
 
 
-def test_info_json_holds_what_the_text_shows(tiny_store, capsys):
-    path, _ = tiny_store
+def test_info_json_holds_what_the_text_shows(small_root, tmp_path, capsys):
+    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.store import open_store
+    from kitti_xmodal.store.stats import store_stats
+
+    path = prepare(small_root, ["00"], tmp_path / "p.zarr", config=PrepConfig(), progress=False)
     code, out, err = _run_main("info", [str(path), "--json"], capsys)
     assert code == 0, err
     doc = json.loads(out)
-    assert doc["sequences"][0]["frames"] == 30 and doc["parameters"]["config"]["pair"]["epsilon"] == 1.0
+    assert doc["statistics"] == json.loads(json.dumps(store_stats(open_store(path))))
+    assert doc["sequences"][0]["frames"] == 6 and doc["parameters"]["config"]["pair"]["epsilon"] == 1.0
     assert [a["array"] for a in doc["arrays"]["arrays"]][:3] == ["frame_id", "pose", "range"]
     st = doc["statistics"]["sequences"]["00"]
     assert doc["statistics"]["rules"]["tau_s_pos"] == 0.6 and doc["statistics"]["rules"]["revisit_frames"] == 100
     code, text, err = _run_main("info", [str(path)], capsys)
     assert code == 0, err
-    pi = st["positives_per_image"]
-    assert f"positives per image ({pi['images_without_positive']} images without one)" in " ".join(text.split())
-    assert f"{st['pairs']} pairs, {st['positives']} positive" in text
+    assert "positives per image (" in text and f"{st['pairs']} pairs, {st['positives']} positive" in text
     for row in st["best_view_similarity_by_distance"]:
         lo, hi = row["band_m"]
-        assert f"best-view S, {lo:g}-{hi:g} m" in text
+        line = next(ln for ln in text.splitlines() if f"best-view S, {lo:g}-{hi:g} m" in ln)
+        assert str(row["count"]) in line and (row["mean"] is None or f"{row['mean']:.3f}" in line)
 
 
 def test_show_pair_writes_a_picture(tiny_store, tmp_path, capsys):
@@ -415,6 +535,7 @@ def test_show_pair_writes_a_picture(tiny_store, tmp_path, capsys):
 
 # ------------------------------------------------------------------------------ Recall@N plot
 
+
 def test_recall_plot_shows_curves_at_100_and_integer_n_ticks():
     import matplotlib.pyplot as plt
 
@@ -431,3 +552,71 @@ def test_recall_plot_shows_curves_at_100_and_integer_n_ticks():
     ticks = [t for t in ax.get_xticks() if x0 <= t <= x1]
     assert ticks and all(float(t).is_integer() for t in ticks)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ optional extras
+
+
+def _scan_pscan():
+    import torch
+
+    from kitti_xmodal.model.scan import selective_scan
+
+    b, d, n, l = 1, 2, 3, 4
+    selective_scan(
+        torch.zeros(b, d, l),
+        torch.ones(b, d, l),
+        -torch.ones(d, n),
+        torch.zeros(b, n, l),
+        torch.zeros(b, n, l),
+        backend="pscan",
+    )
+
+
+def _dask():
+    from kitti_xmodal.prep.executors import DaskExecutor
+
+    DaskExecutor("tcp://127.0.0.1:1")
+
+
+def _faiss():
+    from kitti_xmodal.eval.retrieve import _import_faiss
+
+    _import_faiss()
+
+
+@pytest.mark.parametrize(
+    "module, extra, call",
+    [("faiss", "faiss", _faiss), ("distributed", "dask", _dask), ("mambapy.pscan", "mamba", _scan_pscan)],
+)
+def test_a_missing_optional_package_names_its_extra(module, extra, call, monkeypatch):
+    from kitti_xmodal.optional import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail as if not installed
+    with pytest.raises(MissingExtraError, match=rf"pip install 'kitti-xmodal\[{extra}\]'"):
+        call()
+    code, message = _app.classify(MissingExtraError("x"))
+    assert code == 1
+
+
+def test_every_runtime_import_is_declared():
+    """Third-party modules imported by the package are dependencies or extras in pyproject.toml."""
+    import ast
+    import tomllib
+
+    repo = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((repo / "pyproject.toml").read_text())["project"]
+    declared = " ".join(project["dependencies"] + sum(project["optional-dependencies"].values(), [])).lower()
+    distribution = {"cv2": "opencv-python-headless", "distributed": "dask[distributed]", "faiss": "faiss-cpu"}
+    optional_guarded = {"mamba_ssm"}  # the CUDA kernels: used when present, never required
+    stdlib = set(sys.stdlib_module_names)
+    found = set()
+    for path in (repo / "kitti_xmodal").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split(".")[0])
+    third_party = found - stdlib - {"kitti_xmodal", "__future__"} - optional_guarded
+    missing = [m for m in sorted(third_party) if distribution.get(m, m).lower() not in declared]
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"

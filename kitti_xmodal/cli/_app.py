@@ -10,6 +10,7 @@ Exit codes (docs/cli.md):
 Every expected failure is one line on stderr that names the path and the problem; ``--debug`` or
 ``XMODAL_DEBUG=1`` adds the traceback. An unexpected exception (a bug) keeps its traceback.
 """
+
 from __future__ import annotations
 
 import errno
@@ -18,9 +19,10 @@ import inspect
 import os
 import sys
 import traceback
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Callable, Iterable, NoReturn, Sequence
+from typing import NoReturn
 
 import click
 import typer
@@ -32,8 +34,9 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 # Flags that take several values after one occurrence in every command that has them.
 LIST_FLAGS = ("--set",)
 
-BROKEN_POOL_MESSAGE = ("a worker process died (killed or out of memory); what was written is kept; "
-                       "rerun the same command to resume")
+BROKEN_POOL_MESSAGE = (
+    "a worker process died (killed or out of memory); what was written is kept; rerun the same command to resume"
+)
 
 
 class UsageError(Exception):
@@ -61,8 +64,14 @@ def _version_callback(command: str) -> Callable[[bool], None]:
 
 def version_option(command: str):
     """An eager ``--version`` option, for commands whose group callback carries it."""
-    return typer.Option(False, "--version", is_eager=True, expose_value=True, callback=_version_callback(command),
-                        help=f"print 'xmodal-{command} VERSION' and exit")
+    return typer.Option(
+        False,
+        "--version",
+        is_eager=True,
+        expose_value=True,
+        callback=_version_callback(command),
+        help=f"print 'xmodal-{command} VERSION' and exit",
+    )
 
 
 _OS_PROBLEMS = {
@@ -123,8 +132,9 @@ def _fail(code: int, message: str, exc: BaseException | None, debug: bool) -> No
     raise typer.Exit(code)
 
 
-def command(name: str, *, kept: str = "what was written is kept; rerun the same command to resume",
-            version: bool = True) -> Callable:
+def command(
+    name: str, *, kept: str = "what was written is kept; rerun the same command to resume", version: bool = True
+) -> Callable:
     """Decorate a Typer command: adds ``--version`` and ``--debug`` and maps errors to exit codes.
 
     ``kept`` is what an interrupted run says it kept; it may name the command's arguments
@@ -133,12 +143,20 @@ def command(name: str, *, kept: str = "what was written is kept; rerun the same 
 
     def deco(fn: Callable) -> Callable:
         sig = inspect.signature(fn)
-        extra = [inspect.Parameter("xmodal_debug", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
-                                   default=typer.Option(False, "--debug",
-                                                        help="show the traceback of an error (also XMODAL_DEBUG=1)"))]
+        extra = [
+            inspect.Parameter(
+                "xmodal_debug",
+                inspect.Parameter.KEYWORD_ONLY,
+                annotation=bool,
+                default=typer.Option(False, "--debug", help="show the traceback of an error (also XMODAL_DEBUG=1)"),
+            )
+        ]
         if version:
-            extra.append(inspect.Parameter("xmodal_version", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
-                                           default=version_option(name)))
+            extra.append(
+                inspect.Parameter(
+                    "xmodal_version", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=version_option(name)
+                )
+            )
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
@@ -182,8 +200,7 @@ def check_out_path(path: Path | None, flag: str = "--out") -> None:
             return
 
 
-def run(app: typer.Typer, command: str, argv: Sequence[str] | None = None,
-        list_flags: Iterable[str] = ()) -> None:
+def run(app: typer.Typer, command: str, argv: Sequence[str] | None = None, list_flags: Iterable[str] = ()) -> None:
     """The console-script entry point: ``--flag A B`` lists, then the app under its own name."""
     args = list(sys.argv[1:] if argv is None else argv)
     args = expand_list_flags(args, (*LIST_FLAGS, *list_flags))

@@ -1,7 +1,7 @@
 """Argument helpers shared by the command-line entry points."""
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 
 def expand_list_flags(argv: list[str], flags: Iterable[str]) -> list[str]:

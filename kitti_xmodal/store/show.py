@@ -5,6 +5,7 @@ and the visible points per column, and S per view: what a user checks first when
 wrong. Correspondences share one colour scale, the range column, so that a dot in the image and
 its partner in the range image have the same colour.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -47,9 +48,12 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
 
     fig, axes = plt.subplots(4, 1, figsize=(12, 9), gridspec_kw={"height_ratios": [2.2, 1.4, 1.0, 1.0]})
     ax_img, ax_rng, ax_col, ax_s = axes
-    fig.suptitle(f"sequence {seq.name}, pair {row}: image of frame {frame_id[0]} (row {t1}) and cloud of frame "
-                 f"{frame_id[1]} (row {t2}), {p['distance']:.2f} m apart; |P'_t1| = {p['camera_points']}, "
-                 f"best view {best} with S = {s[best] if s.size else 0:.3f}", fontsize=10)
+    fig.suptitle(
+        f"sequence {seq.name}, pair {row}: image of frame {frame_id[0]} (row {t1}) and cloud of frame "
+        f"{frame_id[1]} (row {t2}), {p['distance']:.2f} m apart; |P'_t1| = {p['camera_points']}, "
+        f"best view {best} with S = {s[best] if s.size else 0:.3f}",
+        fontsize=10,
+    )
 
     ax_img.imshow(image)
     ax_img.set_title(f"image t1 (network input {image.shape[1]}x{image.shape[0]})", fontsize=9)
@@ -60,10 +64,10 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
         if valid.any():
             # The colour spans the columns present, so that neighbouring columns differ visibly.
             c_lo, c_hi = int(rc[valid, 1].min()), int(rc[valid, 1].max()) + 1
-        ax_img.scatter(uv[valid, 0], uv[valid, 1], c=rc[valid, 1], cmap="turbo", vmin=c_lo, vmax=c_hi, s=6,
-                       edgecolors="none")
-        ax_img.set_title(f"image t1 with {int(valid.sum())} pixel correspondences (colour = range column)",
-                         fontsize=9)
+        ax_img.scatter(
+            uv[valid, 0], uv[valid, 1], c=rc[valid, 1], cmap="turbo", vmin=c_lo, vmax=c_hi, s=6, edgecolors="none"
+        )
+        ax_img.set_title(f"image t1 with {int(valid.sum())} pixel correspondences (colour = range column)", fontsize=9)
     else:
         ax_img.set_title("image t1 (no pixel correspondences: the pair is farther than corr_distance)", fontsize=9)
     ax_img.set_axis_off()
@@ -73,12 +77,22 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
     # An inset colour bar: a side bar would narrow this axis and misalign its columns with the plot below.
     fig.colorbar(im, cax=ax_rng.inset_axes((1.003, 0.0, 0.008, 1.0)), label="m")
     if valid.any():
-        ax_rng.scatter(rc[valid, 1], rc[valid, 0], c=rc[valid, 1], cmap="turbo", vmin=c_lo, vmax=c_hi, s=4,
-                       edgecolors="k", linewidths=0.2)
+        ax_rng.scatter(
+            rc[valid, 1],
+            rc[valid, 0],
+            c=rc[valid, 1],
+            cmap="turbo",
+            vmin=c_lo,
+            vmax=c_hi,
+            s=4,
+            edgecolors="k",
+            linewidths=0.2,
+        )
     for a, b in _view_spans(best * step, L, W):
         ax_rng.axvspan(a - 0.5, b - 0.5, facecolor="tab:orange", alpha=0.15, edgecolor="tab:orange", lw=1.5)
-    ax_rng.set_title(f"range image t2 ({W}x{H}; shaded: best view, columns {best * step}..{(best * step + L - 1) % W})",
-                     fontsize=9)
+    ax_rng.set_title(
+        f"range image t2 ({W}x{H}; shaded: best view, columns {best * step}..{(best * step + L - 1) % W})", fontsize=9
+    )
     ax_rng.set_xlim(-0.5, W - 0.5)
     ax_rng.set_yticks([])
 
