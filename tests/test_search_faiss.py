@@ -198,17 +198,10 @@ def test_faiss_reads_a_memmap_and_rejects_bad_shapes(tmp_path):
 
 
 def test_missing_faiss_names_the_package(monkeypatch):
-    import builtins
+    import sys
 
-    real_import = builtins.__import__
-
-    def no_faiss(name, *a, **kw):
-        if name == "faiss":
-            raise ImportError("No module named 'faiss'")
-        return real_import(name, *a, **kw)
-
-    monkeypatch.setattr(builtins, "__import__", no_faiss)
-    with pytest.raises(ImportError, match="faiss-cpu"):
+    monkeypatch.setitem(sys.modules, "faiss", None)  # `import faiss` now fails as if it were not installed
+    with pytest.raises(ImportError, match=r"faiss-cpu.*kitti-xmodal\[faiss\]|kitti-xmodal\[faiss\].*faiss-cpu"):
         search_faiss(np.eye(2, dtype=np.float32), np.eye(2, dtype=np.float32)[:, None], 1)
 
 
