@@ -24,7 +24,6 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import NoReturn
 
-import click
 import typer
 
 from kitti_xmodal.cli._args import expand_list_flags
@@ -33,6 +32,11 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 # Flags that take several values after one occurrence in every command that has them.
 LIST_FLAGS = ("--set",)
+
+# Typer's own control flow (an exit code, an abort, a usage error it prints itself) passes through.
+_PASS_THROUGH = tuple(
+    c for c in (typer.Exit, getattr(typer, "Abort", None), getattr(typer, "TyperException", None), SystemExit) if c
+)
 
 BROKEN_POOL_MESSAGE = (
     "a worker process died (killed or out of memory); what was written is kept; rerun the same command to resume"
@@ -164,7 +168,7 @@ def command(
             debug = _debug_wanted(kwargs.pop("xmodal_debug", False))
             try:
                 return fn(*args, **kwargs)
-            except (click.exceptions.Exit, click.ClickException, SystemExit):
+            except _PASS_THROUGH:
                 raise
             except KeyboardInterrupt:
                 bound = sig.bind_partial(*args, **kwargs).arguments
