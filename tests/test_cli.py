@@ -418,9 +418,14 @@ def test_eval_root_defaults_to_kitti_root(monkeypatch):
     seen = {}
     monkeypatch.setattr("kitti_xmodal.eval.evaluate", lambda *a, **kw: seen.update(kw))
     monkeypatch.setenv("KITTI_ROOT", "/data/kitti")
-    res = CliRunner().invoke(app, ["--store", "s.zarr", "--seq", "00", "--untrained", "tiny", "--out", "o"])
-    assert res.exit_code in (0, 1)  # results.md is absent: the fake evaluate wrote nothing
+    args = ["--store", "s.zarr", "--seq", "00", "--untrained", "tiny", "--out", "o"]
+    CliRunner().invoke(app, args)  # results.md is absent afterwards: the fake evaluate wrote nothing
     assert seen["root"] == Path("/data/kitti")
+    res = CliRunner().invoke(app, [*args, "--random-yaw"])
+    assert seen["root"] == Path("/data/kitti") and seen["random_yaw"]
+    assert "note: re-projecting the raw scans of /data/kitti ($KITTI_ROOT)" in res.stderr
+    res = CliRunner().invoke(app, [*args, "--random-yaw", "--root", "/data/other"])
+    assert seen["root"] == Path("/data/other") and "note:" not in res.stderr
 
 
 # ------------------------------------------------------------------------ xmodal-info statistics

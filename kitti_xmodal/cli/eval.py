@@ -15,6 +15,7 @@ app = typer.Typer(add_completion=False, help=__doc__)
 @app.command()
 @command("eval", kept="the descriptors computed so far are cached in {out}/cache; the same command reuses them")
 def eval_cmd(
+    ctx: typer.Context,
     store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
     seq: List[str] = typer.Option(..., "--seq", help="sequence(s) to evaluate (repeat for several)"),
     checkpoint: List[str] = typer.Option([], "--checkpoint", help="checkpoint .pt file(s), each optionally LABEL=PATH; repeat or list several"),
@@ -41,6 +42,11 @@ def eval_cmd(
     if not specs:
         usage_error("give --checkpoint CKPT and/or --untrained PRESET")
     check_out_path(out)
+    source = ctx.get_parameter_source("root")
+    if root is not None and random_yaw and source is not None and source.name == "ENVIRONMENT":
+        # Named, because a $KITTI_ROOT left set for another dataset would feed other scans in.
+        typer.echo(f"note: re-projecting the raw scans of {root} ($KITTI_ROOT); they must be the inputs of "
+                   f"{store}", err=True)
     evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
              batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
     typer.echo((out / "results.md").read_text())
