@@ -625,3 +625,34 @@ def test_every_runtime_import_is_declared():
     third_party = found - stdlib - {"kitti_xmodal", "__future__"} - optional_guarded
     missing = [m for m in sorted(third_party) if distribution.get(m, m).lower() not in declared]
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+def test_a_full_disk_while_saving_a_checkpoint_names_the_file(tmp_path, monkeypatch):
+    import torch
+
+    from kitti_xmodal.train import loop
+
+    ckpt = tmp_path / "last.pt"
+    loop._atomic_save({"step": 1}, ckpt)
+
+    class FullDisk:
+        def __init__(self, path, mode):
+            self.path = path
+
+        def __enter__(self):
+            Path(self.path).write_bytes(b"partial")
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")  # as the OS reports it: no file name
+
+    monkeypatch.setattr(loop, "open", FullDisk, raising=False)
+    with pytest.raises(OSError) as e:
+        loop._atomic_save({"step": 2}, ckpt)
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(tmp_path / "last.pt.tmp")
+    assert _app.classify(e.value) == (1, f"{tmp_path / 'last.pt.tmp'}: no space left on device")
+    assert not (tmp_path / "last.pt.tmp").exists()
+    assert torch.load(ckpt, weights_only=True)["step"] == 1  # the previous checkpoint is intact

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import random
@@ -188,7 +189,16 @@ def _tuplify(x):
 
 def _atomic_save(obj: Any, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
+    # Serialised in memory first: torch's own file writer turns a full disk into a RuntimeError
+    # without the reason, while a plain write raises the OSError that names the problem.
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buf.getbuffer())
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(tmp)) from exc
     os.replace(tmp, path)  # a crash mid-write leaves the previous checkpoint intact
 
 
