@@ -113,6 +113,7 @@ def _app_raising(exc: BaseException | None) -> typer.Typer:
         (PermissionError(errno.EACCES, "Permission denied", "/ro/run"), 1, ["/ro/run", "permission denied"]),
         (OSError(errno.EROFS, "Read-only file system", "/mnt/ro/x"), 1, ["/mnt/ro/x", "read-only file system"]),
         (NotADirectoryError(errno.ENOTDIR, "Not a directory", "/a/file/x"), 1, ["/a/file/x", "is a file"]),
+        (MemoryError(), 1, ["out of memory", "what was written is kept"]),
         (
             BrokenProcessPool("A process in the process pool was terminated abruptly"),
             1,

@@ -121,6 +121,8 @@ def classify(exc: BaseException) -> tuple[int, str]:
         return EXIT_FAILURE, BROKEN_POOL_MESSAGE
     if isinstance(exc, OSError):
         return EXIT_FAILURE, describe_os_error(exc)
+    if isinstance(exc, MemoryError):
+        return EXIT_FAILURE, "out of memory; what was written is kept; fewer --workers or a smaller batch need less"
     return -1, ""
 
 
