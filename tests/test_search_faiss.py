@@ -198,17 +198,10 @@ def test_faiss_reads_a_memmap_and_rejects_bad_shapes(tmp_path):
 
 
 def test_missing_faiss_names_the_package(monkeypatch):
-    import builtins
+    import sys
 
-    real_import = builtins.__import__
-
-    def no_faiss(name, *a, **kw):
-        if name == "faiss":
-            raise ImportError("No module named 'faiss'")
-        return real_import(name, *a, **kw)
-
-    monkeypatch.setattr(builtins, "__import__", no_faiss)
-    with pytest.raises(ImportError, match="faiss-cpu"):
+    monkeypatch.setitem(sys.modules, "faiss", None)  # `import faiss` now fails as if it were not installed
+    with pytest.raises(ImportError, match=r"faiss-cpu.*kitti-xmodal\[faiss\]|kitti-xmodal\[faiss\].*faiss-cpu"):
         search_faiss(np.eye(2, dtype=np.float32), np.eye(2, dtype=np.float32)[:, None], 1)
 
 
@@ -245,5 +238,5 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny",
               "--out", str(tmp_path / "o"), "--index", "annoy"])
-    assert e.value.code == 1
+    assert e.value.code == 2  # a bad setting is bad input
     assert "unknown search index 'annoy'" in capsys.readouterr().err

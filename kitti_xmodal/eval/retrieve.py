@@ -119,12 +119,9 @@ SEARCH_INDEXES = ("chunked", "faiss")
 
 
 def _import_faiss():
-    try:
-        import faiss
-    except ImportError as exc:
-        raise ImportError("the faiss search index needs the faiss-cpu package (pip install faiss-cpu); "
-                          "or use the default chunked index") from exc
-    return faiss
+    from ..optional import require
+
+    return require("faiss", "the faiss search index (--index faiss; the default chunked index needs nothing)")
 
 
 def _clouds_from_views(s, v, nd, nv, k, q_fid, db_fid):
@@ -276,9 +273,12 @@ def roll_columns(range_images: np.ndarray, shifts: np.ndarray) -> np.ndarray:
 def _progress(progress: bool, description: str, total: int):
     if not progress:
         return nullcontext(None)
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    # stderr: stdout carries results only.
+    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                 console=Console(stderr=True))
     return _Bar(p, description, total)
 
 
