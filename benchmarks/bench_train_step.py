@@ -94,10 +94,12 @@ def model_part(repeats):
 
 def loader_part(store, items):
     from kitti_xmodal.data import XModalDataset
+    from kitti_xmodal.train.config import TrainConfig
 
-    kw = dict(view_width=200, view_stride=10, n_s=256, image_size=(60, 300), range_size=(24, 450),
-              yaw_roll=True, splice=0.8, seed=0)
-    cached, pre = XModalDataset(store, **kw), XModalDataset(store, preload=True, **kw)
+    cfg = TrainConfig(view_width=200, view_stride=10, n_s=256, yaw_roll=True, splice=0.8, seed=0, min_correspondences=1)
+    sizes = dict(image_size=(60, 300), range_size=(24, 450))
+    cached = XModalDataset(store, cfg, **sizes)
+    pre = XModalDataset(store, TrainConfig(**{**cfg.to_dict(), "preload": True}), **sizes)
     n = min(items, len(cached))
     t = time.perf_counter()
     for i in range(n):

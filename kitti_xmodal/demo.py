@@ -126,6 +126,34 @@ class DemoConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def train_arguments(self, ablation: str | None = None) -> tuple[str, list[str], int]:
+        """(preset, --set assignments, --steps) of the training run: what `xmodal-train` would be given.
+
+        With ``ablation`` (one of ABLATIONS), its overrides come last.
+        """
+        sets = [f"model.{a}" for a in self.model_set]
+        sets += [f"train.batch_size={self.batch_size}", f"train.lr={self.lr!r}", f"train.n_s={self.n_s}",
+                 f"train.seed={self.seed}", f"train.ckpt_every={max(1, self.steps)}"]
+        sets += [f"train.{a}" for a in self.train_set]
+        if ablation is not None:
+            m_set, t_set = ABLATIONS[ablation]
+            sets += [f"model.{a}" for a in m_set] + [f"train.{a}" for a in t_set]
+        return self.preset, sets, self.steps
+
+    def train_configs(self, ablation: str | None = None):
+        """(ModelConfig, TrainConfig) of the training run, resolved as `xmodal-train` resolves them."""
+        from .train import config as train_config
+
+        preset, sets, steps = self.train_arguments(ablation)
+        return train_config.resolve_configs(preset, None, sets, steps=steps)
+
+    def eval_config(self):
+        """The evaluation settings: the test stride, random yaw on, this seed, batch and threshold."""
+        from .eval.config import EvalConfig
+
+        return EvalConfig(view_stride=self.view_stride, random_yaw=True, seed=self.seed, batch=self.eval_batch,
+                          threshold=self.threshold)
+
 
 # ----------------------------------------------------------------------------- the test route
 
@@ -257,10 +285,8 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
 
     from .config import PrepConfig
     from .eval import evaluate
-    from .model import ModelConfig
     from .prep import prepare
     from .synth import generate
-    from .train.config import TrainConfig
     from .train.loop import train
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
@@ -303,9 +329,7 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
            lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
                            progress=progress), test_store, deps=("synth_test",))
 
-    model_cfg = ModelConfig.preset(cfg.preset).with_overrides(list(cfg.model_set))
-    train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed,
-                            ckpt_every=max(1, cfg.steps)).with_overrides(list(cfg.train_set))
+    model_cfg, train_cfg = cfg.train_configs()
     st.run("train", f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
            lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir,
@@ -313,8 +337,7 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     ckpt = run_dir / "last.pt"
     specs = [f"trained-{cfg.preset}={ckpt}", f"untrained:{cfg.preset}"]
     for name in cfg.ablations:
-        m_set, t_set = ABLATIONS[name]
-        a_model, a_train = model_cfg.with_overrides(m_set), train_cfg.with_overrides(t_set)
+        a_model, a_train = cfg.train_configs(name)
         a_dir = out / f"run-{name}"
         st.run(f"train_{name}", f"5b/6 train the ablation {name!r} ({cfg.steps} steps)",
                {"model": a_model.to_dict(), "train": a_train.to_dict()},
@@ -326,9 +349,7 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     results: dict[str, Any] = {}
 
     def do_eval():
-        results.update(evaluate(test_store, test_seq, specs, eval_dir,
-                                view_stride=cfg.view_stride, random_yaw=True, seed=cfg.seed, batch=cfg.eval_batch,
-                                threshold=cfg.threshold, progress=progress))
+        results.update(evaluate(test_store, test_seq, specs, eval_dir, cfg.eval_config(), progress=progress))
 
     st.run("eval", "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
            {"view_stride": cfg.view_stride, "seed": cfg.seed, "batch": cfg.eval_batch, "threshold": cfg.threshold,

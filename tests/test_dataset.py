@@ -19,10 +19,11 @@ from kitti_xmodal.data import (
     EpochSampler,
     XModalDataset,
     positive_pairs,
-    sample_correspondences,
+    draw_correspondence_anchors,
     view_similarity_from_columns,
 )
 from kitti_xmodal.errors import StoreError
+from kitti_xmodal.train.config import TrainConfig
 
 TINY = PrepConfig(
     range=RangeConfig(height=8, width=60),
@@ -154,24 +155,24 @@ def test_positive_pairs_filters():
     assert positive_pairs(pairs, dist, pair_corr, counts, np.ones(3, bool), 3.0, min_correspondences=11).tolist() == []
 
 
-def test_sample_correspondences_pads_and_subsamples():
+def test_draw_correspondence_anchors_pads_and_subsamples():
     rng = np.random.default_rng(0)
     uv = rng.uniform(0, 50, (10, 2)).astype(np.float32)
     rc = np.stack([np.arange(10), np.arange(10) * 2], 1)
-    out_uv, out_rc, valid = sample_correspondences(uv, rc, 16, np.random.default_rng(1))
+    out_uv, out_rc, valid = draw_correspondence_anchors(uv, rc, 16, np.random.default_rng(1))
     assert out_uv.shape == (16, 2) and out_rc.shape == (16, 2) and out_rc.dtype == np.int64
     assert valid.sum() == 10 and not valid[10:].any() and np.all(out_uv[10:] == 0)
     # the kept rows are the input rows (as pairs), whatever their order
     got = {(tuple(np.round(a, 4)), tuple(b)) for a, b in zip(out_uv[valid], out_rc[valid])}
     assert got == {(tuple(np.round(a, 4)), tuple(b)) for a, b in zip(uv, rc)}
-    out_uv, out_rc, valid = sample_correspondences(uv, rc, 4, np.random.default_rng(1))
+    out_uv, out_rc, valid = draw_correspondence_anchors(uv, rc, 4, np.random.default_rng(1))
     assert valid.all() and len({tuple(r) for r in out_rc}) == 4
 
 
-def test_sample_correspondences_rescales_pixel_centres():
+def test_draw_correspondence_anchors_rescales_pixel_centres():
     uv = np.array([[0.0, 0.0], [599.0, 119.0]])
     rc = np.array([[0, 0], [47, 899]])
-    out_uv, out_rc, _ = sample_correspondences(uv, rc, 2, np.random.default_rng(0), image_scale=(0.5, 0.5),
+    out_uv, out_rc, _ = draw_correspondence_anchors(uv, rc, 2, np.random.default_rng(0), image_scale=(0.5, 0.5),
                                                range_scale=(0.5, 0.5))
     order = np.argsort(out_uv[:, 0])
     # centre of pixel 0 at scale 1/2 lies at -0.25; pixel 599's at 299.25 (OpenCV centre convention)
@@ -180,11 +181,17 @@ def test_sample_correspondences_rescales_pixel_centres():
 
 
 # ------------------------------------------------------------------ dataset on the tiny store
-def _ds(path, **kw):
+def _cfg(**kw) -> TrainConfig:
+    """Training settings for a dataset; every stored correspondence makes a positive."""
+    kw.setdefault("min_correspondences", 1)
+    return TrainConfig(**kw)
+
+
+def _ds(path, seqs=None, image_size=None, range_size=None, **kw):
     kw.setdefault("view_width", 20)
     kw.setdefault("view_stride", 5)
     kw.setdefault("n_s", 32)
-    return XModalDataset(path, **kw)
+    return XModalDataset(path, _cfg(**kw), seqs, image_size=image_size, range_size=range_size)
 
 
 def test_dataset_item_contents(tiny):
@@ -555,19 +562,19 @@ def test_dataset_on_prepared_store(prep_store):
     from kitti_xmodal.store import open_store
 
     st = open_store(prep_store)["00"]
-    ds = XModalDataset(prep_store, n_s=64)
+    ds = XModalDataset(prep_store, _cfg(n_s=64))
     cfg = st.config
     it = ds[0]
     assert it["image"].shape == (3, cfg.image.height, cfg.image.width)
     assert it["range_pos"].shape == (1, cfg.range.height, cfg.range.width)
     # With the stored view setting, the derived similarities equal the stored ones.
-    ds2 = XModalDataset(prep_store, n_s=64, view_width=cfg.view.width, view_stride=cfg.view.stride)
+    ds2 = XModalDataset(prep_store, _cfg(n_s=64, view_width=cfg.view.width, view_stride=cfg.view.stride))
     for i in range(0, len(ds2), max(1, len(ds2) // 5)):
         _, t1, prow, _, _ = ds2.choose(i)
         got = ds2[i]["view_sim"].numpy()
         np.testing.assert_allclose(got, np.asarray(st["view_similarity"][prow]), atol=1e-6)
     # Another stride than the stored one: derived from visible_columns, checked by the plain loop.
-    ds3 = XModalDataset(prep_store, n_s=64, view_width=200, view_stride=30)
+    ds3 = XModalDataset(prep_store, _cfg(n_s=64, view_width=200, view_stride=30))
     vis_all, cam_all = st["visible_columns"][:], st["camera_points"][:]
     for i in range(0, len(ds3), max(1, len(ds3) // 4)):
         _, t1, prow, _, _ = ds3.choose(i)

@@ -133,7 +133,7 @@ def test_random_yaw_shifts_are_seeded_and_cover_all_columns():
 
 from kitti_xmodal.config import PrepConfig, RangeConfig, ViewConfig
 from kitti_xmodal.errors import InputError, StoreError
-from kitti_xmodal.eval import LoadedModel, evaluate
+from kitti_xmodal.eval import EvalConfig, LoadedModel, evaluate
 
 N_FRAMES, H, W, L, STRIDE, D = 24, 4, 60, 20, 10, 16
 
@@ -240,7 +240,7 @@ def test_evaluate_on_a_hand_made_world_gives_the_worked_out_recalls(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
     good, mirrored = _CodeModel(), _CodeModel(mirror=True)
     res = evaluate(st, "07", [_lm("good", good, "k-good"), _lm("mirrored", mirrored, "k-mirror")], tmp_path / "ev",
-                   view_stride=STRIDE, random_yaw=True, seed=3, batch=5, progress=False, examples=2)
+                   EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=5, examples=2), progress=False)
     g = res["sequences"]["07"]["good"]
     # Query i's best cloud (its own frame removed) is its revisit 23 - i, 1 m away: R@1 = 1.
     assert g["standard"]["R@1"] == 1.0 and g["standard"]["queries"] == N_FRAMES
@@ -285,8 +285,8 @@ class _ConstantModel(_CodeModel):
 
 def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
-    res = evaluate(st, "07", [_lm("flat", _ConstantModel(), "k-flat")], tmp_path / "ev", view_stride=STRIDE,
-                   progress=False, examples=0)
+    res = evaluate(st, "07", [_lm("flat", _ConstantModel(), "k-flat")], tmp_path / "ev",
+                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     r = res["sequences"]["07"]["flat"]
     # Every score ties, so every query's top cloud is cloud 0 (x = 0), or cloud 1 for query 0.
     # Within 10 m of x = 0: frames 0, 1, 2 (x = 0, 4, 8) and 21, 22, 23 (x = 9, 5, 1): R@1 = 6/24.
@@ -295,23 +295,27 @@ def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path)
     # ... and nearly the same ten clouds fill every top-10 list (hubs by construction): cloud 1
     # is in every list but its own frame's, 23 of 24; uniform lists would give top_share 5/24.
     assert r["hubness"]["max_query_share"] == pytest.approx(23 / 24) and r["hubness"]["top_share"] >= 0.45
-    good = evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / "ev2", view_stride=STRIDE,
-                    progress=False, examples=0)
+    good = evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / "ev2",
+                    EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     assert good["sequences"]["07"]["good"]["descriptor_spread"]["images"] > 0.5
 
 
 def test_descriptors_are_cached_by_model_key_and_settings(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
     m = _CodeModel()
-    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev", view_stride=STRIDE, progress=False, examples=0)
+    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
+             EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     calls = m.calls
     assert calls > 0
-    res = evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev", view_stride=STRIDE, progress=False, examples=0)
+    res = evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
+                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     assert m.calls == calls  # nothing recomputed
     assert res["sequences"]["07"]["a"]["speed"]["from_cache"] is True
-    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev", view_stride=2 * STRIDE, progress=False, examples=0)
+    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
+             EvalConfig(view_stride=2 * STRIDE, examples=0), progress=False)
     assert m.calls == calls + 2  # another stride: the clouds again (2 batches: 16 + 8), the queries not
-    evaluate(st, "07", [_lm("a", m, "key-2")], tmp_path / "ev", view_stride=STRIDE, progress=False, examples=0)
+    evaluate(st, "07", [_lm("a", m, "key-2")], tmp_path / "ev",
+             EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     assert m.calls == calls + 2 + 4  # another model key: everything again
 
 
@@ -320,8 +324,8 @@ def test_frames_marked_bad_are_left_out(tmp_path):
     ok = np.ones(N_FRAMES, bool)
     ok[[0, 23]] = False  # frame 0 and its revisit
     st.seqs["07"].arrays["frame_ok"] = ok
-    res = evaluate(st, "07", [_lm("good", _CodeModel(), "k")], tmp_path / "ev", view_stride=STRIDE,
-                   progress=False, examples=0)
+    res = evaluate(st, "07", [_lm("good", _CodeModel(), "k")], tmp_path / "ev",
+                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
     g = res["sequences"]["07"]["good"]
     assert g["database"] == N_FRAMES - 2 and g["standard"]["queries"] == N_FRAMES - 2
 
@@ -383,8 +387,8 @@ def test_untrained_and_saved_tiny_checkpoints_evaluate_identically(tmp_path):
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"))
-    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev", progress=False, examples=0,
-                   random_yaw=True, seed=0, batch=5, roll_clouds=2, roll_ks=(1,))
+    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev",
+                   EvalConfig(examples=0, random_yaw=True, seed=0, batch=5, roll_clouds=2, roll_ks=(1,)), progress=False)
     a, b = res["sequences"]["07"]["tiny"], res["sequences"]["07"]["untrained-tiny"]
     assert a["n_views"] == b["n_views"] == 900 // 30 and a["view_width"] == 200
     # Both are torch.manual_seed(0) + build_model: the same weights, so the same rankings.
@@ -400,7 +404,8 @@ def test_evaluation_uses_the_moving_average_where_the_checkpoint_has_one(tmp_pat
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"), ema_seed=1)
-    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev", progress=False, examples=0, seed=1, batch=5)
+    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev",
+                   EvalConfig(examples=0, seed=1, batch=5), progress=False)
     a = res["sequences"]["07"]["tiny"]
     assert a["weights"] == "ema" and a["step"] == 0
     # The average was built like the untrained model of seed 1, the last weights with seed 0.
@@ -408,7 +413,7 @@ def test_evaluation_uses_the_moving_average_where_the_checkpoint_has_one(tmp_pat
     zb = np.load(tmp_path / "ev" / "ranking-07-untrained-tiny.npz")
     np.testing.assert_array_equal(za["index"], zb["index"])
     # ... and the last weights (seed 0) rank differently, so the equality above is not a given.
-    evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev0", progress=False, examples=0, seed=0, batch=5)
+    evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev0", EvalConfig(examples=0, seed=0, batch=5), progress=False)
     assert not np.array_equal(np.load(tmp_path / "ev0" / "ranking-07-untrained-tiny.npz")["score"], za["score"])
 
 
@@ -418,7 +423,7 @@ def test_single_360_descriptor_baseline_gets_one_view(tmp_path):
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "global.pt", ModelConfig.preset("tiny"), TrainConfig(view_width=900, view_stride=900))
-    res = evaluate(st, "07", [f"single-360={ck}"], tmp_path / "ev", progress=False, examples=0, batch=6)
+    res = evaluate(st, "07", [f"single-360={ck}"], tmp_path / "ev", EvalConfig(examples=0, batch=6), progress=False)
     g = res["sequences"]["07"]["single-360"]  # LABEL=PATH names the row
     assert (g["n_views"], g["view_width"], g["view_stride"]) == (1, 900, 900)
 
@@ -444,9 +449,9 @@ def test_view_stride_that_does_not_scale_to_the_model_is_refused(tmp_path):
     st = _default_sized_store(tmp_path)
     # tiny halves the width (900 -> 450): a stride of 25 stored columns is 12.5 model columns.
     with pytest.raises(CheckpointMismatchError, match="view-stride"):
-        evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev", view_stride=25, progress=False)
+        evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev", EvalConfig(view_stride=25), progress=False)
     with pytest.raises(ValueError, match="must divide"):
-        evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev", view_stride=31, progress=False)
+        evaluate(st, "07", ["untrained:tiny"], tmp_path / "ev", EvalConfig(view_stride=31), progress=False)
 
 
 def test_a_file_that_is_not_a_checkpoint_and_an_unknown_preset_give_clear_errors(tmp_path):

@@ -217,11 +217,11 @@ def test_missing_faiss_names_the_package(monkeypatch):
 def test_evaluate_with_the_faiss_index_gives_the_chunked_results(tmp_path):
     from test_eval import STRIDE, _CodeModel, _FakeStore, _lm
 
-    from kitti_xmodal.eval import evaluate
+    from kitti_xmodal.eval import EvalConfig, evaluate
 
     st = _FakeStore(tmp_path / "fake.zarr")
-    runs = {index: evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / index, view_stride=STRIDE,
-                            random_yaw=True, seed=3, batch=12, progress=False, examples=0, index=index)
+    runs = {index: evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / index,
+                            EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=12, examples=0, index=index), progress=False)
             for index in ("chunked", "faiss")}
     on_disk = json.loads((tmp_path / "faiss" / "results.json").read_text())
     assert on_disk["settings"]["index"] == "faiss" and runs["chunked"]["settings"]["index"] == "chunked"
@@ -237,11 +237,11 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     from test_eval import _CodeModel, _FakeStore, _lm
 
     from kitti_xmodal.cli.eval import main
-    from kitti_xmodal.eval import evaluate
+    from kitti_xmodal.eval import EvalConfig, evaluate
 
     with pytest.raises(ValueError, match="unknown search index 'annoy'.*chunked, faiss"):
         evaluate(_FakeStore(tmp_path / "fake.zarr"), "07", [_lm("a", _CodeModel(), "k")], tmp_path / "ev",
-                 progress=False, index="annoy")
+                 EvalConfig(index="annoy"), progress=False)
     with pytest.raises(SystemExit) as e:
         main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny",
               "--out", str(tmp_path / "o"), "--index", "annoy"])

@@ -14,7 +14,7 @@ from kitti_xmodal.errors import StoreError
 from kitti_xmodal.geometry.spherical import spherical_project
 from kitti_xmodal.synth.sensors import kitti_rig, t_c2_c0
 
-from test_dataset import _ds, _plain_views
+from test_dataset import _cfg, _ds, _plain_views
 
 
 def _kitti_T_L_C2() -> np.ndarray:
@@ -136,8 +136,8 @@ def test_dataset_splice_on_prepared_store(prep_store):
     cam = np.asarray(st["camera_points"])
     pos = np.asarray(st["pose"])[:, :3, 3]
     W = ranges.shape[-1]
-    ds = XModalDataset(prep_store, n_s=64, splice=1.0)
-    plain = XModalDataset(prep_store, n_s=64)
+    ds = XModalDataset(prep_store, _cfg(n_s=64, splice=1.0))
+    plain = XModalDataset(prep_store, _cfg(n_s=64))
     spliced = 0
     for index in range(0, len(ds), 5):
         chosen = ds.splice_plan(index)
@@ -174,11 +174,11 @@ def test_dataset_splice_on_prepared_store(prep_store):
         assert int(it["t3"]) == int(plain[index]["t3"]) and np.linalg.norm(pos[int(it["t3"])] - pos[a]) > ds.far_distance
     assert spliced >= 3
     # the same item twice is the same splice
-    np.testing.assert_array_equal(ds[0]["image"].numpy(), XModalDataset(prep_store, n_s=64, splice=1.0)[0]["image"].numpy())
+    np.testing.assert_array_equal(ds[0]["image"].numpy(), XModalDataset(prep_store, _cfg(n_s=64, splice=1.0))[0]["image"].numpy())
 
 
 def test_dataset_items_that_are_not_spliced_stay_as_they_were(prep_store):
-    plain, half = XModalDataset(prep_store, n_s=64), XModalDataset(prep_store, n_s=64, splice=0.5)
+    plain, half = XModalDataset(prep_store, _cfg(n_s=64)), XModalDataset(prep_store, _cfg(n_s=64, splice=0.5))
     kept = 0
     for index in range(len(plain)):
         if half.splice_plan(index) is not None:

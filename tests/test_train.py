@@ -275,7 +275,8 @@ def test_ddp_two_gloo_processes(store, tmp_path):
 def test_cli_smoke_and_errors(store, tmp_path):
     from typer.testing import CliRunner
 
-    from kitti_xmodal.cli.train import app, resolve_configs
+    from kitti_xmodal.cli.train import app
+    from kitti_xmodal.train.config import resolve_configs
 
     r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
                                  "--steps", "2", "--set", "batch_size=2", "--set", "train.n_s=32",

@@ -33,15 +33,16 @@ def eval_cmd(
 ) -> None:
     """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
     from kitti_xmodal.errors import XmodalError
-    from kitti_xmodal.eval import UNTRAINED_PREFIX, evaluate
+    from kitti_xmodal.eval import UNTRAINED_PREFIX, EvalConfig, evaluate
 
     specs = [c for c in checkpoint] + [UNTRAINED_PREFIX + p for p in untrained]
     if not specs:
         typer.echo("error: give --checkpoint CKPT and/or --untrained PRESET", err=True)
         raise typer.Exit(2)
     try:
-        evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
-                 batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
+        cfg = EvalConfig(view_stride=view_stride, random_yaw=random_yaw, seed=seed, batch=batch, threshold=threshold,
+                         device=device, index=index)
+        evaluate(store, seq, specs, out, cfg, root=root, progress=not quiet)
     except (XmodalError, ValueError, ImportError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)

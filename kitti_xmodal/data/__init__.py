@@ -8,7 +8,7 @@ from .labels_from_store import (
     positive_pairs,
     range_column_of_image_column,
     roll_yaw,
-    sample_correspondences,
+    draw_correspondence_anchors,
     splice_frames,
     view_similarity_from_columns,
 )
@@ -24,7 +24,7 @@ __all__ = [
     "positive_pairs",
     "range_column_of_image_column",
     "roll_yaw",
-    "sample_correspondences",
+    "draw_correspondence_anchors",
     "splice_frames",
     "view_similarity_from_columns",
 ]

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from ..errors import StoreError
+from ..train.config import TrainConfig
 from . import labels_from_store as L
 
 FORMAT_VERSION = 1
@@ -131,17 +132,22 @@ class XModalDataset(Dataset):
 
     Args:
         store: path of the store (opened lazily per process).
+        config: the training settings (`TrainConfig`, which validates them); the dataset reads
+            its data fields, listed below. Default: ``TrainConfig()``.
         seqs: sequences to use (default: all in the store).
+        image_size, range_size: (h, w) / (H, W) of the model inputs (the model config's
+            ``image_size`` / ``range_size``); None keeps the stored size.
+
+    Fields of ``config`` it reads:
         view_width, view_stride: L and Δ in columns of the *stored* range image (the paper's
             200 / 10 on 900 columns); the model sees them scaled to its own range width, see
             `model_view_width` / `model_view_stride`.
         n_s: sampled correspondences per item.
         positive_distance: τd+ (m); far_distance: τd- (m).
-        image_size, range_size: (h, w) / (H, W) of the model inputs; None keeps the stored size.
         seed: base seed; items depend on (seed, epoch, index) only.
         include_self: whether the pair (t1, t1) counts as a positive.
         min_correspondences: positives need at least this many stored correspondences.
-        limit: use only the first `limit` items (a fixed small subset, for tests and demos).
+        limit: use only the first `limit` items (a fixed small subset, for tests and demos); 0 = all.
         cache_chunks: decoded chunks kept per array and process (0 = none); changes speed and
             memory only, never the items.
         preload: keep every array an item reads (images, ranges, pair labels) whole in memory,
@@ -175,51 +181,27 @@ class XModalDataset(Dataset):
     def __init__(
         self,
         store: str | Path,
+        config: TrainConfig | None = None,
         seqs: Sequence[str] | None = None,
         *,
-        view_width: int = 200,
-        view_stride: int = 10,
-        n_s: int = 512,
-        positive_distance: float = 3.0,
-        far_distance: float = 20.0,
         image_size: tuple[int, int] | None = None,
         range_size: tuple[int, int] | None = None,
-        seed: int = 0,
-        include_self: bool = True,
-        min_correspondences: int = 1,
-        limit: int | None = None,
-        cache_chunks: int = 4,
-        preload: bool = False,
-        yaw_roll: bool = False,
-        mirror: bool = False,
-        colour_jitter: float = 0.0,
-        splice: float = 0.0,
-        splice_pieces: int = 2,
     ):
+        cfg = TrainConfig() if config is None else config
+        self.config = cfg
         self.path = Path(store)
-        self.yaw_roll = bool(yaw_roll)
-        self.mirror = bool(mirror)
-        if not 0.0 <= colour_jitter < 1.0:
-            raise ValueError(f"colour_jitter must lie in [0, 1), got {colour_jitter}")
-        self.colour_jitter = float(colour_jitter)
-        if not 0.0 <= splice <= 1.0:
-            raise ValueError(f"splice must lie in [0, 1], got {splice}")
-        if splice_pieces < 2:
-            raise ValueError(f"splice_pieces must be at least 2, got {splice_pieces}")
-        self.splice, self.splice_pieces = float(splice), int(splice_pieces)
-        if n_s <= 0:
-            raise ValueError(f"n_s must be positive, got {n_s}")
-        if far_distance <= positive_distance:
-            raise ValueError(f"far_distance ({far_distance}) must exceed positive_distance ({positive_distance})")
-        self.view_width, self.view_stride = int(view_width), int(view_stride)
-        self.n_s = int(n_s)
-        self.positive_distance = float(positive_distance)
-        self.far_distance = float(far_distance)
-        self.seed = int(seed)
+        self.yaw_roll, self.mirror = bool(cfg.yaw_roll), bool(cfg.mirror)
+        self.colour_jitter = float(cfg.colour_jitter)
+        self.splice, self.splice_pieces = float(cfg.splice), int(cfg.splice_pieces)
+        self.view_width, self.view_stride = int(cfg.view_width), int(cfg.view_stride)
+        self.n_s = int(cfg.n_s)
+        self.positive_distance = float(cfg.positive_distance)
+        self.far_distance = float(cfg.far_distance)
+        self.seed = int(cfg.seed)
         self.epoch = 0
         self._store = None
-        self.cache_chunks = int(cache_chunks)
-        self.preload = bool(preload)
+        self.cache_chunks = int(cfg.cache_chunks)
+        self.preload = bool(cfg.preload)
         self._cache: _ChunkCache | None = None
         self._arrays: dict = {}
         self._seq_handles: dict = {}
@@ -235,7 +217,7 @@ class XModalDataset(Dataset):
         items: list[tuple[int, int, int, int]] = []  # (seq, t1, first pos row, end pos row)
         no_far = 0
         for si, name in enumerate(self.seqs):
-            idx = self._build_index(store_h[name], name, include_self, min_correspondences)
+            idx = self._build_index(store_h[name], name, cfg.include_self, cfg.min_correspondences)
             self._index.append(idx)
             t1s = idx.pairs[idx.pos_rows, 0]
             if len(t1s) == 0:
@@ -256,10 +238,8 @@ class XModalDataset(Dataset):
                 f"cloud within {self.positive_distance} m (with correspondences) and a cloud farther "
                 f"than {self.far_distance} m ({no_far} images had a positive but no far cloud)"
             )
-        if limit is not None:
-            if limit <= 0:
-                raise ValueError(f"limit must be positive, got {limit}")
-            items = items[:limit]
+        if cfg.limit:
+            items = items[:cfg.limit]
         self._items = np.asarray(items, np.int64)
         self.dropped_no_far = no_far
 
@@ -410,7 +390,7 @@ class XModalDataset(Dataset):
 
         # Coordinates stay in store units: the model config records the store sizes and its
         # loss rescales (ModelConfig.store_image_size / store_range_width).
-        uv_s, rc_s, valid = L.sample_correspondences(
+        uv_s, rc_s, valid = L.draw_correspondence_anchors(
             uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
         )
         n_views = vis.shape[-1] // self.view_stride  # what view_similarity_from_columns returns

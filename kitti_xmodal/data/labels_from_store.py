@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..labels.views import view_similarity
+
 
 def num_views(width: int, view_stride: int) -> int:
     """n_v = W // Δ (paper-notes point 3)."""
@@ -31,7 +33,8 @@ def check_view_setting(width: int, view_width: int, view_stride: int) -> None:
 def view_similarity_from_columns(
     visible_columns: np.ndarray, camera_points: np.ndarray | int, view_width: int, view_stride: int
 ) -> np.ndarray:
-    """Per-view similarity S of each circular view from per-column visible-point counts.
+    """Per-view similarity S of each circular view from per-column visible-point counts: Eq. 9 as
+    the store computes it (`kitti_xmodal.labels.view_similarity`), for settings that tile the panorama.
 
     Args:
         visible_columns: (..., W) counts of visible camera points of t1 per range column of t2.
@@ -44,22 +47,11 @@ def view_similarity_from_columns(
     cols = np.asarray(visible_columns)
     if cols.ndim < 1:
         raise ValueError("visible_columns needs a trailing column axis")
-    W = cols.shape[-1]
-    check_view_setting(W, view_width, view_stride)
-    counts = cols.astype(np.int64)
-    # A circular window sum is a difference of prefix sums over the columns repeated once,
-    # which is exact in integers (no float drift for long panoramas).
-    wrapped = np.concatenate([counts, counts[..., : view_width]], axis=-1)
-    prefix = np.concatenate([np.zeros(cols.shape[:-1] + (1,), np.int64), np.cumsum(wrapped, axis=-1)], axis=-1)
-    starts = np.arange(num_views(W, view_stride)) * view_stride
-    window = prefix[..., starts + view_width] - prefix[..., starts]
-    denom = np.asarray(camera_points, dtype=np.float64)
+    check_view_setting(cols.shape[-1], view_width, view_stride)
+    denom = np.asarray(camera_points)
     if np.any(denom < 0):
         raise ValueError("camera_points must be non-negative")
-    denom = np.broadcast_to(denom, cols.shape[:-1])[..., None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sim = np.where(denom > 0, window / np.where(denom > 0, denom, 1.0), 0.0)
-    return sim.astype(np.float32)
+    return view_similarity(cols, np.broadcast_to(denom, cols.shape[:-1]), view_width, view_stride)
 
 
 def camera_positions(poses: np.ndarray) -> np.ndarray:
@@ -114,7 +106,7 @@ def far_mask(positions: np.ndarray, t1: int, min_distance: float, frame_ok: np.n
     return mask
 
 
-def sample_correspondences(
+def draw_correspondence_anchors(
     image_uv: np.ndarray,
     range_rc: np.ndarray,
     n_s: int,

@@ -23,17 +23,21 @@ import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from ..errors import InputError, StoreError, XmodalError
 from . import report
+from .config import EvalConfig
 from .recall import chance_recall, one_percent_n, recall_from_ranking
-from .retrieve import (SEARCH_INDEXES, RotatedScans, _import_faiss, encode_clouds, encode_images, random_yaw_angles,
-                       random_yaw_shifts, search, search_faiss, view_roll_change)
+from .retrieve import (RotatedScans, _import_faiss, encode_clouds, encode_images, random_yaw_angles, random_yaw_shifts,
+                       search, search_faiss, view_roll_change)
 
-__all__ = ["evaluate", "CheckpointMismatchError", "UNTRAINED_PREFIX", "load_model", "LoadedModel", "check_compatible"]
+if TYPE_CHECKING:
+    from ..model.config import ModelConfig
+
+__all__ = ["evaluate", "EvalConfig", "CheckpointMismatchError", "UNTRAINED_PREFIX", "load_model", "LoadedModel", "check_compatible"]
 
 UNTRAINED_PREFIX = "untrained:"
 CURVE_N = 50
@@ -50,7 +54,7 @@ class LoadedModel:
     source: str  # checkpoint path or "untrained:<preset>"
     key: str  # content hash: what the descriptor cache is keyed by
     model: Any
-    model_cfg: Any
+    model_cfg: ModelConfig | None  # None: an in-memory model with no recorded sizes (nothing to check)
     meta: dict
     view_width: int | None  # from the training config, None = not recorded
 
@@ -63,16 +67,8 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _cfg_dict(cfg) -> dict:
-    if cfg is None:
-        return {}
-    if hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
-    import dataclasses
-
-    if dataclasses.is_dataclass(cfg):
-        return dataclasses.asdict(cfg)
-    return dict(cfg)
+def _cfg_dict(cfg: ModelConfig | None) -> dict:
+    return {} if cfg is None else cfg.to_dict()
 
 
 def _split_label(spec_s: str) -> tuple[str | None, str]:
@@ -124,8 +120,7 @@ def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
     except Exception as exc:  # torch.load raises many types for a file that is not a checkpoint
         raise InputError(path, f"not a readable kitti-xmodal checkpoint ({type(exc).__name__}: {exc})") from None
     meta = dict(meta or {})
-    train_cfg = meta.get("train_config") or {}
-    vw = train_cfg.get("view_width") if isinstance(train_cfg, dict) else getattr(train_cfg, "view_width", None)
+    vw = (meta.get("train_config") or {}).get("view_width")  # the checkpoint holds TrainConfig.to_dict()
     label = path.parent.name if path.stem in ("last", "final", "best", "checkpoint", "model") else path.stem
     return LoadedModel(label, str(path), _sha256(path), model.to(device).eval(), model_cfg, meta,
                        None if vw is None else int(vw))
@@ -140,37 +135,35 @@ def check_compatible(lm: LoadedModel, seq_store, view_width: int, view_stride: i
     with its view geometry off.
     """
     cfg = lm.model_cfg
+    if cfg is None:
+        return
     img = tuple(int(v) for v in seq_store["image"].shape[1:3])
-    width = int(seq_store["range"].shape[2])
-    name = getattr(cfg, "name", "?")
+    name = cfg.name
     where = f"store {seq_store.path} sequence {seq_store.name}"
-    want_img = tuple(int(v) for v in getattr(cfg, "store_image_size", img))
+    want_img = tuple(int(v) for v in cfg.store_image_size)
     if want_img != img:
         raise CheckpointMismatchError(
             f"{lm.source}: model (preset {name!r}) was built for stored images {want_img[0]}x{want_img[1]}, "
             f"but {where} holds {img[0]}x{img[1]}; evaluate on a store prepared with the same image settings "
             f"(or train a model for this store)")
     rng = tuple(int(v) for v in seq_store["range"].shape[1:3])
-    want_rng = getattr(cfg, "store_range_size", None)
-    want_rng = rng if want_rng is None else tuple(int(v) for v in want_rng)
+    want_rng = tuple(int(v) for v in cfg.store_range_size)
     if want_rng != rng:
         raise CheckpointMismatchError(
             f"{lm.source}: model (preset {name!r}) was built for range images {want_rng[0]}x{want_rng[1]}, "
             f"but {where} holds {rng[0]}x{rng[1]}; evaluate on a store prepared with "
             f"range.height={want_rng[0]} range.width={want_rng[1]} (or train a model for this store)")
-    if hasattr(cfg, "view_geometry"):
-        try:
-            cfg.view_geometry(view_width, view_stride)
-        except ValueError as exc:
-            raise CheckpointMismatchError(f"{lm.source}: {exc} (preset {name!r}); choose another --view-stride") from None
+    try:
+        cfg.view_geometry(view_width, view_stride)
+    except ValueError as exc:
+        raise CheckpointMismatchError(f"{lm.source}: {exc} (preset {name!r}); choose another --view-stride") from None
 
 
-def _input_sizes(cfg) -> tuple[tuple[int, int] | None, tuple[int, int] | None]:
-    def size(name):
-        v = getattr(cfg, name, None)
-        return None if v is None else (int(v[0]), int(v[1]))
-
-    return size("image_size"), size("range_size")
+def _input_sizes(cfg: ModelConfig | None) -> tuple[tuple[int, int] | None, tuple[int, int] | None]:
+    """The model's (image, range) input sizes; None: feed the stored sizes."""
+    if cfg is None:
+        return None, None
+    return (int(cfg.image_size[0]), int(cfg.image_size[1])), (int(cfg.range_size[0]), int(cfg.range_size[1]))
 
 
 def _views_for(lm: LoadedModel, seq_store, view_stride: int) -> tuple[int, int]:
@@ -224,18 +217,10 @@ def evaluate(
     seq: str | Sequence[str],
     checkpoints: Sequence[str | Path],
     out_dir: str | Path,
-    view_stride: int = 30,
-    random_yaw: bool = False,
-    seed: int = 0,
-    batch: int = 16,
-    threshold: float = 10.0,
-    device: str = "auto",
-    progress: bool = True,
-    examples: int = 4,
-    roll_ks: Sequence[int] = (1, 5),
-    roll_clouds: int = 16,
+    config: EvalConfig | None = None,
+    *,
     root: str | Path | None = None,
-    index: str = "chunked",
+    progress: bool = True,
 ) -> dict:
     """Evaluate checkpoints on sequences of a store; writes results.json, results.md and plots in ``out_dir``.
 
@@ -244,41 +229,61 @@ def evaluate(
         seq: one sequence name or several.
         checkpoints: ``.pt`` paths and/or ``untrained:<preset>`` (seeded random weights), or
             :class:`LoadedModel` objects (an in-memory model; its ``key`` names it in the cache).
-        view_stride: Δ at test time (30: n_v = W/Δ views per cloud).
-        random_yaw / seed: also evaluate with database clouds rotated by seeded random yaws.
-        batch: images / clouds per forward pass.
-        threshold: success radius, metres.
-        root: with ``random_yaw``, the KITTI-layout folder the store was prepared from: rotate
-            the raw scans by continuous random yaws and project them again, instead of rolling the
-            stored range images by whole columns (exact only for column-multiple yaws).
-        index: the top-K search, ``chunked`` (NumPy, :func:`retrieve.search`) or ``faiss`` (an exact
-            FAISS flat index, :func:`retrieve.search_faiss`, needs ``faiss-cpu``); same rankings.
+        out_dir: where results.json (with the config under ``config``), results.md, the plots,
+            the rankings and the descriptor cache go.
+        config: the settings (:class:`EvalConfig`; default ``EvalConfig()``).
+        root: with ``config.random_yaw``, the KITTI-layout folder the store was prepared from:
+            rotate the raw scans by continuous random yaws and project them again, instead of
+            rolling the stored range images by whole columns (exact only for column-multiple yaws).
+        progress: progress bars and a line per model on stderr.
 
     Returns: the dict written to ``results.json``.
     """
-    from ..store import open_store
-
+    cfg = EvalConfig() if config is None else config
     if not checkpoints:
         raise ValueError("give at least one checkpoint (or untrained:<preset>)")
-    if index not in SEARCH_INDEXES:
-        raise ValueError(f"unknown search index {index!r}; choose one of {', '.join(SEARCH_INDEXES)}")
+    find = _search_function(cfg.index)
+    st, seqs = _open_sequences(store, seq)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = _device(cfg.device)
+    say = _say(progress)
+    loaded = _load_models(checkpoints, cfg.seed, dev)
+    results = _new_results(cfg, dev, st)
+    for s in seqs:
+        data = _read_sequence(st, s, loaded, cfg.view_stride)
+        by_model: dict[str, Any] = {}
+        for lm in loaded:
+            by_model[lm.label] = _evaluate_model(lm, data, cfg, dev, find, out, root, progress, say)
+            say(_line(lm.label, by_model[lm.label]))
+        results["sequences"][s] = by_model
+        results["chance"][s] = chance_recall(data.q_pos, data.db_pos, data.fid, data.fid, CURVE_N, cfg.threshold)
+        report.plot_recall_curves(results, out / f"recall-{s}.png", seq=s)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    (out / "results.md").write_text(report.markdown_table(results))
+    return results
+
+
+def _search_function(index: str):
     if index == "faiss":
         _import_faiss()  # fail before the encoding, not after it
-    find = search_faiss if index == "faiss" else search
+        return search_faiss
+    return search
+
+
+def _open_sequences(store, seq: str | Sequence[str]):
+    from ..store import open_store
+
     st = open_store(store) if isinstance(store, (str, Path)) else store
     seqs = [seq] if isinstance(seq, str) else list(seq)
     for s in seqs:
         st[s]  # raises StoreError naming the sequences the store holds
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cache = out / "cache"
-    dev = _device(device)
-    say = _say(progress)
+    return st, seqs
 
-    import torch
 
-    loaded = []
-    labels = set()
+def _load_models(checkpoints: Sequence, seed: int, dev: str) -> list[LoadedModel]:
+    """Every checkpoint loaded once, in order, each with a label of its own in the tables."""
+    loaded, labels = [], set()
     for spec in checkpoints:
         lm = spec if isinstance(spec, LoadedModel) else load_model(spec, seed=seed, device=dev)
         base, i = lm.label, 2
@@ -286,100 +291,135 @@ def evaluate(
             lm.label, i = f"{base}-{i}", i + 1
         labels.add(lm.label)
         loaded.append(lm)
+    return loaded
 
-    results: dict[str, Any] = {
-        "settings": {"view_stride": view_stride, "random_yaw": random_yaw, "seed": seed, "batch": batch,
-                     "threshold": threshold, "index": index, "device": dev, "torch_threads": torch.get_num_threads(),
+
+def _new_results(cfg: EvalConfig, dev: str, st) -> dict[str, Any]:
+    import torch
+
+    return {
+        "config": cfg.to_dict(),
+        "settings": {"view_stride": cfg.view_stride, "random_yaw": cfg.random_yaw, "seed": cfg.seed, "batch": cfg.batch,
+                     "threshold": cfg.threshold, "index": cfg.index, "device": dev,
+                     "torch_threads": torch.get_num_threads(),
                      "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
                      "store": str(st.path)},
         "sequences": {},
         "chance": {},
     }
-    for s in seqs:
-        ss = st[s]
-        for lm in loaded:
-            check_compatible(lm, ss, *_views_for(lm, ss, view_stride))
-        ok = np.asarray(ss["frame_ok"][:], dtype=bool)
-        rows = np.flatnonzero(ok)
-        if len(rows) < 2:
-            raise StoreError(f"{st.path}: sequence {s} has {len(rows)} usable frames; need at least 2")
-        fid = np.asarray(ss["frame_id"][:])[rows]
-        pose = np.asarray(ss["pose"][:])[rows]
-        q_pos = pose[:, :3, 3]
-        T_C2_L = np.linalg.inv(ss.T_L_C2)
-        db_pos = (pose @ T_C2_L)[:, :3, 3]
-        width = int(ss["range"].shape[2])
-        images = _Rows(ss["image"], rows)
-        ranges = _Rows(ss["range"], rows)
-        store_key = {"store": str(Path(st.path).resolve()), "seq": s, "fingerprint": ss.attrs.get("fingerprint"),
-                     "config": ss.attrs.get("config"), "rows": hashlib.sha256(rows.tobytes()).hexdigest()}
-        k = max(CURVE_N, one_percent_n(len(rows)))
-        by_model: dict[str, Any] = {}
-        for lm in loaded:
-            vw, vs = _views_for(lm, ss, view_stride)
-            img_size, rng_size = _input_sizes(lm.model_cfg)
-            say(f"[bold]{s}[/] · {lm.label}: {len(rows)} images, {len(rows)} clouds x {width // vs} views "
-                f"(L={vw}, Δ={vs})")
-            base_key = {"model": lm.key, **store_key, "cache": CACHE_VERSION, "batch": batch}
-            q_desc, q_sec, q_hit = _cached(cache, {**base_key, "what": "query"}, lambda: encode_images(
-                lm.model, images, batch, dev, progress, f"{s} {lm.label}: query images", size=img_size))
-            d_desc, d_sec, d_hit = _cached(cache, {**base_key, "what": "db", "vw": vw, "vs": vs}, lambda: encode_clouds(
-                lm.model, ranges, vw, vs, batch, dev, progress=progress, description=f"{s} {lm.label}: database clouds",
-                size=rng_size))
-            t0 = time.perf_counter()
-            idx, sc = find(q_desc, d_desc, k, fid, fid)
-            search_s = time.perf_counter() - t0
-            ns = [n for n in (1, 5, 10) if n <= idx.shape[1]]
-            r = recall_from_ranking(idx, q_pos, db_pos, ns=ns, threshold=threshold,
-                                    query_frame_id=fid, db_frame_id=fid, db_size=len(rows))
-            entry = {
-                "checkpoint": lm.source, "model_hash": lm.key[:16], "weights": lm.meta.get("weights"),
-                "step": lm.meta.get("step"), "view_width": vw, "view_stride": vs,
-                "n_views": width // vs, "database": len(rows), "standard": _summary(r),
-                "speed": {"ms_per_image": 1000 * q_sec, "ms_per_cloud": 1000 * d_sec,
-                          "ms_search_per_query": 1000 * search_s / len(rows), "batch": batch,
-                          "from_cache": bool(q_hit and d_hit)},
-                "model_config": _cfg_dict(lm.model_cfg),
-            }
-            entry["descriptor_spread"] = _spread(q_desc, d_desc, seed)
-            entry["hubness"] = hubness(idx, len(rows))
-            np.savez(out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=rows, hit_rank=r["hit_rank"])
-            if examples:
-                pick = np.random.default_rng(seed).choice(len(rows), size=min(examples, len(rows)), replace=False)
-                report.plot_examples(images, ranges, np.sort(pick), idx, sc, q_pos, db_pos, threshold,
-                                     out / f"examples-{s}-{lm.label}.png", top=3, frame_ids=fid)
-                entry["examples_png"] = f"examples-{s}-{lm.label}.png"
-            if random_yaw:
-                if root is None:
-                    shifts, yaw_src, method = random_yaw_shifts(len(rows), width, seed), ranges, "column roll"
-                else:
-                    shifts, method = None, "re-projection"
-                    yaw_src = RotatedScans(root, s, fid, random_yaw_angles(len(rows), seed), ss.config.range)
-                y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": seed,
-                                               "method": method, "root": None if root is None else str(root)},
-                                       lambda: encode_clouds(lm.model, yaw_src, vw, vs, batch, dev, shifts=shifts,
-                                                             progress=progress, size=rng_size,
-                                                             description=f"{s} {lm.label}: rotated clouds"))
-                yi, _ = find(q_desc, y_desc, k, fid, fid)
-                ry = recall_from_ranking(yi, q_pos, db_pos, ns=ns, threshold=threshold,
-                                         query_frame_id=fid, db_frame_id=fid, db_size=len(rows))
-                entry["random_yaw"] = {**_summary(ry), "method": method}
-                sample = np.sort(np.random.default_rng(seed + 1).choice(len(rows), min(roll_clouds, len(rows)), replace=False))
-                if width // vs > 1:
-                    entry["roll_change"] = view_roll_change(
-                        lm.model, np.asarray([ranges[i] for i in sample]), vw, vs, ks=roll_ks, batch=batch,
-                        device=dev, views=d_desc[sample], size=rng_size)
-                else:
-                    entry["roll_change"] = None
-            by_model[lm.label] = entry
-            say(_line(lm.label, entry))
-        results["sequences"][s] = by_model
-        results["chance"][s] = chance_recall(q_pos, db_pos, fid, fid, CURVE_N, threshold)
-        report.plot_recall_curves(results, out / f"recall-{s}.png", seq=s)
 
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
-    (out / "results.md").write_text(report.markdown_table(results))
-    return results
+
+@dataclass
+class _Sequence:
+    """One sequence's usable frames (``frame_ok``), their positions, and lazy row views of its arrays."""
+
+    name: str
+    store: Any  # the sequence group
+    rows: np.ndarray  # store rows of the usable frames
+    fid: np.ndarray  # their frame ids
+    q_pos: np.ndarray  # (n, 3) camera centres: where queries are
+    db_pos: np.ndarray  # (n, 3) LiDAR origins: where clouds are
+    width: int  # stored range columns
+    images: "_Rows"
+    ranges: "_Rows"
+    store_key: dict  # what the descriptor cache is keyed by, besides the model
+    k: int  # results kept per query
+
+
+def _read_sequence(st, s: str, loaded: list[LoadedModel], view_stride: int) -> _Sequence:
+    ss = st[s]
+    for lm in loaded:
+        check_compatible(lm, ss, *_views_for(lm, ss, view_stride))
+    ok = np.asarray(ss["frame_ok"][:], dtype=bool)
+    rows = np.flatnonzero(ok)
+    if len(rows) < 2:
+        raise StoreError(f"{st.path}: sequence {s} has {len(rows)} usable frames; need at least 2")
+    fid = np.asarray(ss["frame_id"][:])[rows]
+    pose = np.asarray(ss["pose"][:])[rows]
+    T_C2_L = np.linalg.inv(ss.T_L_C2)
+    store_key = {"store": str(Path(st.path).resolve()), "seq": s, "fingerprint": ss.attrs.get("fingerprint"),
+                 "config": ss.attrs.get("config"), "rows": hashlib.sha256(rows.tobytes()).hexdigest()}
+    return _Sequence(s, ss, rows, fid, pose[:, :3, 3], (pose @ T_C2_L)[:, :3, 3], int(ss["range"].shape[2]),
+                     _Rows(ss["image"], rows), _Rows(ss["range"], rows), store_key,
+                     max(CURVE_N, one_percent_n(len(rows))))
+
+
+def _evaluate_model(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str, find, out: Path, root,
+                    progress: bool, say) -> dict:
+    """One model on one sequence: encode (cached), search, recall, diagnostics, examples, random yaw."""
+    s, n = data.name, len(data.rows)
+    vw, vs = _views_for(lm, data.store, cfg.view_stride)
+    img_size, rng_size = _input_sizes(lm.model_cfg)
+    say(f"[bold]{s}[/] · {lm.label}: {n} images, {n} clouds x {data.width // vs} views (L={vw}, Δ={vs})")
+    cache = out / "cache"
+    base_key = {"model": lm.key, **data.store_key, "cache": CACHE_VERSION, "batch": cfg.batch}
+    q_desc, q_sec, q_hit = _cached(cache, {**base_key, "what": "query"}, lambda: encode_images(
+        lm.model, data.images, cfg.batch, dev, progress, f"{s} {lm.label}: query images", size=img_size))
+    d_desc, d_sec, d_hit = _cached(cache, {**base_key, "what": "db", "vw": vw, "vs": vs}, lambda: encode_clouds(
+        lm.model, data.ranges, vw, vs, cfg.batch, dev, progress=progress, description=f"{s} {lm.label}: database clouds",
+        size=rng_size))
+    t0 = time.perf_counter()
+    idx, sc = find(q_desc, d_desc, data.k, data.fid, data.fid)
+    search_s = time.perf_counter() - t0
+    ns = [m for m in (1, 5, 10) if m <= idx.shape[1]]
+    r = _recall(idx, data, ns, cfg.threshold)
+    entry = {
+        "checkpoint": lm.source, "model_hash": lm.key[:16], "weights": lm.meta.get("weights"),
+        "step": lm.meta.get("step"), "view_width": vw, "view_stride": vs,
+        "n_views": data.width // vs, "database": n, "standard": _summary(r),
+        "speed": {"ms_per_image": 1000 * q_sec, "ms_per_cloud": 1000 * d_sec,
+                  "ms_search_per_query": 1000 * search_s / n, "batch": cfg.batch,
+                  "from_cache": bool(q_hit and d_hit)},
+        "model_config": _cfg_dict(lm.model_cfg),
+    }
+    entry["descriptor_spread"] = _spread(q_desc, d_desc, cfg.seed)
+    entry["hubness"] = hubness(idx, n)
+    np.savez(out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
+    if cfg.examples:
+        entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, out)
+    if cfg.random_yaw:
+        entry.update(_random_yaw_entry(lm, data, cfg, dev, find, cache, base_key, root, progress, q_desc, d_desc,
+                                       vw, vs, ns, rng_size))
+    return entry
+
+
+def _recall(idx: np.ndarray, data: _Sequence, ns: list[int], threshold: float) -> dict:
+    return recall_from_ranking(idx, data.q_pos, data.db_pos, ns=ns, threshold=threshold,
+                               query_frame_id=data.fid, db_frame_id=data.fid, db_size=len(data.rows))
+
+
+def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: Path) -> str:
+    n = len(data.rows)
+    pick = np.random.default_rng(cfg.seed).choice(n, size=min(cfg.examples, n), replace=False)
+    name = f"examples-{data.name}-{label}.png"
+    report.plot_examples(data.images, data.ranges, np.sort(pick), idx, sc, data.q_pos, data.db_pos, cfg.threshold,
+                         out / name, top=3, frame_ids=data.fid)
+    return name
+
+
+def _random_yaw_entry(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str, find, cache: Path, base_key: dict,
+                      root, progress: bool, q_desc, d_desc, vw: int, vs: int, ns: list[int], rng_size) -> dict:
+    """``random_yaw`` (recall with every database cloud rotated) and ``roll_change`` of one model."""
+    s, n, width = data.name, len(data.rows), data.width
+    if root is None:
+        shifts, yaw_src, method = random_yaw_shifts(n, width, cfg.seed), data.ranges, "column roll"
+    else:
+        shifts, method = None, "re-projection"
+        yaw_src = RotatedScans(root, s, data.fid, random_yaw_angles(n, cfg.seed), data.store.config.range)
+    y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": cfg.seed,
+                                   "method": method, "root": None if root is None else str(root)},
+                           lambda: encode_clouds(lm.model, yaw_src, vw, vs, cfg.batch, dev, shifts=shifts,
+                                                 progress=progress, size=rng_size,
+                                                 description=f"{s} {lm.label}: rotated clouds"))
+    yi, _ = find(q_desc, y_desc, data.k, data.fid, data.fid)
+    ry = _recall(yi, data, ns, cfg.threshold)
+    sample = np.sort(np.random.default_rng(cfg.seed + 1).choice(n, min(cfg.roll_clouds, n), replace=False))
+    if width // vs > 1:
+        roll = view_roll_change(lm.model, np.asarray([data.ranges[i] for i in sample]), vw, vs, ks=cfg.roll_ks,
+                                batch=cfg.batch, device=dev, views=d_desc[sample], size=rng_size)
+    else:
+        roll = None
+    return {"random_yaw": {**_summary(ry), "method": method}, "roll_change": roll}
 
 
 def _spread(q_desc: np.ndarray, d_desc: np.ndarray, seed: int, pairs: int = 2000) -> dict:

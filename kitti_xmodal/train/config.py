@@ -1,10 +1,18 @@
-"""Training settings (paper "Experimental settings"), dumped into every run directory."""
+"""Training settings (paper "Experimental settings"), dumped into every run directory, and how a
+run's (model, training) settings resolve from a preset, a config file and ``KEY=VALUE`` overrides.
+"""
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterable
 
 from ..config import Settings
+
+if TYPE_CHECKING:
+    from ..model.config import ModelConfig
 
 
 @dataclass(frozen=True)
@@ -57,6 +65,8 @@ class TrainConfig(Settings):
             (0 < self.lr_gamma <= 1, "lr_gamma must lie in (0, 1]"),
             (0 <= self.ema_decay < 1, "ema_decay must lie in [0, 1)"),
             (self.n_s > 0, "n_s must be positive"),
+            # s = 1 could scale brightness, contrast or saturation to zero: a black or grey image.
+            (0 <= self.colour_jitter < 1, "colour_jitter must lie in [0, 1)"),
             (0 <= self.splice <= 1, "splice must lie in [0, 1]"),
             (self.splice_pieces >= 2, "splice_pieces must be at least 2"),
             (self.view_width > 0 and self.view_stride > 0, "view_width and view_stride must be positive"),
@@ -73,3 +83,75 @@ class TrainConfig(Settings):
     @classmethod
     def field_names(cls) -> set[str]:
         return {f.name for f in dataclasses.fields(cls)}
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """A JSON or TOML file with a ``model`` and/or a ``train`` section (a run's config.json is one)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such config file")
+    text = path.read_text()
+    toml = path.suffix.lower() == ".toml"
+    try:
+        if toml:
+            import tomllib
+
+            doc = tomllib.loads(text)
+        else:
+            doc = json.loads(text)
+    except Exception as exc:
+        raise ValueError(f"{path}: not valid {'TOML' if toml else 'JSON'} ({exc})") from None
+    if not isinstance(doc, dict) or not set(doc) & {"model", "train"}:
+        raise ValueError(f"{path}: expected a 'model' and/or 'train' section")
+    return doc
+
+
+def split_assignments(assignments: Iterable[str]) -> tuple[list[str], list[str]]:
+    """``KEY=VALUE`` strings -> (model ones, training ones), prefixes removed.
+
+    ``model.KEY`` and ``train.KEY`` say where they go; a bare KEY goes to the training settings
+    when it names one of their fields, else to the model.
+    """
+    train_keys = TrainConfig.field_names()
+    m_set, t_set = [], []
+    for item in assignments:
+        key = item.split("=", 1)[0].strip()
+        if key.startswith("model."):
+            m_set.append(item.split(".", 1)[1])
+        elif key.startswith("train."):
+            t_set.append(item.split(".", 1)[1])
+        elif key.split(".")[0] in train_keys:
+            t_set.append(item)
+        else:
+            m_set.append(item)
+    return m_set, t_set
+
+
+def resolve_configs(preset: str = "tiny", config_file: str | Path | None = None, assignments: Iterable[str] = (),
+                    epochs: int | None = None, steps: int | None = None) -> tuple["ModelConfig", TrainConfig]:
+    """(ModelConfig, TrainConfig) of a run, the one resolution `xmodal-train` and the demo share.
+
+    Later wins: the model preset and ``TrainConfig()``'s defaults, the sections of ``config_file``
+    (`read_config_file`), the ``assignments`` (`split_assignments`), then ``epochs`` (which sets
+    steps to 0) or ``steps``. Raises ValueError naming the bad file, key or value.
+    """
+    from ..model.config import ModelConfig
+
+    model_cfg = ModelConfig.preset(preset)
+    train_cfg = TrainConfig()
+    if config_file is not None:
+        doc = read_config_file(config_file)
+        if "model" in doc:
+            model_cfg = ModelConfig.from_dict({**model_cfg.to_dict(), **doc["model"]})
+        if "train" in doc:
+            train_cfg = TrainConfig.from_dict({**train_cfg.to_dict(), **doc["train"]})
+    m_set, t_set = split_assignments(assignments)
+    model_cfg = model_cfg.with_overrides(m_set)
+    train_cfg = train_cfg.with_overrides(t_set)
+    if epochs is not None and steps is not None:
+        raise ValueError("give --epochs or --steps, not both")
+    if epochs is not None:
+        train_cfg = train_cfg.with_overrides([f"epochs={epochs}", "steps=0"])
+    if steps is not None:
+        train_cfg = train_cfg.with_overrides([f"steps={steps}"])
+    return model_cfg, train_cfg

@@ -69,21 +69,12 @@ def _model_api():
 
 
 def model_config_to_dict(cfg) -> dict[str, Any]:
-    if hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
-    return dataclasses.asdict(cfg)
+    return cfg.to_dict()
 
 
 def model_config_from_dict(d: dict[str, Any]):
     ModelConfig, _ = _model_api()
-    if hasattr(ModelConfig, "from_dict"):
-        return ModelConfig.from_dict(d)
-    return ModelConfig(**d)
-
-
-def _size(cfg, name: str) -> tuple[int, int] | None:
-    v = getattr(cfg, name, None)
-    return None if v is None else (int(v[0]), int(v[1]))
+    return ModelConfig.from_dict(d)
 
 
 # ---------------------------------------------------------------------------- the step module
@@ -152,7 +143,7 @@ def store_fingerprint(store_path: Path, seqs: Sequence[str]) -> dict[str, Any]:
     from ..data.dataset import _open_store
 
     st = _open_store(store_path)
-    attrs = dict(getattr(st, "attrs", {}) or {})
+    attrs = dict(st.attrs or {})
     sig = json.dumps(attrs.get("signature"), sort_keys=True, default=str)
     return {
         "path": str(Path(store_path).resolve()),
@@ -257,25 +248,13 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
 def build_dataset(store: Path, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
     from ..data import XModalDataset
 
-    return XModalDataset(
-        store, seqs,
-        view_width=train_cfg.view_width, view_stride=train_cfg.view_stride, n_s=train_cfg.n_s,
-        positive_distance=train_cfg.positive_distance, far_distance=train_cfg.far_distance,
-        image_size=_size(model_cfg, "image_size"), range_size=_size(model_cfg, "range_size"),
-        seed=train_cfg.seed, include_self=train_cfg.include_self,
-        min_correspondences=train_cfg.min_correspondences, limit=train_cfg.limit or None,
-        cache_chunks=train_cfg.cache_chunks, preload=train_cfg.preload, yaw_roll=train_cfg.yaw_roll, mirror=train_cfg.mirror,
-        colour_jitter=train_cfg.colour_jitter, splice=train_cfg.splice, splice_pieces=train_cfg.splice_pieces,
-    )
+    return XModalDataset(store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size)
 
 
 def fit_model_to_store(model_cfg, dataset):
     """Record the store's image and range sizes in the model config (its loss rescales by them)."""
-    want = {"store_image_size": tuple(dataset.stored_image_size), "store_range_size": tuple(dataset.stored_range_size),
-            "store_range_width": int(dataset.stored_range_size[1])}
-    names = {f.name for f in dataclasses.fields(model_cfg)}
-    change = {k: v for k, v in want.items() if k in names and getattr(model_cfg, k) != v}
-    return dataclasses.replace(model_cfg, **change) if change else model_cfg
+    return dataclasses.replace(model_cfg, store_image_size=tuple(dataset.stored_image_size),
+                               store_range_size=tuple(dataset.stored_range_size))
 
 
 def train(
@@ -294,9 +273,6 @@ def train(
     Raises StoreError for an unusable store, CheckpointError for a bad resume, ValueError for
     an existing run directory without ``resume``.
     """
-    from ..data import EpochSampler
-    from .losses import joint_loss
-
     store, out_dir = Path(store), Path(out_dir)
     if isinstance(model_cfg, str):
         model_cfg = _model_api()[0].preset(model_cfg)
@@ -310,30 +286,70 @@ def train(
     if device.type == "cuda":
         torch.cuda.set_device(device)
     try:
-        return _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
-                      world, rank, distributed, EpochSampler, joint_loss)
+        return _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank)
     finally:
         if owns_group:
             dist.destroy_process_group()
 
 
-def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank, distributed,
-           EpochSampler, joint_loss) -> Path:
-    is_main = rank == 0
+@dataclasses.dataclass
+class _Run:
+    """What one training run holds between its steps: the model, its optimiser and where it stands."""
+
+    model_cfg: Any
+    train_cfg: TrainConfig
+    model: nn.Module
+    step_mod: nn.Module  # the model's both encoders, DDP-wrapped when distributed
+    opt: torch.optim.Optimizer
+    sched: Any
+    scaler: Any  # GradScaler for float16 autocast, else None
+    ema: Any  # AveragedModel when ema_decay > 0, else None
+    use_amp: bool
+    amp_dtype: torch.dtype
+    device: torch.device
+    distributed: bool
+    is_main: bool
+    resolved: dict[str, Any]  # what config.json holds
+    step: int = 0
+
+
+def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank) -> Path:
+    ckpt_path = _check_run_dir(out_dir, resume)
+    _seed_everything(train_cfg)
+    dataset = build_dataset(store, model_cfg, train_cfg, seqs)
+    model_cfg = fit_model_to_store(model_cfg, dataset)
+    sampler, bpe, total = _plan(store, dataset, train_cfg, world, rank)
+    resolved = _resolved_config(store, dataset, model_cfg, train_cfg, bpe, total, world, device)
+    run = _build_run(model_cfg, train_cfg, dataset, device, world > 1, rank == 0, resolved)
+    if resume:
+        _resume(run, ckpt_path, out_dir)
+    _write_config(run, out_dir)
+    loader = _make_loader(dataset, sampler, train_cfg, device)
+    _run_steps(run, loader, sampler, dataset, bpe, total, ckpt_path, out_dir, progress)
+    return ckpt_path
+
+
+def _check_run_dir(out_dir: Path, resume: bool) -> Path:
     ckpt_path = out_dir / CKPT_NAME
     if not resume and ckpt_path.exists():
         raise ValueError(f"{out_dir} already holds a run ({CKPT_NAME}); pass --resume to continue it or choose another --out")
     if resume and not ckpt_path.exists():
         raise CheckpointError(f"{ckpt_path}: nothing to resume (no checkpoint in {out_dir})")
+    return ckpt_path
 
+
+def _seed_everything(train_cfg: TrainConfig) -> None:
     torch.manual_seed(train_cfg.seed)
     np.random.seed(train_cfg.seed)
     random.seed(train_cfg.seed)
     if train_cfg.deterministic:
         torch.use_deterministic_algorithms(True)
 
-    dataset = build_dataset(store, model_cfg, train_cfg, seqs)
-    model_cfg = fit_model_to_store(model_cfg, dataset)
+
+def _plan(store: Path, dataset, train_cfg: TrainConfig, world: int, rank: int):
+    """(sampler, batches per epoch, total steps) of the run."""
+    from ..data import EpochSampler
+
     sampler = EpochSampler(len(dataset), seed=train_cfg.seed, shuffle=train_cfg.shuffle,
                            num_replicas=world, rank=rank)
     bpe = sampler.per_rank // train_cfg.batch_size
@@ -343,8 +359,12 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
             f"{train_cfg.batch_size}; lower batch_size or use more data"
         )
     total = train_cfg.steps if train_cfg.steps > 0 else train_cfg.epochs * bpe
+    return sampler, bpe, total
 
-    resolved = {
+
+def _resolved_config(store: Path, dataset, model_cfg, train_cfg: TrainConfig, bpe: int, total: int, world: int,
+                     device: torch.device) -> dict[str, Any]:
+    return {
         "model": model_config_to_dict(model_cfg),
         "train": train_cfg.to_dict(),
         "store": store_fingerprint(store, dataset.seqs),
@@ -357,11 +377,14 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
         "toolkit_version": __version__,
     }
 
+
+def _build_run(model_cfg, train_cfg: TrainConfig, dataset, device: torch.device, distributed: bool, is_main: bool,
+               resolved: dict[str, Any]) -> _Run:
+    """The model (fresh weights from the seeded RNG), its step module, optimiser, scheduler, scaler and average."""
     _, build_model = _model_api()
     model = build_model(model_cfg).to(device)
     # encode_range takes (L, Δ) in store columns and scales them to the preset itself.
-    step_mod = _TrainStep(model, dataset.view_width, dataset.view_stride,
-                          with_far=bool(getattr(model_cfg, "loss_scene", True)))
+    step_mod = _TrainStep(model, dataset.view_width, dataset.view_stride, with_far=model_cfg.loss_scene)
     if distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -380,40 +403,48 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(train_cfg.ema_decay), use_buffers=True)
+    return _Run(model_cfg, train_cfg, model, step_mod, opt, sched, scaler, ema, use_amp, amp_dtype, device,
+                distributed, is_main, resolved)
 
-    step = 0
-    if resume:
-        ck = _read_checkpoint(ckpt_path, "cpu")
-        old_cfg_path = out_dir / CONFIG_NAME
-        if old_cfg_path.exists():
-            old = json.loads(old_cfg_path.read_text())
-            if _comparable(old) != _comparable(json.loads(json.dumps(resolved, default=str))):
-                raise CheckpointError(
-                    f"{out_dir}: the run was started with other model, training or store settings or world size "
-                    f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
-                )
-        try:
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise CheckpointError(f"{ckpt_path}: does not fit this run's model or optimiser ({exc})") from None
-        if scaler is not None and ck.get("scaler"):
-            scaler.load_state_dict(ck["scaler"])
-        if ema is not None:
-            if ck.get("model_ema") is None:
-                raise CheckpointError(f"{ckpt_path}: holds no moving average of the weights to resume")
-            ema.module.load_state_dict(ck["model_ema"])
-            ema.n_averaged.fill_(int(ck["step"]))
-        _set_rng_state(ck["rng"])
-        step = int(ck["step"])
 
-    if distributed:
+def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
+    """Load the checkpoint's weights, optimiser, scheduler, scaler, average and RNG states into ``run``,
+    after checking that the run's settings are those it was started with."""
+    ck = _read_checkpoint(ckpt_path, "cpu")
+    old_cfg_path = out_dir / CONFIG_NAME
+    if old_cfg_path.exists():
+        old = json.loads(old_cfg_path.read_text())
+        if _comparable(old) != _comparable(json.loads(json.dumps(run.resolved, default=str))):
+            raise CheckpointError(
+                f"{out_dir}: the run was started with other model, training or store settings or world size "
+                f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
+            )
+    try:
+        run.model.load_state_dict(ck["model"])
+        run.opt.load_state_dict(ck["optimizer"])
+        run.sched.load_state_dict(ck["scheduler"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{ckpt_path}: does not fit this run's model or optimiser ({exc})") from None
+    if run.scaler is not None and ck.get("scaler"):
+        run.scaler.load_state_dict(ck["scaler"])
+    if run.ema is not None:
+        if ck.get("model_ema") is None:
+            raise CheckpointError(f"{ckpt_path}: holds no moving average of the weights to resume")
+        run.ema.module.load_state_dict(ck["model_ema"])
+        run.ema.n_averaged.fill_(int(ck["step"]))
+    _set_rng_state(ck["rng"])
+    run.step = int(ck["step"])
+
+
+def _write_config(run: _Run, out_dir: Path) -> None:
+    if run.distributed:
         dist.barrier()  # every rank has compared against the old config.json before rank 0 rewrites it
-    if is_main:
+    if run.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / CONFIG_NAME).write_text(json.dumps(resolved, indent=2, sort_keys=True, default=str))
+        (out_dir / CONFIG_NAME).write_text(json.dumps(run.resolved, indent=2, sort_keys=True, default=str))
 
+
+def _make_loader(dataset, sampler, train_cfg: TrainConfig, device: torch.device) -> DataLoader:
     loader_kw: dict[str, Any] = {}
     if train_cfg.num_workers > 0:
         ctx = worker_start_method()
@@ -421,59 +452,66 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
                      "multiprocessing_context": ctx}
     # An own generator keeps DataLoader's per-iterator base seed from consuming the global torch
     # RNG, which would make a resumed run's dropout draws differ from an uninterrupted run's.
-    loader = DataLoader(dataset, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True,
-                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(train_cfg.seed),
-                        **loader_kw)
+    return DataLoader(dataset, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True,
+                      pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(train_cfg.seed),
+                      **loader_kw)
 
-    logger = _CsvLog(out_dir / LOG_NAME, resume_from=step) if is_main else None
-    bar = _Bar(total, step, enabled=progress and is_main)
+
+def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
+    if not run.is_main:
+        return
+    _atomic_save({
+        "format": CKPT_FORMAT, "version": CKPT_VERSION, "toolkit_version": __version__,
+        "model_config": model_config_to_dict(run.model_cfg), "model": run.model.state_dict(),
+        "optimizer": run.opt.state_dict(), "scheduler": run.sched.state_dict(),
+        "scaler": run.scaler.state_dict() if run.scaler is not None else None,
+        "step": run.step, "epoch": epoch_next, "train_config": run.train_cfg.to_dict(),
+        "store": run.resolved["store"], "rng": _rng_state(),
+        "model_ema": run.ema.module.state_dict() if run.ema is not None else None,
+    }, ckpt_path)
+
+
+def _run_steps(run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_path: Path, out_dir: Path,
+               progress: bool) -> None:
+    """Steps from ``run.step`` to ``total``: log, show progress and checkpoint as the settings say."""
+    from .losses import joint_loss
+
+    cfg = run.train_cfg
+    logger = _CsvLog(out_dir / LOG_NAME, resume_from=run.step) if run.is_main else None
+    bar = _Bar(total, run.step, enabled=progress and run.is_main)
     t0 = time.perf_counter()
-
-    def save(epoch_next: int):
-        if not is_main:
-            return
-        _atomic_save({
-            "format": CKPT_FORMAT, "version": CKPT_VERSION, "toolkit_version": __version__,
-            "model_config": model_config_to_dict(model_cfg), "model": model.state_dict(),
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "scaler": scaler.state_dict() if scaler is not None else None,
-            "step": step, "epoch": epoch_next, "train_config": train_cfg.to_dict(),
-            "store": resolved["store"], "rng": _rng_state(),
-            "model_ema": ema.module.state_dict() if ema is not None else None,
-        }, ckpt_path)
-
-    step_mod.train()
+    run.step_mod.train()
     try:
-        while step < total:
-            epoch, offset = divmod(step, bpe)
-            sampler.set_epoch(epoch, skip=offset * train_cfg.batch_size)
+        while run.step < total:
+            epoch, offset = divmod(run.step, bpe)
+            sampler.set_epoch(epoch, skip=offset * cfg.batch_size)
             dataset.set_epoch(epoch)
             for batch in loader:
-                lr = opt.param_groups[0]["lr"]
-                losses = _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device,
-                                   use_amp, amp_dtype, train_cfg.grad_clip, model)
-                if ema is not None:
-                    ema.update_parameters(model)
-                step += 1
+                lr = run.opt.param_groups[0]["lr"]
+                losses = _one_step(run.step_mod, batch, run.model_cfg, joint_loss, run.opt, run.scaler, run.device,
+                                   run.use_amp, run.amp_dtype, cfg.grad_clip, run.model)
+                if run.ema is not None:
+                    run.ema.update_parameters(run.model)
+                run.step += 1
+                step = run.step
                 if step % bpe == 0:
-                    sched.step()  # StepLR counts epochs
-                terms = _reduce_terms(losses, distributed)
-                if logger and (step % train_cfg.log_every == 0 or step == total):
+                    run.sched.step()  # StepLR counts epochs
+                terms = _reduce_terms(losses, run.distributed)
+                if logger and (step % cfg.log_every == 0 or step == total):
                     logger.write(step, epoch, lr, terms, time.perf_counter() - t0)
                 bar.update(step, terms, lr, epoch)
-                if step % train_cfg.ckpt_every == 0 or step == total:
-                    save(step // bpe)
+                if step % cfg.ckpt_every == 0 or step == total:
+                    _save(run, ckpt_path, step // bpe)
                 if step >= total:
                     break
-        if distributed:
-            _check_in_sync(model)
+        if run.distributed:
+            _check_in_sync(run.model)
     finally:
         bar.close()
         if logger:
             logger.close()
-    if distributed:
+    if run.distributed:
         dist.barrier()
-    return ckpt_path
 
 
 def _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device, use_amp, amp_dtype, grad_clip, model):

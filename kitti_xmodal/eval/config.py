@@ -1,0 +1,40 @@
+"""Evaluation settings (paper "Evaluation"), recorded in every results file under ``config``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..config import Settings
+from .retrieve import SEARCH_INDEXES
+
+
+@dataclass(frozen=True)
+class EvalConfig(Settings):
+    view_stride: int = 30  # Δ at test time, in stored range columns (n_v = W / Δ views per cloud)
+    random_yaw: bool = False  # also rotate every database cloud by a seeded random yaw
+    seed: int = 0  # the random yaws, the example picks, and untrained weights
+    batch: int = 16  # images / clouds per forward pass (speed and memory only)
+    threshold: float = 10.0  # success radius, metres
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    index: str = "chunked"  # top-K search: chunked (NumPy) | faiss (exact flat index, needs faiss-cpu)
+    examples: int = 4  # queries drawn for the retrieval-examples figure; 0 = no figure
+    roll_ks: tuple = (1, 5)  # with random_yaw: view rolls k·Δ whose descriptor change is measured
+    roll_clouds: int = 16  # with random_yaw: clouds that measurement uses
+
+    def __post_init__(self):
+        # A results file holds the rolls as a JSON list; a tuple keeps the config hashable and equal.
+        object.__setattr__(self, "roll_ks", tuple(int(k) for k in self.roll_ks))
+        checks = [
+            (self.view_stride >= 1, "view_stride must be at least 1"),
+            (self.batch >= 1, "batch must be at least 1"),
+            (self.threshold > 0, "threshold must be positive"),
+            (self.seed >= 0, "seed must be >= 0"),
+            (self.index in SEARCH_INDEXES, f"unknown search index {self.index!r}; choose one of {', '.join(SEARCH_INDEXES)}"),
+            (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+             f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}"),
+            (self.examples >= 0, "examples must be >= 0"),
+            (all(k >= 1 for k in self.roll_ks), "roll_ks must be positive"),
+            (self.roll_clouds >= 1, "roll_clouds must be at least 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"EvalConfig: {msg}")
