@@ -9,7 +9,7 @@ import pytest
 import numpy_reference as ref
 from kitti_xmodal.geometry import (adjust_intrinsics, atan2_fast, camera_fov_points, correspondences,
                                    count_visible_columns, crop_and_resize, crop_box, depth_test, fov_mask,
-                                   project_pinhole, range_projection, sample_correspondences, seed_state,
+                                   project_pinhole, range_projection, sample_visible_correspondences, seed_state,
                                    spherical_project, transform_points, visible_mask)
 from kitti_xmodal.geometry.spherical import _GUARD_PX
 
@@ -262,7 +262,7 @@ def test_correspondence_kernel_matches_reference(window):
     np.testing.assert_allclose(uv, euv, atol=1e-4)
     assert len(rc) > 500
     for cap, seed in ((100, 0), (100, 2 ** 63 + 7), (len(rc) - 1, 3), (10 ** 6, 4)):
-        suv, src = sample_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed_state(seed))
+        suv, src = sample_visible_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed_state(seed))
         euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed)
         np.testing.assert_array_equal(src, erc)
         np.testing.assert_allclose(suv, euv, atol=1e-4)
@@ -277,7 +277,7 @@ def test_sampled_correspondences_are_a_uniform_draw_of_the_visible_ones():
     counts = np.zeros(8)
     cap, draws = 60, 300
     for seed in range(draws):
-        _, src = sample_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2, cap, seed_state(seed))
+        _, src = sample_visible_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, 2, cap, seed_state(seed))
         key = src[:, 0] * W + src[:, 1]
         assert len(key) == cap and np.all(np.diff(key) > 0)  # no repeats, in order
         pos = np.searchsorted(key_all, key)

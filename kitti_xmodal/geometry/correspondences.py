@@ -16,7 +16,7 @@ scan paired with itself (measured on raw 2011_09_26 frame 3; the nearest-pixel r
 A point behind an occluder still meets the occluder's points as its nearest neighbours, and the
 window lets it find them through the gaps between beams.
 
-Subsampling (`sample_correspondences`). At most ``cap`` of the visible correspondences are kept:
+Subsampling (`sample_visible_correspondences`). At most ``cap`` of the visible correspondences are kept:
 candidates are visited in a random order (a Fisher-Yates shuffle driven by SplitMix64 from
 ``seed``), and the first ``cap`` that pass the depth test are kept, returned in range-pixel
 order. The first k visible items of a uniformly random order are a uniformly random k-subset of
@@ -205,7 +205,7 @@ def correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.
 
 
 @njit(cache=True)
-def sample_correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray,
+def sample_visible_correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray,
                            depth_t1: np.ndarray, margin: float, window: int, cap: int, seed):
     """At most ``cap`` visible correspondences, a seeded uniform draw (module docstring), in range-pixel order.
 

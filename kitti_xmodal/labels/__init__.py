@@ -1,7 +1,18 @@
 """Labels of the store: per frame (`compute_frame`), per pair (`pair_labels`), pair mining and view similarity."""
-from .frame import FrameData, compute_frame
-from .pairs import PairLabels, mine_pairs, pair_labels
+from importlib import import_module
+
 from .views import view_similarity, view_sums
+
+# The frame and pair labels pull in the Numba kernels (about 2 s to import); the view similarity
+# is plain NumPy that the training data uses too, so only what is asked for gets imported.
+_LAZY = {"FrameData": ".frame", "compute_frame": ".frame", "PairLabels": ".pairs", "mine_pairs": ".pairs",
+         "pair_labels": ".pairs"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["FrameData", "PairLabels", "compute_frame", "mine_pairs", "pair_labels", "view_similarity", "view_sums",
            "warmup"]
@@ -18,6 +29,8 @@ def warmup() -> None:
 
     from ..config import PrepConfig
     from ..readers.calib import Calibration
+    from .frame import compute_frame
+    from .pairs import pair_labels
 
     K = np.array([[100.0, 0.0, 60.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
     T_C0_L = np.eye(4)

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import PrepConfig
-from ..geometry.correspondences import sample_correspondences, seed_state
+from ..geometry.correspondences import sample_visible_correspondences, seed_state
 from ..geometry.transforms import pair_transforms
 from ..geometry.visibility import count_visible_columns
 from ..readers.calib import Calibration
@@ -56,7 +56,7 @@ def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: 
     vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon)
     if not with_correspondences:
         return PairLabels(visible_columns=vis)
-    uv, rcs = sample_correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
+    uv, rcs = sample_visible_correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
                                      pc.occlusion_window, pc.corr_cap, seed_state(seed))
     return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
 
