@@ -346,23 +346,88 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
     flat: keep the terrain exactly flat away from the road too (test scenes).
 
     Only a corridor of about 90 m around the path gets geometry: the LiDAR reaches 120 m but
-    buildings along the street hide almost everything behind them.
+    buildings along the street hide almost everything behind them. Every step draws from the
+    town's one generator in this order, so a seed always gives the same town.
     """
-    rng = np.random.default_rng([int(seed), 0x70FA])
-    ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
-    margin = 90.0
-    gmap = build_ground_map(ground_xyz, margin=margin)
-    dense = gmap.positions
-    dense_z = _heights_along(ground_xyz, dense)
-    tree = cKDTree(dense)
-    lo, hi = dense.min(axis=0) - margin, dense.max(axis=0) + margin
-    occ = _Footprints(lo, hi)
-    objects = MeshBuilder()  # object records for every part of the scene, static and dynamic
-    static = objects
+    site = _TownSite.along(ground_xyz, seed)
+    _add_terrain(site, flat)
+    site.plan_districts()
+    _add_buildings(site)
+    _add_lamp_posts(site)
+    _add_signs(site)
+    _add_trees(site)
+    _add_fences(site)
+    slots = _parking_slots(site)
+    dynamic = [_parked_cars(site.objects, slots, seed, e) for e in range(epochs)]
+    return Scene.from_builder(site.static, dynamic=dynamic, ground=site.gmap, objects=site.objects)
 
-    # Terrain: a 2 m height field; under and near the road it follows the path's ground heights
-    # (inverse-distance weights of nearby samples, so crossings and loops meet smoothly), further
-    # out it rolls gently so that the skyline is not a perfect plane.
+
+@dataclass
+class _TownSite:
+    """What the steps of `build_town` share: the path, its ground, the generator and the footprints taken."""
+
+    rng: np.random.Generator
+    gmap: GroundMap
+    dense: np.ndarray  # (M, 2) path samples of the ground map
+    dense_z: np.ndarray  # (M,) ground height under each
+    tree: cKDTree  # over ``dense``
+    lo: np.ndarray  # corner of the corridor's bounding box
+    hi: np.ndarray
+    margin: float
+    occ: "_Footprints"
+    objects: MeshBuilder  # object records for every part of the scene, static and dynamic
+    cuts: list = field(default_factory=list)  # arc lengths where a district starts
+    district_of_cut: np.ndarray | None = None
+
+    @classmethod
+    def along(cls, ground_xyz: np.ndarray, seed: int, margin: float = 90.0) -> "_TownSite":
+        rng = np.random.default_rng([int(seed), 0x70FA])
+        ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
+        gmap = build_ground_map(ground_xyz, margin=margin)
+        dense = gmap.positions
+        dense_z = _heights_along(ground_xyz, dense)
+        lo, hi = dense.min(axis=0) - margin, dense.max(axis=0) + margin
+        return cls(rng, gmap, dense, dense_z, cKDTree(dense), lo, hi, margin, _Footprints(lo, hi), MeshBuilder())
+
+    @property
+    def static(self) -> MeshBuilder:
+        return self.objects
+
+    @property
+    def total(self) -> float:
+        return self.gmap.arclength[-1]
+
+    def ground_z(self, xy) -> float:
+        dd, kk = self.tree.query(np.atleast_2d(xy), k=6)
+        ww = 1.0 / np.maximum(dd, 0.5) ** 2
+        return float(((ww * self.dense_z[kk]).sum(axis=1) / ww.sum(axis=1)).min())
+
+    def clear_of_path(self, points, clearance) -> bool:
+        return bool(self.tree.query(points)[0].min() > clearance)
+
+    def plan_districts(self) -> None:
+        """District along the path: changes every 60-160 m so that places differ in character."""
+        cuts, s = [0.0], 0.0
+        while s < self.total:
+            s += self.rng.uniform(60, 160)
+            cuts.append(s)
+        self.cuts = cuts
+        self.district_of_cut = self.rng.choice(4, size=len(cuts), p=[0.4, 0.3, 0.15, 0.15])
+
+    def district(self, s_val) -> int:
+        return int(self.district_of_cut[np.searchsorted(self.cuts, s_val, side="right") - 1])
+
+    def pose_at(self, s_val):
+        j = int(np.clip(np.searchsorted(self.gmap.arclength, s_val), 0, len(self.dense) - 1))
+        return self.dense[j], self.gmap.tangents[j]
+
+
+def _add_terrain(site: _TownSite, flat: bool) -> None:
+    """Terrain: a 2 m height field; under and near the road it follows the path's ground heights
+    (inverse-distance weights of nearby samples, so crossings and loops meet smoothly), further
+    out it rolls gently so that the skyline is not a perfect plane."""
+    rng, static, tree, dense_z = site.rng, site.static, site.tree, site.dense_z
+    lo, hi, margin = site.lo, site.hi, site.margin
     step = 2.0
     gx = np.arange(lo[0], hi[0] + step, step)
     gy = np.arange(lo[1], hi[1] + step, step)
@@ -391,30 +456,12 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
     static.add_mesh(np.stack([XX.ravel(), YY.ravel(), Z.ravel()], axis=1),
                     np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]), ground_obj)
 
-    def ground_z(xy):
-        dd, kk = tree.query(np.atleast_2d(xy), k=6)
-        ww = 1.0 / np.maximum(dd, 0.5) ** 2
-        return float(((ww * dense_z[kk]).sum(axis=1) / ww.sum(axis=1)).min())
 
-    def clear_of_path(points, clearance):
-        return bool(tree.query(points)[0].min() > clearance)
-
-    # District along the path: changes every 60-160 m so that places differ in character.
-    total = gmap.arclength[-1]
-    cuts, s = [0.0], 0.0
-    while s < total:
-        s += rng.uniform(60, 160)
-        cuts.append(s)
-    district_of_cut = rng.choice(4, size=len(cuts), p=[0.4, 0.3, 0.15, 0.15])
-
-    def district(s_val):
-        return int(district_of_cut[np.searchsorted(cuts, s_val, side="right") - 1])
-
-    def pose_at(s_val):
-        j = int(np.clip(np.searchsorted(gmap.arclength, s_val), 0, len(dense) - 1))
-        return dense[j], gmap.tangents[j]
-
-    # Buildings, both sides, walking along the path.
+def _add_buildings(site: _TownSite) -> None:
+    """Buildings, both sides, walking along the path."""
+    rng, static, occ = site.rng, site.static, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
+    district = site.district
     for side in (-1.0, 1.0):
         s = rng.uniform(0, 8)
         while s < total:
@@ -450,7 +497,11 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
                     static.add_gable(roof, center, z0 + Hh + 0.3, (L + 0.6, D + 0.6, rng.uniform(2, 4)), yaw)
             s += L + gap
 
-    # Street furniture: lamp posts on one side, signs now and then, trees where the district has them.
+
+def _add_lamp_posts(site: _TownSite) -> None:
+    """Street furniture: lamp posts on one side (the side changes every 300 m)."""
+    rng, static, occ = site.rng, site.static, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
     s = rng.uniform(0, 10)
     while s < total:
         p, t = pose_at(s)
@@ -466,6 +517,11 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
             static.add_box(obj, q - nrm * 0.8, z + h - 0.4, (0.3, 1.8, 0.2), float(np.arctan2(nrm[1], nrm[0])))
         s += rng.uniform(22, 40)
 
+
+def _add_signs(site: _TownSite) -> None:
+    """Street furniture: signs now and then, either side."""
+    rng, static, occ = site.rng, site.static, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
     s = rng.uniform(0, 30)
     while s < total:
         p, t = pose_at(s)
@@ -481,6 +537,12 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
             static.add_box(sign, q, z + 2.0, (0.08, 0.7, 0.7), float(np.arctan2(t[1], t[0])))
         s += rng.uniform(40, 120)
 
+
+def _add_trees(site: _TownSite) -> None:
+    """Street furniture: trees where the district has them."""
+    rng, static, occ = site.rng, site.static, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
+    district = site.district
     s = rng.uniform(0, 5)
     while s < total:
         kind = district(s)
@@ -495,7 +557,12 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
                     _add_tree(static, rng, q, ground_z(q))
         s += rng.uniform(7, 15) if kind != CITY else rng.uniform(12, 30)
 
-    # Fences and hedges along parks and industry: long low surfaces at the sidewalk's edge.
+
+def _add_fences(site: _TownSite) -> None:
+    """Fences and hedges along parks and industry: long low surfaces at the sidewalk's edge."""
+    rng, static, occ = site.rng, site.static, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
+    district = site.district
     s = 0.0
     while s < total:
         kind = district(s)
@@ -517,8 +584,16 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
         else:
             s += 20.0
 
-    # Parking slots, then per-epoch cars: each slot holds a car in some epochs, a different one in
-    # others, so a street looks different when it is driven again.
+
+def _parking_slots(site: _TownSite) -> list:
+    """Parking slots along the street: (position, yaw, tangent, ground height) each, footprints taken.
+
+    Each slot holds a car in some epochs, a different one in others (`_parked_cars`), so a street
+    looks different when it is driven again.
+    """
+    rng, occ = site.rng, site.occ
+    ground_z, clear_of_path, pose_at, total = site.ground_z, site.clear_of_path, site.pose_at, site.total
+    district = site.district
     slots = []
     s = rng.uniform(0, 6)
     while s < total:
@@ -533,16 +608,18 @@ def build_town(ground_xyz: np.ndarray, seed: int, epochs: int = 3, flat: bool = 
                     occ.mark(q, 5.2, 2.0, yaw)
                     slots.append((q, yaw, t, ground_z(q)))
         s += rng.uniform(5.5, 7.5)
-    dynamic = []
-    for e in range(epochs):
-        erng = np.random.default_rng([int(seed), 0xCA75, e])
-        dyn = _SharedRecords(objects)
-        for q, yaw, t, z in slots:
-            if erng.random() < 0.55:
-                shift = t * erng.uniform(-0.6, 0.6)
-                _add_car(dyn, erng, q + shift, z, yaw + erng.uniform(-0.05, 0.05))
-        dynamic.append(dyn)
-    return Scene.from_builder(static, dynamic=dynamic, ground=gmap, objects=objects)
+    return slots
+
+
+def _parked_cars(objects: MeshBuilder, slots: list, seed: int, e: int) -> MeshBuilder:
+    """Epoch ``e``'s parked cars (a generator of its own per epoch); their records go into ``objects``."""
+    erng = np.random.default_rng([int(seed), 0xCA75, e])
+    dyn = _SharedRecords(objects)
+    for q, yaw, t, z in slots:
+        if erng.random() < 0.55:
+            shift = t * erng.uniform(-0.6, 0.6)
+            _add_car(dyn, erng, q + shift, z, yaw + erng.uniform(-0.05, 0.05))
+    return dyn
 
 
 class _SharedRecords(MeshBuilder):
