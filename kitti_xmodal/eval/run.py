@@ -246,16 +246,15 @@ def evaluate(
     st, seqs = _open_sequences(store, seq)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    dev = _device(cfg.device)
-    say = _say(progress)
-    loaded = _load_models(checkpoints, cfg.seed, dev)
-    results = _new_results(cfg, dev, st)
+    run = _EvalRun(cfg, _device(cfg.device), find, out, root, progress, _say(progress))
+    loaded = _load_models(checkpoints, cfg.seed, run.dev)
+    results = _new_results(cfg, run.dev, st)
     for s in seqs:
         data = _read_sequence(st, s, loaded, cfg.view_stride)
         by_model: dict[str, Any] = {}
         for lm in loaded:
-            by_model[lm.label] = _evaluate_model(lm, data, cfg, dev, find, out, root, progress, say)
-            say(_line(lm.label, by_model[lm.label]))
+            by_model[lm.label] = _evaluate_model(lm, data, run)
+            run.say(_line(lm.label, by_model[lm.label]))
         results["sequences"][s] = by_model
         results["chance"][s] = chance_recall(data.q_pos, data.db_pos, data.fid, data.fid, CURVE_N, cfg.threshold)
         report.plot_recall_curves(results, out / f"recall-{s}.png", seq=s)
@@ -310,6 +309,23 @@ def _new_results(cfg: EvalConfig, dev: str, st) -> dict[str, Any]:
 
 
 @dataclass
+class _EvalRun:
+    """What every model's evaluation shares: the settings, the device, the search, where results go."""
+
+    cfg: EvalConfig
+    dev: str
+    find: Any  # search or search_faiss
+    out: Path
+    root: Path | str | None  # KITTI-layout folder for re-projected random yaws, or None
+    progress: bool
+    say: Any
+
+    @property
+    def cache(self) -> Path:
+        return self.out / "cache"
+
+
+@dataclass
 class _Sequence:
     """One sequence's usable frames (``frame_ok``), their positions, and lazy row views of its arrays."""
 
@@ -344,14 +360,13 @@ def _read_sequence(st, s: str, loaded: list[LoadedModel], view_stride: int) -> _
                      max(CURVE_N, one_percent_n(len(rows))))
 
 
-def _evaluate_model(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str, find, out: Path, root,
-                    progress: bool, say) -> dict:
+def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
     """One model on one sequence: encode (cached), search, recall, diagnostics, examples, random yaw."""
+    cfg, dev, progress, cache = run.cfg, run.dev, run.progress, run.cache
     s, n = data.name, len(data.rows)
     vw, vs = _views_for(lm, data.store, cfg.view_stride)
     img_size, rng_size = _input_sizes(lm.model_cfg)
-    say(f"[bold]{s}[/] · {lm.label}: {n} images, {n} clouds x {data.width // vs} views (L={vw}, Δ={vs})")
-    cache = out / "cache"
+    run.say(f"[bold]{s}[/] · {lm.label}: {n} images, {n} clouds x {data.width // vs} views (L={vw}, Δ={vs})")
     base_key = {"model": lm.key, **data.store_key, "cache": CACHE_VERSION, "batch": cfg.batch}
     q_desc, q_sec, q_hit = _cached(cache, {**base_key, "what": "query"}, lambda: encode_images(
         lm.model, data.images, cfg.batch, dev, progress, f"{s} {lm.label}: query images", size=img_size))
@@ -359,7 +374,7 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str,
         lm.model, data.ranges, vw, vs, cfg.batch, dev, progress=progress, description=f"{s} {lm.label}: database clouds",
         size=rng_size))
     t0 = time.perf_counter()
-    idx, sc = find(q_desc, d_desc, data.k, data.fid, data.fid)
+    idx, sc = run.find(q_desc, d_desc, data.k, data.fid, data.fid)
     search_s = time.perf_counter() - t0
     ns = [m for m in (1, 5, 10) if m <= idx.shape[1]]
     r = _recall(idx, data, ns, cfg.threshold)
@@ -374,12 +389,11 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str,
     }
     entry["descriptor_spread"] = _spread(q_desc, d_desc, cfg.seed)
     entry["hubness"] = hubness(idx, n)
-    np.savez(out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
+    np.savez(run.out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
     if cfg.examples:
-        entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, out)
+        entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, run.out)
     if cfg.random_yaw:
-        entry.update(_random_yaw_entry(lm, data, cfg, dev, find, cache, base_key, root, progress, q_desc, d_desc,
-                                       vw, vs, ns, rng_size))
+        entry.update(_random_yaw_entry(lm, data, run, base_key, q_desc, d_desc, (vw, vs), ns, rng_size))
     return entry
 
 
@@ -397,21 +411,22 @@ def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: P
     return name
 
 
-def _random_yaw_entry(lm: LoadedModel, data: _Sequence, cfg: EvalConfig, dev: str, find, cache: Path, base_key: dict,
-                      root, progress: bool, q_desc, d_desc, vw: int, vs: int, ns: list[int], rng_size) -> dict:
+def _random_yaw_entry(lm: LoadedModel, data: _Sequence, run: _EvalRun, base_key: dict, q_desc, d_desc,
+                      views: tuple[int, int], ns: list[int], rng_size) -> dict:
     """``random_yaw`` (recall with every database cloud rotated) and ``roll_change`` of one model."""
-    s, n, width = data.name, len(data.rows), data.width
+    cfg, dev, root = run.cfg, run.dev, run.root
+    (vw, vs), s, n, width = views, data.name, len(data.rows), data.width
     if root is None:
         shifts, yaw_src, method = random_yaw_shifts(n, width, cfg.seed), data.ranges, "column roll"
     else:
         shifts, method = None, "re-projection"
         yaw_src = RotatedScans(root, s, data.fid, random_yaw_angles(n, cfg.seed), data.store.config.range)
-    y_desc, _, _ = _cached(cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": cfg.seed,
+    y_desc, _, _ = _cached(run.cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": cfg.seed,
                                    "method": method, "root": None if root is None else str(root)},
                            lambda: encode_clouds(lm.model, yaw_src, vw, vs, cfg.batch, dev, shifts=shifts,
-                                                 progress=progress, size=rng_size,
+                                                 progress=run.progress, size=rng_size,
                                                  description=f"{s} {lm.label}: rotated clouds"))
-    yi, _ = find(q_desc, y_desc, data.k, data.fid, data.fid)
+    yi, _ = run.find(q_desc, y_desc, data.k, data.fid, data.fid)
     ry = _recall(yi, data, ns, cfg.threshold)
     sample = np.sort(np.random.default_rng(cfg.seed + 1).choice(n, min(cfg.roll_clouds, n), replace=False))
     if width // vs > 1:
