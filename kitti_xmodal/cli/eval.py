@@ -36,7 +36,7 @@ def eval_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
-    from kitti_xmodal.eval import UNTRAINED_PREFIX, evaluate
+    from kitti_xmodal.eval import UNTRAINED_PREFIX, EvalConfig, evaluate
 
     specs = [c for c in checkpoint] + [UNTRAINED_PREFIX + p for p in untrained]
     if not specs:
@@ -47,8 +47,9 @@ def eval_cmd(
         # Named, because a $KITTI_ROOT left set for another dataset would feed other scans in.
         typer.echo(f"note: re-projecting the raw scans of {root} ($KITTI_ROOT); they must be the inputs of "
                    f"{store}", err=True)
-    evaluate(store, seq, specs, out, view_stride=view_stride, random_yaw=random_yaw, seed=seed,
-             batch=batch, threshold=threshold, device=device, progress=not quiet, root=root, index=index)
+    cfg = EvalConfig(view_stride=view_stride, random_yaw=random_yaw, seed=seed, batch=batch, threshold=threshold,
+                     device=device, index=index)
+    evaluate(store, seq, specs, out, cfg, root=root, progress=not quiet)
     typer.echo((out / "results.md").read_text())
     typer.echo(f"wrote {out / 'results.json'}, {out / 'results.md'} and the plots in {out}")
 
