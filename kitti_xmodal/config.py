@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Iterable
+
+from .errors import ConfigError
 
 
 class Settings:
@@ -26,8 +29,94 @@ class Settings:
         return _from_dict(cls, d)
 
     def with_overrides(self, assignments: Iterable[str]):
-        """Apply ``dotted.key=value`` strings such as ``range.width=1024`` or ``pair.epsilon=0.5``."""
-        return apply_overrides(self, assignments)
+        """Apply ``dotted.key=value`` strings such as ``range.width=1024`` or ``pair.epsilon=0.5``.
+
+        The result is validated once all are applied (an intermediate state, say a new width
+        before its new stride, may be inconsistent), so a bad value is refused here, by name.
+        """
+        out = apply_overrides(self, assignments)
+        validate = getattr(out, "validate", None)
+        if validate is not None:
+            validate()
+        return out
+
+
+# ------------------------------------------------------------------------------ valid ranges
+@dataclass(frozen=True)
+class Bound:
+    """The valid range of one numeric setting (or of each element of a tuple setting)."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # lo itself excluded
+    hi_open: bool = False
+    integer: bool = False
+    choices: tuple | None = None
+    note: str = ""
+
+    def ok(self, v: Any) -> bool:
+        if self.choices is not None:
+            return v in self.choices
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return False
+        if self.integer and not float(v).is_integer():
+            return False
+        if not math.isfinite(v):
+            return False
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return False
+        if self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi):
+            return False
+        return True
+
+    def text(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        kind = "an integer" if self.integer else "a number"
+        if self.lo is not None and self.hi is not None:
+            return f"{kind} in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{kind} {'>' if self.lo_open else '>='} {self.lo:g}"
+        if self.hi is not None:
+            return f"{kind} {'<' if self.hi_open else '<='} {self.hi:g}"
+        return kind
+
+
+def positive(note: str = "") -> Bound:
+    return Bound(0, lo_open=True, note=note)
+
+
+def at_least(n: int, note: str = "") -> Bound:
+    return Bound(n, integer=True, note=note)
+
+
+def non_negative(note: str = "", integer: bool = False) -> Bound:
+    return Bound(0, integer=integer, note=note)
+
+
+def check_bounds(obj: Any, rules: dict[str, Bound], prefix: str = "") -> list[str]:
+    """Problems of ``obj``'s settings against ``rules`` (dotted key -> Bound), one line each.
+
+    A tuple setting is checked element by element.
+    """
+    problems = []
+    for key, bound in rules.items():
+        value = obj
+        for part in key.split("."):
+            value = getattr(value, part)
+        values = value if isinstance(value, (tuple, list)) and bound.choices is None else (value,)
+        flat = []
+        for v in values:  # nested tuples such as strides ((4, 2), ...)
+            flat.extend(v if isinstance(v, (tuple, list)) else (v,))
+        if not flat or not all(bound.ok(v) for v in flat):
+            note = f" ({bound.note})" if bound.note else ""
+            problems.append(f"{prefix}{key}={value!r} must be {bound.text()}{note}")
+    return problems
+
+
+def raise_problems(problems: list[str]) -> None:
+    if problems:
+        raise ConfigError("invalid settings: " + "; ".join(problems))
 
 
 @dataclass(frozen=True)
@@ -88,13 +177,64 @@ class PrepConfig(Settings):
     corr_pairs_per_block: int = 256  # correspondence-array chunks
     seed: int = 0  # the subsampling of correspondences above corr_cap
 
+    def validate(self) -> None:
+        """Refuse a setting outside its range (`PREP_BOUNDS`) or inconsistent with another."""
+        raise_problems(prep_problems(self))
+
+
+#: The valid range of every PrepConfig setting, checked before any work (data_spec.md §5).
+PREP_BOUNDS: dict[str, Bound] = {
+    "range.height": at_least(1, "rows of the range image"),
+    "range.width": at_least(1, "columns of the range image"),
+    "range.fov_up_deg": Bound(-90, 90, lo_open=True, note="degrees"),
+    "range.fov_down_deg": Bound(-90, 90, hi_open=True, note="degrees"),
+    "range.max_range": positive("metres"),
+    "range.min_range": non_negative("metres"),
+    "image.height": at_least(1, "network image rows"),
+    "image.width": at_least(1, "network image columns"),
+    "image.anchor": Bound(choices=("bottom", "center")),
+    "view.width": at_least(1, "L, columns per view"),
+    "view.stride": at_least(1, "Δ, columns"),
+    "pair.max_distance": positive("τd-, metres"),
+    "pair.corr_distance": positive("τd+, metres"),
+    "pair.epsilon": positive("ε of Eq. 8, metres"),
+    "pair.corr_cap": at_least(1, "correspondences per pair"),
+    "pair.occlusion_margin": non_negative("metres"),
+    "pair.occlusion_window": non_negative("network pixels", integer=True),
+    "frames_per_block": at_least(1),
+    "pairs_per_block": at_least(1),
+    "corr_pairs_per_block": at_least(1),
+    "seed": non_negative("a seed of numpy's SeedSequence", integer=True),
+}
+
+
+def prep_problems(cfg: "PrepConfig") -> list[str]:
+    problems = check_bounds(cfg, PREP_BOUNDS)
+    if problems:  # the relations below assume every single value is in range
+        return problems
+    r, W = cfg.range, cfg.range.width
+    if not r.fov_up_deg > r.fov_down_deg:
+        problems.append(f"range.fov_up_deg={r.fov_up_deg} must exceed range.fov_down_deg={r.fov_down_deg}")
+    if not r.min_range < r.max_range:
+        problems.append(f"range.min_range={r.min_range} must be below range.max_range={r.max_range}")
+    if W % cfg.view.stride:
+        problems.append(f"view.stride={cfg.view.stride} must divide range.width={W} (views tile the circle)")
+    if cfg.view.width > W:
+        problems.append(f"view.width={cfg.view.width} must lie in 1..range.width={W}")
+    if W > 32767 or r.height > 32767:
+        problems.append("range image larger than 32767 px: corr_range_rc is int16")
+    if cfg.pair.corr_distance > cfg.pair.max_distance:
+        problems.append(f"pair.corr_distance={cfg.pair.corr_distance} must not exceed pair.max_distance="
+                        f"{cfg.pair.max_distance} (correspondences are for mined pairs)")
+    return problems
+
 
 def _from_dict(cls, d: dict[str, Any]):
     kwargs = {}
     known = {f.name: f for f in fields(cls)}
     for key, value in d.items():
         if key not in known:
-            raise ValueError(f"unknown setting {cls.__name__}.{key}")
+            raise ConfigError(f"unknown setting {cls.__name__}.{key}")
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = _from_dict(type(default), value)
@@ -123,7 +263,7 @@ def apply_overrides(cfg, assignments: Iterable[str]):
     """Return a copy of a (nested, frozen) dataclass with ``dotted.key=value`` assignments applied."""
     for item in assignments:
         if "=" not in item:
-            raise ValueError(f"--set expects key=value, got {item!r}")
+            raise ConfigError(f"--set expects key=value, got {item!r}")
         key, text = item.split("=", 1)
         path = key.strip().split(".")
         cfg = _replace_path(cfg, path, text.strip(), key)
@@ -133,14 +273,14 @@ def apply_overrides(cfg, assignments: Iterable[str]):
 def _replace_path(obj, path: list[str], text: str, full_key: str):
     name = path[0]
     if not dataclasses.is_dataclass(obj) or name not in {f.name for f in fields(obj)}:
-        raise ValueError(f"unknown setting {full_key!r}")
+        raise ConfigError(f"unknown setting {full_key!r}")
     current = getattr(obj, name)
     if len(path) == 1:
         if dataclasses.is_dataclass(current):
-            raise ValueError(f"{full_key!r} is a group of settings; set one of its fields")
+            raise ConfigError(f"{full_key!r} is a group of settings; set one of its fields")
         try:
             value = _coerce(text, current)
         except ValueError as exc:
-            raise ValueError(f"bad value for {full_key!r}: {exc}") from None
+            raise ConfigError(f"bad value for {full_key!r}: {exc}") from None
         return dataclasses.replace(obj, **{name: value})
     return dataclasses.replace(obj, **{name: _replace_path(current, path[1:], text, full_key)})

@@ -24,3 +24,11 @@ class InputError(XmodalError, ValueError):
 
 class StoreError(XmodalError, RuntimeError):
     """A label store is missing, incomplete, of another format version, or does not match."""
+
+
+class ConfigError(XmodalError, ValueError):
+    """A setting is outside its valid range, unknown, or inconsistent with another setting."""
+
+
+class CheckpointError(XmodalError, ValueError):
+    """A file is not a readable kitti-xmodal checkpoint, or does not fit the model asked for."""

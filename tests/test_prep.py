@@ -68,7 +68,7 @@ def test_layout_counts_and_check(serial_store):
     assert q.n_frames == N_FRAMES
     assert q.attrs["counts"]["frames_skipped"] == 0
     assert q.config == CFG
-    assert len(schema.ARRAY_NAMES) == 15
+    assert len(schema.ARRAY_NAMES) == 17
     # Several blocks of every kind, and at least one correspondence chunk that a pair block
     # writes for pairs of the next block.
     assert q.group[schema.DONE_FRAMES].shape[0] == 4
@@ -486,16 +486,13 @@ def test_poses_from_another_file_or_the_sequence_folder(small_root, tmp_path):
 
 
 def test_a_second_driver_is_refused_and_a_stale_lock_taken_over(small_root, tmp_path):
-    import os
-    import socket
-
     out = tmp_path / "l.zarr"
     lock = tmp_path / "l.zarr.lock"
-    lock.write_text(f"{socket.gethostname()} {os.getpid()}")  # a live driver: this very process
-    with pytest.raises(StoreError, match="another xmodal-prep"):
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+    with pipeline._driver_lock(out):  # a live driver (flock is per open file: this process counts as another)
+        with pytest.raises(StoreError, match="another xmodal-prep"):
+            prepare(small_root, ["00"], out, config=CFG, progress=False)
     assert not out.exists()
-    lock.write_text(f"{socket.gethostname()} 999999999")  # no such process
+    lock.write_text("otherhost 999999999")  # left behind by a dead driver: no process holds its flock
     prepare(small_root, ["00"], out, config=CFG, progress=False)
     assert not lock.exists() and check_store(out) == []
 

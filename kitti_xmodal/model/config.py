@@ -14,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
-from kitti_xmodal.config import Settings
+from kitti_xmodal.config import Bound, Settings, at_least, check_bounds, non_negative, positive, raise_problems
+from kitti_xmodal.errors import ConfigError
 
 
 def _tuplify(v: Any) -> Any:
@@ -80,7 +81,19 @@ class ModelConfig(Settings):
         for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable
             object.__setattr__(self, f.name, _tuplify(getattr(self, f.name)))
         if self.backbone not in ("vmamba", "cnn"):
-            raise ValueError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
+            raise ConfigError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
+        problems = check_bounds(self, MODEL_BOUNDS, "model.")
+        if not problems:
+            lo, hi = self.view_thresholds[1], self.view_thresholds[0]
+            if not lo < hi:
+                problems.append(f"model.view_thresholds={self.view_thresholds} must be (τs+, τs-) with τs- < τs+")
+            if not self.pixel_radii[0] < self.pixel_radii[1]:
+                problems.append(f"model.pixel_radii={self.pixel_radii} must be (positive within, negative beyond), rising")
+            for name in ("image_size", "range_size", "store_image_size", "store_range_size", "pixel_margins",
+                         "pixel_radii", "view_margins", "view_thresholds"):
+                if len(getattr(self, name)) != 2:
+                    problems.append(f"model.{name}={getattr(self, name)!r} must hold two numbers")
+        raise_problems(problems)
         n = len(self.dims)
         if not (len(self.depths) == len(self.image_strides) == len(self.range_strides) == n):
             raise ValueError("dims, depths, image_strides and range_strides need one entry per stage")
@@ -118,3 +131,35 @@ class ModelConfig(Settings):
         if (view_width * w) % ws or (view_stride * w) % ws:
             raise ValueError(f"views ({view_width}, {view_stride}) of a {ws}-wide store do not scale to width {w}")
         return view_width * w // ws, view_stride * w // ws
+
+
+#: The valid range of the numeric ModelConfig settings (tuples: every element).
+MODEL_BOUNDS: dict[str, Bound] = {
+    "image_size": at_least(1, "pixels"),
+    "range_size": at_least(1, "pixels"),
+    "store_image_size": at_least(1, "pixels"),
+    "store_range_size": at_least(1, "pixels"),
+    "range_scale": positive("metres"),
+    "dims": at_least(1),
+    "depths": at_least(1),
+    "image_strides": at_least(1),
+    "range_strides": at_least(1),
+    "d_state": at_least(1),
+    "ssm_ratio": positive(),
+    "mlp_ratio": positive(),
+    "d_fuse": at_least(1),
+    "d_f": at_least(1),
+    "clusters": at_least(1),
+    "d_g": at_least(1),
+    "mlp_hidden": at_least(1),
+    "geo_channels": at_least(1),
+    "geo_kernel": at_least(1),
+    "geo_layers": at_least(1),
+    "geo_bins": at_least(1),
+    "loss_scale": positive("λ of Eq. 10"),
+    "pixel_margins": non_negative(),
+    "pixel_radii": non_negative("store image pixels"),
+    "view_margins": non_negative(),
+    "view_thresholds": Bound(0, 1, note="τs+, τs-"),
+    "batch_negative_distance": positive("metres"),
+}

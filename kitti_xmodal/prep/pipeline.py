@@ -33,7 +33,7 @@ import numpy as np
 
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
-from ..errors import InputError, StoreError, XmodalError
+from ..errors import ConfigError, InputError, StoreError, XmodalError
 from ..readers import KittiOdometrySequence
 from ..store import schema, writer
 
@@ -54,6 +54,7 @@ class SequencePlan:
     fingerprint: str
     raw_image_size: tuple[int, int]  # (height, width)
     attrs: dict[str, Any] = field(default_factory=dict)
+    reader: Any = field(default=None, repr=False)  # the driver's reader (input paths and stats)
 
     @property
     def n_frames(self) -> int:
@@ -69,7 +70,11 @@ class Plan:
 
     @property
     def signature(self) -> dict[str, Any]:
-        """What a resumed run must match exactly: settings, inputs, toolkit and format version."""
+        """What made the store: settings, inputs, toolkit, format and library versions.
+
+        A resumed run must match it exactly, except for the libraries in `FREE_LIBRARIES`
+        (`SIGNATURE_FREE` lists what the comparison leaves out).
+        """
         return {
             "format_version": schema.FORMAT_VERSION,
             "toolkit_version": TOOLKIT_VERSION,
@@ -77,28 +82,53 @@ class Plan:
             "sequences": [s.name for s in self.sequences],
             "fingerprints": {s.name: s.fingerprint for s in self.sequences},
             "skip_bad": bool(self.skip_bad),
+            "libraries": library_versions(),
         }
 
 
+#: Libraries whose version can change the numbers in the arrays: a resume under another version
+#: of one of them would mix blocks computed two ways, so it is refused (without --overwrite).
+#: numpy: ufunc loops (SIMD paths of sin, arctan2, sqrt reductions) and Generator streams are not
+#: promised bit-identical across releases; numba: its LLVM and fastmath lowering of the label
+#: kernels; opencv: PNG decoding and the INTER_AREA resize of the network image.
+ARRAY_LIBRARIES = ("numpy", "numba", "opencv")
+#: Libraries recorded for the record only: python does no arithmetic on array values (numpy and
+#: numba do; the seeds use zlib.crc32 and numpy's SeedSequence); zarr (and its codecs) only store
+#: and decode bytes whose decoded values the format fixes; open3d serves xmodal-synth alone and is
+#: never imported by prep.
+FREE_LIBRARIES = ("python", "zarr", "open3d")
+SIGNATURE_FREE = tuple(("libraries", name) for name in FREE_LIBRARIES)
+
+
+def library_versions() -> dict[str, str | None]:
+    """Versions of the libraries that made a store (None where one is not installed)."""
+    import platform
+    from importlib import metadata
+
+    def dist(*names: str) -> str | None:
+        for name in names:
+            try:
+                return metadata.version(name)
+            except metadata.PackageNotFoundError:
+                continue
+        return None
+
+    import cv2
+
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": dist("numba"),
+        "zarr": dist("zarr"),
+        "opencv": cv2.__version__,
+        "open3d": dist("open3d"),  # metadata only: importing open3d costs seconds
+    }
+
+
 def check_config(cfg: PrepConfig) -> None:
-    """Refuse settings the store layout cannot represent, before any work starts."""
-    W = cfg.range.width
-    problems = []
-    if cfg.view.stride <= 0 or W % cfg.view.stride:
-        problems.append(f"view.stride={cfg.view.stride} must divide range.width={W} (views tile the circle)")
-    if not 0 < cfg.view.width <= W:
-        problems.append(f"view.width={cfg.view.width} must lie in 1..range.width={W}")
-    if W > np.iinfo(np.int16).max or cfg.range.height > np.iinfo(np.int16).max:
-        problems.append("range image larger than 32767 px: corr_range_rc is int16")
-    for name in ("frames_per_block", "pairs_per_block", "corr_pairs_per_block"):
-        if getattr(cfg, name) < 1:
-            problems.append(f"{name} must be at least 1")
-    if cfg.pair.corr_cap < 1:
-        problems.append("pair.corr_cap must be at least 1")
-    if cfg.pair.corr_distance > cfg.pair.max_distance:
-        problems.append("pair.corr_distance must not exceed pair.max_distance (correspondences are for mined pairs)")
-    if problems:
-        raise ValueError("invalid settings: " + "; ".join(problems))
+    """Refuse a setting outside its range or one the store layout cannot represent, before any
+    work starts (ConfigError naming the setting and its range; the table is config.PREP_BOUNDS)."""
+    cfg.validate()
 
 
 def _poses_for(poses: Any, seq: str, n_seqs: int) -> str | None:
@@ -108,23 +138,23 @@ def _poses_for(poses: Any, seq: str, n_seqs: int) -> str | None:
         p = poses.get(seq)
         return None if p is None else str(p)
     if n_seqs > 1:
-        raise ValueError("one poses file given for several sequences: pass a dict {seq: file} or one sequence")
+        raise ConfigError("one poses file given for several sequences: pass a dict {seq: file} or one sequence")
     return str(poses)
 
 
 def make_reader(args: dict[str, Any], check_coverage: bool = True) -> KittiOdometrySequence:
     return KittiOdometrySequence(args["root"], args["seq"], poses=args["poses"], start=args["start"],
                                  stop=args["stop"], check_coverage=check_coverage,
-                                 **({"require_images": False} if args.get("skip_bad") else {}))
+                                 require_files=not args.get("skip_bad"))
 
 
 def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, start=None, stop=None,
               skip_bad: bool = False) -> Plan:
     check_config(config)
     if not seqs:
-        raise ValueError("no sequences given")
+        raise ConfigError("no sequences given")
     if len(set(seqs)) != len(seqs):
-        raise ValueError(f"a sequence is named twice: {list(seqs)}")
+        raise ConfigError(f"a sequence is named twice: {list(seqs)}")
     plans = []
     for seq in seqs:
         args = {"root": str(root), "seq": str(seq), "poses": _poses_for(poses, str(seq), len(seqs)),
@@ -132,7 +162,8 @@ def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, st
         reader = make_reader(args)
         raw_size, fd = _first_frame(reader, config, skip_bad)
         sp = SequencePlan(name=str(seq), reader_args=args, frame_ids=np.asarray(reader.frame_ids),
-                          poses=reader.poses, fingerprint=reader.fingerprint(), raw_image_size=raw_size)
+                          poses=reader.poses, fingerprint=reader.fingerprint(), raw_image_size=raw_size,
+                          reader=reader)
         sp.attrs = _sequence_attrs(sp, reader, config, fd)
         plans.append(sp)
     return Plan(out=Path(out), config=config, sequences=plans, skip_bad=bool(skip_bad))
@@ -202,10 +233,11 @@ def _reader(args: dict[str, Any], validated: bool = False) -> tuple[str, KittiOd
 
 
 def _load_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
+    """FrameData of one row, and the `FileRecord` of its (scan, image) as read."""
     from ..labels import compute_frame
 
-    scan = reader.load_scan(row)
-    image = reader.load_image(row)
+    scan, scan_rec = reader.read_scan(row)
+    image, image_rec = reader.read_image(row)
     if tuple(image.shape[:2]) != tuple(raw_size):
         raise InputError(reader.image_path(int(reader.frame_ids[row])),
                          f"image is {image.shape[1]}x{image.shape[0]} px, the sequence's images are "
@@ -218,7 +250,7 @@ def _load_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
         exc.add_note(f"while computing frame {int(reader.frame_ids[row])} ({reader.scan_path(int(reader.frame_ids[row]))})")
         raise
     _check_frame(fd, cfg)
-    return fd
+    return fd, (scan_rec, image_rec)
 
 
 def _check_frame(fd, cfg: PrepConfig) -> None:
@@ -234,13 +266,17 @@ def _check_frame(fd, cfg: PrepConfig) -> None:
 _BLANK: dict[tuple[int, int], np.ndarray] = {}
 
 
-def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
+def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int], digest: int | None = None):
     """FrameData for pair labels: computed from the scan and a blank image of the raw size.
 
     Pair labels use only geometry (cam_points, cam_depth, K_net, range, range_xyz), which depends
     on the image's size, never its pixels; decoding the PNG would be 40 % of a frame's cost, paid
     again for every frame a pair block recomputes. The network image is dropped from the cache.
     (tests/test_prep.py::test_labels_equal_the_kernels checks the labels against real images.)
+
+    ``digest``: what the frame block recorded for this scan (``input_digest``). A scan whose bytes
+    now hash otherwise was edited after its range image was written; its pair labels would
+    come from other content than the store's frame arrays, so the run stops (data_spec.md §5).
     """
     from ..labels import compute_frame
 
@@ -248,8 +284,11 @@ def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]
     if blank is None:
         blank = _BLANK[tuple(raw_size)] = np.zeros((raw_size[0], raw_size[1], 3), np.uint8)
     fid = int(reader.frame_ids[row])
+    scan, rec = reader.read_scan(row)
+    if digest is not None and int(rec.digest) != int(digest):
+        raise InputError(reader.scan_path(fid), _CHANGED_SINCE_FRAMES)
     try:
-        fd = compute_frame(reader.load_scan(row), blank, reader.calib, cfg, network_image=False)
+        fd = compute_frame(scan, blank, reader.calib, cfg, network_image=False)
     except XmodalError:
         raise
     except Exception as exc:
@@ -258,14 +297,19 @@ def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]
     return fd
 
 
-def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size):
+_CHANGED_SINCE_FRAMES = ("content changed since this store's frame blocks read it (its digest differs from "
+                         "input_digest); the store would mix old and new input: restore the file, or rerun "
+                         "with --overwrite to prepare the store again from the inputs as they are now")
+
+
+def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size, digest: int | None = None):
     k = (key, int(row))
     fd = _FRAMES.get(k)
     if fd is not None:
         _FRAMES.move_to_end(k)
         _FRAME_STATS["hits"] += 1
         return fd
-    fd = _geometry_frame(reader, row, cfg, raw_size)
+    fd = _geometry_frame(reader, row, cfg, raw_size, digest)
     _FRAME_STATS["computed"] += 1
     _FRAMES[k] = fd
     return fd
@@ -320,10 +364,12 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
             "image": np.zeros((e - s, cfg.image.height, cfg.image.width, 3), np.uint8),
             "frame_ok": np.zeros(e - s, bool),
             "camera_points": np.zeros(e - s, np.int32),
+            "input_digest": np.zeros((e - s, 2), np.uint64),
+            "input_stat": np.full((e - s, 2, 2), -1, np.int64),
         }
         for j, row in enumerate(range(s, e)):
             try:
-                fd = _load_frame(reader, row, cfg, task.raw_image_size)
+                fd, recs = _load_frame(reader, row, cfg, task.raw_image_size)
             except InputError:
                 if not task.skip_bad:
                     raise
@@ -333,6 +379,9 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
             data["image"][j] = fd.image
             data["frame_ok"][j] = True
             data["camera_points"][j] = fd.camera_points
+            for k, rec in enumerate(recs):
+                data["input_digest"][j, k] = rec.digest
+                data["input_stat"][j, k] = (rec.size, rec.mtime_ns)
         writer.write_frame_block(g, cfg, b, data)
         frames += e - s
     return {"kind": "frames", "seq": task.seq, "blocks": list(task.blocks), "frames": frames, "bad": bad,
@@ -361,13 +410,14 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     fids = reader.frame_ids
     g = _open_group(task.out, task.seq)
     P, Q = g["pairs"].shape[0], g["corr_pair"].shape[0]
+    scan_digest = np.asarray(g["input_digest"][:, 0])  # 8 bytes a frame: read whole, once a task
     PB, CB, cap, W = cfg.pairs_per_block, cfg.corr_pairs_per_block, cfg.pair.corr_cap, cfg.range.width
     t0 = time.perf_counter()
     computed0 = _FRAME_STATS["computed"]
     n_pairs = n_corr = 0
 
     def frame(row):
-        return _frame(key, reader, int(row), cfg, task.raw_image_size)
+        return _frame(key, reader, int(row), cfg, task.raw_image_size, int(scan_digest[int(row)]))
 
     def labels(t1, t2, with_corr):
         seed = pair_seed(cfg.seed, task.seq, fids[t1], fids[t2]) if with_corr else 0
@@ -553,7 +603,9 @@ def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress
 
     cfg = plan.config
     out = plan.out
-    root_group, state = writer.open_for_writing(out, plan.signature, overwrite)
+    root_group, state = writer.open_for_writing(out, plan.signature, overwrite, ignore=SIGNATURE_FREE)
+    if state != "new":
+        check_inputs_unchanged(plan, root_group)
     if stats is not None:
         stats.update({"state": state, "plan_s": time.perf_counter() - t_start})
     if state == "complete":
@@ -635,48 +687,94 @@ def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress
 def _driver_lock(out: Path):
     """One driver per store: a second one would create arrays under the first one's workers.
 
-    The lock file sits beside the store (not in it, so zarr never sees it) and holds the
-    driver's host and pid; a lock left by a dead process on this host is taken over.
+    The lock is an OS lock (``flock``) on ``STORE.lock``, beside the store (not in it, so zarr
+    never sees it), taken atomically and held on the open file for the whole run: the kernel
+    drops it when the driver exits in any way, kill -9 included, so a lock file left behind is
+    never stale, and no read-then-delete race can admit two drivers. The file holds the holder's
+    host and pid for the message only. After taking the lock the driver checks that the path
+    still names the file it locked (a finishing driver unlinks it), else it locks again.
     """
+    import fcntl
     import os
     import socket
 
     lock = out.with_name(out.name + ".lock")
-    me = f"{socket.gethostname()} {os.getpid()}"
     lock.parent.mkdir(parents=True, exist_ok=True)
-    for _ in range(2):
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
             try:
-                host, pid = lock.read_text().split()
-                alive = host != socket.gethostname() or _pid_alive(int(pid))
-            except (OSError, ValueError):
-                alive = False
-            if alive:
-                raise StoreError(f"{out}: another xmodal-prep ({lock.read_text().strip()}) is writing this store; "
-                                 f"if it is gone, remove {lock}") from None
-            lock.unlink(missing_ok=True)
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(me)
-        break
+                holder = os.read(fd, 256).decode(errors="replace").strip() or "pid unknown"
+            finally:
+                os.close(fd)
+            raise StoreError(f"{out}: another xmodal-prep ({holder}) is writing this store; wait for it to "
+                             f"finish (its lock is {lock})") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # locked a file that its holder unlinked on the way out: take the new one
     try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{socket.gethostname()} {os.getpid()}".encode())
         yield
     finally:
-        lock.unlink(missing_ok=True)
+        try:
+            lock.unlink(missing_ok=True)  # while still holding the lock, so no one holds the unlinked file alone
+        finally:
+            os.close(fd)
 
 
-def _pid_alive(pid: int) -> bool:
-    import os
+def check_inputs_unchanged(plan: Plan, root_group) -> None:
+    """Refuse a resumed or finished store whose inputs changed since its frame blocks read them.
 
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    The fingerprint sees names and sizes; this sees content, cheaply: a file whose size and
+    mtime equal what its frame block recorded (``input_stat``) is taken as unchanged; any other
+    is hashed again and compared with ``input_digest``. A finished store rerun on untouched
+    inputs therefore costs one stat per file, as before.
+    """
+    from ..readers import file_digest
+
+    if schema.SEQUENCES_GROUP not in root_group:
+        return
+    seqs = root_group[schema.SEQUENCES_GROUP]
+    for sp in plan.sequences:
+        if sp.name not in seqs:
+            continue
+        g = seqs[sp.name]
+        if schema.DONE_FRAMES not in g or "input_digest" not in g:
+            continue
+        done = writer.done_blocks(g, schema.DONE_FRAMES)
+        if not done.any():
+            continue
+        rows = np.flatnonzero(np.repeat(done, plan.config.frames_per_block)[:sp.n_frames]
+                              & np.asarray(g["frame_ok"][:], dtype=bool))
+        if not len(rows):
+            continue
+        recorded = np.asarray(g["input_stat"][:])[rows]
+        now = sp.reader.input_stats()[rows]
+        suspects = np.argwhere((recorded != now).any(axis=2))
+        if not len(suspects):
+            continue
+        digests = np.asarray(g["input_digest"][:])
+        for j, k in suspects.tolist():
+            row = int(rows[j])
+            path = sp.reader.input_paths(row)[k]
+            try:
+                same = file_digest(path) == int(digests[row, k])
+            except OSError:
+                same = False
+            if not same:
+                raise InputError(path, "content changed since this store was made from it (its digest differs "
+                                       "from the store's input_digest, though name and size agree); restore the "
+                                       "file, or rerun with --overwrite to prepare the store again")
 
 
 def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
@@ -692,7 +790,7 @@ def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
     out = []
     for row in bad_rows.tolist():
         try:
-            _load_frame(reader, row, cfg, sp.raw_image_size)
+            _load_frame(reader, row, cfg, sp.raw_image_size)[0]
             reason = "input could not be read during the run but loads now (changed while running?)"
         except InputError as exc:
             reason = str(exc)

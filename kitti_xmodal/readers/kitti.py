@@ -3,10 +3,17 @@
 ``ROOT/sequences/SEQ/{velodyne/%06d.bin, image_2/%06d.png, calib.txt, times.txt}`` and
 ``ROOT/poses/SEQ.txt`` (or ``sequences/SEQ/poses.txt``, or any file passed as ``poses=``, for
 sequences 11-21 with SemanticKITTI poses). Every check names the file and the problem.
+
+The frames of a sequence are the lines of its poses file (line k is frame k, as in KITTI's own
+devkit); ``times.txt``, where present, must hold as many lines, and every frame must have its
+scan and its image. A scan or an image beyond the last pose is an error too: nothing the
+sequence holds is dropped without a word (data_spec.md §5).
 """
 from __future__ import annotations
 
 import hashlib
+import os
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -39,18 +46,68 @@ class SequenceReader(Protocol):
     def poses(self) -> np.ndarray: ...
     def load_scan(self, i: int) -> np.ndarray: ...
     def load_image(self, i: int) -> np.ndarray: ...
+    def read_scan(self, i: int) -> tuple[np.ndarray, "FileRecord"]: ...
+    def read_image(self, i: int) -> tuple[np.ndarray, "FileRecord"]: ...
+    def input_stats(self) -> np.ndarray: ...
     def fingerprint(self) -> str: ...
+
+
+@dataclass(frozen=True)
+class FileRecord:
+    """What a read saw of one input file: size and mtime (from the open file) and a content digest.
+
+    The digest is BLAKE2b-64 of the bytes the reader decoded, computed from the same buffer (no
+    second read); the store keeps it per frame so that a file edited in place, even to the same
+    size, is told apart from the one the store was made from.
+    """
+
+    size: int
+    mtime_ns: int
+    digest: int  # unsigned 64-bit
+
+
+def content_digest(data) -> int:
+    """BLAKE2b with an 8-byte digest, as an unsigned int (any buffer: bytes, a NumPy array)."""
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
+
+
+def file_digest(path: str | Path) -> int:
+    """`content_digest` of a file's bytes (for checks of a file that no decoder reads)."""
+    with open(path, "rb") as f:
+        return content_digest(f.read())
+
+
+def _read_whole(path: Path, what: str) -> tuple[np.ndarray, FileRecord]:
+    """The file's bytes in a writable uint8 buffer, and its record (one open, one read)."""
+    if not path.exists():
+        raise InputError(path, f"{what} file is missing")
+    if not path.is_file():
+        raise InputError(path, f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})")
+    try:
+        with open(path, "rb", buffering=0) as f:
+            st = os.fstat(f.fileno())
+            buf = np.empty(st.st_size, np.uint8)
+            n = f.readinto(buf)
+    except OSError as exc:
+        raise InputError(path, f"{what} file cannot be read ({exc.strerror or exc})") from None
+    if n != st.st_size:
+        raise InputError(path, f"{what} file changed size while being read ({n} of {st.st_size} bytes)")
+    return buf, FileRecord(int(st.st_size), int(st.st_mtime_ns), content_digest(buf))
 
 
 def read_scan_file(path: str | Path, check_coverage: bool = True) -> np.ndarray:
     """Read a Velodyne ``.bin`` as (N, 4) float32 [x, y, z, reflectance] and validate it."""
+    return read_scan_record(path, check_coverage)[0]
+
+
+def read_scan_record(path: str | Path, check_coverage: bool = True) -> tuple[np.ndarray, FileRecord]:
+    """`read_scan_file` and the file's `FileRecord` (size, mtime, digest of the bytes read)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "scan file is missing")
-    size = path.stat().st_size
+    buf, rec = _read_whole(path, "scan")
+    size = rec.size
     if size % 16:
         raise InputError(path, f"truncated or odd-sized scan: {size} bytes is not a multiple of 16 (4 float32 per point)")
-    pts = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    pts = buf.view(np.float32).reshape(-1, 4)
     if len(pts) == 0:
         raise InputError(path, "empty scan (0 points)")
     # Fast path first: the per-point count is only needed for the message (prep reads every scan,
@@ -73,18 +130,22 @@ def read_scan_file(path: str | Path, check_coverage: bool = True) -> np.ndarray:
                 f"scan looks cut short: {share:.2%} of its {len(pts)} points lie below {LOWER_BLOCK_DEG:.0f}° "
                 f"elevation (the lower laser block is missing)",
             )
-    return pts
+    return pts, rec
 
 
 def read_image_file(path: str | Path) -> np.ndarray:
     """Read a colour image as (H, W, 3) uint8 RGB."""
+    return read_image_record(path)[0]
+
+
+def read_image_record(path: str | Path) -> tuple[np.ndarray, FileRecord]:
+    """`read_image_file` and the file's `FileRecord`; decodes the bytes it hashed (cv2.imdecode)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "image file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    buf, rec = _read_whole(path, "image")
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if rec.size else None
     if img is None:
         raise InputError(path, "image cannot be decoded")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), rec
 
 
 def load_poses(path: str | Path) -> np.ndarray:
@@ -127,12 +188,19 @@ class KittiOdometrySequence:
     seq: sequence name, e.g. ``"00"``.
     poses: optional poses file (SemanticKITTI poses for 11-21); defaults to
         ``sequences/SEQ/poses.txt`` if present, else ``poses/SEQ.txt``.
-    start, stop: optional frame range [start, stop).
+    start, stop: optional frame range [start, stop) (indices into the poses file's frames).
+    require_files: check at once that every frame in the range has its scan and its image (the
+        default); False (prep ``--skip-bad``) leaves a missing file to `read_scan` /
+        `read_image`, which raise InputError for that frame alone, so it can be recorded as
+        skipped. Files beyond the last pose, and a ``times.txt`` of another length, are errors
+        of the whole sequence either way.
     """
 
     def __init__(self, root: str | Path, seq: str, poses: str | Path | None = None,
                  start: int | None = None, stop: int | None = None, check_coverage: bool = True,
-                 require_images: bool = True):
+                 require_files: bool = True, require_images: bool | None = None):
+        if require_images is not None:  # the older name of require_files
+            require_files = require_images
         self.root = Path(root)
         self.name = str(seq)
         self.seq_dir = self.root / "sequences" / self.name
@@ -150,33 +218,38 @@ class KittiOdometrySequence:
             local = self.seq_dir / "poses.txt"
             poses = local if local.is_file() else self.root / "poses" / f"{self.name}.txt"
         self.poses_path = Path(poses)
-        scans = sorted(self.velo_dir.glob("*.bin"))
-        if not scans:
-            raise InputError(self.velo_dir, "no .bin scans")
-        ids = []
-        for p in scans:
-            if not p.stem.isdigit():
-                raise InputError(p, "scan name is not a frame number")
-            ids.append(int(p.stem))
-        all_ids = np.asarray(ids, dtype=np.int64)
         all_poses = load_poses(self.poses_path)
-        if all_ids.max() >= len(all_poses):
-            raise InputError(
-                self.poses_path,
-                f"{len(all_poses)} poses for scans up to frame {int(all_ids.max())}: fewer poses than scans",
-            )
-        sel = slice(start, stop)
-        self._ids = all_ids[sel]
+        n = len(all_poses)
+        scan_ids = _frame_numbers(self.velo_dir, ".bin", "scan")
+        image_ids = _frame_numbers(self.image_dir, ".png", "image")
+        for ids, kind, path_of in ((scan_ids, "scans", self.scan_path), (image_ids, "images", self.image_path)):
+            beyond = [i for i in ids if i >= n]
+            if beyond:
+                raise InputError(
+                    self.poses_path,
+                    f"{n} poses (frames 0..{n - 1}), but {len(beyond)} {kind} lie beyond them, from "
+                    f"{path_of(beyond[0])}: fewer poses than {kind}",
+                )
+        times = self.seq_dir / "times.txt"
+        if times.exists():
+            n_times = _count_lines(times)
+            if n_times != n:
+                raise InputError(times, f"{n_times} timestamps, but the poses file {self.poses_path} holds {n} poses "
+                                        f"(one line per frame in both)")
+        self._ids = np.arange(n, dtype=np.int64)[slice(start, stop)]
         if len(self._ids) == 0:
-            raise InputError(self.velo_dir, f"no frames in range [{start}, {stop})")
+            raise InputError(self.poses_path, f"no frames in range [{start}, {stop}) of its {n} poses")
         self._poses_cam0 = all_poses[self._ids]
-        self._all_pose_count = len(all_poses)
-        # require_images=False (prep --skip-bad) defers a missing image to load_image, which
-        # raises InputError for that frame alone, so the frame can be recorded as skipped.
-        for i in (self._ids if require_images else ()):
-            img = self.image_path(int(i))
-            if not img.is_file():
-                raise InputError(img, f"image missing for scan {self.scan_path(int(i)).name}")
+        self._all_pose_count = n
+        if require_files:
+            scans, images = set(scan_ids), set(image_ids)
+            for i in self._ids.tolist():
+                for have, path, what in ((scans, self.scan_path(i), "scan"), (images, self.image_path(i), "image")):
+                    if i not in have:
+                        raise InputError(path, f"{what} file is missing for frame {i}, which the poses file defines "
+                                               f"(frames 0..{n - 1}); pass --skip-bad to record such frames as skipped")
+                    if not path.is_file():
+                        raise InputError(path, f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})")
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -211,18 +284,66 @@ class KittiOdometrySequence:
 
     def load_scan(self, i: int) -> np.ndarray:
         """Scan of the i-th frame of this reader (not frame id i), (N, 4) float32."""
-        return read_scan_file(self.scan_path(int(self._ids[i])), check_coverage=self.check_coverage)
+        return self.read_scan(i)[0]
 
     def load_image(self, i: int) -> np.ndarray:
-        return read_image_file(self.image_path(int(self._ids[i])))
+        return self.read_image(i)[0]
+
+    def read_scan(self, i: int) -> tuple[np.ndarray, FileRecord]:
+        """`load_scan` and the `FileRecord` of the bytes it decoded."""
+        return read_scan_record(self.scan_path(int(self._ids[i])), check_coverage=self.check_coverage)
+
+    def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]:
+        return read_image_record(self.image_path(int(self._ids[i])))
+
+    def input_paths(self, i: int) -> tuple[Path, Path]:
+        """(scan, image) of the i-th frame: the order of the store's per-frame input records."""
+        fid = int(self._ids[i])
+        return self.scan_path(fid), self.image_path(fid)
+
+    def input_stats(self) -> np.ndarray:
+        """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
+        if getattr(self, "_stats", None) is None:
+            out = np.full((len(self._ids), 2, 2), -1, np.int64)
+            for i in range(len(self._ids)):
+                for k, p in enumerate(self.input_paths(i)):
+                    try:
+                        st = p.stat()
+                    except OSError:
+                        continue
+                    out[i, k] = (st.st_size, st.st_mtime_ns)
+            self._stats = out
+        return self._stats
 
     def fingerprint(self) -> str:
-        """Hash of the calibration, the poses used, and every input file's name and size."""
+        """Hash of the calibration, the poses used, and every input file's name and size.
+
+        Content edits that keep a file's size are caught by the per-frame digests instead
+        (data_spec.md §5), which cost nothing extra because they are taken from the bytes the
+        frame blocks decode anyway.
+        """
         h = hashlib.sha256()
         h.update((self.seq_dir / "calib.txt").read_bytes())
         h.update(np.ascontiguousarray(self._poses_cam0).tobytes())
-        for i in self._ids:
-            for p in (self.scan_path(int(i)), self.image_path(int(i))):
-                size = p.stat().st_size if p.is_file() else -1  # -1: missing (only with require_images=False)
-                h.update(f"{p.name}:{size};".encode())
+        stats = self.input_stats()
+        for i in range(len(self._ids)):
+            for k, p in enumerate(self.input_paths(i)):
+                h.update(f"{p.name}:{int(stats[i, k, 0])};".encode())  # -1: missing (only with require_files=False)
         return h.hexdigest()
+
+
+def _frame_numbers(folder: Path, suffix: str, what: str) -> list[int]:
+    """Frame numbers of the ``%06d<suffix>`` entries of a folder (directories included: a
+    directory named like a scan is reported as such when it is read, not taken as absent)."""
+    ids = []
+    for p in folder.iterdir():
+        if p.suffix != suffix:
+            continue
+        if not p.stem.isdigit():
+            raise InputError(p, f"{what} name is not a frame number")
+        ids.append(int(p.stem))
+    return sorted(ids)
+
+
+def _count_lines(path: Path) -> int:
+    return sum(1 for line in path.read_text().splitlines() if line.strip())

@@ -64,12 +64,26 @@ def check_format(path: Path, attrs: dict[str, Any]) -> None:
         )
 
 
-def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool) -> tuple[zarr.Group, str]:
+def comparable_signature(sig: Any, ignore: tuple[tuple[str, ...], ...] = ()) -> Any:
+    """The signature as JSON would give it back, without the ``ignore`` paths (key tuples)."""
+    sig = json.loads(json.dumps(sig))
+    for path in ignore:
+        d = sig
+        for k in path[:-1]:
+            d = d.get(k) if isinstance(d, dict) else None
+        if isinstance(d, dict):
+            d.pop(path[-1], None)
+    return sig
+
+
+def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool,
+                     ignore: tuple[tuple[str, ...], ...] = ()) -> tuple[zarr.Group, str]:
     """Open (or create) the store for a run with this signature.
 
     Returns the root group and one of ``"new"``, ``"resume"``, ``"complete"``. A store made with
     another signature (settings, inputs, toolkit or format version) is refused unless
-    ``overwrite``; a directory that is not a zarr store is never deleted.
+    ``overwrite``; a directory that is not a zarr store is never deleted. ``ignore``: paths into
+    the signature that may differ (recorded, not compared), e.g. ``("libraries", "python")``.
     """
     out = Path(out)
     if out.exists():
@@ -80,10 +94,11 @@ def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool) -> t
         attrs = read_root_attrs(out)
         if attrs is not None and not overwrite:
             check_format(out, attrs)
-            old = attrs.get("signature")
-            if old != json.loads(json.dumps(signature)):
-                raise StoreError(f"{out}: store was made with other settings or inputs ({describe_difference(old, signature)}); "
-                                 f"pass --overwrite to replace it")
+            old = comparable_signature(attrs.get("signature"), ignore)
+            new = comparable_signature(signature, ignore)
+            if old != new:
+                raise StoreError(f"{out}: store was made with other settings, inputs or library versions "
+                                 f"({describe_difference(old, new)}); pass --overwrite to replace it")
             state = "complete" if attrs.get(schema.COMPLETE_ATTR) is True else "resume"
             return zarr.open_group(out, mode="r+", use_consolidated=False), state
         if overwrite and _is_zarr_dir(out):
@@ -104,8 +119,8 @@ def describe_difference(old: Any, new: dict[str, Any]) -> str:
     diffs = []
     for key in sorted(set(old) | set(new)):
         if old.get(key) != json.loads(json.dumps(new.get(key))):
-            if key == "config":
-                diffs.extend(_flat_diff(old.get(key) or {}, new.get(key) or {}, "config"))
+            if key in ("config", "libraries"):
+                diffs.extend(_flat_diff(old.get(key) or {}, new.get(key) or {}, key))
             elif key == "fingerprints":
                 diffs.append("input files changed (fingerprint)")
             else:
@@ -198,9 +213,13 @@ def done_blocks(g: zarr.Group, name: str) -> np.ndarray:
         return out
 
 
+#: What a frame block writes (every frame array but the driver's frame_id and pose).
+FRAME_BLOCK_ARRAYS = ("range", "image", "frame_ok", "camera_points", "input_digest", "input_stat")
+
+
 def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str, np.ndarray]) -> None:
     s = block * cfg.frames_per_block
-    for name in ("range", "image", "frame_ok", "camera_points"):
+    for name in FRAME_BLOCK_ARRAYS:
         g[name][s:s + len(data[name])] = data[name]
     g[schema.DONE_FRAMES][block] = True
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ..config import Settings
+from ..config import Bound, Settings, at_least, check_bounds, non_negative, positive, raise_problems
 
 
 @dataclass(frozen=True)
@@ -49,27 +49,44 @@ class TrainConfig(Settings):
     deterministic: bool = False  # torch.use_deterministic_algorithms (slower on GPU)
 
     def __post_init__(self):
-        checks = [
-            (self.epochs >= 0 and self.steps >= 0 and (self.epochs > 0 or self.steps > 0), "epochs or steps must be positive"),
-            (self.batch_size > 0, "batch_size must be positive"),
-            (self.lr > 0, "lr must be positive"),
-            (self.lr_step_epochs > 0, "lr_step_epochs must be positive"),
-            (0 < self.lr_gamma <= 1, "lr_gamma must lie in (0, 1]"),
-            (0 <= self.ema_decay < 1, "ema_decay must lie in [0, 1)"),
-            (self.n_s > 0, "n_s must be positive"),
-            (0 <= self.splice <= 1, "splice must lie in [0, 1]"),
-            (self.splice_pieces >= 2, "splice_pieces must be at least 2"),
-            (self.view_width > 0 and self.view_stride > 0, "view_width and view_stride must be positive"),
-            (self.far_distance > self.positive_distance > 0, "need 0 < positive_distance < far_distance"),
-            (self.num_workers >= 0, "num_workers must be >= 0"),
-            (self.cache_chunks >= 0, "cache_chunks must be >= 0"),
-            (self.limit >= 0, "limit must be >= 0"),
-            (self.log_every > 0 and self.ckpt_every > 0, "log_every and ckpt_every must be positive"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(f"TrainConfig: {msg}")
+        problems = check_bounds(self, TRAIN_BOUNDS, "train.")
+        if not problems:
+            if self.epochs == 0 and self.steps == 0:
+                problems.append("train.epochs and train.steps are both 0: one must be positive (steps > 0 wins)")
+            if not self.far_distance > self.positive_distance:
+                problems.append(f"train.positive_distance={self.positive_distance} must be below "
+                                f"train.far_distance={self.far_distance}")
+        raise_problems(problems)
 
     @classmethod
     def field_names(cls) -> set[str]:
         return {f.name for f in dataclasses.fields(cls)}
+
+
+#: The valid range of every numeric TrainConfig setting, checked when a config is made.
+TRAIN_BOUNDS: dict[str, Bound] = {
+    "epochs": non_negative("0 = train by steps", integer=True),
+    "steps": non_negative("0 = train by epochs", integer=True),
+    "batch_size": at_least(1),
+    "lr": positive(),
+    "weight_decay": non_negative(),
+    "lr_step_epochs": at_least(1),
+    "lr_gamma": Bound(0, 1, lo_open=True),
+    "grad_clip": non_negative("0 = off"),
+    "ema_decay": Bound(0, 1, hi_open=True, note="0 = off"),
+    "n_s": at_least(1, "correspondences per item"),
+    "view_width": at_least(1, "stored columns"),
+    "view_stride": at_least(1, "stored columns"),
+    "positive_distance": positive("τd+, metres"),
+    "far_distance": positive("τd-, metres"),
+    "colour_jitter": Bound(0, 1, hi_open=True, note="0 = off"),
+    "splice": Bound(0, 1, note="a probability"),
+    "splice_pieces": at_least(2),
+    "min_correspondences": non_negative(integer=True),
+    "limit": non_negative("0 = all items", integer=True),
+    "num_workers": non_negative(integer=True),
+    "cache_chunks": non_negative(integer=True),
+    "seed": non_negative(integer=True),
+    "log_every": at_least(1),
+    "ckpt_every": at_least(1),
+}

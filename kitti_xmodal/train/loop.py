@@ -44,7 +44,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..errors import StoreError, XmodalError
+from ..errors import CheckpointError, StoreError, XmodalError  # noqa: F401 (CheckpointError: re-exported)
 from .config import TrainConfig
 
 CKPT_FORMAT = "kitti-xmodal-checkpoint"
@@ -55,10 +55,6 @@ LOG_NAME = "log.csv"
 
 # Settings that may change between a run and its resumption without changing what it computes.
 _RESUME_FREE = {"epochs", "steps", "num_workers", "cache_chunks", "preload", "log_every", "ckpt_every", "device"}
-
-
-class CheckpointError(XmodalError, ValueError):
-    """A checkpoint is missing, truncated, of another format, or does not fit the run."""
 
 
 # ---------------------------------------------------------------------------- model config glue
