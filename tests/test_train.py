@@ -300,7 +300,14 @@ def test_cli_smoke_and_errors(store, tmp_path):
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--preset", "huge"])
     assert r.exit_code == 1 and "unknown model preset" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "batch_size=0"])
-    assert r.exit_code == 1 and "batch_size must be positive" in r.output
+    assert r.exit_code == 1 and "train.batch_size=0 must be an integer >= 1" in r.output
+    for flag in ("--steps", "--epochs"):  # 0 must not fall back to the default 10 epochs
+        for bad in ("0", "-3"):
+            r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), flag, bad])
+            assert r.exit_code == 2 and flag in r.output, r.output
+            assert not (tmp_path / "x").exists()
+    with pytest.raises(ValueError, match="--steps 0: must be an integer >= 1"):
+        resolve_configs("tiny", None, [], None, 0)
 
     # settings: preset < file < --set < --steps; bare keys go to training settings when they name one
     f = tmp_path / "c.json"

@@ -68,6 +68,12 @@ def resolve_configs(preset: str, config_file: Optional[Path], assignments: List[
     train_cfg = train_cfg.with_overrides(t_set)
     if epochs is not None and steps is not None:
         raise ValueError("give --epochs or --steps, not both")
+    for flag, value in (("--epochs", epochs), ("--steps", steps)):
+        if value is not None and value < 1:
+            from kitti_xmodal.errors import ConfigError
+
+            # steps=0 inside TrainConfig means "train by epochs": a flag of 0 must not turn into that
+            raise ConfigError(f"{flag} {value}: must be an integer >= 1")
     if epochs is not None:
         train_cfg = train_cfg.with_overrides([f"epochs={epochs}", "steps=0"])
     if steps is not None:
@@ -82,8 +88,8 @@ def train_cmd(
     out: Path = typer.Option(..., "--out", help="run directory (config.json, log.csv, last.pt)"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
     set_: List[str] = typer.Option([], "--set", help="KEY=VALUE override (model.KEY / train.KEY); repeatable"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="train this many epochs"),
-    steps: Optional[int] = typer.Option(None, "--steps", help="train this many steps (instead of --epochs)"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="train this many epochs"),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="train this many steps (instead of --epochs)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
     seq: List[str] = typer.Option([], "--seq", help="sequence(s) to train on (default: all in the store)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),

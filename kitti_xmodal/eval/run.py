@@ -121,14 +121,32 @@ def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
         model, model_cfg, meta = load_checkpoint(path)
     except XmodalError:
         raise
-    except Exception as exc:  # torch.load raises many types for a file that is not a checkpoint
-        raise InputError(path, f"not a readable kitti-xmodal checkpoint ({type(exc).__name__}: {exc})") from None
+    except Exception:  # torch.load raises many types for a file that is not a checkpoint; its text may
+        # advise weights_only=False (unsafe), so it is not passed on
+        raise InputError(path, "not a readable kitti-xmodal checkpoint") from None
     meta = dict(meta or {})
     train_cfg = meta.get("train_config") or {}
     vw = train_cfg.get("view_width") if isinstance(train_cfg, dict) else getattr(train_cfg, "view_width", None)
     label = path.parent.name if path.stem in ("last", "final", "best", "checkpoint", "model") else path.stem
     return LoadedModel(label, str(path), _sha256(path), model.to(device).eval(), model_cfg, meta,
                        None if vw is None else int(vw))
+
+
+def check_eval_settings(**values) -> None:
+    """Refuse evaluation settings outside their range (ConfigError naming each), before any work."""
+    from ..config import Bound, at_least, non_negative, positive, raise_problems
+
+    bounds: dict[str, Bound] = {"batch": at_least(1, "images / clouds per forward pass"),
+                                "view_stride": at_least(1, "stored range columns"),
+                                "threshold": positive("metres"), "examples": non_negative(integer=True),
+                                "roll_clouds": at_least(1), "roll_ks": at_least(1)}
+    problems = []
+    for key, v in values.items():
+        b = bounds[key]
+        vals = tuple(v) if isinstance(v, (list, tuple)) else (v,)
+        if not vals or not all(b.ok(x) for x in vals):
+            problems.append(f"{key}={v!r} must be {b.text()}" + (f" ({b.note})" if b.note else ""))
+    raise_problems(problems)
 
 
 def check_compatible(lm: LoadedModel, seq_store, view_width: int, view_stride: int) -> None:
@@ -260,6 +278,8 @@ def evaluate(
 
     if not checkpoints:
         raise ValueError("give at least one checkpoint (or untrained:<preset>)")
+    check_eval_settings(batch=batch, view_stride=view_stride, threshold=threshold, examples=examples,
+                        roll_clouds=roll_clouds, roll_ks=roll_ks)
     if index not in SEARCH_INDEXES:
         raise ValueError(f"unknown search index {index!r}; choose one of {', '.join(SEARCH_INDEXES)}")
     if index == "faiss":

@@ -34,7 +34,36 @@ class InlineExecutor:
         pass
 
 
-def _worker_init() -> None:
+#: Seconds between a worker's checks that its driver is still alive.
+PARENT_POLL_S = 0.25
+
+
+def _exit_with_parent(parent: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Exit this process as soon as ``parent`` is no longer its parent.
+
+    A pool worker otherwise outlives a driver killed by SIGKILL or SIGTERM (neither runs the
+    pool's shutdown), holding its memory and the resource tracker's pipe (which keeps the
+    tracker alive too). When the driver dies the kernel reparents the worker, so its parent pid
+    changes; a daemon thread polls for that. PR_SET_PDEATHSIG is not used: it fires when the
+    *thread* that started the worker ends, and the pool may start workers from a helper thread.
+    The store is safe against the abrupt exit for the same reason as against kill -9 of a
+    worker: a block's done-mask element is written after its chunks.
+    """
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(70)  # EX_SOFTWARE: no cleanup, the driver that owned the work is gone
+
+    threading.Thread(target=watch, name="exit-with-driver", daemon=True).start()
+
+
+def _worker_init(parent: int | None = None) -> None:
+    if parent is not None:
+        _exit_with_parent(parent)
     # Each worker already is one of N processes: nested threading in Numba or Blosc would only
     # oversubscribe the cores. The workqueue layer also keeps Numba safe in any start method.
     os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
@@ -51,7 +80,8 @@ class ProcessPoolExecutorAdapter:
     """A local pool of ``workers`` processes, started with *spawn*.
 
     Spawn, not fork: a driver that already ran a Numba ``parallel=True`` kernel (or holds zarr's
-    event-loop thread) cannot safely fork.
+    event-loop thread) cannot safely fork. Workers exit by themselves when the driver dies
+    (`_exit_with_parent`).
     """
 
     name = "processes"
@@ -59,7 +89,7 @@ class ProcessPoolExecutorAdapter:
     def __init__(self, workers: int):
         self.workers = int(workers)
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_worker_init)
+                                         initializer=_worker_init, initargs=(os.getpid(),))
 
     def map_unordered(self, fn, tasks):
         pending = {self._pool.submit(fn, t) for t in tasks}
@@ -118,7 +148,9 @@ def make_executor(workers: int = 1, dask_address: str | None = None, dask_client
     if dask_address is not None or dask_client is not None:
         return DaskExecutor(dask_address, dask_client)
     if int(workers) < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
+        from ..errors import ConfigError
+
+        raise ConfigError(f"workers must be at least 1, got {workers}")
     if int(workers) == 1:
         return InlineExecutor()
     return ProcessPoolExecutorAdapter(workers)

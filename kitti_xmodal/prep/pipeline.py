@@ -98,6 +98,7 @@ ARRAY_LIBRARIES = ("numpy", "numba", "opencv")
 #: never imported by prep.
 FREE_LIBRARIES = ("python", "zarr", "open3d")
 SIGNATURE_FREE = tuple(("libraries", name) for name in FREE_LIBRARIES)
+SIGNATURE_ARRAY = tuple(("libraries", name) for name in ARRAY_LIBRARIES)
 
 
 def library_versions() -> dict[str, str | None]:
@@ -603,7 +604,10 @@ def _prepare(plan: Plan, workers, overwrite, dask_address, dask_client, progress
 
     cfg = plan.config
     out = plan.out
-    root_group, state = writer.open_for_writing(out, plan.signature, overwrite, ignore=SIGNATURE_FREE)
+    # A finished store under other array libraries stays what it is (nothing is added to it); only
+    # a resume would mix blocks computed two ways.
+    root_group, state = writer.open_for_writing(out, plan.signature, overwrite, ignore=SIGNATURE_FREE,
+                                                ignore_if_complete=SIGNATURE_ARRAY)
     if state != "new":
         check_inputs_unchanged(plan, root_group)
     if stats is not None:

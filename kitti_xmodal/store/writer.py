@@ -77,13 +77,15 @@ def comparable_signature(sig: Any, ignore: tuple[tuple[str, ...], ...] = ()) -> 
 
 
 def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool,
-                     ignore: tuple[tuple[str, ...], ...] = ()) -> tuple[zarr.Group, str]:
+                     ignore: tuple[tuple[str, ...], ...] = (),
+                     ignore_if_complete: tuple[tuple[str, ...], ...] = ()) -> tuple[zarr.Group, str]:
     """Open (or create) the store for a run with this signature.
 
     Returns the root group and one of ``"new"``, ``"resume"``, ``"complete"``. A store made with
     another signature (settings, inputs, toolkit or format version) is refused unless
     ``overwrite``; a directory that is not a zarr store is never deleted. ``ignore``: paths into
-    the signature that may differ (recorded, not compared), e.g. ``("libraries", "python")``.
+    the signature that may differ (recorded, not compared), e.g. ``("libraries", "python")``;
+    ``ignore_if_complete``: more such paths for a finished store, which nothing will add to.
     """
     out = Path(out)
     if out.exists():
@@ -94,12 +96,13 @@ def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool,
         attrs = read_root_attrs(out)
         if attrs is not None and not overwrite:
             check_format(out, attrs)
-            old = comparable_signature(attrs.get("signature"), ignore)
-            new = comparable_signature(signature, ignore)
+            state = "complete" if attrs.get(schema.COMPLETE_ATTR) is True else "resume"
+            skip = tuple(ignore) + (tuple(ignore_if_complete) if state == "complete" else ())
+            old = comparable_signature(attrs.get("signature"), skip)
+            new = comparable_signature(signature, skip)
             if old != new:
                 raise StoreError(f"{out}: store was made with other settings, inputs or library versions "
                                  f"({describe_difference(old, new)}); pass --overwrite to replace it")
-            state = "complete" if attrs.get(schema.COMPLETE_ATTR) is True else "resume"
             return zarr.open_group(out, mode="r+", use_consolidated=False), state
         if overwrite and _is_zarr_dir(out):
             shutil.rmtree(out)
@@ -215,11 +218,14 @@ def done_blocks(g: zarr.Group, name: str) -> np.ndarray:
 
 #: What a frame block writes (every frame array but the driver's frame_id and pose).
 FRAME_BLOCK_ARRAYS = ("range", "image", "frame_ok", "camera_points", "input_digest", "input_stat")
+INPUT_RECORD_ARRAYS = ("input_digest", "input_stat")
 
 
 def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str, np.ndarray]) -> None:
     s = block * cfg.frames_per_block
     for name in FRAME_BLOCK_ARRAYS:
+        if name in INPUT_RECORD_ARRAYS and name not in data:
+            continue  # a store written by other tools (tests' synthetic stores): fill value = not recorded
         g[name][s:s + len(data[name])] = data[name]
     g[schema.DONE_FRAMES][block] = True
 

@@ -194,8 +194,11 @@ def _read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
         raise CheckpointError(f"{path}: no checkpoint there")
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    except Exception:  # torch raises many types for truncated or foreign files
+        # Never pass torch's text on: for a pickle it cannot load safely it advises
+        # weights_only=False, which would run whatever code the file holds.
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated, damaged, or another kind of "
+                              f"file)") from None
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
         raise CheckpointError(f"{path}: not a kitti-xmodal checkpoint")
     if ck.get("version") != CKPT_VERSION:
@@ -233,14 +236,45 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: its model config is not valid here: {exc}") from None
     model = build_model(cfg)
-    try:
-        model.load_state_dict(ema if use_ema else ck["model"])
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: weights do not fit its model config: {exc}") from None
+    state = ema if use_ema else ck["model"]
+    problem = weights_mismatch(model, state, cfg)
+    if problem:
+        raise CheckpointError(f"{path}: {problem}")
+    model.load_state_dict(state)
     model.to(map_location).eval()
     meta = {k: ck.get(k) for k in ("step", "epoch", "train_config", "store", "toolkit_version")}
     meta["weights"] = "ema" if use_ema else "last"
     return model, cfg, meta
+
+
+def weights_mismatch(model: nn.Module, state: Any, cfg) -> str | None:
+    """One line saying why ``state`` cannot load into ``model`` (built from ``cfg``), or None.
+
+    torch's own message lists every missing and unexpected key (kilobytes for a swapped preset);
+    this names the preset the weights belong to where one fits, else counts the differences.
+    """
+    if not isinstance(state, dict):
+        return "holds no state dict of weights"
+    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    have = {k: tuple(getattr(v, "shape", ())) for k, v in state.items()}
+    if want == have:
+        return None
+    ModelConfig, build_model = _model_api()
+    for name in ("tiny", "paper"):
+        if name == getattr(cfg, "name", None):
+            continue
+        try:
+            other = build_model(ModelConfig.preset(name)).state_dict()
+        except Exception:
+            continue
+        if {k: tuple(v.shape) for k, v in other.items()} == have:
+            return f"holds weights of preset {name!r}, not of the {cfg.name!r} model its config describes"
+    missing = sorted(set(want) - set(have))
+    extra = sorted(set(have) - set(want))
+    shape = sorted(k for k in set(want) & set(have) if want[k] != have[k])
+    first = (missing or extra or shape)[0]
+    return (f"weights do not fit the {getattr(cfg, 'name', '?')!r} model: {len(missing)} missing, {len(extra)} "
+            f"unexpected, {len(shape)} of another shape (first: {first!r})")
 
 
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -388,6 +422,13 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
                     f"{out_dir}: the run was started with other model, training or store settings or world size "
                     f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
                 )
+        old_name = (ck.get("model_config") or {}).get("name")
+        if old_name is not None and old_name != getattr(model_cfg, "name", old_name):
+            raise CheckpointError(f"{ckpt_path}: was trained with preset {old_name!r}, not {model_cfg.name!r}; "
+                                  f"resume with --preset {old_name} or choose another --out")
+        problem = weights_mismatch(model, ck["model"], model_cfg)
+        if problem:
+            raise CheckpointError(f"{ckpt_path}: {problem}")
         try:
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
