@@ -4,7 +4,7 @@ recorded, one driver at a time, settings in range, workers that die with their d
 one-line messages for bad checkpoints and settings."""
 from __future__ import annotations
 
-import hashlib
+import binascii
 import json
 import os
 import re
@@ -138,12 +138,12 @@ def test_a_directory_named_like_a_scan_is_not_a_file(root, tmp_path):
 
 
 # ---------------------------------------------------------------------- digests of inputs
-def test_input_digests_are_blake2b_of_the_files_read(clean_store, base_root):
+def test_input_digests_are_crc32_of_the_files_read(clean_store, base_root):
     q = open_store(clean_store)["00"]
     digest, stat = q.group["input_digest"][:], q.group["input_stat"][:]
     for i in (0, 7, N - 1):
         for k, p in enumerate((_seq(base_root) / "velodyne" / f"{i:06d}.bin", _seq(base_root) / "image_2" / f"{i:06d}.png")):
-            want = int.from_bytes(hashlib.blake2b(p.read_bytes(), digest_size=8).digest(), "little")
+            want = binascii.crc32(p.read_bytes())  # an independent CRC-32 implementation
             assert int(digest[i, k]) == want
             assert stat[i, k].tolist() == [p.stat().st_size, p.stat().st_mtime_ns]
 
@@ -428,9 +428,9 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_workers_exit_when_their_driver_is_killed(sig):
     driver = subprocess.Popen([sys.executable, "-c", _DRIVER])
+    kids: set[int] = set()
     try:
         deadline = time.time() + 120
-        kids: set[int] = set()
         while time.time() < deadline:  # two workers and the resource tracker
             kids = {p for p in _descendants(driver.pid) if _alive(p)}
             if len(kids) >= 3:
@@ -448,7 +448,7 @@ def test_workers_exit_when_their_driver_is_killed(sig):
     finally:
         if driver.poll() is None:
             driver.kill()
-        for p in _descendants(driver.pid):
+        for p in kids | _descendants(driver.pid):  # never leave a pool behind, whatever failed
             try:
                 os.kill(p, signal.SIGKILL)
             except OSError:

@@ -365,7 +365,7 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
             "image": np.zeros((e - s, cfg.image.height, cfg.image.width, 3), np.uint8),
             "frame_ok": np.zeros(e - s, bool),
             "camera_points": np.zeros(e - s, np.int32),
-            "input_digest": np.zeros((e - s, 2), np.uint64),
+            "input_digest": np.zeros((e - s, 2), np.uint32),
             "input_stat": np.full((e - s, 2, 2), -1, np.int64),
         }
         for j, row in enumerate(range(s, e)):
@@ -411,7 +411,7 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     fids = reader.frame_ids
     g = _open_group(task.out, task.seq)
     P, Q = g["pairs"].shape[0], g["corr_pair"].shape[0]
-    scan_digest = np.asarray(g["input_digest"][:, 0])  # 8 bytes a frame: read whole, once a task
+    scan_digest = np.asarray(g["input_digest"][:, 0])  # 4 bytes a frame: read whole, once a task
     PB, CB, cap, W = cfg.pairs_per_block, cfg.corr_pairs_per_block, cfg.pair.corr_cap, cfg.range.width
     t0 = time.perf_counter()
     computed0 = _FRAME_STATS["computed"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -56,19 +57,21 @@ class SequenceReader(Protocol):
 class FileRecord:
     """What a read saw of one input file: size and mtime (from the open file) and a content digest.
 
-    The digest is BLAKE2b-64 of the bytes the reader decoded, computed from the same buffer (no
+    The digest is the CRC-32 of the bytes the reader decoded, computed from the same buffer (no
     second read); the store keeps it per frame so that a file edited in place, even to the same
-    size, is told apart from the one the store was made from.
+    size, is told apart from the one the store was made from. CRC-32 rather than a
+    cryptographic hash: it guards against accidental edits, not adversaries, and costs 0.3 ms
+    per MB instead of 2 ms for BLAKE2b (benchmarks/bench_digest.py).
     """
 
     size: int
     mtime_ns: int
-    digest: int  # unsigned 64-bit
+    digest: int  # unsigned 32-bit
 
 
 def content_digest(data) -> int:
-    """BLAKE2b with an 8-byte digest, as an unsigned int (any buffer: bytes, a NumPy array)."""
-    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little")
+    """zlib's CRC-32 of a buffer (bytes, a NumPy array), as an unsigned int."""
+    return zlib.crc32(data) & 0xFFFFFFFF
 
 
 def file_digest(path: str | Path) -> int:

@@ -65,7 +65,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB", sharded=True),
     ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)"),
     ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points"),
-    ArraySpec("input_digest", "frame", "uint64", lambda c: (2,), 0, "worker", "BLAKE2b-64 of the scan and image file bytes, 0 = skipped"),
+    ArraySpec("input_digest", "frame", "uint32", lambda c: (2,), 0, "worker", "CRC-32 of the scan and image file bytes, 0 = skipped"),
     ArraySpec("input_stat", "frame", "int64", lambda c: (2, 2), -1, "worker", "[size, mtime_ns] of the scan and image as read"),
     ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2"),
     ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres"),
