@@ -2,14 +2,17 @@
 
 1. **Plan** (driver): open every sequence through its reader (which validates calibration, poses
    and the file list), fingerprint the inputs, and open the store: new, resumed (same signature)
-   or refused (another signature, unless ``overwrite``).
+   or refused (another signature, unless ``overwrite``; a resumed or finished store also has its
+   inputs checked against the recorded digests, `check_inputs_unchanged`).
 2. **Frame blocks** (workers): each block of ``frames_per_block`` frames reads its scans and
-   images, runs ``compute_frame`` and writes its chunks of ``range``, ``image``, ``frame_ok`` and
-   ``camera_points``, then its done-mask element.
+   images, runs ``compute_frame`` and writes its chunks of ``range``, ``image``, ``frame_ok``,
+   ``camera_points`` and the input record (``input_digest``: CRC-32 of the bytes it decoded;
+   ``input_stat``: size and mtime), then its done-mask element.
 3. **Pairs** (driver): mine every (t1, t2) within ``max_distance`` among the frames that loaded
    (so pairs never point at a skipped frame), sorted by (t1, t2), and write the pair index arrays.
 4. **Pair blocks** (workers): each block of ``pairs_per_block`` pairs recomputes the FrameData it
-   needs from the raw inputs (an LRU cache per process; pairs sorted by t1 touch few frames),
+   needs from the raw inputs (an LRU cache per process; pairs sorted by t1 touch few frames;
+   a scan whose digest no longer matches ``input_digest`` stops the run),
    writes ``visible_columns`` and ``view_similarity``, and the correspondence chunks it owns
    (a chunk belongs to the pair block holding its first row, so every chunk has one writer).
 5. **Finalise** (driver): check every done-mask, record counts and skipped frames, then the
