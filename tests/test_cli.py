@@ -417,13 +417,13 @@ def test_eval_root_defaults_to_kitti_root(monkeypatch):
     from kitti_xmodal.cli.eval import app
 
     seen = {}
-    monkeypatch.setattr("kitti_xmodal.eval.evaluate", lambda *a, **kw: seen.update(kw))
+    monkeypatch.setattr("kitti_xmodal.eval.evaluate", lambda *a, **kw: seen.update(kw, config=a[4]))
     monkeypatch.setenv("KITTI_ROOT", "/data/kitti")
     args = ["--store", "s.zarr", "--seq", "00", "--untrained", "tiny", "--out", "o"]
     CliRunner().invoke(app, args)  # results.md is absent afterwards: the fake evaluate wrote nothing
     assert seen["root"] == Path("/data/kitti")
     res = CliRunner().invoke(app, [*args, "--random-yaw"])
-    assert seen["root"] == Path("/data/kitti") and seen["random_yaw"]
+    assert seen["root"] == Path("/data/kitti") and seen["config"].random_yaw
     assert "note: re-projecting the raw scans of /data/kitti ($KITTI_ROOT)" in res.stderr
     res = CliRunner().invoke(app, [*args, "--random-yaw", "--root", "/data/other"])
     assert seen["root"] == Path("/data/other") and "note:" not in res.stderr
