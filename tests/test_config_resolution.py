@@ -76,8 +76,9 @@ def test_resolution_order_file_then_assignments_then_length(tmp_path):
 def test_dataset_settings_are_checked_once_by_train_config():
     # The bounds the Dataset used to check on its own now live in TrainConfig only.
     TrainConfig(colour_jitter=0.99)
-    for bad, msg in (({"colour_jitter": 1.0}, "colour_jitter must lie in"), ({"colour_jitter": -0.1}, "colour_jitter"),
-                     ({"splice": 1.5}, "splice must lie in"), ({"n_s": 0}, "n_s must be positive"),
+    for bad, msg in (({"colour_jitter": 1.0}, r"colour_jitter=1.0 must be a number in \[0, 1\)"),
+                     ({"colour_jitter": -0.1}, "colour_jitter"),
+                     ({"splice": 1.5}, r"splice=1.5 must be a number in \[0, 1\]"), ({"n_s": 0}, "n_s=0 must be"),
                      ({"far_distance": 2.0}, "far_distance")):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**bad)

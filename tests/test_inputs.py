@@ -457,13 +457,14 @@ def test_workers_exit_when_their_driver_is_killed(sig):
 
 # -------------------------------------------------------- checkpoints and eval settings
 def test_eval_batch_0_is_a_bad_setting(tmp_path):
-    from kitti_xmodal.eval import evaluate
+    from kitti_xmodal.eval import EvalConfig, evaluate
 
-    for kw, match in (({"batch": 0}, "batch=0 must be an integer >= 1"),
-                      ({"threshold": -1.0}, "threshold=-1.0 must be a number > 0"),
-                      ({"view_stride": 0}, "view_stride=0 must be an integer >= 1")):
+    for kw, match in (({"batch": 0}, "batch must be at least 1"),
+                      ({"threshold": -1.0}, "threshold must be positive"),
+                      ({"view_stride": 0}, "view_stride must be at least 1")):
         with pytest.raises(ConfigError, match=match):
-            evaluate(tmp_path / "none.zarr", "00", ["untrained:tiny"], tmp_path / "out", progress=False, **kw)
+            evaluate(tmp_path / "none.zarr", "00", ["untrained:tiny"], tmp_path / "out", EvalConfig(**kw),
+                     progress=False)
     assert not (tmp_path / "out").exists()  # refused before any work
 
 

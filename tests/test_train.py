@@ -364,7 +364,7 @@ def test_amp_and_compile_settings_are_checked():
     assert tc.amp == "bf16" and tc.compile is True
     assert TrainConfig().amp == "off" and TrainConfig().compile is False
     for bad in ("fp16", True):
-        with pytest.raises(ValueError, match="amp must be 'off' or 'bf16'"):
+        with pytest.raises(ValueError, match="amp=.* must be 'off' or 'bf16'"):
             TrainConfig(amp=bad)
 
 

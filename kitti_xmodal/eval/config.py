@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..config import Settings
+from ..errors import ConfigError
 from .retrieve import SEARCH_INDEXES
 
 
@@ -37,4 +38,4 @@ class EvalConfig(Settings):
         ]
         for ok, msg in checks:
             if not ok:
-                raise ValueError(f"EvalConfig: {msg}")
+                raise ConfigError(f"EvalConfig: {msg}")

@@ -127,23 +127,6 @@ def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
                        None if vw is None else int(vw))
 
 
-def check_eval_settings(**values) -> None:
-    """Refuse evaluation settings outside their range (ConfigError naming each), before any work."""
-    from ..config import Bound, at_least, non_negative, positive, raise_problems
-
-    bounds: dict[str, Bound] = {"batch": at_least(1, "images / clouds per forward pass"),
-                                "view_stride": at_least(1, "stored range columns"),
-                                "threshold": positive("metres"), "examples": non_negative(integer=True),
-                                "roll_clouds": at_least(1), "roll_ks": at_least(1)}
-    problems = []
-    for key, v in values.items():
-        b = bounds[key]
-        vals = tuple(v) if isinstance(v, (list, tuple)) else (v,)
-        if not vals or not all(b.ok(x) for x in vals):
-            problems.append(f"{key}={v!r} must be {b.text()}" + (f" ({b.note})" if b.note else ""))
-    raise_problems(problems)
-
-
 def check_compatible(lm: LoadedModel, seq_store, view_width: int, view_stride: int) -> None:
     """Refuse a checkpoint whose model was built for other stored sizes than this store holds.
 
