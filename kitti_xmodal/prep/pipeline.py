@@ -101,6 +101,8 @@ def check_config(cfg: PrepConfig) -> None:
             problems.append(f"{name} must be at least 1")
     if cfg.pair.corr_cap < 1:
         problems.append("pair.corr_cap must be at least 1")
+    if not (cfg.pair.overlap_epsilon > 0 and np.isfinite(cfg.pair.overlap_epsilon)):
+        problems.append(f"pair.overlap_epsilon={cfg.pair.overlap_epsilon} must be a positive number of metres")
     if cfg.pair.corr_distance > cfg.pair.max_distance:
         problems.append("pair.corr_distance must not exceed pair.max_distance (correspondences are for mined pairs)")
     if problems:
