@@ -362,6 +362,7 @@ class PairTask:
 
 def run_pair_task(task: PairTask) -> dict[str, Any]:
     from ..labels import pair_labels, view_similarity
+    from ..labels.overlap import lidar_overlap_yaw
 
     cfg = PrepConfig.from_dict(task.config)
     key, reader = _reader(task.reader_args, validated=True)
@@ -373,6 +374,7 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     t0 = time.perf_counter()
     computed0 = _FRAME_STATS["computed"]
     n_pairs = n_corr = 0
+    T_L_C2 = np.ascontiguousarray(reader.calib.T_L_C2, dtype=np.float64)
 
     def frame(row):
         return _frame(key, reader, int(row), cfg, task.raw_image_size)
@@ -405,12 +407,17 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         _prune_frames(key, set(np.unique(pairs).tolist()) | set(np.unique(spill_pairs).tolist()), task.frame_cache)
         vc = np.zeros((e - s, W), np.int32)
         cam = np.zeros(e - s, np.int64)
+        overlap = np.full(e - s, np.nan, np.float32)
+        yaw = np.full(e - s, np.nan, np.float32)
         for j, (t1, t2) in enumerate(pairs):
             row = s + j
             with_corr = row in need_set
             lab = labels(int(t1), int(t2), with_corr)
             vc[j] = lab.visible_columns
             cam[j] = frame(int(t1)).camera_points
+            if cfg.pair.lidar_overlap:
+                overlap[j], yaw[j] = lidar_overlap_yaw(frame(int(t1)), frame(int(t2)), poses[t1], poses[t2],
+                                                       reader.calib, cfg, T_L_C2)
             if with_corr:
                 corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
         # Rows of owned chunks that lie in later pair blocks: their correspondences only.
@@ -435,7 +442,7 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
                 rc[k, :m] = r[:m]
             corr_rows[cs] = (count, uv, rc)
             n_corr += ce - cs
-        writer.write_pair_block(g, cfg, b, vc, vs, corr_rows)
+        writer.write_pair_block(g, cfg, b, vc, vs, corr_rows, overlap, yaw)
         n_pairs += e - s
     return {"kind": "pairs", "seq": task.seq, "blocks": list(task.blocks), "pairs": n_pairs, "corr_pairs": n_corr,
             "frames_computed": _FRAME_STATS["computed"] - computed0, "seconds": time.perf_counter() - t0}

@@ -170,6 +170,7 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
         ref = view_similarity(vc, cam[t1], cfg.view.width, cfg.view.stride)
         if not np.allclose(ref, vs, atol=1e-5):
             out.append(f"pairs {s}..: view_similarity does not follow from visible_columns")
+    out.extend(_check_overlap(g, cfg, pairs, pose))
     CB, cap = cfg.corr_pairs_per_block, cfg.pair.corr_cap
     for s in range(0, len(corr_pair), CB):
         cnt = np.asarray(g["corr_count"][s:s + CB])
@@ -187,4 +188,29 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
             out.append(f"corr rows {s}..: an image pixel lies outside the network image")
         if len(r) and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any():
             out.append(f"corr rows {s}..: a range pixel lies outside the range image")
+    return out
+
+
+def _check_overlap(g, cfg: PrepConfig, pairs: np.ndarray, pose: np.ndarray) -> list[str]:
+    """lidar_overlap in [0, 1] and lidar_yaw equal to the yaw of the stored poses (NaN for both
+    when the store was made with pair.lidar_overlap off)."""
+    from ..labels.overlap import lidar_T_L1_L2
+    from ..geometry.overlap import relative_yaw
+
+    out: list[str] = []
+    PB = cfg.pairs_per_block
+    T_L_C2 = np.asarray(g.attrs.get("T_L_C2", np.eye(4)), dtype=np.float64)
+    for s in range(0, len(pairs), PB):
+        ov = np.asarray(g["lidar_overlap"][s:s + PB])
+        yaw = np.asarray(g["lidar_yaw"][s:s + PB])
+        if not cfg.pair.lidar_overlap:
+            if not (np.isnan(ov).all() and np.isnan(yaw).all()):
+                out.append(f"pairs {s}..: lidar_overlap / lidar_yaw hold values though pair.lidar_overlap is off")
+            continue
+        if not (np.isfinite(ov).all() and (ov >= 0).all() and (ov <= 1).all()):
+            out.append(f"pairs {s}..: lidar_overlap outside [0, 1] or not finite")
+        ref = np.array([relative_yaw(lidar_T_L1_L2(pose[a], pose[b], T_L_C2)) for a, b in pairs[s:s + PB]])
+        d = np.abs(np.angle(np.exp(1j * (yaw.astype(np.float64) - ref)))) if len(ref) else np.zeros(0)
+        if not (np.isfinite(yaw).all() and (d < 1e-5).all()):
+            out.append(f"pairs {s}..: lidar_yaw differs from the yaw of the stored poses")
     return out

@@ -55,6 +55,10 @@ class ArraySpec:
     fill: object
     writer: str  # "driver" (written once before workers start) | "worker" (one block per unit)
     units: str
+    #: zarr v3 ``dimension_names``, first axis included: what xarray labels the axes with. A name
+    #: means one length everywhere in a sequence group (xarray requires it), hence ``row``/``col``
+    #: for the range image and ``image_row``/``image_col`` for the network image.
+    dims: tuple[str, ...] = ()
     #: Sharded arrays keep one block per shard (still one writer per shard) but one row per inner
     #: chunk, so that a training read of one frame or pair decodes that row alone instead of the
     #: whole block (measured: 51 ms -> 2.9 ms per image, 23 ms -> 2.4 ms per range image).
@@ -66,25 +70,36 @@ def _none(cfg: PrepConfig) -> tuple[int, ...]:
 
 
 ARRAYS: tuple[ArraySpec, ...] = (
-    ArraySpec("frame_id", "frame", "int32", _none, -1, "driver", "KITTI frame number (file stem)"),
-    ArraySpec("pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres"),
-    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return", sharded=True),
-    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB", sharded=True),
-    ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)"),
-    ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points"),
-    ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2"),
-    ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres"),
-    ArraySpec("pair_corr", "pair", "int32", _none, -1, "driver", "row in the corr_* arrays, -1 = none"),
-    ArraySpec("visible_columns", "pair", "uint16", lambda c: (c.range.width,), 0, "worker", "points"),
-    ArraySpec("view_similarity", "pair", "float32", lambda c: (c.range.width // c.view.stride,), 0.0, "worker", "ratio in [0, 1]"),
-    ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays"),
-    ArraySpec("corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc"),
-    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)", sharded=True),
-    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)", sharded=True),
+    ArraySpec("frame_id", "frame", "int32", _none, -1, "driver", "KITTI frame number (file stem)", ("frame",)),
+    ArraySpec("pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres", ("frame", "pose_row", "pose_col")),
+    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return",
+              ("frame", "row", "col"), sharded=True),
+    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB",
+              ("frame", "image_row", "image_col", "channel"), sharded=True),
+    ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)", ("frame",)),
+    ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points", ("frame",)),
+    ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2", ("pair", "member")),
+    ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres", ("pair",)),
+    ArraySpec("pair_corr", "pair", "int32", _none, -1, "driver", "row in the corr_* arrays, -1 = none", ("pair",)),
+    ArraySpec("visible_columns", "pair", "uint16", lambda c: (c.range.width,), 0, "worker", "points", ("pair", "col")),
+    ArraySpec("view_similarity", "pair", "float32", lambda c: (c.range.width // c.view.stride,), 0.0, "worker", "ratio in [0, 1]",
+              ("pair", "view")),
+    ArraySpec("lidar_overlap", "pair", "float32", _none, float("nan"), "worker",
+              "ratio in [0, 1], OverlapNet-style overlap of scan t1 with scan t2; NaN = not computed", ("pair",)),
+    ArraySpec("lidar_yaw", "pair", "float32", _none, float("nan"), "worker",
+              "radians in (-pi, pi], yaw of LiDAR t2 relative to LiDAR t1, counter-clockwise from above", ("pair",)),
+    ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays", ("corr",)),
+    ArraySpec("corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc", ("corr",)),
+    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)",
+              ("corr", "corr_point", "uv"), sharded=True),
+    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)",
+              ("corr", "corr_point", "rc"), sharded=True),
 )
 DONE_FRAMES = "done_frame_blocks"
 DONE_PAIRS = "done_pair_blocks"
 DONE_ARRAYS = (DONE_FRAMES, DONE_PAIRS)
+#: Dimension names of the done-masks (one element per block).
+DONE_DIMS = {DONE_FRAMES: ("frame_block",), DONE_PAIRS: ("pair_block",)}
 
 BY_NAME = {a.name: a for a in ARRAYS}
 FRAME_ARRAYS = tuple(a for a in ARRAYS if a.family == "frame")

@@ -135,6 +135,7 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
         spec.name,
         shape=(length, *spec.tail(cfg)),
         **schema.storage_codecs(spec, cfg),
+        dimension_names=spec.dims,
         dtype=spec.dtype,
         fill_value=spec.fill,
         overwrite=True,
@@ -144,7 +145,8 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
 def _done_mask(group: zarr.Group, name: str, n: int) -> zarr.Array:
     # One element per chunk: each worker flips only its own element.
     return group.create_array(name, shape=(n,), chunks=(1,), dtype="bool", fill_value=False,
-                              compressors=schema.done_mask_compressors(), overwrite=True)
+                              compressors=schema.done_mask_compressors(), dimension_names=schema.DONE_DIMS[name],
+                              overwrite=True)
 
 
 def _out(g: zarr.Group, name: str) -> zarr.Array:
@@ -237,15 +239,22 @@ def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str
 
 
 def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns: np.ndarray,
-                     view_similarity: np.ndarray, corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]]) -> None:
+                     view_similarity: np.ndarray, corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]],
+                     lidar_overlap: np.ndarray | None = None, lidar_yaw: np.ndarray | None = None) -> None:
     """Write one pair block and the correspondence chunks it owns, then its done-mask element.
 
     ``corr_rows`` maps the first row of each owned correspondence chunk to ``(count, uv, rc)``:
     counts (rows,) and uv / rc (rows, cap, 2), already padded beyond each count.
+    ``lidar_overlap`` / ``lidar_yaw``: (rows,) per pair, NaN where not computed (None: all NaN).
     """
     s = block * cfg.pairs_per_block
+    nan = np.full(len(visible_columns), np.nan, np.float32)
+    lidar_overlap = nan if lidar_overlap is None else lidar_overlap
+    lidar_yaw = nan if lidar_yaw is None else lidar_yaw
     _out(g, "visible_columns")[s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
     _out(g, "view_similarity")[s:s + len(view_similarity)] = view_similarity.astype(np.float32)
+    _out(g, "lidar_overlap")[s:s + len(lidar_overlap)] = np.asarray(lidar_overlap, np.float32)
+    _out(g, "lidar_yaw")[s:s + len(lidar_yaw)] = np.asarray(lidar_yaw, np.float32)
     for start, (count, uv, rc) in corr_rows.items():
         e = start + len(count)
         _out(g, "corr_count")[start:e] = count
