@@ -75,7 +75,7 @@ class PairConfig:
     corr_cap: int = 1024  # at most this many pixel correspondences stored per pair
     occlusion_margin: float = 0.5  # metres: depth-test slack against camera t1's own points
     occlusion_window: int = 2  # half-size in network pixels of the depth-test neighbourhood
-    lidar_overlap: bool = True  # compute lidar_overlap / lidar_yaw (data_spec.md §3.6); False stores NaN
+    lidar_overlap: bool = False  # compute lidar_overlap / lidar_yaw (data_spec.md §3.6); off stores NaN (it would cost ~2x the prep time)
     overlap_epsilon: float = 1.0  # metres: range agreement of the LiDAR overlap (OverlapNet's 1 m)
 
 

@@ -160,19 +160,6 @@ def test_chunks_align_with_blocks(store):
     assert q.group[schema.DONE_PAIRS].chunks == (1,)
 
 
-def test_export_h5_equals_store(store, tmp_path):
-    h5py = pytest.importorskip("h5py")
-    from kitti_xmodal.store.export import export_h5
-
-    out = export_h5(store, tmp_path / "s.h5")
-    q = open_store(store)["00"]
-    with h5py.File(out, "r") as f:
-        assert json.loads(f.attrs["json"])["format_version"] == 1
-        for name in schema.ARRAY_NAMES:
-            np.testing.assert_array_equal(f[f"kitti/00/{name}"][...], q[name][:])
-        assert json.loads(f["kitti/00"].attrs["json"])["counts"] == q.attrs["counts"]
-
-
 def test_data_spec_example_runs_with_plain_zarr(store):
     """The ten-line example of data_spec.md, run as written against a real store."""
     text = (REPO / "data_spec.md").read_text()

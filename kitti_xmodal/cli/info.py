@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -66,7 +65,6 @@ def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
     check: bool = typer.Option(False, "--check", help="verify the store, reading every chunk; exit 1 if it has problems"),
     quick: bool = typer.Option(False, "--quick", help="with --check: layout, chunk files present, masks and counts; chunks not all decoded, values not checked"),
-    export_h5: Optional[Path] = typer.Option(None, "--export-h5", help="also write an HDF5 copy to this file"),
 ) -> None:
     """Print sequences, frames, pairs, parameters and sizes of a label store."""
     from rich.console import Console
@@ -124,11 +122,6 @@ def info(
     for seq in s:
         for sk in seq.attrs.get("skipped_frames", []):
             console.print(f"sequence {seq.name}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
-    if export_h5 is not None:
-        from kitti_xmodal.store.export import export_h5 as _export
-
-        _export(store, export_h5)
-        console.print(f"wrote {export_h5} ({_fmt(export_h5.stat().st_size)})")
 
 
 def main() -> None:

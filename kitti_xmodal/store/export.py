@@ -1,35 +1,242 @@
-"""HDF5 copy of a finished store, for tools that do not read zarr.
+"""Exports of a finished store into the formats other tools read (data_spec.md §8).
 
-Same groups, names, dtypes, shapes and chunking; attributes become JSON strings (HDF5 has no
-nested attributes). Copied chunk by chunk, so memory stays at one chunk.
+- ``export_h5``: an HDF5 copy (same groups, names, dtypes, shapes and chunking; gzip), for any
+  HDF5 tool; copied block by block, so memory stays at one block.
+- ``export_overlapnet``: the files OverlapNet's training reads for one sequence (range images as
+  ``depth/%06d.npy`` and the ground-truth overlap / yaw mapping in its npz layout).
+
+Both write into a temporary name first and move the result into place last, so an export cut
+short never leaves a file (or folder) that looks complete.
 """
 from __future__ import annotations
 
 import json
+import math
+import os
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from ..errors import InputError, StoreError
 from . import schema
 from .reader import open_store
 
+#: Name of the HDF5 attribute (on the file, every group and every dataset) listing the attributes
+#: stored as JSON strings (those that are not a scalar number, bool or string).
+JSON_KEYS_ATTR = "_json_attributes"
+GZIP_LEVEL = 4
 
-def export_h5(store_path: str | Path, h5_path: str | Path, compression: str | None = "lzf") -> Path:
+
+class ExportWriteError(StoreError):
+    """Writing an export failed (disk full, permissions): a failure while running, not bad input."""
+
+
+def _is_scalar(v: Any) -> bool:
+    return isinstance(v, (bool, int, float, str)) and not (isinstance(v, float) and not math.isfinite(v))
+
+
+def _write_attrs(obj, attrs: dict[str, Any]) -> None:
+    json_keys = []
+    for k, v in attrs.items():
+        if _is_scalar(v):
+            obj.attrs[k] = v
+        else:
+            obj.attrs[k] = json.dumps(v)
+            json_keys.append(k)
+    obj.attrs[JSON_KEYS_ATTR] = json.dumps(json_keys)
+
+
+def read_h5_attrs(obj) -> dict[str, Any]:
+    """The attributes of an HDF5 object written by ``export_h5``, JSON strings decoded."""
+    json_keys = set(json.loads(obj.attrs.get(JSON_KEYS_ATTR, "[]")))
+    out = {}
+    for k, v in obj.attrs.items():
+        if k == JSON_KEYS_ATTR:
+            continue
+        if isinstance(v, bytes):
+            v = v.decode()
+        if k in json_keys:
+            v = json.loads(v)
+        elif isinstance(v, np.generic):
+            v = v.item()
+        out[k] = v
+    return out
+
+
+def _array_attrs(spec_name: str, a) -> dict[str, Any]:
+    spec = schema.BY_NAME.get(spec_name)
+    attrs = dict(a.attrs)
+    attrs["dimension_names"] = list(a.metadata.dimension_names or ())
+    attrs["fill_value"] = a.metadata.fill_value.item() if hasattr(a.metadata.fill_value, "item") else a.metadata.fill_value
+    if spec is not None:
+        attrs["units"] = spec.units
+    return attrs
+
+
+def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
+    """Write every array and attribute of a finished store into ``h5_path``.
+
+    Attributes: scalars as HDF5 scalars, anything else as a JSON string (named in the object's
+    ``_json_attributes``). Datasets: gzip level 4 with the HDF5 shuffle filter (both built into
+    every HDF5 library, no plugin needed), the zarr (inner) chunking, and the attributes
+    ``dimension_names``, ``fill_value`` and ``units``.
+    """
     import h5py
 
     store = open_store(store_path)
     h5_path = Path(h5_path)
-    with h5py.File(h5_path, "w") as f:
-        f.attrs["json"] = json.dumps(store.attrs)
-        for seq in store:
-            grp = f.create_group(f"{schema.SEQUENCES_GROUP}/{seq.name}")
-            grp.attrs["json"] = json.dumps(seq.attrs)
-            for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
-                a = seq.group[name]
-                chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
-                d = grp.create_dataset(name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=chunks,
-                                       compression=compression if a.size else None)
-                step = (a.shards or a.chunks)[0]  # copy a whole block at a time
-                for s in range(0, a.shape[0], step):
-                    d[s:s + step] = a[s:s + step]
+    if h5_path.is_dir():
+        raise InputError(h5_path, "is a directory; give the HDF5 file to write")
+    if not h5_path.parent.is_dir():
+        raise InputError(h5_path.parent, "output folder does not exist")
+    tmp = h5_path.with_name(h5_path.name + ".partial")
+    try:
+        with h5py.File(tmp, "w") as f:
+            _write_attrs(f, dict(store.attrs))
+            for seq in store:
+                grp = f.create_group(f"{schema.SEQUENCES_GROUP}/{seq.name}")
+                _write_attrs(grp, dict(seq.attrs))
+                for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+                    a = seq.group[name]
+                    chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
+                    multi = np.dtype(a.dtype).itemsize > 1
+                    d = grp.create_dataset(name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=chunks,
+                                           compression="gzip" if a.size else None,
+                                           compression_opts=GZIP_LEVEL if a.size else None,
+                                           shuffle=bool(a.size and multi))
+                    _write_attrs(d, _array_attrs(name, a))
+                    step = (a.shards or a.chunks)[0]  # a whole block at a time
+                    for s in range(0, a.shape[0], step):
+                        d[s:s + step] = a[s:s + step]
+        os.replace(tmp, h5_path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ExportWriteError(f"{h5_path}: writing the HDF5 export failed ({exc.strerror or exc})") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return h5_path
+
+
+# ------------------------------------------------------------------------------ OverlapNet
+#: OverlapNet's defaults: range images of 64 x 900 pixels over +3° .. -25°, returns beyond 50 m
+#: dropped; 360 yaw bins (the orientation head's output width).
+OVERLAPNET_HEIGHT = 64
+OVERLAPNET_WIDTH = 900
+OVERLAPNET_MAX_RANGE = 50.0
+OVERLAPNET_YAW_BINS = 360
+#: OverlapNet's "no return" value in its depth images.
+OVERLAPNET_EMPTY = -1.0
+
+
+def overlapnet_yaw_index(yaw: np.ndarray, bins: int = OVERLAPNET_YAW_BINS) -> np.ndarray:
+    """OverlapNet's discretised yaw: floor(-yaw/π · bins/2) + bins/2, so yaw 0 is the middle bin
+    and positive (counter-clockwise) yaw lower bins; wrapped into 0..bins-1 (their formula gives
+    ``bins`` for yaw = -π, the same direction as bin 0)."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    return np.mod(np.floor(-(yaw / np.pi) * bins / 2) + bins // 2, bins).astype(np.int64)
+
+
+def overlapnet_mapping(seq_store) -> np.ndarray:
+    """(P, 4) float64 rows [frame id t1, frame id t2, lidar_overlap, yaw bin] of every stored pair:
+    t1 is OverlapNet's current frame, t2 its reference frame."""
+    ov = np.asarray(seq_store["lidar_overlap"][:], dtype=np.float64)
+    if np.isnan(ov).any():
+        raise StoreError(f"{seq_store.path}: sequence {seq_store.name} has no LiDAR overlap labels (made with "
+                         f"pair.lidar_overlap off); prepare it again with --set pair.lidar_overlap=true")
+    pairs = np.asarray(seq_store["pairs"][:], dtype=np.int64)
+    fid = np.asarray(seq_store["frame_id"][:], dtype=np.int64)
+    yaw = np.asarray(seq_store["lidar_yaw"][:], dtype=np.float64)
+    out = np.zeros((len(pairs), 4), np.float64)
+    out[:, 0] = fid[pairs[:, 0]]
+    out[:, 1] = fid[pairs[:, 1]]
+    out[:, 2] = ov
+    out[:, 3] = overlapnet_yaw_index(yaw)
+    return out
+
+
+def _seq_column(n: int, seq_dir: str) -> np.ndarray:
+    col = np.empty((n, 2), dtype=object)
+    col[:] = seq_dir
+    return col
+
+
+def overlapnet_depth(scan: np.ndarray, height: int = OVERLAPNET_HEIGHT, width: int = OVERLAPNET_WIDTH,
+                     max_range: float = OVERLAPNET_MAX_RANGE, fov_up_deg: float = 3.0,
+                     fov_down_deg: float = -25.0) -> np.ndarray:
+    """OverlapNet-sized depth image of a raw scan: the toolkit's range projection (data_spec.md
+    §3.2, nearest return per pixel) at OverlapNet's size and range limit, -1 where no return."""
+    from ..geometry.spherical import range_projection
+
+    xyz = np.ascontiguousarray(np.asarray(scan)[:, :3], dtype=np.float32)
+    rng, _, _ = range_projection(xyz, height, width, fov_up_deg, fov_down_deg, 0.0, max_range)
+    return np.where(rng > 0, rng, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
+
+
+def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, root: str | Path | None = None,
+                      val_fraction: float = 0.1, seed: int = 0, overwrite: bool = False) -> dict[str, Any]:
+    """Write ``out_dir/<seq>/depth/%06d.npy`` and ``out_dir/<seq>/ground_truth/{train_set,
+    validation_set,ground_truth_overlap_yaw}.npz`` (OverlapNet's ``data_root_folder`` layout).
+
+    Depth images: with ``root`` (the KITTI odometry root the store was made from), recomputed
+    from the raw scans at OverlapNet's 64 x 900 and 50 m; without, the store's own range images
+    (H x W of the store, e.g. 48 x 900: set OverlapNet's ``inputShape`` to match). Empty pixels
+    are -1 as in OverlapNet's own depth images. Only frames with ``frame_ok`` are written.
+
+    npz files: ``overlaps`` (n, 4) float64 rows [frame t1, frame t2, overlap, yaw bin] and
+    ``seq`` (n, 2) object array of the sequence folder name; the validation set is a seeded
+    random ``val_fraction`` of the pairs, the train set the rest, the full mapping all pairs.
+    Returns a summary dict (sizes, counts, paths).
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction={val_fraction} must lie in [0, 1)")
+    store = open_store(store_path)
+    q = store[seq]
+    mapping = overlapnet_mapping(q)
+    out_dir = Path(out_dir)
+    final = out_dir / seq
+    if final.exists() and not overwrite:
+        raise InputError(final, "exists; pass --overwrite to replace it")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "exists and is not a directory")
+    tmp = out_dir / f".{seq}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        (tmp / "depth").mkdir(parents=True)
+        (tmp / "ground_truth").mkdir()
+        fid = np.asarray(q["frame_id"][:], dtype=np.int64)
+        ok = np.asarray(q["frame_ok"][:], dtype=bool)
+        velo = None
+        if root is not None:
+            from ..readers.kitti import read_scan_file
+
+            velo = Path(root) / "sequences" / seq / "velodyne"
+            if not velo.is_dir():
+                raise InputError(velo, "velodyne folder is missing (--root must be the KITTI root the store was made from)")
+        shape = None
+        for row in np.flatnonzero(ok).tolist():
+            if velo is not None:
+                depth = overlapnet_depth(read_scan_file(velo / f"{int(fid[row]):06d}.bin", check_coverage=False))
+            else:
+                r = np.asarray(q["range"][row])
+                depth = np.where(r > 0, r, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
+            shape = depth.shape
+            np.save(tmp / "depth" / f"{int(fid[row]):06d}.npy", depth)
+        order = np.random.default_rng(seed).permutation(len(mapping))
+        n_val = int(len(mapping) * val_fraction)
+        val, train = mapping[np.sort(order[:n_val])], mapping[np.sort(order[n_val:])]
+        for name, rows in (("train_set", train), ("validation_set", val), ("ground_truth_overlap_yaw", mapping)):
+            np.savez_compressed(tmp / "ground_truth" / f"{name}.npz", overlaps=rows, seq=_seq_column(len(rows), seq))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportWriteError(f"{out_dir}: writing the OverlapNet export failed ({exc.strerror or exc})") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"dir": final, "frames": int(ok.sum()), "pairs": len(mapping), "train": len(train),
+            "validation": len(val), "depth_shape": shape, "recomputed": velo is not None}
