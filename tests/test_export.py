@@ -209,3 +209,26 @@ def test_xarray_opens_a_sequence_as_a_labelled_dataset(store):
     of_row0 = (ds["pairs"].isel(member=0) == 0).compute()
     first = ds["visible_columns"].isel(pair=of_row0.values).sum("col")
     np.testing.assert_array_equal(first.values, g["visible_columns"][:][g["pairs"][:, 0] == 0].sum(1))
+
+
+def test_a_lost_overlap_chunk_is_found_and_repaired(store, root, tmp_path):
+    import shutil
+
+    from kitti_xmodal.prep import prepare as _prepare
+
+    out = tmp_path / "d.zarr"
+    shutil.copytree(store, out)
+    chunk = out / "kitti" / "00" / "lidar_overlap" / "c" / "1"
+    assert chunk.is_file()
+    raw = bytearray((out / "kitti" / "00" / "lidar_yaw" / "c" / "2").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (out / "kitti" / "00" / "lidar_yaw" / "c" / "2").write_bytes(bytes(raw))
+    chunk.unlink()
+    problems = check_store(out)
+    assert any("lidar_overlap chunk 1" in p and "missing" in p for p in problems)
+    assert any("lidar_yaw chunk 2" in p for p in problems)
+    _prepare(root, ["00"], out, config=CFG, progress=False, repair=True)
+    assert check_store(out) == []
+    a, b = open_store(store)["00"], open_store(out)["00"]
+    for name in ("lidar_overlap", "lidar_yaw", "visible_columns"):
+        np.testing.assert_array_equal(a[name][:], b[name][:])

@@ -82,7 +82,7 @@ def assert_same_store(a: Path, b: Path) -> None:
         for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
             x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
             assert x.shape == y.shape and x.dtype == y.dtype, name
-            assert np.array_equal(x, y), f"{seq}/{name} differs"
+            assert np.array_equal(x, y, equal_nan=True), f"{seq}/{name} differs"
         assert dict(sa[seq].attrs) == dict(sb[seq].attrs)
 
 

@@ -54,7 +54,7 @@ def assert_same_store(a: Path, b: Path) -> None:
         for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
             x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
             assert x.shape == y.shape and x.dtype == y.dtype, name
-            assert np.array_equal(x, y), f"{seq}/{name} differs"
+            assert np.array_equal(x, y, equal_nan=True), f"{seq}/{name} differs"
         ka = {k: v for k, v in sa[seq].attrs.items()}
         kb = {k: v for k, v in sb[seq].attrs.items()}
         assert ka == kb
