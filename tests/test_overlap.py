@@ -134,3 +134,12 @@ def test_overlapnet_yaw_index_reference():
     assert oref.overlapnet_yaw_index(0.0) == 180
     assert oref.overlapnet_yaw_index(math.pi / 2) == 90
     assert oref.overlapnet_yaw_index(-math.pi) == 0
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_a_bad_overlap_epsilon_is_refused_before_any_work(value):
+    from kitti_xmodal.prep.pipeline import check_config
+
+    with pytest.raises(ValueError, match="overlap_epsilon"):
+        check_config(PrepConfig().with_overrides([f"pair.overlap_epsilon={value}"]))
+    check_config(PrepConfig().with_overrides(["pair.overlap_epsilon=0.5", "pair.lidar_overlap=true"]))

@@ -28,3 +28,6 @@ def warmup() -> None:
     f = compute_frame(scan, np.zeros((40, 120, 3), np.uint8), calib, PrepConfig())
     p = pair_labels(f, f, np.eye(4), np.eye(4), calib, PrepConfig(), with_correspondences=True, seed=0)
     view_similarity(p.visible_columns, f.camera_points, 200, 10)
+    from .overlap import lidar_overlap_yaw
+
+    lidar_overlap_yaw(f, f, np.eye(4), np.eye(4), calib, PrepConfig())
