@@ -80,6 +80,13 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
         shards = None if a.shards is None else tuple(a.shards)
         if shards != schema.expected_shards(spec, cfg):
             out.append(f"{spec.name}: shards {shards}, expected {schema.expected_shards(spec, cfg)} (one block per shard)")
+        dims = tuple(a.metadata.dimension_names or ())
+        if dims != spec.dims:
+            out.append(f"{spec.name}: dimension_names {dims}, expected {spec.dims}")
+    for name, want_dims in schema.DONE_DIMS.items():
+        dims = tuple(g[name].metadata.dimension_names or ())
+        if dims != want_dims:
+            out.append(f"{name}: dimension_names {dims}, expected {want_dims}")
     for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
         for chain, codecs in schema.codec_chains(g[name]).items():
             if not codecs or codecs[-1] != "crc32c":
