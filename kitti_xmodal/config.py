@@ -168,6 +168,8 @@ class PairConfig:
     # in P'_t, never visible (what the sensor saw); "clip" = clipped into the border rows on both
     # sides of Eq. 8 (SemanticKITTI's projection, the paper read literally). data_spec.md §3.2.
     fov_rule: str = "sensor"
+    lidar_overlap: bool = False  # compute lidar_overlap / lidar_yaw (data_spec.md §3.6); off stores NaN (it would cost ~2x the prep time)
+    overlap_epsilon: float = 1.0  # metres: range agreement of the LiDAR overlap (OverlapNet's 1 m)
 
 
 #: The values of `PairConfig.fov_rule`.
@@ -209,6 +211,8 @@ PREP_BOUNDS: dict[str, Bound] = {
     "pair.corr_cap": at_least(1, "correspondences per pair"),
     "pair.occlusion_margin": non_negative("metres"),
     "pair.occlusion_window": non_negative("network pixels", integer=True),
+    "pair.lidar_overlap": Bound(choices=(True, False), note="compute lidar_overlap / lidar_yaw"),
+    "pair.overlap_epsilon": positive("metres, range agreement of the LiDAR overlap"),
     "pair.fov_rule": Bound(choices=FOV_RULES, note="sensor: only inside the vertical field of view; clip: the paper's literal reading"),
     "frames_per_block": at_least(1),
     "pairs_per_block": at_least(1),

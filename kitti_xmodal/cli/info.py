@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -165,7 +164,6 @@ def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
     check: bool = typer.Option(False, "--check", help="verify the store, reading every chunk; exit 1 if it has problems"),
     quick: bool = typer.Option(False, "--quick", help="with --check: layout, chunk files present, masks and counts; chunks not all decoded, values not checked"),
-    export_h5: Optional[Path] = typer.Option(None, "--export-h5", help="also write an HDF5 copy to this file"),
     as_json: bool = typer.Option(False, "--json", help="print everything as one JSON document instead of tables"),
     show_pair: Optional[int] = typer.Option(None, "--show-pair", help="draw pair row I (image, range image, S per "
                                             "view) into the PNG given by --out"),
@@ -212,12 +210,6 @@ def info(
         typer.echo(json.dumps(doc, indent=1))
     else:
         _print_text(console, doc)
-    if export_h5 is not None:
-        from kitti_xmodal.store.export import export_h5 as _export
-
-        _export(store, export_h5)
-        # With --json stdout holds the document alone.
-        (Console(stderr=True) if as_json else console).print(f"wrote {export_h5} ({_fmt(export_h5.stat().st_size)})")
 
 
 def main(argv: Optional[list[str]] = None) -> None:
