@@ -349,7 +349,7 @@ def test_dataset_colour_jitter_changes_pixels_only(tiny):
         changed += not np.allclose(a["image"].numpy(), b["image"].numpy(), atol=1e-3)
     assert changed == len(plain)
     np.testing.assert_array_equal(_ds(path, colour_jitter=0.3)[2]["image"].numpy(), jit[2]["image"].numpy())
-    with pytest.raises(ValueError, match="colour_jitter must lie in"):
+    with pytest.raises(ValueError, match=r"colour_jitter=1.5 must be a number in \[0, 1\)"):
         _ds(path, colour_jitter=1.5)
 
 

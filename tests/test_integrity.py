@@ -358,7 +358,7 @@ def test_repair_cli(clean, small_root, tmp_path):
     assert "3 bad or missing chunk(s)" in res.output
     assert check_store(out) == []
     res = CliRunner().invoke(prep_cli.app, [*args, "--repair", "--overwrite"])
-    assert res.exit_code == 1 and "--repair" in res.output
+    assert res.exit_code == 2 and "--repair" in res.output  # two flags that exclude each other: usage
     res = CliRunner().invoke(prep_cli.app, ["kitti", "--root", str(small_root), "--seq", "00", "--out",
                                             str(tmp_path / "none.zarr"), "--quiet", *SETS, "--repair"])
     assert res.exit_code == 1 and "no label store here to repair" in res.output

@@ -191,9 +191,9 @@ def test_dataset_items_that_are_not_spliced_stay_as_they_were(prep_store):
 
 
 def test_dataset_splice_settings_are_checked(tiny_store_path):
-    with pytest.raises(ValueError, match="splice must lie in"):
+    with pytest.raises(ValueError, match=r"splice=1.5 must be a number in \[0, 1\]"):
         _ds(tiny_store_path, splice=1.5)
-    with pytest.raises(ValueError, match="splice_pieces must be at least 2"):
+    with pytest.raises(ValueError, match="splice_pieces=1 must be an integer >= 2"):
         _ds(tiny_store_path, splice=0.5, splice_pieces=1)
     # the hand-made store records no camera: splicing cannot place its cuts, and says so
     with pytest.raises(StoreError, match="no K_net / T_L_C2"):
