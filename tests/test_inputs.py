@@ -254,7 +254,7 @@ def test_versions_that_cannot_change_arrays_may_differ(root, tmp_path, monkeypat
         prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
         assert stats["state"] == "resume" and check_store(out) == []
     for name in schema.ARRAY_NAMES:
-        assert np.array_equal(open_store(out)["00"][name][:], open_store(clean_store)["00"][name][:]), name
+        assert np.array_equal(open_store(out)["00"][name][:], open_store(clean_store)["00"][name][:], equal_nan=name in ("lidar_overlap", "lidar_yaw")), name
     # a finished store stays finished under a new numba: nothing is added to it, nothing mixes
     with monkeypatch.context() as m:
         _versions_with(m, numba="0.0.1")
@@ -337,7 +337,10 @@ def test_every_prep_setting_has_a_range_and_bad_values_are_refused():
     assert set(_leaf_keys(PrepConfig())) == set(PREP_BOUNDS)
     for key, bound in PREP_BOUNDS.items():
         bad = _bad_value(bound)
-        with pytest.raises(ConfigError, match=rf"{re.escape(key)}=\S+ must be {re.escape(bound.text())}"):
+        # A boolean setting is refused when parsed, before its range is looked at.
+        msg = "expected a boolean" if bound.choices == (True, False) else \
+            rf"{re.escape(key)}=\S+ must be {re.escape(bound.text())}"
+        with pytest.raises(ValueError, match=msg):
             PrepConfig().with_overrides([f"{key}={bad}"])
 
 

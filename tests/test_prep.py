@@ -68,7 +68,7 @@ def test_layout_counts_and_check(serial_store):
     assert q.n_frames == N_FRAMES
     assert q.attrs["counts"]["frames_skipped"] == 0
     assert q.config == CFG
-    assert len(schema.ARRAY_NAMES) == 17
+    assert len(schema.ARRAY_NAMES) == 19
     # Several blocks of every kind, and at least one correspondence chunk that a pair block
     # writes for pairs of the next block.
     assert q.group[schema.DONE_FRAMES].shape[0] == 4
