@@ -15,7 +15,7 @@ import zarr
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import pipeline, prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
+from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
 
@@ -73,17 +73,6 @@ def _flip(path: Path, at: int, n: int) -> None:
     for k in range(n):
         raw[at + k] ^= 0xFF
     path.write_bytes(bytes(raw))
-
-
-def assert_same_store(a: Path, b: Path) -> None:
-    sa, sb = open_store(a), open_store(b)
-    assert sa.sequences == sb.sequences
-    for seq in sa.sequences:
-        for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
-            x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
-            assert x.shape == y.shape and x.dtype == y.dtype, name
-            assert np.array_equal(x, y, equal_nan=True), f"{seq}/{name} differs"
-        assert dict(sa[seq].attrs) == dict(sb[seq].attrs)
 
 
 # ------------------------------------------------------------------------------ the format

@@ -12,7 +12,7 @@ import pytest
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
 from kitti_xmodal.prep import pipeline, prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
+from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib, load_poses
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
@@ -45,19 +45,6 @@ def serial_store(small_root, tmp_path_factory) -> Path:
 def _copy_root(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
-
-
-def assert_same_store(a: Path, b: Path) -> None:
-    sa, sb = open_store(a), open_store(b)
-    assert sa.sequences == sb.sequences
-    for seq in sa.sequences:
-        for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
-            x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
-            assert x.shape == y.shape and x.dtype == y.dtype, name
-            assert np.array_equal(x, y, equal_nan=True), f"{seq}/{name} differs"
-        ka = {k: v for k, v in sa[seq].attrs.items()}
-        kb = {k: v for k, v in sb[seq].attrs.items()}
-        assert ka == kb
 
 
 # ------------------------------------------------------------------ what lands in the store

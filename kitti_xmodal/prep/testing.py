@@ -165,3 +165,19 @@ def link_sequence(root: str | Path, seq: str, poses_cam0: np.ndarray, scans: lis
     (root / "poses").mkdir(exist_ok=True)
     np.savetxt(root / "poses" / f"{seq}.txt", np.asarray(poses_cam0)[:, :3, :].reshape(len(poses_cam0), 12), fmt="%.9e")
     return seq_dir
+
+
+def assert_same_store(a, b) -> None:
+    """Assert that two label stores hold the same sequences, arrays (NaN equal to NaN, as in the
+    fill of arrays not computed) and sequence attributes: what "a resumed or repaired run equals
+    a clean run" means."""
+    from ..store import open_store, schema
+
+    sa, sb = open_store(a), open_store(b)
+    assert sa.sequences == sb.sequences
+    for seq in sa.sequences:
+        for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+            x, y = np.asarray(sa[seq][name][:]), np.asarray(sb[seq][name][:])
+            assert x.shape == y.shape and x.dtype == y.dtype, name
+            assert np.array_equal(x, y, equal_nan=True), f"{seq}/{name} differs"
+        assert dict(sa[seq].attrs) == dict(sb[seq].attrs)
