@@ -84,13 +84,13 @@ def _describe(path: Path, s) -> dict:
                                                 ("frames", "frames_skipped", "pairs", "corr_pairs")},
                        "raw_image_size": seq.attrs.get("raw_image_size"),
                        "crop_box_raw_px": seq.attrs.get("crop_box_raw_px"),
-                       "bytes_on_disk": _du(path / schema.SEQUENCES_GROUP / seq.name),
+                       "bytes_on_disk": _du(path / schema.group_path(seq.name)),
                        "skipped_frames": list(seq.attrs.get("skipped_frames", []))} for seq in s],
         "parameters": {"sequence": first.name, "config": first.attrs["config"], "K_net": first.K_net.tolist()},
         "arrays": {"sequence": first.name, "arrays": [
             {"array": name, "dtype": str(first.group[name].dtype), "shape": list(first.group[name].shape),
              "chunks": list(first.group[name].chunks),
-             "bytes_on_disk": _du(path / schema.SEQUENCES_GROUP / first.name / name)} for name in schema.ARRAY_NAMES]},
+             "bytes_on_disk": _du(path / schema.group_path(first.name) / name)} for name in schema.ARRAY_NAMES]},
         "statistics": store_stats(s),
     }
 

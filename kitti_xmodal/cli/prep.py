@@ -28,8 +28,11 @@ def _fmt_bytes(n: float) -> str:
     return f"{n:.1f} TB"
 
 
+_KEPT = "finished blocks are kept in {out}; rerun the same command to resume"
+
+
 @app.command()
-@command("prep", kept="finished blocks are kept in {out}; rerun the same command to resume")
+@command("prep", kept=_KEPT)
 def kitti(
     root: Optional[Path] = typer.Option(None, "--root", help="KITTI odometry folder (holds sequences/ and poses/); default $KITTI_ROOT"),
     seq: List[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
@@ -48,6 +51,38 @@ def kitti(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
+    _prep("kitti", "KITTI_ROOT", root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad,
+          repair, dry_run, quiet)
+
+
+@app.command()
+@command("prep", kept=_KEPT)
+def kitti360(
+    root: Optional[Path] = typer.Option(None, "--root", help="KITTI-360 folder (holds calibration/, data_poses/, "
+                                        "data_2d_raw/, data_3d_raw/); default $KITTI360_ROOT"),
+    seq: List[str] = typer.Option(..., "--seq", help="drive number(s), e.g. --seq 0000 0002 (store groups kitti360/0000, ...)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti360.zarr)"),
+    workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
+    dask: Optional[str] = typer.Option(None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
+    poses: Optional[Path] = typer.Option(None, "--poses", help="cam0_to_world-format poses file instead of "
+                                         "data_poses/DRIVE/cam0_to_world.txt; one drive only"),
+    start: Optional[int] = typer.Option(None, "--start", help="first posed frame (index into cam0_to_world.txt)"),
+    stop: Optional[int] = typer.Option(None, "--stop", help="stop before this posed frame index"),
+    set_: List[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5"),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"),
+    repair: bool = typer.Option(False, "--repair", help="re-verify every chunk of the store this command made and "
+                                "recompute exactly the blocks owning a bad or missing one"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+) -> None:
+    """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
+    _prep("kitti360", "KITTI360_ROOT", root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad,
+          repair, dry_run, quiet)
+
+
+def _prep(layout, env_name, root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad, repair,
+          dry_run, quiet) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -57,13 +92,13 @@ def kitti(
     # Results on stdout, progress and errors on stderr: `> file` captures the results only.
     console = Console(soft_wrap=True)  # a line of results stays one line in a file
     if root is None:
-        env = os.environ.get("KITTI_ROOT")
+        env = os.environ.get(env_name)
         if not env:
-            usage_error("give --root or set KITTI_ROOT")
+            usage_error(f"give --root or set {env_name}")
         root = Path(env)
     cfg = PrepConfig().with_overrides(set_)
     if dry_run:
-        plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+        plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad, layout=layout)
         table = Table(title=f"plan for {root}")
         for col in ("sequence", "frames", "pairs", "corr pairs", "frame blocks", "pair blocks", "corr chunks",
                     "raw image", "size (uncompressed)"):
@@ -81,7 +116,7 @@ def kitti(
     stats: dict = {}
     path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
                    stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats,
-                   repair=repair)
+                   repair=repair, layout=layout)
     if repair:
         found = stats.get("repair", {}).get("problems", [])
         for line in found:

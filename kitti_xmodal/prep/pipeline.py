@@ -42,7 +42,8 @@ import numpy as np
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
 from ..errors import ConfigError, InputError, StoreError, XmodalError
-from ..readers import KittiOdometrySequence
+from ..readers import KittiOdometrySequence, canonical_sequence
+from ..readers import make_reader as _make_layout_reader
 from ..store import schema, writer
 from ..store.schema import corr_chunk_owners  # noqa: F401 - part of this module's API
 
@@ -56,7 +57,7 @@ DEFAULT_FRAME_CACHE = 160
 # --------------------------------------------------------------------------------------- plan
 @dataclass
 class SequencePlan:
-    name: str
+    name: str  # the name in the store (`schema.store_name`): "00", "kitti360/0000"
     reader_args: dict[str, Any]  # how a worker rebuilds the reader (paths as strings)
     frame_ids: np.ndarray
     poses: np.ndarray  # (N, 4, 4) T_W_C2
@@ -153,25 +154,35 @@ def _poses_for(poses: Any, seq: str, n_seqs: int) -> str | None:
 
 
 def make_reader(args: dict[str, Any], check_coverage: bool = True) -> KittiOdometrySequence:
-    return KittiOdometrySequence(args["root"], args["seq"], poses=args["poses"], start=args["start"],
-                                 stop=args["stop"], check_coverage=check_coverage,
-                                 require_files=not args.get("skip_bad"))
+    """The reader a plan's ``reader_args`` describe (``layout`` absent: KITTI, as older plans had)."""
+    return _make_layout_reader(args.get("layout", "kitti"), args["root"], args["seq"], poses=args["poses"],
+                               start=args["start"], stop=args["stop"], check_coverage=check_coverage,
+                               require_files=not args.get("skip_bad"))
 
 
 def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, start=None, stop=None,
-              skip_bad: bool = False) -> Plan:
+              skip_bad: bool = False, layout: str = "kitti", sources: Sequence[tuple] | None = None) -> Plan:
+    """The plan of one run. ``layout`` names the reader of ``root`` (`kitti_xmodal.readers.registry`);
+    ``sources``, instead of ``root``/``seqs``/``layout``, lists ``(layout, root, seqs)`` triples so
+    that one store holds sequences of several layouts (``kitti/00`` beside ``kitti360/0000``)."""
     check_config(config)
-    if not seqs:
+    if sources is None:
+        sources = [(layout, root, list(seqs))]
+    todo = [(lay, r, canonical_sequence(lay, str(s))) for lay, r, ss in sources for s in ss]
+    if not todo:
         raise ConfigError("no sequences given")
-    if len(set(seqs)) != len(seqs):
-        raise ConfigError(f"a sequence is named twice: {list(seqs)}")
+    names = [schema.store_name(lay, s) for lay, _, s in todo]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"a sequence is named twice: {names}")
     plans = []
-    for seq in seqs:
-        args = {"root": str(root), "seq": str(seq), "poses": _poses_for(poses, str(seq), len(seqs)),
+    for (lay, r, seq), name in zip(todo, names):
+        args = {"root": str(r), "seq": seq, "poses": _poses_for(poses, seq, len(todo)),
                 "start": start, "stop": stop, "skip_bad": bool(skip_bad)}
+        if lay != "kitti":
+            args["layout"] = lay  # KITTI's reader args stay as they were
         reader = make_reader(args)
         raw_size, fd = _first_frame(reader, config, skip_bad)
-        sp = SequencePlan(name=str(seq), reader_args=args, frame_ids=np.asarray(reader.frame_ids),
+        sp = SequencePlan(name=name, reader_args=args, frame_ids=np.asarray(reader.frame_ids),
                           poses=reader.poses, fingerprint=reader.fingerprint(), raw_image_size=raw_size,
                           reader=reader)
         sp.attrs = _sequence_attrs(sp, reader, config, fd)
@@ -196,13 +207,18 @@ def _first_frame(reader, cfg: PrepConfig, skip_bad: bool):
                 raise
             last = exc
             continue
-        return (int(img.shape[0]), int(img.shape[1])), compute_frame(scan, img, reader.calib, cfg)
+        # A layout that declares its image size (KITTI-360's S_rect_00) checks every image against
+        # it; KITTI's first image fixes the size.
+        size = getattr(reader, "declared_image_size", None) or (int(img.shape[0]), int(img.shape[1]))
+        return tuple(size), compute_frame(scan, img, reader.calib, cfg)
     raise InputError(reader.seq_dir, f"no frame of the sequence can be read (last problem: {last})")
 
 
 def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, Any]:
     h, w = sp.raw_image_size
+    extra = reader.extra_attrs() if hasattr(reader, "extra_attrs") else {}
     return {
+        **extra,
         "format": schema.FORMAT,
         "format_version": schema.FORMAT_VERSION,
         "toolkit_version": TOOLKIT_VERSION,
@@ -339,7 +355,7 @@ def _prune_frames(key: str, keep: set[int], capacity: int) -> None:
 def _open_group(out: str, seq: str):
     import zarr
 
-    return zarr.open_group(out, mode="r+", use_consolidated=False)[schema.SEQUENCES_GROUP][seq]
+    return zarr.open_group(out, mode="r+", use_consolidated=False)[schema.group_path(seq)]
 
 
 def pair_seed(seed: int, seq: str, frame_id1: int, frame_id2: int) -> int:
@@ -430,7 +446,9 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         return _frame(key, reader, int(row), cfg, task.raw_image_size, int(scan_digest[int(row)]))
 
     def labels(t1, t2, with_corr):
-        seed = pair_seed(cfg.seed, task.seq, fids[t1], fids[t2]) if with_corr else 0
+        # The sequence's own name (not its store name): the same drive gives the same labels
+        # whichever group holds it.
+        seed = pair_seed(cfg.seed, task.reader_args["seq"], fids[t1], fids[t2]) if with_corr else 0
         try:
             return pair_labels(frame(t1), frame(t2), poses[t1], poses[t2], reader.calib, cfg, with_corr, seed)
         except XmodalError:
@@ -587,7 +605,8 @@ class _Progress:
 def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1, overwrite: bool = False,
             poses=None, start: int | None = None, stop: int | None = None, skip_bad: bool = False,
             dask_address: str | None = None, dask_client=None, progress: bool = True,
-            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None, repair: bool = False) -> Path:
+            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None, repair: bool = False,
+            layout: str = "kitti", sources: Sequence[tuple] | None = None) -> Path:
     """Prepare the label store ``out`` for sequences ``seqs`` of the KITTI-layout folder ``root``.
 
     Resumes an interrupted run of the same signature (settings, inputs, toolkit version), returns
@@ -595,7 +614,9 @@ def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1
     ``skip_bad`` a frame whose input is bad is recorded as skipped (``frame_ok`` False, the reason
     in the attributes) instead of stopping the run. ``repair`` re-verifies every chunk of an
     existing store of the same signature and recomputes exactly the blocks that own a bad or
-    missing one (data_spec.md §7). ``stats``, if given, receives timings (and, with ``repair``,
+    missing one (data_spec.md §7). ``layout`` picks the reader of ``root`` (``"kitti"``,
+    ``"kitti360"``); ``sources`` (``[(layout, root, seqs), ...]``) writes several layouts into one
+    store (see `make_plan`). ``stats``, if given, receives timings (and, with ``repair``,
     what was found and recomputed).
     """
     t_start = time.perf_counter()
@@ -604,7 +625,8 @@ def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1
     seqs = [str(s) for s in seqs]
     if repair and overwrite:
         raise ValueError("--repair keeps the store and --overwrite replaces it: give one of them")
-    plan = make_plan(root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad)
+    plan = make_plan(root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad,
+                     layout=layout, sources=sources)
     if repair and writer.read_root_attrs(plan.out) is None:
         raise StoreError(f"{plan.out}: no label store here to repair")
     with _driver_lock(plan.out):
@@ -777,7 +799,7 @@ class PrepRun:
         """
         from ..store.chunks import delete_chunk, scan_sequence
 
-        group_dir = self.out / schema.SEQUENCES_GROUP / seq
+        group_dir = self.out / schema.group_path(seq)
         mask = schema.DONE_MASK_OF[families[0]]
         problems = scan_sequence(g, group_dir, self.cfg, families)
         self.found.extend(f"sequence {seq}: {p}" for p in problems)
@@ -860,13 +882,11 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
     """
     from ..readers import file_digest
 
-    if schema.SEQUENCES_GROUP not in root_group:
-        return
-    seqs = root_group[schema.SEQUENCES_GROUP]
     for sp in plan.sequences:
-        if sp.name not in seqs:
+        try:
+            g = root_group[schema.group_path(sp.name)]
+        except KeyError:
             continue
-        g = seqs[sp.name]
         if schema.DONE_FRAMES not in g or "input_digest" not in g:
             continue
         done = writer.done_blocks(g, schema.DONE_FRAMES)
@@ -917,10 +937,10 @@ def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
 
 
 def plan_only(root, seqs, config: PrepConfig = PrepConfig(), poses=None, start=None, stop=None,
-              skip_bad: bool = False) -> tuple[Plan, list[dict[str, Any]]]:
+              skip_bad: bool = False, layout: str = "kitti") -> tuple[Plan, list[dict[str, Any]]]:
     """The plan and its estimate without touching any store (``--dry-run``)."""
     if isinstance(seqs, str):
         seqs = [seqs]
     plan = make_plan(root, [str(s) for s in seqs], Path("."), config, poses=poses, start=start, stop=stop,
-                     skip_bad=skip_bad)
+                     skip_bad=skip_bad, layout=layout)
     return plan, estimate(plan)

@@ -40,7 +40,7 @@ def check_store(path: str | Path, deep: bool = True) -> list[str]:
         problems.append("no consolidated metadata (finalisation did not run)")
     sig = attrs.get("signature") or {}
     listed = sig.get("sequences", [])
-    if sorted(listed) != store.sequences:
+    if sorted(listed) != sorted(store.sequences):
         problems.append(f"sequences {store.sequences} differ from the run record {listed}")
     for seq in store.sequences:
         try:
@@ -52,7 +52,7 @@ def check_store(path: str | Path, deep: bool = True) -> list[str]:
 
 
 def _check_sequence(store, seq: str, deep: bool) -> list[str]:
-    g = store.root[schema.SEQUENCES_GROUP][seq]
+    g = store.root[schema.group_path(seq)]
     attrs = dict(g.attrs)
     out: list[str] = []
     if attrs.get("format_version") != schema.FORMAT_VERSION:
@@ -86,7 +86,7 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
                 out.append(f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 2 store checksums every chunk)")
     if out:
         return out
-    group_dir = Path(store.path) / schema.SEQUENCES_GROUP / seq
+    group_dir = Path(store.path) / schema.group_path(seq)
     bad = scan_sequence(g, group_dir, cfg, decode=deep)
     if bad:
         return [str(p) for p in bad] + [

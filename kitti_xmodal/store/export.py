@@ -22,7 +22,7 @@ def export_h5(store_path: str | Path, h5_path: str | Path, compression: str | No
     with h5py.File(h5_path, "w") as f:
         f.attrs["json"] = json.dumps(store.attrs)
         for seq in store:
-            grp = f.create_group(f"{schema.SEQUENCES_GROUP}/{seq.name}")
+            grp = f.create_group(schema.group_path(seq.name))
             grp.attrs["json"] = json.dumps(seq.attrs)
             for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
                 a = seq.group[name]

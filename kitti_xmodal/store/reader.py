@@ -28,7 +28,7 @@ class SequenceStore:
         try:
             return self.group[name]
         except KeyError:
-            raise StoreError(f"{self.path}/{schema.SEQUENCES_GROUP}/{self.name}: array {name!r} is missing") from None
+            raise StoreError(f"{self.path}/{schema.group_path(self.name)}: array {name!r} is missing") from None
 
     def __getattr__(self, name: str):
         if name in schema.ARRAY_NAMES:
@@ -37,6 +37,11 @@ class SequenceStore:
 
     def __repr__(self) -> str:
         return f"SequenceStore({self.name!r}, frames={self.n_frames}, pairs={self.n_pairs}, corr_pairs={self.n_corr_pairs})"
+
+    @property
+    def dataset(self) -> str:
+        """The store group (dataset layout) the sequence belongs to: ``kitti`` or ``kitti360``."""
+        return schema.split_name(self.name)[0]
 
     @property
     def config(self) -> PrepConfig:
@@ -107,13 +112,25 @@ class Store:
         self.path = path
         self.root = root
         self.attrs: dict[str, Any] = dict(root.attrs)
-        self._seqs = root[schema.SEQUENCES_GROUP]
-        self.sequences: list[str] = sorted(name for name, _ in self._seqs.groups())
+        self.sequences: list[str] = list_sequences(root)
+
+    def resolve(self, seq: str) -> str:
+        """The store name of ``seq``: a listed name, ``kitti/00`` for ``00``, or a bare name
+        (``0000``) that exactly one group holds."""
+        seq = str(seq)
+        if seq in self.sequences:
+            return seq
+        if seq.startswith(schema.SEQUENCES_GROUP + "/") and seq.split("/", 1)[1] in self.sequences:
+            return seq.split("/", 1)[1]
+        matches = [s for s in self.sequences if schema.split_name(s)[1] == seq]
+        if len(matches) == 1:
+            return matches[0]
+        hint = f"; name it by group: {' or '.join(matches)}" if matches else ""
+        raise StoreError(f"{self.path}: no sequence {seq!r} (holds: {', '.join(self.sequences) or 'none'}){hint}")
 
     def __getitem__(self, seq: str) -> SequenceStore:
-        if seq not in self.sequences:
-            raise StoreError(f"{self.path}: no sequence {seq!r} (holds: {', '.join(self.sequences) or 'none'})")
-        return SequenceStore(self._seqs[seq], seq, self.path)
+        name = self.resolve(seq)
+        return SequenceStore(self.root[schema.group_path(name)], name, self.path)
 
     def __iter__(self) -> Iterator[SequenceStore]:
         return (self[s] for s in self.sequences)
@@ -123,6 +140,14 @@ class Store:
 
     def __repr__(self) -> str:
         return f"Store({str(self.path)!r}, sequences={self.sequences})"
+
+
+def list_sequences(root: zarr.Group) -> list[str]:
+    """Store names (`schema.store_name`) of every sequence group, KITTI's first, then by group."""
+    names = []
+    for group, g in sorted(root.groups(), key=lambda kv: (kv[0] != schema.SEQUENCES_GROUP, kv[0])):
+        names.extend(schema.store_name(group, seq) for seq, _ in sorted(g.groups()))
+    return names
 
 
 def open_store(path: str | Path, require_complete: bool = True) -> Store:
@@ -148,6 +173,6 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
     except ValueError:
         raise StoreError(f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
                          f"rerun the same xmodal-prep command to finish it") from None
-    if schema.SEQUENCES_GROUP not in root:
-        raise StoreError(f"{path}: store holds no '{schema.SEQUENCES_GROUP}' group")
+    if not list_sequences(root):
+        raise StoreError(f"{path}: store holds no sequence group ({', '.join(g + '/<seq>' for g in schema.DATASET_GROUPS)})")
     return Store(path, root)

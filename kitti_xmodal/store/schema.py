@@ -34,7 +34,27 @@ OLDER_VERSIONS = {
     1: "made with the old clipped-row rule, which counted points outside the LiDAR's vertical field of "
        "view as visible (data_spec.md §3.3)",
 }
-SEQUENCES_GROUP = "kitti"  # sequences live at STORE/kitti/<seq>
+SEQUENCES_GROUP = "kitti"  # KITTI odometry sequences live at STORE/kitti/<seq>
+#: One root group per dataset layout (`kitti_xmodal.readers.registry`): STORE/<group>/<seq>.
+DATASET_GROUPS = ("kitti", "kitti360")
+
+
+def store_name(group: str, seq: str) -> str:
+    """A sequence's name in a store: ``00`` for the KITTI group (as every store before KITTI-360
+    named it), ``<group>/<seq>`` for the others (``kitti360/0000``); data_spec.md §1."""
+    return str(seq) if group == SEQUENCES_GROUP else f"{group}/{seq}"
+
+
+def group_path(name: str) -> str:
+    """The zarr path of the group of a sequence named ``name`` (`store_name`): ``kitti/00``, ``kitti360/0000``."""
+    name = str(name)
+    return name if "/" in name else f"{SEQUENCES_GROUP}/{name}"
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """(group, sequence) of a store name: ``"00"`` -> ("kitti", "00"), ``"kitti360/0000"`` -> ("kitti360", "0000")."""
+    group, _, seq = group_path(name).partition("/")
+    return group, seq
 
 #: Root attribute written last, by the driver only, once every block of every sequence is done.
 COMPLETE_ATTR = "complete"

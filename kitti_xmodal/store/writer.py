@@ -213,10 +213,11 @@ def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepCo
 
     The done-mask is created last, so its presence proves the frame arrays are complete.
     """
-    seqs = root.require_group(schema.SEQUENCES_GROUP)
-    if seq in seqs and schema.DONE_FRAMES in seqs[seq]:
-        return seqs[seq]
-    g = seqs.create_group(seq, attributes=attrs, overwrite=True)
+    group, leaf = schema.split_name(seq)
+    seqs = root.require_group(group)
+    if leaf in seqs and schema.DONE_FRAMES in seqs[leaf]:
+        return seqs[leaf]
+    g = seqs.create_group(leaf, attributes=attrs, overwrite=True)
     n = len(frame_id)
     for spec in schema.FRAME_ARRAYS:
         _create(g, spec, n, cfg)
@@ -299,12 +300,11 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
     """
     try:
         root = zarr.open_group(out, mode="r+", use_consolidated=False)
-        seqs = root[schema.SEQUENCES_GROUP]
         for seq, extra in seq_attrs.items():
-            seqs[seq].attrs.update(extra)
+            root[schema.group_path(seq)].attrs.update(extra)
         root.attrs.pop(schema.REPAIR_ATTR, None)
         root.attrs[schema.COMPLETE_ATTR] = True
-        del root, seqs
+        del root
         with quiet_consolidated():
             zarr.consolidate_metadata(str(out))
     except OSError as exc:

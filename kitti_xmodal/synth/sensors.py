@@ -16,6 +16,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..readers.calib import invert_se3
 from .scene import Scene
 from .shading import compact_hits, materials, ray_array, shade_pixels
 
@@ -48,6 +49,28 @@ def t_c2_c0(P2: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = np.linalg.solve(P2[:, :3], P2[:, 3])
     return T
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Where the sensors sit, relative to the reference camera whose poses the route gives.
+
+    ``T_C0_L``: LiDAR -> reference camera 0 (rectified); ``T_C0_C``: image camera -> camera 0;
+    ``K``, ``width``, ``height``: the image camera's intrinsics and image size.
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+    T_C0_L: np.ndarray
+    T_C0_C: np.ndarray
+
+
+def kitti_sensor_rig() -> Rig:
+    """KITTI-00's rig: camera 2's image (1241x376), the LiDAR at Tr."""
+    P, Tr = kitti_rig()
+    return Rig(K=P[2][:, :3].copy(), width=IMAGE_WIDTH, height=IMAGE_HEIGHT, T_C0_L=Tr,
+               T_C0_C=invert_se3(t_c2_c0(P[2])))
 
 
 @dataclass(frozen=True)

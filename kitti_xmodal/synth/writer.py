@@ -27,8 +27,8 @@ from ..errors import XmodalError
 from ..readers.calib import format_odometry_calib, invert_se3
 from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
 from .scene import build_town, epoch_of
-from .sensors import (IMAGE_HEIGHT, IMAGE_WIDTH, Appearance, LidarModel, cast_lidar, kitti_rig, pixel_rays,
-                      render_camera, t_c2_c0)
+from .sensors import (Appearance, LidarModel, Rig, cast_lidar, kitti_rig, kitti_sensor_rig, pixel_rays,
+                      render_camera)
 
 TMP_PREFIX = ".xmodal-synth-"
 #: Parked-car layouts over a sequence: frame i of N sees layout floor(i * EPOCHS / N).
@@ -58,12 +58,16 @@ class SynthWorld:
         the same seed and route show the same town under different light.
     """
 
-    def __init__(self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS):
+    def __init__(self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS,
+                 rig: Rig | None = None):
         self.T_W_C0 = np.asarray(T_W_C0, dtype=np.float64)
         self.seed, self.seq = int(seed), str(seq)
-        self.P, self.Tr = kitti_rig()
-        self.K = self.P[2][:, :3].copy()
-        self.T_C0_C2 = invert_se3(t_c2_c0(self.P[2]))
+        self.P, self.Tr = kitti_rig()  # what the KITTI layout's calib.txt holds
+        # ``rig``: another mounting of the sensors on the same route (the KITTI-360 layout's).
+        self.rig = kitti_sensor_rig() if rig is None else rig
+        self.K = np.asarray(self.rig.K, dtype=np.float64)
+        self.T_C0_C2 = np.asarray(self.rig.T_C0_C, dtype=np.float64)
+        self.Tr = np.asarray(self.rig.T_C0_L, dtype=np.float64)
         self.T_S_W, ground = scene_frame_poses(self.T_W_C0)
         self.scene = build_town(extend_path(ground), self.seed, epochs=epochs)
         self.appearance = Appearance.random(np.random.default_rng([self.seed, _seq_salt(self.seq), 0xA99]))
@@ -84,15 +88,19 @@ class SynthWorld:
         """Camera-2 pose of frame i in the scene frame: T_S_W · T_W_C0 · T_C0_C2."""
         return self.T_S_W @ self.T_W_C0[i] @ self.T_C0_C2
 
-    def render(self, i: int) -> dict:
+    def render(self, i: int, noise_key: int | None = None) -> dict:
         """Frame i: ``points`` (N, 4) float32, ``point_object`` (N,), ``rgb`` (376, 1241, 3) uint8,
-        ``image_object`` (376, 1241) int32 (-1 sky), ``image_distance`` (376, 1241) float32 metres."""
-        rng = np.random.default_rng([self.seed, _seq_salt(self.seq), int(i)])
+        ``image_object`` (376, 1241) int32 (-1 sky), ``image_distance`` (376, 1241) float32 metres
+        (image size: the rig's). ``noise_key`` (default i) seeds the sensor noise: a car standing
+        at pose i takes other frames there, with fresh noise."""
+        rng = np.random.default_rng([self.seed, _seq_salt(self.seq), int(i if noise_key is None else noise_key)])
         e = self.epoch(i)
         scan = cast_lidar(self.scene, self.T_S_L(i), rng, self.lidar, epoch=e)
+        w, h = int(self.rig.width), int(self.rig.height)
         if self._rays is None:
-            self._rays = pixel_rays(self.K, IMAGE_WIDTH, IMAGE_HEIGHT)
-        cam = render_camera(self.scene, self.T_S_C2(i), self.K, self.appearance, rng=rng, epoch=e, rays=self._rays)
+            self._rays = pixel_rays(self.K, w, h)
+        cam = render_camera(self.scene, self.T_S_C2(i), self.K, self.appearance, rng=rng, epoch=e, width=w, height=h,
+                            rays=self._rays)
         return {"points": scan["points"], "point_object": scan["object"], "rgb": cam["rgb"],
                 "image_object": cam["object"], "image_distance": cam["distance"]}
 
@@ -157,8 +165,9 @@ def _format_poses(T: np.ndarray) -> str:
 
 
 def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0, trajectory=None,
-             overwrite: bool = False, progress: bool = True, workers: int = 1) -> Path:
-    """Synthesise one sequence in the KITTI odometry layout under ``out_root``; returns ``out_root``.
+             overwrite: bool = False, progress: bool = True, workers: int = 1, layout: str = "kitti",
+             rig: Rig | None = None, stop_frames: int = 5, stop_at: int | None = None, r_rect=None) -> Path:
+    """Synthesise one sequence in the KITTI odometry layout (or KITTI-360's) under ``out_root``; returns ``out_root``.
 
     Parameters
     ----------
@@ -174,9 +183,24 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
         on it. Workers are spawned, so a script calling this with workers > 1 needs the usual
         ``if __name__ == "__main__":`` guard.
 
+    layout: ``"kitti"`` (odometry layout, KITTI-00's rig) or ``"kitti360"`` (KITTI-360's layout and
+        a KITTI-360-like rig; `kitti_xmodal.synth.kitti360`): ``seq`` is then a drive number
+        (``0000``), and the car stops once for ``stop_frames`` unposed frames after route frame
+        ``stop_at`` (default the middle).
+    rig, r_rect: KITTI-360 layout only: another sensor mounting (e.g. `kitti_sensor_rig()`, so that
+        both layouts see the same town through the same sensors) and its rectifying rotation
+        (default KITTI-360-like; identity suits a rig without one).
+
     Raises `SynthError` for bad arguments or an unusable output, `InputError` for a malformed
     trajectory; in both cases before anything is written.
     """
+    if layout == "kitti360":
+        return _generate_kitti360(Path(out_root), seq, frames, seed, trajectory, overwrite, progress, workers, rig,
+                                  stop_frames, stop_at, r_rect)
+    if layout != "kitti":
+        raise SynthError(None, f"layout must be kitti or kitti360, got {layout!r}")
+    if rig is not None:
+        raise SynthError(None, "rig is a setting of the kitti360 layout (the KITTI layout writes KITTI-00's rig)")
     root = Path(out_root)
     seq = _check_seq(seq)
     frames = _check_frames(frames, trajectory)
@@ -208,7 +232,7 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
         (seq_tmp / "calib.txt").write_text(format_odometry_calib(list(world.P), world.Tr))
         (seq_tmp / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(len(world))))
         (tmp / "poses" / f"{seq}.txt").write_text(_format_poses(world.T_W_C0))
-        _write_frames(world, seq_tmp, progress, int(workers))
+        _write_frames(world, _kitti_jobs(world, seq_tmp), progress, int(workers))
         _install(tmp, root, seq)
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -221,20 +245,83 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
     return root
 
 
-def _render_frames(world: SynthWorld, seq_dir: Path, start: int, stop: int) -> int:
-    """Render and write frames [start, stop). Files are written by a helper thread while the next
-    frame is cast (PNG encoding and ray casting both release the GIL)."""
+def _generate_kitti360(root: Path, seq, frames, seed, trajectory, overwrite, progress, workers, rig, stop_frames,
+                       stop_at, r_rect) -> Path:
+    from ..errors import InputError
+    from ..readers.kitti360 import sequence_number
+    from . import kitti360 as k360
+
+    try:
+        seq = sequence_number(seq)
+    except InputError as exc:
+        raise SynthError(None, exc.problem) from None
+    frames = _check_frames(frames, trajectory)
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise SynthError(None, f"seed must be a non-negative whole number, got {seed!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise SynthError(None, f"workers must be at least 1, got {workers!r}")
+    if isinstance(stop_frames, bool) or not isinstance(stop_frames, (int, np.integer)) or stop_frames < 0:
+        raise SynthError(None, f"stop_frames must be a whole number >= 0, got {stop_frames!r}")
+    if root.exists() and not root.is_dir():
+        raise SynthError(root, "output exists and is not a folder")
+    if root.exists() and not overwrite:
+        mine = k360.occupied(root, seq)
+        if mine:
+            raise SynthError(root, f"output already holds drive {seq} ({mine[0]}); pass --overwrite to replace it")
+        other = sorted(p.name for p in root.iterdir() if p.name not in k360.TOP_LEVEL and not p.name.startswith(TMP_PREFIX))
+        if other:
+            raise SynthError(root, f"output folder is not empty and is not a KITTI-360 root (it holds {other[0]!r}); "
+                                   f"choose an empty folder or pass --overwrite")
+    poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
+    if stop_at is not None and not 0 <= int(stop_at) < len(poses):
+        raise SynthError(None, f"stop_at must be a route frame 0..{len(poses) - 1}, got {stop_at}")
+    world = SynthWorld(poses, seed=seed, seq=seq, rig=k360.kitti360_rig() if rig is None else rig)
+    new_calib = k360.calibration_files(world.rig, r_rect)
+    if (root / "calibration").is_dir() and not overwrite:
+        for name, text in new_calib.items():
+            f = root / "calibration" / name
+            if f.is_file() and f.read_text() != text:
+                raise SynthError(f, "the root's calibration differs from this rig's (every drive of a KITTI-360 "
+                                    "root shares it); choose another folder or pass --overwrite")
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        plan = k360.stop_plan(len(world), stop_at, int(stop_frames))
+        drive = k360.write_layout(world, tmp, seq, plan, None if r_rect is None else np.asarray(r_rect, float),
+                                  progress, int(workers), _write_frames)
+        k360.install(tmp, root, drive)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):
+            raise SynthError(root, f"writing failed: {e}") from e
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def _kitti_jobs(world: SynthWorld, seq_dir: Path) -> list[tuple[int, int, str, str]]:
+    """(route frame, noise key, scan path, image path) of every frame in the KITTI layout."""
+    return [(i, i, str(seq_dir / "velodyne" / f"{i:06d}.bin"), str(seq_dir / "image_2" / f"{i:06d}.png"))
+            for i in range(len(world))]
+
+
+def _render_frames(world: SynthWorld, jobs) -> int:
+    """Render and write frames (``jobs``: route frame, noise key, scan path, image path). Files are
+    written by a helper thread while the next frame is cast (PNG encoding and ray casting both
+    release the GIL)."""
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = []
-        for i in range(start, stop):
-            f = world.render(i)
-            pending.append(pool.submit(f["points"].tofile, seq_dir / "velodyne" / f"{i:06d}.bin"))
-            pending.append(pool.submit(_write_png, seq_dir / "image_2" / f"{i:06d}.png", f["rgb"]))
+        for i, key, scan_path, image_path in jobs:
+            f = world.render(i, noise_key=key)
+            pending.append(pool.submit(f["points"].tofile, scan_path))
+            pending.append(pool.submit(_write_png, Path(image_path), f["rgb"]))
             while len(pending) > 4:
                 pending.pop(0).result()  # surfaces write errors early and bounds memory
         for p in pending:
             p.result()
-    return stop - start
+    return len(jobs)
 
 
 _WORKER_WORLD: SynthWorld | None = None
@@ -245,15 +332,15 @@ def _worker_init(world: SynthWorld) -> None:
     _WORKER_WORLD = world  # arrives pickled, without ray casters: each process builds its own
 
 
-def _worker_chunk(seq_dir: str, start: int, stop: int) -> int:
-    return _render_frames(_WORKER_WORLD, Path(seq_dir), start, stop)
+def _worker_chunk(jobs) -> int:
+    return _render_frames(_WORKER_WORLD, jobs)
 
 
-def _write_frames(world: SynthWorld, seq_dir: Path, progress: bool, workers: int = 1) -> None:
+def _write_frames(world: SynthWorld, jobs, progress: bool, workers: int = 1) -> None:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    n = len(world)
+    n = len(jobs)
     bar = Progress(TextColumn("[bold]xmodal-synth[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), disable=not progress, transient=False,
                    console=Console(stderr=True))  # stderr: stdout carries results only
@@ -271,7 +358,7 @@ def _write_frames(world: SynthWorld, seq_dir: Path, progress: bool, workers: int
 
         if workers == 1:
             for a, b in spans:
-                advance(_render_frames(world, seq_dir, a, b))
+                advance(_render_frames(world, jobs[a:b]))
             return
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -279,7 +366,7 @@ def _write_frames(world: SynthWorld, seq_dir: Path, progress: bool, workers: int
         # spawn, not fork: open3d and OpenMP/TBB thread pools do not survive a fork reliably.
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(world,)) as pool:
-            futures = [pool.submit(_worker_chunk, str(seq_dir), a, b) for a, b in spans]
+            futures = [pool.submit(_worker_chunk, jobs[a:b]) for a, b in spans]
             try:
                 for fut in as_completed(futures):
                     advance(fut.result())
