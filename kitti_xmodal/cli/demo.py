@@ -29,6 +29,9 @@ def demo_cmd(
     ablations: str = typer.Option("", "--ablations", help="comma-separated baselines to train and evaluate too: "
                                   "single-360, no-geoc, cnn (each one more training run)"),
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
+    kitti360: bool = typer.Option(False, "--kitti360", help="the paper's Table III instead: test the model trained on "
+                                  "KITTI-layout towns on a KITTI-360-layout drive, full length and first third "
+                                  "(OUT/report-kitti360.md; shares the training stages with the main demo)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
     """Synthesise training towns and a held-out town, prepare, train `tiny`, evaluate, write the report."""
@@ -40,6 +43,16 @@ def demo_cmd(
     check_out_path(out)
     cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
                               ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
+    if kitti360:
+        import shutil
+
+        from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+
+        if fresh and out.exists():
+            shutil.rmtree(out)
+        run_kitti360_demo(out, cfg, progress=not quiet)
+        typer.echo(f"wrote {out / 'report-kitti360.md'}")
+        return
     run_demo(out, cfg, fresh=fresh, progress=not quiet)
     typer.echo(f"wrote {out / 'report.md'}")
 

@@ -33,6 +33,9 @@ def eval_cmd(
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
     index: str = typer.Option("chunked", "--index", help="top-K search: chunked (NumPy) | faiss (exact FAISS flat "
                               "index, needs faiss-cpu; same rankings)"),
+    length: List[str] = typer.Option(["full"], "--length", help="sequence length(s), one row each: full | third "
+                                     "(the first third of the frames in recording order); the paper's Table III "
+                                     "protocol is --length full third"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Evaluate checkpoints: database = every cloud (multi-view), queries = every image."""
@@ -48,13 +51,13 @@ def eval_cmd(
         typer.echo(f"note: re-projecting the raw scans of {root} ($KITTI_ROOT); they must be the inputs of "
                    f"{store}", err=True)
     cfg = EvalConfig(view_stride=view_stride, random_yaw=random_yaw, seed=seed, batch=batch, threshold=threshold,
-                     device=device, index=index)
+                     device=device, index=index, lengths=tuple(v for part in length for v in part.split(",") if v))
     evaluate(store, seq, specs, out, cfg, root=root, progress=not quiet)
     typer.echo((out / "results.md").read_text())
     typer.echo(f"wrote {out / 'results.json'}, {out / 'results.md'} and the plots in {out}")
 
 
-_LIST_FLAGS = ("--checkpoint", "--seq", "--untrained")
+_LIST_FLAGS = ("--checkpoint", "--seq", "--untrained", "--length")
 
 
 def _expand_checkpoint_lists(argv: list[str]) -> list[str]:

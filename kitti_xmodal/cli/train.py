@@ -24,7 +24,8 @@ app = typer.Typer(add_completion=False, help=__doc__)
 @command("train", kept="the checkpoints written so far are kept in {out}; the same command with --resume "
                        "continues from the last one")
 def train_cmd(
-    store: Path = typer.Option(..., "--store", help="label store written by xmodal-prep"),
+    store: List[Path] = typer.Option(..., "--store", help="label store(s) written by xmodal-prep, e.g. --store "
+                                     "kitti.zarr kitti360.zarr (items of every store, in the order given)"),
     preset: str = typer.Option("tiny", "--preset", help="model preset: tiny | paper"),
     out: Path = typer.Option(..., "--out", help="run directory (config.json, log.csv, last.pt)"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
@@ -32,7 +33,8 @@ def train_cmd(
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="train this many epochs"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="train this many steps (instead of --epochs)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
-    seq: List[str] = typer.Option([], "--seq", help="sequence(s) to train on (default: all in the store)"),
+    seq: List[str] = typer.Option([], "--seq", help="sequence(s) to train on, as the stores name them (00, "
+                                  "kitti360/0000; default: all); with several stores, each store's that it holds"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Train on a label store and write checkpoints, the resolved config and a CSV log to --out."""
@@ -43,13 +45,13 @@ def train_cmd(
 
     check_out_path(out)
     model_cfg, train_cfg = train_config.resolve_configs(preset, config, set_, epochs, steps)
-    ckpt = train(store, out, model_cfg, train_cfg, resume=resume, progress=not quiet, seqs=seq or None)
+    ckpt = train(list(store), out, model_cfg, train_cfg, resume=resume, progress=not quiet, seqs=seq or None)
 
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(f"wrote {ckpt}, {out / 'config.json'} and {out / 'log.csv'}")
 
 
-_LIST_FLAGS = ("--seq",)
+_LIST_FLAGS = ("--seq", "--store")
 
 
 def _expand_lists(argv: list[str]) -> list[str]:

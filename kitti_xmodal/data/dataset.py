@@ -209,8 +209,11 @@ class XModalDataset(Dataset):
         available = list(store_h.sequences)
         self.seqs = list(seqs) if seqs else available
         missing = [s for s in self.seqs if s not in available]
-        if missing:
-            raise StoreError(f"{self.path}: no sequence {missing} (the store holds {available})")
+        if missing:  # "kitti/00" or a bare "0000" that one group holds name a listed sequence
+            try:
+                self.seqs = [store_h.resolve(s) for s in self.seqs]
+            except StoreError:
+                raise StoreError(f"{self.path}: no sequence {missing} (the store holds {available})") from None
 
         self._index: list[_SeqIndex] = []
         items: list[tuple[int, int, int, int]] = []  # (seq, t1, first pos row, end pos row)

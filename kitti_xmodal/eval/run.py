@@ -268,14 +268,18 @@ def evaluate(
     loaded = _load_models(checkpoints, cfg.seed, run.dev)
     results = _new_results(cfg, run.dev, st)
     for s in seqs:
-        data = _read_sequence(st, s, loaded, cfg.view_stride)
-        by_model: dict[str, Any] = {}
-        for lm in loaded:
-            by_model[lm.label] = _evaluate_model(lm, data, run)
-            run.say(_line(lm.label, by_model[lm.label]))
-        results["sequences"][s] = by_model
-        results["chance"][s] = chance_recall(data.q_pos, data.db_pos, data.fid, data.fid, CURVE_N, cfg.threshold)
-        report.plot_recall_curves(results, out / f"recall-{s}.png", seq=s)
+        for length in cfg.lengths:
+            key = length_key(s, length)
+            data = _read_sequence(st, s, loaded, cfg.view_stride, length)
+            by_model: dict[str, Any] = {}
+            for lm in loaded:
+                by_model[lm.label] = _evaluate_model(lm, data, run)
+                run.say(_line(lm.label, by_model[lm.label]))
+            results["sequences"][key] = by_model
+            results["chance"][key] = chance_recall(data.q_pos, data.db_pos, data.fid, data.fid, CURVE_N, cfg.threshold)
+            results["lengths"][key] = {"sequence": s, "length": length, "frames": int(len(data.rows)),
+                                       "frame_ids": [int(data.fid[0]), int(data.fid[-1])]}
+            report.plot_recall_curves(results, out / f"recall-{file_part(key)}.png", seq=key)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
     (out / "results.md").write_text(report.markdown_table(results))
     return results
@@ -323,6 +327,7 @@ def _new_results(cfg: EvalConfig, dev: str, st) -> dict[str, Any]:
                      "store": str(st.path)},
         "sequences": {},
         "chance": {},
+        "lengths": {},
     }
 
 
@@ -360,20 +365,44 @@ class _Sequence:
     k: int  # results kept per query
 
 
-def _read_sequence(st, s: str, loaded: list[LoadedModel], view_stride: int) -> _Sequence:
+def length_key(seq: str, length: str) -> str:
+    """The results key of a sequence at a length: ``00`` (full), ``kitti360/0000@third``."""
+    return seq if length == "full" else f"{seq}@{length}"
+
+
+def file_part(key: str) -> str:
+    """A results key as part of a file name (store names hold a '/': ``kitti360/0000`` -> ``kitti360-0000``)."""
+    return key.replace("/", "-").replace("@", "-")
+
+
+def length_rows(n_frames: int, length: str) -> np.ndarray:
+    """Store rows a length keeps: every row (``full``), or the first third in recording order
+    (``third``: rows 0 .. ceil(N/3) - 1, the frames with the smallest frame numbers; database and
+    queries alike). A prefix, not a seeded sample: the shorter drive is a drive, with its own
+    revisits and its own stretch of road, and anyone can rebuild it from the frame ids."""
+    if length == "full":
+        return np.arange(n_frames)
+    if length == "third":
+        return np.arange((n_frames + 2) // 3)
+    raise ValueError(f"unknown length {length!r}")
+
+
+def _read_sequence(st, s: str, loaded: list[LoadedModel], view_stride: int, length: str = "full") -> _Sequence:
     ss = st[s]
     for lm in loaded:
         check_compatible(lm, ss, *_views_for(lm, ss, view_stride))
     ok = np.asarray(ss["frame_ok"][:], dtype=bool)
-    rows = np.flatnonzero(ok)
+    keep = np.zeros(len(ok), bool)
+    keep[length_rows(len(ok), length)] = True
+    rows = np.flatnonzero(ok & keep)
     if len(rows) < 2:
-        raise StoreError(f"{st.path}: sequence {s} has {len(rows)} usable frames; need at least 2")
+        raise StoreError(f"{st.path}: sequence {s} has {len(rows)} usable frames ({length} length); need at least 2")
     fid = np.asarray(ss["frame_id"][:])[rows]
     pose = np.asarray(ss["pose"][:])[rows]
     T_C2_L = np.linalg.inv(ss.T_L_C2)
     store_key = {"store": str(Path(st.path).resolve()), "seq": s, "fingerprint": ss.attrs.get("fingerprint"),
                  "config": ss.attrs.get("config"), "rows": hashlib.sha256(rows.tobytes()).hexdigest()}
-    return _Sequence(s, ss, rows, fid, pose[:, :3, 3], (pose @ T_C2_L)[:, :3, 3], int(ss["range"].shape[2]),
+    return _Sequence(length_key(s, length), ss, rows, fid, pose[:, :3, 3], (pose @ T_C2_L)[:, :3, 3], int(ss["range"].shape[2]),
                      _Rows(ss["image"], rows), _Rows(ss["range"], rows), store_key,
                      max(CURVE_N, one_percent_n(len(rows))))
 
@@ -407,7 +436,7 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
     }
     entry["descriptor_spread"] = _spread(q_desc, d_desc, cfg.seed)
     entry["hubness"] = hubness(idx, n)
-    np.savez(run.out / f"ranking-{s}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
+    np.savez(run.out / f"ranking-{file_part(s)}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
     if cfg.examples:
         entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, run.out)
     if cfg.random_yaw:
@@ -423,7 +452,7 @@ def _recall(idx: np.ndarray, data: _Sequence, ns: list[int], threshold: float) -
 def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: Path) -> str:
     n = len(data.rows)
     pick = np.random.default_rng(cfg.seed).choice(n, size=min(cfg.examples, n), replace=False)
-    name = f"examples-{data.name}-{label}.png"
+    name = f"examples-{file_part(data.name)}-{label}.png"
     report.plot_examples(data.images, data.ranges, np.sort(pick), idx, sc, data.q_pos, data.db_pos, cfg.threshold,
                          out / name, top=3, frame_ids=data.fid)
     return name

@@ -133,6 +133,24 @@ def worker_start_method() -> str | None:
     return None if layer == "workqueue" else "spawn"
 
 
+def _store_paths(store) -> Path | list[Path]:
+    """One store as a Path; several (a list or tuple of more than one) as a list of Paths."""
+    if isinstance(store, (list, tuple)):
+        paths = [Path(p) for p in store]
+        if not paths:
+            raise ValueError("no store given")
+        return paths if len(paths) > 1 else paths[0]
+    return Path(store)
+
+
+def stores_fingerprint(store, dataset) -> dict[str, Any]:
+    """`store_fingerprint` of one store, or of each of several (``paths`` and ``parts``, in order)."""
+    if not isinstance(store, list):
+        return store_fingerprint(store, dataset.seqs)
+    parts = [store_fingerprint(p, d.seqs) for p, d in zip(store, dataset.parts)]
+    return {"path": [p.pop("path") for p in parts], "sequences": list(dataset.seqs), "parts": parts}
+
+
 def store_fingerprint(store_path: Path, seqs: Sequence[str]) -> dict[str, Any]:
     """What identifies the training data: path, sequences, format version and a hash of the
     store's run signature (its settings and the fingerprints of its inputs)."""
@@ -286,9 +304,14 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- the loop
-def build_dataset(store: Path, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
+def build_dataset(store, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
     from ..data import XModalDataset
 
+    if isinstance(store, list):  # several stores (kitti_xmodal.data.multi)
+        from ..data.multi import MultiStoreDataset
+
+        return MultiStoreDataset(store, train_cfg, seqs, image_size=model_cfg.image_size,
+                                 range_size=model_cfg.range_size)
     return XModalDataset(store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size)
 
 
@@ -314,7 +337,7 @@ def train(
     Raises StoreError for an unusable store, CheckpointError for a bad resume, ValueError for
     an existing run directory without ``resume``.
     """
-    store, out_dir = Path(store), Path(out_dir)
+    store, out_dir = _store_paths(store), Path(out_dir)
     if isinstance(model_cfg, str):
         model_cfg = _model_api()[0].preset(model_cfg)
     world, rank, local = _dist_env()
@@ -408,7 +431,7 @@ def _resolved_config(store: Path, dataset, model_cfg, train_cfg: TrainConfig, bp
     return {
         "model": model_config_to_dict(model_cfg),
         "train": train_cfg.to_dict(),
-        "store": store_fingerprint(store, dataset.seqs),
+        "store": stores_fingerprint(store, dataset),
         "data": {"items": len(dataset), "batches_per_epoch": bpe, "total_steps": total,
                  "image_size": list(dataset.image_size), "range_size": list(dataset.range_size),
                  "model_view_width": dataset.model_view_width, "model_view_stride": dataset.model_view_stride,
