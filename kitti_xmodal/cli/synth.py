@@ -40,6 +40,11 @@ def synth(
         help="Drive a KITTI poses file (12 numbers a line, T_W_C0) instead of the default route; the town is built along it."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace sequence SEQ if ROOT already holds it, or write into a non-empty folder."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes rendering frames (2 on an idle 2-core machine). The files do not depend on it."),
+    layout: str = typer.Option("kitti", "--layout", help="kitti (odometry layout, KITTI-00's rig) or kitti360 "
+                               "(KITTI-360's layout and a KITTI-360-like rig: 1408x376 camera 0, its Velodyne "
+                               "mounting; --seq is then a drive number, e.g. 0000)"),
+    stop_frames: int = typer.Option(5, "--stop-frames", min=0, help="kitti360 layout: frames the car stands still "
+                                    "half-way, with scans and images but no poses (as in KITTI-360)"),
 ) -> None:
     from kitti_xmodal.synth import generate
 
@@ -48,10 +53,17 @@ def synth(
     check_out_path(out)
     t0 = time.perf_counter()
     root = generate(out, seq=seq, frames=frames, seed=seed, trajectory=trajectory, overwrite=overwrite, progress=True,
-                    workers=workers)
+                    workers=workers, layout=layout, stop_frames=stop_frames)
     dt = time.perf_counter() - t0
-    n = len(list((root / "sequences" / seq / "velodyne").glob("*.bin")))
-    console.print(f"wrote {n} frames of sequence {seq} to {root} in {dt:.1f} s ({n / dt:.2f} frames/s, scene building included)")
+    if layout == "kitti360":
+        from kitti_xmodal.readers.kitti360 import drive_name
+
+        scans = root / "data_3d_raw" / drive_name(seq) / "velodyne_points" / "data"
+    else:
+        scans = root / "sequences" / seq / "velodyne"
+    n = len(list(scans.glob("*.bin")))
+    console.print(f"wrote {n} frames of sequence {seq} ({layout} layout) to {root} in {dt:.1f} s "
+                  f"({n / dt:.2f} frames/s, scene building included)")
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -165,3 +165,57 @@ def link_sequence(root: str | Path, seq: str, poses_cam0: np.ndarray, scans: lis
     (root / "poses").mkdir(exist_ok=True)
     np.savetxt(root / "poses" / f"{seq}.txt", np.asarray(poses_cam0)[:, :3, :].reshape(len(poses_cam0), 12), fmt="%.9e")
     return seq_dir
+
+
+def write_kitti360_drive(root: str | Path, seq: str = "0000", n: int = 12, seed: int = 0,
+                         image_size: tuple[int, int] = (376, 1408), rays: tuple[int, int] = (64, 300),
+                         unposed: tuple[int, ...] = (), step: float = 1.5) -> Path:
+    """A small drive in the KITTI-360 layout (`kitti_xmodal.readers.kitti360`) with the
+    KITTI-360-like rig of `kitti_xmodal.synth.kitti360`, scans ray cast analytically as above.
+
+    ``n`` posed frames along `straight_route`; ``unposed`` lists frame numbers that get a scan and
+    an image (taken where the previous posed frame stood) but no pose, as where KITTI-360's car
+    stands. Returns the root.
+    """
+    from ..readers.kitti360 import drive_name, sequence_number
+    from ..synth.kitti360 import calibration_files, kitti360_rig
+    from ..synth.sensors import Rig
+
+    root = Path(root)
+    seq = sequence_number(seq)
+    drive = drive_name(seq)
+    base = kitti360_rig()
+    h, w = image_size
+    s = w / base.width
+    K = base.K * [[s], [h / base.height], [1.0]]
+    rig = Rig(K=K, width=w, height=h, T_C0_L=base.T_C0_L, T_C0_C=base.T_C0_C)
+    (root / "calibration").mkdir(parents=True, exist_ok=True)
+    for name, text in calibration_files(rig).items():
+        (root / "calibration" / name).write_text(text)
+    scan_dir = root / "data_3d_raw" / drive / "velodyne_points" / "data"
+    image_dir = root / "data_2d_raw" / drive / "image_00" / "data_rect"
+    poses_dir = root / "data_poses" / drive
+    for d in (scan_dir, image_dir, poses_dir):
+        d.mkdir(parents=True, exist_ok=True)
+    T_W_C = straight_route(n, step=step)
+    T_W_L = T_W_C @ rig.T_C0_L
+    up = T_W_C[0, :3, :3] @ np.array([0.0, -1.0, 0.0])
+    ground = float(T_W_C[0, :3, 3] @ up) - 1.65
+    e1 = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    world = make_world(np.stack([T_W_L[:, :3, 3] @ e1, T_W_L[:, :3, 3] @ e2], -1), seed)
+    rng = np.random.default_rng(seed + 1)
+    lines, fid, k = [], 0, 0
+    unposed = set(int(u) for u in unposed)
+    while k < n:
+        i = k if fid not in unposed else k - 1
+        scan = raycast(T_W_L[max(i, 0)], world, up, ground, rays, rng)
+        scan.tofile(scan_dir / f"{fid:010d}.bin")
+        cv2.imwrite(str(image_dir / f"{fid:010d}.png"), pattern_image(h, w, fid))
+        if fid not in unposed:
+            lines.append(f"{fid} " + " ".join(f"{v:.12e}" for v in T_W_C[k].reshape(-1)) + "\n")
+            k += 1
+        fid += 1
+    (poses_dir / "cam0_to_world.txt").write_text("".join(lines))
+    return root

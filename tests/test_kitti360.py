@@ -1,0 +1,501 @@
+"""KITTI-360: the reader and its conventions, `xmodal-prep kitti360`, the KITTI-360-layout synthetic
+drive, stores holding both layouts, training from several stores and the Table III lengths."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zarr
+from typer.testing import CliRunner
+
+from kitti_xmodal.config import PrepConfig
+from kitti_xmodal.errors import InputError, StoreError
+from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep.testing import write_kitti360_drive, write_sequence
+from kitti_xmodal.readers import Kitti360Sequence, load_kitti360_calib
+from kitti_xmodal.readers.calib import invert_se3
+from kitti_xmodal.store import open_store, schema
+
+DRIVE = "2013_05_28_drive_0000_sync"
+UNPOSED = (5, 6)  # frames where the car stands: scans and images, no pose
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    """30 posed frames 1.5 m apart (45 m: far negatives exist) and two unposed ones after frame 4."""
+    return write_kitti360_drive(tmp_path_factory.mktemp("k360") / "root", n=30, unposed=UNPOSED, seed=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tiny_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("k360store") / "k360.zarr"
+    prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def kitti_store(tmp_path_factory) -> Path:
+    """A KITTI-layout store of the same kind (analytic scans), for the several-stores cases."""
+    root = tmp_path_factory.mktemp("kroot")
+    write_sequence(root, "00", n=30, seed=4, image_size=(376, 1241))
+    out = tmp_path_factory.mktemp("kstore") / "kitti.zarr"
+    prepare(root, ["00"], out, progress=False)
+    return out
+
+
+def _copy(root: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "copy"
+    shutil.copytree(root, dst)
+    return dst
+
+
+# ------------------------------------------------------------------------------ conventions
+def _write_calib(d: Path, P: np.ndarray, R_rect: np.ndarray, T_L_C0: np.ndarray, size=(1408, 376)) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    row = lambda a: " ".join(f"{v:.15e}" for v in np.asarray(a).reshape(-1))  # noqa: E731
+    (d / "perspective.txt").write_text(
+        f"calib_time: 09-Jan-2014 00:00:00\nS_rect_00: {size[0]} {size[1]}\nR_rect_00: {row(R_rect)}\n"
+        f"P_rect_00: {row(P)}\nS_rect_01: {size[0]} {size[1]}\nR_rect_01: {row(R_rect)}\nP_rect_01: {row(P)}\n")
+    (d / "calib_cam_to_velo.txt").write_text(row(T_L_C0[:3]) + "\n")
+
+
+def test_conventions_closed_form(tmp_path):
+    """A point at a known place in rectified camera 0 lands on its pixel through the Velodyne, and the
+    stored pose maps it to where cam0_to_world puts it (data_spec.md §3.1)."""
+    fx, cx, cy = 500.0, 700.0, 180.0
+    P = np.array([[fx, 0, cx, 0], [0, fx, cy, 0], [0, 0, 1, 0.0]])
+    R_rect = _rot(2, 2.0) @ _rot(0, -1.0)
+    T_L_C0 = np.eye(4)  # unrectified camera 0 -> Velodyne
+    T_L_C0[:3, :3] = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]) @ _rot(1, 3.0)
+    T_L_C0[:3, 3] = [0.8, 0.3, -0.18]
+    _write_calib(tmp_path / "calibration", P, R_rect, T_L_C0)
+    calib, size, raw = load_kitti360_calib(tmp_path / "calibration")
+    assert size == (376, 1408)
+    p_rect = np.array([1.0, -0.5, 10.0])  # 10 m ahead, 1 m right, 0.5 m up, in rectified camera 0
+    # Rectified = R_rect · unrectified; the Velodyne sees the unrectified camera through T_L_C0.
+    p_L = T_L_C0[:3, :3] @ (R_rect.T @ p_rect) + T_L_C0[:3, 3]
+    q = calib.T_C2_L[:3, :3] @ p_L + calib.T_C2_L[:3, 3]
+    np.testing.assert_allclose(q, p_rect, atol=1e-12)
+    uv = calib.K @ q
+    np.testing.assert_allclose(uv[:2] / uv[2], [fx * 0.1 + cx, fx * -0.05 + cy], atol=1e-9)  # (750, 155)
+    np.testing.assert_allclose(calib.T_C0_C2, np.eye(4), atol=1e-15)  # the image camera is camera 0 itself
+    # A world point through cam0_to_world (rectified camera 0 -> world) and back through the stored pose.
+    T = np.eye(4)
+    T[:3, :3] = _rot(1, 30.0)
+    T[:3, 3] = [5.0, 0.2, -3.0]
+    drive = tmp_path / "data_poses" / DRIVE
+    drive.mkdir(parents=True)
+    (drive / "cam0_to_world.txt").write_text("7 " + " ".join(f"{v:.15e}" for v in T.reshape(-1)) + "\n")
+    for sub in (f"data_3d_raw/{DRIVE}/velodyne_points/data", f"data_2d_raw/{DRIVE}/image_00/data_rect"):
+        (tmp_path / sub).mkdir(parents=True)
+    r = Kitti360Sequence(tmp_path, "0", require_files=False)
+    assert r.frame_ids.tolist() == [7] and r.name == "0000"
+    p_W = T[:3, :3] @ p_rect + T[:3, 3]
+    back = invert_se3(r.poses[0])
+    np.testing.assert_allclose(back[:3, :3] @ p_W + back[:3, 3], p_rect, atol=1e-12)
+
+
+def test_conventions_match_kitti360scripts(tmp_path):
+    """The devkit's own loaders give the same projection: P_rect_00 · R_rect_00 · calib_cam_to_velo⁻¹."""
+    pytest.importorskip("kitti360scripts", reason="kitti360scripts does not install here (pip install kitti360scripts)")
+    from kitti360scripts.devkits.commons.loadCalibration import loadCalibrationRigid, loadPerspectiveIntrinsic
+
+    P = np.array([[552.55, 0, 682.05, 0], [0, 552.55, 238.77, 0], [0, 0, 1, 0.0]])
+    R_rect = _rot(2, 0.4) @ _rot(0, -0.2)
+    T_L_C0 = np.eye(4)
+    T_L_C0[:3, :3] = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]) @ _rot(0, 5.0)
+    T_L_C0[:3, 3] = [0.8, 0.3, -0.18]
+    _write_calib(tmp_path, P, R_rect, T_L_C0)
+    calib, _, _ = load_kitti360_calib(tmp_path)
+    intr = loadPerspectiveIntrinsic(str(tmp_path / "perspective.txt"))
+    velo_to_rect = np.eye(4)
+    velo_to_rect[:3, :3] = intr["R_rect_00"]
+    velo_to_rect = velo_to_rect @ np.linalg.inv(loadCalibrationRigid(str(tmp_path / "calib_cam_to_velo.txt")))
+    np.testing.assert_allclose(calib.T_C2_L, velo_to_rect, atol=1e-12)
+    np.testing.assert_allclose(calib.P2, intr["P_rect_00"][:3], atol=1e-12)
+
+
+# --------------------------------------------------------------------------------- reader
+def test_only_posed_frames_are_used(tiny_root):
+    r = Kitti360Sequence(tiny_root, "0000")
+    ids = r.frame_ids.tolist()
+    assert len(ids) == 30 and ids[:6] == [0, 1, 2, 3, 4, 7] and ids[-1] == 31
+    assert r.unposed_frames == 2 and r.image_size == (376, 1408)
+    assert (tiny_root / f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000005.bin").is_file()
+    scan, img = r.load_scan(5), r.load_image(5)
+    assert scan.shape[1] == 4 and img.shape == (376, 1408, 3)
+
+
+@pytest.mark.parametrize("remove, message", [
+    ("calibration/perspective.txt", "calibration file is missing"),
+    ("calibration/calib_cam_to_velo.txt", "calibration file is missing"),
+    (f"data_poses/{DRIVE}/cam0_to_world.txt", "poses file is missing"),
+    (f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000008.bin", "scan file is missing for frame 8"),
+    (f"data_2d_raw/{DRIVE}/image_00/data_rect/0000000009.png", "image file is missing for frame 9"),
+])
+def test_bad_input_names_the_file(tiny_root, tmp_path, remove, message):
+    root = _copy(tiny_root, tmp_path)
+    (root / remove).unlink()
+    with pytest.raises(InputError, match=message) as e:
+        Kitti360Sequence(root, "0000")
+    assert Path(e.value.path) == root / remove
+
+
+def test_calibration_without_s_rect_and_malformed_poses(tiny_root, tmp_path):
+    root = _copy(tiny_root, tmp_path)
+    persp = root / "calibration" / "perspective.txt"
+    persp.write_text("\n".join(line for line in persp.read_text().splitlines() if not line.startswith("S_rect_00")))
+    with pytest.raises(InputError, match="no S_rect_00"):
+        Kitti360Sequence(root, "0000")
+    root2 = _copy(tiny_root, tmp_path / "b")
+    poses = root2 / "data_poses" / DRIVE / "cam0_to_world.txt"
+    lines = poses.read_text().splitlines()
+    poses.write_text("\n".join([lines[1], lines[0], *lines[2:]]) + "\n")
+    with pytest.raises(InputError, match="frame numbers must increase"):
+        Kitti360Sequence(root2, "0000")
+
+
+def test_image_of_another_size_is_refused_naming_it(tiny_root, tmp_path):
+    root = _copy(tiny_root, tmp_path)
+    bad = root / f"data_2d_raw/{DRIVE}/image_00/data_rect/0000000010.png"
+    cv2.imwrite(str(bad), np.zeros((370, 1408, 3), np.uint8))
+    with pytest.raises(InputError, match="S_rect_00") as e:
+        prepare(root, ["0000"], tmp_path / "s.zarr", layout="kitti360", progress=False)
+    assert Path(e.value.path) == bad and "1408x370" in str(e.value)
+
+
+def test_skip_bad_records_a_posed_frame_without_scan(tiny_root, tmp_path):
+    root = _copy(tiny_root, tmp_path)
+    (root / f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000008.bin").unlink()
+    with pytest.raises(InputError, match="scan file is missing for frame 8"):
+        prepare(root, ["0000"], tmp_path / "a.zarr", layout="kitti360", progress=False)
+    out = prepare(root, ["0000"], tmp_path / "b.zarr", layout="kitti360", progress=False, skip_bad=True)
+    q = open_store(out)["kitti360/0000"]
+    row = int(np.flatnonzero(q["frame_id"][:] == 8)[0])
+    assert not q["frame_ok"][row] and q["frame_ok"][:].sum() == 29
+    (skipped,) = q.attrs["skipped_frames"]
+    assert skipped["frame_id"] == 8 and "0000000008.bin" in skipped["reason"]
+    assert not np.isin(q["pairs"][:], row).any()
+
+
+# ---------------------------------------------------------------------------------- store
+def test_store_groups_and_attributes(tiny_store):
+    st = open_store(tiny_store)
+    assert st.sequences == ["kitti360/0000"]
+    q = st["0000"]  # a bare name that one group holds
+    assert q.name == "kitti360/0000" and q.dataset == "kitti360"
+    assert (tiny_store / "kitti360" / "0000" / "zarr.json").is_file() and not (tiny_store / "kitti").exists()
+    fid = q["frame_id"][:]
+    assert fid[:6].tolist() == [0, 1, 2, 3, 4, 7] and fid[-1] == 31  # KITTI-360's own frame numbers
+    a = q.attrs
+    assert a["raw_image_size"] == [376, 1408] and a["crop_box_raw_px"] == [0, 94, 1408, 376]  # 1408/5 = 281.6 -> 282
+    assert a["layout"] == "kitti360" and a["drive"] == DRIVE and a["unposed_frames"] == 2
+    calib, _, _ = load_kitti360_calib(Path(a["poses_file"]).parents[2] / "calibration")
+    np.testing.assert_allclose(q.T_L_C2, calib.T_L_C2, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a["T_C0_C2"]), np.eye(4), atol=1e-15)
+    assert st.attrs["signature"]["sequences"] == ["kitti360/0000"]
+    ok = q["frame_ok"][:]
+    assert ok.all() and q.n_pairs > 30 and q.n_corr_pairs > 0
+    # A frame paired with itself sees its own points (S of its best view near 1, as on KITTI).
+    self_rows = np.flatnonzero(q["pairs"][:, 0] == q["pairs"][:, 1])
+    assert q["view_similarity"][self_rows].max(axis=1).min() > 0.5
+
+
+def test_cli_prep_info_check_resume_repair(tiny_root, tmp_path, monkeypatch):
+    from kitti_xmodal.cli import info as info_cli
+    from kitti_xmodal.cli import prep as prep_cli
+
+    monkeypatch.setenv("KITTI360_ROOT", str(tiny_root))  # --root defaults to it
+    out = tmp_path / "s.zarr"
+    runner = CliRunner()
+    args = ["kitti360", "--seq", "0000", "--out", str(out), "--quiet"]
+    r = runner.invoke(prep_cli.app, args)
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(prep_cli.app, args)
+    assert r.exit_code == 0 and "nothing to do" in r.output
+    r = runner.invoke(info_cli.app, [str(out)])
+    assert r.exit_code == 0 and "kitti360/0000" in r.output
+    r = runner.invoke(info_cli.app, ["--check", str(out)])
+    assert r.exit_code == 0, r.output
+    clean = np.asarray(zarr.open_group(out, mode="r")["kitti360/0000"]["range"][:])
+    chunk = out / "kitti360" / "0000" / "range" / "c" / "0" / "0" / "0"
+    assert chunk.is_file()
+    chunk.unlink()
+    r = runner.invoke(info_cli.app, ["--check", str(out)])
+    assert r.exit_code == 1 and "sequence kitti360/0000: range chunk 0" in r.output and "missing" in r.output
+    r = runner.invoke(prep_cli.app, [*args, "--repair"])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(info_cli.app, ["--check", str(out)]).exit_code == 0
+    np.testing.assert_array_equal(zarr.open_group(out, mode="r")["kitti360/0000"]["range"][:], clean)
+
+
+def test_cli_bad_input_is_one_line_exit_2(tiny_root, tmp_path):
+    from kitti_xmodal.cli import prep as prep_cli
+
+    root = _copy(tiny_root, tmp_path)
+    (root / "calibration" / "calib_cam_to_velo.txt").unlink()
+    code = None
+    try:
+        prep_cli.main(["kitti360", "--root", str(root), "--seq", "0000", "--out", str(tmp_path / "s.zarr"), "--quiet"])
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_workers_give_the_inline_store(tiny_root, tiny_store, tmp_path):
+    out = prepare(tiny_root, ["0000"], tmp_path / "w.zarr", layout="kitti360", workers=2, progress=False)
+    a, b = open_store(tiny_store)["kitti360/0000"], open_store(out)["kitti360/0000"]
+    for name in ("range", "image", "visible_columns", "view_similarity", "corr_image_uv", "corr_range_rc", "pose"):
+        np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
+
+
+def test_one_store_holds_both_layouts(tiny_root, tmp_path):
+    kroot = tmp_path / "kitti"
+    write_sequence(kroot, "0000", n=12, seed=4, image_size=(376, 1241))
+    out = prepare(None, [], tmp_path / "both.zarr", progress=False,
+                  sources=[("kitti", kroot, ["0000"]), ("kitti360", tiny_root, ["0000"])])
+    st = open_store(out)
+    assert st.sequences == ["0000", "kitti360/0000"]
+    assert st["0000"].dataset == "kitti" and st["kitti/0000"].name == "0000"
+    assert st["kitti360/0000"].attrs["raw_image_size"] == [376, 1408]
+    assert st["0000"].attrs["raw_image_size"] == [376, 1241]
+    with pytest.raises(StoreError, match="no sequence"):
+        st["kitti360/0001"]
+    from kitti_xmodal.store.check import check_store
+
+    assert check_store(out) == []
+
+
+# ----------------------------------------------------------------------- synthetic drive
+@pytest.fixture(scope="module")
+def synth_pair(tmp_path_factory):
+    """One town written in both layouts through the same sensors (KITTI-00's rig), with a stop in the
+    KITTI-360 one, and both prepared."""
+    from kitti_xmodal.synth import generate
+    from kitti_xmodal.synth.sensors import kitti_sensor_rig
+
+    base = tmp_path_factory.mktemp("synthpair")
+    generate(base / "kitti", seq="0000", frames=6, seed=5, progress=False)
+    generate(base / "k360", seq="0000", frames=6, seed=5, progress=False, layout="kitti360",
+             rig=kitti_sensor_rig(), r_rect=np.eye(3), stop_frames=2, stop_at=2)
+    cfg = PrepConfig()
+    a = prepare(base / "kitti", ["0000"], base / "a.zarr", config=cfg, progress=False)
+    b = prepare(base / "k360", ["0000"], base / "b.zarr", config=cfg, progress=False, layout="kitti360")
+    return base, a, b
+
+
+def test_same_town_in_both_layouts_gives_the_same_labels(synth_pair):
+    base, a, b = synth_pair
+    ka, kb = open_store(a)["0000"], open_store(b)["kitti360/0000"]
+    assert ka["frame_id"][:].tolist() == [0, 1, 2, 3, 4, 5]
+    assert kb["frame_id"][:].tolist() == [0, 1, 2, 5, 6, 7]  # two unposed frames after route frame 2
+    for i, fid in enumerate(kb["frame_id"][:].tolist()):  # the posed frames' files are byte-identical
+        assert (base / "kitti/sequences/0000/velodyne" / f"{i:06d}.bin").read_bytes() == \
+            (base / f"k360/data_3d_raw/{DRIVE}/velodyne_points/data/{fid:010d}.bin").read_bytes()
+    np.testing.assert_allclose(kb["pose"][:], ka["pose"][:], atol=1e-9)
+    np.testing.assert_allclose(kb.T_L_C2, ka.T_L_C2, atol=1e-9)
+    for name in ("range", "image", "camera_points", "pairs", "pair_distance", "visible_columns", "view_similarity",
+                 "corr_pair", "corr_count"):
+        np.testing.assert_array_equal(kb[name][:], ka[name][:], err_msg=name)
+    assert ka.attrs["crop_box_raw_px"] == kb.attrs["crop_box_raw_px"]
+
+
+def test_kitti360_rig_drive_and_kitti360scripts_reads_it(tmp_path):
+    from kitti_xmodal.synth import generate
+
+    root = generate(tmp_path / "r", seq="0002", frames=3, seed=1, progress=False, layout="kitti360", stop_frames=1,
+                    stop_at=0)
+    r = Kitti360Sequence(root, "0002")
+    assert r.frame_ids.tolist() == [0, 2, 3] and r.unposed_frames == 1 and r.image_size == (376, 1408)
+    assert r.load_image(0).shape == (376, 1408, 3)
+    pytest.importorskip("kitti360scripts", reason="kitti360scripts does not install here (pip install kitti360scripts)")
+    from kitti360scripts.devkits.commons.loadCalibration import loadCalibrationRigid
+    from kitti360scripts.helpers.project import CameraPerspective
+
+    cam = CameraPerspective(str(root), "2013_05_28_drive_0002_sync", 0)
+    assert (cam.width, cam.height) == (1408, 376)
+    for k, fid in enumerate(r.frame_ids.tolist()):
+        # The devkit composes poses.txt (IMU) with calib_cam_to_pose and R_rect_00⁻¹: the same camera pose.
+        np.testing.assert_allclose(cam.cam2world[fid], r.poses[k], atol=1e-9)
+    velo_to_rect = np.eye(4)
+    velo_to_rect[:3, :3] = cam.R_rect[:3, :3]
+    velo_to_rect = velo_to_rect @ np.linalg.inv(loadCalibrationRigid(str(root / "calibration/calib_cam_to_velo.txt")))
+    np.testing.assert_allclose(velo_to_rect, r.calib.T_C2_L, atol=1e-9)
+    # A LiDAR return projects into the image where the devkit projects it, and inside it.
+    pts = r.load_scan(0)[:, :3].astype(np.float64)
+    p = (r.calib.T_C2_L[:3, :3] @ pts.T).T + r.calib.T_C2_L[:3, 3]
+    front = p[:, 2] > 1
+    uv = (r.calib.K @ p[front].T).T
+    uv = uv[:, :2] / uv[:, 2:]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 1408) & (uv[:, 1] >= 0) & (uv[:, 1] < 376)
+    assert inside.sum() > 1000
+
+
+def test_synth_cli_layout_kitti360(tmp_path):
+    from kitti_xmodal.cli import synth as synth_cli
+
+    r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
+                                           "--frames", "2", "--stop-frames", "1"])
+    assert r.exit_code == 0, r.output
+    assert Kitti360Sequence(tmp_path / "r", "0003").frame_ids.tolist() == [0, 2]
+    r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
+                                           "--frames", "2"])
+    assert r.exit_code == 2 and "already holds drive 0003" in r.output
+
+
+# ------------------------------------------------------------------ training and Table III
+def _main(module, argv):
+    """Run a command's ``main`` (list flags expanded as on the command line); its exit code."""
+    try:
+        module.main(argv)
+    except SystemExit as e:
+        return e.code
+    return None
+
+
+def _cfgs(**kw):
+    from kitti_xmodal.model import ModelConfig
+    from kitti_xmodal.train.config import TrainConfig
+
+    args = dict(steps=2, batch_size=2, n_s=48, limit=4, seed=1, log_every=1)
+    args.update(kw)
+    return ModelConfig.preset("tiny"), TrainConfig(**args)
+
+
+def test_dataset_over_several_stores(kitti_store, tiny_store):
+    from kitti_xmodal.data import XModalDataset
+    from kitti_xmodal.data.multi import MultiStoreDataset
+    from kitti_xmodal.train.config import TrainConfig
+
+    cfg = TrainConfig(n_s=48, seed=1)
+    a, b = XModalDataset(kitti_store, cfg), XModalDataset(tiny_store, cfg)
+    m = MultiStoreDataset([kitti_store, tiny_store], cfg)
+    assert len(m) == len(a) + len(b) and m.seqs == ["0:00", "1:kitti360/0000"]
+    for i, (ds, j) in enumerate(((a, 0), (b, 0), (b, len(b) - 1))):
+        k = 0 if ds is a else len(a) + j
+        x, y = m[k], ds[j]
+        assert x["seq"] == y["seq"]
+        for key in ("image", "range_pos", "view_sim"):
+            assert np.array_equal(np.asarray(x[key]), np.asarray(y[key])), key
+    only = MultiStoreDataset([kitti_store, tiny_store], cfg, seqs=["00", "kitti360/0000"])
+    assert len(only) == len(m)
+    with pytest.raises(StoreError, match="no store holds"):
+        MultiStoreDataset([kitti_store, tiny_store], cfg, seqs=["07"])
+    with pytest.raises(StoreError, match="holds none"):
+        MultiStoreDataset([kitti_store, tiny_store], cfg, seqs=["00"])
+
+
+def test_train_on_kitti_evaluate_on_kitti360_full_and_third(kitti_store, tiny_store, tmp_path):
+    """The Table III protocol: a model trained on KITTI-layout data, evaluated on a KITTI-360 store at
+    full length and on the first third, both rows in one results file."""
+    import json
+
+    from kitti_xmodal.cli import eval as eval_cli
+    from kitti_xmodal.cli import train as train_cli
+
+    assert _main(train_cli, ["--store", str(kitti_store), "--out", str(tmp_path / "run"), "--steps", "2",
+                             "--set", "train.batch_size=2", "train.n_s=48", "train.limit=4", "--quiet"]) in (None, 0)
+    out = tmp_path / "eval"
+    assert _main(eval_cli, ["--store", str(tiny_store), "--seq", "kitti360/0000", "--checkpoint",
+                            str(tmp_path / "run" / "last.pt"), "--out", str(out), "--length", "full", "third",
+                            "--quiet", "--batch", "8"]) in (None, 0)
+    res = json.loads((out / "results.json").read_text())
+    assert list(res["sequences"]) == ["kitti360/0000", "kitti360/0000@third"]
+    full, third = res["lengths"]["kitti360/0000"], res["lengths"]["kitti360/0000@third"]
+    assert full["frames"] == 30 and third["frames"] == 10  # rows 0..9: ceil(30 / 3)
+    assert third["frame_ids"] == [0, 11]  # frames 0-4 and 7-11 (5, 6 have no pose)
+    (entry,) = res["sequences"]["kitti360/0000@third"].values()
+    assert entry["database"] == 10
+    # The third's recall is the recall of its own ranking, recomputed here from the saved ranking.
+    rk = np.load(next(out.glob("ranking-kitti360-0000-third-*.npz")))
+    st = open_store(tiny_store)["kitti360/0000"]
+    pose = st["pose"][:][rk["rows"]]
+    q = pose[:, :3, 3]
+    db = (pose @ np.linalg.inv(st.T_L_C2))[:, :3, 3]
+    hit1 = np.linalg.norm(db[rk["index"][:, 0]] - q, axis=1) <= res["config"]["threshold"]
+    assert entry["standard"]["R@1"] == pytest.approx(hit1.mean())
+    assert (out / "recall-kitti360-0000-third.png").is_file()
+    md = (out / "results.md").read_text()
+    assert "kitti360/0000@third" in md and "| kitti360/0000 |" in md
+
+
+def test_train_cli_several_stores_and_one_store_with_both_groups(kitti_store, tiny_store, tmp_path):
+    import json
+
+    from kitti_xmodal.cli import train as train_cli
+
+    sets = ["--set", "train.batch_size=2", "train.n_s=48", "train.limit=4", "--quiet"]
+    assert _main(train_cli, ["--store", str(kitti_store), str(tiny_store), "--out", str(tmp_path / "a"),
+                             "--steps", "2", *sets]) in (None, 0)
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert cfg["store"]["sequences"] == ["0:00", "1:kitti360/0000"] and len(cfg["store"]["parts"]) == 2
+    from kitti_xmodal.train.loop import train
+
+    mc, tc = _cfgs()
+    both = tmp_path / "both.zarr"
+    root = Path(open_store(tiny_store)["kitti360/0000"].attrs["poses_file"]).parents[2]
+    kroot = tmp_path / "kitti"
+    write_sequence(kroot, "00", n=30, seed=4, image_size=(376, 1241))
+    prepare(None, [], both, progress=False, sources=[("kitti", kroot, ["00"]), ("kitti360", root, ["0000"])])
+    ck = train(both, tmp_path / "b", mc, tc, progress=False, seqs=["00", "kitti360/0000"])
+    assert ck.is_file()
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["store"]["sequences"] == ["00", "kitti360/0000"]
+
+
+def test_eval_lengths_setting_is_checked():
+    from kitti_xmodal.eval.config import EvalConfig
+    from kitti_xmodal.eval.run import length_rows
+
+    assert EvalConfig(lengths=["full", "third"]).lengths == ("full", "third")
+    with pytest.raises(ValueError, match="lengths"):
+        EvalConfig(lengths=("half",))
+    assert length_rows(30, "third").tolist() == list(range(10))
+    assert length_rows(31, "third").tolist() == list(range(11))  # ceil(31 / 3)
+    assert length_rows(4, "full").tolist() == [0, 1, 2, 3]
+
+
+def test_kitti360_demo_smoke(tmp_path, monkeypatch):
+    """The demo's stages and report, with the towns swapped for analytic ones (seconds, not minutes)."""
+    import dataclasses
+
+    import kitti_xmodal.synth as synth
+    from kitti_xmodal.demo import DemoConfig
+    from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+
+    def fake_generate(out, seq, frames, seed, layout="kitti", **kw):
+        if layout == "kitti360":
+            return write_kitti360_drive(out, seq, n=frames, seed=seed, unposed=(3,))
+        write_sequence(out, seq, n=frames, seed=seed, image_size=(376, 1241))
+        return out
+
+    monkeypatch.setattr(synth, "generate", fake_generate)
+    cfg = dataclasses.replace(DemoConfig.quick(), train_towns=1, train_frames=30, test_frames=30, steps=2, workers=1)
+    res = run_kitti360_demo(tmp_path / "demo", cfg, progress=False)
+    assert set(res["sequences"]) == {"kitti360/0000", "kitti360/0000@third"}
+    text = (tmp_path / "demo" / "report-kitti360.md").read_text()
+    assert "Table III" in text and "kitti360/0000@third" in text and "trained-tiny" in text
+    assert (tmp_path / "demo" / ".stages" / "eval_kitti360.json").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1", reason="set XMODAL_DEMO_SMOKE=1 to run the "
+                    "real quick KITTI-360 demo (a few minutes)")
+def test_kitti360_demo_quick_for_real(tmp_path):
+    from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+
+    res = run_kitti360_demo(tmp_path / "demo", quick=True, progress=False)
+    assert set(res["sequences"]) == {"kitti360/0000", "kitti360/0000@third"}
