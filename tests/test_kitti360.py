@@ -351,7 +351,8 @@ def test_synth_cli_layout_kitti360(tmp_path):
     r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
                                            "--frames", "2", "--stop-frames", "1"])
     assert r.exit_code == 0, r.output
-    assert Kitti360Sequence(tmp_path / "r", "0003").frame_ids.tolist() == [0, 2]
+    r360 = Kitti360Sequence(tmp_path / "r", "0003")  # stops after route frame 2 // 2 = 1: frame 2 has no pose
+    assert r360.frame_ids.tolist() == [0, 1] and r360.unposed_frames == 1
     r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
                                            "--frames", "2"])
     assert r.exit_code == 2 and "already holds drive 0003" in r.output
