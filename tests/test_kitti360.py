@@ -18,7 +18,7 @@ from kitti_xmodal.prep import prepare
 from kitti_xmodal.prep.testing import write_kitti360_drive, write_sequence
 from kitti_xmodal.readers import Kitti360Sequence, load_kitti360_calib
 from kitti_xmodal.readers.calib import invert_se3
-from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store import open_store
 
 DRIVE = "2013_05_28_drive_0000_sync"
 UNPOSED = (5, 6)  # frames where the car stands: scans and images, no pose
@@ -228,6 +228,7 @@ def test_cli_prep_info_check_resume_repair(tiny_root, tmp_path, monkeypatch):
     assert r.exit_code == 0 and "nothing to do" in r.output
     r = runner.invoke(info_cli.app, [str(out)])
     assert r.exit_code == 0 and "kitti360/0000" in r.output
+    assert "2 scans/images without a pose" in r.output
     r = runner.invoke(info_cli.app, ["--check", str(out)])
     assert r.exit_code == 0, r.output
     clean = np.asarray(zarr.open_group(out, mode="r")["kitti360/0000"]["range"][:])
@@ -386,7 +387,7 @@ def test_dataset_over_several_stores(kitti_store, tiny_store):
     a, b = XModalDataset(kitti_store, cfg), XModalDataset(tiny_store, cfg)
     m = MultiStoreDataset([kitti_store, tiny_store], cfg)
     assert len(m) == len(a) + len(b) and m.seqs == ["0:00", "1:kitti360/0000"]
-    for i, (ds, j) in enumerate(((a, 0), (b, 0), (b, len(b) - 1))):
+    for ds, j in ((a, 0), (b, 0), (b, len(b) - 1)):
         k = 0 if ds is a else len(a) + j
         x, y = m[k], ds[j]
         assert x["seq"] == y["seq"]
@@ -500,3 +501,20 @@ def test_kitti360_demo_quick_for_real(tmp_path):
 
     res = run_kitti360_demo(tmp_path / "demo", quick=True, progress=False)
     assert set(res["sequences"]) == {"kitti360/0000", "kitti360/0000@third"}
+
+
+def test_random_yaw_reprojects_kitti360_scans_at_a_length(tiny_root, tiny_store, tmp_path):
+    """--random-yaw --root reads the raw scans of the store group's layout; with a zero yaw the
+    re-projected clouds equal the stored range images."""
+    from kitti_xmodal.eval.retrieve import RotatedScans
+
+    q = open_store(tiny_store)["kitti360/0000"]
+    fid = q["frame_id"][:]
+    rs = RotatedScans(tiny_root, "0000", fid, np.zeros(len(fid)), q.config.range, q.fov_rule, layout="kitti360")
+    np.testing.assert_array_equal(rs[3], q["range"][3])
+    from kitti_xmodal.eval import EvalConfig, evaluate
+
+    res = evaluate(tiny_store, "kitti360/0000", ["untrained:tiny"], tmp_path / "ev",
+                   EvalConfig(random_yaw=True, lengths=("third",), examples=0, batch=8), root=tiny_root, progress=False)
+    (entry,) = res["sequences"]["kitti360/0000@third"].values()
+    assert entry["database"] == 10 and "random_yaw" in entry

@@ -85,6 +85,7 @@ def _describe(path: Path, s) -> dict:
                        "raw_image_size": seq.attrs.get("raw_image_size"),
                        "crop_box_raw_px": seq.attrs.get("crop_box_raw_px"),
                        "bytes_on_disk": _du(path / schema.group_path(seq.name)),
+                       "unposed_frames": seq.attrs.get("unposed_frames"),
                        "skipped_frames": list(seq.attrs.get("skipped_frames", []))} for seq in s],
         "parameters": {"sequence": first.name, "config": first.attrs["config"], "K_net": first.K_net.tolist()},
         "arrays": {"sequence": first.name, "arrays": [
@@ -115,6 +116,10 @@ def _print_text(console, doc: dict) -> None:
         t.add_row(q["sequence"], str(q["frames"]), str(q["frames_skipped"]), str(q["pairs"]), str(q["corr_pairs"]),
                   f"{w}x{h}", str(q["crop_box_raw_px"]), _fmt(q["bytes_on_disk"]))
     console.print(t)
+    for q in doc["sequences"]:
+        if q.get("unposed_frames"):  # KITTI-360: frames without a pose (the car stood) are not used
+            console.print(f"sequence {q['sequence']}: {q['unposed_frames']} scans/images without a pose, not used",
+                          highlight=False)
     par = doc["parameters"]
     p = Table(title=f"parameters (sequence {par['sequence']}; every sequence records its own)")
     p.add_column("setting")

@@ -466,12 +466,18 @@ class RotatedScans:
     so the same returns stay inside (or outside) the field of view.
     """
 
-    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg, fov_rule: str = "sensor"):
+    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg, fov_rule: str = "sensor",
+                 layout: str = "kitti"):
         from ..errors import InputError
 
-        self.dir = Path(root) / "sequences" / str(seq) / "velodyne"
+        if layout == "kitti360":  # the store group says which layout the scans are in
+            from ..readers.kitti360 import drive_name
+
+            self.dir, self.name_format = Path(root) / "data_3d_raw" / drive_name(seq) / "velodyne_points" / "data", "{:010d}.bin"
+        else:
+            self.dir, self.name_format = Path(root) / "sequences" / str(seq) / "velodyne", "{:06d}.bin"
         if not self.dir.is_dir():
-            raise InputError(self.dir, "velodyne folder is missing (--root must be the KITTI-layout folder the "
+            raise InputError(self.dir, f"velodyne folder is missing (--root must be the {layout} folder the "
                                        "store was prepared from)")
         self.frame_ids = np.asarray(frame_ids)
         self.yaws = np.asarray(yaws, dtype=np.float64)
@@ -488,7 +494,7 @@ class RotatedScans:
         from ..geometry.spherical import range_projection
         from ..readers.kitti import read_scan_file
 
-        pts = read_scan_file(self.dir / f"{int(self.frame_ids[i]):06d}.bin", check_coverage=False)
+        pts = read_scan_file(self.dir / self.name_format.format(int(self.frame_ids[i])), check_coverage=False)
         c, s = np.cos(self.yaws[i]), np.sin(self.yaws[i])
         xyz = pts[:, :3].astype(np.float64) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
         c_ = self.cfg

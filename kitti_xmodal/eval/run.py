@@ -365,6 +365,12 @@ class _Sequence:
     k: int  # results kept per query
 
 
+def schema_split(name: str) -> tuple[str, str]:
+    from ..store.schema import split_name
+
+    return split_name(name)
+
+
 def length_key(seq: str, length: str) -> str:
     """The results key of a sequence at a length: ``00`` (full), ``kitti360/0000@third``."""
     return seq if length == "full" else f"{seq}@{length}"
@@ -467,8 +473,9 @@ def _random_yaw_entry(lm: LoadedModel, data: _Sequence, run: _EvalRun, base_key:
         shifts, yaw_src, method = random_yaw_shifts(n, width, cfg.seed), data.ranges, "column roll"
     else:
         shifts, method = None, "re-projection"
-        yaw_src = RotatedScans(root, s, data.fid, random_yaw_angles(n, cfg.seed), data.store.config.range,
-                               data.store.config.pair.fov_rule)
+        group, leaf = schema_split(data.store_key["seq"])  # the sequence, not its length key
+        yaw_src = RotatedScans(root, leaf, data.fid, random_yaw_angles(n, cfg.seed), data.store.config.range,
+                               data.store.config.pair.fov_rule, layout=group)
     y_desc, _, _ = _cached(run.cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": cfg.seed,
                                    "method": method, "root": None if root is None else str(root)},
                            lambda: encode_clouds(lm.model, yaw_src, vw, vs, cfg.batch, dev, shifts=shifts,

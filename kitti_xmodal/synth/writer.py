@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from ..errors import XmodalError
-from ..readers.calib import format_odometry_calib, invert_se3
+from ..readers.calib import format_odometry_calib
 from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
 from .scene import build_town, epoch_of
 from .sensors import (Appearance, LidarModel, Rig, cast_lidar, kitti_rig, kitti_sensor_rig, pixel_rays,
