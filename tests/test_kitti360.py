@@ -518,3 +518,26 @@ def test_random_yaw_reprojects_kitti360_scans_at_a_length(tiny_root, tiny_store,
                    EvalConfig(random_yaw=True, lengths=("third",), examples=0, batch=8), root=tiny_root, progress=False)
     (entry,) = res["sequences"]["kitti360/0000@third"].values()
     assert entry["database"] == 10 and "random_yaw" in entry
+
+
+def test_interrupted_run_resumes_to_the_clean_store(tiny_root, tiny_store, tmp_path, monkeypatch):
+    import kitti_xmodal.prep.pipeline as pipeline
+
+    real = pipeline.run_pair_task
+
+    def dies(task):
+        raise RuntimeError("killed in the pair phase")
+
+    monkeypatch.setattr(pipeline, "run_pair_task", dies)
+    out = tmp_path / "r.zarr"
+    with pytest.raises(RuntimeError, match="killed"):
+        prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False)
+    with pytest.raises(StoreError, match="incomplete"):
+        open_store(out)
+    monkeypatch.setattr(pipeline, "run_pair_task", real)
+    stats: dict = {}
+    prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False, stats=stats)
+    assert stats["state"] != "new"
+    a, b = open_store(tiny_store)["kitti360/0000"], open_store(out)["kitti360/0000"]
+    for name in ("range", "visible_columns", "corr_image_uv", "frame_id"):
+        np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
