@@ -314,7 +314,7 @@ def _render_frames(world: SynthWorld, jobs) -> int:
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = []
         for i, key, scan_path, image_path in jobs:
-            f = world.render(i, noise_key=key)
+            f = world.render(i) if key == i else world.render(i, noise_key=key)
             pending.append(pool.submit(f["points"].tofile, scan_path))
             pending.append(pool.submit(_write_png, Path(image_path), f["rgb"]))
             while len(pending) > 4:
