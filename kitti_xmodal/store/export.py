@@ -96,7 +96,7 @@ def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
         with h5py.File(tmp, "w") as f:
             _write_attrs(f, dict(store.attrs))
             for seq in store:
-                grp = f.create_group(f"{schema.SEQUENCES_GROUP}/{seq.name}")
+                grp = f.create_group(schema.group_path(seq.name))
                 _write_attrs(grp, dict(seq.attrs))
                 for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
                     a = seq.group[name]
@@ -196,12 +196,13 @@ def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, roo
     q = store[seq]
     mapping = overlapnet_mapping(q)
     out_dir = Path(out_dir)
-    final = out_dir / seq
+    folder = seq.replace("/", "_")  # a KITTI-360 sequence is named kitti360/0000
+    final = out_dir / folder
     if final.exists() and not overwrite:
         raise InputError(final, "exists; pass --overwrite to replace it")
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(out_dir, "exists and is not a directory")
-    tmp = out_dir / f".{seq}.partial"
+    tmp = out_dir / f".{folder}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         (tmp / "depth").mkdir(parents=True)
@@ -211,6 +212,10 @@ def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, roo
         velo = None
         if root is not None:
             from ..readers.kitti import read_scan_file
+
+            if "/" in seq:
+                raise InputError(Path(root), f"--root re-projects KITTI odometry scans; {seq} is another layout "
+                                             "(export it without --root)")
 
             velo = Path(root) / "sequences" / seq / "velodyne"
             if not velo.is_dir():
