@@ -35,9 +35,10 @@ TINY = PrepConfig(
 
 
 def make_tiny_store(path: Path, n: int = 40, cfg: PrepConfig = TINY, with_corr: bool = True, seed: int = 0,
-                    bad_frames: tuple[int, ...] = ()) -> dict:
+                    bad_frames: tuple[int, ...] = (), attrs: dict | None = None) -> dict:
     """Frames 1 m apart along x; pairs within 20 m; correspondences (random) within 3 m.
 
+    ``attrs``: further sequence attributes (a calibration: ``K_net``, ``T_L_C2``).
     Returns the ground truth the tests compare against.
     """
     from kitti_xmodal.store import writer
@@ -48,7 +49,7 @@ def make_tiny_store(path: Path, n: int = 40, cfg: PrepConfig = TINY, with_corr: 
     pose = np.tile(np.eye(4), (n, 1, 1))
     pose[:, 0, 3] = np.arange(n, dtype=float)
     root, _ = writer.open_for_writing(path, {"test": "tiny"}, overwrite=True)
-    g = writer.init_sequence(root, "00", {"config": cfg.to_dict()}, cfg, np.arange(n), pose)
+    g = writer.init_sequence(root, "00", {"config": cfg.to_dict(), **(attrs or {})}, cfg, np.arange(n), pose)
     rng_img = rng.uniform(1, 50, (n, H, W)).astype(np.float32)
     images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
     cam = rng.integers(50, 400, n).astype(np.int32)

@@ -1,4 +1,5 @@
 """The torch side of the store: training items, sampling, and label functions other methods reuse."""
+from .adapters import FrameDataset, PairDataset, camera_columns
 from .dataset import XModalDataset
 from .labels_from_store import (
     camera_positions,
@@ -16,6 +17,9 @@ from .sampling import EpochSampler
 
 __all__ = [
     "XModalDataset",
+    "FrameDataset",
+    "PairDataset",
+    "camera_columns",
     "EpochSampler",
     "camera_positions",
     "far_mask",

@@ -1,0 +1,250 @@
+"""FrameDataset and PairDataset (kitti_xmodal.data.adapters): the camera's columns, the sparse depth
+image, the items against the stored arrays, and data_spec.md's examples run as written."""
+from __future__ import annotations
+
+import math
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kitti_xmodal.data import FrameDataset, PairDataset, camera_columns
+from kitti_xmodal.data.adapters import OPTIONAL_PAIR_ARRAYS
+from kitti_xmodal.errors import StoreError
+from kitti_xmodal.geometry.camera_view import range_pixel_directions, sparse_depth_image
+from kitti_xmodal.store import open_store
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_dataset import make_tiny_store  # noqa: E402
+from test_train import SMALL  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+# KITTI 00's camera 2 (calib.txt: fx 718.856, cx 607.1928, 1241 px wide) in the 600-wide network
+# image (full width kept: s_x = 600/1241, cx' = (cx + ½)·s_x − ½), and the LiDAR -> camera axes
+# (x_L = z_C, y_L = −x_C, z_L = −y_C) with KITTI's offset of camera 2 from the LiDAR.
+_SX = 600 / 1241
+K_KITTI = np.array([[718.856 * _SX, 0.0, (607.1928 + 0.5) * _SX - 0.5], [0.0, 718.856 * 120 / 248, 60.0], [0, 0, 1]])
+T_L_C2_KITTI = np.array([[0.0, 0.0, 1.0, 0.27], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, -0.08], [0, 0, 0, 1]])
+
+
+def calib_attrs(K=K_KITTI, T=T_L_C2_KITTI) -> dict:
+    return {"K_net": np.asarray(K).tolist(), "T_L_C2": np.asarray(T).tolist()}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    path = tmp_path_factory.mktemp("adapters") / "s.zarr"
+    truth = make_tiny_store(path, n=24, cfg=SMALL, seed=5, attrs=calib_attrs())
+    return path, truth
+
+
+# ------------------------------------------------------------------ the camera's columns
+def test_camera_columns_closed_form_on_kitti_camera_2():
+    """Edge rays u = −½ and w − ½ look atan((cx + ½)/fx) left and atan((w − ½ − cx)/fx) right of
+    +x; column = W/2 ∓ W·angle/(2π), floored / ceiled: 349..553 (inclusive) of 900."""
+    fx, cx = K_KITTI[0, 0], K_KITTI[0, 2]
+    left = 450 - 900 * math.atan((cx + 0.5) / fx) / (2 * math.pi)
+    right = 450 + 900 * math.atan((600 - 0.5 - cx) / fx) / (2 * math.pi)
+    c0, c1 = camera_columns(K_KITTI, T_L_C2_KITTI, 600, 900)
+    assert (c0, c1) == (math.floor(left), math.ceil(right)) == (349, 554)
+    # The raw image gives the same span: the crop keeps the full width and K_net follows it.
+    K_raw = np.array([[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1]])
+    assert camera_columns(K_raw, T_L_C2_KITTI, 1241, 900) == (349, 554)
+    # A camera turned 90° to the right (looking along −y) sees the columns around 3W/4.
+    R = np.eye(4)
+    R[:3, :3] = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]  # LiDAR frame rotated −90° about z
+    c0, c1 = camera_columns(K_KITTI, R @ T_L_C2_KITTI, 600, 900)
+    assert (c0, c1) == (349 + 225, 554 + 225)
+
+
+def test_camera_columns_on_the_real_kitti_calibration(kitti_odometry):
+    from kitti_xmodal.readers.calib import load_odometry_calib
+
+    c = load_odometry_calib(kitti_odometry / "sequences" / "00" / "calib.txt")
+    assert camera_columns(c.K, c.T_L_C2, 1241, 900) == (349, 554)
+
+
+def test_camera_columns_that_wrap_past_the_last_column():
+    R = np.eye(4)
+    R[:3, :3] = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]  # looking backward: the span straddles column 0
+    c0, c1 = camera_columns(K_KITTI, R @ T_L_C2_KITTI, 600, 900)
+    assert c1 > 900 > c0 and c1 - c0 == 554 - 349
+
+
+# ------------------------------------------------------------------ the sparse depth image
+def _depth_reference(rng, K, T_C_L, h, w, fov_up, fov_down):
+    """Point by point: pixel centre direction, into the camera, project, round, keep the nearest."""
+    H, W = rng.shape
+    out = np.zeros((h, w))
+    for r in range(H):
+        for c in range(W):
+            if rng[r, c] <= 0:
+                continue
+            yaw = (2 * (c + 0.5) / W - 1) * math.pi
+            pitch = math.radians(fov_down + (1 - (r + 0.5) / H) * (fov_up - fov_down))
+            p = rng[r, c] * np.array([math.cos(pitch) * math.cos(yaw), -math.cos(pitch) * math.sin(yaw), math.sin(pitch)])
+            q = T_C_L[:3, :3] @ p + T_C_L[:3, 3]
+            if q[2] <= 0:
+                continue
+            u, v = K[0, 0] * q[0] / q[2] + K[0, 2], K[1, 1] * q[1] / q[2] + K[1, 2]
+            if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+                continue
+            i, j = math.floor(v + 0.5), math.floor(u + 0.5)
+            if out[i, j] == 0 or q[2] < out[i, j]:
+                out[i, j] = q[2]
+    return out
+
+
+def test_range_pixel_directions_invert_the_projection():
+    from kitti_xmodal.geometry import spherical
+
+    d = range_pixel_directions(48, 900, 3.0, -25.0)
+    rows, cols, _ = spherical.spherical_project(d.reshape(-1, 3) * 10.0, 48, 900, 3.0, -25.0)
+    np.testing.assert_array_equal(rows.reshape(48, 900), np.repeat(np.arange(48)[:, None], 900, 1))
+    np.testing.assert_array_equal(cols.reshape(48, 900), np.repeat(np.arange(900)[None], 48, 0))
+
+
+def test_sparse_depth_image_matches_a_point_by_point_reference():
+    rng = np.random.default_rng(0).uniform(2, 40, (16, 90)).astype(np.float32)
+    rng[np.random.default_rng(1).random(rng.shape) < 0.3] = 0
+    K = np.array([[30.0, 0, 29.5], [0, 30.0, 6.0], [0, 0, 1]])
+    T_C_L = np.linalg.inv(T_L_C2_KITTI)
+    got = sparse_depth_image(rng, range_pixel_directions(16, 90, 3.0, -25.0), T_C_L, K, 12, 60)
+    want = _depth_reference(rng, K, T_C_L, 12, 60, 3.0, -25.0)
+    assert (want > 0).sum() > 50  # the test sees many returns
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_sparse_depth_image_nearest_return_wins():
+    """Two returns on the same camera ray, 10 m and 20 m away: the pixel holds the nearer depth."""
+    rng = np.zeros((16, 90), np.float32)
+    rng[10, 45] = 20.0
+    rng[10, 44] = 10.0
+    K = np.array([[1.0, 0, 0.0], [0, 1.0, 0.0], [0, 0, 1]])  # one pixel for every forward ray
+    d = sparse_depth_image(rng, range_pixel_directions(16, 90, 3.0, -25.0), np.linalg.inv(T_L_C2_KITTI), K, 1, 1)
+    dirs = range_pixel_directions(16, 90, 3.0, -25.0)
+    z10 = (np.linalg.inv(T_L_C2_KITTI)[:3, :3] @ (10.0 * dirs[10, 44]) + np.linalg.inv(T_L_C2_KITTI)[:3, 3])[2]
+    assert d.shape == (1, 1) and d[0, 0] == pytest.approx(z10, rel=1e-6)
+
+
+# ------------------------------------------------------------------ the datasets
+def test_frame_dataset_items(small):
+    path, truth = small
+    ds = FrameDataset(path, "00", crop_to_camera=True, depth_image=True)
+    assert len(ds) == 24 and ds.camera_columns == (349, 554)
+    it = ds[3]
+    np.testing.assert_array_equal(it["image"].numpy(), truth["images"][3].transpose(2, 0, 1) / np.float32(255.0))
+    np.testing.assert_array_equal(it["range"][0].numpy(), truth["range"][3])
+    np.testing.assert_array_equal(it["range_crop"][0].numpy(), truth["range"][3][:, 349:554])
+    np.testing.assert_array_equal(it["pose"].numpy(), truth["pose"][3])
+    assert int(it["frame_id"]) == 3 and int(it["row"]) == 3
+    want = sparse_depth_image(truth["range"][3], range_pixel_directions(48, 900, 3.0, -25.0),
+                              np.linalg.inv(T_L_C2_KITTI), K_KITTI, 120, 600)
+    np.testing.assert_array_equal(it["depth"][0].numpy(), want)
+    assert (want > 0).sum() > 1000
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    assert batch["range_crop"].shape == (4, 1, 48, 205) and batch["depth"].shape == (4, 1, 120, 600)
+
+
+def test_frame_dataset_leaves_out_skipped_frames(tmp_path):
+    path = tmp_path / "s.zarr"
+    make_tiny_store(path, n=24, cfg=SMALL, seed=5, bad_frames=(2, 7), attrs=calib_attrs())
+    ds = FrameDataset(path, "00")
+    assert len(ds) == 22 and 2 not in ds.rows and 7 not in ds.rows
+
+
+def test_pair_dataset_items_and_other_view_settings(small):
+    path, truth = small
+    ds = PairDataset(path, "00", view_width=200, view_stride=30, crop_to_camera=True)
+    q = open_store(path)["00"]
+    assert len(ds) == q.n_pairs
+    i = int(np.flatnonzero(truth["dist"] == 2)[0])  # a pair with correspondences
+    it = ds[i]
+    t1, t2 = truth["pairs"][i]
+    assert (int(it["row0"]), int(it["row1"])) == (t1, t2)
+    np.testing.assert_array_equal(it["range1"][0].numpy(), truth["range"][t2])
+    np.testing.assert_array_equal(it["image0"].numpy(), truth["images"][t1].transpose(2, 0, 1) / np.float32(255.0))
+    np.testing.assert_array_equal(it["range1_crop"][0].numpy(), truth["range"][t2][:, 349:554])
+    assert float(it["distance"]) == 2.0
+    np.testing.assert_allclose(it["view_similarity"].numpy(), q.views([i], 200, 30)[0], rtol=1e-6)
+    # Eq. 9 by hand for view 3 (columns 90..289).
+    assert float(it["view_similarity"][3]) == pytest.approx(truth["vis"][i, 90:290].sum() / truth["cam"][t1], rel=1e-6)
+    qi = list(truth["corr_pair"]).index(i)
+    n = int(truth["counts"][qi])
+    assert int(it["corr_count"]) == n and int(it["corr_valid"].sum()) == n
+    np.testing.assert_array_equal(it["corr_uv0"][:n].numpy(), truth["uv"][qi, :n])
+    np.testing.assert_array_equal(it["corr_rc1"][:n].numpy(), truth["rc"][qi, :n])
+    assert (it["corr_rc1"][n:] == -1).all()
+    far = ds[int(np.flatnonzero(truth["dist"] == 10)[0])]
+    assert int(far["corr_count"]) == 0 and not far["corr_valid"].any()
+    for name in OPTIONAL_PAIR_ARRAYS:  # this store has none: the keys are absent, not made up
+        assert name not in it
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
+    assert batch["view_similarity"].shape == (3, 30) and batch["corr_uv0"].shape == (3, 96, 2)
+
+
+def test_pair_dataset_max_distance_and_errors(small):
+    path, truth = small
+    ds = PairDataset(path, "00", max_distance=3.0)
+    assert len(ds) == int((truth["dist"] <= 3).sum())
+    with pytest.raises(ValueError, match="does not divide"):
+        PairDataset(path, "00", view_stride=7)
+    with pytest.raises(ValueError, match="max_distance"):
+        PairDataset(path, "00", max_distance=-1)
+    with pytest.raises(StoreError, match="no sequence"):
+        FrameDataset(path, "05")
+
+
+def test_pair_dataset_reads_lidar_overlap_and_yaw_where_the_store_has_them(small, tmp_path):
+    """A store with the optional pair arrays (written here by hand with zarr) gives them per item."""
+    import shutil
+
+    import zarr
+
+    path, truth = small
+    copy = tmp_path / "with_overlap.zarr"
+    shutil.copytree(path, copy)
+    g = zarr.open_group(copy / "kitti" / "00", mode="a")
+    P = len(truth["pairs"])
+    overlap = np.linspace(0, 1, P, dtype=np.float32)
+    g.create_array("lidar_overlap", shape=(P,), dtype="float32")[:] = overlap
+    g.create_array("lidar_yaw", shape=(P,), dtype="float32")[:] = -overlap
+    zarr.consolidate_metadata(copy)
+    it = PairDataset(copy, "00")[5]
+    assert float(it["lidar_overlap"]) == pytest.approx(overlap[5]) and float(it["lidar_yaw"]) == pytest.approx(-overlap[5])
+
+
+def test_datasets_pickle_without_a_store_handle(small):
+    import pickle
+
+    path, _ = small
+    ds = PairDataset(path, "00")
+    ds[0]
+    again = pickle.loads(pickle.dumps(ds))
+    assert again._sq is None
+    np.testing.assert_array_equal(again[0]["range1"].numpy(), ds[0]["range1"].numpy())
+
+
+# ------------------------------------------------------------------ data_spec.md's examples
+def _examples(section: str) -> list[str]:
+    text = (REPO / "data_spec.md").read_text()
+    body = text.split(section, 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"<!-- example -->\s*```python\n(.*?)```", body, re.S)
+
+
+def test_data_spec_examples_for_other_methods_run(small):
+    path, truth = small
+    codes = _examples("## 8. Datasets for other methods")
+    assert len(codes) == 2, "data_spec.md §8 lost an example"
+    ns: dict = {}
+    exec(compile(codes[0].replace('"kitti.zarr"', repr(str(path))), "data_spec §8 frame example", "exec"), ns)
+    assert ns["crop"].shape == (4, 1, 48, 205) and ns["depth"].shape == (4, 1, 120, 600)
+    assert (ns["c0"], ns["c1"]) == (349, 554)
+    ns = {}
+    exec(compile(codes[1].replace('"kitti.zarr"', repr(str(path))), "data_spec §8 pair example", "exec"), ns)
+    assert ns["S"].shape == (8, 30) and ns["uv"].shape == (8, 96, 2)
+    assert bool(ns["ok"].any())  # pairs within 3 m have correspondences
