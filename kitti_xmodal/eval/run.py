@@ -170,9 +170,12 @@ def _views_for(lm: LoadedModel, seq_store, view_stride: int) -> tuple[int, int]:
     """(view_width, view_stride) for a checkpoint: its training view width, the test stride.
 
     A model trained with views as wide as the range image is the single-360°-descriptor baseline:
-    it gets one view (stride = W) rather than W/Δ copies of the same panorama.
+    it gets one view (stride = W) rather than W/Δ copies of the same panorama; so does the
+    single-view LIP-Loc baseline (``method="liploc"``), whose one view is its camera crop.
     """
     w = int(seq_store["range"].shape[2])
+    if lm.model_cfg is not None and lm.model_cfg.method == "liploc":
+        return w, w  # a single-view method: one descriptor per cloud, of its camera crop
     vw = lm.view_width if lm.view_width is not None else int(seq_store.config.view.width)
     if vw >= w:
         return w, w

@@ -21,6 +21,10 @@ def _tuplify(v: Any) -> Any:
     return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
+#: The methods a ModelConfig can build (`method`): the paper's model and the single-view baseline.
+METHODS = ("xmodal", "liploc")
+
+
 @dataclass(frozen=True)
 class ModelConfig(Settings):
     name: str = "paper"
@@ -76,9 +80,27 @@ class ModelConfig(Settings):
     # different world frames, so their distance says nothing either way).
     loss_distinct_sequences: bool = False
 
+    # Which method this config builds and trains (`METHODS`): "xmodal", the paper's multi-view
+    # model, or "liploc", the single-view LIP-Loc-style baseline of `model/liploc.py`, which
+    # uses dims, depths, d_g, range_scale and the two settings below and ignores the rest.
+    method: str = "xmodal"
+    # liploc: (c0, c1) store range columns of the camera crop (c1 exclusive), recorded from the
+    # store when training starts (kitti_xmodal.data.camera_columns); () = not yet known.
+    camera_columns: tuple = ()
+    infonce_temperature: float = 0.07  # liploc: T of the symmetric InfoNCE (CLIP's initial value)
+
     def __post_init__(self):
         for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable
             object.__setattr__(self, f.name, _tuplify(getattr(self, f.name)))
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if not self.infonce_temperature > 0:
+            raise ValueError(f"infonce_temperature must be positive, got {self.infonce_temperature}")
+        cc = self.camera_columns
+        if cc and not (len(cc) == 2 and all(isinstance(c, int) for c in cc)
+                       and 0 <= cc[0] < cc[1] <= cc[0] + self.store_range_size[1]):
+            raise ValueError(f"camera_columns must be () or (c0, c1) with 0 <= c0 < c1 <= c0 + "
+                             f"{self.store_range_size[1]}, got {cc!r}")
         if self.backbone not in ("vmamba", "cnn"):
             raise ValueError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
         n = len(self.dims)

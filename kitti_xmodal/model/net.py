@@ -77,9 +77,14 @@ class XModalNet(nn.Module):
         return {"feat": feat, "views": views}
 
 
-def build_model(cfg: ModelConfig | str) -> XModalNet:
-    """A model from a config or a preset name."""
-    return XModalNet(ModelConfig.preset(cfg) if isinstance(cfg, str) else cfg)
+def build_model(cfg: ModelConfig | str) -> nn.Module:
+    """A model from a config or a preset name: `XModalNet`, or `LipLocNet` for ``method="liploc"``."""
+    cfg = ModelConfig.preset(cfg) if isinstance(cfg, str) else cfg
+    if cfg.method == "liploc":
+        from .liploc import LipLocNet
+
+        return LipLocNet(cfg)
+    return XModalNet(cfg)
 
 
 @torch.no_grad()

@@ -36,7 +36,7 @@ import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -100,6 +100,66 @@ class _TrainStep(nn.Module):
         out_pos = {k: v[:B] for k, v in out_r.items()}
         out_neg = {k: v[B:] for k, v in out_r.items()}
         return out_img, out_pos, out_neg
+
+
+# ---------------------------------------------------------------------------- methods
+@dataclasses.dataclass(frozen=True)
+class _Method:
+    """How one method (`ModelConfig.method`) trains on the store's batches (docs/CONTRACTS.md, "Training batch")."""
+
+    fit: Callable  # (model_cfg, dataset, train_cfg) -> model_cfg with what it needs from the store; raises ValueError
+    step_module: Callable  # (model, dataset, model_cfg) -> nn.Module running every encoder the loss needs
+    forward: Callable  # (step_module, batch) -> outputs
+    loss: Callable  # (outputs, batch, model_cfg, train_cfg) -> dict of loss terms with "total"
+
+
+def _xmodal_loss(out, batch, model_cfg, train_cfg):
+    from .losses import joint_loss
+
+    # The circle loss works on exponentials of scaled similarities: keep it in float32.
+    out_img, out_pos, out_neg = ({k: v.float() for k, v in o.items()} if o is not None else None for o in out)
+    return joint_loss(out_img, out_pos, out_neg, batch, model_cfg)
+
+
+def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
+    from ..data.adapters import camera_columns, check_same_camera
+    from ..data.dataset import _open_store
+
+    if train_cfg.yaw_roll:
+        raise ValueError("model.method=liploc encodes the cloud's forward camera columns, which a yaw roll moves "
+                         "away from the image's view: set train.yaw_roll=false")
+    st = _open_store(dataset.path)
+    spans = [camera_columns(st[s].K_net, st[s].T_L_C2, dataset.stored_image_size[1], dataset.stored_range_size[1])
+             for s in dataset.seqs]
+    return dataclasses.replace(model_cfg, camera_columns=check_same_camera(spans, str(dataset.path)))
+
+
+def _liploc_step(model, dataset, model_cfg):
+    from ..model.liploc import LipLocStep
+
+    return LipLocStep(model)
+
+
+def _liploc_loss(out, batch, model_cfg, train_cfg):
+    from ..model.liploc import liploc_loss
+
+    return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance)
+
+
+METHODS: dict[str, _Method] = {
+    "xmodal": _Method(
+        fit=lambda model_cfg, dataset, train_cfg: model_cfg,
+        step_module=lambda model, dataset, cfg: _TrainStep(model, dataset.view_width, dataset.view_stride,
+                                                           with_far=cfg.loss_scene),
+        forward=lambda step, batch: step(batch["image"], batch["range_pos"], batch["range_neg"]),
+        loss=_xmodal_loss,
+    ),
+    "liploc": _Method(
+        fit=_liploc_fit, step_module=_liploc_step,
+        forward=lambda step, batch: step(batch["image"], batch["range_pos"]),
+        loss=_liploc_loss,
+    ),
+}
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -327,8 +387,9 @@ class _Run:
 def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank) -> Path:
     ckpt_path = _check_run_dir(out_dir, resume)
     _seed_everything(train_cfg)
+    method = METHODS[model_cfg.method]
     dataset = build_dataset(store, model_cfg, train_cfg, seqs)
-    model_cfg = fit_model_to_store(model_cfg, dataset)
+    model_cfg = method.fit(fit_model_to_store(model_cfg, dataset), dataset, train_cfg)
     sampler, bpe, total = _plan(store, dataset, train_cfg, world, rank)
     resolved = _resolved_config(store, dataset, model_cfg, train_cfg, bpe, total, world, device)
     run = _build_run(model_cfg, train_cfg, dataset, device, world > 1, rank == 0, resolved)
@@ -395,7 +456,7 @@ def _build_run(model_cfg, train_cfg: TrainConfig, dataset, device: torch.device,
     _, build_model = _model_api()
     model = build_model(model_cfg).to(device)
     # encode_range takes (L, Δ) in store columns and scales them to the preset itself.
-    step_mod = _TrainStep(model, dataset.view_width, dataset.view_stride, with_far=model_cfg.loss_scene)
+    step_mod = METHODS[model_cfg.method].step_module(model, dataset, model_cfg)
     if train_cfg.compile:
         step_mod.compile()  # in place: parameter names, and so checkpoints, stay those of the eager model
     if distributed:
@@ -488,9 +549,8 @@ def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
 def _run_steps(run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_path: Path, out_dir: Path,
                progress: bool) -> None:
     """Steps from ``run.step`` to ``total``: log, show progress and checkpoint as the settings say."""
-    from .losses import joint_loss
-
     cfg = run.train_cfg
+    method = METHODS[run.model_cfg.method]
     logger = _CsvLog(out_dir / LOG_NAME, resume_from=run.step) if run.is_main else None
     bar = _Bar(total, run.step, enabled=progress and run.is_main)
     t0 = time.perf_counter()
@@ -502,8 +562,7 @@ def _run_steps(run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_p
             dataset.set_epoch(epoch)
             for batch in loader:
                 lr = run.opt.param_groups[0]["lr"]
-                losses = _one_step(run.step_mod, batch, run.model_cfg, joint_loss, run.opt, run.scaler, run.device,
-                                   run.use_amp, run.amp_dtype, cfg.grad_clip, run.model)
+                losses = _one_step(run, method, batch)
                 if run.ema is not None:
                     run.ema.update_parameters(run.model)
                 run.step += 1
@@ -528,31 +587,28 @@ def _run_steps(run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_p
         dist.barrier()
 
 
-def _one_step(step_mod, batch, model_cfg, joint_loss, opt, scaler, device, use_amp, amp_dtype, grad_clip, model):
-    batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
-    ctx = torch.autocast(device.type, dtype=amp_dtype) if use_amp else nullcontext()
+def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
+    batch = {k: (v.to(run.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    ctx = torch.autocast(run.device.type, dtype=run.amp_dtype) if run.use_amp else nullcontext()
     with ctx:
-        out_img, out_pos, out_neg = step_mod(batch["image"], batch["range_pos"], batch["range_neg"])
-    # The circle loss works on exponentials of scaled similarities: keep it in float32.
-    out_img = {k: v.float() for k, v in out_img.items()}
-    out_pos = {k: v.float() for k, v in out_pos.items()}
-    out_neg = None if out_neg is None else {k: v.float() for k, v in out_neg.items()}
-    losses = joint_loss(out_img, out_pos, out_neg, batch, model_cfg)
+        out = method.forward(run.step_mod, batch)
+    losses = method.loss(out, batch, run.model_cfg, run.train_cfg)
     total = losses["total"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"loss is {float(total)}; terms: { {k: float(v) for k, v in losses.items()} }")
+    opt, scaler, grad_clip = run.opt, run.scaler, run.train_cfg.grad_clip
     opt.zero_grad(set_to_none=True)
     if scaler is not None:
         scaler.scale(total).backward()
         if grad_clip > 0:
             scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+            torch.nn.utils.clip_grad_norm_(run.model.parameters(), grad_clip)
         scaler.step(opt)
         scaler.update()
     else:
         total.backward()
         if grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+            torch.nn.utils.clip_grad_norm_(run.model.parameters(), grad_clip)
         opt.step()
     return losses
 

@@ -1,0 +1,168 @@
+"""The LIP-Loc-style single-view baseline (kitti_xmodal.model.liploc): its loss, its crop, training it
+with `model.method=liploc`, and evaluating it next to the paper's model."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kitti_xmodal.model import ModelConfig, build_model
+from kitti_xmodal.model.liploc import LipLocNet, info_nce, model_columns, positive_matrix
+from kitti_xmodal.train.config import TrainConfig
+from kitti_xmodal.train.loop import load_checkpoint, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_dataset import make_tiny_store  # noqa: E402
+from test_frame_pair_datasets import calib_attrs  # noqa: E402
+from test_train import SMALL  # noqa: E402
+
+# Narrow encoders: a step takes a fraction of a second on 2 CPU cores.
+FAST = ["method=liploc", "dims=[8,16,16,16]", "d_g=16"]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("liploc") / "s.zarr"
+    make_tiny_store(path, n=40, cfg=SMALL, seed=3, attrs=calib_attrs())
+    return path
+
+
+# ------------------------------------------------------------------ the loss
+def _np_info_nce(a, b, pos, T):
+    """By hand: per row, −log(Σ_pos e^s / Σ_all e^s), both directions, averaged."""
+    s = a @ b.T / T
+
+    def one(s, pos):
+        return np.mean([-math.log(np.exp(s[i][pos[i]]).sum() / np.exp(s[i]).sum()) for i in range(len(s))])
+
+    return one(s, pos), one(s.T, pos.T)
+
+
+def test_info_nce_equals_a_hand_computation_and_is_symmetric():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 5))
+    b = rng.normal(size=(4, 5))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    pos = np.eye(4, dtype=bool)
+    pos[0, 2] = pos[2, 0] = pos[3, 1] = True  # several positives per row, not a symmetric pattern
+    T = 0.1
+    out = info_nce(torch.tensor(a), torch.tensor(b), torch.tensor(pos), T)
+    i2c, c2i = _np_info_nce(a, b, pos, T)
+    assert float(out["image_to_cloud"]) == pytest.approx(i2c, rel=1e-12)
+    assert float(out["cloud_to_image"]) == pytest.approx(c2i, rel=1e-12)
+    assert float(out["total"]) == pytest.approx(0.5 * (i2c + c2i), rel=1e-12)
+    swapped = info_nce(torch.tensor(b), torch.tensor(a), torch.tensor(pos.T), T)
+    assert float(swapped["total"]) == pytest.approx(float(out["total"]), rel=1e-12)
+    assert float(swapped["image_to_cloud"]) == pytest.approx(float(out["cloud_to_image"]), rel=1e-12)
+
+
+def test_info_nce_of_one_item_per_place_is_the_two_way_cross_entropy():
+    """Diagonal positives only: CLIP's loss, the mean of two cross-entropies; perfect, well-separated
+    descriptors drive it to 0."""
+    rng = np.random.default_rng(1)
+    a, b = torch.tensor(rng.normal(size=(3, 4))), torch.tensor(rng.normal(size=(3, 4)))
+    logits = a @ b.T / 0.5
+    ce = 0.5 * (torch.nn.functional.cross_entropy(logits, torch.arange(3))
+                + torch.nn.functional.cross_entropy(logits.T, torch.arange(3)))
+    assert float(info_nce(a, b, torch.eye(3, dtype=torch.bool), 0.5)["total"]) == pytest.approx(float(ce), rel=1e-12)
+    e = torch.eye(3, dtype=torch.float64)
+    assert float(info_nce(e, e, torch.eye(3, dtype=torch.bool), 0.01)["total"]) < 1e-40
+
+
+def test_positive_matrix_by_distance_within_a_sequence():
+    xyz0 = torch.tensor([[0.0, 0, 0], [10.0, 0, 0], [0.0, 0, 0]])
+    xyz1 = torch.tensor([[2.9, 0, 0], [10.0, 3.1, 0], [0.0, 0, 0]])
+    got = positive_matrix(xyz0, xyz1, ["00", "00", "01"], 3.0)
+    want = torch.tensor([[True, False, False], [False, False, False], [False, False, True]])
+    assert torch.equal(got, want)
+
+
+# ------------------------------------------------------------------ the crop
+def test_model_columns_scale_the_store_span_outward():
+    cfg = ModelConfig.preset("tiny").with_overrides(["method=liploc", "camera_columns=[349,554]"])
+    cols = model_columns(cfg)  # tiny: 450 of the store's 900 columns
+    assert cols[0] == 174 and cols[-1] == 276 and len(cols) == 103
+    with pytest.raises(ValueError, match="camera_columns"):
+        ModelConfig(method="liploc", camera_columns=(600, 100))
+    with pytest.raises(ValueError, match="method must be one of"):
+        ModelConfig(method="lip-loc")
+
+
+def test_the_cloud_descriptor_sees_the_camera_columns_only(one_torch_thread):
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny").with_overrides(FAST + ["camera_columns=[349,554]"])
+    model = build_model(cfg).eval()
+    assert isinstance(model, LipLocNet)
+    r = torch.rand(2, 1, 24, 450) * 40
+    with torch.no_grad():
+        g = model.encode_range(r)
+        other = r.clone()
+        other[..., :174] = 0
+        other[..., 277:] = 7.0  # everything outside the crop changed
+        assert torch.equal(model.encode_range(other)["global"], g["global"])
+        rolled = model.encode_range(torch.roll(r, 225, dims=-1))["global"]  # a 180° yaw
+    assert g["views"].shape == (2, 1, 16) and torch.allclose(g["views"][:, 0], g["global"])
+    assert not torch.allclose(rolled, g["global"])
+    with pytest.raises(ValueError, match="camera_columns"):
+        build_model(ModelConfig.preset("tiny").with_overrides(FAST)).encode_range(r)
+
+
+# ------------------------------------------------------------------ training
+def _log(run: Path) -> list[dict[str, str]]:
+    with (run / "log.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_few_training_steps_give_a_finite_falling_loss(store, tmp_path, one_torch_thread):
+    mc = ModelConfig.preset("tiny").with_overrides(FAST)
+    tc = TrainConfig(steps=10, batch_size=4, n_s=16, limit=4, seed=0, shuffle=False, lr=1e-3)
+    ck = train(store, tmp_path / "run", mc, tc, progress=False)
+    total = [float(r["total"]) for r in _log(tmp_path / "run")]
+    assert len(total) == 10 and all(np.isfinite(total))
+    assert sum(total[-3:]) / 3 < sum(total[:3]) / 3, total
+    model, cfg, meta = load_checkpoint(ck)
+    assert isinstance(model, LipLocNet) and cfg.method == "liploc"
+    assert cfg.camera_columns == (349, 554)  # recorded from the store's calibration
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["camera_columns"] == [349, 554]
+
+
+def test_training_refuses_a_yaw_roll(store, tmp_path):
+    mc = ModelConfig.preset("tiny").with_overrides(FAST)
+    with pytest.raises(ValueError, match="yaw_roll=false"):
+        train(store, tmp_path / "run", mc, TrainConfig(steps=1, batch_size=2, limit=2, yaw_roll=True), progress=False)
+
+
+def test_cli_trains_liploc_and_eval_writes_both_rows(store, tmp_path, one_torch_thread):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli.eval import app as eval_app
+    from kitti_xmodal.cli.train import app as train_app
+
+    def sets(*items):  # the Typer app itself takes one value per --set (main() splits lists)
+        return [a for item in items for a in ("--set", item)]
+
+    common = ["--store", str(store), "--preset", "tiny", "--steps", "2", "--quiet",
+              *sets("batch_size=2", "train.n_s=16", "limit=4")]
+    r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "lip"), *sets(*(f"model.{a}" for a in FAST))])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "xm")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "bad"), *sets("model.method=pointnet")])
+    assert r.exit_code == 2 and "method must be one of" in r.output
+    r = CliRunner().invoke(eval_app, ["--store", str(store), "--seq", "00", "--out", str(tmp_path / "eval"),
+                                      "--checkpoint", f"liploc={tmp_path / 'lip' / 'last.pt'}",
+                                      "--checkpoint", f"xmodal={tmp_path / 'xm' / 'last.pt'}",
+                                      "--random-yaw", "--batch", "8", "--quiet"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "eval" / "results.json").read_text())["sequences"]["00"]
+    assert res["liploc"]["n_views"] == 1 and res["xmodal"]["n_views"] == 30
+    assert res["liploc"]["random_yaw"]["R@1"] is not None and res["liploc"]["roll_change"] is None
+    table = (tmp_path / "eval" / "results.md").read_text()
+    assert "| 00 | liploc | 1 |" in table and "| 00 | xmodal | 30 |" in table
