@@ -5,6 +5,11 @@
       -> evaluate trained and untrained weights on the held-out town, with and without random yaw
       -> DEMO_OUT/report.md (table, recall plot, retrieval examples, loss curve, stage times)
 
+With ``compare`` (``xmodal-demo --compare``) the LIP-Loc-style single-view baseline
+(`kitti_xmodal.model.liploc`) is trained too, on the same store with the same steps and seed,
+and the report gains the paper's Table II on these towns: both methods' recall with and without
+random yaw.
+
 Every stage writes into its own folder of ``out`` and leaves a stamp holding the settings it ran
 with; a rerun with the same settings reuses finished stages (their time is then reported as
 reused), a stage whose settings (or whose inputs' settings) changed runs again, so a stale town
@@ -44,12 +49,17 @@ __all__ = ["DemoConfig", "ABLATIONS", "run_demo", "held_out_route"]
 
 #: name -> (model overrides, training overrides). "single-360": one global descriptor per cloud
 #: (a view as wide as the range image, so no multi-view matching); "no-geoc": vanilla NetVLAD
-#: (no geometric compensation branch); "cnn": the CNN backbone of Table VI instead of VMamba.
+#: (no geometric compensation branch); "cnn": the CNN backbone of Table VI instead of VMamba;
+#: "liploc": the single-view LIP-Loc-style baseline (its cloud crop stays at the forward camera
+#: columns, so it trains without the yaw roll; every other setting as for the main model).
 ABLATIONS: dict[str, tuple[list[str], list[str]]] = {
     "single-360": ([], ["view_width=900", "view_stride=900"]),
     "no-geoc": (["geo_compensation=false"], []),
     "cnn": (["backbone=cnn"], []),
+    "liploc": (["method=liploc"], ["yaw_roll=false"]),
 }
+#: The baseline `compare` trains next to the main model.
+COMPARE_BASELINE = "liploc"
 
 
 @dataclass(frozen=True)
@@ -88,6 +98,8 @@ class DemoConfig:
     # Baselines of the paper's Tables IV-VI, each trained like the main model and evaluated in
     # the same table (each costs one more training run): any of ABLATIONS.
     ablations: tuple = ()
+    # Train the single-view baseline too and report the paper's Table II (with and without random yaw).
+    compare: bool = False
 
     def __post_init__(self):
         if self.train_towns < 1:
@@ -97,6 +109,12 @@ class DemoConfig:
         unknown = set(self.ablations) - set(ABLATIONS)
         if unknown:
             raise ValueError(f"unknown ablation(s) {sorted(unknown)}; choose from {sorted(ABLATIONS)}")
+
+    @property
+    def extra_runs(self) -> tuple[str, ...]:
+        """The ablations, and the baseline of `compare`, each trained once (in this order)."""
+        runs = tuple(self.ablations)
+        return runs + (COMPARE_BASELINE,) if self.compare and COMPARE_BASELINE not in runs else runs
 
     @property
     def train_seeds(self) -> list[int]:
@@ -336,7 +354,7 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
            deps=("prep_train",))
     ckpt = run_dir / "last.pt"
     specs = [f"trained-{cfg.preset}={ckpt}", f"untrained:{cfg.preset}"]
-    for name in cfg.ablations:
+    for name in cfg.extra_runs:
         a_model, a_train = cfg.train_configs(name)
         a_dir = out / f"run-{name}"
         st.run(f"train_{name}", f"5b/6 train the ablation {name!r} ({cfg.steps} steps)",
@@ -354,7 +372,7 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     st.run("eval", "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
            {"view_stride": cfg.view_stride, "seed": cfg.seed, "batch": cfg.eval_batch, "threshold": cfg.threshold,
             "specs": specs}, do_eval, eval_dir,
-           deps=("prep_test", "train", *(f"train_{a}" for a in cfg.ablations)))
+           deps=("prep_test", "train", *(f"train_{a}" for a in cfg.extra_runs)))
     if not results:
         results.update(json.loads((eval_dir / "results.json").read_text()))
 
@@ -426,6 +444,53 @@ def _verdict(tr: dict, un: dict, chance: dict) -> str:
     return msg
 
 
+def comparison_table(by_model: dict, chance: dict, multi: str, single: str) -> tuple[str, str]:
+    """(markdown table, sentence) of the paper's Table II on one sequence: the multi-view model
+    ``multi`` and the single-view baseline ``single`` (labels of ``by_model``, an evaluate() result
+    of one sequence with random yaw), R@1 / R@5 / R@1% with and without random yaw.
+
+    The sentence applies two fixed tests: the single view *collapses* when it beats the random
+    ranking's R@1 by 5 points or more without yaw and loses at least half of that margin under
+    random yaw; the multi-view model *holds* when its R@1 under random yaw is at most 5 points
+    below its R@1 without.
+    """
+    keys = ("R@1", "R@5", "R@1%")
+    lines = ["| method | descriptors per cloud | " + " | ".join(keys) + " | " + " | ".join(f"yaw {k}" for k in keys)
+             + " | R@1 change under yaw |", "|" + "---|" * 9]
+    for label, name in ((multi, "multi-view (the paper's model)"), (single, "single view (LIP-Loc-style)")):
+        e = by_model[label]
+        st, y = e["standard"], e.get("random_yaw") or {}
+        d = None if y.get("R@1") is None else 100 * (y["R@1"] - st["R@1"])
+        lines.append(f"| {name}: `{label}` | {e['n_views']} | " + " | ".join(_pct(st[k]) for k in keys) + " | "
+                     + " | ".join(_pct(y.get(k)) for k in keys) + f" | {'–' if d is None else f'{d:+.1f}'} |")
+    lines.append("| *random ranking* | – | " + " | ".join(_pct(chance[k]) for k in keys) + " | "
+                 + " | ".join(_pct(chance[k]) for k in keys) + " | – |")
+    m, sv = by_model[multi], by_model[single]
+    m0, m1 = m["standard"]["R@1"], (m.get("random_yaw") or {}).get("R@1")
+    s0, s1 = sv["standard"]["R@1"], (sv.get("random_yaw") or {}).get("R@1")
+    if m1 is None or s1 is None:
+        return "\n".join(lines), "Random yaw was not evaluated: no comparison."
+    margin = s0 - chance["R@1"]
+    collapses = margin >= 0.05 and s1 <= chance["R@1"] + margin / 2
+    holds = m1 >= m0 - 0.05
+    said = (f"R@1 of the single view {100 * s0:.1f}% -> {100 * s1:.1f}% under random yaw, of the multi-view model "
+            f"{100 * m0:.1f}% -> {100 * m1:.1f}% (random ranking {100 * chance['R@1']:.1f}%)")
+    if collapses and holds:
+        verdict = f"**The paper's claim shows here**: the single view collapses under random yaw while multi-view matching holds ({said})."
+    elif margin < 0.05:
+        verdict = (f"**No verdict on the collapse**: the single view does not beat the random ranking by 5 points of R@1 "
+                   f"even without yaw, so it has nothing to lose ({said}).")
+    else:
+        parts = [] if collapses else ["the single view does not collapse (it keeps more than half its margin over chance)"]
+        parts += [] if holds else ["the multi-view model loses more than 5 points of R@1"]
+        verdict = f"**The paper's claim does not fully show here**: {' and '.join(parts)} ({said})."
+    return "\n".join(lines), verdict
+
+
+def _pct(v) -> str:
+    return "–" if v is None else f"{100 * v:.1f}"
+
+
 def _machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -437,6 +502,19 @@ def _machine() -> str:
         pass
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return f"{cpu}, {n} CPU cores available, Python {platform.python_version()}, {platform.system()}"
+
+
+def _comparison_section(cfg: DemoConfig, by: dict, chance: dict, trained_label: str) -> list[str]:
+    if not cfg.compare:
+        return []
+    table, verdict = comparison_table(by, chance, trained_label, COMPARE_BASELINE)
+    return ["## Single view against multi-view under random yaw (the paper's Table II)", "",
+            f"Both trained on the same store with the same settings, {cfg.steps} steps, seed {cfg.seed} (the single "
+            "view without the yaw roll, which would turn its forward crop away from the image), and evaluated on the "
+            "held-out town with the stored clouds as they are and with every database cloud rotated by a seeded "
+            "random yaw. The single view always encodes the cloud's forward camera columns, so a rotated cloud shows "
+            "it another part of the street; the multi-view model compares the image with every view. "
+            "Command: `xmodal-demo --compare`.", "", table, "", verdict, ""]
 
 
 def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total: float, seq: str,
@@ -474,6 +552,7 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         "",
         _verdict(tr, un, chance),
         "",
+        *_comparison_section(cfg, by, chance, trained_label),
         f"![Recall@N](eval/recall-{seq}.png)",
         "",
         "## Retrieval examples (trained model)",
@@ -500,9 +579,9 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         lines.append(f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} | "
                      f"{'–' if reused or c is None else f'{c:.1f}'} |")
     lines += [f"| **total** | **{total:.1f}** | **{sum(cpu.values()):.1f}** |", ""]
-    if cfg.ablations:
+    if cfg.extra_runs:
         lines += ["Ablations (same training): " + "; ".join(
-            f"`{a}`: model {ABLATIONS[a][0] or '-'}, training {ABLATIONS[a][1] or '-'}" for a in cfg.ablations), ""]
+            f"`{a}`: model {ABLATIONS[a][0] or '-'}, training {ABLATIONS[a][1] or '-'}" for a in cfg.extra_runs), ""]
     lines += [
               "Full results: `eval/results.json`; settings: `summary.json`.", ""]
     (out / "report.md").write_text("\n".join(lines))
@@ -514,5 +593,9 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
         "trained_random_yaw": tr.get("random_yaw"), "untrained_random_yaw": un.get("random_yaw"),
         "chance": {k: chance[k] for k in ("R@1", "R@5", "R@10", "R@1%")},
     }
+    if cfg.compare:
+        b = by[COMPARE_BASELINE]
+        summary["comparison"] = {"single_view": b["standard"], "single_view_random_yaw": b.get("random_yaw"),
+                                 "verdict": comparison_table(by, chance, trained_label, COMPARE_BASELINE)[1]}
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

@@ -123,3 +123,67 @@ def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
     below_chance = {**spread_out, "standard": {"R@1": 0.40, "R@5": 0.66}}
     v = _verdict(below_chance, {"standard": {"R@1": 0.10, "R@5": 0.30}}, chance)
     assert "NOT clearly" in v and "short at R@5" in v
+
+
+def _entry(r1, yaw_r1, views):
+    st = {"R@1": r1, "R@5": min(1.0, r1 + 0.2), "R@1%": r1}
+    return {"standard": st, "random_yaw": {"R@1": yaw_r1, "R@5": min(1.0, yaw_r1 + 0.2), "R@1%": yaw_r1},
+            "n_views": views}
+
+
+def test_comparison_table_rows_and_the_claims_two_tests():
+    from kitti_xmodal.demo import comparison_table
+
+    chance = {"R@1": 0.10, "R@5": 0.40, "R@1%": 0.10}
+    by = {"trained-tiny": _entry(0.50, 0.48, 30), "liploc": _entry(0.40, 0.12, 1)}
+    table, verdict = comparison_table(by, chance, "trained-tiny", "liploc")
+    rows = table.splitlines()
+    assert rows[2] == "| multi-view (the paper's model): `trained-tiny` | 30 | 50.0 | 70.0 | 50.0 | 48.0 | 68.0 | 48.0 | -2.0 |"
+    assert rows[3] == "| single view (LIP-Loc-style): `liploc` | 1 | 40.0 | 60.0 | 40.0 | 12.0 | 32.0 | 12.0 | -28.0 |"
+    assert rows[4].startswith("| *random ranking* | – | 10.0 | 40.0 | 10.0 | 10.0 |")
+    assert verdict.startswith("**The paper's claim shows here**")
+    # The single view keeps more than half its 30-point margin (0.26 > 0.10 + 0.15): no collapse.
+    by["liploc"] = _entry(0.40, 0.26, 1)
+    v = comparison_table(by, chance, "trained-tiny", "liploc")[1]
+    assert "does not fully show" in v and "does not collapse" in v and "multi-view" not in v.split("(")[0]
+    # The multi-view model loses 6 points: it does not hold.
+    by = {"trained-tiny": _entry(0.50, 0.44, 30), "liploc": _entry(0.40, 0.12, 1)}
+    assert "loses more than 5 points" in comparison_table(by, chance, "trained-tiny", "liploc")[1]
+    # A single view no better than chance has nothing to lose.
+    by["liploc"] = _entry(0.12, 0.11, 1)
+    assert comparison_table(by, chance, "trained-tiny", "liploc")[1].startswith("**No verdict on the collapse**")
+
+
+def test_compare_trains_the_baseline_once():
+    assert DemoConfig(compare=True).extra_runs == ("liploc",)
+    assert DemoConfig(compare=True, ablations=("cnn", "liploc")).extra_runs == ("cnn", "liploc")
+    assert DemoConfig().extra_runs == ()
+    mc, tc = DemoConfig().train_configs("liploc")
+    ref_m, ref_t = DemoConfig().train_configs()
+    assert mc.method == "liploc" and not tc.yaw_roll and ref_t.yaw_roll
+    # Everything else is the main model's training: same steps, seed, batch, augmentations.
+    assert {k: v for k, v in tc.to_dict().items() if k != "yaw_roll"} == {k: v for k, v in ref_t.to_dict().items()
+                                                                         if k != "yaw_roll"}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1",
+                    reason="the demo smoke run synthesises 158 frames and trains twice (a few minutes on 2 busy cores); "
+                           "set XMODAL_DEMO_SMOKE=1 to run it")
+def test_quick_demo_compare_writes_table_ii(tmp_path):
+    import dataclasses
+
+    out = tmp_path / "demo"
+    summary = run_demo(out, dataclasses.replace(DemoConfig.quick(), compare=True), progress=False)
+    report = (out / "report.md").read_text()
+    assert "## Single view against multi-view under random yaw (the paper's Table II)" in report
+    assert "| single view (LIP-Loc-style): `liploc` | 1 |" in report
+    assert "| multi-view (the paper's model): `trained-tiny` | 30 |" in report
+    assert "| 02 | liploc | 1 |" in report  # the full results table holds the baseline's row too
+    assert "train_liploc" in summary["stage_seconds"] and "verdict" in summary["comparison"]
+    from kitti_xmodal.train.loop import load_checkpoint
+
+    _, cfg, meta = load_checkpoint(out / "run-liploc" / "last.pt")
+    _, ref_cfg, ref_meta = load_checkpoint(out / "run" / "last.pt")
+    assert cfg.method == "liploc" and meta["step"] == ref_meta["step"] == DemoConfig.quick().steps
+    assert meta["train_config"]["seed"] == ref_meta["train_config"]["seed"]

@@ -27,7 +27,10 @@ def demo_cmd(
     workers: Optional[int] = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
     seed: Optional[int] = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
     ablations: str = typer.Option("", "--ablations", help="comma-separated baselines to train and evaluate too: "
-                                  "single-360, no-geoc, cnn (each one more training run)"),
+                                  "single-360, no-geoc, cnn, liploc (each one more training run)"),
+    compare: bool = typer.Option(False, "--compare", help="also train the single-view LIP-Loc-style baseline on the "
+                                 "same store (same steps and seed) and report both with and without random yaw "
+                                 "(the paper's Table II)"),
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
@@ -39,7 +42,7 @@ def demo_cmd(
              "batch_size": batch_size, "lr": lr, "workers": workers, "seed": seed}
     check_out_path(out)
     cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
-                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
+                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()), compare=compare)
     run_demo(out, cfg, fresh=fresh, progress=not quiet)
     typer.echo(f"wrote {out / 'report.md'}")
 
