@@ -166,3 +166,21 @@ def test_cli_trains_liploc_and_eval_writes_both_rows(store, tmp_path, one_torch_
     assert res["liploc"]["random_yaw"]["R@1"] is not None and res["liploc"]["roll_change"] is None
     table = (tmp_path / "eval" / "results.md").read_text()
     assert "| 00 | liploc | 1 |" in table and "| 00 | xmodal | 30 |" in table
+
+
+def test_a_run_recorded_before_a_model_setting_existed_resumes(store, tmp_path, one_torch_thread):
+    """config.json of an older run lacks the newer model settings: they count as their defaults."""
+    mc = ModelConfig.preset("tiny").with_overrides(FAST)
+    run = tmp_path / "run"
+    train(store, run, mc, TrainConfig(steps=1, batch_size=2, n_s=16, limit=2), progress=False)
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["model"]["infonce_temperature"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    train(store, run, mc, TrainConfig(steps=2, batch_size=2, n_s=16, limit=2), resume=True, progress=False)
+    assert len(_log(run)) == 2
+    cfg["model"]["infonce_temperature"] = 0.5  # a recorded value that differs is still refused
+    (run / "config.json").write_text(json.dumps(cfg))
+    from kitti_xmodal.train.loop import CheckpointError
+
+    with pytest.raises(CheckpointError, match="other model"):
+        train(store, run, mc, TrainConfig(steps=3, batch_size=2, n_s=16, limit=2), resume=True, progress=False)

@@ -19,7 +19,7 @@ For evaluation the model answers like `XModalNet` with a single view: ``encode_r
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn

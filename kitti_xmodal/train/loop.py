@@ -312,7 +312,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     train = {k: v for k, v in cfg["train"].items() if k not in _RESUME_FREE}
     store = {k: v for k, v in cfg["store"].items() if k != "path"}  # a moved store is the same data
-    return {"model": cfg["model"], "train": train, "store": store, "world_size": cfg.get("world_size")}
+    try:  # a run started before a model setting existed recorded no value for it: compare with its default
+        model = json.loads(json.dumps(model_config_from_dict(cfg["model"]).to_dict()))
+    except (TypeError, ValueError):
+        model = cfg["model"]
+    return {"model": model, "train": train, "store": store, "world_size": cfg.get("world_size")}
 
 
 # ---------------------------------------------------------------------------- the loop
