@@ -248,3 +248,38 @@ def test_data_spec_examples_for_other_methods_run(small):
     exec(compile(codes[1].replace('"kitti.zarr"', repr(str(path))), "data_spec §8 pair example", "exec"), ns)
     assert ns["S"].shape == (8, 30) and ns["uv"].shape == (8, 96, 2)
     assert bool(ns["ok"].any())  # pairs within 3 m have correspondences
+
+
+def test_depth_image_agrees_with_the_stored_correspondences(prep_store):
+    """On the synthetic town (real geometry): a self pair's correspondences map range pixel (row, col)
+    to the image pixel its return projects to (data_spec.md §3.5, from the exact point). The return
+    placed at its range pixel's centre lands within half a range pixel's angle of it (0.2° x 0.29°,
+    about 1.2 x 1.8 network px), and the depth image holds a return within a pixel or two."""
+    ds = FrameDataset(prep_store, "00", depth_image=True)
+    q = open_store(prep_store)["00"]
+    pairs = q.pairs[:]
+    row = int(np.flatnonzero((pairs[:, 0] == 10) & (pairs[:, 1] == 10))[0])
+    p = q.pair(row)
+    rc, uv = p["corr_range_rc"].astype(int), p["corr_image_uv"]
+    assert len(rc) > 200
+    rng = np.asarray(q.range[10])
+    pts = ds._dirs[rc[:, 0], rc[:, 1]] * rng[rc[:, 0], rc[:, 1], None]
+    cam = pts @ ds._T_C_L[:3, :3].T + ds._T_C_L[:3, 3]
+    u = ds.K_net[0, 0] * cam[:, 0] / cam[:, 2] + ds.K_net[0, 2]
+    v = ds.K_net[1, 1] * cam[:, 1] / cam[:, 2] + ds.K_net[1, 2]
+    # The angle δ a return is moved by, seen from the LiDAR, is δ·r_L/|p_C| seen from the camera, and a
+    # pinhole magnifies it by 1 + tan² off the optical axis: du <= f_x δ (1 + x²) r_L/|p_C|, x = (u − c_x)/f_x.
+    # (Measured: the largest errors reach 0.98 of these bounds horizontally.)
+    x, y = (uv[:, 0] - ds.K_net[0, 2]) / ds.K_net[0, 0], (uv[:, 1] - ds.K_net[1, 2]) / ds.K_net[1, 1]
+    half_h, half_v = np.pi / 900, np.radians(28.0 / 48) / 2
+    parallax = np.linalg.norm(pts, axis=1) / np.linalg.norm(cam, axis=1)
+    bound_u = ds.K_net[0, 0] * parallax * (half_h * (1 + x * x) + half_v * np.abs(x * y))
+    # y = tan(elevation) / cos(azimuth): off the central column an elevation step grows by sqrt(1 + x²).
+    bound_v = ds.K_net[1, 1] * parallax * (half_v * (1 + y * y) * np.sqrt(1 + x * x) + half_h * np.abs(x * y))
+    ru, rv = np.abs(u - uv[:, 0]) / bound_u, np.abs(v - uv[:, 1]) / bound_v
+    assert ru.max() <= 1.02 and rv.max() <= 1.02, (ru.max(), rv.max())
+    assert ru.max() > 0.3 and rv.max() > 0.3  # the bound is tight: some returns sit near a pixel's corner
+    depth = ds[int(np.flatnonzero(ds.rows == 10)[0])]["depth"][0].numpy()
+    i, j = np.floor(uv[:, 1] + 0.5).astype(int), np.floor(uv[:, 0] + 0.5).astype(int)
+    near = np.array([depth[max(a - 2, 0):a + 3, max(b - 2, 0):b + 3].max() for a, b in zip(i, j)])
+    assert (near > 0).mean() > 0.99
