@@ -238,14 +238,14 @@ def _examples(section: str) -> list[str]:
 
 def test_data_spec_examples_for_other_methods_run(small):
     path, truth = small
-    codes = _examples("## 8. Datasets for other methods")
-    assert len(codes) == 2, "data_spec.md §8 lost an example"
+    codes = _examples("## 9. Datasets for other methods")
+    assert len(codes) == 2, "data_spec.md §9 lost an example"
     ns: dict = {}
-    exec(compile(codes[0].replace('"kitti.zarr"', repr(str(path))), "data_spec §8 frame example", "exec"), ns)
+    exec(compile(codes[0].replace('"kitti.zarr"', repr(str(path))), "data_spec §9 frame example", "exec"), ns)
     assert ns["crop"].shape == (4, 1, 48, 205) and ns["depth"].shape == (4, 1, 120, 600)
     assert (ns["c0"], ns["c1"]) == (349, 554)
     ns = {}
-    exec(compile(codes[1].replace('"kitti.zarr"', repr(str(path))), "data_spec §8 pair example", "exec"), ns)
+    exec(compile(codes[1].replace('"kitti.zarr"', repr(str(path))), "data_spec §9 pair example", "exec"), ns)
     assert ns["S"].shape == (8, 30) and ns["uv"].shape == (8, 96, 2)
     assert bool(ns["ok"].any())  # pairs within 3 m have correspondences
 
