@@ -181,8 +181,12 @@ def test_pair_dataset_items_and_other_view_settings(small):
     assert (it["corr_rc1"][n:] == -1).all()
     far = ds[int(np.flatnonzero(truth["dist"] == 10)[0])]
     assert int(far["corr_count"]) == 0 and not far["corr_valid"].any()
-    for name in OPTIONAL_PAIR_ARRAYS:  # this store has none: the keys are absent, not made up
-        assert name not in it
+    group = q.group
+    for name in OPTIONAL_PAIR_ARRAYS:  # present exactly where the store holds the array (NaN = not computed)
+        if name in group:
+            np.testing.assert_array_equal(it[name].numpy(), np.float32(group[name][i]))
+        else:
+            assert name not in it
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
     assert batch["view_similarity"].shape == (3, 30) and batch["corr_uv0"].shape == (3, 96, 2)
 
@@ -200,7 +204,7 @@ def test_pair_dataset_max_distance_and_errors(small):
 
 
 def test_pair_dataset_reads_lidar_overlap_and_yaw_where_the_store_has_them(small, tmp_path):
-    """A store with the optional pair arrays (written here by hand with zarr) gives them per item."""
+    """A store with the optional pair arrays (values written here by hand with zarr) gives them per item."""
     import shutil
 
     import zarr
@@ -211,8 +215,10 @@ def test_pair_dataset_reads_lidar_overlap_and_yaw_where_the_store_has_them(small
     g = zarr.open_group(copy / "kitti" / "00", mode="a")
     P = len(truth["pairs"])
     overlap = np.linspace(0, 1, P, dtype=np.float32)
-    g.create_array("lidar_overlap", shape=(P,), dtype="float32")[:] = overlap
-    g.create_array("lidar_yaw", shape=(P,), dtype="float32")[:] = -overlap
+    for name, values in (("lidar_overlap", overlap), ("lidar_yaw", -overlap)):
+        if name not in g:  # a store written before these arrays existed: add them
+            g.create_array(name, shape=(P,), dtype="float32")
+        g[name][:] = values
     zarr.consolidate_metadata(copy)
     it = PairDataset(copy, "00")[5]
     assert float(it["lidar_overlap"]) == pytest.approx(overlap[5]) and float(it["lidar_yaw"]) == pytest.approx(-overlap[5])
