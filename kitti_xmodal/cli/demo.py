@@ -27,7 +27,10 @@ def demo_cmd(
     workers: Optional[int] = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
     seed: Optional[int] = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
     ablations: str = typer.Option("", "--ablations", help="comma-separated baselines to train and evaluate too: "
-                                  "single-360, no-geoc, cnn (each one more training run)"),
+                                  "single-360, no-geoc, cnn, liploc (each one more training run)"),
+    compare: bool = typer.Option(False, "--compare", help="also train the single-view LIP-Loc-style baseline on the "
+                                 "same store (same steps and seed) and report both with and without random yaw "
+                                 "(the paper's Table II)"),
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
     kitti360: bool = typer.Option(False, "--kitti360", help="the paper's Table III instead: test the model trained on "
                                   "KITTI-layout towns on a KITTI-360-layout drive, full length and first third "
@@ -42,7 +45,7 @@ def demo_cmd(
              "batch_size": batch_size, "lr": lr, "workers": workers, "seed": seed}
     check_out_path(out)
     cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
-                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()))
+                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()), compare=compare)
     if kitti360:
         import shutil
 
