@@ -110,20 +110,20 @@ def n_blocks(length: int, size: int) -> int:
 
 
 def compressors_for(dtype: str, checksum: bool = True) -> tuple:
-    """Blosc-zstd with byte shuffle for multi-byte arrays, at level 1; uint8 images at level 3;
-    then a CRC-32C of the compressed bytes.
+    """Blosc-zstd at level 1, byte shuffle for multi-byte arrays; then a CRC-32C of the
+    compressed bytes.
 
-    Measured on KITTI blocks: level 1 writes range images and visible_columns twice as fast as
-    level 3 for 1-6 % more bytes, while images lose 10 % of their compression at level 1, so
-    they keep level 3. Shuffle does nothing for one-byte types. The checksum comes last so that
-    it covers exactly the bytes on disk: any zarr v3 reader verifies it on every decode, and a
-    flipped byte raises instead of reading back as other metres (benchmarks/bench_checksum.py).
+    Measured on KITTI blocks (benchmarks/bench_prep.py --codecs): level 1 writes range images and
+    visible_columns twice as fast as level 3 for 1-6 % more bytes; for the uint8 images level 3
+    costs 5x the write time of level 1 (0.9 s against 0.18 s a 64-frame block, a sixth of the
+    whole frame phase) for 9 % fewer bytes, so they take level 1 too. LZ4 writes faster still but
+    leaves the images uncompressed. Shuffle does nothing for one-byte types. The checksum comes
+    last so that it covers exactly the bytes on disk: any zarr v3 reader verifies it on every
+    decode, and a flipped byte raises instead of reading back as other metres
+    (benchmarks/bench_checksum.py).
     """
-    itemsize = np.dtype(dtype).itemsize
-    if itemsize > 1:
-        blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")
-    else:
-        blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
+    shuffle = "shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle"
+    blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle=shuffle)
     return (blosc, zarr.codecs.Crc32cCodec()) if checksum else (blosc,)
 
 

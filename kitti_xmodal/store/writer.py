@@ -26,7 +26,7 @@ import zarr
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
 from ..errors import StoreError
-from . import schema
+from . import schema, shards
 
 
 @contextmanager
@@ -181,6 +181,20 @@ def _out(g: zarr.Group, name: str) -> zarr.Array:
     return g[name].with_config({"write_empty_chunks": True})
 
 
+def _write_rows(g: zarr.Group, name: str, start: int, rows: np.ndarray) -> None:
+    """``g[name][start:start + len(rows)] = rows`` where rows are one block of the array.
+
+    A block of a sharded array is one whole shard: it is encoded in one piece (`shards`), to the
+    bytes zarr itself would store, without zarr's per-inner-chunk overhead.
+    """
+    arr = _out(g, name)
+    shard = arr.shards[0] if arr.shards else 0
+    if shard and start % shard == 0 and len(rows) == min(shard, arr.shape[0] - start) \
+            and shards.write_shard(arr, start // shard, rows):
+        return
+    arr[start:start + len(rows)] = rows
+
+
 def write_frame_index(g: zarr.Group, frame_id: np.ndarray, pose: np.ndarray) -> None:
     """The frame arrays the driver alone knows (from the plan)."""
     if len(frame_id):
@@ -264,7 +278,7 @@ def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str
     for name in FRAME_BLOCK_ARRAYS:
         if name in INPUT_RECORD_ARRAYS and name not in data:
             continue  # a store written by other tools (tests' synthetic stores): fill value = not recorded
-        _out(g, name)[s:s + len(data[name])] = data[name]
+        _write_rows(g, name, s, data[name])
     _out(g, schema.DONE_FRAMES)[block] = True
 
 
@@ -281,8 +295,8 @@ def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns
     for start, (count, uv, rc) in corr_rows.items():
         e = start + len(count)
         _out(g, "corr_count")[start:e] = count
-        _out(g, "corr_image_uv")[start:e] = uv
-        _out(g, "corr_range_rc")[start:e] = rc
+        _write_rows(g, "corr_image_uv", start, uv)
+        _write_rows(g, "corr_range_rc", start, rc)
     _out(g, schema.DONE_PAIRS)[block] = True
 
 
