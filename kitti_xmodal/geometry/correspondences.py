@@ -172,7 +172,8 @@ def candidates(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarr
             rc[q, 0] = row
             rc[q, 1] = col
             q += 1
-    return uv[:q].copy(), zz[:q].copy(), rc[:q].copy()
+    # Views, not copies: the callers only read them, and copying ~10k rows cost ~5 % of a pair.
+    return uv[:q], zz[:q], rc[:q]
 
 
 @njit(cache=True)

@@ -63,10 +63,25 @@ def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up
 def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
                           fov_down_deg: float, epsilon: float, fov_clip: bool = False) -> np.ndarray:
     """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
-    cols = np.empty(points.shape[0], np.int64)
-    _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, fov_clip, cols)
-    counts = np.zeros(range_t2.shape[1], np.int32)
-    for c in cols:
-        if c >= 0:
-            counts[c] += 1
+    # The same blocks as `_visible_columns_of`, counted as they are tested: no per-point column
+    # array to allocate, fill and read back (~10 % of the kernel at 15k points).
+    height = range_t2.shape[0]
+    width = range_t2.shape[1]
+    fu = math.radians(fov_up_deg)
+    fd = math.radians(fov_down_deg)
+    X, Y, Z, rb, exact, rows, cols = block_buffers()
+    flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
+    n = points.shape[0]
+    counts = np.zeros(width, np.int32)
+    for s0 in range(0, n, BLOCK):
+        m = min(BLOCK, n - s0)
+        load_block(flat, T, s0, m, X, Y, Z)
+        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rows, cols, rb, exact)
+        for k in range(m):
+            row = rows[k]
+            if row >= 0:
+                col = cols[k]
+                d = range_t2[row, col]
+                if d > 0.0 and abs(d - rb[k]) < epsilon:
+                    counts[col] += 1
     return counts

@@ -40,6 +40,10 @@ def _T_L_C2(calib: Calibration) -> np.ndarray:
 
 
 def _f64(T) -> np.ndarray:
+    # A pose row of the store's (N, 4, 4) float64 array is already what the kernels take; the
+    # conversion costs a call a pair only where it is needed.
+    if type(T) is np.ndarray and T.dtype == np.float64 and T.flags.c_contiguous:
+        return T
     return np.ascontiguousarray(T, dtype=np.float64)
 
 
