@@ -7,7 +7,7 @@ compression was a tenth (benchmarks/bench_prep.py, docs/performance.md). The sto
 arrays are written a whole shard at a time by one worker, so the shard is encoded here with the
 array's own codec objects, synchronously, into the bytes zarr writes: the inner chunks in order
 (bytes, then Blosc, then CRC-32C), then the index of (offset, length) uint64 pairs with its own
-CRC-32C, at the end (data_spec.md §2). tests/test_store.py checks the bytes against zarr's.
+CRC-32C, at the end (data_spec.md §1). tests/test_shards.py checks the bytes against zarr's.
 """
 from __future__ import annotations
 
