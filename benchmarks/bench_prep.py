@@ -105,17 +105,18 @@ json.dump(stats, open({str(out_json)!r}, 'w'))
     return stats
 
 
-def _read_decode(paths: list[tuple[str, str]]) -> int:
+def _read_decode(paths: list[tuple[str, str]]) -> float:
+    """Read and decode ``paths``; returns the CPU seconds it took."""
     import cv2
     import numpy as np
 
     cv2.setNumThreads(1)
-    n = 0
+    t = time.process_time()
     for scan, image in paths:
-        n += np.fromfile(scan, dtype=np.float32).size
+        np.fromfile(scan, dtype=np.float32)
         if cv2.imread(image, cv2.IMREAD_COLOR) is None:
             raise RuntimeError(f"{image}: cannot decode")
-    return n
+    return time.process_time() - t
 
 
 def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int = 0) -> dict:
@@ -139,7 +140,7 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
     with ProcessPoolExecutor(workers) as pool:
         list(pool.map(_read_decode, [p[:2] for p in parts]))  # start the workers and import cv2 first
         t = time.perf_counter()
-        list(pool.map(_read_decode, parts))
+        io_cpu = sum(pool.map(_read_decode, parts))
         io_s = time.perf_counter() - t
     # 2. The kernels, in CPU time of this thread, on the distinct inputs.
     cv2.setNumThreads(1)
@@ -168,15 +169,19 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
         pair_labels(fd[key[t1]], fd[key[t2]], poses[t1], poses[t2], reader.calib, cfg, bool(with_corr[i]), sd)
     pair_cpu = (time.thread_time() - t) * len(pairs) / max(len(sample), 1)
     floor = io_s + (frame_cpu + pair_cpu) / workers
-    return {"io_s": io_s, "frame_kernels_cpu_s": frame_cpu, "pair_kernels_cpu_s": pair_cpu, "floor_s": floor,
+    # The same in CPU time throughout: on a shared machine, wall time measures the neighbours too.
+    floor_cpu = (io_cpu + frame_cpu + pair_cpu) / workers
+    return {"io_s": io_s, "io_cpu_s": io_cpu, "floor_cpu_s": floor_cpu, "frame_kernels_cpu_s": frame_cpu, "pair_kernels_cpu_s": pair_cpu, "floor_s": floor,
             "floor_pairs_sampled": int(len(sample)), "floor_distinct_frames": len(distinct)}
 
 
 def report_floor(s: dict, f: dict, workers: int) -> None:
     print(f"  floor {f['floor_s']:.1f} s = read+decode every input once on {workers} cores {f['io_s']:.1f} s "
           f"+ kernels ({f['frame_kernels_cpu_s']:.1f} frame + {f['pair_kernels_cpu_s']:.1f} pair core-s) / {workers}")
-    print(f"  prep {s['wall_s']:.1f} s / floor {f['floor_s']:.1f} s = ratio {s['wall_s'] / f['floor_s']:.2f}  "
-          f"(prep CPU / cores {s['cpu_s'] / workers:.1f} s: ratio {s['cpu_s'] / workers / f['floor_s']:.2f}; target 1.5)")
+    print(f"  prep {s['wall_s']:.1f} s / floor {f['floor_s']:.1f} s = ratio {s['wall_s'] / f['floor_s']:.2f} (wall time; target 1.5)")
+    print(f"  in CPU time: prep {s['cpu_s'] / workers:.1f} s / floor {f['floor_cpu_s']:.1f} s per core "
+          f"(read+decode {f['io_cpu_s']:.1f} core-s) = ratio {s['cpu_s'] / workers / f['floor_cpu_s']:.2f} "
+          f"(what the wall-time ratio is on an otherwise idle machine)")
 
 
 def report(s: dict) -> None:

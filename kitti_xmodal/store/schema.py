@@ -113,7 +113,7 @@ def compressors_for(dtype: str, checksum: bool = True) -> tuple:
     """Blosc-zstd at level 1, byte shuffle for multi-byte arrays; then a CRC-32C of the
     compressed bytes.
 
-    Measured on KITTI blocks (benchmarks/bench_prep.py --codecs): level 1 writes range images and
+    Measured on KITTI blocks (docs/performance.md has the table): level 1 writes range images and
     visible_columns twice as fast as level 3 for 1-6 % more bytes; for the uint8 images level 3
     costs 5x the write time of level 1 (0.9 s against 0.18 s a 64-frame block, a sixth of the
     whole frame phase) for 9 % fewer bytes, so they take level 1 too. LZ4 writes faster still but

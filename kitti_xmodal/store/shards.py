@@ -3,7 +3,7 @@
 zarr encodes a shard inner chunk by inner chunk, each through its asynchronous codec pipeline
 (a thread hop per codec per chunk): about 0.7 ms an inner chunk whatever the codecs, so a
 correspondence block (256 one-row inner chunks of ~8 KB) cost ~0.2 s to write of which the
-compression was a tenth (benchmarks/bench_prep.py, docs/performance.md). The store's sharded
+compression was a tenth (docs/performance.md). The store's sharded
 arrays are written a whole shard at a time by one worker, so the shard is encoded here with the
 array's own codec objects, synchronously, into the bytes zarr writes: the inner chunks in order
 (bytes, then Blosc, then CRC-32C), then the index of (offset, length) uint64 pairs with its own
