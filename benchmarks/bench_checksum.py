@@ -10,6 +10,7 @@ the machine may be shared, so read the ratios, not the absolute numbers. The per
 what a training step does: one frame's range image and network image, and one pair's labels
 with its correspondences (``SequenceStore.pair``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -84,8 +85,15 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_checksum_"))
     try:
         root = work / "root"
-        write_sequence(root, "00", n=args.frames, poses_cam0=straight_route(args.frames, step=0.9), seed=0,
-                       image_size=(376, 1241), rays=(64, 1800))
+        write_sequence(
+            root,
+            "00",
+            n=args.frames,
+            poses_cam0=straight_route(args.frames, step=0.9),
+            seed=0,
+            image_size=(376, 1241),
+            rays=(64, 1800),
+        )
         print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start (may be shared)")
         stores = {True: work / "crc.zarr", False: work / "plain.zarr"}
         prep = {True: np.inf, False: np.inf}
@@ -106,10 +114,12 @@ def main() -> None:
                 reads[checksum] = [min(reads[checksum][0], f), min(reads[checksum][1], p)]
         size = {c: _du(s) for c, s in stores.items()}
         print(f"{'':28s}{'no checksum':>14s}{'crc32c':>14s}{'ratio':>8s}")
-        rows = [("prep, CPU s", prep[False], prep[True], 1.0),
-                ("read one frame, CPU ms", reads[False][0], reads[True][0], 1e3),
-                ("read one pair, CPU ms", reads[False][1], reads[True][1], 1e3),
-                ("store size, MB", size[False], size[True], 2.0 ** -20)]
+        rows = [
+            ("prep, CPU s", prep[False], prep[True], 1.0),
+            ("read one frame, CPU ms", reads[False][0], reads[True][0], 1e3),
+            ("read one pair, CPU ms", reads[False][1], reads[True][1], 1e3),
+            ("store size, MB", size[False], size[True], 2.0**-20),
+        ]
         for name, a, b, scale in rows:
             print(f"{name:28s}{a * scale:14.3f}{b * scale:14.3f}{b / a:8.3f}")
     finally:

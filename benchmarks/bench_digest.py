@@ -7,6 +7,7 @@ something within one run.
 
     python benchmarks/bench_digest.py [--repeat 20]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,15 +58,19 @@ def main() -> None:
 
     pts, img = old_reads()
     raw = [np.fromfile(scan, np.uint8), np.fromfile(image, np.uint8)]
-    t_old, t_new, t_frame, t_crc = _medians([old_reads, new_reads, lambda: compute_frame(pts, img, calib, cfg),
-                                             lambda: [content_digest(b) for b in raw]], args.repeat)
+    t_old, t_new, t_frame, t_crc = _medians(
+        [old_reads, new_reads, lambda: compute_frame(pts, img, calib, cfg), lambda: [content_digest(b) for b in raw]],
+        args.repeat,
+    )
     extra = t_new - t_old
     print(f"scan {scan.stat().st_size / 1e6:.2f} MB, image {image.stat().st_size / 1e6:.2f} MB")
     print(f"reads without digests      {1e3 * t_old:7.2f} ms")
     print(f"reads with digests         {1e3 * t_new:7.2f} ms  (+{1e3 * extra:.2f} ms)")
     print(f"compute_frame              {1e3 * t_frame:7.2f} ms")
     print(f"CRC-32 of both files alone {1e3 * t_crc:7.2f} ms")
-    print(f"CRC-32 / (reads + frame)   {t_crc / (t_old + t_frame):7.1%}   (reads with - without: {extra / (t_old + t_frame):.1%})")
+    print(
+        f"CRC-32 / (reads + frame)   {t_crc / (t_old + t_frame):7.1%}   (reads with - without: {extra / (t_old + t_frame):.1%})"
+    )
 
 
 if __name__ == "__main__":

@@ -2,8 +2,8 @@
 
 One image (1x3x120x600) to its global descriptor plus one range image (1x1x48x900) to all its
 views at Δ = 30 (n_v = 30), for the VMamba and the CNN backbone in the same process. Also: how
-much the (untrained) view descriptors move under a yaw roll by k·Δ columns (paper-notes point
-10), and the time of one `tiny` training step (batch 4) for the demo.
+much the (untrained) view descriptors move under a yaw roll by k·Δ columns (docs/paper-notes.md
+§10), and the time of one `tiny` training step (batch 4) for the demo.
 
     python benchmarks/bench_forward.py [--device auto|cpu|cuda] [--threads 1] [--repeats 5]
 
@@ -12,6 +12,7 @@ reports torch.cuda.max_memory_allocated; on CPU the peak resident-set growth of 
 The paper: 25.31 ms, 1.79 GB, 50.79 M parameters, 112.58 GFLOPs (VMamba); 21.98 ms, 1.97 GB,
 71.70 M, 123.27 G (CNN), on an RTX 3090.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,12 +21,11 @@ import statistics
 import time
 
 import torch
+from bench_multiview import hwm_mib
 from torch.utils.flop_counter import FlopCounterMode
 
 from kitti_xmodal.model import ModelConfig, build_model, cuda_scan_available, view_roll_change
 from kitti_xmodal.train.losses import joint_loss
-
-from bench_multiview import hwm_mib
 
 
 def _inputs(cfg, device, seed=0):
@@ -33,7 +33,11 @@ def _inputs(cfg, device, seed=0):
     image = torch.rand(1, 3, *cfg.image_size, generator=g)
     # A range image with structure along the width (not white noise), and 10 % without returns.
     cols = torch.linspace(0, 6.283, cfg.range_size[1])
-    rng = (20 + 10 * torch.sin(3 * cols) + 5 * torch.rand(*cfg.range_size, generator=g)).expand(1, 1, *cfg.range_size).clone()
+    rng = (
+        (20 + 10 * torch.sin(3 * cols) + 5 * torch.rand(*cfg.range_size, generator=g))
+        .expand(1, 1, *cfg.range_size)
+        .clone()
+    )
     rng[torch.rand(rng.shape, generator=g) < 0.1] = 0
     return image.to(device), rng.to(device)
 
@@ -97,8 +101,13 @@ def tiny_train_step_ms(device, repeats, batch=4, n_s=512):
     b = {k: v.to(device) for k, v in b.items()}
 
     def step():
-        out = joint_loss(model.encode_image(b["image"]), model.encode_range(b["range_pos"], 200, 10),
-                         model.encode_range(b["range_neg"], 200, 10), b, cfg)
+        out = joint_loss(
+            model.encode_image(b["image"]),
+            model.encode_range(b["range_pos"], 200, 10),
+            model.encode_range(b["range_neg"], 200, 10),
+            b,
+            cfg,
+        )
         opt.zero_grad()
         out["total"].backward()
         opt.step()
@@ -120,14 +129,19 @@ def main():
     ap.add_argument("--threads", type=int, default=1)  # 2 threads on a shared 2-core box oversubscribe badly
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
+    device = torch.device(
+        "cuda"
+        if args.device == "auto" and torch.cuda.is_available()
+        else ("cpu" if args.device == "auto" else args.device)
+    )
     torch.set_num_threads(args.threads)
     scan = "cuda (mamba_ssm)" if device.type == "cuda" and cuda_scan_available() else "assoc (pure PyTorch)"
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device {name}; torch {torch.__version__}; scan {scan}")
     print("paper preset: image 1x3x120x600 -> global, range 1x1x48x900 -> 30 views (L 200, Δ 30)")
-    print(f"{'backbone':<9}{'ms':>10}{'peak MiB':>10}{'params M':>10}{'GMACs':>9}  roll k·Δ: mean / max / between views")
+    print(
+        f"{'backbone':<9}{'ms':>10}{'peak MiB':>10}{'params M':>10}{'GMACs':>9}  roll k·Δ: mean / max / between views"
+    )
     for backbone in ("vmamba", "cnn"):
         model = _model(backbone, device)
         image, rng = _inputs(model.cfg, device)
@@ -138,15 +152,21 @@ def main():
             t = time.perf_counter()
             _forward(model, image, rng)
             times.append((time.perf_counter() - t) * 1e3)
-        with FlopCounterMode(display=False) as counter:  # matmuls and convs only (not the scan's elementwise work); MACs = FLOPs / 2
+        with FlopCounterMode(
+            display=False
+        ) as counter:  # matmuls and convs only (not the scan's elementwise work); MACs = FLOPs / 2
             _forward(model, image, rng)
         roll = view_roll_change(model, rng, 200, 30, shifts=(1, 5))
-        print(f"{backbone:<9}{statistics.median(times):>10.1f}{peak_mib(backbone, device, args.threads):>10.1f}"
-              f"{params:>10.2f}{counter.get_total_flops() / 2e9:>9.2f}  "
-              f"{roll['mean']:.2e} / {roll['max']:.2e} / {roll['between_views']:.2e}")
+        print(
+            f"{backbone:<9}{statistics.median(times):>10.1f}{peak_mib(backbone, device, args.threads):>10.1f}"
+            f"{params:>10.2f}{counter.get_total_flops() / 2e9:>9.2f}  "
+            f"{roll['mean']:.2e} / {roll['max']:.2e} / {roll['between_views']:.2e}"
+        )
         del model
-    print(f"tiny preset training step (batch 4, n_s 512, Δ 10, forward+backward+AdamW): "
-          f"{tiny_train_step_ms(device, args.repeats):.0f} ms")
+    print(
+        f"tiny preset training step (batch 4, n_s 512, Δ 10, forward+backward+AdamW): "
+        f"{tiny_train_step_ms(device, args.repeats):.0f} ms"
+    )
 
 
 if __name__ == "__main__":

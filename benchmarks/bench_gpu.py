@@ -17,6 +17,7 @@
 Every section records its error instead of stopping the run. Without a CUDA GPU it prints that
 it found none and exits 0, measuring nothing.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -104,10 +105,12 @@ def bench_forward(device, repeats) -> dict:
         model = _paper(device, backend).eval()
         image, rng = _inputs(model.cfg, device)
         for amp in ("off", "bf16"):
+
             def fwd(model=model, amp=amp, image=image, rng=rng):
                 with torch.no_grad(), _autocast(amp, device):
                     model.encode_image(image)["global"]
                     model.encode_range(rng, 200, 30)["views"]
+
             out[f"{backend}/{amp}"] = _guard(lambda fwd=fwd: _timed(fwd, repeats, device))
     return out
 
@@ -126,7 +129,9 @@ def _train_step(device, batch=8, backend="auto", amp="off", compile=False):
             img = model.encode_image(b["image"])
             r = model.encode_range(torch.cat([b["range_pos"], b["range_neg"]]), 200, 10)
         f = lambda d: {k: v.float() for k, v in d.items()}
-        return joint_loss(f(img), f({k: v[:batch] for k, v in r.items()}), f({k: v[batch:] for k, v in r.items()}), b, model.cfg)["total"]
+        return joint_loss(
+            f(img), f({k: v[:batch] for k, v in r.items()}), f({k: v[batch:] for k, v in r.items()}), b, model.cfg
+        )["total"]
 
     if compile:
         forward_loss = torch.compile(forward_loss)
@@ -136,11 +141,14 @@ def _train_step(device, batch=8, backend="auto", amp="off", compile=False):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+
     return step
 
 
 def bench_train(device, repeats) -> dict:
-    return {amp: _guard(lambda amp=amp: _timed(_train_step(device, amp=amp), repeats, device)) for amp in ("off", "bf16")}
+    return {
+        amp: _guard(lambda amp=amp: _timed(_train_step(device, amp=amp), repeats, device)) for amp in ("off", "bf16")
+    }
 
 
 def _record_scan_inputs(device) -> dict:
@@ -174,21 +182,28 @@ def bench_scan(device, repeats) -> dict:
     grads = [k for k in ("u", "delta", "A", "B", "C") if torch.is_tensor(x[k])]
     ref = selective_scan(**x, backend="assoc")
     for backend in _backends(device):
+
         def fwd(backend=backend):
             with torch.no_grad():
                 selective_scan(**x, backend=backend)
 
         def fwd_bwd(backend=backend):
-            xs = {k: (v.requires_grad_() if k in grads else v) for k, v in
-                  ((k, v.detach() if torch.is_tensor(v) else v) for k, v in x.items())}
+            xs = {
+                k: (v.requires_grad_() if k in grads else v)
+                for k, v in ((k, v.detach() if torch.is_tensor(v) else v) for k, v in x.items())
+            }
             y = selective_scan(**xs, backend=backend)
             torch.autograd.grad(y.sum(), [xs[k] for k in grads])
 
         def one(backend=backend, fwd=fwd, fwd_bwd=fwd_bwd):
             with torch.no_grad():
                 diff = (selective_scan(**x, backend=backend) - ref).abs().max().item()
-            return {"forward": _timed(fwd, repeats, device), "forward_backward": _timed(fwd_bwd, repeats, device),
-                    "max_abs_diff_vs_assoc": diff}
+            return {
+                "forward": _timed(fwd, repeats, device),
+                "forward_backward": _timed(fwd_bwd, repeats, device),
+                "max_abs_diff_vs_assoc": diff,
+            }
+
         out[backend] = _guard(one)
     return out
 
@@ -227,8 +242,10 @@ def main(argv=None) -> int:
     PRESET = args.preset
     start = time.perf_counter()
     result = {
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "card": torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({platform.processor() or platform.machine()})",
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "card": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else f"CPU ({platform.processor() or platform.machine()})",
         "preset": PRESET,
         "versions": _versions(),
         "paper_reference": {"forward_ms": 25.31, "card": "RTX 3090"},

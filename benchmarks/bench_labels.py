@@ -9,6 +9,7 @@ the real KITTI raw scans for the per-frame cost. Times are CPU time of the calli
 shared, and wall time there measures the neighbours as much as the code. Prints per-item times, speed-ups, and the projected cost of KITTI-00
 (4541 frames, 394,461 pairs within 20 m, 54,483 within 3 m) on one core.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,11 +26,15 @@ sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
 import numpy_reference as ref  # noqa: E402
+
 from kitti_xmodal.config import PrepConfig  # noqa: E402
-from kitti_xmodal.geometry import (camera_t1_from_lidar_t2, correspondences, count_visible_columns,  # noqa: E402
-                                   lidar_t2_from_camera_t1)
+from kitti_xmodal.geometry import (
+    camera_t1_from_lidar_t2,
+    correspondences,
+    count_visible_columns,  # noqa: E402
+    lidar_t2_from_camera_t1,
+)
 from kitti_xmodal.labels import compute_frame, pair_labels, view_similarity  # noqa: E402
 
 KITTI00 = dict(frames=4541, pairs=394_461, corr_pairs=54_483)
@@ -79,8 +84,16 @@ def main(argv=None):
         ref.range_image(s[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range)
         box = ref.crop_box(*img_shape, ic.height, ic.width)
         Kn = ref.net_intrinsics(calib.P2[:, :3], box, ic.height, ic.width)
-        ref.camera_points(s, calib.T_C2_C0 @ calib.T_C0_L, Kn, ic.height, ic.width, rc.min_range, rc.max_range,
-                          (rc.height, rc.fov_up_deg, rc.fov_down_deg))
+        ref.camera_points(
+            s,
+            calib.T_C2_C0 @ calib.T_C0_L,
+            Kn,
+            ic.height,
+            ic.width,
+            rc.min_range,
+            rc.max_range,
+            (rc.height, rc.fov_up_deg, rc.fov_down_deg),
+        )
 
     t_frame_ref = best_of(ref_frame, scans[:4], max(2, reps // 2))
     rows.append(("compute_frame (range image, crop, P'_t, z-buffer)", t_frame, t_frame_ref))
@@ -88,12 +101,15 @@ def main(argv=None):
     real = ROOT.parent / "shared" / "kitti-samples" / "raw" / "2011_09_26"
     if real.is_dir():
         from kitti_xmodal.readers import load_raw_calib, read_image_file, read_scan_file
+
         rcalib = load_raw_calib(real)
         rscans = [read_scan_file(real / "velodyne_points" / "data" / f"{i:010d}.bin") for i in range(10)]
         rimg = read_image_file(real / "image_02" / "data" / "0000000000.png")
         t_real = best_of(lambda s: compute_frame(s, rimg, rcalib, cfg), rscans, reps)
-        print(f"real KITTI raw scans: compute_frame {t_real * 1e3:.2f} ms "
-              f"({np.mean([len(s) for s in rscans]):.0f} points a scan)")
+        print(
+            f"real KITTI raw scans: compute_frame {t_real * 1e3:.2f} ms "
+            f"({np.mean([len(s) for s in rscans]):.0f} points a scan)"
+        )
 
     # ---- per pair: every (t1, t2) within the sequence (all within 20 m here)
     pairs = [(i, j) for i in range(n_frames) for j in range(n_frames)]
@@ -117,8 +133,9 @@ def main(argv=None):
 
     def slow_corr(ij):
         i, j = ij
-        ref.pair_labels_from_scans(scans[i], scans[j], img_shape, poses_C[i], poses_C[j], calib, cfg, True,
-                                   i * 100003 + j)
+        ref.pair_labels_from_scans(
+            scans[i], scans[j], img_shape, poses_C[i], poses_C[j], calib, cfg, True, i * 100003 + j
+        )
 
     t_vis = best_of(fast_vis, pairs, reps)
     t_vis_ref = best_of(slow_vis, ref_pairs, 1)
@@ -132,38 +149,72 @@ def main(argv=None):
     T_C1 = {ij: camera_t1_from_lidar_t2(poses_C[ij[0]], poses_C[ij[1]], calib.T_L_C2) for ij in close}
 
     def k_vis(ij):
-        count_visible_columns(frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg,
-                              rc.fov_down_deg, cfg.pair.epsilon)
+        count_visible_columns(
+            frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg, rc.fov_down_deg, cfg.pair.epsilon
+        )
 
     def n_vis(ij):
-        ref.visible_columns(frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg,
-                            rc.fov_down_deg, cfg.pair.epsilon)
+        ref.visible_columns(
+            frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg, rc.fov_down_deg, cfg.pair.epsilon
+        )
 
     def k_corr(ij):
         f1, f2 = frames[ij[0]], frames[ij[1]]
-        correspondences(f2.range, f2.range_xyz, T_C1[ij], f1.K_net, f1.cam_depth, cfg.pair.occlusion_margin,
-                        cfg.pair.occlusion_window)
+        correspondences(
+            f2.range,
+            f2.range_xyz,
+            T_C1[ij],
+            f1.K_net,
+            f1.cam_depth,
+            cfg.pair.occlusion_margin,
+            cfg.pair.occlusion_window,
+        )
 
     def n_corr(ij):
         f1, f2 = frames[ij[0]], frames[ij[1]]
-        ref.correspondences(f2.range, f2.range_xyz, T_C1[ij], f1.K_net, f1.cam_depth, cfg.pair.occlusion_margin,
-                            cfg.pair.occlusion_window)
+        ref.correspondences(
+            f2.range,
+            f2.range_xyz,
+            T_C1[ij],
+            f1.K_net,
+            f1.cam_depth,
+            cfg.pair.occlusion_margin,
+            cfg.pair.occlusion_window,
+        )
 
-    rows.append(("kernel count_visible_columns vs cached NumPy", best_of(k_vis, pairs, reps),
-                 best_of(n_vis, ref_pairs, 2)))
-    rows.append(("kernel correspondences (all, no cap) vs cached NumPy", best_of(k_corr, close, reps),
-                 best_of(n_corr, ref_close, 2)))
+    rows.append(
+        ("kernel count_visible_columns vs cached NumPy", best_of(k_vis, pairs, reps), best_of(n_vis, ref_pairs, 2))
+    )
+    rows.append(
+        (
+            "kernel correspondences (all, no cap) vs cached NumPy",
+            best_of(k_corr, close, reps),
+            best_of(n_corr, ref_close, 2),
+        )
+    )
 
     # ---- what the field-of-view rule costs: the store's rule against the clipped projection
     clip_cfg = dataclasses.replace(cfg, pair=dataclasses.replace(cfg.pair, fov_rule="clip"))
 
     def k_vis_clip(ij):
-        count_visible_columns(frames[ij[0]].cam_points, T_L2[ij], frames[ij[1]].range, rc.fov_up_deg,
-                              rc.fov_down_deg, cfg.pair.epsilon, True)
+        count_visible_columns(
+            frames[ij[0]].cam_points,
+            T_L2[ij],
+            frames[ij[1]].range,
+            rc.fov_up_deg,
+            rc.fov_down_deg,
+            cfg.pair.epsilon,
+            True,
+        )
 
-    fov_rows = [("compute_frame", best_of(lambda s: compute_frame(s, image, calib, cfg), scans, reps),
-                 best_of(lambda s: compute_frame(s, image, calib, clip_cfg), scans, reps)),
-                ("kernel count_visible_columns", best_of(k_vis, pairs, reps), best_of(k_vis_clip, pairs, reps))]
+    fov_rows = [
+        (
+            "compute_frame",
+            best_of(lambda s: compute_frame(s, image, calib, cfg), scans, reps),
+            best_of(lambda s: compute_frame(s, image, calib, clip_cfg), scans, reps),
+        ),
+        ("kernel count_visible_columns", best_of(k_vis, pairs, reps), best_of(k_vis_clip, pairs, reps)),
+    ]
 
     print()
     print(f"{'what':56s} {'numba':>10s} {'numpy':>10s} {'speed-up':>9s}")
@@ -173,12 +224,16 @@ def main(argv=None):
     for name, sensor, clip in fov_rows:
         print(f"{name:56s} {sensor * 1e3:8.3f}ms {clip * 1e3:8.3f}ms {sensor / clip:9.3f}")
     core_s = KITTI00["frames"] * t_frame + KITTI00["pairs"] * t_vis + KITTI00["corr_pairs"] * (t_corr - t_vis)
-    print(f"\nKITTI-00 label compute (no I/O): {core_s:.0f} core-seconds, {core_s / 2:.0f} s on 2 cores "
-          f"(frames {KITTI00['frames'] * t_frame:.0f} s, pairs {KITTI00['pairs'] * t_vis:.0f} s, "
-          f"correspondences {KITTI00['corr_pairs'] * (t_corr - t_vis):.0f} s)")
+    print(
+        f"\nKITTI-00 label compute (no I/O): {core_s:.0f} core-seconds, {core_s / 2:.0f} s on 2 cores "
+        f"(frames {KITTI00['frames'] * t_frame:.0f} s, pairs {KITTI00['pairs'] * t_vis:.0f} s, "
+        f"correspondences {KITTI00['corr_pairs'] * (t_corr - t_vis):.0f} s)"
+    )
     ratio_vis, ratio_corr = rows[1][2] / rows[1][1], rows[2][2] / rows[2][1]
-    print(f"per-pair speed-up vs the per-pair NumPy reference: {ratio_vis:.0f}x (visibility), "
-          f"{ratio_corr:.0f}x (with correspondences); target >= 100x")
+    print(
+        f"per-pair speed-up vs the per-pair NumPy reference: {ratio_vis:.0f}x (visibility), "
+        f"{ratio_corr:.0f}x (with correspondences); target >= 100x"
+    )
 
 
 if __name__ == "__main__":

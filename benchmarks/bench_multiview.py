@@ -9,6 +9,7 @@ is torch.cuda.max_memory_allocated above the inputs.
 
     python benchmarks/bench_multiview.py [--threads 2] [--repeats 5] [--device auto|cpu|cuda]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -107,24 +108,35 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="auto")
     args = ap.parse_args()
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
+    device = torch.device(
+        "cuda"
+        if args.device == "auto" and torch.cuda.is_available()
+        else ("cpu" if args.device == "auto" else args.device)
+    )
     torch.set_num_threads(args.threads)
-    print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
-          "features 1x64x48x900, K 48, d_g 256, L 200")
-    print(f"{'mode':<9}{'n_v':>5}{'eff ms':>10}{'naive ms':>10}{'time x':>8}{'eff MiB':>10}{'naive MiB':>11}{'mem x':>8}")
+    print(
+        f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads; "
+        "features 1x64x48x900, K 48, d_g 256, L 200"
+    )
+    print(
+        f"{'mode':<9}{'n_v':>5}{'eff ms':>10}{'naive ms':>10}{'time x':>8}{'eff MiB':>10}{'naive MiB':>11}{'mem x':>8}"
+    )
     head, f = _setup(device, False)
     t_full = time_ms_fn(lambda: head(f), device, args.repeats)
     t_one = time_ms_fn(lambda: head(f[..., :200]), device, args.repeats)
-    print(f"reference, no_grad: one xNetVLAD pass over all 900 columns {t_full:.1f} ms, over one 200-column view {t_one:.1f} ms")
+    print(
+        f"reference, no_grad: one xNetVLAD pass over all 900 columns {t_full:.1f} ms, over one 200-column view {t_one:.1f} ms"
+    )
     for train in (False, True):
         for n_v in (30, 90):
             stride = 900 // n_v
             t = {p: time_ms(p, stride, train, device, args.repeats) for p in ("efficient", "naive")}
             m = {p: peak_mib(p, stride, train, device, args.threads) for p in ("efficient", "naive")}
-            print(f"{'train' if train else 'infer':<9}{n_v:>5}{t['efficient']:>10.1f}{t['naive']:>10.1f}"
-                  f"{t['naive'] / t['efficient']:>8.1f}{m['efficient']:>10.1f}{m['naive']:>11.1f}"
-                  f"{m['naive'] / max(m['efficient'], 1e-9):>8.1f}")
+            print(
+                f"{'train' if train else 'infer':<9}{n_v:>5}{t['efficient']:>10.1f}{t['naive']:>10.1f}"
+                f"{t['naive'] / t['efficient']:>8.1f}{m['efficient']:>10.1f}{m['naive']:>11.1f}"
+                f"{m['naive'] / max(m['efficient'], 1e-9):>8.1f}"
+            )
 
 
 if __name__ == "__main__":

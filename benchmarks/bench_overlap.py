@@ -9,6 +9,7 @@ and of its pair phase, and the per-pair cost of the overlap kernel against the p
 (``pair_labels``: visible columns of Eq. 8) on the same frames. CPU times, best of the repeats:
 the machine may be shared, so the ratios are what to compare.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,7 +34,9 @@ def prep_cpu(root: Path, out: Path, frames: int, on: bool) -> dict:
     cfg = PrepConfig().with_overrides([f"pair.lidar_overlap={'true' if on else 'false'}"])
     stats: dict = {}
     t = time.process_time()
-    prepare(str(root), ["00"], str(out), config=cfg, workers=1, stop=frames, progress=False, stats=stats, overwrite=True)
+    prepare(
+        str(root), ["00"], str(out), config=cfg, workers=1, stop=frames, progress=False, stats=stats, overwrite=True
+    )
     stats["cpu_s"] = time.process_time() - t
     return stats
 
@@ -82,8 +85,10 @@ def main(argv=None) -> None:
         what = build_inputs(tmp / "root", args.frames)
         print(f"inputs: {what}; first {args.frames} frames, one worker")
         t_lab, t_ov, n = per_pair(tmp / "root", args.frames, args.repeats)
-        print(f"per pair ({n} pairs): pair_labels {t_lab * 1e3:.3f} ms, lidar_overlap_yaw {t_ov * 1e3:.3f} ms "
-              f"(overlap / pair labels = {t_ov / t_lab:.2f})")
+        print(
+            f"per pair ({n} pairs): pair_labels {t_lab * 1e3:.3f} ms, lidar_overlap_yaw {t_ov * 1e3:.3f} ms "
+            f"(overlap / pair labels = {t_ov / t_lab:.2f})"
+        )
         prep_cpu(tmp / "root", tmp / "warm.zarr", min(args.frames, 20), True)  # compile once
         runs = {}
         for _ in range(args.repeats):
@@ -93,10 +98,14 @@ def main(argv=None) -> None:
                 if old is None or s["cpu_s"] < old["cpu_s"]:
                     runs[on] = s
         on, off = runs[True], runs[False]
-        print(f"prep CPU: overlap on {on['cpu_s']:.1f} s (pair blocks {on['pairs_s']:.1f} s wall), "
-              f"off {off['cpu_s']:.1f} s (pair blocks {off['pairs_s']:.1f} s wall)")
-        print(f"overlap's share of prep time: {(on['cpu_s'] - off['cpu_s']) / on['cpu_s']:.1%} "
-              f"(of the pair phase: {(on['pairs_s'] - off['pairs_s']) / on['pairs_s']:.1%})")
+        print(
+            f"prep CPU: overlap on {on['cpu_s']:.1f} s (pair blocks {on['pairs_s']:.1f} s wall), "
+            f"off {off['cpu_s']:.1f} s (pair blocks {off['pairs_s']:.1f} s wall)"
+        )
+        print(
+            f"overlap's share of prep time: {(on['cpu_s'] - off['cpu_s']) / on['cpu_s']:.1%} "
+            f"(of the pair phase: {(on['pairs_s'] - off['pairs_s']) / on['pairs_s']:.1%})"
+        )
 
 
 if __name__ == "__main__":

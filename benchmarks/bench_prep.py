@@ -23,6 +23,7 @@ uniform sample of ``--floor-pairs`` pairs, and scaled to the counts. The prep's 
 the floor is the ratio the pipeline is judged by (issue target: 1.5); on a shared machine the
 prep's CPU time over the cores is printed beside it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,8 +66,14 @@ def build_inputs(root: Path, frames: int) -> str:
     poses = np.tile(np.eye(4), (frames, 1, 1))
     poses[:, 2, 3] = np.arange(frames) * 0.9
     seq = src / "sequences" / "00"
-    link_sequence(root, "00", poses, sorted((seq / "velodyne").glob("*.bin")), sorted((seq / "image_2").glob("*.png")),
-                  (seq / "calib.txt").read_text())
+    link_sequence(
+        root,
+        "00",
+        poses,
+        sorted((seq / "velodyne").glob("*.bin")),
+        sorted((seq / "image_2").glob("*.png")),
+        (seq / "calib.txt").read_text(),
+    )
     return "SYNTHETIC fallback (../shared missing): straight route, 10 synthetic frames linked"
 
 
@@ -83,7 +90,7 @@ from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import prepare
 stats = {{}}
 t = time.perf_counter()
-prepare({str(work / 'root')!r}, ['00'], {str(work / f'store_{frames}.zarr')!r}, config=PrepConfig(), workers={workers},
+prepare({str(work / "root")!r}, ['00'], {str(work / f"store_{frames}.zarr")!r}, config=PrepConfig(), workers={workers},
         stop={frames}, progress=False, stats=stats)
 stats['wall_s'] = time.perf_counter() - t
 me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -98,8 +105,15 @@ json.dump(stats, open({str(out_json)!r}, 'w'))
     from kitti_xmodal.store import open_store
 
     q = open_store(store)["00"]
-    stats.update({"frames": q.n_frames, "pairs": q.n_pairs, "corr_pairs": q.n_corr_pairs, "store_bytes": _du(store),
-                  "workers": workers})
+    stats.update(
+        {
+            "frames": q.n_frames,
+            "pairs": q.n_pairs,
+            "corr_pairs": q.n_corr_pairs,
+            "store_bytes": _du(store),
+            "workers": workers,
+        }
+    )
     # Peak of the whole run, counted generously: the driver plus every worker at its own peak.
     stats["peak_total_mb"] = stats["driver_maxrss_mb"] + workers * stats["worker_maxrss_mb"]
     return stats
@@ -131,8 +145,9 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
     from kitti_xmodal.prep.pipeline import make_reader, mine, pair_seed
 
     cfg = PrepConfig()
-    reader = make_reader({"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames,
-                          "skip_bad": False})
+    reader = make_reader(
+        {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
+    )
     n = len(reader)
     paths = [(str(reader.scan_path(int(f))), str(reader.image_path(int(f)))) for f in reader.frame_ids]
     # 1. Read and decode every input once, on all cores.
@@ -171,31 +186,55 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
     floor = io_s + (frame_cpu + pair_cpu) / workers
     # The same in CPU time throughout: on a shared machine, wall time measures the neighbours too.
     floor_cpu = (io_cpu + frame_cpu + pair_cpu) / workers
-    return {"io_s": io_s, "io_cpu_s": io_cpu, "floor_cpu_s": floor_cpu, "frame_kernels_cpu_s": frame_cpu, "pair_kernels_cpu_s": pair_cpu, "floor_s": floor,
-            "floor_pairs_sampled": int(len(sample)), "floor_distinct_frames": len(distinct)}
+    return {
+        "io_s": io_s,
+        "io_cpu_s": io_cpu,
+        "floor_cpu_s": floor_cpu,
+        "frame_kernels_cpu_s": frame_cpu,
+        "pair_kernels_cpu_s": pair_cpu,
+        "floor_s": floor,
+        "floor_pairs_sampled": int(len(sample)),
+        "floor_distinct_frames": len(distinct),
+    }
 
 
 def report_floor(s: dict, f: dict, workers: int) -> None:
-    print(f"  floor {f['floor_s']:.1f} s = read+decode every input once on {workers} cores {f['io_s']:.1f} s "
-          f"+ kernels ({f['frame_kernels_cpu_s']:.1f} frame + {f['pair_kernels_cpu_s']:.1f} pair core-s) / {workers}")
-    print(f"  prep {s['wall_s']:.1f} s / floor {f['floor_s']:.1f} s = ratio {s['wall_s'] / f['floor_s']:.2f} (wall time; target 1.5)")
-    print(f"  in CPU time: prep {s['cpu_s'] / workers:.1f} s / floor {f['floor_cpu_s']:.1f} s per core "
-          f"(read+decode {f['io_cpu_s']:.1f} core-s) = ratio {s['cpu_s'] / workers / f['floor_cpu_s']:.2f} "
-          f"(what the wall-time ratio is on an otherwise idle machine)")
+    print(
+        f"  floor {f['floor_s']:.1f} s = read+decode every input once on {workers} cores {f['io_s']:.1f} s "
+        f"+ kernels ({f['frame_kernels_cpu_s']:.1f} frame + {f['pair_kernels_cpu_s']:.1f} pair core-s) / {workers}"
+    )
+    print(
+        f"  prep {s['wall_s']:.1f} s / floor {f['floor_s']:.1f} s = ratio {s['wall_s'] / f['floor_s']:.2f} (wall time; target 1.5)"
+    )
+    print(
+        f"  in CPU time: prep {s['cpu_s'] / workers:.1f} s / floor {f['floor_cpu_s']:.1f} s per core "
+        f"(read+decode {f['io_cpu_s']:.1f} core-s) = ratio {s['cpu_s'] / workers / f['floor_cpu_s']:.2f} "
+        f"(what the wall-time ratio is on an otherwise idle machine)"
+    )
 
 
 def report(s: dict) -> None:
     print(f"  frames {s['frames']}, pairs {s['pairs']}, corr pairs {s['corr_pairs']}, workers {s['workers']}")
-    print(f"  wall {s['wall_s']:.1f} s  (plan {s['plan_s']:.1f}, frame blocks {s['frames_s']:.1f}, "
-          f"pair blocks {s['pairs_s']:.1f}, finalise {s['finalise_s']:.1f})")
-    print(f"  CPU {s['cpu_s']:.0f} s in all: {s['cpu_s'] / s['wall_s']:.2f} cores busy on average "
-          f"(2 = the run had both cores to itself; the machine is shared)")
-    print(f"  {s['frames'] / s['wall_s']:.1f} frames/s, {s['pairs'] / s['wall_s']:.0f} pairs/s overall; "
-          f"pair phase {s['pairs'] / max(s['pairs_s'], 1e-9):.0f} pairs/s")
-    print(f"  frames recomputed by pair blocks: {s['frames_computed_in_pair_blocks']} "
-          f"({s['frames_computed_in_pair_blocks'] / s['frames']:.2f} per frame)")
-    print(f"  store {s['store_bytes'] / 2**30:.2f} GiB; peak RSS driver {s['driver_maxrss_mb']:.0f} MB, "
-          f"worker {s['worker_maxrss_mb']:.0f} MB, total <= {s['peak_total_mb']:.0f} MB")
+    print(
+        f"  wall {s['wall_s']:.1f} s  (plan {s['plan_s']:.1f}, frame blocks {s['frames_s']:.1f}, "
+        f"pair blocks {s['pairs_s']:.1f}, finalise {s['finalise_s']:.1f})"
+    )
+    print(
+        f"  CPU {s['cpu_s']:.0f} s in all: {s['cpu_s'] / s['wall_s']:.2f} cores busy on average "
+        f"(2 = the run had both cores to itself; the machine is shared)"
+    )
+    print(
+        f"  {s['frames'] / s['wall_s']:.1f} frames/s, {s['pairs'] / s['wall_s']:.0f} pairs/s overall; "
+        f"pair phase {s['pairs'] / max(s['pairs_s'], 1e-9):.0f} pairs/s"
+    )
+    print(
+        f"  frames recomputed by pair blocks: {s['frames_computed_in_pair_blocks']} "
+        f"({s['frames_computed_in_pair_blocks'] / s['frames']:.2f} per frame)"
+    )
+    print(
+        f"  store {s['store_bytes'] / 2**30:.2f} GiB; peak RSS driver {s['driver_maxrss_mb']:.0f} MB, "
+        f"worker {s['worker_maxrss_mb']:.0f} MB, total <= {s['peak_total_mb']:.0f} MB"
+    )
 
 
 def main() -> None:
@@ -230,7 +269,9 @@ def main() -> None:
         ok_time = full["wall_s"] < 300 if args.frames >= 4541 else True
         print(f"  uncontended 2-core estimate: {full['cpu_s'] / 2:.0f} s (CPU time / 2)")
         ok_mem = full["peak_total_mb"] < 4096
-        print(f"KITTI-00 target: < 300 s ({'met' if ok_time else 'MISSED'}), < 4 GB peak ({'met' if ok_mem else 'MISSED'})")
+        print(
+            f"KITTI-00 target: < 300 s ({'met' if ok_time else 'MISSED'}), < 4 GB peak ({'met' if ok_mem else 'MISSED'})"
+        )
         if args.json:
             args.json.write_text(json.dumps({"inputs": what, "results": results}, indent=2))
     finally:

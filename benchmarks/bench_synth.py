@@ -7,6 +7,7 @@ CPU seconds of this process are reported beside wall time: open3d's ray casting 
 
     python benchmarks/bench_synth.py [--frames 12] [--seed 11]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,8 +23,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-
 import synth_shading_reference as ref  # noqa: E402
+
 from kitti_xmodal.synth import build_world  # noqa: E402
 from kitti_xmodal.synth.sensors import LidarModel, cast, cast_lidar, pixel_rays, render_camera, rotate  # noqa: E402
 
@@ -46,16 +47,18 @@ def main() -> None:
     def new(i):
         e = world.epoch(i)
         cast_lidar(world.scene, world.T_S_L(i), np.random.default_rng(i), world.lidar, epoch=e)
-        render_camera(world.scene, world.T_S_C2(i), world.K, world.appearance, rng=np.random.default_rng(i),
-                      epoch=e, rays=rays)
+        render_camera(
+            world.scene, world.T_S_C2(i), world.K, world.appearance, rng=np.random.default_rng(i), epoch=e, rays=rays
+        )
 
     def old(i):
         e = world.epoch(i)
         T = world.T_S_L(i)
         hits = ref.cast_reference(world.scene, T[:3, 3], rotate(T[:3, :3], LidarModel().directions()), e)
         ref.surface_reference(world.scene, hits)  # the LiDAR's share of the old path (its noise draws are the same)
-        ref.render_camera_reference(world.scene, world.T_S_C2(i), world.K, world.appearance,
-                                    rng=np.random.default_rng(i), epoch=e, rays=rays)
+        ref.render_camera_reference(
+            world.scene, world.T_S_C2(i), world.K, world.appearance, rng=np.random.default_rng(i), epoch=e, rays=rays
+        )
 
     def cast_only(i):
         e = world.epoch(i)

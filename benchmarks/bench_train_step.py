@@ -14,6 +14,7 @@ pass, which fills the preload, is reported separately.
 
 Without a store (the demo writes one), only the model part runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,10 +35,14 @@ DEMO_MODEL = ["loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequen
 
 def _batch(cfg, batch=4, n_s=256):
     g = torch.Generator().manual_seed(0)
-    rng = lambda: (torch.rand(batch, 1, *cfg.range_size, generator=g) * 50) * (torch.rand(batch, 1, *cfg.range_size, generator=g) > 0.1)
+    rng = lambda: (
+        (torch.rand(batch, 1, *cfg.range_size, generator=g) * 50)
+        * (torch.rand(batch, 1, *cfg.range_size, generator=g) > 0.1)
+    )
     return {
         "image": torch.rand(batch, 3, *cfg.image_size, generator=g),
-        "range_pos": rng(), "range_neg": rng(),
+        "range_pos": rng(),
+        "range_neg": rng(),
         "view_sim": torch.rand(batch, 90, generator=g),
         "corr_image_uv": torch.rand(batch, n_s, 2, generator=g) * torch.tensor([599.0, 119.0]),
         "corr_range_rc": (torch.rand(batch, n_s, 2, generator=g) * torch.tensor([48.0, 900.0])).long(),
@@ -64,6 +69,7 @@ def _stepper(backend):
         opt.zero_grad()
         loss.backward()
         opt.step()
+
     return step
 
 
@@ -88,8 +94,10 @@ def model_part(repeats):
             fn()
             acc.append((time.perf_counter() - t) * 1e3)
     a, b = statistics.median(t_new), statistics.median(t_old)
-    print(f"model step (batch 4, n_s 256, Δ 10): {a:.0f} ms now, {b:.0f} ms with the doubling scan, "
-          f"F.normalize and F.interpolate: {b / a:.2f}x")
+    print(
+        f"model step (batch 4, n_s 256, Δ 10): {a:.0f} ms now, {b:.0f} ms with the doubling scan, "
+        f"F.normalize and F.interpolate: {b / a:.2f}x"
+    )
 
 
 def loader_part(store, items):
@@ -111,9 +119,11 @@ def loader_part(store, items):
         for i in range(n):
             ds[i]
         times[name] = (time.perf_counter() - t) / n * 1e3
-    print(f"loader ({n} items, 80% spliced): {times['chunk cache']:.1f} ms/item through the chunk cache, "
-          f"{times['preload']:.1f} ms/item preloaded: {times['chunk cache'] / times['preload']:.1f}x "
-          f"(the first pass, filling the preload: {fill:.1f} s)")
+    print(
+        f"loader ({n} items, 80% spliced): {times['chunk cache']:.1f} ms/item through the chunk cache, "
+        f"{times['preload']:.1f} ms/item preloaded: {times['chunk cache'] / times['preload']:.1f}x "
+        f"(the first pass, filling the preload: {fill:.1f} s)"
+    )
 
 
 def main():

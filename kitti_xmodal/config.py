@@ -2,15 +2,17 @@
 
 Every store records the resolved `PrepConfig` (``PrepConfig.to_dict()``) in its attributes, so a
 store always says how it was made, and a rerun with other settings can be refused.
-Defaults follow ``paper-notes.md`` (settings table and points 2, 5, 6, 9).
+Defaults follow ``docs/paper-notes.md`` (settings table and points 2, 5, 6, 9).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
-from typing import Any, Iterable
+from typing import Any
 
 from .errors import ConfigError
 
@@ -121,7 +123,7 @@ def raise_problems(problems: list[str]) -> None:
 
 @dataclass(frozen=True)
 class RangeConfig:
-    """Spherical projection of a 360° scan (SemanticKITTI convention, paper-notes point 2)."""
+    """Spherical projection of a 360° scan (SemanticKITTI convention, docs/paper-notes.md §2)."""
 
     height: int = 48
     width: int = 900
@@ -133,7 +135,7 @@ class RangeConfig:
 
 @dataclass(frozen=True)
 class ImageConfig:
-    """Crop of the raw colour image and its resize to the network input (paper-notes point 9).
+    """Crop of the raw colour image and its resize to the network input (docs/paper-notes.md §9).
 
     The crop keeps the lower band of the image at full width with the aspect ratio of the
     network input (5:1 by default), so resizing does not distort. It is defined relative to the
@@ -148,7 +150,7 @@ class ImageConfig:
 
 @dataclass(frozen=True)
 class ViewConfig:
-    """Circular views of the 360° range image (paper-notes point 3)."""
+    """Circular views of the 360° range image (docs/paper-notes.md §3)."""
 
     width: int = 200  # L, columns per view
     stride: int = 10  # Δ stored in view_similarity (training); testing uses 30
@@ -156,7 +158,7 @@ class ViewConfig:
 
 @dataclass(frozen=True)
 class PairConfig:
-    """Which (image t1, cloud t2) pairs get labels (paper-notes points 5-7)."""
+    """Which (image t1, cloud t2) pairs get labels (docs/paper-notes.md §5-§7)."""
 
     max_distance: float = 20.0  # τd-: labels for every pair whose camera centres are this close
     corr_distance: float = 3.0  # τd+: pixel correspondences for pairs this close
@@ -168,7 +170,9 @@ class PairConfig:
     # in P'_t, never visible (what the sensor saw); "clip" = clipped into the border rows on both
     # sides of Eq. 8 (SemanticKITTI's projection, the paper read literally). data_spec.md §3.2.
     fov_rule: str = "sensor"
-    lidar_overlap: bool = False  # compute lidar_overlap / lidar_yaw (data_spec.md §3.6); off stores NaN (it would cost ~2x the prep time)
+    lidar_overlap: bool = (
+        False  # compute lidar_overlap / lidar_yaw (data_spec.md §3.6); off stores NaN (it would cost ~2x the prep time)
+    )
     overlap_epsilon: float = 1.0  # metres: range agreement of the LiDAR overlap (OverlapNet's 1 m)
 
 
@@ -213,7 +217,9 @@ PREP_BOUNDS: dict[str, Bound] = {
     "pair.occlusion_window": non_negative("network pixels", integer=True),
     "pair.lidar_overlap": Bound(choices=(True, False), note="compute lidar_overlap / lidar_yaw"),
     "pair.overlap_epsilon": positive("metres, range agreement of the LiDAR overlap"),
-    "pair.fov_rule": Bound(choices=FOV_RULES, note="sensor: only inside the vertical field of view; clip: the paper's literal reading"),
+    "pair.fov_rule": Bound(
+        choices=FOV_RULES, note="sensor: only inside the vertical field of view; clip: the paper's literal reading"
+    ),
     "frames_per_block": at_least(1),
     "pairs_per_block": at_least(1),
     "corr_pairs_per_block": at_least(1),
@@ -221,7 +227,7 @@ PREP_BOUNDS: dict[str, Bound] = {
 }
 
 
-def prep_problems(cfg: "PrepConfig") -> list[str]:
+def prep_problems(cfg: PrepConfig) -> list[str]:
     problems = check_bounds(cfg, PREP_BOUNDS)
     if problems:  # the relations below assume every single value is in range
         return problems
@@ -237,8 +243,10 @@ def prep_problems(cfg: "PrepConfig") -> list[str]:
     if W > 32767 or r.height > 32767:
         problems.append("range image larger than 32767 px: corr_range_rc is int16")
     if cfg.pair.corr_distance > cfg.pair.max_distance:
-        problems.append(f"pair.corr_distance={cfg.pair.corr_distance} must not exceed pair.max_distance="
-                        f"{cfg.pair.max_distance} (correspondences are for mined pairs)")
+        problems.append(
+            f"pair.corr_distance={cfg.pair.corr_distance} must not exceed pair.max_distance="
+            f"{cfg.pair.max_distance} (correspondences are for mined pairs)"
+        )
     return problems
 
 

@@ -30,6 +30,7 @@ route built here: a straight, a left-hand bend onto a second street, a U-turn an
 test places differ from the training places both in what stands there (seed) and in the shape of
 the road.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -105,7 +106,9 @@ class DemoConfig:
         if self.train_towns < 1:
             raise ValueError(f"train_towns must be at least 1, got {self.train_towns}")
         if self.test_seed in self.train_seeds:
-            raise ValueError(f"test_seed {self.test_seed} is also a training town's seed: the test town would not be held out")
+            raise ValueError(
+                f"test_seed {self.test_seed} is also a training town's seed: the test town would not be held out"
+            )
         unknown = set(self.ablations) - set(ABLATIONS)
         if unknown:
             raise ValueError(f"unknown ablation(s) {sorted(unknown)}; choose from {sorted(ABLATIONS)}")
@@ -136,10 +139,12 @@ class DemoConfig:
         return f"sequences {seqs[0]}-{seqs[-1]}, seeds {seeds[0]}-{seeds[-1]}"
 
     @classmethod
-    def quick(cls) -> "DemoConfig":
+    def quick(cls) -> DemoConfig:
         """A smoke run (tests): tiny towns, a handful of steps; the numbers mean nothing."""
         # 64 frames: the shortest default route with clouds more than 20 m apart (the far negatives).
-        return cls(train_towns=2, train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1)
+        return cls(
+            train_towns=2, train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -150,8 +155,13 @@ class DemoConfig:
         With ``ablation`` (one of ABLATIONS), its overrides come last.
         """
         sets = [f"model.{a}" for a in self.model_set]
-        sets += [f"train.batch_size={self.batch_size}", f"train.lr={self.lr!r}", f"train.n_s={self.n_s}",
-                 f"train.seed={self.seed}", f"train.ckpt_every={max(1, self.steps)}"]
+        sets += [
+            f"train.batch_size={self.batch_size}",
+            f"train.lr={self.lr!r}",
+            f"train.n_s={self.n_s}",
+            f"train.seed={self.seed}",
+            f"train.ckpt_every={max(1, self.steps)}",
+        ]
         sets += [f"train.{a}" for a in self.train_set]
         if ablation is not None:
             m_set, t_set = ABLATIONS[ablation]
@@ -169,11 +179,17 @@ class DemoConfig:
         """The evaluation settings: the test stride, random yaw on, this seed, batch and threshold."""
         from .eval.config import EvalConfig
 
-        return EvalConfig(view_stride=self.view_stride, random_yaw=True, seed=self.seed, batch=self.eval_batch,
-                          threshold=self.threshold)
+        return EvalConfig(
+            view_stride=self.view_stride,
+            random_yaw=True,
+            seed=self.seed,
+            batch=self.eval_batch,
+            threshold=self.threshold,
+        )
 
 
 # ----------------------------------------------------------------------------- the test route
+
 
 def _rot_y(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
@@ -242,6 +258,7 @@ def _write_poses(path: Path, T: np.ndarray) -> Path:
 
 # ----------------------------------------------------------------------------- stages
 
+
 def _cpu_seconds() -> float:
     """CPU seconds of this process and its finished children (the prep workers): on a shared
     machine, wall time says more about the neighbours than about the demo."""
@@ -290,8 +307,13 @@ class _Stages:
         self.console.print(f"[green]✓ {title}[/] in {dt:.1f} s (total {time.perf_counter() - self.t_start:.0f} s)")
 
 
-def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, quick: bool = False,
-             fresh: bool = False, progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    out: str | Path = "demo_out",
+    config: DemoConfig | None = None,
+    quick: bool = False,
+    fresh: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Run the whole demonstration into ``out``; returns a summary (also in ``out/summary.json``).
 
     Args:
@@ -324,44 +346,86 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
 
     def synth_train():
         for seq, seed in zip(train_seqs, cfg.train_seeds):
-            generate(train_root, seq=seq, frames=cfg.train_frames, seed=seed, progress=progress, overwrite=True,
-                     workers=cfg.workers)
+            generate(
+                train_root,
+                seq=seq,
+                frames=cfg.train_frames,
+                seed=seed,
+                progress=progress,
+                overwrite=True,
+                workers=cfg.workers,
+            )
 
-    st.run("synth_train", f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, "
-                          f"{cfg.towns_text()})",
-           {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}, synth_train, train_root)
+    st.run(
+        "synth_train",
+        f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
+        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
+        synth_train,
+        train_root,
+    )
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
-        generate(test_root, seq=test_seq, frames=cfg.test_frames, seed=cfg.test_seed, trajectory=route_file,
-                 progress=progress, overwrite=True, workers=cfg.workers)
+        generate(
+            test_root,
+            seq=test_seq,
+            frames=cfg.test_frames,
+            seed=cfg.test_seed,
+            trajectory=route_file,
+            progress=progress,
+            overwrite=True,
+            workers=cfg.workers,
+        )
 
-    st.run("synth_test", f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, "
-                         f"another route)", {"frames": cfg.test_frames, "seed": cfg.test_seed, "seq": test_seq},
-           synth_test, test_root)
+    st.run(
+        "synth_test",
+        f"2/6 synthesise the held-out test town ({cfg.test_frames} frames, seed {cfg.test_seed}, another route)",
+        {"frames": cfg.test_frames, "seed": cfg.test_seed, "seq": test_seq},
+        synth_test,
+        test_root,
+    )
     prep_cfg = PrepConfig()
-    st.run("prep_train", "3/6 prepare the training store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-           lambda: prepare(train_root, train_seqs, train_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress), train_store, deps=("synth_train",))
-    st.run("prep_test", "4/6 prepare the test store", {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-           lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress), test_store, deps=("synth_test",))
+    st.run(
+        "prep_train",
+        "3/6 prepare the training store",
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        lambda: prepare(train_root, train_seqs, train_store, config=prep_cfg, workers=cfg.workers, progress=progress),
+        train_store,
+        deps=("synth_train",),
+    )
+    st.run(
+        "prep_test",
+        "4/6 prepare the test store",
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers, progress=progress),
+        test_store,
+        deps=("synth_test",),
+    )
 
     model_cfg, train_cfg = cfg.train_configs()
-    st.run("train", f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
-           {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-           lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir,
-           deps=("prep_train",))
+    st.run(
+        "train",
+        f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
+        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
+        lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress),
+        run_dir,
+        deps=("prep_train",),
+    )
     ckpt = run_dir / "last.pt"
     specs = [f"trained-{cfg.preset}={ckpt}", f"untrained:{cfg.preset}"]
     for name in cfg.extra_runs:
         a_model, a_train = cfg.train_configs(name)
         a_dir = out / f"run-{name}"
-        st.run(f"train_{name}", f"5b/6 train the ablation {name!r} ({cfg.steps} steps)",
-               {"model": a_model.to_dict(), "train": a_train.to_dict()},
-               lambda a_model=a_model, a_train=a_train, a_dir=a_dir: train(train_store, a_dir, a_model, a_train,
-                                                                             progress=progress), a_dir,
-               deps=("prep_train",))
+        st.run(
+            f"train_{name}",
+            f"5b/6 train the ablation {name!r} ({cfg.steps} steps)",
+            {"model": a_model.to_dict(), "train": a_train.to_dict()},
+            lambda a_model=a_model, a_train=a_train, a_dir=a_dir: train(
+                train_store, a_dir, a_model, a_train, progress=progress
+            ),
+            a_dir,
+            deps=("prep_train",),
+        )
         specs.append(f"{name}={a_dir / 'last.pt'}")
 
     results: dict[str, Any] = {}
@@ -369,10 +433,20 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     def do_eval():
         results.update(evaluate(test_store, test_seq, specs, eval_dir, cfg.eval_config(), progress=progress))
 
-    st.run("eval", "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
-           {"view_stride": cfg.view_stride, "seed": cfg.seed, "batch": cfg.eval_batch, "threshold": cfg.threshold,
-            "specs": specs}, do_eval, eval_dir,
-           deps=("prep_test", "train", *(f"train_{a}" for a in cfg.extra_runs)))
+    st.run(
+        "eval",
+        "6/6 evaluate on the held-out town (trained vs untrained, with and without random yaw)",
+        {
+            "view_stride": cfg.view_stride,
+            "seed": cfg.seed,
+            "batch": cfg.eval_batch,
+            "threshold": cfg.threshold,
+            "specs": specs,
+        },
+        do_eval,
+        eval_dir,
+        deps=("prep_test", "train", *(f"train_{a}" for a in cfg.extra_runs)),
+    )
     if not results:
         results.update(json.loads((eval_dir / "results.json").read_text()))
 
@@ -382,8 +456,10 @@ def run_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, qui
     st.console.rule("[bold green]done")
     st.console.print(f"report: {out / 'report.md'}  ({total:.0f} s in all)")
     tr, un = summary["trained"], summary["untrained"]
-    st.console.print(f"held-out town: trained R@1 {100 * tr['R@1']:.1f}%  vs  untrained {100 * un['R@1']:.1f}%  "
-                     f"(random ranking {100 * summary['chance']['R@1']:.1f}%)")
+    st.console.print(
+        f"held-out town: trained R@1 {100 * tr['R@1']:.1f}%  vs  untrained {100 * un['R@1']:.1f}%  "
+        f"(random ranking {100 * summary['chance']['R@1']:.1f}%)"
+    )
     return summary
 
 
@@ -425,22 +501,30 @@ def _verdict(tr: dict, un: dict, chance: dict) -> str:
     # the bar is the better of the two.
     short = [k for k in ("R@1", "R@5") if t[k] < max(u[k], chance[k]) + margin]
     if not short:
-        msg = ("**Verdict: the trained model clearly beats the untrained weights and the random ranking on the "
-               "held-out town** (by at least 5 points of R@1 and of R@5).")
+        msg = (
+            "**Verdict: the trained model clearly beats the untrained weights and the random ranking on the "
+            "held-out town** (by at least 5 points of R@1 and of R@5)."
+        )
     else:
-        msg = ("**Verdict: the trained model does NOT clearly beat the untrained weights and the random ranking "
-               f"here** (needed: +5 points of R@1 and R@5 over the better of the two; short at {', '.join(short)}).")
+        msg = (
+            "**Verdict: the trained model does NOT clearly beat the untrained weights and the random ranking "
+            f"here** (needed: +5 points of R@1 and R@5 over the better of the two; short at {', '.join(short)})."
+        )
     sp = tr.get("descriptor_spread") or {}
     if sp.get("images") is not None and sp["images"] < 1e-3:
-        msg += (f" Its image descriptors have collapsed (mean cosine distance between different images "
-                f"{sp['images']:.2g}, between different clouds' views {sp['views']:.2g}), so its ranking is noise.")
+        msg += (
+            f" Its image descriptors have collapsed (mean cosine distance between different images "
+            f"{sp['images']:.2g}, between different clouds' views {sp['views']:.2g}), so its ranking is noise."
+        )
     hub = tr.get("hubness") or {}
     if hub.get("top_share") is not None and hub["top_share"] >= 3 * hub["uniform_share"] and t["R@5"] < chance["R@5"]:
         # Recall below the random ranking needs a ranking that favours some clouds: say which.
-        msg += (f" Its R@5 lies below the random ranking, and a few hub clouds top most lists: the "
-                f"{hub['top']} most frequent clouds hold {100 * hub['top_share']:.0f}% of all top-{hub['n']} "
-                f"slots (about {100 * hub['uniform_share']:.0f}% if no cloud were favoured), one of them in the "
-                f"top {hub['n']} of {100 * hub['max_query_share']:.0f}% of the queries.")
+        msg += (
+            f" Its R@5 lies below the random ranking, and a few hub clouds top most lists: the "
+            f"{hub['top']} most frequent clouds hold {100 * hub['top_share']:.0f}% of all top-{hub['n']} "
+            f"slots (about {100 * hub['uniform_share']:.0f}% if no cloud were favoured), one of them in the "
+            f"top {hub['n']} of {100 * hub['max_query_share']:.0f}% of the queries."
+        )
     return msg
 
 
@@ -455,16 +539,32 @@ def comparison_table(by_model: dict, chance: dict, multi: str, single: str) -> t
     below its R@1 without.
     """
     keys = ("R@1", "R@5", "R@1%")
-    lines = ["| method | descriptors per cloud | " + " | ".join(keys) + " | " + " | ".join(f"yaw {k}" for k in keys)
-             + " | R@1 change under yaw |", "|" + "---|" * 9]
+    lines = [
+        "| method | descriptors per cloud | "
+        + " | ".join(keys)
+        + " | "
+        + " | ".join(f"yaw {k}" for k in keys)
+        + " | R@1 change under yaw |",
+        "|" + "---|" * 9,
+    ]
     for label, name in ((multi, "multi-view (the paper's model)"), (single, "single view (LIP-Loc-style)")):
         e = by_model[label]
         st, y = e["standard"], e.get("random_yaw") or {}
         d = None if y.get("R@1") is None else 100 * (y["R@1"] - st["R@1"])
-        lines.append(f"| {name}: `{label}` | {e['n_views']} | " + " | ".join(_pct(st[k]) for k in keys) + " | "
-                     + " | ".join(_pct(y.get(k)) for k in keys) + f" | {'–' if d is None else f'{d:+.1f}'} |")
-    lines.append("| *random ranking* | – | " + " | ".join(_pct(chance[k]) for k in keys) + " | "
-                 + " | ".join(_pct(chance[k]) for k in keys) + " | – |")
+        lines.append(
+            f"| {name}: `{label}` | {e['n_views']} | "
+            + " | ".join(_pct(st[k]) for k in keys)
+            + " | "
+            + " | ".join(_pct(y.get(k)) for k in keys)
+            + f" | {'–' if d is None else f'{d:+.1f}'} |"
+        )
+    lines.append(
+        "| *random ranking* | – | "
+        + " | ".join(_pct(chance[k]) for k in keys)
+        + " | "
+        + " | ".join(_pct(chance[k]) for k in keys)
+        + " | – |"
+    )
     m, sv = by_model[multi], by_model[single]
     m0, m1 = m["standard"]["R@1"], (m.get("random_yaw") or {}).get("R@1")
     s0, s1 = sv["standard"]["R@1"], (sv.get("random_yaw") or {}).get("R@1")
@@ -473,15 +573,21 @@ def comparison_table(by_model: dict, chance: dict, multi: str, single: str) -> t
     margin = s0 - chance["R@1"]
     collapses = margin >= 0.05 and s1 <= chance["R@1"] + margin / 2
     holds = m1 >= m0 - 0.05
-    said = (f"R@1 of the single view {100 * s0:.1f}% -> {100 * s1:.1f}% under random yaw, of the multi-view model "
-            f"{100 * m0:.1f}% -> {100 * m1:.1f}% (random ranking {100 * chance['R@1']:.1f}%)")
+    said = (
+        f"R@1 of the single view {100 * s0:.1f}% -> {100 * s1:.1f}% under random yaw, of the multi-view model "
+        f"{100 * m0:.1f}% -> {100 * m1:.1f}% (random ranking {100 * chance['R@1']:.1f}%)"
+    )
     if collapses and holds:
         verdict = f"**The paper's claim shows here**: the single view collapses under random yaw while multi-view matching holds ({said})."
     elif margin < 0.05:
-        verdict = (f"**No verdict on the collapse**: the single view does not beat the random ranking by 5 points of R@1 "
-                   f"even without yaw, so it has nothing to lose ({said}).")
+        verdict = (
+            f"**No verdict on the collapse**: the single view does not beat the random ranking by 5 points of R@1 "
+            f"even without yaw, so it has nothing to lose ({said})."
+        )
     else:
-        parts = [] if collapses else ["the single view does not collapse (it keeps more than half its margin over chance)"]
+        parts = (
+            [] if collapses else ["the single view does not collapse (it keeps more than half its margin over chance)"]
+        )
         parts += [] if holds else ["the multi-view model loses more than 5 points of R@1"]
         verdict = f"**The paper's claim does not fully show here**: {' and '.join(parts)} ({said})."
     return "\n".join(lines), verdict
@@ -508,17 +614,34 @@ def _comparison_section(cfg: DemoConfig, by: dict, chance: dict, trained_label: 
     if not cfg.compare:
         return []
     table, verdict = comparison_table(by, chance, trained_label, COMPARE_BASELINE)
-    return ["## Single view against multi-view under random yaw (the paper's Table II)", "",
-            f"Both trained on the same store with the same settings, {cfg.steps} steps, seed {cfg.seed} (the single "
-            "view without the yaw roll, which would turn its forward crop away from the image), and evaluated on the "
-            "held-out town with the stored clouds as they are and with every database cloud rotated by a seeded "
-            "random yaw. The single view always encodes the cloud's forward camera columns, so a rotated cloud shows "
-            "it another part of the street; the multi-view model compares the image with every view. "
-            "Command: `xmodal-demo --compare`.", "", table, "", verdict, ""]
+    return [
+        "## Single view against multi-view under random yaw (the paper's Table II)",
+        "",
+        f"Both trained on the same store with the same settings, {cfg.steps} steps, seed {cfg.seed} (the single "
+        "view without the yaw roll, which would turn its forward crop away from the image), and evaluated on the "
+        "held-out town with the stored clouds as they are and with every database cloud rotated by a seeded "
+        "random yaw. The single view always encodes the cloud's forward camera columns, so a rotated cloud shows "
+        "it another part of the street; the multi-view model compares the image with every view. "
+        "Command: `xmodal-demo --compare`.",
+        "",
+        table,
+        "",
+        verdict,
+        "",
+    ]
 
 
-def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total: float, seq: str,
-                  loss_png: Path | None, threads: int, cpu: dict | None = None) -> dict[str, Any]:
+def _write_report(
+    out: Path,
+    cfg: DemoConfig,
+    results: dict,
+    times: dict,
+    total: float,
+    seq: str,
+    loss_png: Path | None,
+    threads: int,
+    cpu: dict | None = None,
+) -> dict[str, Any]:
     from .eval.report import markdown_table
 
     by = results["sequences"][seq]
@@ -527,9 +650,12 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
     tr, un = by[trained_label], by[untrained_label]
     chance = results["chance"][seq]
     names = {
-        "synth_train": "synthesise training towns", "synth_test": "synthesise test town",
-        "prep_train": "prepare training store", "prep_test": "prepare test store",
-        "train": "train", "eval": "evaluate",
+        "synth_train": "synthesise training towns",
+        "synth_test": "synthesise test town",
+        "prep_train": "prepare training store",
+        "prep_test": "prepare test store",
+        "train": "train",
+        "eval": "evaluate",
         **{f"train_{a}": f"train ablation {a}" for a in ABLATIONS},
     }
     lines = [
@@ -570,32 +696,50 @@ def _write_report(out: Path, cfg: DemoConfig, results: dict, times: dict, total:
     if loss_png is not None:
         lines += ["## Training loss", "", "![loss](loss.png)", ""]
     cpu = cpu or {}
-    lines += ["## Time per stage", "",
-              "Wall seconds, and CPU seconds of the demo and its worker processes (on a machine shared with other "
-              "jobs the wall time grows, the CPU time does not).", "",
-              "| stage | wall s | CPU s |", "|---|---|---|"]
+    lines += [
+        "## Time per stage",
+        "",
+        "Wall seconds, and CPU seconds of the demo and its worker processes (on a machine shared with other "
+        "jobs the wall time grows, the CPU time does not).",
+        "",
+        "| stage | wall s | CPU s |",
+        "|---|---|---|",
+    ]
     for k, (dt, reused) in times.items():
         c = cpu.get(k)
-        lines.append(f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} | "
-                     f"{'–' if reused or c is None else f'{c:.1f}'} |")
+        lines.append(
+            f"| {names.get(k, k)} | {'reused' if reused else f'{dt:.1f}'} | "
+            f"{'–' if reused or c is None else f'{c:.1f}'} |"
+        )
     lines += [f"| **total** | **{total:.1f}** | **{sum(cpu.values()):.1f}** |", ""]
     if cfg.extra_runs:
-        lines += ["Ablations (same training): " + "; ".join(
-            f"`{a}`: model {ABLATIONS[a][0] or '-'}, training {ABLATIONS[a][1] or '-'}" for a in cfg.extra_runs), ""]
-    lines += [
-              "Full results: `eval/results.json`; settings: `summary.json`.", ""]
+        lines += [
+            "Ablations (same training): "
+            + "; ".join(
+                f"`{a}`: model {ABLATIONS[a][0] or '-'}, training {ABLATIONS[a][1] or '-'}" for a in cfg.extra_runs
+            ),
+            "",
+        ]
+    lines += ["Full results: `eval/results.json`; settings: `summary.json`.", ""]
     (out / "report.md").write_text("\n".join(lines))
     summary = {
-        "config": cfg.to_dict(), "machine": _machine(), "total_seconds": total,
+        "config": cfg.to_dict(),
+        "machine": _machine(),
+        "total_seconds": total,
         "stage_seconds": {k: (None if r else dt) for k, (dt, r) in times.items()},
         "stage_cpu_seconds": dict(cpu),
-        "trained": tr["standard"], "untrained": un["standard"],
-        "trained_random_yaw": tr.get("random_yaw"), "untrained_random_yaw": un.get("random_yaw"),
+        "trained": tr["standard"],
+        "untrained": un["standard"],
+        "trained_random_yaw": tr.get("random_yaw"),
+        "untrained_random_yaw": un.get("random_yaw"),
         "chance": {k: chance[k] for k in ("R@1", "R@5", "R@10", "R@1%")},
     }
     if cfg.compare:
         b = by[COMPARE_BASELINE]
-        summary["comparison"] = {"single_view": b["standard"], "single_view_random_yaw": b.get("random_yaw"),
-                                 "verdict": comparison_table(by, chance, trained_label, COMPARE_BASELINE)[1]}
+        summary["comparison"] = {
+            "single_view": b["standard"],
+            "single_view_random_yaw": b.get("random_yaw"),
+            "verdict": comparison_table(by, chance, trained_label, COMPARE_BASELINE)[1],
+        }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

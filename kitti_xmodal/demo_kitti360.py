@@ -12,6 +12,7 @@ already ran they are reused (and the other way round): the model of the report i
 demo's model. What changes between train and test is the layout and the sensor mounting, as
 between KITTI and KITTI-360; the town (seed) and the route differ too, as in the main demo.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,9 @@ TEST_DRIVE = "0000"
 STOP_FRAMES = 5
 
 
-def run_kitti360_demo(out: str | Path = "demo_out", config: DemoConfig | None = None, quick: bool = False,
-                      progress: bool = True) -> dict[str, Any]:
+def run_kitti360_demo(
+    out: str | Path = "demo_out", config: DemoConfig | None = None, quick: bool = False, progress: bool = True
+) -> dict[str, Any]:
     """Run the KITTI -> KITTI-360 generalisation demo into ``out``; returns the results (also
     ``out/eval-kitti360/results.json``) and writes ``out/report-kitti360.md``."""
     from .config import PrepConfig
@@ -51,46 +53,104 @@ def run_kitti360_demo(out: str | Path = "demo_out", config: DemoConfig | None = 
     # The same stage names, settings and dependencies as `run_demo`: an OUT shares them.
     def synth_train():
         for seq, seed in zip(cfg.train_seqs, cfg.train_seeds):
-            generate(train_root, seq=seq, frames=cfg.train_frames, seed=seed, progress=progress, overwrite=True,
-                     workers=cfg.workers)
+            generate(
+                train_root,
+                seq=seq,
+                frames=cfg.train_frames,
+                seed=seed,
+                progress=progress,
+                overwrite=True,
+                workers=cfg.workers,
+            )
 
-    st.run("synth_train", f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, "
-                          f"{cfg.towns_text()})",
-           {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}, synth_train, train_root)
+    st.run(
+        "synth_train",
+        f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
+        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
+        synth_train,
+        train_root,
+    )
     prep_cfg = PrepConfig()
-    st.run("prep_train", "2/6 prepare the training store (KITTI layout)",
-           {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-           lambda: prepare(train_root, cfg.train_seqs, train_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress), train_store, deps=("synth_train",))
+    st.run(
+        "prep_train",
+        "2/6 prepare the training store (KITTI layout)",
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        lambda: prepare(
+            train_root, cfg.train_seqs, train_store, config=prep_cfg, workers=cfg.workers, progress=progress
+        ),
+        train_store,
+        deps=("synth_train",),
+    )
     model_cfg, train_cfg = cfg.train_configs()
-    st.run("train", f"3/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
-           {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-           lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress), run_dir,
-           deps=("prep_train",))
+    st.run(
+        "train",
+        f"3/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
+        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
+        lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress),
+        run_dir,
+        deps=("prep_train",),
+    )
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
-        generate(test_root, seq=TEST_DRIVE, frames=cfg.test_frames, seed=cfg.test_seed, trajectory=route_file,
-                 progress=progress, overwrite=True, workers=cfg.workers, layout="kitti360", stop_frames=STOP_FRAMES)
+        generate(
+            test_root,
+            seq=TEST_DRIVE,
+            frames=cfg.test_frames,
+            seed=cfg.test_seed,
+            trajectory=route_file,
+            progress=progress,
+            overwrite=True,
+            workers=cfg.workers,
+            layout="kitti360",
+            stop_frames=STOP_FRAMES,
+        )
 
-    st.run("synth_kitti360", f"4/6 synthesise the held-out drive in the KITTI-360 layout ({cfg.test_frames} posed "
-                             f"frames, seed {cfg.test_seed}, a {STOP_FRAMES}-frame stop)",
-           {"frames": cfg.test_frames, "seed": cfg.test_seed, "drive": TEST_DRIVE, "stop": STOP_FRAMES},
-           synth_test, test_root)
-    st.run("prep_kitti360", "5/6 prepare the test store (xmodal-prep kitti360)",
-           {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-           lambda: prepare(test_root, [TEST_DRIVE], test_store, config=prep_cfg, workers=cfg.workers,
-                           progress=progress, layout="kitti360"), test_store, deps=("synth_kitti360",))
+    st.run(
+        "synth_kitti360",
+        f"4/6 synthesise the held-out drive in the KITTI-360 layout ({cfg.test_frames} posed "
+        f"frames, seed {cfg.test_seed}, a {STOP_FRAMES}-frame stop)",
+        {"frames": cfg.test_frames, "seed": cfg.test_seed, "drive": TEST_DRIVE, "stop": STOP_FRAMES},
+        synth_test,
+        test_root,
+    )
+    st.run(
+        "prep_kitti360",
+        "5/6 prepare the test store (xmodal-prep kitti360)",
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        lambda: prepare(
+            test_root,
+            [TEST_DRIVE],
+            test_store,
+            config=prep_cfg,
+            workers=cfg.workers,
+            progress=progress,
+            layout="kitti360",
+        ),
+        test_store,
+        deps=("synth_kitti360",),
+    )
     specs = [f"trained-{cfg.preset}={run_dir / 'last.pt'}", f"untrained:{cfg.preset}"]
-    ecfg = EvalConfig(view_stride=cfg.view_stride, seed=cfg.seed, batch=cfg.eval_batch, threshold=cfg.threshold,
-                      lengths=("full", "third"))
+    ecfg = EvalConfig(
+        view_stride=cfg.view_stride,
+        seed=cfg.seed,
+        batch=cfg.eval_batch,
+        threshold=cfg.threshold,
+        lengths=("full", "third"),
+    )
     results: dict[str, Any] = {}
 
     def do_eval():
         results.update(evaluate(test_store, f"kitti360/{TEST_DRIVE}", specs, eval_dir, ecfg, progress=progress))
 
-    st.run("eval_kitti360", "6/6 evaluate on the KITTI-360-layout drive, full length and first third",
-           {"eval": ecfg.to_dict(), "specs": specs}, do_eval, eval_dir, deps=("prep_kitti360", "train"))
+    st.run(
+        "eval_kitti360",
+        "6/6 evaluate on the KITTI-360-layout drive, full length and first third",
+        {"eval": ecfg.to_dict(), "specs": specs},
+        do_eval,
+        eval_dir,
+        deps=("prep_kitti360", "train"),
+    )
     if not results:
         results.update(json.loads((eval_dir / "results.json").read_text()))
     _plot_loss(run_dir / "log.csv", out / "loss.png")

@@ -1,4 +1,5 @@
 """Errors that name the file and the problem, so a user can fix their input."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """Shared fixtures: real KITTI samples (skipped where ../shared is absent) and small synthetic sequences."""
+
 from __future__ import annotations
 
 import os

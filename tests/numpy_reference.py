@@ -1,6 +1,6 @@
 """Plain NumPy implementation of the labels: the test oracle and the benchmark's reference.
 
-Written from the conventions (paper-notes points 2, 4, 5, 7, 9; docs/CONTRACTS.md) without the
+Written from the conventions (docs/paper-notes.md §2, §4, §5, §7, §9; docs/CONTRACTS.md) without the
 Numba kernels, with exact libm angles and vectorised NumPy throughout. `pair_labels_from_scans`
 is the per-pair generator in the style of the published overlap scripts: for every pair it
 starts from the raw scans, filters the camera's points, builds the range image of the moved
@@ -9,6 +9,7 @@ points (D'_t2) and of scan t2 (D_t2) and compares them; nothing is shared betwee
 Also here: `raycast_scan`, a small analytic LiDAR simulator (ground plane and boxes), so the
 tests can make KITTI-shaped scans of a known scene from any pose.
 """
+
 from __future__ import annotations
 
 import math
@@ -114,7 +115,7 @@ def camera_points(xyz_lidar, T_C_L, K, h, w, min_range, max_range, fov=None):
 
 
 def crop_box(Hr, Wr, h, w):
-    """Bottom band, full width, aspect w/h (paper-notes point 9)."""
+    """Bottom band, full width, aspect w/h (docs/paper-notes.md §9)."""
     ch = int(round(Wr * h / w))
     return 0, Hr - ch, Wr, Hr
 
@@ -140,7 +141,7 @@ def inv(T):
 
 
 def visible_columns(cam_points, T_L2_C1, range_t2, fov_up_deg, fov_down_deg, epsilon, clip=False):
-    """(W,) int64 visible points per column (per-point visibility, paper-notes point 5).
+    """(W,) int64 visible points per column (per-point visibility, docs/paper-notes.md §5).
 
     A point outside the vertical field of view at t2 is not visible, unless ``clip`` compares
     it with the border row it is clipped into (the paper read literally).
@@ -162,7 +163,7 @@ def not_hidden(u, v, z, depth, margin, window):
     pv = np.floor(v + 0.5).astype(np.int64)
     off = np.arange(-window, window + 1)
     dv, du = (a.reshape(-1) for a in np.meshgrid(off, off, indexing="ij"))  # row-major
-    order = np.argsort(dv ** 2 + du ** 2, kind="stable")  # ties: nearer the own pixel, then row-major
+    order = np.argsort(dv**2 + du**2, kind="stable")  # ties: nearer the own pixel, then row-major
     dv, du = dv[order], du[order]
     uu = pu[:, None] + du
     vv = pv[:, None] + dv
@@ -219,7 +220,7 @@ def sample(visible, corr_cap, seed):
         if len(taken) >= corr_cap:
             break
         state, out = splitmix64(state)
-        j = k + min(int(math.floor(float(out >> 11) * 2.0 ** -53 * (q - k))), q - k - 1)
+        j = k + min(int(math.floor(float(out >> 11) * 2.0**-53 * (q - k))), q - k - 1)
         perm[k], perm[j] = perm[j], perm[k]
         if visible[perm[k]]:
             taken.append(perm[k])
@@ -258,22 +259,35 @@ def pair_labels_from_scans(scan1, scan2, image_shape, T_W_C2_t1, T_W_C2_t2, cali
     T_C2_L = calib.T_C2_C0 @ calib.T_C0_L
     T_L_C2 = inv(T_C2_L)
     clip = pc.fov_rule == "clip"
-    cam1, _, depth1 = camera_points(scan1, T_C2_L, K, ic.height, ic.width, rc.min_range, rc.max_range,
-                                    None if clip else (rc.height, rc.fov_up_deg, rc.fov_down_deg))
+    cam1, _, depth1 = camera_points(
+        scan1,
+        T_C2_L,
+        K,
+        ic.height,
+        ic.width,
+        rc.min_range,
+        rc.max_range,
+        None if clip else (rc.height, rc.fov_up_deg, rc.fov_down_deg),
+    )
     T_L2_C1 = T_L_C2 @ inv(T_W_C2_t2) @ T_W_C2_t1
-    D2, D2_xyz, _ = range_image(scan2[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                rc.min_range, rc.max_range, clip)
+    D2, D2_xyz, _ = range_image(
+        scan2[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range, clip
+    )
     # D'_t2, the range image of the moved camera points, as the overlap scripts build it; the
-    # label itself counts per point (paper-notes point 5), so D' only says where any landed.
+    # label itself counts per point (docs/paper-notes.md §5), so D' only says where any landed.
     moved = apply(T_L2_C1, cam1)
     Dp, _, _ = range_image(moved, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, 0.0, np.inf, clip)
     vc = visible_columns(cam1, T_L2_C1, D2, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon, clip)
     assert vc.sum() == 0 or (Dp > 0).any()
-    out = dict(visible_columns=vc, camera_points=len(cam1),
-               view_similarity=view_similarity(vc, len(cam1), cfg.view.width, cfg.view.stride))
+    out = dict(
+        visible_columns=vc,
+        camera_points=len(cam1),
+        view_similarity=view_similarity(vc, len(cam1), cfg.view.width, cfg.view.stride),
+    )
     if with_correspondences:
         out["corr_image_uv"], out["corr_range_rc"] = correspondences(
-            D2, D2_xyz, inv(T_L2_C1), K, depth1, pc.occlusion_margin, pc.occlusion_window, pc.corr_cap, seed)
+            D2, D2_xyz, inv(T_L2_C1), K, depth1, pc.occlusion_margin, pc.occlusion_window, pc.corr_cap, seed
+        )
     return out
 
 

@@ -5,6 +5,7 @@ move the returns of D_t2 into LiDAR t1, keep those within the range limits and (
 ``clip_rows``) inside the vertical field of view, take the nearest per pixel, and count the
 pixels of D_t1 whose range agrees within ε.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,8 +13,9 @@ import math
 import numpy as np
 
 
-def moved_range_image(range_xyz_t2, range_t2, T_L1_L2, H, W, fov_up_deg, fov_down_deg, min_range, max_range,
-                      clip_rows=False):
+def moved_range_image(
+    range_xyz_t2, range_t2, T_L1_L2, H, W, fov_up_deg, fov_down_deg, min_range, max_range, clip_rows=False
+):
     p = np.asarray(range_xyz_t2, np.float64)[np.asarray(range_t2) > 0]
     q = p @ T_L1_L2[:3, :3].T + T_L1_L2[:3, 3]
     r = np.linalg.norm(q, axis=1)
@@ -33,12 +35,14 @@ def moved_range_image(range_xyz_t2, range_t2, T_L1_L2, H, W, fov_up_deg, fov_dow
     return out.reshape(H, W)
 
 
-def scan_overlap(range_t1, range_xyz_t2, range_t2, T_L1_L2, fov_up_deg, fov_down_deg, min_range, max_range,
-                 epsilon, clip_rows=False):
+def scan_overlap(
+    range_t1, range_xyz_t2, range_t2, T_L1_L2, fov_up_deg, fov_down_deg, min_range, max_range, epsilon, clip_rows=False
+):
     """(matched, valid) pixels of D_t1."""
     H, W = range_t1.shape
-    moved = moved_range_image(range_xyz_t2, range_t2, T_L1_L2, H, W, fov_up_deg, fov_down_deg, min_range,
-                              max_range, clip_rows)
+    moved = moved_range_image(
+        range_xyz_t2, range_t2, T_L1_L2, H, W, fov_up_deg, fov_down_deg, min_range, max_range, clip_rows
+    )
     d = np.asarray(range_t1, np.float64)
     valid = d > 0
     matched = valid & (moved > 0) & (np.abs(moved - d) < epsilon)

@@ -6,13 +6,36 @@ NumPy 2's promotion (a Python scalar does not widen a float32 array). The ground
 coordinates come from `GroundMap.lookup`, the kernels' own function, checked on a known street
 in test_synth.py.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-from kitti_xmodal.synth.scene import (CAR_BODY, CAR_GLASS, FACADE, FENCE, FOLIAGE, GROUND, POLE, ROAD_HALF_WIDTH,
-                                      SIDEWALK_OUTER, SIGN, TRUNK, WALL, Scene)
-from kitti_xmodal.synth.sensors import IMAGE_HEIGHT, IMAGE_WIDTH, _TONE_LUT, Appearance, _noise_table, cast_raw, pixel_rays, rotate
+from kitti_xmodal.synth.scene import (
+    CAR_BODY,
+    CAR_GLASS,
+    FACADE,
+    FENCE,
+    FOLIAGE,
+    GROUND,
+    POLE,
+    ROAD_HALF_WIDTH,
+    SIDEWALK_OUTER,
+    SIGN,
+    TRUNK,
+    WALL,
+    Scene,
+)
+from kitti_xmodal.synth.sensors import (
+    _TONE_LUT,
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    Appearance,
+    _noise_table,
+    cast_raw,
+    pixel_rays,
+    rotate,
+)
 
 
 def cast_reference(scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 0) -> dict:
@@ -55,7 +78,9 @@ def _value_noise(x: np.ndarray, y: np.ndarray, scale: float, salt: int) -> np.nd
     return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
 
 
-def surface_reference(scene: Scene, hits: dict, appearance: Appearance | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def surface_reference(
+    scene: Scene, hits: dict, appearance: Appearance | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Material of hit points: (albedo (K, 3) linear RGB, LiDAR reflectance (K,), glass (K,) bool).
 
     Textures are functions of the hit position and the object's record, so the camera and the
@@ -127,7 +152,9 @@ def surface_reference(scene: Scene, hits: dict, appearance: Appearance | None = 
         shop = vertical & (pr[:, 4] > 0.5) & (floor == 0) & (v > 0.5) & (v < pr[:, 0] * 0.85) & (fu > 0.08)
         lit = _hash(np.floor(u / pr[:, 1]), floor, obj[f], salt=3)
         c = albedo[f] * (0.9 + 0.2 * fine[f, None])
-        wc = np.stack([0.10 + 0.25 * pr[:, 7], 0.13 + 0.15 * lit, 0.18 + 0.1 * pr[:, 7]], axis=1) * (0.6 + 0.8 * lit[:, None])
+        wc = np.stack([0.10 + 0.25 * pr[:, 7], 0.13 + 0.15 * lit, 0.18 + 0.1 * pr[:, 7]], axis=1) * (
+            0.6 + 0.8 * lit[:, None]
+        )
         c[win | shop] = wc[win | shop]
         roof = ~vertical
         c[roof & (pr[:, 0] < 50)] = 0.32 + 0.1 * fine[f][roof & (pr[:, 0] < 50), None]
@@ -135,7 +162,15 @@ def surface_reference(scene: Scene, hits: dict, appearance: Appearance | None = 
         glass[f] = win | shop
         refl[f] = np.where(win | shop, 0.06, refl[f])
 
-    for kd, amp in ((FOLIAGE, 0.45), (TRUNK, 0.3), (FENCE, 0.2), (POLE, 0.1), (CAR_BODY, 0.08), (WALL, 0.0), (SIGN, 0.0)):
+    for kd, amp in (
+        (FOLIAGE, 0.45),
+        (TRUNK, 0.3),
+        (FENCE, 0.2),
+        (POLE, 0.1),
+        (CAR_BODY, 0.08),
+        (WALL, 0.0),
+        (SIGN, 0.0),
+    ):
         m = np.nonzero(kind == kd)[0]
         if len(m):
             albedo[m] *= (1 - amp / 2 + amp * fine[m])[:, None]
@@ -152,9 +187,17 @@ def surface_reference(scene: Scene, hits: dict, appearance: Appearance | None = 
     return np.clip(albedo, 0, 1), np.clip(refl, 0, 1), glass
 
 
-def render_camera_reference(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appearance: Appearance | None = None,
-                            rng: np.random.Generator | None = None, epoch: int = 0, width: int = IMAGE_WIDTH,
-                            height: int = IMAGE_HEIGHT, rays: np.ndarray | None = None) -> dict:
+def render_camera_reference(
+    scene: Scene,
+    T_S_C: np.ndarray,
+    K: np.ndarray,
+    appearance: Appearance | None = None,
+    rng: np.random.Generator | None = None,
+    epoch: int = 0,
+    width: int = IMAGE_WIDTH,
+    height: int = IMAGE_HEIGHT,
+    rays: np.ndarray | None = None,
+) -> dict:
     """`kitti_xmodal.synth.sensors.render_camera`, its light and tone applied as whole-array passes."""
     app = appearance or Appearance()
     R, origin = np.asarray(T_S_C, dtype=np.float64)[:3, :3], np.asarray(T_S_C, dtype=np.float64)[:3, 3]
@@ -165,7 +208,10 @@ def render_camera_reference(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appe
     sun = np.asarray(app.sun_dir, dtype=np.float32)
     nrm = hits["normal"]
     ndl = np.clip(np.einsum("ij,j->i", nrm, sun), 0, None)
-    light = np.asarray(app.ambient, np.float32)[None] * (0.75 + 0.25 * nrm[:, 2:3]) + ndl[:, None] * np.asarray(app.sun_color, np.float32)[None]
+    light = (
+        np.asarray(app.ambient, np.float32)[None] * (0.75 + 0.25 * nrm[:, 2:3])
+        + ndl[:, None] * np.asarray(app.sun_color, np.float32)[None]
+    )
     col_hit = albedo * light
     # Glass mirrors a little sky: windows and windscreens are not flat dark holes.
     col_hit[glass] += 0.12 * np.asarray(app.sky_horizon, np.float32)
@@ -180,7 +226,7 @@ def render_camera_reference(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appe
         dm = d_S[m]
         up = np.clip(dm[:, 2], 0, 1)[:, None] ** 0.6
         sky = np.asarray(app.sky_horizon)[None] * (1 - up) + np.asarray(app.sky_zenith)[None] * up
-        glow = np.clip(np.einsum('ij,j->i', dm, sun), 0, 1)
+        glow = np.clip(np.einsum("ij,j->i", dm, sun), 0, 1)
         for _ in range(6):  # glow ** 64 by squaring: a float power per pixel is slow
             glow = glow * glow
         sky += 0.5 * glow[:, None] * np.asarray(app.sun_color)[None]
@@ -196,7 +242,7 @@ def render_camera_reference(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appe
         n = srgb.size
         table = _noise_table(n)
         off = int(rng.integers(0, n))
-        srgb += table[off:off + n].reshape(srgb.shape)
+        srgb += table[off : off + n].reshape(srgb.shape)
     rgb = np.clip(np.rint(srgb), 0, 255).astype(np.uint8).reshape(height, width, 3)
     obj = np.full(len(d_S), -1, dtype=np.int32)
     obj[h] = hits["object"]

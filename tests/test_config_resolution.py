@@ -1,5 +1,6 @@
 """One typed configuration: `xmodal-train` and the demo resolve settings through one library
 function, and evaluation records its `EvalConfig` in the results file."""
+
 from __future__ import annotations
 
 import json
@@ -18,8 +19,9 @@ def _demo_configs_by_hand(cfg: DemoConfig, ablation: str | None = None):
     """What the demo trains, written out field by field (independent of `resolve_configs`)."""
     m_extra, t_extra = ABLATIONS[ablation] if ablation else ([], [])
     model = ModelConfig.preset(cfg.preset).with_overrides(list(cfg.model_set) + m_extra)
-    train = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed,
-                        ckpt_every=max(1, cfg.steps)).with_overrides(list(cfg.train_set) + t_extra)
+    train = TrainConfig(
+        steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed, ckpt_every=max(1, cfg.steps)
+    ).with_overrides(list(cfg.train_set) + t_extra)
     return model, train
 
 
@@ -49,8 +51,17 @@ def test_cli_and_demo_resolve_the_same_configs_through_one_function(monkeypatch,
     cfg = DemoConfig.quick()
     demo = cfg.train_configs(ablation)
     preset, sets, steps = cfg.train_arguments(ablation)
-    argv = ["--store", str(tmp_path / "s.zarr"), "--out", str(tmp_path / "run"), "--preset", preset,
-            "--steps", str(steps), "--quiet"]
+    argv = [
+        "--store",
+        str(tmp_path / "s.zarr"),
+        "--out",
+        str(tmp_path / "run"),
+        "--preset",
+        preset,
+        "--steps",
+        str(steps),
+        "--quiet",
+    ]
     for a in sets:
         argv += ["--set", a]
     r = CliRunner().invoke(app, argv)
@@ -70,25 +81,37 @@ def test_resolution_order_file_then_assignments_then_length(tmp_path):
     assert (m.name, m.backbone, m.d_g) == ("tiny", "cnn", 32)
     assert (t.batch_size, t.epochs, t.steps) == (5, 2, 0)
     assert train_config.split_assignments(["lr=1", "model.lr_x=2", "train.seed=3", "dims=[1]"]) == (
-        ["lr_x=2", "dims=[1]"], ["lr=1", "seed=3"])
+        ["lr_x=2", "dims=[1]"],
+        ["lr=1", "seed=3"],
+    )
 
 
 def test_dataset_settings_are_checked_once_by_train_config():
     # The bounds the Dataset used to check on its own now live in TrainConfig only.
     TrainConfig(colour_jitter=0.99)
-    for bad, msg in (({"colour_jitter": 1.0}, r"colour_jitter=1.0 must be a number in \[0, 1\)"),
-                     ({"colour_jitter": -0.1}, "colour_jitter"),
-                     ({"splice": 1.5}, r"splice=1.5 must be a number in \[0, 1\]"), ({"n_s": 0}, "n_s=0 must be"),
-                     ({"far_distance": 2.0}, "far_distance")):
+    for bad, msg in (
+        ({"colour_jitter": 1.0}, r"colour_jitter=1.0 must be a number in \[0, 1\)"),
+        ({"colour_jitter": -0.1}, "colour_jitter"),
+        ({"splice": 1.5}, r"splice=1.5 must be a number in \[0, 1\]"),
+        ({"n_s": 0}, "n_s=0 must be"),
+        ({"far_distance": 2.0}, "far_distance"),
+    ):
         with pytest.raises(ValueError, match=msg):
             TrainConfig(**bad)
 
 
 def test_eval_config_checks_its_ranges():
-    for bad, msg in (({"batch": 0}, "batch must be at least 1"), ({"view_stride": 0}, "view_stride"),
-                     ({"threshold": 0.0}, "threshold must be positive"), ({"seed": -1}, "seed"),
-                     ({"index": "annoy"}, "unknown search index 'annoy'"), ({"device": "tpu"}, "device"),
-                     ({"examples": -1}, "examples"), ({"roll_ks": (1, 0)}, "roll_ks"), ({"roll_clouds": 0}, "roll_clouds")):
+    for bad, msg in (
+        ({"batch": 0}, "batch must be at least 1"),
+        ({"view_stride": 0}, "view_stride"),
+        ({"threshold": 0.0}, "threshold must be positive"),
+        ({"seed": -1}, "seed"),
+        ({"index": "annoy"}, "unknown search index 'annoy'"),
+        ({"device": "tpu"}, "device"),
+        ({"examples": -1}, "examples"),
+        ({"roll_ks": (1, 0)}, "roll_ks"),
+        ({"roll_clouds": 0}, "roll_clouds"),
+    ):
         with pytest.raises(ValueError, match=msg):
             EvalConfig(**bad)
     assert EvalConfig(roll_ks=[2, 3]).roll_ks == (2, 3)
@@ -99,8 +122,21 @@ def test_eval_cli_refuses_batch_zero_in_one_line(tmp_path):
 
     from kitti_xmodal.cli.eval import app
 
-    r = CliRunner().invoke(app, ["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny",
-                                 "--out", str(tmp_path / "o"), "--batch", "0"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "--store",
+            str(tmp_path / "none.zarr"),
+            "--seq",
+            "00",
+            "--untrained",
+            "tiny",
+            "--out",
+            str(tmp_path / "o"),
+            "--batch",
+            "0",
+        ],
+    )
     assert r.exit_code != 0 and "batch must be at least 1" in r.output and "Traceback" not in r.output
 
 
@@ -109,10 +145,12 @@ def test_eval_config_round_trips_through_the_results_file(tmp_path):
 
     from kitti_xmodal.eval import evaluate
 
-    cfg = EvalConfig(view_stride=STRIDE, random_yaw=True, seed=4, batch=7, threshold=2.5, examples=0,
-                     roll_ks=(1, 2), roll_clouds=3)
-    res = evaluate(_FakeStore(tmp_path / "fake.zarr"), "07", [_lm("good", _CodeModel(), "k")], tmp_path / "ev", cfg,
-                   progress=False)
+    cfg = EvalConfig(
+        view_stride=STRIDE, random_yaw=True, seed=4, batch=7, threshold=2.5, examples=0, roll_ks=(1, 2), roll_clouds=3
+    )
+    res = evaluate(
+        _FakeStore(tmp_path / "fake.zarr"), "07", [_lm("good", _CodeModel(), "k")], tmp_path / "ev", cfg, progress=False
+    )
     on_disk = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert EvalConfig.from_dict(on_disk["config"]) == cfg == EvalConfig.from_dict(res["config"])
     assert on_disk["settings"]["threshold"] == 2.5 and on_disk["settings"]["batch"] == 7

@@ -4,6 +4,7 @@ Most tests run on a tiny hand-made store (frames on a line 1 m apart, random lab
 with the store's own writer, so that every expected value is known independently of the label
 kernels; one test runs on the real synthetic store (`prep_store`).
 """
+
 from __future__ import annotations
 
 import json
@@ -18,8 +19,8 @@ from kitti_xmodal.config import ImageConfig, PairConfig, PrepConfig, RangeConfig
 from kitti_xmodal.data import (
     EpochSampler,
     XModalDataset,
-    positive_pairs,
     draw_correspondence_anchors,
+    positive_pairs,
     view_similarity_from_columns,
 )
 from kitti_xmodal.errors import StoreError
@@ -30,12 +31,21 @@ TINY = PrepConfig(
     image=ImageConfig(height=12, width=60),
     view=ViewConfig(width=20, stride=5),
     pair=PairConfig(corr_cap=40),
-    frames_per_block=8, pairs_per_block=64, corr_pairs_per_block=16,
+    frames_per_block=8,
+    pairs_per_block=64,
+    corr_pairs_per_block=16,
 )
 
 
-def make_tiny_store(path: Path, n: int = 40, cfg: PrepConfig = TINY, with_corr: bool = True, seed: int = 0,
-                    bad_frames: tuple[int, ...] = (), attrs: dict | None = None) -> dict:
+def make_tiny_store(
+    path: Path,
+    n: int = 40,
+    cfg: PrepConfig = TINY,
+    with_corr: bool = True,
+    seed: int = 0,
+    bad_frames: tuple[int, ...] = (),
+    attrs: dict | None = None,
+) -> dict:
     """Frames 1 m apart along x; pairs within 20 m; correspondences (random) within 3 m.
 
     ``attrs``: further sequence attributes (a calibration: ``K_net``, ``T_L_C2``).
@@ -58,8 +68,9 @@ def make_tiny_store(path: Path, n: int = 40, cfg: PrepConfig = TINY, with_corr: 
     fpb = cfg.frames_per_block
     for b in range(-(-n // fpb)):
         s = slice(b * fpb, min(n, (b + 1) * fpb))
-        writer.write_frame_block(g, cfg, b, {"range": rng_img[s], "image": images[s], "frame_ok": ok[s],
-                                             "camera_points": cam[s]})
+        writer.write_frame_block(
+            g, cfg, b, {"range": rng_img[s], "image": images[s], "frame_ok": ok[s], "camera_points": cam[s]}
+        )
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     d = np.abs(i - j).astype(float)
     sel = d <= 20
@@ -87,8 +98,20 @@ def make_tiny_store(path: Path, n: int = 40, cfg: PrepConfig = TINY, with_corr: 
                 owned[cs] = (counts[cs:ce], uv[cs:ce], rc[cs:ce])
         writer.write_pair_block(g, cfg, b, vis[s:e], np.zeros((e - s, W // cfg.view.stride), np.float32), owned)
     writer.finalise(path, {"00": {}})
-    return {"pose": pose, "pairs": pairs, "dist": dist, "vis": vis, "cam": cam, "range": rng_img,
-            "images": images, "counts": counts, "uv": uv, "rc": rc, "corr_pair": corr_pair, "ok": ok}
+    return {
+        "pose": pose,
+        "pairs": pairs,
+        "dist": dist,
+        "vis": vis,
+        "cam": cam,
+        "range": rng_img,
+        "images": images,
+        "counts": counts,
+        "uv": uv,
+        "rc": rc,
+        "corr_pair": corr_pair,
+        "ok": ok,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +145,7 @@ def test_view_similarity_matches_plain_loop(L, stride):
 
 
 def test_view_similarity_yaw_shift_reorders_views():
-    # A cloud rotated by k·Δ columns only reorders its views (paper-notes point 3).
+    # A cloud rotated by k·Δ columns only reorders its views (docs/paper-notes.md §3).
     rng = np.random.default_rng(1)
     cols = rng.integers(0, 9, 900)
     s0 = view_similarity_from_columns(cols, 1000, 200, 30)
@@ -173,8 +196,9 @@ def test_draw_correspondence_anchors_pads_and_subsamples():
 def test_draw_correspondence_anchors_rescales_pixel_centres():
     uv = np.array([[0.0, 0.0], [599.0, 119.0]])
     rc = np.array([[0, 0], [47, 899]])
-    out_uv, out_rc, _ = draw_correspondence_anchors(uv, rc, 2, np.random.default_rng(0), image_scale=(0.5, 0.5),
-                                               range_scale=(0.5, 0.5))
+    out_uv, out_rc, _ = draw_correspondence_anchors(
+        uv, rc, 2, np.random.default_rng(0), image_scale=(0.5, 0.5), range_scale=(0.5, 0.5)
+    )
     order = np.argsort(out_uv[:, 0])
     # centre of pixel 0 at scale 1/2 lies at -0.25; pixel 599's at 299.25 (OpenCV centre convention)
     np.testing.assert_allclose(out_uv[order], [[-0.25, -0.25], [299.25, 59.25]])
@@ -236,8 +260,11 @@ def test_dataset_yaw_roll_moves_cloud_and_labels_together(tiny):
         np.testing.assert_array_equal(a["image"].numpy(), b["image"].numpy())
         np.testing.assert_array_equal(a["corr_image_uv"].numpy(), b["corr_image_uv"].numpy())
         # find the shift: the rolled range image is the stored one rolled by a multiple of the stride
-        found = [s for s in range(0, W, stride)
-                 if np.array_equal(b["range_pos"][0].numpy(), np.roll(truth["range"][t2], s, axis=-1))]
+        found = [
+            s
+            for s in range(0, W, stride)
+            if np.array_equal(b["range_pos"][0].numpy(), np.roll(truth["range"][t2], s, axis=-1))
+        ]
         assert len(found) >= 1
         s = found[0]
         shifts.add(s)
@@ -251,8 +278,9 @@ def test_dataset_yaw_roll_moves_cloud_and_labels_together(tiny):
         np.testing.assert_array_equal(rc_b[v, 1], (rc_a[v, 1] + s) % W)
         np.testing.assert_array_equal(rc_b[~v], rc_a[~v])
         # each correspondence still points at the same return
-        np.testing.assert_array_equal(b["range_pos"][0].numpy()[rc_b[v, 0], rc_b[v, 1]],
-                                      truth["range"][t2][rc_a[v, 0], rc_a[v, 1]])
+        np.testing.assert_array_equal(
+            b["range_pos"][0].numpy()[rc_b[v, 0], rc_b[v, 1]], truth["range"][t2][rc_a[v, 0], rc_a[v, 1]]
+        )
     assert len(shifts) > 1  # the yaw is drawn per item
 
 
@@ -307,8 +335,10 @@ def test_dataset_mirror_flips_image_clouds_and_labels_together(tiny):
         np.testing.assert_array_equal(b["corr_range_rc"].numpy()[v, 1], (W - 1) - a["corr_range_rc"].numpy()[v, 1])
         # each correspondence still pairs the same image content with the same return
         rc = b["corr_range_rc"].numpy()[v]
-        np.testing.assert_array_equal(b["range_pos"][0].numpy()[rc[:, 0], rc[:, 1]],
-                                      a["range_pos"][0].numpy()[a["corr_range_rc"].numpy()[v, 0], a["corr_range_rc"].numpy()[v, 1]])
+        np.testing.assert_array_equal(
+            b["range_pos"][0].numpy()[rc[:, 0], rc[:, 1]],
+            a["range_pos"][0].numpy()[a["corr_range_rc"].numpy()[v, 0], a["corr_range_rc"].numpy()[v, 1]],
+        )
     assert 0.25 * len(plain) < flipped < 0.75 * len(plain)  # about half the items, drawn per item
 
 
@@ -344,7 +374,17 @@ def test_dataset_colour_jitter_changes_pixels_only(tiny):
     changed = 0
     for index in range(len(plain)):
         a, b = plain[index], jit[index]
-        for k in ("range_pos", "range_neg", "view_sim", "corr_image_uv", "corr_range_rc", "corr_valid", "t1", "t2", "t3"):
+        for k in (
+            "range_pos",
+            "range_neg",
+            "view_sim",
+            "corr_image_uv",
+            "corr_range_rc",
+            "corr_valid",
+            "t1",
+            "t2",
+            "t3",
+        ):
             np.testing.assert_array_equal(a[k].numpy(), b[k].numpy(), err_msg=k)
         assert 0 <= b["image"].min() and b["image"].max() <= 1
         changed += not np.allclose(a["image"].numpy(), b["image"].numpy(), atol=1e-3)
@@ -411,8 +451,9 @@ def _all_batches(ds, workers, epoch, start=None):
     sampler = EpochSampler(len(ds), seed=5)
     sampler.set_epoch(epoch)
     ds.set_epoch(epoch)
-    loader = DataLoader(ds, batch_size=4, sampler=sampler, num_workers=workers,
-                        multiprocessing_context=start if workers else None)
+    loader = DataLoader(
+        ds, batch_size=4, sampler=sampler, num_workers=workers, multiprocessing_context=start if workers else None
+    )
     return list(loader)
 
 
@@ -579,8 +620,9 @@ def test_dataset_on_prepared_store(prep_store):
     vis_all, cam_all = st["visible_columns"][:], st["camera_points"][:]
     for i in range(0, len(ds3), max(1, len(ds3) // 4)):
         _, t1, prow, _, _ = ds3.choose(i)
-        np.testing.assert_allclose(ds3[i]["view_sim"].numpy(), _plain_views(vis_all[prow], cam_all[t1], 200, 30),
-                                   rtol=1e-6)
+        np.testing.assert_allclose(
+            ds3[i]["view_sim"].numpy(), _plain_views(vis_all[prow], cam_all[t1], 200, 30), rtol=1e-6
+        )
     pos = st["pose"][:][:, :3, 3]
     for i in range(0, len(ds), max(1, len(ds) // 7)):
         it = ds[i]

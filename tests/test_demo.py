@@ -1,4 +1,5 @@
 """The demo: its held-out route, and a smoke run of the whole pipeline at toy sizes."""
+
 from __future__ import annotations
 
 import json
@@ -40,9 +41,11 @@ def test_held_out_route_refuses_too_few_frames():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1",
-                    reason="the demo smoke run synthesises 158 frames and trains (about 2 minutes on 2 busy cores); "
-                           "set XMODAL_DEMO_SMOKE=1 to run it")
+@pytest.mark.skipif(
+    os.environ.get("XMODAL_DEMO_SMOKE") != "1",
+    reason="the demo smoke run synthesises 158 frames and trains (about 2 minutes on 2 busy cores); "
+    "set XMODAL_DEMO_SMOKE=1 to run it",
+)
 def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
     out = tmp_path / "demo"
     cfg = DemoConfig.quick()
@@ -52,6 +55,7 @@ def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
     assert "| 02 | trained-tiny |" in report and "| 02 | untrained-tiny |" in report
     assert "sequences 00-01, seeds 11-12" in report
     from kitti_xmodal.store import open_store
+
     assert sorted(open_store(out / "stores" / "train.zarr").sequences) == ["00", "01"]
     for f in ("eval/recall-02.png", "eval/examples-02-trained-tiny.png", "eval/results.json", "loss.png"):
         assert (out / f).stat().st_size > 0, f
@@ -69,8 +73,12 @@ def test_stages_rerun_exactly_what_a_changed_setting_reaches(tmp_path):
 
     def pipeline(a, b):
         st = _Stages(tmp_path, progress=False)
-        for name, settings, deps in (("s1", {"a": a}, ()), ("s2", {"b": b}, ()), ("s3", {}, ("s1",)),
-                                     ("s4", {}, ("s2", "s3"))):
+        for name, settings, deps in (
+            ("s1", {"a": a}, ()),
+            ("s2", {"b": b}, ()),
+            ("s3", {}, ("s1",)),
+            ("s4", {}, ("s2", "s3")),
+        ):
             folder = tmp_path / name
             st.run(name, name, settings, lambda n=name, f=folder: (ran.append(n), f.mkdir()), folder, deps=deps)
 
@@ -110,8 +118,11 @@ def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
 
     chance = {"R@1": 0.19, "R@5": 0.64}
     un = {"standard": {"R@1": 0.20, "R@5": 0.57}}
-    hubby = {"standard": {"R@1": 0.30, "R@5": 0.45}, "descriptor_spread": {"images": 0.4, "views": 0.3},
-             "hubness": {"n": 10, "top": 5, "top_share": 0.6, "max_query_share": 0.9, "uniform_share": 0.025}}
+    hubby = {
+        "standard": {"R@1": 0.30, "R@5": 0.45},
+        "descriptor_spread": {"images": 0.4, "views": 0.3},
+        "hubness": {"n": 10, "top": 5, "top_share": 0.6, "max_query_share": 0.9, "uniform_share": 0.025},
+    }
     v = _verdict(hubby, un, chance)
     assert "NOT clearly" in v and "hub clouds" in v and "60% of all top-10 slots" in v and "90% of the queries" in v
     # the same recall with lists that favour no cloud: no hub sentence; a clear win: the positive verdict
@@ -127,8 +138,11 @@ def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
 
 def _entry(r1, yaw_r1, views):
     st = {"R@1": r1, "R@5": min(1.0, r1 + 0.2), "R@1%": r1}
-    return {"standard": st, "random_yaw": {"R@1": yaw_r1, "R@5": min(1.0, yaw_r1 + 0.2), "R@1%": yaw_r1},
-            "n_views": views}
+    return {
+        "standard": st,
+        "random_yaw": {"R@1": yaw_r1, "R@5": min(1.0, yaw_r1 + 0.2), "R@1%": yaw_r1},
+        "n_views": views,
+    }
 
 
 def test_comparison_table_rows_and_the_claims_two_tests():
@@ -138,7 +152,10 @@ def test_comparison_table_rows_and_the_claims_two_tests():
     by = {"trained-tiny": _entry(0.50, 0.48, 30), "liploc": _entry(0.40, 0.12, 1)}
     table, verdict = comparison_table(by, chance, "trained-tiny", "liploc")
     rows = table.splitlines()
-    assert rows[2] == "| multi-view (the paper's model): `trained-tiny` | 30 | 50.0 | 70.0 | 50.0 | 48.0 | 68.0 | 48.0 | -2.0 |"
+    assert (
+        rows[2]
+        == "| multi-view (the paper's model): `trained-tiny` | 30 | 50.0 | 70.0 | 50.0 | 48.0 | 68.0 | 48.0 | -2.0 |"
+    )
     assert rows[3] == "| single view (LIP-Loc-style): `liploc` | 1 | 40.0 | 60.0 | 40.0 | 12.0 | 32.0 | 12.0 | -28.0 |"
     assert rows[4].startswith("| *random ranking* | – | 10.0 | 40.0 | 10.0 | 10.0 |")
     assert verdict.startswith("**The paper's claim shows here**")
@@ -162,14 +179,17 @@ def test_compare_trains_the_baseline_once():
     ref_m, ref_t = DemoConfig().train_configs()
     assert mc.method == "liploc" and not tc.yaw_roll and ref_t.yaw_roll
     # Everything else is the main model's training: same steps, seed, batch, augmentations.
-    assert {k: v for k, v in tc.to_dict().items() if k != "yaw_roll"} == {k: v for k, v in ref_t.to_dict().items()
-                                                                         if k != "yaw_roll"}
+    assert {k: v for k, v in tc.to_dict().items() if k != "yaw_roll"} == {
+        k: v for k, v in ref_t.to_dict().items() if k != "yaw_roll"
+    }
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1",
-                    reason="the demo smoke run synthesises 158 frames and trains twice (a few minutes on 2 busy cores); "
-                           "set XMODAL_DEMO_SMOKE=1 to run it")
+@pytest.mark.skipif(
+    os.environ.get("XMODAL_DEMO_SMOKE") != "1",
+    reason="the demo smoke run synthesises 158 frames and trains twice (a few minutes on 2 busy cores); "
+    "set XMODAL_DEMO_SMOKE=1 to run it",
+)
 def test_quick_demo_compare_writes_table_ii(tmp_path):
     import dataclasses
 

@@ -1,4 +1,5 @@
 """Chunked search, the random-yaw column roll, and `evaluate` end to end on a small store."""
+
 from __future__ import annotations
 
 import json
@@ -6,11 +7,14 @@ import json
 import numpy as np
 import pytest
 
+from kitti_xmodal.config import PrepConfig, RangeConfig, ViewConfig
+from kitti_xmodal.errors import InputError, StoreError
+from kitti_xmodal.eval import EvalConfig, LoadedModel, evaluate
 from kitti_xmodal.eval.recall import rank_clouds, recall_at_n, recall_from_ranking
 from kitti_xmodal.eval.retrieve import dense_cloud_scores, random_yaw_shifts, roll_columns, search
 
-
 # ----------------------------------------------------------------------------- chunked search
+
 
 def _exact_descriptors(rng, shape):
     """Entries in {-2, -1, 0, 1, 2} / 4: every inner product of 16-d vectors is exact in float32,
@@ -79,8 +83,9 @@ def test_search_rejects_mismatched_dimensions():
 
 # ----------------------------------------------------------------------------- random yaw
 
+
 def _project(xyz, h, w, fov_up=3.0, fov_down=-25.0, clip=False):
-    """Hand-written SemanticKITTI projection (paper-notes point 2), nearest return wins; returns
+    """Hand-written SemanticKITTI projection (docs/paper-notes.md §2), nearest return wins; returns
     outside the vertical field of view dropped (the store's rule) or clipped into the border rows."""
     r = np.linalg.norm(xyz, axis=1)
     yaw = -np.arctan2(xyz[:, 1], xyz[:, 0])
@@ -135,10 +140,6 @@ def test_random_yaw_shifts_are_seeded_and_cover_all_columns():
 
 # ----------------------------------------------------------------------------- evaluate, hand-made world
 
-from kitti_xmodal.config import PrepConfig, RangeConfig, ViewConfig
-from kitti_xmodal.errors import InputError, StoreError
-from kitti_xmodal.eval import EvalConfig, LoadedModel, evaluate
-
 N_FRAMES, H, W, L, STRIDE, D = 24, 4, 60, 20, 10, 16
 
 
@@ -173,8 +174,13 @@ class _FakeSeq:
         for f in range(N_FRAMES):
             cols = (band[f] + np.arange(3)) % W
             rng[f][:, cols] = codes[f] + 1.0
-        self.arrays = {"image": image, "range": rng, "pose": pose, "frame_id": np.arange(N_FRAMES) + 100,
-                       "frame_ok": np.ones(N_FRAMES, bool)}
+        self.arrays = {
+            "image": image,
+            "range": rng,
+            "pose": pose,
+            "frame_id": np.arange(N_FRAMES) + 100,
+            "frame_ok": np.ones(N_FRAMES, bool),
+        }
         self.attrs = {"fingerprint": f"fake-{name}"}
         self.config = PrepConfig(range=RangeConfig(height=H, width=W), view=ViewConfig(width=L, stride=STRIDE))
         self.T_L_C2 = np.eye(4)
@@ -243,8 +249,14 @@ def _lm(label, model, key):
 def test_evaluate_on_a_hand_made_world_gives_the_worked_out_recalls(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
     good, mirrored = _CodeModel(), _CodeModel(mirror=True)
-    res = evaluate(st, "07", [_lm("good", good, "k-good"), _lm("mirrored", mirrored, "k-mirror")], tmp_path / "ev",
-                   EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=5, examples=2), progress=False)
+    res = evaluate(
+        st,
+        "07",
+        [_lm("good", good, "k-good"), _lm("mirrored", mirrored, "k-mirror")],
+        tmp_path / "ev",
+        EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=5, examples=2),
+        progress=False,
+    )
     g = res["sequences"]["07"]["good"]
     # Query i's best cloud (its own frame removed) is its revisit 23 - i, 1 m away: R@1 = 1.
     assert g["standard"]["R@1"] == 1.0 and g["standard"]["queries"] == N_FRAMES
@@ -289,8 +301,14 @@ class _ConstantModel(_CodeModel):
 
 def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
-    res = evaluate(st, "07", [_lm("flat", _ConstantModel(), "k-flat")], tmp_path / "ev",
-                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    res = evaluate(
+        st,
+        "07",
+        [_lm("flat", _ConstantModel(), "k-flat")],
+        tmp_path / "ev",
+        EvalConfig(view_stride=STRIDE, examples=0),
+        progress=False,
+    )
     r = res["sequences"]["07"]["flat"]
     # Every score ties, so every query's top cloud is cloud 0 (x = 0), or cloud 1 for query 0.
     # Within 10 m of x = 0: frames 0, 1, 2 (x = 0, 4, 8) and 21, 22, 23 (x = 9, 5, 1): R@1 = 6/24.
@@ -299,27 +317,42 @@ def test_a_collapsed_model_ranks_by_the_tie_rule_and_shows_zero_spread(tmp_path)
     # ... and nearly the same ten clouds fill every top-10 list (hubs by construction): cloud 1
     # is in every list but its own frame's, 23 of 24; uniform lists would give top_share 5/24.
     assert r["hubness"]["max_query_share"] == pytest.approx(23 / 24) and r["hubness"]["top_share"] >= 0.45
-    good = evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / "ev2",
-                    EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    good = evaluate(
+        st,
+        "07",
+        [_lm("good", _CodeModel(), "k-good")],
+        tmp_path / "ev2",
+        EvalConfig(view_stride=STRIDE, examples=0),
+        progress=False,
+    )
     assert good["sequences"]["07"]["good"]["descriptor_spread"]["images"] > 0.5
 
 
 def test_descriptors_are_cached_by_model_key_and_settings(tmp_path):
     st = _FakeStore(tmp_path / "fake.zarr")
     m = _CodeModel()
-    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
-             EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    evaluate(
+        st, "07", [_lm("a", m, "key-1")], tmp_path / "ev", EvalConfig(view_stride=STRIDE, examples=0), progress=False
+    )
     calls = m.calls
     assert calls > 0
-    res = evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
-                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    res = evaluate(
+        st, "07", [_lm("a", m, "key-1")], tmp_path / "ev", EvalConfig(view_stride=STRIDE, examples=0), progress=False
+    )
     assert m.calls == calls  # nothing recomputed
     assert res["sequences"]["07"]["a"]["speed"]["from_cache"] is True
-    evaluate(st, "07", [_lm("a", m, "key-1")], tmp_path / "ev",
-             EvalConfig(view_stride=2 * STRIDE, examples=0), progress=False)
+    evaluate(
+        st,
+        "07",
+        [_lm("a", m, "key-1")],
+        tmp_path / "ev",
+        EvalConfig(view_stride=2 * STRIDE, examples=0),
+        progress=False,
+    )
     assert m.calls == calls + 2  # another stride: the clouds again (2 batches: 16 + 8), the queries not
-    evaluate(st, "07", [_lm("a", m, "key-2")], tmp_path / "ev",
-             EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    evaluate(
+        st, "07", [_lm("a", m, "key-2")], tmp_path / "ev", EvalConfig(view_stride=STRIDE, examples=0), progress=False
+    )
     assert m.calls == calls + 2 + 4  # another model key: everything again
 
 
@@ -328,8 +361,14 @@ def test_frames_marked_bad_are_left_out(tmp_path):
     ok = np.ones(N_FRAMES, bool)
     ok[[0, 23]] = False  # frame 0 and its revisit
     st.seqs["07"].arrays["frame_ok"] = ok
-    res = evaluate(st, "07", [_lm("good", _CodeModel(), "k")], tmp_path / "ev",
-                   EvalConfig(view_stride=STRIDE, examples=0), progress=False)
+    res = evaluate(
+        st,
+        "07",
+        [_lm("good", _CodeModel(), "k")],
+        tmp_path / "ev",
+        EvalConfig(view_stride=STRIDE, examples=0),
+        progress=False,
+    )
     g = res["sequences"]["07"]["good"]
     assert g["database"] == N_FRAMES - 2 and g["standard"]["queries"] == N_FRAMES - 2
 
@@ -348,6 +387,7 @@ def test_unknown_sequence_and_missing_checkpoint_give_clear_errors(tmp_path):
 
 # ----------------------------------------------------------------------------- real checkpoints
 
+
 def _default_sized_store(tmp_path, n=5):
     """A fake store with the default layout (images 120x600, ranges 48x900) and random content."""
     st = _FakeStore(tmp_path / "fake.zarr")
@@ -359,7 +399,9 @@ def _default_sized_store(tmp_path, n=5):
     sq.arrays = {
         "image": rng.integers(0, 256, (n, 120, 600, 3), dtype=np.uint8),
         "range": (rng.uniform(0, 40, (n, 48, 900)) * (rng.uniform(size=(n, 48, 900)) > 0.3)).astype(np.float32),
-        "pose": pose, "frame_id": np.arange(n), "frame_ok": np.ones(n, bool),
+        "pose": pose,
+        "frame_id": np.arange(n),
+        "frame_ok": np.ones(n, bool),
     }
     sq.config = PrepConfig()
     return st
@@ -380,9 +422,19 @@ def _save_checkpoint(path, cfg, train_cfg=None, ema_seed=None):
     if ema_seed is not None:
         torch.manual_seed(ema_seed)
         ema = build_model(cfg).state_dict()
-    torch.save({"format": CKPT_FORMAT, "version": CKPT_VERSION, "model_config": cfg.to_dict(),
-                "model": model.state_dict(), "step": 0, "epoch": 0, "model_ema": ema,
-                "train_config": (train_cfg or TrainConfig()).to_dict()}, path)
+    torch.save(
+        {
+            "format": CKPT_FORMAT,
+            "version": CKPT_VERSION,
+            "model_config": cfg.to_dict(),
+            "model": model.state_dict(),
+            "step": 0,
+            "epoch": 0,
+            "model_ema": ema,
+            "train_config": (train_cfg or TrainConfig()).to_dict(),
+        },
+        path,
+    )
     return path
 
 
@@ -391,8 +443,14 @@ def test_untrained_and_saved_tiny_checkpoints_evaluate_identically(tmp_path):
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"))
-    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev",
-                   EvalConfig(examples=0, random_yaw=True, seed=0, batch=5, roll_clouds=2, roll_ks=(1,)), progress=False)
+    res = evaluate(
+        st,
+        "07",
+        [ck, "untrained:tiny"],
+        tmp_path / "ev",
+        EvalConfig(examples=0, random_yaw=True, seed=0, batch=5, roll_clouds=2, roll_ks=(1,)),
+        progress=False,
+    )
     a, b = res["sequences"]["07"]["tiny"], res["sequences"]["07"]["untrained-tiny"]
     assert a["n_views"] == b["n_views"] == 900 // 30 and a["view_width"] == 200
     # Both are torch.manual_seed(0) + build_model: the same weights, so the same rankings.
@@ -408,8 +466,9 @@ def test_evaluation_uses_the_moving_average_where_the_checkpoint_has_one(tmp_pat
 
     st = _default_sized_store(tmp_path)
     ck = _save_checkpoint(tmp_path / "tiny.pt", ModelConfig.preset("tiny"), ema_seed=1)
-    res = evaluate(st, "07", [ck, "untrained:tiny"], tmp_path / "ev",
-                   EvalConfig(examples=0, seed=1, batch=5), progress=False)
+    res = evaluate(
+        st, "07", [ck, "untrained:tiny"], tmp_path / "ev", EvalConfig(examples=0, seed=1, batch=5), progress=False
+    )
     a = res["sequences"]["07"]["tiny"]
     assert a["weights"] == "ema" and a["step"] == 0
     # The average was built like the untrained model of seed 1, the last weights with seed 0.
@@ -426,7 +485,9 @@ def test_single_360_descriptor_baseline_gets_one_view(tmp_path):
     from kitti_xmodal.train.config import TrainConfig
 
     st = _default_sized_store(tmp_path)
-    ck = _save_checkpoint(tmp_path / "global.pt", ModelConfig.preset("tiny"), TrainConfig(view_width=900, view_stride=900))
+    ck = _save_checkpoint(
+        tmp_path / "global.pt", ModelConfig.preset("tiny"), TrainConfig(view_width=900, view_stride=900)
+    )
     res = evaluate(st, "07", [f"single-360={ck}"], tmp_path / "ev", EvalConfig(examples=0, batch=6), progress=False)
     g = res["sequences"]["07"]["single-360"]  # LABEL=PATH names the row
     assert (g["n_views"], g["view_width"], g["view_stride"]) == (1, 900, 900)
@@ -472,20 +533,35 @@ def test_a_file_that_is_not_a_checkpoint_and_an_unknown_preset_give_clear_errors
 
 # ----------------------------------------------------------------------------- the command line
 
+
 def test_cli_expands_space_separated_lists():
     from kitti_xmodal.cli.eval import _expand_checkpoint_lists
 
     argv = ["--store", "s.zarr", "--checkpoint", "a.pt", "b.pt", "--seq", "00", "02", "--out", "o", "--random-yaw"]
     assert _expand_checkpoint_lists(argv) == [
-        "--store", "s.zarr", "--checkpoint", "a.pt", "--checkpoint", "b.pt", "--seq", "00", "--seq", "02",
-        "--out", "o", "--random-yaw"]
+        "--store",
+        "s.zarr",
+        "--checkpoint",
+        "a.pt",
+        "--checkpoint",
+        "b.pt",
+        "--seq",
+        "00",
+        "--seq",
+        "02",
+        "--out",
+        "o",
+        "--random-yaw",
+    ]
 
 
 def test_cli_reports_a_missing_store_and_missing_checkpoints_clearly(tmp_path, capsys):
     from kitti_xmodal.cli.eval import main
 
     with pytest.raises(SystemExit) as e:
-        main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny", "--out", str(tmp_path / "o")])
+        main(
+            ["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny", "--out", str(tmp_path / "o")]
+        )
     assert e.value.code == 1
     assert "none.zarr: no label store here" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:

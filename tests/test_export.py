@@ -3,6 +3,7 @@
 Each export is read back the way its consumer reads it: HDF5 with h5py, OverlapNet's files with
 the reading steps of its training loader (re-implemented here from its documented layout).
 """
+
 from __future__ import annotations
 
 import math
@@ -12,11 +13,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import numpy_reference as ref
+import overlap_reference as oref
 import pytest
 import zarr
 
-import numpy_reference as ref
-import overlap_reference as oref
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
@@ -25,7 +26,9 @@ from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
 
 REPO = Path(__file__).resolve().parents[1]
-CFG = PrepConfig(frames_per_block=4, pairs_per_block=16, corr_pairs_per_block=8).with_overrides(["pair.lidar_overlap=true"])
+CFG = PrepConfig(frames_per_block=4, pairs_per_block=16, corr_pairs_per_block=8).with_overrides(
+    ["pair.lidar_overlap=true"]
+)
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +45,13 @@ def store(root, tmp_path_factory) -> Path:
 
 def _cli(*args, cwd=None):
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.run([sys.executable, "-m", "kitti_xmodal.cli.export", *map(str, args)], capture_output=True,
-                          text=True, env=env, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "kitti_xmodal.cli.export", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=cwd,
+    )
 
 
 # ------------------------------------------------------------------------ overlap in the store
@@ -61,8 +69,17 @@ def test_store_overlap_equals_the_reference_on_the_raw_scans(store, root):
     for i, (a, b) in enumerate(pairs):
         T_W_L = [reader.poses[a] @ np.linalg.inv(T_L_C2), reader.poses[b] @ np.linalg.inv(T_L_C2)]
         T = np.linalg.inv(T_W_L[0]) @ T_W_L[1]
-        m, v = oref.scan_overlap(frames[a].range, frames[b].range_xyz, frames[b].range, T, rc.fov_up_deg,
-                                 rc.fov_down_deg, rc.min_range, rc.max_range, 1.0)
+        m, v = oref.scan_overlap(
+            frames[a].range,
+            frames[b].range_xyz,
+            frames[b].range,
+            T,
+            rc.fov_up_deg,
+            rc.fov_down_deg,
+            rc.min_range,
+            rc.max_range,
+            1.0,
+        )
         assert ov[i] == np.float32(m / v)
         assert yaw[i] == pytest.approx(oref.relative_yaw(T), abs=1e-6)
     # The route is straight, out and back: yaw 0 between frames driving the same way, π between

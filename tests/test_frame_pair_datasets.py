@@ -1,5 +1,6 @@
 """FrameDataset and PairDataset (kitti_xmodal.data.adapters): the camera's columns, the sparse depth
 image, the items against the stored arrays, and data_spec.md's examples run as written."""
+
 from __future__ import annotations
 
 import math
@@ -86,7 +87,9 @@ def _depth_reference(rng, K, T_C_L, h, w, fov_up, fov_down):
                 continue
             yaw = (2 * (c + 0.5) / W - 1) * math.pi
             pitch = math.radians(fov_down + (1 - (r + 0.5) / H) * (fov_up - fov_down))
-            p = rng[r, c] * np.array([math.cos(pitch) * math.cos(yaw), -math.cos(pitch) * math.sin(yaw), math.sin(pitch)])
+            p = rng[r, c] * np.array(
+                [math.cos(pitch) * math.cos(yaw), -math.cos(pitch) * math.sin(yaw), math.sin(pitch)]
+            )
             q = T_C_L[:3, :3] @ p + T_C_L[:3, 3]
             if q[2] <= 0:
                 continue
@@ -142,8 +145,9 @@ def test_frame_dataset_items(small):
     np.testing.assert_array_equal(it["range_crop"][0].numpy(), truth["range"][3][:, 349:554])
     np.testing.assert_array_equal(it["pose"].numpy(), truth["pose"][3])
     assert int(it["frame_id"]) == 3 and int(it["row"]) == 3
-    want = sparse_depth_image(truth["range"][3], range_pixel_directions(48, 900, 3.0, -25.0),
-                              np.linalg.inv(T_L_C2_KITTI), K_KITTI, 120, 600)
+    want = sparse_depth_image(
+        truth["range"][3], range_pixel_directions(48, 900, 3.0, -25.0), np.linalg.inv(T_L_C2_KITTI), K_KITTI, 120, 600
+    )
     np.testing.assert_array_equal(it["depth"][0].numpy(), want)
     assert (want > 0).sum() > 1000
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
@@ -221,7 +225,9 @@ def test_pair_dataset_reads_lidar_overlap_and_yaw_where_the_store_has_them(small
         g[name][:] = values
     zarr.consolidate_metadata(copy)
     it = PairDataset(copy, "00")[5]
-    assert float(it["lidar_overlap"]) == pytest.approx(overlap[5]) and float(it["lidar_yaw"]) == pytest.approx(-overlap[5])
+    assert float(it["lidar_overlap"]) == pytest.approx(overlap[5]) and float(it["lidar_yaw"]) == pytest.approx(
+        -overlap[5]
+    )
 
 
 def test_datasets_pickle_without_a_store_handle(small):
@@ -287,5 +293,5 @@ def test_depth_image_agrees_with_the_stored_correspondences(prep_store):
     assert ru.max() > 0.3 and rv.max() > 0.3  # the bound is tight: some returns sit near a pixel's corner
     depth = ds[int(np.flatnonzero(ds.rows == 10)[0])]["depth"][0].numpy()
     i, j = np.floor(uv[:, 1] + 0.5).astype(int), np.floor(uv[:, 0] + 0.5).astype(int)
-    near = np.array([depth[max(a - 2, 0):a + 3, max(b - 2, 0):b + 3].max() for a, b in zip(i, j)])
+    near = np.array([depth[max(a - 2, 0) : a + 3, max(b - 2, 0) : b + 3].max() for a, b in zip(i, j)])
     assert (near > 0).mean() > 0.99

@@ -1,16 +1,31 @@
 """Geometry kernels against the NumPy reference, closed-form cases, and real KITTI samples."""
+
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import numpy_reference as ref
 import pytest
 
-import numpy_reference as ref
-from kitti_xmodal.geometry import (adjust_intrinsics, atan2_fast, camera_fov_points, correspondences,
-                                   count_visible_columns, crop_and_resize, crop_box, depth_test, fov_mask,
-                                   project_pinhole, range_projection, sample_visible_correspondences, seed_state,
-                                   spherical_project, transform_points, visible_mask)
+from kitti_xmodal.geometry import (
+    adjust_intrinsics,
+    atan2_fast,
+    camera_fov_points,
+    correspondences,
+    count_visible_columns,
+    crop_and_resize,
+    crop_box,
+    depth_test,
+    fov_mask,
+    project_pinhole,
+    range_projection,
+    sample_visible_correspondences,
+    seed_state,
+    spherical_project,
+    transform_points,
+    visible_mask,
+)
 from kitti_xmodal.geometry.spherical import _GUARD_PX
 
 H, W, FU, FD = 48, 900, 3.0, -25.0
@@ -27,8 +42,18 @@ def test_atan2_fast_error_below_1e8_including_axes_and_signed_zeros():
     rng = np.random.default_rng(0)
     y = rng.normal(size=20000) * 10.0 ** rng.uniform(-3, 3, 20000)
     x = rng.normal(size=20000) * 10.0 ** rng.uniform(-3, 3, 20000)
-    specials = [(0.0, 1.0), (1.0, 0.0), (0.0, -1.0), (-1.0, 0.0), (1.0, 1.0), (-1.0, -1.0), (1.0, -1.0),
-                (0.0, 0.0), (1e-30, -1.0), (-1e-30, -1.0)]
+    specials = [
+        (0.0, 1.0),
+        (1.0, 0.0),
+        (0.0, -1.0),
+        (-1.0, 0.0),
+        (1.0, 1.0),
+        (-1.0, -1.0),
+        (1.0, -1.0),
+        (0.0, 0.0),
+        (1e-30, -1.0),
+        (-1e-30, -1.0),
+    ]
     y = np.concatenate([y, [s[0] for s in specials]])
     x = np.concatenate([x, [s[1] for s in specials]])
     got = np.array([atan2_fast(a, b) for a, b in zip(y, x)])
@@ -49,8 +74,19 @@ def test_degenerate_points_get_no_pixel():
 
 
 def test_spherical_projection_closed_form_directions():
-    pts = np.array([[10, 0, 0], [0, 10, 0], [0, -10, 0], [-10, 0.001, 0], [10, 0, 10 * math.tan(math.radians(2.9))],
-                    [10, 0, -10 * math.tan(math.radians(24.9))], [0, 0, 5], [0, 0, -5]], np.float32)
+    pts = np.array(
+        [
+            [10, 0, 0],
+            [0, 10, 0],
+            [0, -10, 0],
+            [-10, 0.001, 0],
+            [10, 0, 10 * math.tan(math.radians(2.9))],
+            [10, 0, -10 * math.tan(math.radians(24.9))],
+            [0, 0, 5],
+            [0, 0, -5],
+        ],
+        np.float32,
+    )
     rows, cols, r = spherical_project(pts, H, W, FU, FD)
     # +x looks into column W/2; +y (left, yaw -90°) into W/4; -y into 3W/4; -x to the wrap (column 0).
     assert cols[:4].tolist() == [W // 2, W // 4, 3 * W // 4, 0]
@@ -102,8 +138,9 @@ def test_spherical_projection_exact_on_pixel_boundaries():
     np.testing.assert_array_equal(rows, er)
     assert 0 < np.sum(np.asarray(er) == -1) < len(er) / 10  # some edge points fall just outside
     crows, _, _ = spherical_project(pts, H, W, FU, FD, True)
-    np.testing.assert_array_equal(crows, np.clip([e if e >= 0 else (0 if z > 0 else H - 1)
-                                                  for e, z in zip(er, pts[:, 2])], 0, H - 1))
+    np.testing.assert_array_equal(
+        crows, np.clip([e if e >= 0 else (0 if z > 0 else H - 1) for e, z in zip(er, pts[:, 2])], 0, H - 1)
+    )
     # ... and a good share of these points sit just below their boundary, so a wrong guard shows.
     assert np.mean(np.asarray(ec) != np.arange(pts.shape[0]) % W) > 0.05
 
@@ -150,7 +187,7 @@ def test_range_image_of_rotated_cloud_shifts_columns():
     yaw = (2.0 * (c + 0.5) / W - 1.0) * np.pi
     pitch = math.radians(FD) + (1.0 - (rr + 0.5) / H) * math.radians(FU - FD)
     dist = rng.uniform(2, 60, 20000)
-    pts = (np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1) * dist[:, None])
+    pts = np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1) * dist[:, None]
     D = range_projection(pts, H, W, FU, FD, 0.5, 120.0)[0]
     for k in (1, 37, 450):
         a = -2 * np.pi * k / W  # yaw = -atan2: a rotation by -a about z adds k columns
@@ -209,7 +246,7 @@ def test_wall_taller_than_the_fov_visible_count_is_the_analytic_count(d):
     pts_t1 = (wall_L2 - T[:3, 3]).astype(np.float32)
     counts = count_visible_columns(pts_t1, T, D, FU, FD, 1.0)
     assert counts.sum() == n_in * 40
-    np.testing.assert_array_equal(counts[W // 2 - 20:W // 2 + 20], n_in)
+    np.testing.assert_array_equal(counts[W // 2 - 20 : W // 2 + 20], n_in)
     np.testing.assert_array_equal(visible_mask(pts_t1, T, D, FU, FD, 1.0), inside)
     # The clipping rule compares the points above and below the window with the border rows'
     # returns; on a near wall those agree within ε, so it counts more than the sensor saw.
@@ -237,8 +274,9 @@ def test_correspondences_hold_no_return_outside_the_vertical_fov():
     el = np.radians(np.arange(3.5, 5.01, 0.25))
     az = np.radians(np.arange(-15.0, 15.0, 0.2))
     A, E = np.meshgrid(az, el)
-    sign = (np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
-            * (8.0 / np.cos(A)).reshape(-1, 1))
+    sign = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3) * (
+        8.0 / np.cos(A)
+    ).reshape(-1, 1)
     s2 = np.concatenate([sign, s2[:, :3]]).astype(np.float32)
     box = crop_box(376, 1241, 120, 600)
     Kn = adjust_intrinsics(calib.K, box, 120, 600)
@@ -266,8 +304,10 @@ def test_transform_points_matches_numpy():
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("size,box", [((376, 1241), (0, 128, 1241, 376)), ((370, 1226), (0, 125, 1226, 370)),
-                                      ((375, 1242), (0, 127, 1242, 375))])
+@pytest.mark.parametrize(
+    "size,box",
+    [((376, 1241), (0, 128, 1241, 376)), ((370, 1226), (0, 125, 1226, 370)), ((375, 1242), (0, 127, 1242, 375))],
+)
 def test_crop_box_kitti_sizes(size, box):
     assert crop_box(size[0], size[1], 120, 600) == box
     assert crop_box(size[0], size[1], 120, 600) == ref.crop_box(size[0], size[1], 120, 600)
@@ -293,7 +333,7 @@ def test_adjusted_intrinsics_follow_cv2_resize():
     p = np.array([[1.3, 0.9, 10.0]])
     u_raw, v_raw, _ = ref.pinhole(p, K)
     vv, uu = np.mgrid[0:Hr, 0:Wr]
-    blob = np.exp(-((uu - u_raw[0]) ** 2 + (vv - v_raw[0]) ** 2) / (2 * 6.0 ** 2))
+    blob = np.exp(-((uu - u_raw[0]) ** 2 + (vv - v_raw[0]) ** 2) / (2 * 6.0**2))
     img = np.repeat((blob * 255).round().astype(np.uint8)[..., None], 3, axis=2)
     net = crop_and_resize(img, box, h, w)
     assert net.shape == (h, w, 3) and net.dtype == np.uint8
@@ -306,8 +346,18 @@ def test_adjusted_intrinsics_follow_cv2_resize():
 
 
 def test_fov_mask_bounds_are_half_open():
-    uv = np.array([[-0.5, 0.0], [-0.5001, 0.0], [599.4999, 0.0], [599.5, 0.0], [3.0, -0.5], [3.0, 119.5],
-                   [3.0, 119.49], [3.0, 3.0]])
+    uv = np.array(
+        [
+            [-0.5, 0.0],
+            [-0.5001, 0.0],
+            [599.4999, 0.0],
+            [599.5, 0.0],
+            [3.0, -0.5],
+            [3.0, 119.5],
+            [3.0, 119.49],
+            [3.0, 3.0],
+        ]
+    )
     z = np.array([1, 1, 1, 1, 1, 1, 1, -1.0])
     assert fov_mask(uv, z, 120, 600).tolist() == [True, False, True, False, True, False, True, False]
 
@@ -367,7 +417,7 @@ def test_correspondence_kernel_matches_reference(window):
     np.testing.assert_array_equal(rc, erc)
     np.testing.assert_allclose(uv, euv, atol=1e-4)
     assert len(rc) > 500
-    for cap, seed in ((100, 0), (100, 2 ** 63 + 7), (len(rc) - 1, 3), (10 ** 6, 4)):
+    for cap, seed in ((100, 0), (100, 2**63 + 7), (len(rc) - 1, 3), (10**6, 4)):
         suv, src = sample_visible_correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed_state(seed))
         euv, erc = ref.correspondences(D2, X2, T_C1_L2, Kn, depth1, 0.5, window, cap, seed)
         np.testing.assert_array_equal(src, erc)
@@ -399,6 +449,7 @@ def test_sampled_correspondences_are_a_uniform_draw_of_the_visible_ones():
 # real KITTI raw samples
 def _raw(kitti_raw_drive, i):
     from kitti_xmodal.readers import load_raw_calib, read_image_file, read_scan_file
+
     calib = load_raw_calib(kitti_raw_drive)
     scan = read_scan_file(kitti_raw_drive / "velodyne_points" / "data" / f"{i:010d}.bin")
     image = read_image_file(kitti_raw_drive / "image_02" / "data" / f"{i:010d}.png")
@@ -444,7 +495,7 @@ def test_real_scan_points_land_in_the_network_image(kitti_raw_drive):
     assert 0.08 < len(cam) / len(scan) < 0.25
     # The road fills the bottom of the image, near; the far scene is higher up.
     assert (depth[60:] > 0).mean() > 0.1
-    med = [np.median(depth[r0:r0 + 10][depth[r0:r0 + 10] > 0]) for r0 in (30, 100)]
+    med = [np.median(depth[r0 : r0 + 10][depth[r0 : r0 + 10] > 0]) for r0 in (30, 100)]
     assert med[1] < med[0]
     exp = ref.camera_points(scan, calib.T_C2_C0 @ calib.T_C0_L, Kn, h, w, 0.5, 120.0)
     np.testing.assert_array_equal(idx, exp[1])

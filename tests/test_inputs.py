@@ -2,6 +2,7 @@
 files, inputs edited in place never mix into a store, the libraries that made a store are
 recorded, one driver at a time, settings in range, workers that die with their driver, and
 one-line messages for bad checkpoints and settings."""
+
 from __future__ import annotations
 
 import binascii
@@ -142,7 +143,9 @@ def test_input_digests_are_crc32_of_the_files_read(clean_store, base_root):
     q = open_store(clean_store)["00"]
     digest, stat = q.group["input_digest"][:], q.group["input_stat"][:]
     for i in (0, 7, N - 1):
-        for k, p in enumerate((_seq(base_root) / "velodyne" / f"{i:06d}.bin", _seq(base_root) / "image_2" / f"{i:06d}.png")):
+        for k, p in enumerate(
+            (_seq(base_root) / "velodyne" / f"{i:06d}.bin", _seq(base_root) / "image_2" / f"{i:06d}.png")
+        ):
             want = binascii.crc32(p.read_bytes())  # an independent CRC-32 implementation
             assert int(digest[i, k]) == want
             assert stat[i, k].tolist() == [p.stat().st_size, p.stat().st_mtime_ns]
@@ -254,7 +257,11 @@ def test_versions_that_cannot_change_arrays_may_differ(root, tmp_path, monkeypat
         prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
         assert stats["state"] == "resume" and check_store(out) == []
     for name in schema.ARRAY_NAMES:
-        assert np.array_equal(open_store(out)["00"][name][:], open_store(clean_store)["00"][name][:], equal_nan=name in ("lidar_overlap", "lidar_yaw")), name
+        assert np.array_equal(
+            open_store(out)["00"][name][:],
+            open_store(clean_store)["00"][name][:],
+            equal_nan=name in ("lidar_overlap", "lidar_yaw"),
+        ), name
     # a finished store stays finished under a new numba: nothing is added to it, nothing mixes
     with monkeypatch.context() as m:
         _versions_with(m, numba="0.0.1")
@@ -338,19 +345,25 @@ def test_every_prep_setting_has_a_range_and_bad_values_are_refused():
     for key, bound in PREP_BOUNDS.items():
         bad = _bad_value(bound)
         # A boolean setting is refused when parsed, before its range is looked at.
-        msg = "expected a boolean" if bound.choices == (True, False) else \
-            rf"{re.escape(key)}=\S+ must be {re.escape(bound.text())}"
+        msg = (
+            "expected a boolean"
+            if bound.choices == (True, False)
+            else rf"{re.escape(key)}=\S+ must be {re.escape(bound.text())}"
+        )
         with pytest.raises(ValueError, match=msg):
             PrepConfig().with_overrides([f"{key}={bad}"])
 
 
-@pytest.mark.parametrize("sets,match", [
-    (["range.fov_up_deg=-30"], "fov_up_deg=-30.0 must exceed range.fov_down_deg=-25.0"),
-    (["range.min_range=130"], "min_range=130.0 must be below range.max_range=120.0"),
-    (["pair.corr_distance=25"], "corr_distance=25.0 must not exceed pair.max_distance=20.0"),
-    (["view.stride=7"], "view.stride=7 must divide range.width=900"),
-    (["pair.epsilon=nan"], "pair.epsilon=nan must be a number > 0"),
-])
+@pytest.mark.parametrize(
+    "sets,match",
+    [
+        (["range.fov_up_deg=-30"], "fov_up_deg=-30.0 must exceed range.fov_down_deg=-25.0"),
+        (["range.min_range=130"], "min_range=130.0 must be below range.max_range=120.0"),
+        (["pair.corr_distance=25"], "corr_distance=25.0 must not exceed pair.max_distance=20.0"),
+        (["view.stride=7"], "view.stride=7 must divide range.width=900"),
+        (["pair.epsilon=nan"], "pair.epsilon=nan must be a number > 0"),
+    ],
+)
 def test_inconsistent_settings_are_refused(sets, match):
     with pytest.raises(ConfigError, match=match):
         PrepConfig().with_overrides(sets)
@@ -367,8 +380,10 @@ def test_cli_refuses_a_bad_setting_with_exit_2(base_root, tmp_path):
     from kitti_xmodal.cli import prep as prep_cli
 
     out = tmp_path / "x.zarr"
-    r = CliRunner().invoke(prep_cli.app, ["kitti", "--root", str(base_root), "--seq", "00", "--out", str(out),
-                                          "--set", "pair.epsilon=-1", "--quiet"])
+    r = CliRunner().invoke(
+        prep_cli.app,
+        ["kitti", "--root", str(base_root), "--seq", "00", "--out", str(out), "--set", "pair.epsilon=-1", "--quiet"],
+    )
     assert r.exit_code == 2, r.output
     assert "pair.epsilon=-1.0 must be a number > 0" in r.output and "Traceback" not in r.output
     assert not out.exists()
@@ -462,12 +477,15 @@ def test_workers_exit_when_their_driver_is_killed(sig):
 def test_eval_batch_0_is_a_bad_setting(tmp_path):
     from kitti_xmodal.eval import EvalConfig, evaluate
 
-    for kw, match in (({"batch": 0}, "batch must be at least 1"),
-                      ({"threshold": -1.0}, "threshold must be positive"),
-                      ({"view_stride": 0}, "view_stride must be at least 1")):
+    for kw, match in (
+        ({"batch": 0}, "batch must be at least 1"),
+        ({"threshold": -1.0}, "threshold must be positive"),
+        ({"view_stride": 0}, "view_stride must be at least 1"),
+    ):
         with pytest.raises(ConfigError, match=match):
-            evaluate(tmp_path / "none.zarr", "00", ["untrained:tiny"], tmp_path / "out", EvalConfig(**kw),
-                     progress=False)
+            evaluate(
+                tmp_path / "none.zarr", "00", ["untrained:tiny"], tmp_path / "out", EvalConfig(**kw), progress=False
+            )
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
@@ -496,8 +514,16 @@ def test_weights_of_another_preset_are_named(tmp_path):
 
     tiny = build_model(ModelConfig.preset("tiny")).state_dict()
     path = tmp_path / "swapped.pt"
-    torch.save({"format": CKPT_FORMAT, "version": CKPT_VERSION, "model_config": ModelConfig.preset("paper").to_dict(),
-                "model": tiny, "step": 1}, path)
+    torch.save(
+        {
+            "format": CKPT_FORMAT,
+            "version": CKPT_VERSION,
+            "model_config": ModelConfig.preset("paper").to_dict(),
+            "model": tiny,
+            "step": 1,
+        },
+        path,
+    )
     with pytest.raises(CheckpointError) as info:
         load_checkpoint(path)
     msg = str(info.value)

@@ -1,6 +1,7 @@
 """A store that cannot rot or lose data silently: a checksum on every chunk, `--check` naming each
 bad or missing chunk, `--repair` recomputing exactly the blocks that own one, and a finalisation
 that a rerun finishes after a full disk."""
+
 from __future__ import annotations
 
 import errno
@@ -61,7 +62,7 @@ def _inner_chunk_at(path: Path, offset: int, per_shard: int) -> int:
     """The inner chunk of a shard whose bytes hold ``offset`` (from the index at the shard's end:
     per inner chunk an offset and a length, little-endian uint64, then a 4-byte CRC-32C)."""
     raw = path.read_bytes()
-    index = np.frombuffer(raw[-(per_shard * 16 + 4):-4], "<u8").reshape(per_shard, 2)
+    index = np.frombuffer(raw[-(per_shard * 16 + 4) : -4], "<u8").reshape(per_shard, 2)
     for i, (start, length) in enumerate(index.tolist()):
         if start <= offset < start + length:
             return i
@@ -106,7 +107,7 @@ def test_every_chunk_is_stored_even_when_it_holds_the_fill_value(clean):
     arr = g["range"]
     for c in range(-(-N_FRAMES // CFG.frames_per_block)):
         raw = _chunk_file(clean, "range", c).read_bytes()
-        index = np.frombuffer(raw[-(CFG.frames_per_block * 16 + 4):-4], "<u8").reshape(-1, 2)
+        index = np.frombuffer(raw[-(CFG.frames_per_block * 16 + 4) : -4], "<u8").reshape(-1, 2)
         assert (index != np.iinfo(np.uint64).max).all()
     assert arr.shape[0] == N_FRAMES
 
@@ -140,7 +141,9 @@ def test_three_flipped_bytes_in_a_shard_fail_a_plain_zarr_read(clean, tmp_path, 
     other = CFG.frames_per_block + (inner + 1) % CFG.frames_per_block
     assert np.array_equal(arr[other], ref[other])
     problems = check_store(out)
-    assert f"sequence 00: {name} chunk 1 (rows 4..7), inner chunk {inner} (row {row}): bad (checksum mismatch)" in problems
+    assert (
+        f"sequence 00: {name} chunk 1 (rows 4..7), inner chunk {inner} (row {row}): bad (checksum mismatch)" in problems
+    )
 
 
 def test_a_flipped_byte_in_a_plain_chunk_fails_a_plain_zarr_read(clean, tmp_path):
@@ -149,8 +152,10 @@ def test_a_flipped_byte_in_a_plain_chunk_fails_a_plain_zarr_read(clean, tmp_path
     _flip(f, len(f.read_bytes()) // 2, 1)
     with pytest.raises(ValueError, match="checksum"):
         zarr.open_group(out, mode="r")["kitti/00"]["view_similarity"][0]
-    assert any(p.startswith("sequence 00: view_similarity chunk 0 (rows 0..23): bad (checksum mismatch)")
-               for p in check_store(out))
+    assert any(
+        p.startswith("sequence 00: view_similarity chunk 0 (rows 0..23): bad (checksum mismatch)")
+        for p in check_store(out)
+    )
 
 
 def test_a_flipped_byte_in_a_done_mask_reads_as_an_error(clean, tmp_path):
@@ -178,8 +183,10 @@ def test_check_names_each_bad_or_missing_chunk_in_one_line_without_a_traceback(c
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.output
     lines = res.output.splitlines()
     assert "problem: sequence 00: image chunk 2 (rows 8..11): bad (truncated: 0 bytes, shorter than its index)" in lines
-    assert any(ln.startswith("problem: sequence 00: range chunk 0 (rows 0..3), inner chunk ") and "checksum" in ln
-               for ln in lines)
+    assert any(
+        ln.startswith("problem: sequence 00: range chunk 0 (rows 0..3), inner chunk ") and "checksum" in ln
+        for ln in lines
+    )
     assert "problem: sequence 00: corr_image_uv chunk 1 (rows 5..9): missing" in lines
     assert any(ln.startswith("problem: sequence 00: camera_points chunk 3 (rows 12..15): bad (") for ln in lines)
     assert "outside the network image" not in res.output and "Traceback" not in res.output
@@ -193,12 +200,12 @@ def test_a_missing_inner_chunk_is_reported_as_missing(clean, tmp_path):
     shard = _chunk_file(out, "corr_range_rc", 0)
     raw = bytearray(shard.read_bytes())
     per = CFG.corr_pairs_per_block
-    index = np.frombuffer(bytes(raw[-(per * 16 + 4):-4]), "<u8").reshape(per, 2).copy()
+    index = np.frombuffer(bytes(raw[-(per * 16 + 4) : -4]), "<u8").reshape(per, 2).copy()
     index[2] = np.iinfo(np.uint64).max  # the index says: no bytes for inner chunk 2
     import google_crc32c
 
     body = index.tobytes()
-    raw[-(per * 16 + 4):] = body + np.uint32(google_crc32c.value(body)).tobytes()
+    raw[-(per * 16 + 4) :] = body + np.uint32(google_crc32c.value(body)).tobytes()
     shard.write_bytes(bytes(raw))
     # zarr itself reads the lost row as padding without a word ...
     assert (zarr.open_group(out, mode="r")["kitti/00"]["corr_range_rc"][2] == schema.CORR_PAD_RC).all()
@@ -348,8 +355,21 @@ def test_repair_cli(clean, small_root, tmp_path):
     assert check_store(out) == []
     res = CliRunner().invoke(prep_cli.app, [*args, "--repair", "--overwrite"])
     assert res.exit_code == 2 and "--repair" in res.output  # two flags that exclude each other: usage
-    res = CliRunner().invoke(prep_cli.app, ["kitti", "--root", str(small_root), "--seq", "00", "--out",
-                                            str(tmp_path / "none.zarr"), "--quiet", *SETS, "--repair"])
+    res = CliRunner().invoke(
+        prep_cli.app,
+        [
+            "kitti",
+            "--root",
+            str(small_root),
+            "--seq",
+            "00",
+            "--out",
+            str(tmp_path / "none.zarr"),
+            "--quiet",
+            *SETS,
+            "--repair",
+        ],
+    )
     assert res.exit_code == 1 and "no label store here to repair" in res.output
 
 

@@ -1,5 +1,6 @@
 """KITTI-360: the reader and its conventions, `xmodal-prep kitti360`, the KITTI-360-layout synthetic
 drive, stores holding both layouts, training from several stores and the Table III lengths."""
+
 from __future__ import annotations
 
 import os
@@ -68,7 +69,8 @@ def _write_calib(d: Path, P: np.ndarray, R_rect: np.ndarray, T_L_C0: np.ndarray,
     row = lambda a: " ".join(f"{v:.15e}" for v in np.asarray(a).reshape(-1))  # noqa: E731
     (d / "perspective.txt").write_text(
         f"calib_time: 09-Jan-2014 00:00:00\nS_rect_00: {size[0]} {size[1]}\nR_rect_00: {row(R_rect)}\n"
-        f"P_rect_00: {row(P)}\nS_rect_01: {size[0]} {size[1]}\nR_rect_01: {row(R_rect)}\nP_rect_01: {row(P)}\n")
+        f"P_rect_00: {row(P)}\nS_rect_01: {size[0]} {size[1]}\nR_rect_01: {row(R_rect)}\nP_rect_01: {row(P)}\n"
+    )
     (d / "calib_cam_to_velo.txt").write_text(row(T_L_C0[:3]) + "\n")
 
 
@@ -139,13 +141,16 @@ def test_only_posed_frames_are_used(tiny_root):
     assert scan.shape[1] == 4 and img.shape == (376, 1408, 3)
 
 
-@pytest.mark.parametrize("remove, message", [
-    ("calibration/perspective.txt", "calibration file is missing"),
-    ("calibration/calib_cam_to_velo.txt", "calibration file is missing"),
-    (f"data_poses/{DRIVE}/cam0_to_world.txt", "poses file is missing"),
-    (f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000008.bin", "scan file is missing for frame 8"),
-    (f"data_2d_raw/{DRIVE}/image_00/data_rect/0000000009.png", "image file is missing for frame 9"),
-])
+@pytest.mark.parametrize(
+    "remove, message",
+    [
+        ("calibration/perspective.txt", "calibration file is missing"),
+        ("calibration/calib_cam_to_velo.txt", "calibration file is missing"),
+        (f"data_poses/{DRIVE}/cam0_to_world.txt", "poses file is missing"),
+        (f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000008.bin", "scan file is missing for frame 8"),
+        (f"data_2d_raw/{DRIVE}/image_00/data_rect/0000000009.png", "image file is missing for frame 9"),
+    ],
+)
 def test_bad_input_names_the_file(tiny_root, tmp_path, remove, message):
     root = _copy(tiny_root, tmp_path)
     (root / remove).unlink()
@@ -267,8 +272,13 @@ def test_workers_give_the_inline_store(tiny_root, tiny_store, tmp_path):
 def test_one_store_holds_both_layouts(tiny_root, tmp_path):
     kroot = tmp_path / "kitti"
     write_sequence(kroot, "0000", n=12, seed=4, image_size=(376, 1241))
-    out = prepare(None, [], tmp_path / "both.zarr", progress=False,
-                  sources=[("kitti", kroot, ["0000"]), ("kitti360", tiny_root, ["0000"])])
+    out = prepare(
+        None,
+        [],
+        tmp_path / "both.zarr",
+        progress=False,
+        sources=[("kitti", kroot, ["0000"]), ("kitti360", tiny_root, ["0000"])],
+    )
     st = open_store(out)
     assert st.sequences == ["0000", "kitti360/0000"]
     assert st["0000"].dataset == "kitti" and st["kitti/0000"].name == "0000"
@@ -291,8 +301,18 @@ def synth_pair(tmp_path_factory):
 
     base = tmp_path_factory.mktemp("synthpair")
     generate(base / "kitti", seq="0000", frames=6, seed=5, progress=False)
-    generate(base / "k360", seq="0000", frames=6, seed=5, progress=False, layout="kitti360",
-             rig=kitti_sensor_rig(), r_rect=np.eye(3), stop_frames=2, stop_at=2)
+    generate(
+        base / "k360",
+        seq="0000",
+        frames=6,
+        seed=5,
+        progress=False,
+        layout="kitti360",
+        rig=kitti_sensor_rig(),
+        r_rect=np.eye(3),
+        stop_frames=2,
+        stop_at=2,
+    )
     cfg = PrepConfig()
     a = prepare(base / "kitti", ["0000"], base / "a.zarr", config=cfg, progress=False)
     b = prepare(base / "k360", ["0000"], base / "b.zarr", config=cfg, progress=False, layout="kitti360")
@@ -305,12 +325,22 @@ def test_same_town_in_both_layouts_gives_the_same_labels(synth_pair):
     assert ka["frame_id"][:].tolist() == [0, 1, 2, 3, 4, 5]
     assert kb["frame_id"][:].tolist() == [0, 1, 2, 5, 6, 7]  # two unposed frames after route frame 2
     for i, fid in enumerate(kb["frame_id"][:].tolist()):  # the posed frames' files are byte-identical
-        assert (base / "kitti/sequences/0000/velodyne" / f"{i:06d}.bin").read_bytes() == \
-            (base / f"k360/data_3d_raw/{DRIVE}/velodyne_points/data/{fid:010d}.bin").read_bytes()
+        assert (base / "kitti/sequences/0000/velodyne" / f"{i:06d}.bin").read_bytes() == (
+            base / f"k360/data_3d_raw/{DRIVE}/velodyne_points/data/{fid:010d}.bin"
+        ).read_bytes()
     np.testing.assert_allclose(kb["pose"][:], ka["pose"][:], atol=1e-9)
     np.testing.assert_allclose(kb.T_L_C2, ka.T_L_C2, atol=1e-9)
-    for name in ("range", "image", "camera_points", "pairs", "pair_distance", "visible_columns", "view_similarity",
-                 "corr_pair", "corr_count"):
+    for name in (
+        "range",
+        "image",
+        "camera_points",
+        "pairs",
+        "pair_distance",
+        "visible_columns",
+        "view_similarity",
+        "corr_pair",
+        "corr_count",
+    ):
         np.testing.assert_array_equal(kb[name][:], ka[name][:], err_msg=name)
     assert ka.attrs["crop_box_raw_px"] == kb.attrs["crop_box_raw_px"]
 
@@ -318,8 +348,9 @@ def test_same_town_in_both_layouts_gives_the_same_labels(synth_pair):
 def test_kitti360_rig_drive_and_kitti360scripts_reads_it(tmp_path):
     from kitti_xmodal.synth import generate
 
-    root = generate(tmp_path / "r", seq="0002", frames=3, seed=1, progress=False, layout="kitti360", stop_frames=1,
-                    stop_at=0)
+    root = generate(
+        tmp_path / "r", seq="0002", frames=3, seed=1, progress=False, layout="kitti360", stop_frames=1, stop_at=0
+    )
     r = Kitti360Sequence(root, "0002")
     assert r.frame_ids.tolist() == [0, 2, 3] and r.unposed_frames == 1 and r.image_size == (376, 1408)
     assert r.load_image(0).shape == (376, 1408, 3)
@@ -349,13 +380,16 @@ def test_kitti360_rig_drive_and_kitti360scripts_reads_it(tmp_path):
 def test_synth_cli_layout_kitti360(tmp_path):
     from kitti_xmodal.cli import synth as synth_cli
 
-    r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
-                                           "--frames", "2", "--stop-frames", "1"])
+    r = CliRunner().invoke(
+        synth_cli.app,
+        ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003", "--frames", "2", "--stop-frames", "1"],
+    )
     assert r.exit_code == 0, r.output
     r360 = Kitti360Sequence(tmp_path / "r", "0003")  # stops after route frame 2 // 2 = 1: frame 2 has no pose
     assert r360.frame_ids.tolist() == [0, 1] and r360.unposed_frames == 1
-    r = CliRunner().invoke(synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003",
-                                           "--frames", "2"])
+    r = CliRunner().invoke(
+        synth_cli.app, ["--out", str(tmp_path / "r"), "--layout", "kitti360", "--seq", "0003", "--frames", "2"]
+    )
     assert r.exit_code == 2 and "already holds drive 0003" in r.output
 
 
@@ -409,12 +443,42 @@ def test_train_on_kitti_evaluate_on_kitti360_full_and_third(kitti_store, tiny_st
     from kitti_xmodal.cli import eval as eval_cli
     from kitti_xmodal.cli import train as train_cli
 
-    assert _main(train_cli, ["--store", str(kitti_store), "--out", str(tmp_path / "run"), "--steps", "2",
-                             "--set", "train.batch_size=2", "train.n_s=48", "train.limit=4", "--quiet"]) in (None, 0)
+    assert _main(
+        train_cli,
+        [
+            "--store",
+            str(kitti_store),
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "2",
+            "--set",
+            "train.batch_size=2",
+            "train.n_s=48",
+            "train.limit=4",
+            "--quiet",
+        ],
+    ) in (None, 0)
     out = tmp_path / "eval"
-    assert _main(eval_cli, ["--store", str(tiny_store), "--seq", "kitti360/0000", "--checkpoint",
-                            str(tmp_path / "run" / "last.pt"), "--out", str(out), "--length", "full", "third",
-                            "--quiet", "--batch", "8"]) in (None, 0)
+    assert _main(
+        eval_cli,
+        [
+            "--store",
+            str(tiny_store),
+            "--seq",
+            "kitti360/0000",
+            "--checkpoint",
+            str(tmp_path / "run" / "last.pt"),
+            "--out",
+            str(out),
+            "--length",
+            "full",
+            "third",
+            "--quiet",
+            "--batch",
+            "8",
+        ],
+    ) in (None, 0)
     res = json.loads((out / "results.json").read_text())
     assert list(res["sequences"]) == ["kitti360/0000", "kitti360/0000@third"]
     full, third = res["lengths"]["kitti360/0000"], res["lengths"]["kitti360/0000@third"]
@@ -441,8 +505,9 @@ def test_train_cli_several_stores_and_one_store_with_both_groups(kitti_store, ti
     from kitti_xmodal.cli import train as train_cli
 
     sets = ["--set", "train.batch_size=2", "train.n_s=48", "train.limit=4", "--quiet"]
-    assert _main(train_cli, ["--store", str(kitti_store), str(tiny_store), "--out", str(tmp_path / "a"),
-                             "--steps", "2", *sets]) in (None, 0)
+    assert _main(
+        train_cli, ["--store", str(kitti_store), str(tiny_store), "--out", str(tmp_path / "a"), "--steps", "2", *sets]
+    ) in (None, 0)
     cfg = json.loads((tmp_path / "a" / "config.json").read_text())
     assert cfg["store"]["sequences"] == ["0:00", "1:kitti360/0000"] and len(cfg["store"]["parts"]) == 2
     from kitti_xmodal.train.loop import train
@@ -494,8 +559,10 @@ def test_kitti360_demo_smoke(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("XMODAL_DEMO_SMOKE") != "1", reason="set XMODAL_DEMO_SMOKE=1 to run the "
-                    "real quick KITTI-360 demo (a few minutes)")
+@pytest.mark.skipif(
+    os.environ.get("XMODAL_DEMO_SMOKE") != "1",
+    reason="set XMODAL_DEMO_SMOKE=1 to run the real quick KITTI-360 demo (a few minutes)",
+)
 def test_kitti360_demo_quick_for_real(tmp_path):
     from kitti_xmodal.demo_kitti360 import run_kitti360_demo
 
@@ -514,8 +581,15 @@ def test_random_yaw_reprojects_kitti360_scans_at_a_length(tiny_root, tiny_store,
     np.testing.assert_array_equal(rs[3], q["range"][3])
     from kitti_xmodal.eval import EvalConfig, evaluate
 
-    res = evaluate(tiny_store, "kitti360/0000", ["untrained:tiny"], tmp_path / "ev",
-                   EvalConfig(random_yaw=True, lengths=("third",), examples=0, batch=8), root=tiny_root, progress=False)
+    res = evaluate(
+        tiny_store,
+        "kitti360/0000",
+        ["untrained:tiny"],
+        tmp_path / "ev",
+        EvalConfig(random_yaw=True, lengths=("third",), examples=0, batch=8),
+        root=tiny_root,
+        progress=False,
+    )
     (entry,) = res["sequences"]["kitti360/0000@third"].values()
     assert entry["database"] == 10 and "random_yaw" in entry
 

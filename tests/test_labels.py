@@ -1,15 +1,16 @@
 """Labels (frame, pair, views, pair mining) against the NumPy reference, closed-form scenes and invariants."""
+
 from __future__ import annotations
 
 import dataclasses
 import math
 
 import numpy as np
+import numpy_reference as ref
 import pytest
 
-import numpy_reference as ref
 from kitti_xmodal.config import PrepConfig
-from kitti_xmodal.geometry import crop_and_resize, crop_box
+from kitti_xmodal.geometry import crop_and_resize
 from kitti_xmodal.labels import compute_frame, mine_pairs, pair_labels, view_similarity
 
 CFG = PrepConfig()
@@ -48,16 +49,25 @@ def S_of(p, f1, cfg=CFG):
 def test_compute_frame_matches_reference(calib, street):
     scan, f = frame_at(calib, street, ref.lidar_pose(), 1)
     rc, ic = CFG.range, CFG.image
-    D, X, _ = ref.range_image(scan[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range,
-                              rc.max_range)
+    D, X, _ = ref.range_image(
+        scan[:, :3], rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range
+    )
     np.testing.assert_array_equal(f.range, D)
     np.testing.assert_array_equal(f.range_xyz, X)
     box = ref.crop_box(*IMG_SHAPE, ic.height, ic.width)
     assert f.crop_box == box == (0, 128, 1241, 376)
     Kn = ref.net_intrinsics(calib.P2[:, :3], box, ic.height, ic.width)
     np.testing.assert_allclose(f.K_net, Kn)
-    cam, _, depth = ref.camera_points(scan, calib.T_C2_C0 @ calib.T_C0_L, Kn, ic.height, ic.width, rc.min_range,
-                                      rc.max_range, (rc.height, rc.fov_up_deg, rc.fov_down_deg))
+    cam, _, depth = ref.camera_points(
+        scan,
+        calib.T_C2_C0 @ calib.T_C0_L,
+        Kn,
+        ic.height,
+        ic.width,
+        rc.min_range,
+        rc.max_range,
+        (rc.height, rc.fov_up_deg, rc.fov_down_deg),
+    )
     np.testing.assert_allclose(f.cam_points, cam, atol=1e-5)
     np.testing.assert_array_equal(f.cam_depth, depth)
     assert f.camera_points == len(cam) > 5000
@@ -91,9 +101,17 @@ def test_compute_frame_of_an_empty_scan_is_empty(calib):
     assert not S_of(p, f).any()
 
 
-@pytest.mark.parametrize("dx,dy,yaw,rule", [(0.0, 0.0, 0.0, "sensor"), (2.0, 0.5, 0.1, "sensor"), (-8.0, 1.0, -0.3, "sensor"),
-                                            (15.0, 0.0, math.pi, "sensor"), (2.0, 0.5, 0.1, "clip"),
-                                            (-8.0, 1.0, -0.3, "clip")])
+@pytest.mark.parametrize(
+    "dx,dy,yaw,rule",
+    [
+        (0.0, 0.0, 0.0, "sensor"),
+        (2.0, 0.5, 0.1, "sensor"),
+        (-8.0, 1.0, -0.3, "sensor"),
+        (15.0, 0.0, math.pi, "sensor"),
+        (2.0, 0.5, 0.1, "clip"),
+        (-8.0, 1.0, -0.3, "clip"),
+    ],
+)
 def test_pair_labels_match_the_per_pair_reference(calib, street, dx, dy, yaw, rule):
     T1, T2 = ref.lidar_pose(), ref.lidar_pose(dx, dy, yaw)
     cfg = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=700, fov_rule=rule))
@@ -134,8 +152,9 @@ def test_clip_rule_adds_exactly_the_points_outside_the_fov_that_meet_a_border_ro
     T_L2_C1 = ref.inv(P2 @ calib.T_C2_L) @ P1
     moved = ref.apply(T_L2_C1, f1.cam_points)
     outside = ref.spherical(moved, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg)[0] < 0
-    extra = ref.visible_columns(f1.cam_points[outside], T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg,
-                                CFG.pair.epsilon, clip=True)
+    extra = ref.visible_columns(
+        f1.cam_points[outside], T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, CFG.pair.epsilon, clip=True
+    )
     np.testing.assert_array_equal(clipped - sensor, extra)
     assert extra.sum() > 0.02 * sensor.sum()  # the inflation the clipping rule caused near buildings
 
@@ -151,7 +170,7 @@ def test_correspondence_cap_is_seeded_and_keeps_range_pixel_order(calib, street)
     _, f1 = frame_at(calib, street, T1, 1)
     _, f2 = frame_at(calib, street, T2, 2)
     P1, P2 = camera_pose(calib, T1), camera_pose(calib, T2)
-    big = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10 ** 6))
+    big = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10**6))
     full = pair_labels(f1, f2, P1, P2, calib, big, True, seed=0)
     q = len(full.corr_range_rc)
     assert q > 2000
@@ -281,6 +300,7 @@ def test_correspondences_use_camera_2_not_camera_0(calib):
 
 def test_correspondences_use_camera_2_on_real_calibration(kitti_raw_drive):
     from kitti_xmodal.readers import load_raw_calib
+
     calib = load_raw_calib(kitti_raw_drive)
     T = ref.lidar_pose()
     p_W = np.array([3.5, 0.4, 1.0, 1.0])
@@ -306,7 +326,7 @@ def test_correspondences_hidden_behind_a_nearer_surface_are_removed(calib):
     _, f1 = frame_at(calib, boxes, T1, 1)
     _, f2 = frame_at(calib, boxes, T2, 2)
     P1, P2 = camera_pose(calib, T1), camera_pose(calib, T2)
-    cfg_all = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10 ** 6))
+    cfg_all = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10**6))
     cfg_off = dataclasses.replace(cfg_all, pair=dataclasses.replace(cfg_all.pair, occlusion_window=-1))
     everything = pair_labels(f1, f2, P1, P2, calib, cfg_off, True, 0)
     kept = pair_labels(f1, f2, P1, P2, calib, cfg_all, True, 0)
@@ -345,12 +365,13 @@ def test_correspondences_hidden_behind_a_nearer_surface_are_removed(calib):
 
 def test_real_scan_paired_with_itself(kitti_raw_drive):
     from kitti_xmodal.readers import load_raw_calib, read_image_file, read_scan_file
+
     calib = load_raw_calib(kitti_raw_drive)
     scan = read_scan_file(kitti_raw_drive / "velodyne_points" / "data" / "0000000003.bin")
     image = read_image_file(kitti_raw_drive / "image_02" / "data" / "0000000003.png")
     f = compute_frame(scan, image, calib, CFG)
     P = np.eye(4)
-    big = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10 ** 6))
+    big = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10**6))
     p = pair_labels(f, f, P, P, calib, big, True, 0)
     S = S_of(p, f)
     # S near 1 in the view facing the camera (below 1 only where a camera point lost its range

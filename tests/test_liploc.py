@@ -1,5 +1,6 @@
 """The LIP-Loc-style single-view baseline (kitti_xmodal.model.liploc): its loss, its crop, training it
 with `model.method=liploc`, and evaluating it next to the paper's model."""
+
 from __future__ import annotations
 
 import csv
@@ -69,8 +70,10 @@ def test_info_nce_of_one_item_per_place_is_the_two_way_cross_entropy():
     rng = np.random.default_rng(1)
     a, b = torch.tensor(rng.normal(size=(3, 4))), torch.tensor(rng.normal(size=(3, 4)))
     logits = a @ b.T / 0.5
-    ce = 0.5 * (torch.nn.functional.cross_entropy(logits, torch.arange(3))
-                + torch.nn.functional.cross_entropy(logits.T, torch.arange(3)))
+    ce = 0.5 * (
+        torch.nn.functional.cross_entropy(logits, torch.arange(3))
+        + torch.nn.functional.cross_entropy(logits.T, torch.arange(3))
+    )
     assert float(info_nce(a, b, torch.eye(3, dtype=torch.bool), 0.5)["total"]) == pytest.approx(float(ce), rel=1e-12)
     e = torch.eye(3, dtype=torch.float64)
     assert float(info_nce(e, e, torch.eye(3, dtype=torch.bool), 0.01)["total"]) < 1e-40
@@ -148,18 +151,41 @@ def test_cli_trains_liploc_and_eval_writes_both_rows(store, tmp_path, one_torch_
     def sets(*items):  # the Typer app itself takes one value per --set (main() splits lists)
         return [a for item in items for a in ("--set", item)]
 
-    common = ["--store", str(store), "--preset", "tiny", "--steps", "2", "--quiet",
-              *sets("batch_size=2", "train.n_s=16", "limit=4")]
+    common = [
+        "--store",
+        str(store),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--quiet",
+        *sets("batch_size=2", "train.n_s=16", "limit=4"),
+    ]
     r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "lip"), *sets(*(f"model.{a}" for a in FAST))])
     assert r.exit_code == 0, r.output
     r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "xm")])
     assert r.exit_code == 0, r.output
     r = CliRunner().invoke(train_app, common + ["--out", str(tmp_path / "bad"), *sets("model.method=pointnet")])
     assert r.exit_code == 2 and "method must be one of" in r.output
-    r = CliRunner().invoke(eval_app, ["--store", str(store), "--seq", "00", "--out", str(tmp_path / "eval"),
-                                      "--checkpoint", f"liploc={tmp_path / 'lip' / 'last.pt'}",
-                                      "--checkpoint", f"xmodal={tmp_path / 'xm' / 'last.pt'}",
-                                      "--random-yaw", "--batch", "8", "--quiet"])
+    r = CliRunner().invoke(
+        eval_app,
+        [
+            "--store",
+            str(store),
+            "--seq",
+            "00",
+            "--out",
+            str(tmp_path / "eval"),
+            "--checkpoint",
+            f"liploc={tmp_path / 'lip' / 'last.pt'}",
+            "--checkpoint",
+            f"xmodal={tmp_path / 'xm' / 'last.pt'}",
+            "--random-yaw",
+            "--batch",
+            "8",
+            "--quiet",
+        ],
+    )
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "eval" / "results.json").read_text())["sequences"]["00"]
     assert res["liploc"]["n_views"] == 1 and res["xmodal"]["n_views"] == 30

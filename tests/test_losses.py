@@ -1,4 +1,5 @@
 """The joint circle loss against plain per-anchor loops of Eq. 10-15."""
+
 import math
 
 import pytest
@@ -52,7 +53,14 @@ def test_circle_loss_matches_loop_value_and_gradient():
 
 def test_circle_loss_is_finite_with_large_scale_and_empty_rows():
     dist = torch.tensor([[0.0, 2.0], [1.0, 1.0]], requires_grad=True)
-    loss, valid = circle_loss(dist, torch.tensor([[True, False], [False, False]]), torch.tensor([[False, True], [False, True]]), 0.1, 1.4, 256.0)
+    loss, valid = circle_loss(
+        dist,
+        torch.tensor([[True, False], [False, False]]),
+        torch.tensor([[False, True], [False, True]]),
+        0.1,
+        1.4,
+        256.0,
+    )
     loss.sum().backward()
     assert torch.isfinite(dist.grad).all() and valid.tolist() == [True, False]
 
@@ -60,7 +68,9 @@ def test_circle_loss_is_finite_with_large_scale_and_empty_rows():
 def test_sample_features_rescales_store_pixels():
     # A map whose value is its own column (and row) coordinate at half the store resolution.
     h, w = 6, 10
-    ramp = torch.stack(torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")[::-1])[None]
+    ramp = torch.stack(
+        torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")[::-1]
+    )[None]
     xy = torch.tensor([[[3.0, 4.0], [8.5, 2.0], [11.0, 7.0]]], dtype=torch.float64)  # store px at (12, 20)
     got = sample_features(ramp, xy, (12, 20))[0]
     expect = (xy[0] + 0.5) / 2 - 0.5  # pixel centres at integers in both resolutions
@@ -69,26 +79,35 @@ def test_sample_features_rescales_store_pixels():
 
 def _outputs(b, n_s, n_v, seed, h=24, w=90, hi=30, wi=60, c=8, dg=6):
     g = torch.Generator().manual_seed(seed)
-    unit = lambda *s: F.normalize(torch.randn(*s, generator=g, dtype=torch.float64), dim=1 if len(s) == 4 else -1).requires_grad_()
+    unit = lambda *s: F.normalize(
+        torch.randn(*s, generator=g, dtype=torch.float64), dim=1 if len(s) == 4 else -1
+    ).requires_grad_()
     out_img = {"feat": unit(b, c, hi, wi), "global": unit(b, dg)}
     out_pos = {"feat": unit(b, c, h, w), "views": unit(b, n_v, dg)}
     out_neg = {"feat": unit(b, c, h, w), "views": unit(b, n_v, dg)}
     # Integer pixels at the feature maps' own resolution, a few on top of each other to make positives.
-    uv = torch.stack([torch.randint(0, wi, (b, n_s), generator=g), torch.randint(0, hi, (b, n_s), generator=g)], -1).double()
+    uv = torch.stack(
+        [torch.randint(0, wi, (b, n_s), generator=g), torch.randint(0, hi, (b, n_s), generator=g)], -1
+    ).double()
     uv[:, 1::4] = uv[:, ::4][:, : uv[:, 1::4].shape[1]] + torch.tensor([1.0, 1.0], dtype=torch.float64)
     rc = torch.stack([torch.randint(0, h, (b, n_s), generator=g), torch.randint(0, w, (b, n_s), generator=g)], -1)
     range_neg = torch.rand(b, 1, h, w, generator=g, dtype=torch.float64) * 50
     range_neg[range_neg < 20] = 0
     batch = dict(
-        corr_image_uv=uv, corr_range_rc=rc, corr_valid=torch.rand(b, n_s, generator=g) > 0.2,
-        view_sim=torch.rand(b, n_v, generator=g, dtype=torch.float64), range_neg=range_neg,
+        corr_image_uv=uv,
+        corr_range_rc=rc,
+        corr_valid=torch.rand(b, n_s, generator=g) > 0.2,
+        view_sim=torch.rand(b, n_v, generator=g, dtype=torch.float64),
+        range_neg=range_neg,
     )
     return out_img, out_pos, out_neg, batch
 
 
 def _cfg(**kw):
-    return ModelConfig.preset("tiny").with_overrides([f"{k}={v}" for k, v in kw.items()] +
-                                                     ["store_image_size=[30,60]", "store_range_size=[24,90]", "range_size=[24,90]"])
+    return ModelConfig.preset("tiny").with_overrides(
+        [f"{k}={v}" for k, v in kw.items()]
+        + ["store_image_size=[30,60]", "store_range_size=[24,90]", "range_size=[24,90]"]
+    )
 
 
 def pixel_loop(out_img, out_pos, out_neg, batch, cfg, scene):
@@ -108,12 +127,19 @@ def pixel_loop(out_img, out_pos, out_neg, batch, cfg, scene):
                     continue
                 r, c = rc[i, m].tolist()
                 px = math.dist(uv[i, a].tolist(), uv[i, m].tolist())
-                ds.append(dist(anchor, out_pos["feat"][i, :, r, c])); ps.append(px <= cfg.pixel_radii[0]); ns.append(px > cfg.pixel_radii[1])
+                ds.append(dist(anchor, out_pos["feat"][i, :, r, c]))
+                ps.append(px <= cfg.pixel_radii[0])
+                ns.append(px > cfg.pixel_radii[1])
                 if scene and batch["range_neg"][i, 0, r, c] > 0:
-                    ds.append(dist(anchor, out_neg["feat"][i, :, r, c])); ps.append(False); ns.append(True)
+                    ds.append(dist(anchor, out_neg["feat"][i, :, r, c]))
+                    ps.append(False)
+                    ns.append(True)
             rows.append((torch.stack(ds), ps, ns))
-    per_anchor = [circle_loop(d[None], torch.tensor([p]), torch.tensor([q]), *cfg.pixel_margins, cfg.loss_scale) for d, p, q in rows
-                  if any(p) and any(q)]
+    per_anchor = [
+        circle_loop(d[None], torch.tensor([p]), torch.tensor([q]), *cfg.pixel_margins, cfg.loss_scale)
+        for d, p, q in rows
+        if any(p) and any(q)
+    ]
     return torch.stack(per_anchor).mean()
 
 
@@ -124,12 +150,19 @@ def view_loop(out_img, out_pos, out_neg, batch, cfg, scene):
         for j in range(out_pos["views"].shape[1]):
             s = batch["view_sim"][i, j].item()
             ds.append(torch.linalg.vector_norm(out_img["global"][i] - out_pos["views"][i, j]))
-            ps.append(s >= cfg.view_thresholds[0]); ns.append(s <= cfg.view_thresholds[1])
+            ps.append(s >= cfg.view_thresholds[0])
+            ns.append(s <= cfg.view_thresholds[1])
         if scene:
             for j in range(out_neg["views"].shape[1]):
-                ds.append(torch.linalg.vector_norm(out_img["global"][i] - out_neg["views"][i, j])); ps.append(False); ns.append(True)
+                ds.append(torch.linalg.vector_norm(out_img["global"][i] - out_neg["views"][i, j]))
+                ps.append(False)
+                ns.append(True)
         if any(ps) and any(ns):
-            per_anchor.append(circle_loop(torch.stack(ds)[None], torch.tensor([ps]), torch.tensor([ns]), *cfg.view_margins, cfg.loss_scale))
+            per_anchor.append(
+                circle_loop(
+                    torch.stack(ds)[None], torch.tensor([ps]), torch.tensor([ns]), *cfg.view_margins, cfg.loss_scale
+                )
+            )
     return torch.stack(per_anchor).mean()
 
 
@@ -138,7 +171,10 @@ def test_joint_loss_matches_loops(scene):
     cfg = _cfg(loss_scene=scene, loss_scale=8.0)
     out_img, out_pos, out_neg, batch = _outputs(2, 24, 9, seed=3)
     got = joint_loss(out_img, out_pos, out_neg, batch, cfg)
-    pix, view = pixel_loop(out_img, out_pos, out_neg, batch, cfg, scene), view_loop(out_img, out_pos, out_neg, batch, cfg, scene)
+    pix, view = (
+        pixel_loop(out_img, out_pos, out_neg, batch, cfg, scene),
+        view_loop(out_img, out_pos, out_neg, batch, cfg, scene),
+    )
     torch.testing.assert_close(got["pixel"].double(), pix)
     torch.testing.assert_close(got["view"].double(), view)
     torch.testing.assert_close(got["total"], got["pixel"] + got["view"])
@@ -179,17 +215,25 @@ def view_loop_batch(out_img, out_pos, out_neg, batch, cfg):
         ds, ps, ns = [], [], []
         for j, which, views in clouds:
             same_seq = batch["seq"][i] == batch["seq"][j]
-            far = ((math.dist(batch["xyz_t1"][i].tolist(), batch[f"xyz_{which}"][j].tolist()) > cfg.batch_negative_distance
-                    and same_seq) or (cfg.loss_distinct_sequences and not same_seq))
+            far = (
+                math.dist(batch["xyz_t1"][i].tolist(), batch[f"xyz_{which}"][j].tolist()) > cfg.batch_negative_distance
+                and same_seq
+            ) or (cfg.loss_distinct_sequences and not same_seq)
             for v in range(views.shape[0]):
                 ds.append(torch.linalg.vector_norm(out_img["global"][i] - views[v]))
                 if j == i and which == "t2":
                     s = batch["view_sim"][i, v].item()
-                    ps.append(s >= cfg.view_thresholds[0]); ns.append(s <= cfg.view_thresholds[1])
+                    ps.append(s >= cfg.view_thresholds[0])
+                    ns.append(s <= cfg.view_thresholds[1])
                 else:
-                    ps.append(False); ns.append(j == i or far)
+                    ps.append(False)
+                    ns.append(j == i or far)
         if any(ps) and any(ns):
-            per_anchor.append(circle_loop(torch.stack(ds)[None], torch.tensor([ps]), torch.tensor([ns]), *cfg.view_margins, cfg.loss_scale))
+            per_anchor.append(
+                circle_loop(
+                    torch.stack(ds)[None], torch.tensor([ps]), torch.tensor([ns]), *cfg.view_margins, cfg.loss_scale
+                )
+            )
     return torch.stack(per_anchor).mean()
 
 
@@ -213,6 +257,7 @@ def test_batch_negatives_match_loop_and_need_positions():
     plain = {k: v for k, v in batch.items() if not k.startswith("xyz_")}
     with pytest.warns(RuntimeWarning, match="camera positions"):
         import kitti_xmodal.train.losses as losses_mod
+
         losses_mod._warned = False
         fallback = joint_loss(out_img, out_pos, out_neg, plain, cfg)["view"]
     torch.testing.assert_close(fallback, joint_loss(out_img, out_pos, out_neg, plain, _cfg(loss_scale=8.0))["view"])
@@ -221,6 +266,7 @@ def test_batch_negatives_match_loop_and_need_positions():
 def _far(batch, distinct):
     """The (4, 8) far-cloud mask of a 4-item batch (t2 then t3 of each item), τd- = 20 m."""
     from kitti_xmodal.train.losses import _batch_far_clouds
+
     return _batch_far_clouds(batch, 4, 8, 20.0, "cpu", distinct)
 
 
@@ -241,4 +287,3 @@ def test_distinct_sequences_make_other_sequences_negatives():
     got = joint_loss(out_img, out_pos, out_neg, batch, cfg)["view"]
     torch.testing.assert_close(got.double(), view_loop_batch(out_img, out_pos, out_neg, batch, cfg))
     assert got > joint_loss(out_img, out_pos, out_neg, batch, _cfg(loss_batch_negatives=True, loss_scale=8.0))["view"]
-

@@ -1,4 +1,5 @@
 """XModalNet: presets, shapes, gradient flow, xNetVLAD's two multi-view paths, ablation switches, yaw rolls."""
+
 import dataclasses
 
 import pytest
@@ -37,17 +38,26 @@ def _n_params(cfg) -> int:
 
 def test_presets_build_with_the_paper_sizes():
     paper = ModelConfig.preset("paper")
-    assert (paper.image_size, paper.range_size, paper.d_f, paper.clusters, paper.d_g) == ((120, 600), (48, 900), 64, 48, 256)
+    assert (paper.image_size, paper.range_size, paper.d_f, paper.clusters, paper.d_g) == (
+        (120, 600),
+        (48, 900),
+        64,
+        48,
+        256,
+    )
     with pytest.raises(ValueError, match="unknown model preset"):
         ModelConfig.preset("huge")
 
 
-@pytest.mark.parametrize("preset,backbone,count", [
-    ("paper", "vmamba", 53_977_648),
-    ("paper", "cnn", 81_617_584),
-    ("tiny", "vmamba", 480_888),
-    ("tiny", "cnn", 583_608),
-])
+@pytest.mark.parametrize(
+    "preset,backbone,count",
+    [
+        ("paper", "vmamba", 53_977_648),
+        ("paper", "cnn", 81_617_584),
+        ("tiny", "vmamba", 480_888),
+        ("tiny", "cnn", 583_608),
+    ],
+)
 def test_parameter_count_per_preset(preset, backbone, count):
     # Exact, so that any change to the architecture shows up here and in docs/paper-notes.md.
     assert _n_params(ModelConfig.preset(preset).with_overrides([f"backbone={backbone}"])) == count
@@ -114,7 +124,10 @@ def _batch(cfg, b, n_s, seed):
     image, rng = _inputs(cfg, b, seed)
     _, far = _inputs(cfg, b, seed + 1)
     return dict(
-        image=image, range_pos=rng, range_neg=far, view_sim=torch.rand(b, 90, generator=g),
+        image=image,
+        range_pos=rng,
+        range_neg=far,
+        view_sim=torch.rand(b, 90, generator=g),
         corr_image_uv=torch.rand(b, n_s, 2, generator=g) * torch.tensor([599.0, 119.0]),
         corr_range_rc=(torch.rand(b, n_s, 2, generator=g) * torch.tensor([48.0, 900.0])).long(),
         corr_valid=torch.rand(b, n_s, generator=g) > 0.1,
@@ -125,10 +138,19 @@ def _batch(cfg, b, n_s, seed):
 def test_every_parameter_receives_gradient(backbone):
     model = _model([f"backbone={backbone}"])
     batch = _batch(TINY, 2, 128, seed=1)
-    out = joint_loss(model.encode_image(batch["image"]), model.encode_range(batch["range_pos"], 200, 10),
-                     model.encode_range(batch["range_neg"], 200, 10), batch, model.cfg)
+    out = joint_loss(
+        model.encode_image(batch["image"]),
+        model.encode_range(batch["range_pos"], 200, 10),
+        model.encode_range(batch["range_neg"], 200, 10),
+        batch,
+        model.cfg,
+    )
     out["total"].backward()
-    dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().max() == 0]
+    dead = [
+        n
+        for n, p in model.named_parameters()
+        if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().max() == 0
+    ]
     assert not dead, dead
 
 
@@ -188,7 +210,9 @@ def test_cross_scan_orders_and_merge_inverts_them():
 
 def test_ablation_switches_change_the_architecture():
     base = _model()
-    assert any(isinstance(m, SS2D) for m in base.modules()) and not any(isinstance(m, ConvBlock) for m in base.modules())
+    assert any(isinstance(m, SS2D) for m in base.modules()) and not any(
+        isinstance(m, ConvBlock) for m in base.modules()
+    )
     cnn = _model(["backbone=cnn"])
     assert any(isinstance(m, ConvBlock) for m in cnn.modules()) and not any(isinstance(m, SS2D) for m in cnn.modules())
     nogeo = _model(["geo_compensation=false"])
@@ -236,12 +260,21 @@ def test_unit_channels_is_f_normalize():
     w = torch.randn(x.shape, generator=g, dtype=torch.float64)
     (ya * w).sum().backward()
     (yb * w).sum().backward()
-    keep = x.norm(dim=1, keepdim=True).expand_as(x) > 1e-12  # below eps both scale by 1/eps; their gradients differ there
+    keep = (
+        x.norm(dim=1, keepdim=True).expand_as(x) > 1e-12
+    )  # below eps both scale by 1/eps; their gradients differ there
     torch.testing.assert_close(a.grad[keep], b.grad[keep], rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("shape,size,circular", [((2, 3, 15, 75), (60, 300), False), ((2, 3, 12, 90), (24, 450), True),
-                                                  ((1, 2, 3, 5), (7, 11), False), ((1, 2, 3, 5), (9, 15), True)])
+@pytest.mark.parametrize(
+    "shape,size,circular",
+    [
+        ((2, 3, 15, 75), (60, 300), False),
+        ((2, 3, 12, 90), (24, 450), True),
+        ((1, 2, 3, 5), (7, 11), False),
+        ((1, 2, 3, 5), (9, 15), True),
+    ],
+)
 def test_upsample_matrices_equal_the_interpolation(shape, size, circular):
     from kitti_xmodal.model.vmamba import interpolate_bilinear, upsample
 

@@ -1,17 +1,18 @@
 """LiDAR-to-LiDAR overlap and yaw (data_spec.md §3.6) against the NumPy oracle and closed-form cases."""
+
 from __future__ import annotations
 
 import math
 
 import numpy as np
-import pytest
-
 import numpy_reference as ref
 import overlap_reference as oref
+import pytest
+
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.geometry.overlap import moved_range_image, relative_yaw, scan_overlap
 from kitti_xmodal.labels import compute_frame
-from kitti_xmodal.labels.overlap import lidar_T_L1_L2, lidar_overlap_yaw
+from kitti_xmodal.labels.overlap import lidar_overlap_yaw, lidar_T_L1_L2
 
 CFG = PrepConfig()
 RC = CFG.range
@@ -32,8 +33,18 @@ def frame(calib, scan):
 
 
 def args(f1, f2, T, clip=False, eps=1.0):
-    return (f1.range, f2.range_xyz, f2.range, np.ascontiguousarray(T), RC.fov_up_deg, RC.fov_down_deg,
-            RC.min_range, RC.max_range, eps, clip)
+    return (
+        f1.range,
+        f2.range_xyz,
+        f2.range,
+        np.ascontiguousarray(T),
+        RC.fov_up_deg,
+        RC.fov_down_deg,
+        RC.min_range,
+        RC.max_range,
+        eps,
+        clip,
+    )
 
 
 @pytest.mark.parametrize("dx, dy, yaw", [(0.0, 0.0, 0.0), (3.0, 0.4, 0.2), (12.0, -1.0, -2.5), (40.0, 2.0, 3.0)])
@@ -46,10 +57,21 @@ def test_overlap_matches_numpy_reference(calib, street, dx, dy, yaw, clip):
     got = scan_overlap(*args(f1, f2, T, clip))
     want = oref.scan_overlap(*args(f1, f2, T, clip))
     assert got == want
-    moved = moved_range_image(f2.range_xyz, f2.range, np.ascontiguousarray(T), RC.height, RC.width, RC.fov_up_deg,
-                              RC.fov_down_deg, RC.min_range, RC.max_range, clip)
-    want_moved = oref.moved_range_image(f2.range_xyz, f2.range, T, RC.height, RC.width, RC.fov_up_deg,
-                                        RC.fov_down_deg, RC.min_range, RC.max_range, clip)
+    moved = moved_range_image(
+        f2.range_xyz,
+        f2.range,
+        np.ascontiguousarray(T),
+        RC.height,
+        RC.width,
+        RC.fov_up_deg,
+        RC.fov_down_deg,
+        RC.min_range,
+        RC.max_range,
+        clip,
+    )
+    want_moved = oref.moved_range_image(
+        f2.range_xyz, f2.range, T, RC.height, RC.width, RC.fov_up_deg, RC.fov_down_deg, RC.min_range, RC.max_range, clip
+    )
     np.testing.assert_allclose(moved, want_moved, rtol=1e-12)
     assert 0 <= got[0] <= got[1]
 
@@ -112,8 +134,16 @@ def test_points_outside_the_vertical_fov_are_not_counted_unless_clipped():
     rng1[H - 1, cols] = 10.0
     pts = []
     for pitch in (np.radians(-10), np.radians(-30)):
-        pts.append(np.stack([10 * np.cos(pitch) * np.cos(yaw), 10 * np.cos(pitch) * np.sin(yaw),
-                             np.full(len(cols), 10 * np.sin(pitch))], 1))
+        pts.append(
+            np.stack(
+                [
+                    10 * np.cos(pitch) * np.cos(yaw),
+                    10 * np.cos(pitch) * np.sin(yaw),
+                    np.full(len(cols), 10 * np.sin(pitch)),
+                ],
+                1,
+            )
+        )
     xyz2 = np.zeros((2, W, 3), np.float32)
     xyz2[0, cols], xyz2[1, cols] = pts
     rng2 = np.linalg.norm(xyz2, axis=2).astype(np.float32)

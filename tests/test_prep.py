@@ -1,5 +1,6 @@
 """The prep pipeline: labels land where the spec says, any executor gives the same store, runs
 resume, changed settings are refused, and bad input never yields a store that looks complete."""
+
 from __future__ import annotations
 
 import json
@@ -82,7 +83,7 @@ def test_poses_and_pairs_follow_the_inputs(serial_store, small_root):
     want = np.argwhere(d <= CFG.pair.max_distance)  # row-major order = sorted by (t1, t2)
     np.testing.assert_array_equal(q.pairs[:], want)
     np.testing.assert_allclose(q.pair_distance[:], d[want[:, 0], want[:, 1]], atol=1e-4)
-    assert len(want) < N_FRAMES ** 2  # the threshold removes pairs: the test is not vacuous
+    assert len(want) < N_FRAMES**2  # the threshold removes pairs: the test is not vacuous
     near = np.flatnonzero(d[want[:, 0], want[:, 1]] <= CFG.pair.corr_distance)
     np.testing.assert_array_equal(q.corr_pair[:], near)
     pc = q.pair_corr[:]
@@ -110,14 +111,15 @@ def test_labels_equal_the_kernels(serial_store, small_root):
         seed = pipeline.pair_seed(CFG.seed, "00", t1, t2)
         lab = pair_labels(frames[t1], frames[t2], r.poses[t1], r.poses[t2], r.calib, CFG, bool(near), seed)
         np.testing.assert_array_equal(q.visible_columns[row], lab.visible_columns)
-        np.testing.assert_allclose(q.view_similarity[row],
-                                   view_similarity(lab.visible_columns, frames[t1].camera_points, 200, 10))
+        np.testing.assert_allclose(
+            q.view_similarity[row], view_similarity(lab.visible_columns, frames[t1].camera_points, 200, 10)
+        )
         if near:
             got = q.pair(row)
             np.testing.assert_array_equal(got["corr_image_uv"], lab.corr_image_uv)
             np.testing.assert_array_equal(got["corr_range_rc"], lab.corr_range_rc)
             k = int(q.pair_corr[row])
-            assert (q.corr_range_rc[k, q.corr_count[k]:] == schema.CORR_PAD_RC).all()
+            assert (q.corr_range_rc[k, q.corr_count[k] :] == schema.CORR_PAD_RC).all()
     # The view facing the camera at t2 = t1 sees most of the camera's points.
     self_rows = np.flatnonzero(pairs[:, 0] == pairs[:, 1])
     assert (q.view_similarity.get_orthogonal_selection((self_rows, slice(None))).max(1) > 0.6).all()
@@ -134,8 +136,9 @@ def test_dask_local_cluster_equals_serial(serial_store, small_root, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as c:
         # By address, as `--dask tcp://HOST:PORT` does: the pipeline makes and closes its own client.
-        out = prepare(small_root, ["00"], tmp_path / "d.zarr", config=CFG, dask_address=c.scheduler_address,
-                      progress=False)
+        out = prepare(
+            small_root, ["00"], tmp_path / "d.zarr", config=CFG, dask_address=c.scheduler_address, progress=False
+        )
         assert_same_store(serial_store, out)
         with distributed.Client(c) as client:  # and with a client the caller owns
             out2 = prepare(small_root, ["00"], tmp_path / "d2.zarr", config=CFG, dask_client=client, progress=False)
@@ -274,8 +277,9 @@ def test_bad_settings_are_refused_before_any_work(small_root, tmp_path):
     with pytest.raises(ValueError, match="view.stride"):
         prepare(small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["view.stride=7"]), progress=False)
     with pytest.raises(ValueError, match="pair.fov_rule='wide' must be one of 'sensor', 'clip'"):
-        prepare(small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["pair.fov_rule=wide"]),
-                progress=False)
+        prepare(
+            small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["pair.fov_rule=wide"]), progress=False
+        )
     assert not (tmp_path / "x.zarr").exists()
 
 
@@ -311,8 +315,16 @@ def _damage(kind: str, root: Path, kitti_raw: Path | None = None) -> Path:
 
 
 BAD = ["truncated", "nan", "empty", "missing_image", "few_poses", "no_p2", "no_tr"]
-MESSAGES = {"truncated": "truncated", "nan": "NaN or infinite", "empty": "empty scan", "missing_image": "image",
-            "few_poses": "fewer poses than scans", "no_p2": "no P2", "no_tr": "no Tr", "cut_short": "cut short"}
+MESSAGES = {
+    "truncated": "truncated",
+    "nan": "NaN or infinite",
+    "empty": "empty scan",
+    "missing_image": "image",
+    "few_poses": "fewer poses than scans",
+    "no_p2": "no P2",
+    "no_tr": "no Tr",
+    "cut_short": "cut short",
+}
 
 
 def _bad_case(kind, small_root, tmp_path, request):
@@ -400,16 +412,30 @@ def test_cli_prep_dry_run_info_and_check(small_root, tmp_path, monkeypatch):
 
     runner = CliRunner()
     monkeypatch.setenv("KITTI_ROOT", str(small_root))
-    args = prep_cli.expand_list_flags(["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24", "view.stride=20"],
-                                     prep_cli._LIST_FLAGS)
+    args = prep_cli.expand_list_flags(
+        ["kitti", "--seq", "00", "--dry-run", "--set", "pairs_per_block=24", "view.stride=20"], prep_cli._LIST_FLAGS
+    )
     assert args.count("--set") == 2
     res = runner.invoke(prep_cli.app, args)
     assert res.exit_code == 0, res.output
     assert "16" in res.output and '"stride": 20' in res.output
     assert not (tmp_path / "c.zarr").exists()
     out = tmp_path / "c.zarr"
-    res = runner.invoke(prep_cli.app, ["kitti", "--seq", "00", "--out", str(out), "--quiet",
-                                       "--set", "frames_per_block=4", "--set", "pairs_per_block=24"])
+    res = runner.invoke(
+        prep_cli.app,
+        [
+            "kitti",
+            "--seq",
+            "00",
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "frames_per_block=4",
+            "--set",
+            "pairs_per_block=24",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert open_store(out)["00"].config.pairs_per_block == 24
     res = runner.invoke(info_cli.app, [str(out)])
@@ -431,8 +457,9 @@ def test_console_scripts_run(serial_store):
     import sys
 
     bin_dir = Path(sys.executable).parent
-    res = subprocess.run([str(bin_dir / "xmodal-info"), "--check", str(serial_store)], capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [str(bin_dir / "xmodal-info"), "--check", str(serial_store)], capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stderr
     res = subprocess.run([str(bin_dir / "xmodal-prep"), "--help"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "kitti" in res.stdout
@@ -512,6 +539,6 @@ def test_frame_cache_stays_bounded_and_does_not_change_labels(serial_store, smal
     pipeline._FRAMES.clear()
     out = prepare(small_root, ["00"], tmp_path / "tiny.zarr", config=CFG, progress=False, frame_cache=3)
     q = open_store(out)["00"]
-    last = q.pairs[(q.group[schema.DONE_PAIRS].shape[0] - 1) * CFG.pairs_per_block:]
+    last = q.pairs[(q.group[schema.DONE_PAIRS].shape[0] - 1) * CFG.pairs_per_block :]
     assert 0 < len(pipeline._FRAMES) <= 3 + len(np.unique(last)) < N_FRAMES
     assert_same_store(serial_store, out)

@@ -1,4 +1,5 @@
 """Recall@N on hand-made cases whose answers are worked out by hand in each test."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -89,8 +90,21 @@ def test_threshold_is_inclusive_and_in_metres():
 
 @pytest.mark.parametrize(
     "size, n",
-    [(0, 1), (1, 1), (49, 1), (99, 1), (100, 1), (149, 1), (150, 2), (151, 2), (249, 2), (250, 3),
-     (4541, 45), (4550, 46), (1_000_000, 10_000)],
+    [
+        (0, 1),
+        (1, 1),
+        (49, 1),
+        (99, 1),
+        (100, 1),
+        (149, 1),
+        (150, 2),
+        (151, 2),
+        (249, 2),
+        (250, 3),
+        (4541, 45),
+        (4550, 46),
+        (1_000_000, 10_000),
+    ],
 )
 def test_one_percent_rule_rounds_half_up_and_is_at_least_one(size, n):
     assert one_percent_n(size) == n
@@ -105,7 +119,7 @@ def test_r_at_1pct_on_a_small_map_equals_r_at_1():
     q = db[[5]]
     scores = np.zeros((1, n))
     scores[0, 29] = 2.0  # rank 1: cloud 29, 480 m away
-    scores[0, 5] = 1.0   # rank 2: cloud 5, the right place
+    scores[0, 5] = 1.0  # rank 2: cloud 5, the right place
     ranked, _ = rank_clouds(scores, np.array([-1]), fid, k=n)
     assert ranked[0, 0] == 29
     r = recall_at_n(scores, q, db, np.array([-1]), fid, ns=(1, 5))
@@ -122,7 +136,7 @@ def test_r_at_1pct_uses_rounded_n_on_a_larger_map():
     q = db[[0]]
     s3 = np.zeros(n)
     s3[1], s3[2], s3[3] = 5.0, 4.0, 3.0  # three wrong clouds (20-60 m away) at the top
-    s3[0] = 3.5                          # the right cloud third
+    s3[0] = 3.5  # the right cloud third
     r3 = recall_at_n(s3[None], q, db, np.array([-1]), fid, ns=(1,))
     assert r3["n_1pct"] == 3 and r3["hit_rank"][0] == 3 and r3["R@1%"] == 1.0
     s4 = s3.copy()
@@ -160,7 +174,7 @@ def test_recall_fractions_over_several_queries_and_the_curve():
     ranks = [1, 1, 2, 3, 5]
     for i, r in enumerate(ranks):
         others = [j for j in range(5) if j != i]
-        order = others[: r - 1] + [i] + others[r - 1:]
+        order = others[: r - 1] + [i] + others[r - 1 :]
         for pos, j in enumerate(order):
             scores[i, j] = 1.0 - 0.1 * pos
     res = recall_at_n(scores, q, db, qfid, fid, ns=(1, 2, 3, 5))

@@ -1,10 +1,10 @@
 """Selective-scan backends against a sequential reference, forward and backward."""
+
 import pytest
 import torch
 import torch.nn.functional as F
 
 from kitti_xmodal.model.scan import _prefix_scan, cuda_scan_available, selective_scan
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -16,7 +16,9 @@ def sequential_scan(u, delta, A, B, C, D=None, delta_bias=None, delta_softplus=F
         delta = delta + delta_bias[:, None]
     if delta_softplus:
         delta = F.softplus(delta)
-    per_channel = lambda m: m[:, None].expand(b, d, *m.shape[1:]) if m.dim() == 3 else m.repeat_interleave(d // m.shape[1], 1)
+    per_channel = lambda m: (
+        m[:, None].expand(b, d, *m.shape[1:]) if m.dim() == 3 else m.repeat_interleave(d // m.shape[1], 1)
+    )
     B, C = per_channel(B), per_channel(C)  # (b, d, n, l)
     h = u.new_zeros(b, d, A.shape[1])
     ys = []
@@ -32,8 +34,13 @@ def _inputs(b, d, n, l, groups, seed, dtype=torch.float64):
     r = lambda *s: torch.randn(*s, generator=g, dtype=dtype)
     bc_shape = (b, n, l) if groups is None else (b, groups, n, l)
     return dict(
-        u=r(b, d, l), delta=r(b, d, l), A=-(torch.rand(d, n, generator=g, dtype=dtype) * 2 + 0.1),
-        B=r(*bc_shape), C=r(*bc_shape), D=r(d), delta_bias=r(d) * 0.5,
+        u=r(b, d, l),
+        delta=r(b, d, l),
+        A=-(torch.rand(d, n, generator=g, dtype=dtype) * 2 + 0.1),
+        B=r(*bc_shape),
+        C=r(*bc_shape),
+        D=r(d),
+        delta_bias=r(d) * 0.5,
     )
 
 
@@ -45,7 +52,9 @@ def test_backend_matches_sequential_forward_and_backward(backend, b, d, n, l, gr
     y = selective_scan(**x, delta_softplus=True, backend=backend)
     assert y.shape == (b, d, l) and y.dtype == torch.float64
     torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
-    w = torch.randn(y.shape, generator=torch.Generator().manual_seed(1), dtype=y.dtype)  # a non-uniform upstream gradient
+    w = torch.randn(
+        y.shape, generator=torch.Generator().manual_seed(1), dtype=y.dtype
+    )  # a non-uniform upstream gradient
     g_ref = torch.autograd.grad((y_ref * w).sum(), list(x.values()))
     g = torch.autograd.grad((y * w).sum(), list(x.values()))
     for name, a, e in zip(x, g, g_ref):
@@ -102,8 +111,10 @@ def test_auto_picks_the_compiled_loop_on_cpu_and_unknown_backend_fails(monkeypat
 def test_cuda_backend_matches_assoc():
     x = {k: v.float().cuda() for k, v in _inputs(2, 16, 4, 200, 4, seed=5).items()}
     torch.testing.assert_close(
-        selective_scan(**x, delta_softplus=True, backend="cuda"), selective_scan(**x, delta_softplus=True, backend="assoc"),
-        rtol=1e-3, atol=1e-3,
+        selective_scan(**x, delta_softplus=True, backend="cuda"),
+        selective_scan(**x, delta_softplus=True, backend="assoc"),
+        rtol=1e-3,
+        atol=1e-3,
     )
 
 

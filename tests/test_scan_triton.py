@@ -4,6 +4,7 @@ The interpreter is chosen when a kernel is decorated, which `scan_triton` does o
 value of TRITON_INTERPRET: each test sets the variable through `monkeypatch`, so it never leaks
 into other tests. The interpreter is slow: shapes stay small, chunks short.
 """
+
 import subprocess
 import sys
 
@@ -14,7 +15,10 @@ from kitti_xmodal.model import scan_triton
 from kitti_xmodal.model.scan import _FusedS6, selective_scan
 
 pytestmark = [
-    pytest.mark.skipif(not scan_triton.triton_available(), reason="triton is not installed (pip install triton); the Triton scan is untested here"),
+    pytest.mark.skipif(
+        not scan_triton.triton_available(),
+        reason="triton is not installed (pip install triton); the Triton scan is untested here",
+    ),
     pytest.mark.usefixtures("one_torch_thread"),
 ]
 
@@ -28,8 +32,11 @@ def _core_inputs(b, d, n, l, g, seed, dtype=torch.float64):
     gen = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=gen, dtype=dtype)
     return dict(
-        u=r(b, d, l), delta=torch.rand(b, d, l, generator=gen, dtype=dtype) * 0.5,
-        A=-(torch.rand(d, n, generator=gen, dtype=dtype) * 2 + 0.1), B=r(b, g, n, l), C=r(b, g, n, l),
+        u=r(b, d, l),
+        delta=torch.rand(b, d, l, generator=gen, dtype=dtype) * 0.5,
+        A=-(torch.rand(d, n, generator=gen, dtype=dtype) * 2 + 0.1),
+        B=r(b, g, n, l),
+        C=r(b, g, n, l),
     )
 
 
@@ -42,7 +49,9 @@ def _values_and_grads(fn, x, seed=1):
 
 
 # chunk 8: one token, exactly one chunk, one chunk and one token, several chunks with a partial last one.
-@pytest.mark.parametrize("b,d,n,l,g", [(2, 4, 3, 1, 2), (1, 4, 2, 8, 1), (2, 4, 2, 9, 4), (1, 2, 1, 29, 1), (1, 6, 3, 24, 3)])
+@pytest.mark.parametrize(
+    "b,d,n,l,g", [(2, 4, 3, 1, 2), (1, 4, 2, 8, 1), (2, 4, 2, 9, 4), (1, 2, 1, 29, 1), (1, 6, 3, 24, 3)]
+)
 def test_triton_kernel_matches_numba_across_chunk_boundaries(b, d, n, l, g):
     x = _core_inputs(b, d, n, l, g, seed=l)
     y, grads = _values_and_grads(lambda **k: scan_triton.fused_s6(**k, chunk=8), x)
@@ -60,8 +69,15 @@ def test_triton_backend_matches_numba_through_selective_scan(l, shared_bc):
     b, d, n = 1, 4, 2
     r = lambda *s: torch.randn(*s, generator=gen, dtype=torch.float64)
     bc = (b, n, l) if shared_bc else (b, 2, n, l)
-    x = dict(u=r(b, d, l), delta=r(b, d, l), A=-(torch.rand(d, n, generator=gen, dtype=torch.float64) + 0.1),
-             B=r(*bc), C=r(*bc), D=r(d), delta_bias=r(d) * 0.5)
+    x = dict(
+        u=r(b, d, l),
+        delta=r(b, d, l),
+        A=-(torch.rand(d, n, generator=gen, dtype=torch.float64) + 0.1),
+        B=r(*bc),
+        C=r(*bc),
+        D=r(d),
+        delta_bias=r(d) * 0.5,
+    )
     run = lambda backend: _values_and_grads(lambda **k: selective_scan(**k, delta_softplus=True, backend=backend), x)
     (y, grads), (y_ref, grads_ref) = run("triton"), run("numba")
     torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
@@ -90,9 +106,11 @@ def test_triton_refuses_cpu_tensors_without_the_interpreter_and_odd_chunks(monke
 
 
 def test_the_package_does_not_import_triton_until_the_backend_runs():
-    code = ("import sys, torch, kitti_xmodal.model, kitti_xmodal.model.scan as S; "
-            "S.selective_scan(torch.ones(1, 2, 3), torch.ones(1, 2, 3), -torch.ones(2, 1), torch.ones(1, 1, 3), torch.ones(1, 1, 3)); "
-            "print('triton' in sys.modules)")
+    code = (
+        "import sys, torch, kitti_xmodal.model, kitti_xmodal.model.scan as S; "
+        "S.selective_scan(torch.ones(1, 2, 3), torch.ones(1, 2, 3), -torch.ones(2, 1), torch.ones(1, 1, 3), torch.ones(1, 1, 3)); "
+        "print('triton' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

@@ -1,4 +1,5 @@
 """The FAISS multi-view search returns the chunked search's ranking (kitti_xmodal.eval.retrieve)."""
+
 from __future__ import annotations
 
 import json
@@ -51,10 +52,19 @@ def _assert_same(query, views, k, qfid=None, dfid=None, **kw):
 
 # ----------------------------------------------------------------------------- exact descriptors
 
-@pytest.mark.parametrize("nd, nv, d, nq, k", [
-    (1, 1, 4, 3, 1), (5, 3, 8, 7, 4), (5, 3, 8, 7, 5), (5, 3, 8, 7, 9),  # k >= clouds - 1
-    (37, 4, 16, 23, 12), (120, 6, 32, 41, 50), (300, 2, 8, 70, 10),
-])
+
+@pytest.mark.parametrize(
+    "nd, nv, d, nq, k",
+    [
+        (1, 1, 4, 3, 1),
+        (5, 3, 8, 7, 4),
+        (5, 3, 8, 7, 5),
+        (5, 3, 8, 7, 9),  # k >= clouds - 1
+        (37, 4, 16, 23, 12),
+        (120, 6, 32, 41, 50),
+        (300, 2, 8, 70, 10),
+    ],
+)
 @pytest.mark.parametrize("remove_own", [False, True])
 def test_faiss_equals_chunked_search_on_exact_descriptors(nd, nv, d, nq, k, remove_own):
     rng = np.random.default_rng(nd * 1000 + k)
@@ -159,6 +169,7 @@ def test_only_queries_that_lack_clouds_are_searched_again(monkeypatch):
 
 # ----------------------------------------------------------------------------- float descriptors
 
+
 @pytest.mark.parametrize("nd, nv, d, nq, k", [(40, 3, 32, 30, 10), (200, 8, 64, 64, 50), (9, 4, 16, 12, 20)])
 def test_faiss_equals_chunked_search_on_normalised_float_descriptors(nd, nv, d, nq, k):
     """Real float32 descriptors: FAISS and NumPy sum in other orders, so scores agree to ~1e-7, and
@@ -174,7 +185,7 @@ def test_faiss_equals_chunked_search_on_normalised_float_descriptors(nd, nv, d, 
     np.testing.assert_allclose(b_s, a_s, rtol=0, atol=1e-5)
     exact = np.einsum("qc,dvc->qdv", query.astype(np.float64), views.astype(np.float64)).max(axis=2)
     exact[qfid[:, None] == dfid[None, :]] = -np.inf
-    top = -np.sort(-exact, axis=1)[:, :min(k, nd) + 1]
+    top = -np.sort(-exact, axis=1)[:, : min(k, nd) + 1]
     top = top[:, np.isfinite(top).all(axis=0)]
     separated = (np.diff(-top, axis=1) > 1e-5).all(axis=1)
     assert separated.mean() > 0.5  # the check below is not vacuous
@@ -207,15 +218,24 @@ def test_missing_faiss_names_the_package(monkeypatch):
 
 # ----------------------------------------------------------------------------- evaluate and the CLI
 
+
 def test_evaluate_with_the_faiss_index_gives_the_chunked_results(tmp_path):
     from test_eval import STRIDE, _CodeModel, _FakeStore, _lm
 
     from kitti_xmodal.eval import EvalConfig, evaluate
 
     st = _FakeStore(tmp_path / "fake.zarr")
-    runs = {index: evaluate(st, "07", [_lm("good", _CodeModel(), "k-good")], tmp_path / index,
-                            EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=12, examples=0, index=index), progress=False)
-            for index in ("chunked", "faiss")}
+    runs = {
+        index: evaluate(
+            st,
+            "07",
+            [_lm("good", _CodeModel(), "k-good")],
+            tmp_path / index,
+            EvalConfig(view_stride=STRIDE, random_yaw=True, seed=3, batch=12, examples=0, index=index),
+            progress=False,
+        )
+        for index in ("chunked", "faiss")
+    }
     on_disk = json.loads((tmp_path / "faiss" / "results.json").read_text())
     assert on_disk["settings"]["index"] == "faiss" and runs["chunked"]["settings"]["index"] == "chunked"
     c, f = runs["chunked"]["sequences"]["07"]["good"], runs["faiss"]["sequences"]["07"]["good"]
@@ -233,10 +253,28 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     from kitti_xmodal.eval import EvalConfig, evaluate
 
     with pytest.raises(ValueError, match="unknown search index 'annoy'.*chunked, faiss"):
-        evaluate(_FakeStore(tmp_path / "fake.zarr"), "07", [_lm("a", _CodeModel(), "k")], tmp_path / "ev",
-                 EvalConfig(index="annoy"), progress=False)
+        evaluate(
+            _FakeStore(tmp_path / "fake.zarr"),
+            "07",
+            [_lm("a", _CodeModel(), "k")],
+            tmp_path / "ev",
+            EvalConfig(index="annoy"),
+            progress=False,
+        )
     with pytest.raises(SystemExit) as e:
-        main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny",
-              "--out", str(tmp_path / "o"), "--index", "annoy"])
+        main(
+            [
+                "--store",
+                str(tmp_path / "none.zarr"),
+                "--seq",
+                "00",
+                "--untrained",
+                "tiny",
+                "--out",
+                str(tmp_path / "o"),
+                "--index",
+                "annoy",
+            ]
+        )
     assert e.value.code == 2  # a bad setting is bad input
     assert "unknown search index 'annoy'" in capsys.readouterr().err

@@ -1,4 +1,5 @@
 """Whole-shard writes (kitti_xmodal.store.shards) store exactly the bytes zarr stores."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -29,12 +30,13 @@ def test_shard_bytes_equal_zarrs(tmp_path, name):
     data = (rng.random(shape) * 80).astype(spec.dtype)
     data[1] = spec.fill  # a row of fill values is stored too (write_empty_chunks)
     g = zarr.open_group(tmp_path / "s.zarr", mode="w")
-    ref = g.create_array("ref", shape=shape, dtype=spec.dtype, fill_value=spec.fill,
-                         **schema.storage_codecs(spec, cfg)).with_config({"write_empty_chunks": True})
+    ref = g.create_array(
+        "ref", shape=shape, dtype=spec.dtype, fill_value=spec.fill, **schema.storage_codecs(spec, cfg)
+    ).with_config({"write_empty_chunks": True})
     new = g.create_array("new", shape=shape, dtype=spec.dtype, fill_value=spec.fill, **schema.storage_codecs(spec, cfg))
     for b, s in enumerate(range(0, shape[0], block)):
-        ref[s:s + block] = data[s:s + block]
-        assert shards.write_shard(new, b, data[s:s + block])
+        ref[s : s + block] = data[s : s + block]
+        assert shards.write_shard(new, b, data[s : s + block])
     a, b = _files(tmp_path / "s.zarr" / "ref" / "c"), _files(tmp_path / "s.zarr" / "new" / "c")
     assert a.keys() == b.keys() and len(a) == 3
     assert all(a[k] == b[k] for k in a)
@@ -44,8 +46,13 @@ def test_shard_bytes_equal_zarrs(tmp_path, name):
 def test_wrong_rows_refused(tmp_path):
     cfg = PrepConfig()
     spec = schema.BY_NAME["range"]
-    arr = zarr.create_array(tmp_path / "r.zarr", shape=(70, *spec.tail(cfg)), dtype=spec.dtype, fill_value=0.0,
-                            **schema.storage_codecs(spec, cfg))
+    arr = zarr.create_array(
+        tmp_path / "r.zarr",
+        shape=(70, *spec.tail(cfg)),
+        dtype=spec.dtype,
+        fill_value=0.0,
+        **schema.storage_codecs(spec, cfg),
+    )
     with pytest.raises(ValueError, match="holds 6 rows"):
         shards.write_shard(arr, 1, np.zeros((5, *spec.tail(cfg)), np.float32))
 
@@ -53,8 +60,13 @@ def test_wrong_rows_refused(tmp_path):
 def test_plain_array_left_to_zarr(tmp_path):
     cfg = PrepConfig()
     spec = schema.BY_NAME["visible_columns"]
-    arr = zarr.create_array(tmp_path / "v.zarr", shape=(10, *spec.tail(cfg)), dtype=spec.dtype, fill_value=0,
-                            **schema.storage_codecs(spec, cfg))
+    arr = zarr.create_array(
+        tmp_path / "v.zarr",
+        shape=(10, *spec.tail(cfg)),
+        dtype=spec.dtype,
+        fill_value=0,
+        **schema.storage_codecs(spec, cfg),
+    )
     assert shards.write_shard(arr, 0, np.zeros((10, *spec.tail(cfg)), np.uint16)) is False
 
 

@@ -4,17 +4,17 @@ The cut geometry is checked against the spherical projection and against the cor
 that preparation computed on the synthetic store; the splice itself against hand-built frames
 whose every value says which frame it came from.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_dataset import _cfg, _ds, _plain_views
 
 from kitti_xmodal.data import XModalDataset, range_column_of_image_column, splice_frames
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.geometry.spherical import spherical_project
 from kitti_xmodal.synth.sensors import kitti_rig, t_c2_c0
-
-from test_dataset import _cfg, _ds, _plain_views
 
 
 def _kitti_T_L_C2() -> np.ndarray:
@@ -72,7 +72,9 @@ def _frames(k, h=4, w=16, H=3, W=80, seed=0):
     images = [np.full((h, w, 3), i + 1, np.uint8) for i in range(k)]
     ranges = [np.full((H, W), 10.0 * (i + 1), np.float32) for i in range(k)]
     vis = [np.full(W, i + 1, np.int64) for i in range(k)]
-    uv = [np.stack([rng.uniform(-0.5, w - 0.51, 50), rng.uniform(0, h - 1, 50)], 1).astype(np.float32) for _ in range(k)]
+    uv = [
+        np.stack([rng.uniform(-0.5, w - 0.51, 50), rng.uniform(0, h - 1, 50)], 1).astype(np.float32) for _ in range(k)
+    ]
     rc = [np.stack([rng.integers(0, H, 50), rng.integers(0, W, 50)], 1) for _ in range(k)]
     cam = [100 * (i + 1) for i in range(k)]
     return images, ranges, vis, uv, rc, cam
@@ -161,8 +163,12 @@ def test_dataset_splice_on_prepared_store(prep_store):
         pa = int(np.flatnonzero((pairs[:, 0] == a) & (pairs[:, 1] == a))[0])
         pb = int(np.flatnonzero((pairs[:, 0] == b) & (pairs[:, 1] == b))[0])
         vis = np.r_[vis_all[pa][:c], vis_all[pb][c:]]
-        cp = round(vis_all[pa][:c].sum() * cam[a] / vis_all[pa].sum() + vis_all[pb][c:].sum() * cam[b] / vis_all[pb].sum())
-        np.testing.assert_allclose(it["view_sim"].numpy(), _plain_views(vis, cp, ds.view_width, ds.view_stride), rtol=1e-6)
+        cp = round(
+            vis_all[pa][:c].sum() * cam[a] / vis_all[pa].sum() + vis_all[pb][c:].sum() * cam[b] / vis_all[pb].sum()
+        )
+        np.testing.assert_allclose(
+            it["view_sim"].numpy(), _plain_views(vis, cp, ds.view_width, ds.view_stride), rtol=1e-6
+        )
         # every sampled correspondence lands on a return of the spliced cloud, on its own side of both cuts
         v = it["corr_valid"].numpy()
         assert v.sum() > 0
@@ -171,10 +177,14 @@ def test_dataset_splice_on_prepared_store(prep_store):
         rows = it["corr_range_rc"].numpy()[v, 0]
         assert np.all((px < u) == (col < c)) and np.all(r[rows, col] > 0)
         # the far cloud is the first frame's, as without splicing
-        assert int(it["t3"]) == int(plain[index]["t3"]) and np.linalg.norm(pos[int(it["t3"])] - pos[a]) > ds.far_distance
+        assert (
+            int(it["t3"]) == int(plain[index]["t3"]) and np.linalg.norm(pos[int(it["t3"])] - pos[a]) > ds.far_distance
+        )
     assert spliced >= 3
     # the same item twice is the same splice
-    np.testing.assert_array_equal(ds[0]["image"].numpy(), XModalDataset(prep_store, _cfg(n_s=64, splice=1.0))[0]["image"].numpy())
+    np.testing.assert_array_equal(
+        ds[0]["image"].numpy(), XModalDataset(prep_store, _cfg(n_s=64, splice=1.0))[0]["image"].numpy()
+    )
 
 
 def test_dataset_items_that_are_not_spliced_stay_as_they_were(prep_store):
@@ -185,7 +195,17 @@ def test_dataset_items_that_are_not_spliced_stay_as_they_were(prep_store):
             continue
         kept += 1
         a, b = plain[index], half[index]
-        for k in ("image", "range_pos", "range_neg", "view_sim", "corr_image_uv", "corr_range_rc", "corr_valid", "t2", "t3"):
+        for k in (
+            "image",
+            "range_pos",
+            "range_neg",
+            "view_sim",
+            "corr_image_uv",
+            "corr_range_rc",
+            "corr_valid",
+            "t2",
+            "t3",
+        ):
             np.testing.assert_array_equal(a[k].numpy(), b[k].numpy(), err_msg=k)
     assert 0 < kept < len(plain)
 

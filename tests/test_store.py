@@ -1,4 +1,5 @@
 """The store reader, its checks, the HDF5 export, and data_spec.md's plain-zarr example."""
+
 from __future__ import annotations
 
 import json

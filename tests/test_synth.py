@@ -1,4 +1,5 @@
 """xmodal-synth: ground truth by construction, sensor agreement, layout, ecosystem, determinism, bad input."""
+
 from __future__ import annotations
 
 import hashlib
@@ -42,6 +43,7 @@ def _read_calib_rows(path: Path) -> dict[str, np.ndarray]:
 
 
 # --- ground truth by construction -------------------------------------------------------------
+
 
 def _wall_scene(distance: float, reflectance: float = 0.5) -> Scene:
     b = MeshBuilder()
@@ -128,6 +130,7 @@ def test_landmark_lands_on_its_pixel_through_P2_Tr():
 
 # --- the written sequence ---------------------------------------------------------------------
 
+
 def test_layout(synth_root):
     seq = synth_root / "sequences" / "00"
     scans = sorted((seq / "velodyne").iterdir())
@@ -151,6 +154,7 @@ def test_layout(synth_root):
     assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
     assert np.linalg.norm(pts[:, :3], axis=1).max() <= 120.1
     import cv2
+
     img = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
     assert img.shape == (H, W, 3) and img.dtype == np.uint8
 
@@ -171,8 +175,12 @@ def test_route_revisits_places_in_the_opposite_direction(synth_root):
     steps = np.linalg.norm(np.diff(c, axis=0), axis=1)
     assert 0.8 < np.median(steps) <= 1.0 + 1e-9 and steps.max() < 1.3
     fwd = T[:, :3, 2]  # camera z = driving direction
-    revisits = [(i, j) for i in range(60) for j in range(i + 20, 60)
-                if np.linalg.norm(c[i] - c[j]) < 5.0 and fwd[i] @ fwd[j] < -0.9]
+    revisits = [
+        (i, j)
+        for i in range(60)
+        for j in range(i + 20, 60)
+        if np.linalg.norm(c[i] - c[j]) < 5.0 and fwd[i] @ fwd[j] < -0.9
+    ]
     assert len(revisits) >= 10
     # Camera height stays KITTI's: the world's y axis points down, the road is 1.65 m below.
     np.testing.assert_allclose(c[:, 1], 0.0, atol=0.02)
@@ -270,8 +278,11 @@ def test_poses_and_scans_agree(synth_root, i, j):
     shift[0, 3] = 0.5  # half a metre along the LiDAR's forward axis
     yaw = np.eye(4)
     yaw[:2, :2] = [[np.cos(0.05), -np.sin(0.05)], [np.sin(0.05), np.cos(0.05)]]
-    for wrong in (_overlap(a, b, T_W_L[i], T_W_L[j], shift), _overlap(a, b, T_W_L[i], T_W_L[j], yaw),
-                  _overlap(a, b, T_W_L[i], s.poses_cam0[j] @ invert_se3(Tr))):
+    for wrong in (
+        _overlap(a, b, T_W_L[i], T_W_L[j], shift),
+        _overlap(a, b, T_W_L[i], T_W_L[j], yaw),
+        _overlap(a, b, T_W_L[i], s.poses_cam0[j] @ invert_se3(Tr)),
+    ):
         assert wrong < good - 0.15
 
 
@@ -288,10 +299,10 @@ def test_lidar_returns_lie_inside_the_stores_vertical_fov(world, frame):
     assert len(pts) > 50_000 and (rows >= 0).all()
     el = np.degrees(np.arcsin(pts[:, 2] / np.linalg.norm(pts, axis=1)))
     assert el.max() < rc.fov_up_deg and el.min() > rc.fov_down_deg
-    np.testing.assert_array_equal(range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                                   rc.min_range, rc.max_range)[0],
-                                  range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                                   rc.min_range, rc.max_range, True)[0])
+    np.testing.assert_array_equal(
+        range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range)[0],
+        range_projection(pts, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range, True)[0],
+    )
 
 
 def test_parked_cars_differ_between_passes(world):
@@ -309,8 +320,11 @@ def test_parked_cars_differ_between_passes(world):
 
 def test_determinism_byte_identical(tmp_path):
     def digest(root):
-        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file()}
+        return {
+            str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))
+            if p.is_file()
+        }
 
     r1 = generate(tmp_path / "a", seq="03", frames=4, seed=11, progress=False)
     r2 = generate(tmp_path / "b", seq="03", frames=4, seed=11, progress=False, workers=2)  # processes too
@@ -340,6 +354,7 @@ def test_trajectory_is_followed_and_town_avoids_the_path(tmp_path):
     # Nothing but the ground comes near the volume the vehicle drives through.
     import open3d as o3d
     import open3d.core as o3c
+
     sc = world.scene
     for e in range(sc.epochs):
         parts = [sc.static, sc.dynamic[e]]
@@ -369,6 +384,7 @@ def test_kitti00_trajectory_builds_a_town(kitti_odometry, tmp_path):
 
 
 # --- bad arguments ----------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("frames", [0, -3])
 def test_bad_frame_count(tmp_path, frames):
@@ -412,12 +428,15 @@ def test_another_sequence_beside_an_existing_one(tmp_path):
     assert len(load_poses(root / "poses" / "00.txt")) == 2 and len(load_poses(root / "poses" / "01.txt")) == 3
 
 
-@pytest.mark.parametrize("content,problem", [
-    ("1 0 0 0 0 1 0 0 0 0 1\n", "has 11 numbers"),
-    ("1 0 0 0 0 1 0 0 0 0 1 zero\n", "not a number"),
-    ("", "empty"),
-    ("2 0 0 0 0 1 0 0 0 0 1 0\n", "not a rigid transform"),
-])
+@pytest.mark.parametrize(
+    "content,problem",
+    [
+        ("1 0 0 0 0 1 0 0 0 0 1\n", "has 11 numbers"),
+        ("1 0 0 0 0 1 0 0 0 0 1 zero\n", "not a number"),
+        ("", "empty"),
+        ("2 0 0 0 0 1 0 0 0 0 1 0\n", "not a rigid transform"),
+    ],
+)
 def test_malformed_trajectory(tmp_path, content, problem):
     path = tmp_path / "traj.txt"
     path.write_text(content)
@@ -462,6 +481,7 @@ def test_failure_midway_leaves_nothing(tmp_path, monkeypatch):
 
 # --- command line -----------------------------------------------------------------------------
 
+
 def test_cli_help_and_errors(tmp_path):
     from typer.testing import CliRunner
 
@@ -492,6 +512,7 @@ def test_scene_pickles_without_its_ray_casters(world):
 
 
 # --- the street goes on past a U-turn ---------------------------------------------------------
+
 
 def _out_and_back(straight: float, radius: float, arc_step: float = 0.4) -> np.ndarray:
     """Ground path (N, 3), scene frame: +x for ``straight`` m, a left half circle, back along -x."""
@@ -556,7 +577,7 @@ def test_town_goes_on_past_the_u_turn(world):
     from kitti_xmodal.synth.scene import ROAD_HALF_WIDTH
 
     _, g = scene_frame_poses(world.T_W_C0)
-    (entry, _), = turnarounds(g)
+    ((entry, _),) = turnarounds(g)
     ahead = g[entry, :2] - g[entry - 1, :2]
     ahead /= np.linalg.norm(ahead)
     p = g[entry, :2] + np.arange(10.0, 91.0, 10.0)[:, None] * ahead

@@ -1,4 +1,5 @@
 """The compiled hit, material and light kernels against the whole-array NumPy formulation they replace."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,7 @@ def _lidar_hits(world, i, reference=False):
 
 def test_hash_and_value_noise_match_numpy():
     rng = np.random.default_rng(0)
-    a, b, c = (rng.integers(-2**40, 2**40, 500) for _ in range(3))
+    a, b, c = (rng.integers(-(2**40), 2**40, 500) for _ in range(3))
     a[:3], b[:3] = [0, -1, 2**32 + 5], [-(2**33), 7, -3]  # wrap-around and negative cells
     for salt in (0, 3, 7, 0xFFFF):
         np.testing.assert_array_equal([_hash2(x, y, salt) for x, y in zip(a, b)], _hash(a, b, salt=salt))
@@ -102,8 +103,9 @@ def test_render_camera_matches_numpy(world, i, noisy):
     pow round the last bit differently from NumPy's, on a handful of the 1.4M values."""
     kw = dict(appearance=world.appearance, epoch=world.epoch(i), rays=pixel_rays(world.K))
     got = render_camera(world.scene, world.T_S_C2(i), world.K, rng=np.random.default_rng(5) if noisy else None, **kw)
-    want = render_camera_reference(world.scene, world.T_S_C2(i), world.K,
-                                   rng=np.random.default_rng(5) if noisy else None, **kw)
+    want = render_camera_reference(
+        world.scene, world.T_S_C2(i), world.K, rng=np.random.default_rng(5) if noisy else None, **kw
+    )
     np.testing.assert_array_equal(got["object"], want["object"])
     np.testing.assert_array_equal(got["distance"], want["distance"])
     diff = np.abs(got["rgb"].astype(int) - want["rgb"])

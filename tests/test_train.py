@@ -1,4 +1,5 @@
 """The training loop, its run directory, checkpoints, resume, DDP and the `xmodal-train` CLI."""
+
 from __future__ import annotations
 
 import csv
@@ -102,8 +103,14 @@ def test_refuses_existing_run_and_bad_resume(store, tmp_path):
     with pytest.raises(ValueError, match="--resume"):
         train(store, run, mc, tc, progress=False)
     with pytest.raises(CheckpointError, match="other model, training or store settings"):
-        train(store, run, mc.with_overrides(["d_g=32"]), TrainConfig(**{**tc.to_dict(), "steps": 2}),
-              resume=True, progress=False)
+        train(
+            store,
+            run,
+            mc.with_overrides(["d_g=32"]),
+            TrainConfig(**{**tc.to_dict(), "steps": 2}),
+            resume=True,
+            progress=False,
+        )
 
 
 def test_load_checkpoint_errors(tmp_path):
@@ -175,8 +182,9 @@ def test_ema_is_the_moving_average_and_survives_resume(store, tmp_path):
         torch.testing.assert_close(ck1["model_ema"][k], raw1[k], msg=k)
     resumed = train(store, tmp_path / "b", mc, _cfgs(steps=2, ema_decay=d)[1], resume=True, progress=False)
     ck2 = torch.load(resumed, weights_only=True)
-    straight = torch.load(train(store, tmp_path / "a", mc, _cfgs(steps=2, ema_decay=d)[1], progress=False),
-                          weights_only=True)
+    straight = torch.load(
+        train(store, tmp_path / "a", mc, _cfgs(steps=2, ema_decay=d)[1], progress=False), weights_only=True
+    )
     moved = 0
     for k, raw2 in ck2["model"].items():
         want = d * raw1[k] + (1 - d) * raw2
@@ -257,9 +265,33 @@ def test_without_the_scene_term_the_far_cloud_is_not_encoded(store, tmp_path, mo
 def test_ddp_two_gloo_processes(store, tmp_path):
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "workqueue"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "kitti_xmodal.cli.train", "--store", str(store), "--preset", "tiny", "--out", str(run), "--steps", "3",
-           "--set", "batch_size=2", "--set", "n_s=32", "--set", "limit=6", "--set", "device=cpu", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "kitti_xmodal.cli.train",
+        "--store",
+        str(store),
+        "--preset",
+        "tiny",
+        "--out",
+        str(run),
+        "--steps",
+        "3",
+        "--set",
+        "batch_size=2",
+        "--set",
+        "n_s=32",
+        "--set",
+        "limit=6",
+        "--set",
+        "device=cpu",
+        "--quiet",
+    ]
     res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=170)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     cfg = json.loads((run / "config.json").read_text())
@@ -278,17 +310,52 @@ def test_cli_smoke_and_errors(store, tmp_path):
     from kitti_xmodal.cli.train import app
     from kitti_xmodal.train.config import resolve_configs
 
-    r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
-                                 "--steps", "2", "--set", "batch_size=2", "--set", "train.n_s=32",
-                                 "--set", "limit=4", "--quiet"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "--store",
+            str(store),
+            "--preset",
+            "tiny",
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "2",
+            "--set",
+            "batch_size=2",
+            "--set",
+            "train.n_s=32",
+            "--set",
+            "limit=4",
+            "--quiet",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "run" / "last.pt").is_file()
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["train"]["steps"] == 2 and cfg["train"]["n_s"] == 32
     # resume to 3 steps
-    r = CliRunner().invoke(app, ["--store", str(store), "--preset", "tiny", "--out", str(tmp_path / "run"),
-                                 "--steps", "3", "--set", "batch_size=2", "--set", "train.n_s=32",
-                                 "--set", "limit=4", "--quiet", "--resume"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "--store",
+            str(store),
+            "--preset",
+            "tiny",
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "3",
+            "--set",
+            "batch_size=2",
+            "--set",
+            "train.n_s=32",
+            "--set",
+            "limit=4",
+            "--quiet",
+            "--resume",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert len(_read_log(tmp_path / "run")) == 3
 
@@ -319,7 +386,15 @@ def test_cli_smoke_and_errors(store, tmp_path):
     from kitti_xmodal.cli.train import _expand_lists
 
     assert _expand_lists(["--seq", "00", "05", "--out", "x", "--seq", "07"]) == [
-        "--seq", "00", "--seq", "05", "--out", "x", "--seq", "07"]
+        "--seq",
+        "00",
+        "--seq",
+        "05",
+        "--out",
+        "x",
+        "--seq",
+        "07",
+    ]
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):

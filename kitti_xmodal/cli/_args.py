@@ -1,4 +1,5 @@
 """Argument helpers shared by the command-line entry points."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable

@@ -1,9 +1,9 @@
 """`xmodal-demo`: the whole pipeline on synthetic towns -> DEMO_OUT/report.md (thin: parse, call, print)."""
+
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -15,37 +15,67 @@ app = typer.Typer(add_completion=False, help=__doc__)
 @app.command()
 @command("demo", kept="finished stages are kept in {out}; the same command reuses them")
 def demo_cmd(
-    out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (report.md, eval/, run/, stores/, towns/); "
-                             "finished stages with unchanged settings are reused"),
-    quick: bool = typer.Option(False, "--quick", help="a smoke run at toy sizes (about a minute; the numbers mean nothing)"),
-    train_towns: Optional[int] = typer.Option(None, "--train-towns", help="number of training towns (one seed each)"),
-    train_frames: Optional[int] = typer.Option(None, "--train-frames", help="frames of each training town"),
-    test_frames: Optional[int] = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
-    steps: Optional[int] = typer.Option(None, "--steps", help="training steps"),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="training batch size"),
-    lr: Optional[float] = typer.Option(None, "--lr", help="learning rate"),
-    workers: Optional[int] = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
-    ablations: str = typer.Option("", "--ablations", help="comma-separated baselines to train and evaluate too: "
-                                  "single-360, no-geoc, cnn, liploc (each one more training run)"),
-    compare: bool = typer.Option(False, "--compare", help="also train the single-view LIP-Loc-style baseline on the "
-                                 "same store (same steps and seed) and report both with and without random yaw "
-                                 "(the paper's Table II)"),
+    out: Path = typer.Option(
+        Path("demo_out"),
+        "--out",
+        help="output folder (report.md, eval/, run/, stores/, towns/); "
+        "finished stages with unchanged settings are reused",
+    ),
+    quick: bool = typer.Option(
+        False, "--quick", help="a smoke run at toy sizes (about a minute; the numbers mean nothing)"
+    ),
+    train_towns: int | None = typer.Option(None, "--train-towns", help="number of training towns (one seed each)"),
+    train_frames: int | None = typer.Option(None, "--train-frames", help="frames of each training town"),
+    test_frames: int | None = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
+    steps: int | None = typer.Option(None, "--steps", help="training steps"),
+    batch_size: int | None = typer.Option(None, "--batch-size", help="training batch size"),
+    lr: float | None = typer.Option(None, "--lr", help="learning rate"),
+    workers: int | None = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
+    seed: int | None = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
+    ablations: str = typer.Option(
+        "",
+        "--ablations",
+        help="comma-separated baselines to train and evaluate too: "
+        "single-360, no-geoc, cnn, liploc (each one more training run)",
+    ),
+    compare: bool = typer.Option(
+        False,
+        "--compare",
+        help="also train the single-view LIP-Loc-style baseline on the "
+        "same store (same steps and seed) and report both with and without random yaw "
+        "(the paper's Table II)",
+    ),
     fresh: bool = typer.Option(False, "--fresh", help="delete OUT first instead of reusing finished stages"),
-    kitti360: bool = typer.Option(False, "--kitti360", help="the paper's Table III instead: test the model trained on "
-                                  "KITTI-layout towns on a KITTI-360-layout drive, full length and first third "
-                                  "(OUT/report-kitti360.md; shares the training stages with the main demo)"),
+    kitti360: bool = typer.Option(
+        False,
+        "--kitti360",
+        help="the paper's Table III instead: test the model trained on "
+        "KITTI-layout towns on a KITTI-360-layout drive, full length and first third "
+        "(OUT/report-kitti360.md; shares the training stages with the main demo)",
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
     """Synthesise training towns and a held-out town, prepare, train `tiny`, evaluate, write the report."""
     from kitti_xmodal.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.quick() if quick else DemoConfig()
-    given = {"train_towns": train_towns, "train_frames": train_frames, "test_frames": test_frames, "steps": steps,
-             "batch_size": batch_size, "lr": lr, "workers": workers, "seed": seed}
+    given = {
+        "train_towns": train_towns,
+        "train_frames": train_frames,
+        "test_frames": test_frames,
+        "steps": steps,
+        "batch_size": batch_size,
+        "lr": lr,
+        "workers": workers,
+        "seed": seed,
+    }
     check_out_path(out)
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in given.items() if v is not None},
-                              ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()), compare=compare)
+    cfg = dataclasses.replace(
+        cfg,
+        **{k: v for k, v in given.items() if v is not None},
+        ablations=tuple(a.strip() for a in ablations.split(",") if a.strip()),
+        compare=compare,
+    )
     if kitti360:
         import shutil
 
@@ -60,7 +90,7 @@ def demo_cmd(
     typer.echo(f"wrote {out / 'report.md'}")
 
 
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     run(app, "demo", argv)
 
 

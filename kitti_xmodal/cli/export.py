@@ -3,10 +3,10 @@
 Exit status: 0 written; 2 bad input (no finished store, no such sequence, a store without the
 labels the format needs, an output that exists); 1 a failure while writing.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -46,10 +46,16 @@ def hdf5(
 def overlapnet(
     store: Path = typer.Argument(..., help="finished label store made with --set pair.lidar_overlap=true"),
     seq: str = typer.Option(..., "--seq", help="sequence to export, e.g. 00"),
-    out: Path = typer.Option(..., "--out", help="OverlapNet's data_root_folder: writes OUT/<seq>/depth and OUT/<seq>/ground_truth"),
-    root: Optional[Path] = typer.Option(None, "--root", help="KITTI root the store was made from: recompute the depth "
-                                                             "images at OverlapNet's 64x900 from the raw scans (default: "
-                                                             "the store's own range images, at the store's size)"),
+    out: Path = typer.Option(
+        ..., "--out", help="OverlapNet's data_root_folder: writes OUT/<seq>/depth and OUT/<seq>/ground_truth"
+    ),
+    root: Path | None = typer.Option(
+        None,
+        "--root",
+        help="KITTI root the store was made from: recompute the depth "
+        "images at OverlapNet's 64x900 from the raw scans (default: "
+        "the store's own range images, at the store's size)",
+    ),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="share of the pairs in validation_set.npz"),
     seed: int = typer.Option(0, "--seed", help="seed of the train / validation split"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT/<seq> if it exists"),
@@ -63,12 +69,15 @@ def overlapnet(
     except (XmodalError, ValueError) as exc:
         _fail(exc)
     h, w = r["depth_shape"] or (0, 0)
-    typer.echo(f"wrote {r['dir']}: {r['frames']} depth images {h}x{w} "
-               f"({'recomputed from the raw scans' if r['recomputed'] else 'the store range images'}), "
-               f"{r['pairs']} pairs ({r['train']} train, {r['validation']} validation)")
+    typer.echo(
+        f"wrote {r['dir']}: {r['frames']} depth images {h}x{w} "
+        f"({'recomputed from the raw scans' if r['recomputed'] else 'the store range images'}), "
+        f"{r['pairs']} pairs ({r['train']} train, {r['validation']} validation)"
+    )
     if not r["recomputed"] and (h, w) != (64, 900):
-        typer.echo(f"note: OverlapNet's network.yml must then set inputShape: [{h}, {w}] (or pass --root for 64x900)",
-                   err=True)
+        typer.echo(
+            f"note: OverlapNet's network.yml must then set inputShape: [{h}, {w}] (or pass --root for 64x900)", err=True
+        )
 
 
 def main() -> None:

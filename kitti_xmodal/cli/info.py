@@ -1,10 +1,10 @@
 """`xmodal-info STORE`: what a label store holds; `--check` verifies it (thin: parse, call, print)."""
+
 from __future__ import annotations
 
 import json
 import os
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -77,21 +77,39 @@ def _describe(path: Path, s) -> dict:
 
     first = s[s.sequences[0]]
     return {
-        "store": str(path), "format": s.attrs.get("format"), "format_version": s.attrs.get("format_version"),
-        "toolkit_version": s.attrs.get("toolkit_version"), "complete": True, "bytes_on_disk": _du(path),
+        "store": str(path),
+        "format": s.attrs.get("format"),
+        "format_version": s.attrs.get("format_version"),
+        "toolkit_version": s.attrs.get("toolkit_version"),
+        "complete": True,
+        "bytes_on_disk": _du(path),
         "fov_rule": {seq.name: seq.fov_rule for seq in s},
-        "sequences": [{"sequence": seq.name, **{k: seq.attrs.get("counts", {}).get(k) for k in
-                                                ("frames", "frames_skipped", "pairs", "corr_pairs")},
-                       "raw_image_size": seq.attrs.get("raw_image_size"),
-                       "crop_box_raw_px": seq.attrs.get("crop_box_raw_px"),
-                       "bytes_on_disk": _du(path / schema.group_path(seq.name)),
-                       "unposed_frames": seq.attrs.get("unposed_frames"),
-                       "skipped_frames": list(seq.attrs.get("skipped_frames", []))} for seq in s],
+        "sequences": [
+            {
+                "sequence": seq.name,
+                **{k: seq.attrs.get("counts", {}).get(k) for k in ("frames", "frames_skipped", "pairs", "corr_pairs")},
+                "raw_image_size": seq.attrs.get("raw_image_size"),
+                "crop_box_raw_px": seq.attrs.get("crop_box_raw_px"),
+                "bytes_on_disk": _du(path / schema.group_path(seq.name)),
+                "unposed_frames": seq.attrs.get("unposed_frames"),
+                "skipped_frames": list(seq.attrs.get("skipped_frames", [])),
+            }
+            for seq in s
+        ],
         "parameters": {"sequence": first.name, "config": first.attrs["config"], "K_net": first.K_net.tolist()},
-        "arrays": {"sequence": first.name, "arrays": [
-            {"array": name, "dtype": str(first.group[name].dtype), "shape": list(first.group[name].shape),
-             "chunks": list(first.group[name].chunks),
-             "bytes_on_disk": _du(path / schema.group_path(first.name) / name)} for name in schema.ARRAY_NAMES]},
+        "arrays": {
+            "sequence": first.name,
+            "arrays": [
+                {
+                    "array": name,
+                    "dtype": str(first.group[name].dtype),
+                    "shape": list(first.group[name].shape),
+                    "chunks": list(first.group[name].chunks),
+                    "bytes_on_disk": _du(path / schema.group_path(first.name) / name),
+                }
+                for name in schema.ARRAY_NAMES
+            ],
+        },
         "statistics": store_stats(s),
     }
 
@@ -103,8 +121,10 @@ def _num(v, fmt: str = ".1f") -> str:
 def _print_text(console, doc: dict) -> None:
     from rich.table import Table
 
-    console.print(f"[bold]{doc['store']}[/bold]  format {doc['format']} v{doc['format_version']}, "
-                  f"toolkit {doc['toolkit_version']}, complete, {_fmt(doc['bytes_on_disk'])} on disk")
+    console.print(
+        f"[bold]{doc['store']}[/bold]  format {doc['format']} v{doc['format_version']}, "
+        f"toolkit {doc['toolkit_version']}, complete, {_fmt(doc['bytes_on_disk'])} on disk"
+    )
     rules = sorted(set(doc["fov_rule"].values()))
     text = FOV_RULE_TEXT.get(rules[0], "?") if len(rules) == 1 else "differs by sequence"
     console.print(f"field-of-view rule: {', '.join(rules)} ({text})", highlight=False)
@@ -113,13 +133,23 @@ def _print_text(console, doc: dict) -> None:
         t.add_column(col, justify="right")
     for q in doc["sequences"]:
         h, w = q["raw_image_size"] or ["?", "?"]
-        t.add_row(q["sequence"], str(q["frames"]), str(q["frames_skipped"]), str(q["pairs"]), str(q["corr_pairs"]),
-                  f"{w}x{h}", str(q["crop_box_raw_px"]), _fmt(q["bytes_on_disk"]))
+        t.add_row(
+            q["sequence"],
+            str(q["frames"]),
+            str(q["frames_skipped"]),
+            str(q["pairs"]),
+            str(q["corr_pairs"]),
+            f"{w}x{h}",
+            str(q["crop_box_raw_px"]),
+            _fmt(q["bytes_on_disk"]),
+        )
     console.print(t)
     for q in doc["sequences"]:
         if q.get("unposed_frames"):  # KITTI-360: frames without a pose (the car stood) are not used
-            console.print(f"sequence {q['sequence']}: {q['unposed_frames']} scans/images without a pose, not used",
-                          highlight=False)
+            console.print(
+                f"sequence {q['sequence']}: {q['unposed_frames']} scans/images without a pose, not used",
+                highlight=False,
+            )
     par = doc["parameters"]
     p = Table(title=f"parameters (sequence {par['sequence']}; every sequence records its own)")
     p.add_column("setting")
@@ -138,27 +168,50 @@ def _print_text(console, doc: dict) -> None:
     rules = st["rules"]
     for name, q in st["sequences"].items():
         v = q["views"]
-        lt = Table(title=f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
-                         f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})")
+        lt = Table(
+            title=f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
+            f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})"
+        )
         lt.add_column("statistic")
         for col in ("count", "mean", "median", "min", "max"):
             lt.add_column(col, justify="right")
         pi = q["positives_per_image"]
-        lt.add_row(f"positives per image ({pi['images_without_positive']} images without one)", str(pi["count"]),
-                   _num(pi["mean"]), _num(pi["median"]), _num(pi["min"], ".0f"), _num(pi["max"], ".0f"))
+        lt.add_row(
+            f"positives per image ({pi['images_without_positive']} images without one)",
+            str(pi["count"]),
+            _num(pi["mean"]),
+            _num(pi["median"]),
+            _num(pi["min"], ".0f"),
+            _num(pi["max"], ".0f"),
+        )
         cp = q["correspondences_per_pair"]
-        lt.add_row(f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})", str(cp["count"]),
-                   _num(cp["mean"]), _num(cp["median"]), _num(cp["min"], ".0f"), _num(cp["max"], ".0f"))
+        lt.add_row(
+            f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})",
+            str(cp["count"]),
+            _num(cp["mean"]),
+            _num(cp["median"]),
+            _num(cp["min"], ".0f"),
+            _num(cp["max"], ".0f"),
+        )
         for b in q["best_view_similarity_by_distance"]:
             lo, hi = b["band_m"]
             frac = "-" if b["positive_fraction"] is None else f"{100 * b['positive_fraction']:.0f}% positive"
-            lt.add_row(f"best-view S, {lo:g}-{hi:g} m ({frac})", str(b["count"]), _num(b["mean"], ".3f"),
-                       _num(b["median"], ".3f"), _num(b["min"], ".3f"), _num(b["max"], ".3f"))
+            lt.add_row(
+                f"best-view S, {lo:g}-{hi:g} m ({frac})",
+                str(b["count"]),
+                _num(b["mean"], ".3f"),
+                _num(b["median"], ".3f"),
+                _num(b["min"], ".3f"),
+                _num(b["max"], ".3f"),
+            )
         console.print(lt)
         rv = q["revisit_pairs"]
-        console.print(f"sequence {name}: {q['pairs']} pairs, {q['positives']} positive; revisits (frames more than "
-                      f"{rules['revisit_frames']} apart): {rv['pairs']} pairs, {rv['positives']} positive, from "
-                      f"{rv['images']} images", highlight=False)
+        console.print(
+            f"sequence {name}: {q['pairs']} pairs, {q['positives']} positive; revisits (frames more than "
+            f"{rules['revisit_frames']} apart): {rv['pairs']} pairs, {rv['positives']} positive, from "
+            f"{rv['images']} images",
+            highlight=False,
+        )
     for q in doc["sequences"]:
         for sk in q["skipped_frames"]:
             console.print(f"sequence {q['sequence']}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
@@ -168,13 +221,20 @@ def _print_text(console, doc: dict) -> None:
 @command("info", kept="nothing was changed")
 def info(
     store: Path = typer.Argument(..., help="label store written by xmodal-prep"),
-    check: bool = typer.Option(False, "--check", help="verify the store, reading every chunk; exit 1 if it has problems"),
-    quick: bool = typer.Option(False, "--quick", help="with --check: layout, chunk files present, masks and counts; chunks not all decoded, values not checked"),
+    check: bool = typer.Option(
+        False, "--check", help="verify the store, reading every chunk; exit 1 if it has problems"
+    ),
+    quick: bool = typer.Option(
+        False,
+        "--quick",
+        help="with --check: layout, chunk files present, masks and counts; chunks not all decoded, values not checked",
+    ),
     as_json: bool = typer.Option(False, "--json", help="print everything as one JSON document instead of tables"),
-    show_pair: Optional[int] = typer.Option(None, "--show-pair", help="draw pair row I (image, range image, S per "
-                                            "view) into the PNG given by --out"),
-    seq: Optional[str] = typer.Option(None, "--seq", help="with --show-pair: the sequence (default: the only one)"),
-    out: Optional[Path] = typer.Option(None, "--out", help="with --show-pair: the PNG file to write"),
+    show_pair: int | None = typer.Option(
+        None, "--show-pair", help="draw pair row I (image, range image, S per view) into the PNG given by --out"
+    ),
+    seq: str | None = typer.Option(None, "--seq", help="with --show-pair: the sequence (default: the only one)"),
+    out: Path | None = typer.Option(None, "--out", help="with --show-pair: the PNG file to write"),
 ) -> None:
     """Print sequences, frames, pairs, parameters, sizes and label statistics of a label store."""
     from rich.console import Console
@@ -218,7 +278,7 @@ def info(
         _print_text(console, doc)
 
 
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     run(app, "info", argv)
 
 

@@ -1,9 +1,9 @@
 """`xmodal-prep`: compute every label of KITTI-format sequences into one zarr store (thin: parse, call, print)."""
+
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -34,55 +34,137 @@ _KEPT = "finished blocks are kept in {out}; rerun the same command to resume"
 @app.command()
 @command("prep", kept=_KEPT)
 def kitti(
-    root: Optional[Path] = typer.Option(None, "--root", help="KITTI odometry folder (holds sequences/ and poses/); default $KITTI_ROOT"),
-    seq: List[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
-    out: Optional[Path] = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti.zarr)"),
+    root: Path | None = typer.Option(
+        None, "--root", help="KITTI odometry folder (holds sequences/ and poses/); default $KITTI_ROOT"
+    ),
+    seq: list[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
+    out: Path | None = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti.zarr)"),
     workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
-    dask: Optional[str] = typer.Option(None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"),
+    dask: str | None = typer.Option(
+        None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
-    poses: Optional[Path] = typer.Option(None, "--poses", help="poses file (e.g. SemanticKITTI poses for 11-21); one sequence only"),
-    start: Optional[int] = typer.Option(None, "--start", help="first frame (index into the sequence)"),
-    stop: Optional[int] = typer.Option(None, "--stop", help="stop before this frame index"),
-    set_: List[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5 range.width=1024"),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"),
-    repair: bool = typer.Option(False, "--repair", help="re-verify every chunk of the store this command made and "
-                                "recompute exactly the blocks owning a bad or missing one"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"),
+    poses: Path | None = typer.Option(
+        None, "--poses", help="poses file (e.g. SemanticKITTI poses for 11-21); one sequence only"
+    ),
+    start: int | None = typer.Option(None, "--start", help="first frame (index into the sequence)"),
+    stop: int | None = typer.Option(None, "--stop", help="stop before this frame index"),
+    set_: list[str] = typer.Option(
+        [], "--set", help="override a setting, e.g. --set pair.epsilon=0.5 range.width=1024"
+    ),
+    skip_bad: bool = typer.Option(
+        False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"
+    ),
+    repair: bool = typer.Option(
+        False,
+        "--repair",
+        help="re-verify every chunk of the store this command made and "
+        "recompute exactly the blocks owning a bad or missing one",
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
-    _prep("kitti", "KITTI_ROOT", root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad,
-          repair, dry_run, quiet)
+    _prep(
+        "kitti",
+        "KITTI_ROOT",
+        root,
+        seq,
+        out,
+        workers,
+        dask,
+        overwrite,
+        poses,
+        start,
+        stop,
+        set_,
+        skip_bad,
+        repair,
+        dry_run,
+        quiet,
+    )
 
 
 @app.command()
 @command("prep", kept=_KEPT)
 def kitti360(
-    root: Optional[Path] = typer.Option(None, "--root", help="KITTI-360 folder (holds calibration/, data_poses/, "
-                                        "data_2d_raw/, data_3d_raw/); default $KITTI360_ROOT"),
-    seq: List[str] = typer.Option(..., "--seq", help="drive number(s), e.g. --seq 0000 0002 (store groups kitti360/0000, ...)"),
-    out: Optional[Path] = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti360.zarr)"),
+    root: Path | None = typer.Option(
+        None,
+        "--root",
+        help="KITTI-360 folder (holds calibration/, data_poses/, data_2d_raw/, data_3d_raw/); default $KITTI360_ROOT",
+    ),
+    seq: list[str] = typer.Option(
+        ..., "--seq", help="drive number(s), e.g. --seq 0000 0002 (store groups kitti360/0000, ...)"
+    ),
+    out: Path | None = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti360.zarr)"),
     workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
-    dask: Optional[str] = typer.Option(None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"),
+    dask: str | None = typer.Option(
+        None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
-    poses: Optional[Path] = typer.Option(None, "--poses", help="cam0_to_world-format poses file instead of "
-                                         "data_poses/DRIVE/cam0_to_world.txt; one drive only"),
-    start: Optional[int] = typer.Option(None, "--start", help="first posed frame (index into cam0_to_world.txt)"),
-    stop: Optional[int] = typer.Option(None, "--stop", help="stop before this posed frame index"),
-    set_: List[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5"),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"),
-    repair: bool = typer.Option(False, "--repair", help="re-verify every chunk of the store this command made and "
-                                "recompute exactly the blocks owning a bad or missing one"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"),
+    poses: Path | None = typer.Option(
+        None,
+        "--poses",
+        help="cam0_to_world-format poses file instead of data_poses/DRIVE/cam0_to_world.txt; one drive only",
+    ),
+    start: int | None = typer.Option(None, "--start", help="first posed frame (index into cam0_to_world.txt)"),
+    stop: int | None = typer.Option(None, "--stop", help="stop before this posed frame index"),
+    set_: list[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5"),
+    skip_bad: bool = typer.Option(
+        False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"
+    ),
+    repair: bool = typer.Option(
+        False,
+        "--repair",
+        help="re-verify every chunk of the store this command made and "
+        "recompute exactly the blocks owning a bad or missing one",
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
 ) -> None:
     """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
-    _prep("kitti360", "KITTI360_ROOT", root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad,
-          repair, dry_run, quiet)
+    _prep(
+        "kitti360",
+        "KITTI360_ROOT",
+        root,
+        seq,
+        out,
+        workers,
+        dask,
+        overwrite,
+        poses,
+        start,
+        stop,
+        set_,
+        skip_bad,
+        repair,
+        dry_run,
+        quiet,
+    )
 
 
-def _prep(layout, env_name, root, seq, out, workers, dask, overwrite, poses, start, stop, set_, skip_bad, repair,
-          dry_run, quiet) -> None:
+def _prep(
+    layout,
+    env_name,
+    root,
+    seq,
+    out,
+    workers,
+    dask,
+    overwrite,
+    poses,
+    start,
+    stop,
+    set_,
+    skip_bad,
+    repair,
+    dry_run,
+    quiet,
+) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -100,13 +182,30 @@ def _prep(layout, env_name, root, seq, out, workers, dask, overwrite, poses, sta
     if dry_run:
         plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad, layout=layout)
         table = Table(title=f"plan for {root}")
-        for col in ("sequence", "frames", "pairs", "corr pairs", "frame blocks", "pair blocks", "corr chunks",
-                    "raw image", "size (uncompressed)"):
+        for col in (
+            "sequence",
+            "frames",
+            "pairs",
+            "corr pairs",
+            "frame blocks",
+            "pair blocks",
+            "corr chunks",
+            "raw image",
+            "size (uncompressed)",
+        ):
             table.add_column(col, justify="right")
         for e in est:
-            table.add_row(e["sequence"], str(e["frames"]), str(e["pairs"]), str(e["corr_pairs"]),
-                          str(e["frame_blocks"]), str(e["pair_blocks"]), str(e["corr_chunks"]),
-                          f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}", _fmt_bytes(e["bytes_uncompressed"]))
+            table.add_row(
+                e["sequence"],
+                str(e["frames"]),
+                str(e["pairs"]),
+                str(e["corr_pairs"]),
+                str(e["frame_blocks"]),
+                str(e["pair_blocks"]),
+                str(e["corr_chunks"]),
+                f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}",
+                _fmt_bytes(e["bytes_uncompressed"]),
+            )
         console.print(table)
         console.print(f"settings: {cfg.to_json()}")
         return
@@ -114,29 +213,50 @@ def _prep(layout, env_name, root, seq, out, workers, dask, overwrite, poses, sta
         usage_error("give --out STORE")
     check_out_path(out)
     stats: dict = {}
-    path = prepare(root, seq, out, config=cfg, workers=workers, overwrite=overwrite, poses=poses, start=start,
-                   stop=stop, skip_bad=skip_bad, dask_address=dask, progress=not quiet, stats=stats,
-                   repair=repair, layout=layout)
+    path = prepare(
+        root,
+        seq,
+        out,
+        config=cfg,
+        workers=workers,
+        overwrite=overwrite,
+        poses=poses,
+        start=start,
+        stop=stop,
+        skip_bad=skip_bad,
+        dask_address=dask,
+        progress=not quiet,
+        stats=stats,
+        repair=repair,
+        layout=layout,
+    )
     if repair:
         found = stats.get("repair", {}).get("problems", [])
         for line in found:
             typer.echo(f"found: {line}")
-        redone = [f"sequence {s}: {len(r.get('frame_blocks', []))} frame block(s), {len(r.get('pair_blocks', []))} pair block(s)"
-                  for s, r in stats.get("repair", {}).get("recomputed", {}).items()]
-        verdict = f"{len(found)} bad or missing chunk(s), recomputed {'; '.join(redone)}" if found else \
-            "every chunk verified, nothing to recompute"
+        redone = [
+            f"sequence {s}: {len(r.get('frame_blocks', []))} frame block(s), {len(r.get('pair_blocks', []))} pair block(s)"
+            for s, r in stats.get("repair", {}).get("recomputed", {}).items()
+        ]
+        verdict = (
+            f"{len(found)} bad or missing chunk(s), recomputed {'; '.join(redone)}"
+            if found
+            else "every chunk verified, nothing to recompute"
+        )
         typer.echo(f"repaired {path}: {verdict}; inspect it with: xmodal-info --check {path}")
     elif stats.get("state") == "complete":
         console.print(f"{path}: already complete with these settings and inputs; nothing to do")
     else:
-        console.print(f"wrote {path} in {stats.get('total_s', 0):.1f} s ({stats.get('executor')}, "
-                      f"{stats.get('workers')} worker(s)); inspect it with: xmodal-info {path}")
+        console.print(
+            f"wrote {path} in {stats.get('total_s', 0):.1f} s ({stats.get('executor')}, "
+            f"{stats.get('workers')} worker(s)); inspect it with: xmodal-info {path}"
+        )
 
 
 _LIST_FLAGS = ("--seq", "--set")
 
 
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     run(app, "prep", argv, _LIST_FLAGS)
 
 

@@ -7,10 +7,10 @@ names one, else to the model), then --epochs / --steps
 (`kitti_xmodal.train.config.resolve_configs`, which the demo uses too). Run it under
 ``torchrun --nproc_per_node K`` for multi-process (DDP) training.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -21,20 +21,32 @@ app = typer.Typer(add_completion=False, help=__doc__)
 
 
 @app.command()
-@command("train", kept="the checkpoints written so far are kept in {out}; the same command with --resume "
-                       "continues from the last one")
+@command(
+    "train",
+    kept="the checkpoints written so far are kept in {out}; the same command with --resume continues from the last one",
+)
 def train_cmd(
-    store: List[Path] = typer.Option(..., "--store", help="label store(s) written by xmodal-prep, e.g. --store "
-                                     "kitti.zarr kitti360.zarr (items of every store, in the order given)"),
+    store: list[Path] = typer.Option(
+        ...,
+        "--store",
+        help="label store(s) written by xmodal-prep, e.g. --store "
+        "kitti.zarr kitti360.zarr (items of every store, in the order given)",
+    ),
     preset: str = typer.Option("tiny", "--preset", help="model preset: tiny | paper"),
     out: Path = typer.Option(..., "--out", help="run directory (config.json, log.csv, last.pt)"),
-    config: Optional[Path] = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
-    set_: List[str] = typer.Option([], "--set", help="KEY=VALUE override(s) (model.KEY / train.KEY), e.g. --set model.d_g=32 train.lr=2e-4"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="train this many epochs"),
-    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="train this many steps (instead of --epochs)"),
+    config: Path | None = typer.Option(None, "--config", help="JSON/TOML file with 'model' / 'train' sections"),
+    set_: list[str] = typer.Option(
+        [], "--set", help="KEY=VALUE override(s) (model.KEY / train.KEY), e.g. --set model.d_g=32 train.lr=2e-4"
+    ),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="train this many epochs"),
+    steps: int | None = typer.Option(None, "--steps", min=1, help="train this many steps (instead of --epochs)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
-    seq: List[str] = typer.Option([], "--seq", help="sequence(s) to train on, as the stores name them (00, "
-                                  "kitti360/0000; default: all); with several stores, each store's that it holds"),
+    seq: list[str] = typer.Option(
+        [],
+        "--seq",
+        help="sequence(s) to train on, as the stores name them (00, "
+        "kitti360/0000; default: all); with several stores, each store's that it holds",
+    ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Train on a label store and write checkpoints, the resolved config and a CSV log to --out."""
@@ -59,7 +71,7 @@ def _expand_lists(argv: list[str]) -> list[str]:
     return expand_list_flags(argv, (*LIST_FLAGS, *_LIST_FLAGS))
 
 
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     run(app, "train", argv, _LIST_FLAGS)
 
 

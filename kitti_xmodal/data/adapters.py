@@ -7,6 +7,7 @@ open their own.
 `camera_columns` gives the range columns the camera sees: what LIP-Loc-style methods crop the
 range image to (`FrameDataset(crop_to_camera=True)`, `kitti_xmodal.model.liploc`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -139,8 +140,16 @@ class PairDataset(_StoreDataset):
     where the store holds them, ``lidar_overlap`` and ``lidar_yaw`` (NaN = not computed).
     """
 
-    def __init__(self, store: str | Path, seq: str, *, view_width: int | None = None,
-                 view_stride: int | None = None, max_distance: float | None = None, crop_to_camera: bool = False):
+    def __init__(
+        self,
+        store: str | Path,
+        seq: str,
+        *,
+        view_width: int | None = None,
+        view_stride: int | None = None,
+        max_distance: float | None = None,
+        crop_to_camera: bool = False,
+    ):
         super().__init__(store, seq)
         view = self.sq.config.view
         self.view_width = int(view.width if view_width is None else view_width)
@@ -177,17 +186,24 @@ class PairDataset(_StoreDataset):
         out = {
             "image0": _image_tensor(sq["image"][t1]),
             "range1": torch.from_numpy(rng)[None],
-            "row0": torch.tensor(t1), "row1": torch.tensor(t2),
-            "frame_id0": torch.tensor(int(self.frame_id[t1])), "frame_id1": torch.tensor(int(self.frame_id[t2])),
+            "row0": torch.tensor(t1),
+            "row1": torch.tensor(t2),
+            "frame_id0": torch.tensor(int(self.frame_id[t1])),
+            "frame_id1": torch.tensor(int(self.frame_id[t2])),
             "pose0": torch.from_numpy(np.asarray(sq["pose"][t1], np.float64)),
             "pose1": torch.from_numpy(np.asarray(sq["pose"][t2], np.float64)),
             "distance": torch.tensor(float(sq["pair_distance"][p]), dtype=torch.float32),
             "visible_columns": torch.from_numpy(vis),
             "camera_points0": torch.tensor(int(self.camera_points[t1])),
-            "view_similarity": torch.from_numpy(L.view_similarity_from_columns(
-                vis, self.camera_points[t1], self.view_width, self.view_stride).astype(np.float32)),
-            "corr_uv0": torch.from_numpy(uv), "corr_rc1": torch.from_numpy(rc),
-            "corr_valid": torch.from_numpy(np.arange(self.cap) < n), "corr_count": torch.tensor(n),
+            "view_similarity": torch.from_numpy(
+                L.view_similarity_from_columns(vis, self.camera_points[t1], self.view_width, self.view_stride).astype(
+                    np.float32
+                )
+            ),
+            "corr_uv0": torch.from_numpy(uv),
+            "corr_rc1": torch.from_numpy(rc),
+            "corr_valid": torch.from_numpy(np.arange(self.cap) < n),
+            "corr_count": torch.tensor(n),
         }
         if self.crop_to_camera:
             out["range1_crop"] = torch.from_numpy(np.ascontiguousarray(self.crop(rng)))[None]
@@ -199,6 +215,8 @@ class PairDataset(_StoreDataset):
 def check_same_camera(columns: list[tuple[int, int]], where: str) -> tuple[int, int]:
     """The one camera column span of several sequences; a StoreError when they differ."""
     if len(set(columns)) != 1:
-        raise StoreError(f"{where}: sequences see different camera columns {sorted(set(columns))}; "
-                         f"a single-view model crops one span")
+        raise StoreError(
+            f"{where}: sequences see different camera columns {sorted(set(columns))}; "
+            f"a single-view model crops one span"
+        )
     return columns[0]

@@ -18,12 +18,14 @@ invent ranges between a surface and an empty pixel). Correspondences (`corr_imag
 sizes (`store_image_size`, `store_range_width`) and the model and loss rescale, so one batch
 format serves every preset. `view_sim` has n_v = W_store / Δ entries whatever the model size.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,6 +36,7 @@ from ..errors import StoreError
 from ..store.schema import FORMAT_VERSION  # noqa: F401  (re-exported: the version the Dataset reads)
 from ..train.config import TrainConfig
 from . import labels_from_store as L
+
 #: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
 _SPLICE_STREAM = 1
 
@@ -97,7 +100,7 @@ class _ChunkCache:
         block = self._blocks.get(key)
         if block is None:
             start = key[1] * c
-            block = np.asarray(arr[start:min(start + c, arr.shape[0])])  # one contiguous, chunk-aligned read
+            block = np.asarray(arr[start : min(start + c, arr.shape[0])])  # one contiguous, chunk-aligned read
             self._blocks[key] = block
             # The budget is per array, so a large image chunk cannot evict every small label chunk.
             same = [k for k in self._blocks if k[0] == name]
@@ -241,7 +244,7 @@ class XModalDataset(Dataset):
                 f"than {self.far_distance} m ({no_far} images had a positive but no far cloud)"
             )
         if cfg.limit:
-            items = items[:cfg.limit]
+            items = items[: cfg.limit]
         self._items = np.asarray(items, np.int64)
         self.dropped_no_far = no_far
 
@@ -288,14 +291,24 @@ class XModalDataset(Dataset):
                 f"within {self.positive_distance} m with correspondences"
             )
         if len(pair_corr) != len(pairs):
-            raise StoreError(f"{self.path}: sequence {name}: pair_corr has {len(pair_corr)} rows for {len(pairs)} pairs")
+            raise StoreError(
+                f"{self.path}: sequence {name}: pair_corr has {len(pair_corr)} rows for {len(pairs)} pairs"
+            )
         if np.any(np.diff(pairs[:, 0]) < 0):
             # Grouping positives by t1 below relies on the (t1, t2) order the store promises.
             order = np.lexsort((pairs[:, 1], pairs[:, 0]))
-            raise StoreError(f"{self.path}: sequence {name}: pairs are not sorted by t1 (first offender at row {int(order[0])})")
+            raise StoreError(
+                f"{self.path}: sequence {name}: pairs are not sorted by t1 (first offender at row {int(order[0])})"
+            )
         pos_rows = L.positive_pairs(
-            pairs, pair_distance, pair_corr, corr_count, frame_ok,
-            self.positive_distance, min_corr, include_self,
+            pairs,
+            pair_distance,
+            pair_corr,
+            corr_count,
+            frame_ok,
+            self.positive_distance,
+            min_corr,
+            include_self,
         )
         rng_shape = tuple(int(x) for x in _arr(sq, "range").shape[1:3])
         img_shape = tuple(int(x) for x in _arr(sq, "image").shape[1:3])
@@ -305,8 +318,20 @@ class XModalDataset(Dataset):
         own = own[frame_ok[pairs[own, 0]]]
         self_rows[pairs[own, 0]] = own
         splice_cols = self._splice_columns(sq, name, img_shape, rng_shape) if self.splice else None
-        return _SeqIndex(name, positions, frame_ok, pairs, pair_corr, camera_points, corr_count, pos_rows,
-                         rng_shape, img_shape, self_rows, splice_cols)
+        return _SeqIndex(
+            name,
+            positions,
+            frame_ok,
+            pairs,
+            pair_corr,
+            camera_points,
+            corr_count,
+            pos_rows,
+            rng_shape,
+            img_shape,
+            self_rows,
+            splice_cols,
+        )
 
     def _splice_columns(self, sq, name: str, img_shape, rng_shape) -> np.ndarray:
         """(w,) range column of the cut before each image column, checked to run left to right."""
@@ -316,7 +341,7 @@ class XModalDataset(Dataset):
             raise StoreError(f"{self.path}: sequence {name} has no K_net / T_L_C2, which splicing needs") from exc
         w, width = img_shape[1], rng_shape[1]
         cols = np.floor(L.range_column_of_image_column(np.arange(w) - 0.5, K, T, width) + 0.5).astype(np.int64)
-        mid = cols[w // 4: w - w // 4]
+        mid = cols[w // 4 : w - w // 4]
         if np.any(np.diff(mid) < 0) or mid.min() <= 0 or mid.max() >= width:
             raise StoreError(
                 f"{self.path}: sequence {name}: the camera's middle columns do not map to increasing range columns "
@@ -393,7 +418,12 @@ class XModalDataset(Dataset):
         # Coordinates stay in store units: the model config records the store sizes and its
         # loss rescales (ModelConfig.store_image_size / store_range_width).
         uv_s, rc_s, valid = L.draw_correspondence_anchors(
-            uv, rc, self.n_s, rng, image_size=self.stored_image_size, range_size=self.stored_range_size,
+            uv,
+            rc,
+            self.n_s,
+            rng,
+            image_size=self.stored_image_size,
+            range_size=self.stored_range_size,
         )
         n_views = vis.shape[-1] // self.view_stride  # what view_similarity_from_columns returns
         # Drawn after every other choice (the roll, then the mirror, then the colour jitter), so items
@@ -409,7 +439,9 @@ class XModalDataset(Dataset):
         # Transposing the uint8 array before the float conversion keeps the conversion contiguous.
         img = torch.from_numpy(np.ascontiguousarray(np.asarray(image).transpose(2, 0, 1))).float().div_(255.0)
         if tuple(img.shape[1:]) != self.image_size:
-            img = F.interpolate(img[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True)[0]
+            img = F.interpolate(img[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True)[
+                0
+            ]
             img = img.clamp_(0.0, 1.0)
         if self.colour_jitter:
             img = jitter_colour(img, rng, self.colour_jitter)
@@ -454,7 +486,9 @@ class XModalDataset(Dataset):
             if len(plan) == self.splice_pieces:
                 break
             sj, tj = (int(x) for x in self._items[srng.integers(len(self._items))][:2])
-            if self._index[sj].self_rows[tj] < 0 or not np.array_equal(self._index[sj].splice_cols, self._index[si].splice_cols):
+            if self._index[sj].self_rows[tj] < 0 or not np.array_equal(
+                self._index[sj].splice_cols, self._index[si].splice_cols
+            ):
                 continue  # no self pair, or another camera calibration (its cuts would fall elsewhere)
             pos = self._index[sj].positions[tj]
             if any(a == sj and np.linalg.norm(self._index[a].positions[b] - pos) <= self.far_distance for a, b in plan):
@@ -470,8 +504,11 @@ class XModalDataset(Dataset):
         """(visible_columns (W,), corr_uv (n, 2) float32, corr_rc (n, 2)) of pair row `prow`, all its stored correspondences."""
         q = int(self._index[si].pair_corr[prow])
         n = int(self._index[si].corr_count[q])
-        return (np.asarray(self._row(si, "visible_columns", prow)),
-                np.asarray(self._row(si, "corr_image_uv", q)[:n], np.float32), np.asarray(self._row(si, "corr_range_rc", q)[:n]))
+        return (
+            np.asarray(self._row(si, "visible_columns", prow)),
+            np.asarray(self._row(si, "corr_image_uv", q)[:n], np.float32),
+            np.asarray(self._row(si, "corr_range_rc", q)[:n]),
+        )
 
     def _splice(self, index: int):
         """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item, or None."""
@@ -482,8 +519,16 @@ class XModalDataset(Dataset):
         frames = []
         for sj, tj in plan:
             vis, uv, rc = self._pair_labels(sj, int(self._index[sj].self_rows[tj]))
-            frames.append((np.asarray(self._row(sj, "image", tj)), np.asarray(self._row(sj, "range", tj), np.float32),
-                           vis, uv, rc, int(self._index[sj].camera_points[tj])))
+            frames.append(
+                (
+                    np.asarray(self._row(sj, "image", tj)),
+                    np.asarray(self._row(sj, "range", tj), np.float32),
+                    vis,
+                    uv,
+                    rc,
+                    int(self._index[sj].camera_points[tj]),
+                )
+            )
         si = plan[0][0]  # the cuts follow the first frame's camera (splice_plan mixes no other calibration)
         return L.splice_frames(*(list(part) for part in zip(*frames)), cut_u, self._index[si].splice_cols[cut_u])
 

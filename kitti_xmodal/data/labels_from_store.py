@@ -2,10 +2,11 @@
 
 Everything a training method needs beyond the stored arrays themselves is derived here, so
 that other methods reuse one definition: per-view similarities for any view setting (paper
-Eq. 9 in the per-point reading of paper-notes point 5), positive and far-negative candidates
+Eq. 9 in the per-point reading of docs/paper-notes.md §5), positive and far-negative candidates
 from the pair table and the poses, and the subsampling and rescaling of pixel
 correspondences.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,7 +15,7 @@ from ..labels.views import view_similarity
 
 
 def num_views(width: int, view_stride: int) -> int:
-    """n_v = W // Δ (paper-notes point 3)."""
+    """n_v = W // Δ (docs/paper-notes.md §3)."""
     return int(width) // int(view_stride)
 
 
@@ -176,12 +177,18 @@ def draw_correspondence_anchors(
     return out_uv, out_rc, valid
 
 
-def roll_yaw(range_image: np.ndarray, view_sim: np.ndarray, corr_rc: np.ndarray, corr_valid: np.ndarray,
-             k_views: int, view_stride: int):
+def roll_yaw(
+    range_image: np.ndarray,
+    view_sim: np.ndarray,
+    corr_rc: np.ndarray,
+    corr_valid: np.ndarray,
+    k_views: int,
+    view_stride: int,
+):
     """Rotate a cloud by the yaw of ``k_views`` view strides, with its labels.
 
     range_image (H, W) shifts circularly by s = k_views · view_stride columns (an exact yaw
-    rotation, paper-notes point 2); view j of the result is view j - k_views of the input, so
+    rotation, docs/paper-notes.md §2); view j of the result is view j - k_views of the input, so
     ``view_sim`` (n_v,) rolls by k_views; correspondence columns (corr_rc[..., 1]) move by s
     modulo W where ``corr_valid`` holds (padding is left alone).
     Returns new (range_image, view_sim, corr_rc).
@@ -193,8 +200,14 @@ def roll_yaw(range_image: np.ndarray, view_sim: np.ndarray, corr_rc: np.ndarray,
     return np.roll(range_image, s, axis=-1), np.roll(view_sim, int(k_views), axis=-1), rc
 
 
-def mirror_pair(image: np.ndarray, corr_uv: np.ndarray, corr_rc: np.ndarray, corr_valid: np.ndarray,
-                range_image: np.ndarray, visible_columns: np.ndarray):
+def mirror_pair(
+    image: np.ndarray,
+    corr_uv: np.ndarray,
+    corr_rc: np.ndarray,
+    corr_valid: np.ndarray,
+    range_image: np.ndarray,
+    visible_columns: np.ndarray,
+):
     """Mirror an image and its positive cloud left-right together, with their labels.
 
     The image's columns reverse (u -> w - 1 - u, pixel centres at integers); the range image
@@ -263,9 +276,13 @@ def splice_frames(images, ranges, visible_columns, corr_uv, corr_rc, camera_poin
     cut_u = np.asarray(cut_u, np.int64)
     cut_col = np.asarray(cut_col, np.int64)
     if not (len(ranges) == len(visible_columns) == len(corr_uv) == len(corr_rc) == len(camera_points) == k) or k < 1:
-        raise ValueError("splice_frames needs the same number (>= 1) of images, ranges, visible columns, correspondences and camera counts")
+        raise ValueError(
+            "splice_frames needs the same number (>= 1) of images, ranges, visible columns, correspondences and camera counts"
+        )
     if cut_u.shape != (k - 1,) or cut_col.shape != (k - 1,):
-        raise ValueError(f"{k} frames need {k - 1} cuts in the image and in the cloud, got {cut_u.shape} and {cut_col.shape}")
+        raise ValueError(
+            f"{k} frames need {k - 1} cuts in the image and in the cloud, got {cut_u.shape} and {cut_col.shape}"
+        )
     h, w = images[0].shape[:2]
     width = ranges[0].shape[-1]
     if np.any(np.diff(cut_u) <= 0) or np.any(cut_u <= 0) or np.any(cut_u >= w):
@@ -290,5 +307,11 @@ def splice_frames(images, ranges, visible_columns, corr_uv, corr_rc, camera_poin
         keep = (strip[px] == i) & (sector[np.clip(rc[:, 1], 0, width - 1)] == i)
         uv_out.append(uv[keep])
         rc_out.append(rc[keep])
-    return (np.ascontiguousarray(image), np.ascontiguousarray(rng), vis, np.concatenate(uv_out), np.concatenate(rc_out),
-            int(round(cp)))
+    return (
+        np.ascontiguousarray(image),
+        np.ascontiguousarray(rng),
+        vis,
+        np.concatenate(uv_out),
+        np.concatenate(rc_out),
+        int(round(cp)),
+    )

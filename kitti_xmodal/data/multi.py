@@ -6,11 +6,13 @@ names them (``00``, ``kitti360/0000``; data_spec.md §1); a name selects that se
 store that holds it, and must be found in at least one. Every store must hold the same stored
 image and range sizes (the model records one pair of them).
 """
+
 from __future__ import annotations
 
 from bisect import bisect_right
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from torch.utils.data import Dataset
@@ -45,22 +47,44 @@ def stores_sequences(paths: Sequence[Path], seqs: Sequence[str] | None) -> list[
 class MultiStoreDataset(Dataset):
     """The concatenation of one `XModalDataset` per store, with the attributes training reads."""
 
-    def __init__(self, stores: Sequence[str | Path], config=None, seqs: Sequence[str] | None = None, *,
-                 image_size=None, range_size=None):
+    def __init__(
+        self,
+        stores: Sequence[str | Path],
+        config=None,
+        seqs: Sequence[str] | None = None,
+        *,
+        image_size=None,
+        range_size=None,
+    ):
         self.paths = [Path(p) for p in stores]
         if len(set(p.resolve() for p in self.paths)) != len(self.paths):
             raise StoreError(f"a store is named twice: {[str(p) for p in self.paths]}")
         per_store = stores_sequences(self.paths, seqs)
-        self.parts = [XModalDataset(p, config, s, image_size=image_size, range_size=range_size)
-                      for p, s in zip(self.paths, per_store)]
+        self.parts = [
+            XModalDataset(p, config, s, image_size=image_size, range_size=range_size)
+            for p, s in zip(self.paths, per_store)
+        ]
         first = self.parts[0]
         for p in self.parts[1:]:
             if (p.stored_image_size, p.stored_range_size) != (first.stored_image_size, first.stored_range_size):
-                raise StoreError(f"{p.path}: stored image/range size {p.stored_image_size}/{p.stored_range_size} "
-                                 f"differ from {first.path}'s {first.stored_image_size}/{first.stored_range_size}")
+                raise StoreError(
+                    f"{p.path}: stored image/range size {p.stored_image_size}/{p.stored_range_size} "
+                    f"differ from {first.path}'s {first.stored_image_size}/{first.stored_range_size}"
+                )
         self.offsets = np.cumsum([0] + [len(p) for p in self.parts]).tolist()
-        for name in ("config", "stored_image_size", "stored_range_size", "image_size", "range_size", "view_width",
-                     "view_stride", "model_view_width", "model_view_stride", "num_views", "seed"):
+        for name in (
+            "config",
+            "stored_image_size",
+            "stored_range_size",
+            "image_size",
+            "range_size",
+            "view_width",
+            "view_stride",
+            "model_view_width",
+            "model_view_stride",
+            "num_views",
+            "seed",
+        ):
             setattr(self, name, getattr(first, name))
         self.dropped_no_far = sum(p.dropped_no_far for p in self.parts)
         self.epoch = 0

@@ -4,10 +4,11 @@ The order of epoch e is a permutation seeded by (seed, e) alone, so every rank c
 permutation and takes its own stride of it (the DistributedSampler contract), and a resumed run
 re-creates exactly the order it stopped in.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 from torch.utils.data import Sampler
@@ -27,8 +28,15 @@ class EpochSampler(Sampler[int]):
     `set_epoch(e, skip=k)` selects the epoch and skips this rank's first k indices (resume).
     """
 
-    def __init__(self, length: int, seed: int = 0, shuffle: bool = True, num_replicas: int = 1, rank: int = 0,
-                 drop_last: bool = False):
+    def __init__(
+        self,
+        length: int,
+        seed: int = 0,
+        shuffle: bool = True,
+        num_replicas: int = 1,
+        rank: int = 0,
+        drop_last: bool = False,
+    ):
         if length <= 0:
             raise ValueError("cannot sample from an empty dataset")
         if num_replicas < 1 or not 0 <= rank < num_replicas:
@@ -59,10 +67,10 @@ class EpochSampler(Sampler[int]):
             order = np.resize(order, total)  # wraps around, repeating the epoch's first items
         else:
             order = order[:total]
-        return order[self.rank::self.num_replicas]
+        return order[self.rank :: self.num_replicas]
 
     def __iter__(self) -> Iterator[int]:
-        return iter(int(i) for i in self.epoch_indices(self.epoch)[self.skip:])
+        return iter(int(i) for i in self.epoch_indices(self.epoch)[self.skip :])
 
     def __len__(self) -> int:
         return self.per_rank - self.skip

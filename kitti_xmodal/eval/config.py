@@ -1,4 +1,5 @@
 """Evaluation settings (paper "Evaluation"), recorded in every results file under ``config``."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,7 +7,6 @@ from dataclasses import dataclass
 from ..config import Settings
 from ..errors import ConfigError
 from .retrieve import SEARCH_INDEXES
-
 
 #: Sequence lengths a run can evaluate (`kitti_xmodal.eval.run.length_rows`): the whole sequence, and
 #: its first third in recording order (the paper's Table III "1/3 length", docs/training.md).
@@ -36,14 +36,23 @@ class EvalConfig(Settings):
             (self.batch >= 1, "batch must be at least 1"),
             (self.threshold > 0, "threshold must be positive"),
             (self.seed >= 0, "seed must be >= 0"),
-            (self.index in SEARCH_INDEXES, f"unknown search index {self.index!r}; choose one of {', '.join(SEARCH_INDEXES)}"),
-            (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
-             f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}"),
+            (
+                self.index in SEARCH_INDEXES,
+                f"unknown search index {self.index!r}; choose one of {', '.join(SEARCH_INDEXES)}",
+            ),
+            (
+                self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+                f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}",
+            ),
             (self.examples >= 0, "examples must be >= 0"),
             (all(k >= 1 for k in self.roll_ks), "roll_ks must be positive"),
             (self.roll_clouds >= 1, "roll_clouds must be at least 1"),
-            (len(self.lengths) >= 1 and all(v in LENGTHS for v in self.lengths) and len(set(self.lengths)) == len(self.lengths),
-             f"lengths must be distinct values of {', '.join(LENGTHS)}, got {list(self.lengths)}"),
+            (
+                len(self.lengths) >= 1
+                and all(v in LENGTHS for v in self.lengths)
+                and len(set(self.lengths)) == len(self.lengths),
+                f"lengths must be distinct values of {', '.join(LENGTHS)}, got {list(self.lengths)}",
+            ),
         ]
         for ok, msg in checks:
             if not ok:

@@ -1,4 +1,4 @@
-"""Recall@N of cross-modal retrieval (paper-notes point 8 and the evaluation protocol), pure NumPy.
+"""Recall@N of cross-modal retrieval (docs/paper-notes.md §8 and the evaluation protocol), pure NumPy.
 
 Protocol, as the paper states it and as settled here:
 
@@ -21,10 +21,11 @@ Queries without any database cloud within the threshold (after the removal of th
 cannot succeed whatever the model does; they are left out of the denominator and counted in
 ``queries_without_positive``, so that a sparse route does not lower every model's recall alike.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -126,7 +127,7 @@ def _positive_counts(query_pos, db_pos, threshold, query_frame_id=None, db_frame
         lo = np.searchsorted(sorted_df, qf, side="left")
         hi = np.searchsorted(sorted_df, qf, side="right")
         for i in np.flatnonzero(hi > lo):  # queries whose own frame is in the database
-            own = order[lo[i]:hi[i]]
+            own = order[lo[i] : hi[i]]
             c[i] -= len(own)
             p[i] -= int((((dp[own] - qp[i]) ** 2).sum(-1) <= threshold * threshold).sum())
     return p, c
@@ -238,8 +239,14 @@ def recall_at_n(
         raise ValueError(f"Recall@{k} asked of a database of {d} clouds")
     ranked, _ = rank_clouds(s, query_frame_id, db_frame_id, k)
     return recall_from_ranking(
-        ranked, query_pos, db_pos, ns=ns, threshold=threshold,
-        query_frame_id=query_frame_id, db_frame_id=db_frame_id, db_size=d,
+        ranked,
+        query_pos,
+        db_pos,
+        ns=ns,
+        threshold=threshold,
+        query_frame_id=query_frame_id,
+        db_frame_id=db_frame_id,
+        db_size=d,
     )
 
 
@@ -274,5 +281,12 @@ def chance_recall(
     def at(n):
         return curve[n - 1] if n <= len(curve) else None
 
-    return {"R@1": at(1), "R@5": at(5), "R@10": at(10), "R@1%": at(n1), "n_1pct": n1, "curve": curve,
-            "queries": int(keep.sum())}
+    return {
+        "R@1": at(1),
+        "R@5": at(5),
+        "R@10": at(10),
+        "R@1%": at(n1),
+        "n_1pct": n1,
+        "curve": curve,
+        "queries": int(keep.sum()),
+    }

@@ -1,4 +1,5 @@
 """Tables, recall plots and retrieval examples from the results of :func:`kitti_xmodal.eval.evaluate`."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,29 +28,52 @@ def markdown_table(results: dict[str, Any]) -> str:
     for seq, by_model in seqs.items():
         for label, r in by_model.items():
             st = r["standard"]
-            row = [seq, label, str(r["n_views"]), _pct(st["R@1"]), _pct(st["R@5"]), _pct(st["R@10"]),
-                   f"{_pct(st['R@1%'])} (N={st['n_1pct']})"]
+            row = [
+                seq,
+                label,
+                str(r["n_views"]),
+                _pct(st["R@1"]),
+                _pct(st["R@5"]),
+                _pct(st["R@10"]),
+                f"{_pct(st['R@1%'])} (N={st['n_1pct']})",
+            ]
             if any_yaw:
                 y = r.get("random_yaw")
                 if y is None:
                     row += ["–"] * 6
                 else:
                     rc = r.get("roll_change") or {}
-                    k1 = (rc.get("by_k") or {})
+                    k1 = rc.get("by_k") or {}
                     first = k1[min(k1)] if k1 else None
-                    row += [_pct(y["R@1"]), _pct(y["R@5"]), _pct(y["R@10"]), _pct(y["R@1%"]),
-                            "–" if first is None else f"{first:.3g}",
-                            "–" if rc.get("unrelated") is None else f"{rc['unrelated']:.3g}"]
+                    row += [
+                        _pct(y["R@1"]),
+                        _pct(y["R@5"]),
+                        _pct(y["R@10"]),
+                        _pct(y["R@1%"]),
+                        "–" if first is None else f"{first:.3g}",
+                        "–" if rc.get("unrelated") is None else f"{rc['unrelated']:.3g}",
+                    ]
             sp = r["speed"]
             spread = (r.get("descriptor_spread") or {}).get("images")
             hub = (r.get("hubness") or {}).get("top_share")
-            row += ["–" if spread is None else f"{spread:.2g}", _pct(hub),
-                    f"{sp['ms_per_image']:.1f}", f"{sp['ms_per_cloud']:.1f}"]
+            row += [
+                "–" if spread is None else f"{spread:.2g}",
+                _pct(hub),
+                f"{sp['ms_per_image']:.1f}",
+                f"{sp['ms_per_cloud']:.1f}",
+            ]
             lines.append("| " + " | ".join(row) + " |")
         ch = results.get("chance", {}).get(seq)
         if ch:
-            row = [seq, "*random ranking*", "–", _pct(ch["R@1"]), _pct(ch["R@5"]), _pct(ch["R@10"]),
-                   f"{_pct(ch['R@1%'])} (N={ch['n_1pct']})"]
+            row = [
+                seq,
+                "*random ranking*",
+                "–",
+                _pct(ch["R@1"]),
+                _pct(ch["R@5"]),
+                _pct(ch["R@10"]),
+                f"{_pct(ch['R@1%'])} (N={ch['n_1pct']})",
+            ]
             row += ["–"] * (len(head) - len(row))
             lines.append("| " + " | ".join(row) + " |")
     q = next(iter(next(iter(seqs.values())).values()))["standard"]
@@ -137,8 +161,17 @@ def colourise_range(rng: np.ndarray, max_range: float = 50.0) -> np.ndarray:
 
 
 def plot_examples(
-    images, ranges, query_rows, ranked, scores, query_pos, db_pos, threshold, path,
-    top: int = 3, frame_ids=None,
+    images,
+    ranges,
+    query_rows,
+    ranked,
+    scores,
+    query_pos,
+    db_pos,
+    threshold,
+    path,
+    top: int = 3,
+    frame_ids=None,
 ) -> Path:
     """A grid: each row a query image, then its top clouds' range images (green title = within threshold).
 
@@ -155,9 +188,14 @@ def plot_examples(
     if not rows:
         raise ValueError("no queries to show")
     top = min(top, ranked.shape[1])
-    fig, axes = plt.subplots(len(rows), 1 + top, figsize=(3.0 * (1 + top) + 1.5, 1.25 * len(rows) + 0.6),
-                             dpi=110, squeeze=False,
-                             gridspec_kw={"width_ratios": [1.4] + [2.2] * top})
+    fig, axes = plt.subplots(
+        len(rows),
+        1 + top,
+        figsize=(3.0 * (1 + top) + 1.5, 1.25 * len(rows) + 0.6),
+        dpi=110,
+        squeeze=False,
+        gridspec_kw={"width_ratios": [1.4] + [2.2] * top},
+    )
     for r, qi in enumerate(rows):
         ax = axes[r, 0]
         ax.imshow(np.asarray(images[qi]))
@@ -173,8 +211,11 @@ def plot_examples(
             dist = float(np.linalg.norm(np.asarray(db_pos[ci]) - np.asarray(query_pos[qi])))
             ok = dist <= threshold
             ax.imshow(colourise_range(np.asarray(ranges[ci])), aspect="auto", interpolation="nearest")
-            ax.set_title(f"#{j + 1} cloud {ci}: {dist:.1f} m, s={float(scores[qi, j]):.2f}",
-                         fontsize=7, color="green" if ok else "red")
+            ax.set_title(
+                f"#{j + 1} cloud {ci}: {dist:.1f} m, s={float(scores[qi, j]):.2f}",
+                fontsize=7,
+                color="green" if ok else "red",
+            )
     fig.suptitle(f"Top-{top} clouds per query (green: within {threshold:g} m)", fontsize=8)
     fig.tight_layout()
     path = Path(path)

@@ -13,12 +13,13 @@ exact inner-product index (optional ``faiss-cpu``).
 Descriptors: images and range images are read from the store in contiguous batches, encoded
 under ``torch.no_grad``, and timed per item for the speed figure.
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -93,18 +94,18 @@ def search(
     nd, nv, _ = views.shape
     best_i = np.full((nq, 0), -1, dtype=np.int64)
     best_s = np.full((nq, 0), -np.inf, dtype=np.float32)
-    best_i = [best_i[q0:q0 + query_block] for q0 in range(0, nq, query_block)]
-    best_s = [best_s[q0:q0 + query_block] for q0 in range(0, nq, query_block)]
+    best_i = [best_i[q0 : q0 + query_block] for q0 in range(0, nq, query_block)]
+    best_s = [best_s[q0 : q0 + query_block] for q0 in range(0, nq, query_block)]
     for c0 in range(0, nd, cloud_block):
-        block = np.asarray(views[c0:c0 + cloud_block], dtype=np.float32)
+        block = np.asarray(views[c0 : c0 + cloud_block], dtype=np.float32)
         nc = len(block)
         flat = block.reshape(nc * nv, d)
         cols = np.arange(c0, c0 + nc, dtype=np.int64)
         for b, q0 in enumerate(range(0, nq, query_block)):
-            qb = query[q0:q0 + query_block]
+            qb = query[q0 : q0 + query_block]
             s = (qb @ flat.T).reshape(len(qb), nc, nv).max(axis=2)
             if exclude:
-                s[query_frame_id[q0:q0 + query_block, None] == db_frame_id[None, c0:c0 + nc]] = -np.inf
+                s[query_frame_id[q0 : q0 + query_block, None] == db_frame_id[None, c0 : c0 + nc]] = -np.inf
             cand_i = np.broadcast_to(cols, s.shape)
             best_i[b], best_s[b] = _merge_topk(best_i[b], best_s[b], cand_i, s, k)
     if not nq:  # no query blocks at all; concatenate needs at least one
@@ -211,7 +212,7 @@ def search_faiss(
     nd, nv, _ = views.shape
     index = faiss.IndexFlatIP(d)
     for c0 in range(0, nd, cloud_block):
-        index.add(np.ascontiguousarray(views[c0:c0 + cloud_block], dtype=np.float32).reshape(-1, d))
+        index.add(np.ascontiguousarray(views[c0 : c0 + cloud_block], dtype=np.float32).reshape(-1, d))
     n = nd * nv
     # (k + 1) n_v + 1 views hold at least k + 2 clouds, so k others than the query's own.
     k0 = min(n, max(1, (k + 1) * nv + 1 if first_views is None else int(first_views)))
@@ -231,7 +232,7 @@ def search_faiss(
                 rows = max(1, min(len(pending), budget // kv))
                 left = []
                 for r0 in range(0, len(pending), rows):
-                    p = pending[r0:r0 + rows]
+                    p = pending[r0 : r0 + rows]
                     s, v = index.search(query[p], kv)
                     bi, bs, final = _clouds_from_views(s, v, nd, nv, k, None if q_fid is None else q_fid[p], db_fid)
                     if kv >= n:
@@ -277,8 +278,13 @@ def _progress(progress: bool, description: str, total: int):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     # stderr: stdout carries results only.
-    p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                 console=Console(stderr=True))
+    p = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+    )
     return _Bar(p, description, total)
 
 
@@ -344,8 +350,13 @@ def _resize_ranges(x, size):
 
 
 def encode_images(
-    model, images, batch: int = 16, device: str = "cpu", progress: bool = True,
-    description: str = "query images", size: tuple[int, int] | None = None,
+    model,
+    images,
+    batch: int = 16,
+    device: str = "cpu",
+    progress: bool = True,
+    description: str = "query images",
+    size: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Global descriptors (N, d_g) float32 of uint8 images (N, h, w, 3) and model seconds per image.
 
@@ -375,9 +386,17 @@ def encode_images(
 
 
 def encode_clouds(
-    model, ranges, view_width: int, view_stride: int, batch: int = 16, device: str = "cpu",
-    shifts: np.ndarray | None = None, progress: bool = True, description: str = "database clouds",
-    transform: Callable[[np.ndarray], np.ndarray] | None = None, size: tuple[int, int] | None = None,
+    model,
+    ranges,
+    view_width: int,
+    view_stride: int,
+    batch: int = 16,
+    device: str = "cpu",
+    shifts: np.ndarray | None = None,
+    progress: bool = True,
+    description: str = "database clouds",
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
+    size: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, float]:
     """View descriptors (N, n_v, d_g) float32 of range images (N, H, W) and model seconds per cloud.
 
@@ -412,10 +431,17 @@ def encode_clouds(
 
 
 def view_roll_change(
-    model, ranges: np.ndarray, view_width: int, view_stride: int, ks=(1, 5), batch: int = 16,
-    device: str = "cpu", views: np.ndarray | None = None, size: tuple[int, int] | None = None,
+    model,
+    ranges: np.ndarray,
+    view_width: int,
+    view_stride: int,
+    ks=(1, 5),
+    batch: int = 16,
+    device: str = "cpu",
+    views: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
 ) -> dict:
-    """How much view descriptors change when a cloud is rotated by k·Δ columns (paper-notes point 10).
+    """How much view descriptors change when a cloud is rotated by k·Δ columns (docs/paper-notes.md §10).
 
     Rolling a range image by s = k·Δ columns moves the content of view j - k to view j (views wrap
     around, point 3), so an exactly yaw-equivariant network gives views'[j] == views[(j - k) mod n_v].
@@ -435,8 +461,9 @@ def view_roll_change(
     out = {"clouds": int(n), "view_stride": int(view_stride), "n_views": int(nv), "by_k": {}}
     for k in ks:
         shifts = np.full(n, k * view_stride, dtype=np.int64)
-        rolled, _ = encode_clouds(model, ranges, view_width, view_stride, batch, device, shifts=shifts,
-                                  progress=False, size=size)
+        rolled, _ = encode_clouds(
+            model, ranges, view_width, view_stride, batch, device, shifts=shifts, progress=False, size=size
+        )
         matched = np.roll(views, k, axis=1)  # matched[:, j] = views[:, (j - k) mod n_v]
         cos = (rolled * matched).sum(-1)
         out["by_k"][int(k)] = float(np.mean(1.0 - cos))
@@ -466,19 +493,31 @@ class RotatedScans:
     so the same returns stay inside (or outside) the field of view.
     """
 
-    def __init__(self, root, seq: str, frame_ids: np.ndarray, yaws: np.ndarray, range_cfg, fov_rule: str = "sensor",
-                 layout: str = "kitti"):
+    def __init__(
+        self,
+        root,
+        seq: str,
+        frame_ids: np.ndarray,
+        yaws: np.ndarray,
+        range_cfg,
+        fov_rule: str = "sensor",
+        layout: str = "kitti",
+    ):
         from ..errors import InputError
 
         if layout == "kitti360":  # the store group says which layout the scans are in
             from ..readers.kitti360 import drive_name
 
-            self.dir, self.name_format = Path(root) / "data_3d_raw" / drive_name(seq) / "velodyne_points" / "data", "{:010d}.bin"
+            self.dir, self.name_format = (
+                Path(root) / "data_3d_raw" / drive_name(seq) / "velodyne_points" / "data",
+                "{:010d}.bin",
+            )
         else:
             self.dir, self.name_format = Path(root) / "sequences" / str(seq) / "velodyne", "{:06d}.bin"
         if not self.dir.is_dir():
-            raise InputError(self.dir, f"velodyne folder is missing (--root must be the {layout} folder the "
-                                       "store was prepared from)")
+            raise InputError(
+                self.dir, f"velodyne folder is missing (--root must be the {layout} folder the store was prepared from)"
+            )
         self.frame_ids = np.asarray(frame_ids)
         self.yaws = np.asarray(yaws, dtype=np.float64)
         self.cfg = range_cfg
@@ -498,12 +537,16 @@ class RotatedScans:
         c, s = np.cos(self.yaws[i]), np.sin(self.yaws[i])
         xyz = pts[:, :3].astype(np.float64) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
         c_ = self.cfg
-        rng, _, _ = range_projection(xyz, c_.height, c_.width, c_.fov_up_deg, c_.fov_down_deg, c_.min_range, c_.max_range,
-                                    self.fov_clip)
+        rng, _, _ = range_projection(
+            xyz, c_.height, c_.width, c_.fov_up_deg, c_.fov_down_deg, c_.min_range, c_.max_range, self.fov_clip
+        )
         return rng
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            return np.stack([self._one(k) for k in range(*i.indices(len(self)))]) if len(range(*i.indices(len(self)))) \
+            return (
+                np.stack([self._one(k) for k in range(*i.indices(len(self)))])
+                if len(range(*i.indices(len(self))))
                 else np.zeros((0,) + self.shape[1:], np.float32)
+            )
         return self._one(int(i))

@@ -8,22 +8,24 @@ Per sequence and checkpoint:
 3. R@1, R@5, R@10, R@1% and the Recall@N curve for N = 1..50;
 4. with ``random_yaw``: the same with every database cloud rotated by a seeded random yaw
    (a whole number of range columns, see :func:`kitti_xmodal.eval.retrieve.random_yaw_shifts`),
-   and how much view descriptors change under a roll by k·Δ columns (paper-notes point 10);
+   and how much view descriptors change under a roll by k·Δ columns (docs/paper-notes.md §10);
 5. the speed figure: model milliseconds per query image and per database cloud (all its views).
 
 Positions: a query is at its camera centre (the translation of ``pose`` = T_W_C2); a cloud is at
 its LiDAR origin, T_W_C2 · T_C2_L, since it is the cloud, not the image of its frame, that is
 retrieved (the two are 0.3 m apart on KITTI, far below the 10 m threshold).
 """
+
 from __future__ import annotations
 
 import hashlib
 import json
 import platform
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,13 +33,30 @@ from ..errors import InputError, StoreError, XmodalError
 from . import report
 from .config import EvalConfig
 from .recall import chance_recall, one_percent_n, recall_from_ranking
-from .retrieve import (RotatedScans, _import_faiss, encode_clouds, encode_images, random_yaw_angles, random_yaw_shifts,
-                       search, search_faiss, view_roll_change)
+from .retrieve import (
+    RotatedScans,
+    _import_faiss,
+    encode_clouds,
+    encode_images,
+    random_yaw_angles,
+    random_yaw_shifts,
+    search,
+    search_faiss,
+    view_roll_change,
+)
 
 if TYPE_CHECKING:
     from ..model.config import ModelConfig
 
-__all__ = ["evaluate", "EvalConfig", "CheckpointMismatchError", "UNTRAINED_PREFIX", "load_model", "LoadedModel", "check_compatible"]
+__all__ = [
+    "evaluate",
+    "EvalConfig",
+    "CheckpointMismatchError",
+    "UNTRAINED_PREFIX",
+    "load_model",
+    "LoadedModel",
+    "check_compatible",
+]
 
 UNTRAINED_PREFIX = "untrained:"
 CURVE_N = 50
@@ -95,15 +114,16 @@ def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
     if spec_s.startswith(UNTRAINED_PREFIX):
         from ..model import ModelConfig, build_model
 
-        preset = spec_s[len(UNTRAINED_PREFIX):]
+        preset = spec_s[len(UNTRAINED_PREFIX) :]
         try:
             cfg = ModelConfig.preset(preset)
         except (KeyError, ValueError) as exc:
             raise InputError(None, f"--untrained {preset!r}: unknown model preset ({exc})") from None
         torch.manual_seed(seed)
         model = build_model(cfg)
-        key = hashlib.sha256(json.dumps({"untrained": preset, "seed": seed, "cfg": _cfg_dict(cfg)},
-                                        sort_keys=True, default=str).encode()).hexdigest()
+        key = hashlib.sha256(
+            json.dumps({"untrained": preset, "seed": seed, "cfg": _cfg_dict(cfg)}, sort_keys=True, default=str).encode()
+        ).hexdigest()
         return LoadedModel(f"untrained-{preset}", spec_s, key, model.to(device).eval(), cfg, {}, None)
 
     path = Path(spec_s)
@@ -123,8 +143,9 @@ def _load_model(spec_s: str, seed: int, device: str) -> LoadedModel:
     meta = dict(meta or {})
     vw = (meta.get("train_config") or {}).get("view_width")  # the checkpoint holds TrainConfig.to_dict()
     label = path.parent.name if path.stem in ("last", "final", "best", "checkpoint", "model") else path.stem
-    return LoadedModel(label, str(path), _sha256(path), model.to(device).eval(), model_cfg, meta,
-                       None if vw is None else int(vw))
+    return LoadedModel(
+        label, str(path), _sha256(path), model.to(device).eval(), model_cfg, meta, None if vw is None else int(vw)
+    )
 
 
 def check_compatible(lm: LoadedModel, seq_store, view_width: int, view_stride: int) -> None:
@@ -146,14 +167,16 @@ def check_compatible(lm: LoadedModel, seq_store, view_width: int, view_stride: i
         raise CheckpointMismatchError(
             f"{lm.source}: model (preset {name!r}) was built for stored images {want_img[0]}x{want_img[1]}, "
             f"but {where} holds {img[0]}x{img[1]}; evaluate on a store prepared with the same image settings "
-            f"(or train a model for this store)")
+            f"(or train a model for this store)"
+        )
     rng = tuple(int(v) for v in seq_store["range"].shape[1:3])
     want_rng = tuple(int(v) for v in cfg.store_range_size)
     if want_rng != rng:
         raise CheckpointMismatchError(
             f"{lm.source}: model (preset {name!r}) was built for range images {want_rng[0]}x{want_rng[1]}, "
             f"but {where} holds {rng[0]}x{rng[1]}; evaluate on a store prepared with "
-            f"range.height={want_rng[0]} range.width={want_rng[1]} (or train a model for this store)")
+            f"range.height={want_rng[0]} range.width={want_rng[1]} (or train a model for this store)"
+        )
     try:
         cfg.view_geometry(view_width, view_stride)
     except ValueError as exc:
@@ -202,8 +225,13 @@ def _cached(cache_dir: Path, key: dict, compute):
 def _summary(r: dict) -> dict:
     # A database smaller than N has no R@N (None), rather than a misleading 100%.
     return {
-        "R@1": r["recall"].get(1), "R@5": r["recall"].get(5), "R@10": r["recall"].get(10), "R@1%": r["R@1%"],
-        "n_1pct": r["n_1pct"], "curve": r["curve"][:CURVE_N], "queries": r["queries"],
+        "R@1": r["recall"].get(1),
+        "R@5": r["recall"].get(5),
+        "R@10": r["recall"].get(10),
+        "R@1%": r["R@1%"],
+        "n_1pct": r["n_1pct"],
+        "curve": r["curve"][:CURVE_N],
+        "queries": r["queries"],
         "queries_without_positive": r["queries_without_positive"],
     }
 
@@ -263,8 +291,12 @@ def evaluate(
                 run.say(_line(lm.label, by_model[lm.label]))
             results["sequences"][key] = by_model
             results["chance"][key] = chance_recall(data.q_pos, data.db_pos, data.fid, data.fid, CURVE_N, cfg.threshold)
-            results["lengths"][key] = {"sequence": s, "length": length, "frames": int(len(data.rows)),
-                                       "frame_ids": [int(data.fid[0]), int(data.fid[-1])]}
+            results["lengths"][key] = {
+                "sequence": s,
+                "length": length,
+                "frames": int(len(data.rows)),
+                "frame_ids": [int(data.fid[0]), int(data.fid[-1])],
+            }
             report.plot_recall_curves(results, out / f"recall-{file_part(key)}.png", seq=key)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
     (out / "results.md").write_text(report.markdown_table(results))
@@ -306,11 +338,18 @@ def _new_results(cfg: EvalConfig, dev: str, st) -> dict[str, Any]:
 
     return {
         "config": cfg.to_dict(),
-        "settings": {"view_stride": cfg.view_stride, "random_yaw": cfg.random_yaw, "seed": cfg.seed, "batch": cfg.batch,
-                     "threshold": cfg.threshold, "index": cfg.index, "device": dev,
-                     "torch_threads": torch.get_num_threads(),
-                     "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-                     "store": str(st.path)},
+        "settings": {
+            "view_stride": cfg.view_stride,
+            "random_yaw": cfg.random_yaw,
+            "seed": cfg.seed,
+            "batch": cfg.batch,
+            "threshold": cfg.threshold,
+            "index": cfg.index,
+            "device": dev,
+            "torch_threads": torch.get_num_threads(),
+            "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+            "store": str(st.path),
+        },
         "sequences": {},
         "chance": {},
         "lengths": {},
@@ -345,8 +384,8 @@ class _Sequence:
     q_pos: np.ndarray  # (n, 3) camera centres: where queries are
     db_pos: np.ndarray  # (n, 3) LiDAR origins: where clouds are
     width: int  # stored range columns
-    images: "_Rows"
-    ranges: "_Rows"
+    images: _Rows
+    ranges: _Rows
     store_key: dict  # what the descriptor cache is keyed by, besides the model
     k: int  # results kept per query
 
@@ -392,11 +431,26 @@ def _read_sequence(st, s: str, loaded: list[LoadedModel], view_stride: int, leng
     fid = np.asarray(ss["frame_id"][:])[rows]
     pose = np.asarray(ss["pose"][:])[rows]
     T_C2_L = np.linalg.inv(ss.T_L_C2)
-    store_key = {"store": str(Path(st.path).resolve()), "seq": s, "fingerprint": ss.attrs.get("fingerprint"),
-                 "config": ss.attrs.get("config"), "rows": hashlib.sha256(rows.tobytes()).hexdigest()}
-    return _Sequence(length_key(s, length), ss, rows, fid, pose[:, :3, 3], (pose @ T_C2_L)[:, :3, 3], int(ss["range"].shape[2]),
-                     _Rows(ss["image"], rows), _Rows(ss["range"], rows), store_key,
-                     max(CURVE_N, one_percent_n(len(rows))))
+    store_key = {
+        "store": str(Path(st.path).resolve()),
+        "seq": s,
+        "fingerprint": ss.attrs.get("fingerprint"),
+        "config": ss.attrs.get("config"),
+        "rows": hashlib.sha256(rows.tobytes()).hexdigest(),
+    }
+    return _Sequence(
+        length_key(s, length),
+        ss,
+        rows,
+        fid,
+        pose[:, :3, 3],
+        (pose @ T_C2_L)[:, :3, 3],
+        int(ss["range"].shape[2]),
+        _Rows(ss["image"], rows),
+        _Rows(ss["range"], rows),
+        store_key,
+        max(CURVE_N, one_percent_n(len(rows))),
+    )
 
 
 def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
@@ -407,28 +461,57 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
     img_size, rng_size = _input_sizes(lm.model_cfg)
     run.say(f"[bold]{s}[/] · {lm.label}: {n} images, {n} clouds x {data.width // vs} views (L={vw}, Δ={vs})")
     base_key = {"model": lm.key, **data.store_key, "cache": CACHE_VERSION, "batch": cfg.batch}
-    q_desc, q_sec, q_hit = _cached(cache, {**base_key, "what": "query"}, lambda: encode_images(
-        lm.model, data.images, cfg.batch, dev, progress, f"{s} {lm.label}: query images", size=img_size))
-    d_desc, d_sec, d_hit = _cached(cache, {**base_key, "what": "db", "vw": vw, "vs": vs}, lambda: encode_clouds(
-        lm.model, data.ranges, vw, vs, cfg.batch, dev, progress=progress, description=f"{s} {lm.label}: database clouds",
-        size=rng_size))
+    q_desc, q_sec, q_hit = _cached(
+        cache,
+        {**base_key, "what": "query"},
+        lambda: encode_images(
+            lm.model, data.images, cfg.batch, dev, progress, f"{s} {lm.label}: query images", size=img_size
+        ),
+    )
+    d_desc, d_sec, d_hit = _cached(
+        cache,
+        {**base_key, "what": "db", "vw": vw, "vs": vs},
+        lambda: encode_clouds(
+            lm.model,
+            data.ranges,
+            vw,
+            vs,
+            cfg.batch,
+            dev,
+            progress=progress,
+            description=f"{s} {lm.label}: database clouds",
+            size=rng_size,
+        ),
+    )
     t0 = time.perf_counter()
     idx, sc = run.find(q_desc, d_desc, data.k, data.fid, data.fid)
     search_s = time.perf_counter() - t0
     ns = [m for m in (1, 5, 10) if m <= idx.shape[1]]
     r = _recall(idx, data, ns, cfg.threshold)
     entry = {
-        "checkpoint": lm.source, "model_hash": lm.key[:16], "weights": lm.meta.get("weights"),
-        "step": lm.meta.get("step"), "view_width": vw, "view_stride": vs,
-        "n_views": data.width // vs, "database": n, "standard": _summary(r),
-        "speed": {"ms_per_image": 1000 * q_sec, "ms_per_cloud": 1000 * d_sec,
-                  "ms_search_per_query": 1000 * search_s / n, "batch": cfg.batch,
-                  "from_cache": bool(q_hit and d_hit)},
+        "checkpoint": lm.source,
+        "model_hash": lm.key[:16],
+        "weights": lm.meta.get("weights"),
+        "step": lm.meta.get("step"),
+        "view_width": vw,
+        "view_stride": vs,
+        "n_views": data.width // vs,
+        "database": n,
+        "standard": _summary(r),
+        "speed": {
+            "ms_per_image": 1000 * q_sec,
+            "ms_per_cloud": 1000 * d_sec,
+            "ms_search_per_query": 1000 * search_s / n,
+            "batch": cfg.batch,
+            "from_cache": bool(q_hit and d_hit),
+        },
         "model_config": _cfg_dict(lm.model_cfg),
     }
     entry["descriptor_spread"] = _spread(q_desc, d_desc, cfg.seed)
     entry["hubness"] = hubness(idx, n)
-    np.savez(run.out / f"ranking-{file_part(s)}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"])
+    np.savez(
+        run.out / f"ranking-{file_part(s)}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"]
+    )
     if cfg.examples:
         entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, run.out)
     if cfg.random_yaw:
@@ -437,21 +520,49 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
 
 
 def _recall(idx: np.ndarray, data: _Sequence, ns: list[int], threshold: float) -> dict:
-    return recall_from_ranking(idx, data.q_pos, data.db_pos, ns=ns, threshold=threshold,
-                               query_frame_id=data.fid, db_frame_id=data.fid, db_size=len(data.rows))
+    return recall_from_ranking(
+        idx,
+        data.q_pos,
+        data.db_pos,
+        ns=ns,
+        threshold=threshold,
+        query_frame_id=data.fid,
+        db_frame_id=data.fid,
+        db_size=len(data.rows),
+    )
 
 
 def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: Path) -> str:
     n = len(data.rows)
     pick = np.random.default_rng(cfg.seed).choice(n, size=min(cfg.examples, n), replace=False)
     name = f"examples-{file_part(data.name)}-{label}.png"
-    report.plot_examples(data.images, data.ranges, np.sort(pick), idx, sc, data.q_pos, data.db_pos, cfg.threshold,
-                         out / name, top=3, frame_ids=data.fid)
+    report.plot_examples(
+        data.images,
+        data.ranges,
+        np.sort(pick),
+        idx,
+        sc,
+        data.q_pos,
+        data.db_pos,
+        cfg.threshold,
+        out / name,
+        top=3,
+        frame_ids=data.fid,
+    )
     return name
 
 
-def _random_yaw_entry(lm: LoadedModel, data: _Sequence, run: _EvalRun, base_key: dict, q_desc, d_desc,
-                      views: tuple[int, int], ns: list[int], rng_size) -> dict:
+def _random_yaw_entry(
+    lm: LoadedModel,
+    data: _Sequence,
+    run: _EvalRun,
+    base_key: dict,
+    q_desc,
+    d_desc,
+    views: tuple[int, int],
+    ns: list[int],
+    rng_size,
+) -> dict:
     """``random_yaw`` (recall with every database cloud rotated) and ``roll_change`` of one model."""
     cfg, dev, root = run.cfg, run.dev, run.root
     (vw, vs), s, n, width = views, data.name, len(data.rows), data.width
@@ -460,19 +571,54 @@ def _random_yaw_entry(lm: LoadedModel, data: _Sequence, run: _EvalRun, base_key:
     else:
         shifts, method = None, "re-projection"
         group, leaf = schema_split(data.store_key["seq"])  # the sequence, not its length key
-        yaw_src = RotatedScans(root, leaf, data.fid, random_yaw_angles(n, cfg.seed), data.store.config.range,
-                               data.store.config.pair.fov_rule, layout=group)
-    y_desc, _, _ = _cached(run.cache, {**base_key, "what": "db-yaw", "vw": vw, "vs": vs, "seed": cfg.seed,
-                                   "method": method, "root": None if root is None else str(root)},
-                           lambda: encode_clouds(lm.model, yaw_src, vw, vs, cfg.batch, dev, shifts=shifts,
-                                                 progress=run.progress, size=rng_size,
-                                                 description=f"{s} {lm.label}: rotated clouds"))
+        yaw_src = RotatedScans(
+            root,
+            leaf,
+            data.fid,
+            random_yaw_angles(n, cfg.seed),
+            data.store.config.range,
+            data.store.config.pair.fov_rule,
+            layout=group,
+        )
+    y_desc, _, _ = _cached(
+        run.cache,
+        {
+            **base_key,
+            "what": "db-yaw",
+            "vw": vw,
+            "vs": vs,
+            "seed": cfg.seed,
+            "method": method,
+            "root": None if root is None else str(root),
+        },
+        lambda: encode_clouds(
+            lm.model,
+            yaw_src,
+            vw,
+            vs,
+            cfg.batch,
+            dev,
+            shifts=shifts,
+            progress=run.progress,
+            size=rng_size,
+            description=f"{s} {lm.label}: rotated clouds",
+        ),
+    )
     yi, _ = run.find(q_desc, y_desc, data.k, data.fid, data.fid)
     ry = _recall(yi, data, ns, cfg.threshold)
     sample = np.sort(np.random.default_rng(cfg.seed + 1).choice(n, min(cfg.roll_clouds, n), replace=False))
     if width // vs > 1:
-        roll = view_roll_change(lm.model, np.asarray([data.ranges[i] for i in sample]), vw, vs, ks=cfg.roll_ks,
-                                batch=cfg.batch, device=dev, views=d_desc[sample], size=rng_size)
+        roll = view_roll_change(
+            lm.model,
+            np.asarray([data.ranges[i] for i in sample]),
+            vw,
+            vs,
+            ks=cfg.roll_ks,
+            batch=cfg.batch,
+            device=dev,
+            views=d_desc[sample],
+            size=rng_size,
+        )
     else:
         roll = None
     return {"random_yaw": {**_summary(ry), "method": method}, "roll_change": roll}
@@ -491,8 +637,10 @@ def _spread(q_desc: np.ndarray, d_desc: np.ndarray, seed: int, pairs: int = 2000
     a, b = a[keep], b[keep]
     v = d_desc.reshape(n, -1, d_desc.shape[-1])
     j = rng.integers(0, v.shape[1], len(a))
-    return {"images": float(np.mean(1.0 - (q_desc[a] * q_desc[b]).sum(-1))) if len(a) else None,
-            "views": float(np.mean(1.0 - (v[a, j] * v[b, j]).sum(-1))) if len(a) else None}
+    return {
+        "images": float(np.mean(1.0 - (q_desc[a] * q_desc[b]).sum(-1))) if len(a) else None,
+        "views": float(np.mean(1.0 - (v[a, j] * v[b, j]).sum(-1))) if len(a) else None,
+    }
 
 
 def hubness(idx: np.ndarray, n_db: int, n: int = 10, top: int = 5) -> dict:
@@ -509,8 +657,13 @@ def hubness(idx: np.ndarray, n_db: int, n: int = 10, top: int = 5) -> dict:
     if not len(hits):
         return {"n": n, "top": top, "top_share": None, "max_query_share": None, "uniform_share": None}
     counts = np.bincount(hits, minlength=n_db)
-    return {"n": n, "top": top, "top_share": float(np.sort(counts)[::-1][:top].sum() / len(hits)),
-            "max_query_share": float(counts.max() / len(idx)), "uniform_share": min(1.0, top / n_db)}
+    return {
+        "n": n,
+        "top": top,
+        "top_share": float(np.sort(counts)[::-1][:top].sum() / len(hits)),
+        "max_query_share": float(counts.max() / len(idx)),
+        "uniform_share": min(1.0, top / n_db),
+    }
 
 
 def _json_default(o):
@@ -561,6 +714,6 @@ class _Rows:
         if isinstance(i, slice):
             sel = self.rows[i]
             if self.contiguous and len(sel):
-                return np.asarray(self.arr[int(sel[0]):int(sel[-1]) + 1])
+                return np.asarray(self.arr[int(sel[0]) : int(sel[-1]) + 1])
             return np.asarray(self.arr.get_orthogonal_selection((sel,)))
         return np.asarray(self.arr[int(self.rows[int(i)])])

@@ -4,6 +4,7 @@ Pure NumPy, no I/O. The store keeps the range of each return, not the point, so 
 placed at the centre of its range pixel (data_spec.md §3.2 inverted): the direction error is
 at most half a pixel, 0.2° horizontally and 0.29° vertically at 48×900.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,8 +32,9 @@ def range_image_points(rng: np.ndarray, directions: np.ndarray) -> tuple[np.ndar
     return directions.reshape(-1, 3)[idx] * flat[idx, None], idx
 
 
-def sparse_depth_image(rng: np.ndarray, directions: np.ndarray, T_C_L: np.ndarray, K: np.ndarray,
-                       height: int, width: int) -> np.ndarray:
+def sparse_depth_image(
+    rng: np.ndarray, directions: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, height: int, width: int
+) -> np.ndarray:
     """(h, w) float32 camera depth z (metres) of the range returns seen by the camera; 0 = none.
 
     Each return is moved into the camera frame (``T_C_L``), kept when z > 0, projected with

@@ -1,4 +1,4 @@
-"""Pixel correspondences between image t1 and range image t2 (paper-notes point 7), with the depth test.
+"""Pixel correspondences between image t1 and range image t2 (docs/paper-notes.md §7), with the depth test.
 
 Each return that range image D_t2 holds (one point per range pixel, the nearest) is moved into
 the camera frame at t1, projected by pinhole into the network image, and kept when it lies
@@ -23,6 +23,7 @@ order. The first k visible items of a uniformly random order are a uniformly ran
 the visible ones, so this is a plain seeded draw without replacement; it only spares the depth
 test of candidates that would be thrown away (typically 7 of 8).
 """
+
 from __future__ import annotations
 
 import math
@@ -37,7 +38,7 @@ _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
-_TWO_M53 = 2.0 ** -53
+_TWO_M53 = 2.0**-53
 
 #: |(u, v) - pixel centre| <= sqrt(0.5) for the point's own pixel floor(u + 0.5), floor(v + 0.5).
 _HALF_DIAG = 0.7071068
@@ -138,8 +139,9 @@ def depth_test(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, margin: float, 
 
 
 @njit(cache=True)
-def candidates(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray,
-               height: int, width: int):
+def candidates(
+    range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray, height: int, width: int
+):
     """Returns of D_t2 that land in image t1, before the depth test, in row-major range-pixel order.
 
     Returns uv (Q, 2) float64 pixels, z (Q,) float64 camera depth (metres), rc (Q, 2) int32.
@@ -190,8 +192,15 @@ def _gather(uv, rc, idx, m):
 
 
 @njit(cache=True)
-def correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray,
-                    depth_t1: np.ndarray, margin: float, window: int):
+def correspondences(
+    range_t2: np.ndarray,
+    range_xyz_t2: np.ndarray,
+    T_C1_L2: np.ndarray,
+    K: np.ndarray,
+    depth_t1: np.ndarray,
+    margin: float,
+    window: int,
+):
     """All visible correspondences of a pair, in row-major range-pixel order.
 
     range_t2: (H, W) float32, 0 = none; range_xyz_t2: (H, W, 3) float32 LiDAR-frame points at t2;
@@ -206,8 +215,17 @@ def correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.
 
 
 @njit(cache=True)
-def sample_visible_correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarray, T_C1_L2: np.ndarray, K: np.ndarray,
-                           depth_t1: np.ndarray, margin: float, window: int, cap: int, seed):
+def sample_visible_correspondences(
+    range_t2: np.ndarray,
+    range_xyz_t2: np.ndarray,
+    T_C1_L2: np.ndarray,
+    K: np.ndarray,
+    depth_t1: np.ndarray,
+    margin: float,
+    window: int,
+    cap: int,
+    seed,
+):
     """At most ``cap`` visible correspondences, a seeded uniform draw (module docstring), in range-pixel order.
 
     Arguments as `correspondences`, plus cap (>= 0) and seed (uint64 state, see `seed_state`).
@@ -231,7 +249,7 @@ def sample_visible_correspondences(range_t2: np.ndarray, range_xyz_t2: np.ndarra
             t = perm[k]
             perm[k] = perm[j]
             perm[j] = t
-        _depth_test_into(uv, zz, perm[i:i + n], n, depth_t1, margin, offsets, ok)
+        _depth_test_into(uv, zz, perm[i : i + n], n, depth_t1, margin, offsets, ok)
         for k in range(n):
             if ok[k] and m < cap:
                 taken[m] = perm[i + k]

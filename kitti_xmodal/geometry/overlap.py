@@ -15,6 +15,7 @@ near a pixel boundary with exact libm angles, so the pixel is the one the float6
 gives (the same scheme as ``geometry/spherical.py``), but the row is computed here without
 clipping, so that this module does not depend on the clipping rule of the shared projection.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,8 +37,9 @@ def _near_integer(v: float) -> bool:
 
 
 @njit(cache=True)
-def moved_range_image(range_xyz_t2, range_t2, T_L1_L2, height, width, fov_up_deg, fov_down_deg,
-                      min_range, max_range, clip_rows):
+def moved_range_image(
+    range_xyz_t2, range_t2, T_L1_L2, height, width, fov_up_deg, fov_down_deg, min_range, max_range, clip_rows
+):
     """D': the returns of D_t2 moved into the LiDAR frame of t1, nearest per pixel.
 
     range_xyz_t2: (H2, W2, 3) float32, the point behind each pixel of D_t2 (LiDAR frame at t2);
@@ -92,8 +94,9 @@ def moved_range_image(range_xyz_t2, range_t2, T_L1_L2, height, width, fov_up_deg
 
 
 @njit(cache=True)
-def scan_overlap(range_t1, range_xyz_t2, range_t2, T_L1_L2, fov_up_deg, fov_down_deg, min_range, max_range,
-                 epsilon, clip_rows):
+def scan_overlap(
+    range_t1, range_xyz_t2, range_t2, T_L1_L2, fov_up_deg, fov_down_deg, min_range, max_range, epsilon, clip_rows
+):
     """Overlap of scan t1 with scan t2: (matched pixels of D_t1, pixels of D_t1 with a return).
 
     range_t1: (H, W) float32 metres, 0 = none; the other arguments as in `moved_range_image`.
@@ -101,8 +104,9 @@ def scan_overlap(range_t1, range_xyz_t2, range_t2, T_L1_L2, fov_up_deg, fov_down
     """
     height = range_t1.shape[0]
     width = range_t1.shape[1]
-    moved = moved_range_image(range_xyz_t2, range_t2, T_L1_L2, height, width, fov_up_deg, fov_down_deg,
-                              min_range, max_range, clip_rows)
+    moved = moved_range_image(
+        range_xyz_t2, range_t2, T_L1_L2, height, width, fov_up_deg, fov_down_deg, min_range, max_range, clip_rows
+    )
     matched = 0
     valid = 0
     for i in range(height):

@@ -4,11 +4,12 @@ Pixel convention (docs/CONTRACTS.md): OpenCV's. (u, v) = (column, row), pixel ce
 integer coordinates, the top-left pixel's centre at (0, 0), so pixel (i, j) covers
 u in [i - 0.5, i + 0.5) and the integer pixel of u is floor(u + 0.5).
 
-The crop (paper-notes point 9) is a band of the raw image with the aspect of the network input
+The crop (docs/paper-notes.md §9) is a band of the raw image with the aspect of the network input
 (w/h, 5:1 by default) at full width, anchored at the bottom (or centre). Resizing the crop by
 s_x = w / crop_w, s_y = h / crop_h with cv2.INTER_AREA maps a raw pixel centre u to
 (u - x0 + 0.5) s_x - 0.5, hence fx' = fx s_x, cx' = (cx - x0 + 0.5) s_x - 0.5 (same for y).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,15 +21,18 @@ from numba import njit
 from .spherical import spherical_row
 
 
-def crop_box(raw_height: int, raw_width: int, net_height: int, net_width: int,
-             anchor: str = "bottom") -> tuple[int, int, int, int]:
+def crop_box(
+    raw_height: int, raw_width: int, net_height: int, net_width: int, anchor: str = "bottom"
+) -> tuple[int, int, int, int]:
     """Crop (x0, y0, x1, y1) in raw pixels, x1/y1 exclusive, with the network aspect.
 
     Full width when the image is wide enough (KITTI: 1241x376 -> (0, 128, 1241, 376));
     otherwise full height, centred horizontally.
     """
     if min(raw_height, raw_width, net_height, net_width) <= 0:
-        raise ValueError(f"image sizes must be positive, got raw {raw_width}x{raw_height}, net {net_width}x{net_height}")
+        raise ValueError(
+            f"image sizes must be positive, got raw {raw_width}x{raw_height}, net {net_width}x{net_height}"
+        )
     if anchor not in ("bottom", "center"):
         raise ValueError(f"image anchor must be 'bottom' or 'center', got {anchor!r}")
     crop_h = int(round(raw_width * net_height / net_width))
@@ -41,16 +45,14 @@ def crop_box(raw_height: int, raw_width: int, net_height: int, net_width: int,
     return x0, 0, x0 + crop_w, raw_height
 
 
-def crop_and_resize(image: np.ndarray, box: tuple[int, int, int, int], net_height: int,
-                    net_width: int) -> np.ndarray:
+def crop_and_resize(image: np.ndarray, box: tuple[int, int, int, int], net_height: int, net_width: int) -> np.ndarray:
     """(Hr, Wr, 3) uint8 raw image -> (h, w, 3) uint8 network image (crop, then INTER_AREA)."""
     x0, y0, x1, y1 = box
     crop = image[y0:y1, x0:x1]
     return cv2.resize(np.ascontiguousarray(crop), (net_width, net_height), interpolation=cv2.INTER_AREA)
 
 
-def adjust_intrinsics(K: np.ndarray, box: tuple[int, int, int, int], net_height: int,
-                      net_width: int) -> np.ndarray:
+def adjust_intrinsics(K: np.ndarray, box: tuple[int, int, int, int], net_height: int, net_width: int) -> np.ndarray:
     """(3, 3) float64 intrinsics of the network image, from raw intrinsics K and the crop box."""
     x0, y0, x1, y1 = box
     sx = net_width / (x1 - x0)
@@ -107,9 +109,18 @@ def fov_mask(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarr
 
 
 @njit(cache=True)
-def camera_fov_points(xyz_lidar: np.ndarray, T_C_L: np.ndarray, K: np.ndarray, height: int, width: int,
-                      min_range: float, max_range: float, range_height: int = 0, fov_up_deg: float = 3.0,
-                      fov_down_deg: float = -25.0):
+def camera_fov_points(
+    xyz_lidar: np.ndarray,
+    T_C_L: np.ndarray,
+    K: np.ndarray,
+    height: int,
+    width: int,
+    min_range: float,
+    max_range: float,
+    range_height: int = 0,
+    fov_up_deg: float = 3.0,
+    fov_down_deg: float = -25.0,
+):
     """The camera FOV filter F_p (paper Eq. 6) and the camera's z-buffer, in one pass.
 
     xyz_lidar: (N, 3) LiDAR-frame points, metres; T_C_L: (4, 4) LiDAR -> camera;

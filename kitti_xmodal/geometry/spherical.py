@@ -1,4 +1,4 @@
-"""Spherical projection of LiDAR points into a 360° range image (paper-notes point 2).
+"""Spherical projection of LiDAR points into a 360° range image (docs/paper-notes.md §2).
 
 Convention (SemanticKITTI), for a point p = (x, y, z) in the LiDAR frame:
 
@@ -30,6 +30,7 @@ coordinate lies within `_GUARD_PX` of a pixel boundary (0.4 % of them). The pixe
 therefore the one the formula above gives when evaluated in float64 with libm, at about a third
 of the cost of evaluating it so for every point.
 """
+
 from __future__ import annotations
 
 import math
@@ -102,8 +103,9 @@ def spherical_row(x: float, y: float, z: float, r: float, height: int, fov_up: f
 
 
 @njit(cache=True, inline="always")
-def spherical_pixel(x: float, y: float, z: float, r: float, height: int, width: int,
-                    fov_up: float, fov_down: float, fov_clip: bool):
+def spherical_pixel(
+    x: float, y: float, z: float, r: float, height: int, width: int, fov_up: float, fov_down: float, fov_clip: bool
+):
     """(row, col) of one LiDAR-frame point with range r > 0; fov_up/fov_down in radians.
 
     Returns int64 (row, col); outside the vertical field of view clipped into the border row
@@ -202,13 +204,21 @@ def load_block(flat, T, s0, n, X, Y, Z):
 @njit(cache=True)
 def block_buffers():
     """Scratch arrays of one block for `load_block` / `project_block`: X, Y, Z, r, exact, rows, cols."""
-    return (np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK),
-            np.empty(BLOCK, np.bool_), np.empty(BLOCK, np.int64), np.empty(BLOCK, np.int64))
+    return (
+        np.empty(BLOCK),
+        np.empty(BLOCK),
+        np.empty(BLOCK),
+        np.empty(BLOCK),
+        np.empty(BLOCK, np.bool_),
+        np.empty(BLOCK, np.int64),
+        np.empty(BLOCK, np.int64),
+    )
 
 
 @njit(cache=True)
-def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float,
-                      fov_clip: bool = False):
+def spherical_project(
+    xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float, fov_clip: bool = False
+):
     """Pixel of every point.
 
     xyz: (N, 3) float32/float64, LiDAR frame, metres.
@@ -237,8 +247,16 @@ def spherical_project(xyz: np.ndarray, height: int, width: int, fov_up_deg: floa
 
 
 @njit(cache=True)
-def range_projection(xyz: np.ndarray, height: int, width: int, fov_up_deg: float, fov_down_deg: float,
-                     min_range: float, max_range: float, fov_clip: bool = False):
+def range_projection(
+    xyz: np.ndarray,
+    height: int,
+    width: int,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    min_range: float,
+    max_range: float,
+    fov_clip: bool = False,
+):
     """Range image of a scan, nearest return per pixel.
 
     xyz: (N, 3) float32/float64, LiDAR frame, metres. Points with r outside

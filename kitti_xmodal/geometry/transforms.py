@@ -2,6 +2,7 @@
 
 Naming: T_A_B maps coordinates in frame B to frame A (p_A = T_A_B p_B), 4x4 float64.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Visible-point test of paper Eq. 8, counted per point (paper-notes point 5).
+"""Visible-point test of paper Eq. 8, counted per point (docs/paper-notes.md §5).
 
 A point of P'_t1 (camera-2 frame at t1), moved into the LiDAR frame at t2, is visible when its
 pixel in the range image D_t2 holds a return (D > 0) and |D - r| < ε, r its range at t2.
@@ -11,6 +11,7 @@ Clipping it into the border row instead (``fov_clip=True``, the paper's projecti
 literally) compares it with a return at another elevation; on a wall nearer than ~70 m the two
 ranges still agree within ε, so S was inflated exactly next to buildings.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,15 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
 
 
 @njit(cache=True)
-def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
-                 fov_down_deg: float, epsilon: float, fov_clip: bool = False) -> np.ndarray:
+def visible_mask(
+    points: np.ndarray,
+    T: np.ndarray,
+    range_t2: np.ndarray,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    epsilon: float,
+    fov_clip: bool = False,
+) -> np.ndarray:
     """(M,) bool: which points are visible in range_t2.
 
     points: (M, 3) float32 (e.g. P'_t1 in the camera frame at t1); T: (4, 4) float64 from the
@@ -60,8 +68,15 @@ def visible_mask(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up
 
 
 @njit(cache=True)
-def count_visible_columns(points: np.ndarray, T: np.ndarray, range_t2: np.ndarray, fov_up_deg: float,
-                          fov_down_deg: float, epsilon: float, fov_clip: bool = False) -> np.ndarray:
+def count_visible_columns(
+    points: np.ndarray,
+    T: np.ndarray,
+    range_t2: np.ndarray,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    epsilon: float,
+    fov_clip: bool = False,
+) -> np.ndarray:
     """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
     # The same blocks as `_visible_columns_of`, counted as they are tested: no per-point column
     # array to allocate, fill and read back (~10 % of the kernel at 15k points).

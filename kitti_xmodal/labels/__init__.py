@@ -1,12 +1,18 @@
 """Labels of the store: per frame (`compute_frame`), per pair (`pair_labels`), pair mining and view similarity."""
+
 from importlib import import_module
 
 from .views import view_similarity, view_sums
 
 # The frame and pair labels pull in the Numba kernels (about 2 s to import); the view similarity
 # is plain NumPy that the training data uses too, so only what is asked for gets imported.
-_LAZY = {"FrameData": ".frame", "compute_frame": ".frame", "PairLabels": ".pairs", "mine_pairs": ".pairs",
-         "pair_labels": ".pairs"}
+_LAZY = {
+    "FrameData": ".frame",
+    "compute_frame": ".frame",
+    "PairLabels": ".pairs",
+    "mine_pairs": ".pairs",
+    "pair_labels": ".pairs",
+}
 
 
 def __getattr__(name: str):
@@ -14,8 +20,17 @@ def __getattr__(name: str):
         return getattr(import_module(_LAZY[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-__all__ = ["FrameData", "PairLabels", "compute_frame", "mine_pairs", "pair_labels", "view_similarity", "view_sums",
-           "warmup"]
+
+__all__ = [
+    "FrameData",
+    "PairLabels",
+    "compute_frame",
+    "mine_pairs",
+    "pair_labels",
+    "view_similarity",
+    "view_sums",
+    "warmup",
+]
 
 
 def warmup() -> None:

@@ -1,4 +1,5 @@
 """Per-frame labels: range image, network image, intrinsics and the camera's points P'_t."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -51,8 +52,9 @@ def _points_of(scan: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(scan[:, :3], dtype=np.float32)
 
 
-def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig, *,
-                  network_image: bool = True) -> FrameData:
+def compute_frame(
+    scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig, *, network_image: bool = True
+) -> FrameData:
     """Labels of one frame.
 
     scan: (N, 4) float32 [x, y, z, reflectance] (or (N, 3)), LiDAR frame, metres.
@@ -66,15 +68,33 @@ def compute_frame(scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: 
     xyz = _points_of(scan)
     rc, ic = cfg.range, cfg.image
     clip = fov_clip(cfg)
-    rng, rng_xyz, _ = range_projection(xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg,
-                                       rc.min_range, rc.max_range, clip)
+    rng, rng_xyz, _ = range_projection(
+        xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range, clip
+    )
     box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
     net = crop_and_resize(image, box, ic.height, ic.width) if network_image else None
     K_net = adjust_intrinsics(calib.K, box, ic.height, ic.width)
     # Under the sensor rule P'_t holds only what the range image can hold, so that a cloud paired
     # with its own image can reach S = 1 (data_spec.md §3.2).
-    cam_points, _, cam_depth = camera_fov_points(xyz, np.ascontiguousarray(calib.T_C2_L), K_net, ic.height,
-                                                 ic.width, rc.min_range, rc.max_range, 0 if clip else rc.height,
-                                                 rc.fov_up_deg, rc.fov_down_deg)
-    return FrameData(range=rng, range_xyz=rng_xyz, image=net, K_net=K_net, crop_box=box, cam_points=cam_points,
-                     cam_depth=cam_depth, camera_points=int(cam_points.shape[0]))
+    cam_points, _, cam_depth = camera_fov_points(
+        xyz,
+        np.ascontiguousarray(calib.T_C2_L),
+        K_net,
+        ic.height,
+        ic.width,
+        rc.min_range,
+        rc.max_range,
+        0 if clip else rc.height,
+        rc.fov_up_deg,
+        rc.fov_down_deg,
+    )
+    return FrameData(
+        range=rng,
+        range_xyz=rng_xyz,
+        image=net,
+        K_net=K_net,
+        crop_box=box,
+        cam_points=cam_points,
+        cam_depth=cam_depth,
+        camera_points=int(cam_points.shape[0]),
+    )

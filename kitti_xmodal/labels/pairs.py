@@ -1,4 +1,5 @@
 """Pair mining and the labels of one (image t1, cloud t2) pair."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -47,8 +48,16 @@ def _f64(T) -> np.ndarray:
     return np.ascontiguousarray(T, dtype=np.float64)
 
 
-def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: np.ndarray, calib: Calibration,
-                cfg: PrepConfig, with_correspondences: bool = False, seed: int = 0) -> PairLabels:
+def pair_labels(
+    f1: FrameData,
+    f2: FrameData,
+    T_W_C2_t1: np.ndarray,
+    T_W_C2_t2: np.ndarray,
+    calib: Calibration,
+    cfg: PrepConfig,
+    with_correspondences: bool = False,
+    seed: int = 0,
+) -> PairLabels:
     """Labels of image t1 (frame f1) against cloud t2 (frame f2).
 
     T_W_C2_t1, T_W_C2_t2: (4, 4) poses of camera 2. ``seed`` (any int) fixes which correspondences
@@ -57,12 +66,22 @@ def pair_labels(f1: FrameData, f2: FrameData, T_W_C2_t1: np.ndarray, T_W_C2_t2: 
     """
     rc, pc = cfg.range, cfg.pair
     T_L2_C1, T_C1_L2 = pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _T_L_C2(calib))
-    vis = count_visible_columns(f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon,
-                                fov_clip(cfg))
+    vis = count_visible_columns(
+        f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon, fov_clip(cfg)
+    )
     if not with_correspondences:
         return PairLabels(visible_columns=vis)
-    uv, rcs = sample_visible_correspondences(f2.range, f2.range_xyz, T_C1_L2, f1.K_net, f1.cam_depth, pc.occlusion_margin,
-                                     pc.occlusion_window, pc.corr_cap, seed_state(seed))
+    uv, rcs = sample_visible_correspondences(
+        f2.range,
+        f2.range_xyz,
+        T_C1_L2,
+        f1.K_net,
+        f1.cam_depth,
+        pc.occlusion_margin,
+        pc.occlusion_window,
+        pc.corr_cap,
+        seed_state(seed),
+    )
     return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
 
 

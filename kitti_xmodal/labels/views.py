@@ -1,4 +1,5 @@
 """From visible points per range column to the similarity of circular views (paper Eq. 9, notes 3 and 5)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """The Triton kernels of `scan_triton` (see there); loaded by `scan_triton._build`, never imported directly."""
+
 import triton
 import triton.language as tl
 
@@ -10,8 +11,7 @@ def combine(a1, x1, a2, x2):
 
 
 @triton.jit
-def forward(u, delta, A, Bm, Cm, y, h_in, D, G, N, L, n_chunks, group,
-            BLOCK_N: tl.constexpr, CHUNK: tl.constexpr):
+def forward(u, delta, A, Bm, Cm, y, h_in, D, G, N, L, n_chunks, group, BLOCK_N: tl.constexpr, CHUNK: tl.constexpr):
     bi = tl.program_id(0)
     c = tl.program_id(1)
     gi = c // group
@@ -41,8 +41,28 @@ def forward(u, delta, A, Bm, Cm, y, h_in, D, G, N, L, n_chunks, group,
 
 
 @triton.jit
-def backward(u, delta, A, Bm, Cm, h_in, gy, gu, gdelta, gA, gB, gC, D, G, N, L, n_chunks, group,
-             BLOCK_N: tl.constexpr, CHUNK: tl.constexpr):
+def backward(
+    u,
+    delta,
+    A,
+    Bm,
+    Cm,
+    h_in,
+    gy,
+    gu,
+    gdelta,
+    gA,
+    gB,
+    gC,
+    D,
+    G,
+    N,
+    L,
+    n_chunks,
+    group,
+    BLOCK_N: tl.constexpr,
+    CHUNK: tl.constexpr,
+):
     bi = tl.program_id(0)
     c = tl.program_id(1)
     gi = c // group
@@ -85,4 +105,3 @@ def backward(u, delta, A, Bm, Cm, h_in, gy, gu, gdelta, gA, gB, gC, D, G, N, L, 
         tl.store(gB + full_row + t[None, :], dh * (dt * ut)[None, :], mask=m2)
         tl.store(gC + full_row + t[None, :], g[None, :] * h, mask=m2)
     tl.store(gA + (bi * D + c) * N + ns, acc_a, mask=nmask)
-

@@ -6,9 +6,10 @@ takes this config. Sizes are (height, width).
 
 Stage strides are per modality. The range pyramid's width strides are chosen so that their
 running products (2, 6, 30, 30 for `paper`) divide the test view stride (30 columns): every
-convolution then commutes with a yaw roll by k·30 columns (paper-notes point 10); only the
+convolution then commutes with a yaw roll by k·30 columns (docs/paper-notes.md §10); only the
 SSM scans, which start at column 0, do not.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -98,10 +99,15 @@ class ModelConfig(Settings):
         if not self.infonce_temperature > 0:
             raise ValueError(f"infonce_temperature must be positive, got {self.infonce_temperature}")
         cc = self.camera_columns
-        if cc and not (len(cc) == 2 and all(isinstance(c, int) for c in cc)
-                       and 0 <= cc[0] < cc[1] <= cc[0] + self.store_range_size[1]):
-            raise ValueError(f"camera_columns must be () or (c0, c1) with 0 <= c0 < c1 <= c0 + "
-                             f"{self.store_range_size[1]}, got {cc!r}")
+        if cc and not (
+            len(cc) == 2
+            and all(isinstance(c, int) for c in cc)
+            and 0 <= cc[0] < cc[1] <= cc[0] + self.store_range_size[1]
+        ):
+            raise ValueError(
+                f"camera_columns must be () or (c0, c1) with 0 <= c0 < c1 <= c0 + "
+                f"{self.store_range_size[1]}, got {cc!r}"
+            )
         if self.backbone not in ("vmamba", "cnn"):
             raise ConfigError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
         problems = check_bounds(self, MODEL_BOUNDS, "model.")
@@ -110,9 +116,19 @@ class ModelConfig(Settings):
             if not lo < hi:
                 problems.append(f"model.view_thresholds={self.view_thresholds} must be (τs+, τs-) with τs- < τs+")
             if not self.pixel_radii[0] < self.pixel_radii[1]:
-                problems.append(f"model.pixel_radii={self.pixel_radii} must be (positive within, negative beyond), rising")
-            for name in ("image_size", "range_size", "store_image_size", "store_range_size", "pixel_margins",
-                         "pixel_radii", "view_margins", "view_thresholds"):
+                problems.append(
+                    f"model.pixel_radii={self.pixel_radii} must be (positive within, negative beyond), rising"
+                )
+            for name in (
+                "image_size",
+                "range_size",
+                "store_image_size",
+                "store_range_size",
+                "pixel_margins",
+                "pixel_radii",
+                "view_margins",
+                "view_thresholds",
+            ):
                 if len(getattr(self, name)) != 2:
                     problems.append(f"model.{name}={getattr(self, name)!r} must hold two numbers")
         raise_problems(problems)
@@ -123,24 +139,37 @@ class ModelConfig(Settings):
         for _, sw in self.range_strides:
             width_stride *= sw
         if self.range_size[1] % width_stride:
-            raise ValueError(f"range width {self.range_size[1]} is not divisible by the width strides' product {width_stride}")
+            raise ValueError(
+                f"range width {self.range_size[1]} is not divisible by the width strides' product {width_stride}"
+            )
 
     @classmethod
-    def preset(cls, name: str) -> "ModelConfig":
+    def preset(cls, name: str) -> ModelConfig:
         if name == "paper":
             return cls()
         if name == "tiny":
             # Half the input size, a few channels, one block per stage: a training step with
             # batch 4 takes well under a second on 2 CPU cores (see benchmarks/bench_forward.py).
             return cls(
-                name="tiny", image_size=(60, 300), range_size=(24, 450), dims=(16, 32, 48, 64), depths=(1, 1, 1, 1),
-                image_strides=((4, 4), (2, 2), (2, 2), (2, 2)), range_strides=((2, 5), (2, 3), (2, 1), (3, 1)),
-                d_fuse=16, d_f=32, clusters=16, d_g=64, mlp_hidden=128, geo_channels=16, geo_bins=4,
+                name="tiny",
+                image_size=(60, 300),
+                range_size=(24, 450),
+                dims=(16, 32, 48, 64),
+                depths=(1, 1, 1, 1),
+                image_strides=((4, 4), (2, 2), (2, 2), (2, 2)),
+                range_strides=((2, 5), (2, 3), (2, 1), (3, 1)),
+                d_fuse=16,
+                d_f=32,
+                clusters=16,
+                d_g=64,
+                mlp_hidden=128,
+                geo_channels=16,
+                geo_bins=4,
             )
         raise ValueError(f"unknown model preset {name!r}; choose 'tiny' or 'paper'")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:

@@ -16,6 +16,7 @@ sequence (`positive_matrix`).
 For evaluation the model answers like `XModalNet` with a single view: ``encode_range`` returns
 ``views`` of shape (B, 1, d_g).
 """
+
 from __future__ import annotations
 
 import math
@@ -69,22 +70,26 @@ class LipLocNet(nn.Module):
         self.range_encoder = _Encoder(2, cfg.dims, cfg.depths, cfg.d_g)
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("columns", model_columns(cfg) if cfg.camera_columns else torch.zeros(0, dtype=torch.long),
-                             persistent=False)
+        self.register_buffer(
+            "columns", model_columns(cfg) if cfg.camera_columns else torch.zeros(0, dtype=torch.long), persistent=False
+        )
 
     def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """image: (B, 3, h, w) RGB in [0, 1] -> global (B, d_g)."""
         return {"global": self.image_encoder((image - self.mean) / self.std)}
 
-    def encode_range(self, range_image: torch.Tensor, view_width: int | None = None,
-                     view_stride: int | None = None) -> dict[str, torch.Tensor]:
+    def encode_range(
+        self, range_image: torch.Tensor, view_width: int | None = None, view_stride: int | None = None
+    ) -> dict[str, torch.Tensor]:
         """range_image: (B, 1, H, W) metres, the whole 360° -> global (B, d_g), views (B, 1, d_g).
 
         The view arguments are accepted for the evaluation interface and ignored: the one view
         is the camera crop.
         """
         if range_image.shape[-1] != self.cfg.range_size[1]:
-            raise ValueError(f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}")
+            raise ValueError(
+                f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}"
+            )
         if not len(self.columns):
             model_columns(self.cfg)  # raises: no span recorded
         crop = range_image.index_select(-1, self.columns)
@@ -104,7 +109,9 @@ def positive_matrix(xyz0: torch.Tensor, xyz1: torch.Tensor, seqs: Sequence[str],
     return near & (code[:, None] == code[None, :])
 
 
-def info_nce(desc0: torch.Tensor, desc1: torch.Tensor, positive: torch.Tensor, temperature: float) -> dict[str, torch.Tensor]:
+def info_nce(
+    desc0: torch.Tensor, desc1: torch.Tensor, positive: torch.Tensor, temperature: float
+) -> dict[str, torch.Tensor]:
     """Symmetric InfoNCE with several positives per row (CLIP's loss, LIP-Loc's training objective).
 
     With s_ij = desc0_i · desc1_j / T: image i's term is −log(Σ_{j pos} e^{s_ij} / Σ_j e^{s_ij}),

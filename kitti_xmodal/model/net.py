@@ -3,13 +3,13 @@
 Image and range pyramids have the same widths and depths but their own weights, strides and
 xNetVLAD; the two heads map into one d_g-dimensional descriptor space.
 """
+
 from __future__ import annotations
 
 from functools import partial
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from .cnn import ConvBlock
 from .config import ModelConfig
@@ -22,16 +22,31 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 def _pyramid(cfg: ModelConfig, cin: int, strides, circular: bool) -> Pyramid:
     if cfg.backbone == "vmamba":
-        block = partial(VSSBlock, circular=circular, d_state=cfg.d_state, ssm_ratio=cfg.ssm_ratio,
-                        mlp_ratio=cfg.mlp_ratio, backend=cfg.scan_backend)
+        block = partial(
+            VSSBlock,
+            circular=circular,
+            d_state=cfg.d_state,
+            ssm_ratio=cfg.ssm_ratio,
+            mlp_ratio=cfg.mlp_ratio,
+            backend=cfg.scan_backend,
+        )
     else:
         block = partial(ConvBlock, circular=circular)
     return Pyramid(cin, cfg.dims, cfg.depths, strides, block, cfg.d_fuse, cfg.d_f, circular)
 
 
 def _head(cfg: ModelConfig) -> XNetVLAD:
-    return XNetVLAD(cfg.d_f, cfg.clusters, cfg.d_g, cfg.mlp_hidden, cfg.geo_compensation,
-                    cfg.geo_channels, cfg.geo_kernel, cfg.geo_layers, cfg.geo_bins)
+    return XNetVLAD(
+        cfg.d_f,
+        cfg.clusters,
+        cfg.d_g,
+        cfg.mlp_hidden,
+        cfg.geo_compensation,
+        cfg.geo_channels,
+        cfg.geo_kernel,
+        cfg.geo_layers,
+        cfg.geo_bins,
+    )
 
 
 def unit_channels(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
@@ -60,7 +75,9 @@ class XModalNet(nn.Module):
         feat = unit_channels(self.image_backbone((image - self.mean) / self.std))
         return {"feat": feat, "global": self.image_vlad(feat)}
 
-    def encode_range(self, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30) -> dict[str, torch.Tensor]:
+    def encode_range(
+        self, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30
+    ) -> dict[str, torch.Tensor]:
         """range_image: (B, 1, H, W) metres (0 = no return) -> feat (B, d_f, H, W), views (B, n_v, d_g).
 
         view_width/view_stride are in the store's columns (`cfg.store_range_size`, 900 wide) and are
@@ -69,11 +86,15 @@ class XModalNet(nn.Module):
         """
         if range_image.shape[-1] != self.cfg.range_size[1]:
             # The view scaling assumes the preset's width; another width would silently shift every view.
-            raise ValueError(f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}")
+            raise ValueError(
+                f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}"
+            )
         width, stride = self.cfg.view_geometry(view_width, view_stride)
         x = torch.cat([range_image / self.cfg.range_scale, (range_image > 0).to(range_image.dtype)], 1)
         feat = unit_channels(self.range_backbone(x))
-        views = (self.range_vlad.views if self.cfg.efficient_views else self.range_vlad.views_naive)(feat, width, stride)
+        views = (self.range_vlad.views if self.cfg.efficient_views else self.range_vlad.views_naive)(
+            feat, width, stride
+        )
         return {"feat": feat, "views": views}
 
 
@@ -88,9 +109,10 @@ def build_model(cfg: ModelConfig | str) -> nn.Module:
 
 
 @torch.no_grad()
-def view_roll_change(model: XModalNet, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30,
-                     shifts=(1, 2, 5)) -> dict[str, float]:
-    """How far the view descriptors move when the cloud is yawed by k view strides (paper-notes point 10).
+def view_roll_change(
+    model: XModalNet, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30, shifts=(1, 2, 5)
+) -> dict[str, float]:
+    """How far the view descriptors move when the cloud is yawed by k view strides (docs/paper-notes.md §10).
 
     Rolling the range image by k·Δ columns should only reorder the views (paper Fig. 6): view j
     of the rolled cloud ought to equal view j-k of the original. Returns the mean and max

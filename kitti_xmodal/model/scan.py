@@ -25,6 +25,7 @@ kernel drops in where it imports. The pure-PyTorch backends never loop over toke
 ``"auto"`` picks, for CUDA tensors, "cuda" when mamba_ssm imports, else "triton" when triton
 is installed, else "assoc"; "numba" for CPU tensors, and "assoc" on other devices.
 """
+
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
@@ -171,8 +172,23 @@ class _FusedS6(torch.autograd.Function):
         u, delta, A, B, C, h = ctx.saved_tensors
         gu, gdelta, gB, gC = (torch.zeros_like(t) for t in (u, delta, B, C))
         gA = torch.zeros(u.shape[0], *A.shape, dtype=A.dtype)
-        _over_batch(_s6_backward, u.shape[0], _np(u), _np(delta), _np(A), _np(B), _np(C), ctx.group, _np(h),
-                    _np(gy.contiguous()), gu.numpy(), gdelta.numpy(), gA.numpy(), gB.numpy(), gC.numpy())
+        _over_batch(
+            _s6_backward,
+            u.shape[0],
+            _np(u),
+            _np(delta),
+            _np(A),
+            _np(B),
+            _np(C),
+            ctx.group,
+            _np(h),
+            _np(gy.contiguous()),
+            gu.numpy(),
+            gdelta.numpy(),
+            gA.numpy(),
+            gB.numpy(),
+            gC.numpy(),
+        )
         return gu, gdelta, gA.sum(0), gB, gC
 
 
@@ -256,8 +272,13 @@ def selective_scan(
         if _cuda_selective_scan is None or not u.is_cuda:
             raise RuntimeError("the 'cuda' scan backend needs mamba_ssm and CUDA tensors")
         return _cuda_selective_scan(
-            u.contiguous(), delta.contiguous(), A.contiguous(), B.contiguous(), C.contiguous(),
-            D=None if D is None else D.float(), delta_bias=None if delta_bias is None else delta_bias.float(),
+            u.contiguous(),
+            delta.contiguous(),
+            A.contiguous(),
+            B.contiguous(),
+            C.contiguous(),
+            D=None if D is None else D.float(),
+            delta_bias=None if delta_bias is None else delta_bias.float(),
             delta_softplus=delta_softplus,
         )
     dtype = u.dtype

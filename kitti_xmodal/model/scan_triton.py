@@ -21,6 +21,7 @@ first time they are needed for each value of ``TRITON_INTERPRET``: with ``TRITON
 they run in Triton's interpreter on CPU tensors (how the test suite checks them), otherwise
 they compile for CUDA tensors.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -104,8 +105,28 @@ class _TritonS6(torch.autograd.Function):
         gA = torch.empty(b, d, n, dtype=u.dtype, device=u.device)
         gB, gC = (torch.empty(b, d, n, l, dtype=u.dtype, device=u.device) for _ in range(2))
         _, bwd = _kernels()
-        bwd[(b, d)](u, delta, A, B, C, h_in, gy.contiguous(), gu, gdelta, gA, gB, gC,
-                    d, g, n, l, h_in.shape[-1], d // g, BLOCK_N=_block_n(n), CHUNK=ctx.chunk)
+        bwd[(b, d)](
+            u,
+            delta,
+            A,
+            B,
+            C,
+            h_in,
+            gy.contiguous(),
+            gu,
+            gdelta,
+            gA,
+            gB,
+            gC,
+            d,
+            g,
+            n,
+            l,
+            h_in.shape[-1],
+            d // g,
+            BLOCK_N=_block_n(n),
+            CHUNK=ctx.chunk,
+        )
         per_group = lambda m: m.view(b, g, d // g, n, l).sum(2)
         return gu, gdelta, gA.sum(0), per_group(gB), per_group(gC), None
 

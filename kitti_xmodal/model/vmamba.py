@@ -3,8 +3,9 @@ a convolutional stem, strided downsampling, and a multi-scale fusion neck to per
 
 Every layer works channels-first (B, C, H, W) at its boundary. With ``circular=True`` (range
 images) every convolution and upsampling wraps around the width, so that the pyramid commutes
-with a roll of the columns by a multiple of the strides up to the SSM scans (paper-notes point 10).
+with a roll of the columns by a multiple of the strides up to the SSM scans (docs/paper-notes.md §10).
 """
+
 from __future__ import annotations
 
 import functools
@@ -66,8 +67,12 @@ def interpolate_bilinear(x, size, circular):
 def _resize_matrices(h, w, size, circular, dtype, device):
     """(h, H) and (w, W) matrices of `interpolate_bilinear` along each axis, which it applies separably."""
     with torch.no_grad():
-        rows = interpolate_bilinear(torch.eye(h, dtype=dtype, device=device).view(1, h, h, 1), (size[0], 1), False)[0, :, :, 0]
-        cols = interpolate_bilinear(torch.eye(w, dtype=dtype, device=device).view(1, w, 1, w), (1, size[1]), circular)[0, :, 0, :]
+        rows = interpolate_bilinear(torch.eye(h, dtype=dtype, device=device).view(1, h, h, 1), (size[0], 1), False)[
+            0, :, :, 0
+        ]
+        cols = interpolate_bilinear(torch.eye(w, dtype=dtype, device=device).view(1, w, 1, w), (1, size[1]), circular)[
+            0, :, 0, :
+        ]
     return rows, cols
 
 
@@ -127,8 +132,15 @@ class SS2D(nn.Module):
         dt, B, C = torch.einsum("bkdl,kcd->bkcl", xs, self.x_proj).split([self.dt_rank, self.d_state, self.d_state], 2)
         dt = torch.einsum("bkrl,kdr->bkdl", dt, self.dt_proj)
         y = selective_scan(
-            xs.flatten(1, 2), dt.flatten(1, 2), -torch.exp(self.A_log), B.contiguous(), C.contiguous(), self.D,
-            delta_bias=self.dt_bias.flatten(), delta_softplus=True, backend=self.backend,
+            xs.flatten(1, 2),
+            dt.flatten(1, 2),
+            -torch.exp(self.A_log),
+            B.contiguous(),
+            C.contiguous(),
+            self.D,
+            delta_bias=self.dt_bias.flatten(),
+            delta_softplus=True,
+            backend=self.backend,
         )
         y = cross_merge(y.view(b, self.K, -1, h * w), h, w)
         return self.out_proj(self.out_norm(y.permute(0, 2, 3, 1))).permute(0, 3, 1, 2)
@@ -171,8 +183,11 @@ class Pyramid(nn.Module):
         (sh, sw), d0 = strides[0], dims[0]
         first = (2 if sh % 2 == 0 else 1, 2 if sw % 2 == 0 else 1)  # stem in two convs: 2, then the rest
         self.stem = nn.Sequential(
-            strided_conv(cin, d0 // 2, first, circular), LayerNorm2d(d0 // 2), nn.GELU(),
-            strided_conv(d0 // 2, d0, (sh // first[0], sw // first[1]), circular), LayerNorm2d(d0),
+            strided_conv(cin, d0 // 2, first, circular),
+            LayerNorm2d(d0 // 2),
+            nn.GELU(),
+            strided_conv(d0 // 2, d0, (sh // first[0], sw // first[1]), circular),
+            LayerNorm2d(d0),
         )
         self.downs = nn.ModuleList(
             nn.Sequential(strided_conv(dims[i - 1], dims[i], strides[i], circular), LayerNorm2d(dims[i]))

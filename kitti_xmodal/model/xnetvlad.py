@@ -17,6 +17,7 @@ single pass cannot reproduce. The L - R + 1 outputs are averaged in `geo_bins` h
 (PyTorch's adaptive pooling bins), so the branch keeps the left-to-right layout of objects that
 the residual sums lose (paper Fig. 3); in the efficient path each bin is a windowed sum too.
 """
+
 from __future__ import annotations
 
 import math
@@ -136,10 +137,14 @@ class XNetVLAD(nn.Module):
         f_blk = f.view(b, -1, h, n_blk, blk).permute(0, 3, 2, 4, 1).reshape(b * n_blk, h * blk, -1)
         g_blk = self.assign(f_blk).softmax(-1)  # (B·W/blk, H·blk, K)
         mass = g_blk.sum(1).view(b, n_blk, k, 1)
-        col = torch.bmm(g_blk.transpose(1, 2), f_blk).view(b, n_blk, k, -1) - mass * self.centroids  # (B, W/blk, K, d_f)
+        col = (
+            torch.bmm(g_blk.transpose(1, 2), f_blk).view(b, n_blk, k, -1) - mass * self.centroids
+        )  # (B, W/blk, K, d_f)
         prefix = _wrapped_prefix(col.permute(0, 2, 3, 1), width // blk)  # (B, K, d_f, W/blk + L/blk + 1)
         first = starts // blk
-        vlad = (prefix[..., first + width // blk] - prefix[..., first]).to(f.dtype).permute(0, 3, 1, 2)  # (B, n_v, K, d_f)
+        vlad = (
+            (prefix[..., first + width // blk] - prefix[..., first]).to(f.dtype).permute(0, 3, 1, 2)
+        )  # (B, n_v, K, d_f)
         geo = None
         if self.geo is not None:
             n = width - self.field + 1

@@ -4,12 +4,14 @@ An executor runs a picklable function over picklable tasks and yields results as
 Tasks are independent (each writes its own chunks), so order does not matter for correctness;
 the first failure is raised in the driver after the other running tasks are cancelled.
 """
+
 from __future__ import annotations
 
 import multiprocessing
 import os
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from typing import Any, Protocol
 
 
 class Executor(Protocol):
@@ -88,8 +90,12 @@ class ProcessPoolExecutorAdapter:
 
     def __init__(self, workers: int):
         self.workers = int(workers)
-        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_worker_init, initargs=(os.getpid(),))
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(os.getpid(),),
+        )
 
     def map_unordered(self, fn, tasks):
         pending = {self._pool.submit(fn, t) for t in tasks}

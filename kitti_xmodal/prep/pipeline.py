@@ -26,16 +26,18 @@ chunk as not done (data_spec.md §7), so the steps recompute exactly those.
 No step holds more than a few blocks in memory, so peak memory does not grow with the length of
 a sequence; only the per-pair index (a few bytes per pair) lives in the driver.
 """
+
 from __future__ import annotations
 
 import json
 import time
 import zlib
 from collections import OrderedDict
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -155,13 +157,30 @@ def _poses_for(poses: Any, seq: str, n_seqs: int) -> str | None:
 
 def make_reader(args: dict[str, Any], check_coverage: bool = True) -> KittiOdometrySequence:
     """The reader a plan's ``reader_args`` describe (``layout`` absent: KITTI, as older plans had)."""
-    return _make_layout_reader(args.get("layout", "kitti"), args["root"], args["seq"], poses=args["poses"],
-                               start=args["start"], stop=args["stop"], check_coverage=check_coverage,
-                               require_files=not args.get("skip_bad"))
+    return _make_layout_reader(
+        args.get("layout", "kitti"),
+        args["root"],
+        args["seq"],
+        poses=args["poses"],
+        start=args["start"],
+        stop=args["stop"],
+        check_coverage=check_coverage,
+        require_files=not args.get("skip_bad"),
+    )
 
 
-def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, start=None, stop=None,
-              skip_bad: bool = False, layout: str = "kitti", sources: Sequence[tuple] | None = None) -> Plan:
+def make_plan(
+    root,
+    seqs: Sequence[str],
+    out,
+    config: PrepConfig,
+    poses=None,
+    start=None,
+    stop=None,
+    skip_bad: bool = False,
+    layout: str = "kitti",
+    sources: Sequence[tuple] | None = None,
+) -> Plan:
     """The plan of one run. ``layout`` names the reader of ``root`` (`kitti_xmodal.readers.registry`);
     ``sources``, instead of ``root``/``seqs``/``layout``, lists ``(layout, root, seqs)`` triples so
     that one store holds sequences of several layouts (``kitti/00`` beside ``kitti360/0000``)."""
@@ -176,15 +195,27 @@ def make_plan(root, seqs: Sequence[str], out, config: PrepConfig, poses=None, st
         raise ConfigError(f"a sequence is named twice: {names}")
     plans = []
     for (lay, r, seq), name in zip(todo, names):
-        args = {"root": str(r), "seq": seq, "poses": _poses_for(poses, seq, len(todo)),
-                "start": start, "stop": stop, "skip_bad": bool(skip_bad)}
+        args = {
+            "root": str(r),
+            "seq": seq,
+            "poses": _poses_for(poses, seq, len(todo)),
+            "start": start,
+            "stop": stop,
+            "skip_bad": bool(skip_bad),
+        }
         if lay != "kitti":
             args["layout"] = lay  # KITTI's reader args stay as they were
         reader = make_reader(args)
         raw_size, fd = _first_frame(reader, config, skip_bad)
-        sp = SequencePlan(name=name, reader_args=args, frame_ids=np.asarray(reader.frame_ids),
-                          poses=reader.poses, fingerprint=reader.fingerprint(), raw_image_size=raw_size,
-                          reader=reader)
+        sp = SequencePlan(
+            name=name,
+            reader_args=args,
+            frame_ids=np.asarray(reader.frame_ids),
+            poses=reader.poses,
+            fingerprint=reader.fingerprint(),
+            raw_image_size=raw_size,
+            reader=reader,
+        )
         sp.attrs = _sequence_attrs(sp, reader, config, fd)
         plans.append(sp)
     return Plan(out=Path(out), config=config, sequences=plans, skip_bad=bool(skip_bad))
@@ -243,7 +274,7 @@ def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, 
 # Per-process caches. A process-pool or Dask worker runs many tasks; rebuilding the reader (which
 # stats every input file) or recomputing frames for each would dominate small blocks.
 _READERS: dict[str, KittiOdometrySequence] = {}
-_FRAMES: "OrderedDict[tuple[str, int], Any]" = OrderedDict()
+_FRAMES: OrderedDict[tuple[str, int], Any] = OrderedDict()
 _FRAME_STATS = {"computed": 0, "hits": 0}
 
 
@@ -265,15 +296,19 @@ def _load_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
     scan, scan_rec = reader.read_scan(row)
     image, image_rec = reader.read_image(row)
     if tuple(image.shape[:2]) != tuple(raw_size):
-        raise InputError(reader.image_path(int(reader.frame_ids[row])),
-                         f"image is {image.shape[1]}x{image.shape[0]} px, the sequence's images are "
-                         f"{raw_size[1]}x{raw_size[0]} (the crop and intrinsics are per sequence)")
+        raise InputError(
+            reader.image_path(int(reader.frame_ids[row])),
+            f"image is {image.shape[1]}x{image.shape[0]} px, the sequence's images are "
+            f"{raw_size[1]}x{raw_size[0]} (the crop and intrinsics are per sequence)",
+        )
     try:
         fd = compute_frame(scan, image, reader.calib, cfg)
     except XmodalError:
         raise
     except Exception as exc:
-        exc.add_note(f"while computing frame {int(reader.frame_ids[row])} ({reader.scan_path(int(reader.frame_ids[row]))})")
+        exc.add_note(
+            f"while computing frame {int(reader.frame_ids[row])} ({reader.scan_path(int(reader.frame_ids[row]))})"
+        )
         raise
     _check_frame(fd, cfg)
     return fd, (scan_rec, image_rec)
@@ -323,9 +358,11 @@ def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]
     return fd
 
 
-_CHANGED_SINCE_FRAMES = ("content changed since this store's frame blocks read it (its digest differs from "
-                         "input_digest); the store would mix old and new input: restore the file, or rerun "
-                         "with --overwrite to prepare the store again from the inputs as they are now")
+_CHANGED_SINCE_FRAMES = (
+    "content changed since this store's frame blocks read it (its digest differs from "
+    "input_digest); the store would mix old and new input: restore the file, or rerun "
+    "with --overwrite to prepare the store again from the inputs as they are now"
+)
 
 
 def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size, digest: int | None = None):
@@ -410,8 +447,14 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
                 data["input_stat"][j, k] = (rec.size, rec.mtime_ns)
         writer.write_frame_block(g, cfg, b, data)
         frames += e - s
-    return {"kind": "frames", "seq": task.seq, "blocks": list(task.blocks), "frames": frames, "bad": bad,
-            "seconds": time.perf_counter() - t0}
+    return {
+        "kind": "frames",
+        "seq": task.seq,
+        "blocks": list(task.blocks),
+        "frames": frames,
+        "bad": bad,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 # ------------------------------------------------------------------------------- pair blocks
@@ -456,7 +499,9 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         except XmodalError:
             raise
         except Exception as exc:
-            exc.add_note(f"while labelling pair (t1 frame {int(fids[t1])}, t2 frame {int(fids[t2])}) of sequence {task.seq}")
+            exc.add_note(
+                f"while labelling pair (t1 frame {int(fids[t1])}, t2 frame {int(fids[t2])}) of sequence {task.seq}"
+            )
             raise
 
     for b in task.blocks:
@@ -466,7 +511,9 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         corr_of: dict[int, Any] = {}  # pair row -> (uv, rc) for the correspondence rows this block owns
         need = np.zeros(0, np.int64)
         if chunks:
-            need = np.concatenate([np.asarray(g["corr_pair"][c * CB:min((c + 1) * CB, Q)]) for c in chunks]).astype(np.int64)
+            need = np.concatenate([np.asarray(g["corr_pair"][c * CB : min((c + 1) * CB, Q)]) for c in chunks]).astype(
+                np.int64
+            )
         need_set = set(need.tolist())
         spill = need[(need < s) | (need >= e)]
         spill_pairs = np.zeros((0, 2), np.int64)
@@ -486,8 +533,9 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
             vc[j] = lab.visible_columns
             cam[j] = frame(int(t1)).camera_points
             if cfg.pair.lidar_overlap:
-                overlap[j], yaw[j] = lidar_overlap_yaw(frame(int(t1)), frame(int(t2)), poses[t1], poses[t2],
-                                                       reader.calib, cfg, T_L_C2)
+                overlap[j], yaw[j] = lidar_overlap_yaw(
+                    frame(int(t1)), frame(int(t2)), poses[t1], poses[t2], reader.calib, cfg, T_L_C2
+                )
             if with_corr:
                 corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
         # Rows of owned chunks that lie in later pair blocks: their correspondences only.
@@ -496,7 +544,11 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
                 t1, t2 = spill_pairs[row - lo]
                 lab = labels(int(t1), int(t2), True)
                 corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
-        vs = view_similarity(vc, cam, cfg.view.width, cfg.view.stride) if len(vc) else np.zeros((0, W // cfg.view.stride), np.float32)
+        vs = (
+            view_similarity(vc, cam, cfg.view.width, cfg.view.stride)
+            if len(vc)
+            else np.zeros((0, W // cfg.view.stride), np.float32)
+        )
         corr_rows = {}
         for c in chunks:
             cs, ce = c * CB, min((c + 1) * CB, Q)
@@ -514,8 +566,15 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
             n_corr += ce - cs
         writer.write_pair_block(g, cfg, b, vc, vs, corr_rows, overlap, yaw)
         n_pairs += e - s
-    return {"kind": "pairs", "seq": task.seq, "blocks": list(task.blocks), "pairs": n_pairs, "corr_pairs": n_corr,
-            "frames_computed": _FRAME_STATS["computed"] - computed0, "seconds": time.perf_counter() - t0}
+    return {
+        "kind": "pairs",
+        "seq": task.seq,
+        "blocks": list(task.blocks),
+        "pairs": n_pairs,
+        "corr_pairs": n_corr,
+        "frames_computed": _FRAME_STATS["computed"] - computed0,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def mine(poses: np.ndarray, ok: np.ndarray, cfg: PrepConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -569,14 +628,19 @@ def estimate(plan: Plan) -> list[dict[str, Any]]:
         for spec in schema.ARRAYS:
             first = {"frame": N, "pair": P, "corr": Q}[spec.family]
             nbytes += first * int(np.prod(spec.tail(cfg), dtype=np.int64)) * np.dtype(spec.dtype).itemsize
-        out.append({
-            "sequence": sp.name, "frames": N, "pairs": P, "corr_pairs": Q,
-            "frame_blocks": schema.n_blocks(N, cfg.frames_per_block),
-            "pair_blocks": schema.n_blocks(P, cfg.pairs_per_block),
-            "corr_chunks": schema.n_blocks(Q, cfg.corr_pairs_per_block),
-            "bytes_uncompressed": int(nbytes),
-            "raw_image_size": sp.raw_image_size,
-        })
+        out.append(
+            {
+                "sequence": sp.name,
+                "frames": N,
+                "pairs": P,
+                "corr_pairs": Q,
+                "frame_blocks": schema.n_blocks(N, cfg.frames_per_block),
+                "pair_blocks": schema.n_blocks(P, cfg.pairs_per_block),
+                "corr_chunks": schema.n_blocks(Q, cfg.corr_pairs_per_block),
+                "bytes_uncompressed": int(nbytes),
+                "raw_image_size": sp.raw_image_size,
+            }
+        )
     return out
 
 
@@ -589,11 +653,24 @@ class _Progress:
     def __enter__(self):
         if self.enabled:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
             # stderr: stdout carries results only (`xmodal-prep ... > file`).
-            self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                               TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
+            self._p = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+            )
             self._p.__enter__()
         return self
 
@@ -609,11 +686,26 @@ class _Progress:
             self._p.__exit__(*exc)
 
 
-def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1, overwrite: bool = False,
-            poses=None, start: int | None = None, stop: int | None = None, skip_bad: bool = False,
-            dask_address: str | None = None, dask_client=None, progress: bool = True,
-            frame_cache: int = DEFAULT_FRAME_CACHE, stats: dict | None = None, repair: bool = False,
-            layout: str = "kitti", sources: Sequence[tuple] | None = None) -> Path:
+def prepare(
+    root,
+    seqs,
+    out,
+    config: PrepConfig = PrepConfig(),
+    workers: int = 1,
+    overwrite: bool = False,
+    poses=None,
+    start: int | None = None,
+    stop: int | None = None,
+    skip_bad: bool = False,
+    dask_address: str | None = None,
+    dask_client=None,
+    progress: bool = True,
+    frame_cache: int = DEFAULT_FRAME_CACHE,
+    stats: dict | None = None,
+    repair: bool = False,
+    layout: str = "kitti",
+    sources: Sequence[tuple] | None = None,
+) -> Path:
     """Prepare the label store ``out`` for sequences ``seqs`` of the KITTI-layout folder ``root``.
 
     Resumes an interrupted run of the same signature (settings, inputs, toolkit version), returns
@@ -632,14 +724,24 @@ def prepare(root, seqs, out, config: PrepConfig = PrepConfig(), workers: int = 1
     seqs = [str(s) for s in seqs]
     if repair and overwrite:
         raise ValueError("--repair keeps the store and --overwrite replaces it: give one of them")
-    plan = make_plan(root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad,
-                     layout=layout, sources=sources)
+    plan = make_plan(
+        root, seqs, out, config, poses=poses, start=start, stop=stop, skip_bad=skip_bad, layout=layout, sources=sources
+    )
     if repair and writer.read_root_attrs(plan.out) is None:
         raise StoreError(f"{plan.out}: no label store here to repair")
     with _driver_lock(plan.out):
-        run = PrepRun(plan, workers=workers, overwrite=overwrite, dask_address=dask_address,
-                      dask_client=dask_client, progress=progress, frame_cache=frame_cache, repair=repair,
-                      stats={} if stats is None else stats, t_start=t_start)
+        run = PrepRun(
+            plan,
+            workers=workers,
+            overwrite=overwrite,
+            dask_address=dask_address,
+            dask_client=dask_client,
+            progress=progress,
+            frame_cache=frame_cache,
+            repair=repair,
+            stats={} if stats is None else stats,
+            t_start=t_start,
+        )
         return run.run()
 
 
@@ -650,8 +752,19 @@ class PrepRun:
     adds a verification of the chunks each step owns before the step runs.
     """
 
-    def __init__(self, plan: Plan, workers: int, overwrite: bool, dask_address, dask_client, progress: bool,
-                 frame_cache: int, repair: bool, stats: dict, t_start: float):
+    def __init__(
+        self,
+        plan: Plan,
+        workers: int,
+        overwrite: bool,
+        dask_address,
+        dask_client,
+        progress: bool,
+        frame_cache: int,
+        repair: bool,
+        stats: dict,
+        t_start: float,
+    ):
         self.plan, self.cfg, self.out = plan, plan.config, plan.out
         self.workers, self.overwrite, self.repair = workers, overwrite, repair
         self.dask_address, self.dask_client = dask_address, dask_client
@@ -686,8 +799,9 @@ class PrepRun:
         plan = self.plan
         # A finished store under other array libraries stays what it is (nothing is added to it); only
         # a resume would mix blocks computed two ways.
-        root_group, state = writer.open_for_writing(self.out, plan.signature, self.overwrite, ignore=SIGNATURE_FREE,
-                                                    ignore_if_complete=SIGNATURE_ARRAY)
+        root_group, state = writer.open_for_writing(
+            self.out, plan.signature, self.overwrite, ignore=SIGNATURE_FREE, ignore_if_complete=SIGNATURE_ARRAY
+        )
         if state != "new":
             check_inputs_unchanged(plan, root_group)
         self.stats.update({"state": state, "plan_s": time.perf_counter() - self.t_start})
@@ -698,15 +812,19 @@ class PrepRun:
             state = self.stats["state"] = "repair"
         if state == "complete":
             return state
-        self.groups = {sp.name: writer.init_sequence(root_group, sp.name, sp.attrs, self.cfg, sp.frame_ids, sp.poses)
-                       for sp in plan.sequences}
+        self.groups = {
+            sp.name: writer.init_sequence(root_group, sp.name, sp.attrs, self.cfg, sp.frame_ids, sp.poses)
+            for sp in plan.sequences
+        }
         if self.repair:
             for sp in plan.sequences:
                 g = self.groups[sp.name]
                 missing = [n for n in (*[a.name for a in schema.FRAME_ARRAYS], schema.DONE_FRAMES) if n not in g]
                 if missing:
-                    raise StoreError(f"{self.out}: sequence {sp.name}: arrays {', '.join(missing)} are gone (metadata "
-                                     f"lost); --repair recomputes chunks, not arrays: prepare again with --overwrite")
+                    raise StoreError(
+                        f"{self.out}: sequence {sp.name}: arrays {', '.join(missing)} are gone (metadata "
+                        f"lost); --repair recomputes chunks, not arrays: prepare again with --overwrite"
+                    )
                 writer.write_frame_index(g, sp.frame_ids, sp.poses)
         return state
 
@@ -724,8 +842,12 @@ class PrepRun:
             bar[sp.name] = self.bars.add(f"frames {sp.name}", total=len(done), completed=int(done.sum()))
             # One frame block per task: frame blocks share nothing, and small tasks end the
             # phase evenly across workers.
-            tasks.extend(FrameTask(str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size,
-                                   [b], self.plan.skip_bad) for b in todo)
+            tasks.extend(
+                FrameTask(
+                    str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size, [b], self.plan.skip_bad
+                )
+                for b in todo
+            )
         for res in self.executor.map_unordered(run_frame_task, tasks):
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
         self.stats["frames_s"] = time.perf_counter() - t0
@@ -765,8 +887,18 @@ class PrepRun:
             todo = [int(b) for b in np.flatnonzero(~done)]
             bar[sp.name] = self.bars.add(f"pairs  {sp.name}", total=len(done), completed=int(done.sum()))
             for run in _runs(todo, self.executor.workers):
-                tasks.append(PairTask(str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size, run,
-                                      {b: owned.get(b, []) for b in run}, self.frame_cache))
+                tasks.append(
+                    PairTask(
+                        str(self.out),
+                        sp.name,
+                        sp.reader_args,
+                        self.cfg_dict,
+                        sp.raw_image_size,
+                        run,
+                        {b: owned.get(b, []) for b in run},
+                        self.frame_cache,
+                    )
+                )
         for res in self.executor.map_unordered(run_pair_task, tasks):
             self.pair_results.append(res)
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
@@ -782,17 +914,30 @@ class PrepRun:
             for mask in schema.DONE_ARRAYS:
                 d = writer.done_blocks(g, mask)
                 if not d.all():
-                    raise StoreError(f"{self.out}: sequence {sp.name}: {int((~d).sum())} blocks of {mask} not done after the run")
+                    raise StoreError(
+                        f"{self.out}: sequence {sp.name}: {int((~d).sum())} blocks of {mask} not done after the run"
+                    )
             n_ok, P, Q = self.counts[sp.name]
             final[sp.name] = {
-                "counts": {"frames": sp.n_frames, "frames_ok": n_ok, "frames_skipped": sp.n_frames - n_ok,
-                           "pairs": P, "corr_pairs": Q},
+                "counts": {
+                    "frames": sp.n_frames,
+                    "frames_ok": n_ok,
+                    "frames_skipped": sp.n_frames - n_ok,
+                    "pairs": P,
+                    "corr_pairs": Q,
+                },
                 "skipped_frames": _skip_reasons(sp, g, self.cfg),
             }
         writer.finalise(self.out, final)
-        self.stats.update({"finalise_s": time.perf_counter() - t0, "total_s": time.perf_counter() - self.t_start,
-                           "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in self.pair_results),
-                           "executor": self.executor.name, "workers": self.executor.workers})
+        self.stats.update(
+            {
+                "finalise_s": time.perf_counter() - t0,
+                "total_s": time.perf_counter() - self.t_start,
+                "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in self.pair_results),
+                "executor": self.executor.name,
+                "workers": self.executor.workers,
+            }
+        )
         if self.repair:
             self.stats["repair"] = {"problems": list(self.found), "recomputed": self.redone}
 
@@ -812,8 +957,9 @@ class PrepRun:
         self.found.extend(f"sequence {seq}: {p}" for p in problems)
         # A bad done-mask element is its own block; worker chunks name theirs. (Driver arrays were
         # rewritten from the plan before this scan, so any problem there would be a new fault.)
-        blocks = sorted({p.owner[1] for p in problems if p.owner is not None}
-                        | {p.chunk for p in problems if p.array == mask})
+        blocks = sorted(
+            {p.owner[1] for p in problems if p.owner is not None} | {p.chunk for p in problems if p.array == mask}
+        )
         self.redone.setdefault(seq, {})["frame_blocks" if mask == schema.DONE_FRAMES else "pair_blocks"] = blocks
         if not blocks:
             return blocks
@@ -856,8 +1002,10 @@ def _driver_lock(out: Path):
                 holder = os.read(fd, 256).decode(errors="replace").strip() or "pid unknown"
             finally:
                 os.close(fd)
-            raise StoreError(f"{out}: another xmodal-prep ({holder}) is writing this store; wait for it to "
-                             f"finish (its lock is {lock})") from None
+            raise StoreError(
+                f"{out}: another xmodal-prep ({holder}) is writing this store; wait for it to "
+                f"finish (its lock is {lock})"
+            ) from None
         except BaseException:
             os.close(fd)
             raise
@@ -899,8 +1047,9 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
         done = writer.done_blocks(g, schema.DONE_FRAMES)
         if not done.any():
             continue
-        rows = np.flatnonzero(np.repeat(done, plan.config.frames_per_block)[:sp.n_frames]
-                              & np.asarray(g["frame_ok"][:], dtype=bool))
+        rows = np.flatnonzero(
+            np.repeat(done, plan.config.frames_per_block)[: sp.n_frames] & np.asarray(g["frame_ok"][:], dtype=bool)
+        )
         if not len(rows):
             continue
         recorded = np.asarray(g["input_stat"][:])[rows]
@@ -917,9 +1066,12 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
             except OSError:
                 same = False
             if not same:
-                raise InputError(path, "content changed since this store was made from it (its digest differs "
-                                       "from the store's input_digest, though name and size agree); restore the "
-                                       "file, or rerun with --overwrite to prepare the store again")
+                raise InputError(
+                    path,
+                    "content changed since this store was made from it (its digest differs "
+                    "from the store's input_digest, though name and size agree); restore the "
+                    "file, or rerun with --overwrite to prepare the store again",
+                )
 
 
 def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
@@ -943,11 +1095,28 @@ def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:
     return out
 
 
-def plan_only(root, seqs, config: PrepConfig = PrepConfig(), poses=None, start=None, stop=None,
-              skip_bad: bool = False, layout: str = "kitti") -> tuple[Plan, list[dict[str, Any]]]:
+def plan_only(
+    root,
+    seqs,
+    config: PrepConfig = PrepConfig(),
+    poses=None,
+    start=None,
+    stop=None,
+    skip_bad: bool = False,
+    layout: str = "kitti",
+) -> tuple[Plan, list[dict[str, Any]]]:
     """The plan and its estimate without touching any store (``--dry-run``)."""
     if isinstance(seqs, str):
         seqs = [seqs]
-    plan = make_plan(root, [str(s) for s in seqs], Path("."), config, poses=poses, start=start, stop=stop,
-                     skip_bad=skip_bad, layout=layout)
+    plan = make_plan(
+        root,
+        [str(s) for s in seqs],
+        Path("."),
+        config,
+        poses=poses,
+        start=start,
+        stop=stop,
+        skip_bad=skip_bad,
+        layout=layout,
+    )
     return plan, estimate(plan)

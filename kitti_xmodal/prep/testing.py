@@ -5,6 +5,7 @@ along the route), so nearby frames see the same surfaces and the labels behave l
 (overlap high at the same place, falling with distance). Images are cheap deterministic patterns:
 the labels never look at image content. Everything is seeded.
 """
+
 from __future__ import annotations
 
 import os
@@ -62,8 +63,15 @@ def make_world(route_xyz: np.ndarray, seed: int, spacing: float = 4.0) -> np.nda
     return np.asarray(poles, dtype=np.float64)
 
 
-def raycast(T_W_L: np.ndarray, world: np.ndarray, frame_up: np.ndarray, ground_level: float,
-            rays: tuple[int, int], rng: np.random.Generator, max_range: float = 80.0) -> np.ndarray:
+def raycast(
+    T_W_L: np.ndarray,
+    world: np.ndarray,
+    frame_up: np.ndarray,
+    ground_level: float,
+    rays: tuple[int, int],
+    rng: np.random.Generator,
+    max_range: float = 80.0,
+) -> np.ndarray:
     """HDL-64E-like scan (N, 4) float32 of the world, seen from LiDAR pose ``T_W_L``."""
     n_el, n_az = rays
     el = np.radians(np.linspace(2.0, -24.8, n_el))
@@ -86,7 +94,7 @@ def raycast(T_W_L: np.ndarray, world: np.ndarray, frame_up: np.ndarray, ground_l
     near = world[np.hypot(world[:, 0] - o2[0], world[:, 1] - o2[1]) < max_range]
     for cx, cy, r, height in near:
         f = o2 - (cx, cy)
-        a = (d2 ** 2).sum(1)
+        a = (d2**2).sum(1)
         b = 2 * (d2 @ f)
         c = f @ f - r * r
         disc = b * b - 4 * a * c
@@ -106,14 +114,22 @@ def raycast(T_W_L: np.ndarray, world: np.ndarray, frame_up: np.ndarray, ground_l
 def pattern_image(height: int, width: int, i: int) -> np.ndarray:
     """A cheap RGB pattern that differs per frame (BGR order does not matter for a pattern)."""
     y, x = np.mgrid[0:height, 0:width]
-    img = np.stack([(x * 255 // max(1, width - 1)), (y * 255 // max(1, height - 1)),
-                    ((x // 16 + y // 16 + i) % 2) * 200], -1)
+    img = np.stack(
+        [(x * 255 // max(1, width - 1)), (y * 255 // max(1, height - 1)), ((x // 16 + y // 16 + i) % 2) * 200], -1
+    )
     return img.astype(np.uint8)
 
 
-def write_sequence(root: str | Path, seq: str = "00", n: int = 12, poses_cam0: np.ndarray | None = None,
-                   seed: int = 0, image_size: tuple[int, int] = (188, 620), rays: tuple[int, int] = (64, 300),
-                   write_poses: bool = True) -> Path:
+def write_sequence(
+    root: str | Path,
+    seq: str = "00",
+    n: int = 12,
+    poses_cam0: np.ndarray | None = None,
+    seed: int = 0,
+    image_size: tuple[int, int] = (188, 620),
+    rays: tuple[int, int] = (64, 300),
+    write_poses: bool = True,
+) -> Path:
     """Write ``root/sequences/seq`` (velodyne, image_2, calib.txt, times.txt) and ``root/poses/seq.txt``."""
     root = Path(root)
     seq_dir = root / "sequences" / seq
@@ -142,8 +158,9 @@ def write_sequence(root: str | Path, seq: str = "00", n: int = 12, poses_cam0: n
     return seq_dir
 
 
-def link_sequence(root: str | Path, seq: str, poses_cam0: np.ndarray, scans: list[Path], images: list[Path],
-                  calib_text: str) -> Path:
+def link_sequence(
+    root: str | Path, seq: str, poses_cam0: np.ndarray, scans: list[Path], images: list[Path], calib_text: str
+) -> Path:
     """A KITTI-layout sequence along ``poses_cam0`` whose frames are hard links to a few sample files.
 
     For benchmarks of the pipeline (not of the labels' meaning): real-sized inputs at any length
@@ -155,8 +172,10 @@ def link_sequence(root: str | Path, seq: str, poses_cam0: np.ndarray, scans: lis
     (seq_dir / "image_2").mkdir(parents=True, exist_ok=True)
     (seq_dir / "calib.txt").write_text(calib_text)
     for i in range(len(poses_cam0)):
-        for src, dst in ((scans[i % len(scans)], seq_dir / "velodyne" / f"{i:06d}.bin"),
-                         (images[i % len(images)], seq_dir / "image_2" / f"{i:06d}.png")):
+        for src, dst in (
+            (scans[i % len(scans)], seq_dir / "velodyne" / f"{i:06d}.bin"),
+            (images[i % len(images)], seq_dir / "image_2" / f"{i:06d}.png"),
+        ):
             if not dst.exists():
                 try:
                     os.link(src, dst)
@@ -183,9 +202,16 @@ def assert_same_store(a, b) -> None:
         assert dict(sa[seq].attrs) == dict(sb[seq].attrs)
 
 
-def write_kitti360_drive(root: str | Path, seq: str = "0000", n: int = 12, seed: int = 0,
-                         image_size: tuple[int, int] = (376, 1408), rays: tuple[int, int] = (64, 300),
-                         unposed: tuple[int, ...] = (), step: float = 1.5) -> Path:
+def write_kitti360_drive(
+    root: str | Path,
+    seq: str = "0000",
+    n: int = 12,
+    seed: int = 0,
+    image_size: tuple[int, int] = (376, 1408),
+    rays: tuple[int, int] = (64, 300),
+    unposed: tuple[int, ...] = (),
+    step: float = 1.5,
+) -> Path:
     """A small drive in the KITTI-360 layout (`kitti_xmodal.readers.kitti360`) with the
     KITTI-360-like rig of `kitti_xmodal.synth.kitti360`, scans ray cast analytically as above.
 

@@ -1,6 +1,6 @@
 """KITTI calibration: parsing and the frame conventions everything else relies on.
 
-Frames (paper-notes point 1):
+Frames (docs/paper-notes.md §1):
 - ``L``  LiDAR (Velodyne), x forward, y left, z up.
 - ``C0`` rectified camera 0 (left grey); KITTI odometry poses are T_W_C0.
 - ``C2`` rectified camera 2 (left colour), the camera whose images we use. Its projection
@@ -10,6 +10,7 @@ Frames (paper-notes point 1):
 
 pykitti's ``T_cam2_velo`` keeps only the x part of that offset; we keep all three components.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -93,8 +94,14 @@ def _need(values: dict[str, np.ndarray], key: str, size: int, path) -> np.ndarra
 
 def _check_projection(P2: np.ndarray, path) -> None:
     K = P2[:, :3]
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(K[2, 2] - 1.0) < 1e-9 and abs(K[1, 0]) < 1e-9
-            and abs(K[2, 0]) < 1e-9 and abs(K[2, 1]) < 1e-9):
+    if not (
+        K[0, 0] > 0
+        and K[1, 1] > 0
+        and abs(K[2, 2] - 1.0) < 1e-9
+        and abs(K[1, 0]) < 1e-9
+        and abs(K[2, 0]) < 1e-9
+        and abs(K[2, 1]) < 1e-9
+    ):
         raise InputError(path, "P2 is not a rectified pinhole projection K[I|t] (fx, fy > 0, K[2] = [0 0 1])")
 
 

@@ -9,6 +9,7 @@ devkit); ``times.txt``, where present, must hold as many lines, and every frame 
 scan and its image. A scan or an image beyond the last pose is an error too: nothing the
 sequence holds is dropped without a word (data_spec.md §5).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -47,8 +48,8 @@ class SequenceReader(Protocol):
     def poses(self) -> np.ndarray: ...
     def load_scan(self, i: int) -> np.ndarray: ...
     def load_image(self, i: int) -> np.ndarray: ...
-    def read_scan(self, i: int) -> tuple[np.ndarray, "FileRecord"]: ...
-    def read_image(self, i: int) -> tuple[np.ndarray, "FileRecord"]: ...
+    def read_scan(self, i: int) -> tuple[np.ndarray, FileRecord]: ...
+    def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]: ...
     def input_paths(self, i: int) -> tuple[Path, Path]: ...
     def input_stats(self) -> np.ndarray: ...
     def fingerprint(self) -> str: ...
@@ -86,7 +87,9 @@ def _read_whole(path: Path, what: str) -> tuple[np.ndarray, FileRecord]:
     if not path.exists():
         raise InputError(path, f"{what} file is missing")
     if not path.is_file():
-        raise InputError(path, f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})")
+        raise InputError(
+            path, f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})"
+        )
     try:
         with open(path, "rb", buffering=0) as f:
             st = os.fstat(f.fileno())
@@ -110,7 +113,9 @@ def read_scan_record(path: str | Path, check_coverage: bool = True) -> tuple[np.
     buf, rec = _read_whole(path, "scan")
     size = rec.size
     if size % 16:
-        raise InputError(path, f"truncated or odd-sized scan: {size} bytes is not a multiple of 16 (4 float32 per point)")
+        raise InputError(
+            path, f"truncated or odd-sized scan: {size} bytes is not a multiple of 16 (4 float32 per point)"
+        )
     pts = buf.view(np.float32).reshape(-1, 4)
     if len(pts) == 0:
         raise InputError(path, "empty scan (0 points)")
@@ -200,9 +205,17 @@ class KittiOdometrySequence:
         of the whole sequence either way.
     """
 
-    def __init__(self, root: str | Path, seq: str, poses: str | Path | None = None,
-                 start: int | None = None, stop: int | None = None, check_coverage: bool = True,
-                 require_files: bool = True, require_images: bool | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        seq: str,
+        poses: str | Path | None = None,
+        start: int | None = None,
+        stop: int | None = None,
+        check_coverage: bool = True,
+        require_files: bool = True,
+        require_images: bool | None = None,
+    ):
         if require_images is not None:  # the older name of require_files
             require_files = require_images
         self.root = Path(root)
@@ -238,8 +251,11 @@ class KittiOdometrySequence:
         if times.exists():
             n_times = _count_lines(times)
             if n_times != n:
-                raise InputError(times, f"{n_times} timestamps, but the poses file {self.poses_path} holds {n} poses "
-                                        f"(one line per frame in both)")
+                raise InputError(
+                    times,
+                    f"{n_times} timestamps, but the poses file {self.poses_path} holds {n} poses "
+                    f"(one line per frame in both)",
+                )
         self._ids = np.arange(n, dtype=np.int64)[slice(start, stop)]
         if len(self._ids) == 0:
             raise InputError(self.poses_path, f"no frames in range [{start}, {stop}) of its {n} poses")
@@ -250,10 +266,16 @@ class KittiOdometrySequence:
             for i in self._ids.tolist():
                 for have, path, what in ((scans, self.scan_path(i), "scan"), (images, self.image_path(i), "image")):
                     if i not in have:
-                        raise InputError(path, f"{what} file is missing for frame {i}, which the poses file defines "
-                                               f"(frames 0..{n - 1}); pass --skip-bad to record such frames as skipped")
+                        raise InputError(
+                            path,
+                            f"{what} file is missing for frame {i}, which the poses file defines "
+                            f"(frames 0..{n - 1}); pass --skip-bad to record such frames as skipped",
+                        )
                     if not path.is_file():
-                        raise InputError(path, f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})")
+                        raise InputError(
+                            path,
+                            f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})",
+                        )
 
     def __len__(self) -> int:
         return len(self._ids)

@@ -28,6 +28,7 @@ stands, so scans and images without a pose are normal and are not used (their co
 in the sequence attributes); a frame with a pose but no scan or image is an error naming the file
 (or, with ``--skip-bad``, a skipped frame).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -55,8 +56,11 @@ def sequence_number(seq: str | int) -> str:
     s = str(seq)
     m = re.fullmatch(r"(?:\d{4}_\d{2}_\d{2}_drive_)?(\d{1,4})(?:_sync)?", s)
     if not m:
-        raise InputError(None, f"KITTI-360 sequence {s!r} is not a drive number (e.g. 0000, 0002) or a drive "
-                               f"folder name ({DRIVE_DATE}_drive_0000_sync)")
+        raise InputError(
+            None,
+            f"KITTI-360 sequence {s!r} is not a drive number (e.g. 0000, 0002) or a drive "
+            f"folder name ({DRIVE_DATE}_drive_0000_sync)",
+        )
     return f"{int(m.group(1)):04d}"
 
 
@@ -126,7 +130,9 @@ def load_cam0_to_world(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         except ValueError:
             raise InputError(path, f"line {lineno} holds something that is not a number") from None
         if len(vals) != 17:
-            raise InputError(path, f"line {lineno} has {len(vals)} numbers, expected 17 (a frame number and a 4x4 pose)")
+            raise InputError(
+                path, f"line {lineno} has {len(vals)} numbers, expected 17 (a frame number and a 4x4 pose)"
+            )
         if vals[0] != int(vals[0]) or vals[0] < 0:
             raise InputError(path, f"line {lineno}: frame number {vals[0]:g} is not a whole number >= 0")
         ids.append(int(vals[0]))
@@ -165,9 +171,16 @@ class Kitti360Sequence:
 
     layout = "kitti360"
 
-    def __init__(self, root: str | Path, seq: str, poses: str | Path | None = None,
-                 start: int | None = None, stop: int | None = None, check_coverage: bool = True,
-                 require_files: bool = True):
+    def __init__(
+        self,
+        root: str | Path,
+        seq: str,
+        poses: str | Path | None = None,
+        start: int | None = None,
+        stop: int | None = None,
+        check_coverage: bool = True,
+        require_files: bool = True,
+    ):
         self.root = Path(root)
         self.name = sequence_number(seq)
         self.drive = drive_name(self.name)
@@ -180,7 +193,9 @@ class Kitti360Sequence:
         for folder, what in ((self.velo_dir, "Velodyne scan folder"), (self.image_dir, "image_00/data_rect folder")):
             if not folder.is_dir():
                 raise InputError(folder, f"{what} is missing")
-        self.poses_path = Path(poses) if poses is not None else self.root / "data_poses" / self.drive / "cam0_to_world.txt"
+        self.poses_path = (
+            Path(poses) if poses is not None else self.root / "data_poses" / self.drive / "cam0_to_world.txt"
+        )
         all_ids, all_poses = load_cam0_to_world(self.poses_path)
         sel = slice(start, stop)
         self._ids = all_ids[sel]
@@ -195,8 +210,11 @@ class Kitti360Sequence:
             for fid in self._ids.tolist():
                 for have, path, what in ((scans, self.scan_path(fid), "scan"), (images, self.image_path(fid), "image")):
                     if fid not in have:
-                        raise InputError(path, f"{what} file is missing for frame {fid}, which has a pose in "
-                                               f"{self.poses_path}; pass --skip-bad to record such frames as skipped")
+                        raise InputError(
+                            path,
+                            f"{what} file is missing for frame {fid}, which has a pose in "
+                            f"{self.poses_path}; pass --skip-bad to record such frames as skipped",
+                        )
                     if not path.is_file():
                         raise InputError(path, f"{what} path is not a file")
 
@@ -242,8 +260,11 @@ class Kitti360Sequence:
         img, rec = read_image_record(path)
         h, w = self.declared_image_size
         if img.shape[:2] != (h, w):
-            raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]} px, but S_rect_00 in "
-                                   f"{self.calib_dir / 'perspective.txt'} says {w}x{h}")
+            raise InputError(
+                path,
+                f"image is {img.shape[1]}x{img.shape[0]} px, but S_rect_00 in "
+                f"{self.calib_dir / 'perspective.txt'} says {w}x{h}",
+            )
         return img, rec
 
     def input_paths(self, i: int) -> tuple[Path, Path]:
@@ -279,9 +300,13 @@ class Kitti360Sequence:
 
     def extra_attrs(self) -> dict:
         """What the store records of a KITTI-360 drive beyond KITTI's attributes."""
-        return {"layout": self.layout, "drive": self.drive, "unposed_frames": int(self.unposed_frames),
-                "R_rect_00": self.calib_raw["R_rect_00"].tolist(),
-                "T_L_C0unrect": self.calib_raw["T_L_C0unrect"].tolist()}
+        return {
+            "layout": self.layout,
+            "drive": self.drive,
+            "unposed_frames": int(self.unposed_frames),
+            "R_rect_00": self.calib_raw["R_rect_00"].tolist(),
+            "T_L_C0unrect": self.calib_raw["T_L_C0unrect"].tolist(),
+        }
 
 
 def _frame_numbers(folder: Path, suffix: str) -> list[int]:

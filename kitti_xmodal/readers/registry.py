@@ -3,9 +3,11 @@
 A layout name is also the store group its sequences are written to (``kitti/00``,
 ``kitti360/0000``; data_spec.md §1).
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..errors import ConfigError
 from .kitti import KittiOdometrySequence
@@ -27,11 +29,20 @@ def reader_class(layout: str):
         raise ConfigError(f"unknown dataset layout {layout!r} (known: {', '.join(LAYOUTS)})") from None
 
 
-def make_reader(layout: str, root, seq: str, poses=None, start=None, stop=None, check_coverage: bool = True,
-                require_files: bool = True):
+def make_reader(
+    layout: str,
+    root,
+    seq: str,
+    poses=None,
+    start=None,
+    stop=None,
+    check_coverage: bool = True,
+    require_files: bool = True,
+):
     """The reader of one sequence of ``layout`` (plain arguments, so a worker can rebuild it)."""
-    return reader_class(layout)(root, seq, poses=poses, start=start, stop=stop, check_coverage=check_coverage,
-                                require_files=require_files)
+    return reader_class(layout)(
+        root, seq, poses=poses, start=start, stop=stop, check_coverage=check_coverage, require_files=require_files
+    )
 
 
 def canonical_sequence(layout: str, seq: str) -> str:

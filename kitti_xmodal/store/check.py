@@ -5,6 +5,7 @@ than writing it did. Every chunk is read (and so its checksum verified) before a
 checked: a bad or missing chunk is reported by array and chunk index, and the value checks,
 which would only echo it as a wrong value, are left until the store is repaired.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -79,7 +80,9 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
             out.append(f"{spec.name}: chunks {tuple(a.chunks)}, expected {schema.expected_chunks(spec, cfg)}")
         shards = None if a.shards is None else tuple(a.shards)
         if shards != schema.expected_shards(spec, cfg):
-            out.append(f"{spec.name}: shards {shards}, expected {schema.expected_shards(spec, cfg)} (one block per shard)")
+            out.append(
+                f"{spec.name}: shards {shards}, expected {schema.expected_shards(spec, cfg)} (one block per shard)"
+            )
         dims = tuple(a.metadata.dimension_names or ())
         if dims != spec.dims:
             out.append(f"{spec.name}: dimension_names {dims}, expected {spec.dims}")
@@ -90,7 +93,9 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
     for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
         for chain, codecs in schema.codec_chains(g[name]).items():
             if not codecs or codecs[-1] != "crc32c":
-                out.append(f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 2 store checksums every chunk)")
+                out.append(
+                    f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 2 store checksums every chunk)"
+                )
     if out:
         return out
     group_dir = Path(store.path) / schema.group_path(seq)
@@ -98,8 +103,12 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
     if bad:
         return [str(p) for p in bad] + [
             f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
-            f"the store with --repair to recompute them"]
-    for name, length, size in ((schema.DONE_FRAMES, N, cfg.frames_per_block), (schema.DONE_PAIRS, P, cfg.pairs_per_block)):
+            f"the store with --repair to recompute them"
+        ]
+    for name, length, size in (
+        (schema.DONE_FRAMES, N, cfg.frames_per_block),
+        (schema.DONE_PAIRS, P, cfg.pairs_per_block),
+    ):
         d = np.asarray(g[name][:], dtype=bool)
         if len(d) != schema.n_blocks(length, size):
             out.append(f"{name}: {len(d)} elements for {schema.n_blocks(length, size)} blocks")
@@ -134,10 +143,10 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
         out.append("camera_points negative, or non-zero for a skipped frame")
     FB = cfg.frames_per_block
     for s in range(0, N, FB):
-        r = np.asarray(g["range"][s:s + FB])
+        r = np.asarray(g["range"][s : s + FB])
         if not np.isfinite(r).all() or (r < 0).any() or (r > cfg.range.max_range * 1.001).any():
             out.append(f"range rows {s}..{s + len(r) - 1}: values outside [0, max_range] or not finite")
-        if (r[~ok[s:s + FB]] != 0).any():
+        if (r[~ok[s : s + FB]] != 0).any():
             out.append(f"range rows {s}..{s + len(r) - 1}: a skipped frame holds returns")
     PB = cfg.pairs_per_block
     pairs = np.asarray(g["pairs"][:])
@@ -167,9 +176,9 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
     from ..labels import view_similarity
 
     for s in range(0, P, PB):
-        vc = np.asarray(g["visible_columns"][s:s + PB]).astype(np.int64)
-        vs = np.asarray(g["view_similarity"][s:s + PB])
-        t1 = pairs[s:s + PB, 0]
+        vc = np.asarray(g["visible_columns"][s : s + PB]).astype(np.int64)
+        vs = np.asarray(g["view_similarity"][s : s + PB])
+        t1 = pairs[s : s + PB, 0]
         if (vc.sum(1) > cam[t1]).any():
             out.append(f"pairs {s}..: more visible points than camera points of t1")
         if not (np.isfinite(vs).all() and (vs >= 0).all() and (vs <= 1 + 1e-6).all()):
@@ -180,9 +189,9 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
     out.extend(_check_overlap(g, cfg, pairs, pose))
     CB, cap = cfg.corr_pairs_per_block, cfg.pair.corr_cap
     for s in range(0, len(corr_pair), CB):
-        cnt = np.asarray(g["corr_count"][s:s + CB])
-        uv = np.asarray(g["corr_image_uv"][s:s + CB])
-        rc = np.asarray(g["corr_range_rc"][s:s + CB])
+        cnt = np.asarray(g["corr_count"][s : s + CB])
+        uv = np.asarray(g["corr_image_uv"][s : s + CB])
+        rc = np.asarray(g["corr_range_rc"][s : s + CB])
         if (cnt < 0).any() or (cnt > cap).any():
             out.append(f"corr rows {s}..: corr_count outside [0, corr_cap]")
             continue
@@ -193,7 +202,10 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
         h, w = cfg.image.height, cfg.image.width
         if len(u) and ((u[:, 0] < -0.5) | (u[:, 0] >= w - 0.5) | (u[:, 1] < -0.5) | (u[:, 1] >= h - 0.5)).any():
             out.append(f"corr rows {s}..: an image pixel lies outside the network image")
-        if len(r) and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any():
+        if (
+            len(r)
+            and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any()
+        ):
             out.append(f"corr rows {s}..: a range pixel lies outside the range image")
     return out
 
@@ -201,22 +213,22 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
 def _check_overlap(g, cfg: PrepConfig, pairs: np.ndarray, pose: np.ndarray) -> list[str]:
     """lidar_overlap in [0, 1] and lidar_yaw equal to the yaw of the stored poses (NaN for both
     when the store was made with pair.lidar_overlap off)."""
-    from ..labels.overlap import lidar_T_L1_L2
     from ..geometry.overlap import relative_yaw
+    from ..labels.overlap import lidar_T_L1_L2
 
     out: list[str] = []
     PB = cfg.pairs_per_block
     T_L_C2 = np.asarray(g.attrs.get("T_L_C2", np.eye(4)), dtype=np.float64)
     for s in range(0, len(pairs), PB):
-        ov = np.asarray(g["lidar_overlap"][s:s + PB])
-        yaw = np.asarray(g["lidar_yaw"][s:s + PB])
+        ov = np.asarray(g["lidar_overlap"][s : s + PB])
+        yaw = np.asarray(g["lidar_yaw"][s : s + PB])
         if not cfg.pair.lidar_overlap:
             if not (np.isnan(ov).all() and np.isnan(yaw).all()):
                 out.append(f"pairs {s}..: lidar_overlap / lidar_yaw hold values though pair.lidar_overlap is off")
             continue
         if not (np.isfinite(ov).all() and (ov >= 0).all() and (ov <= 1).all()):
             out.append(f"pairs {s}..: lidar_overlap outside [0, 1] or not finite")
-        ref = np.array([relative_yaw(lidar_T_L1_L2(pose[a], pose[b], T_L_C2)) for a, b in pairs[s:s + PB]])
+        ref = np.array([relative_yaw(lidar_T_L1_L2(pose[a], pose[b], T_L_C2)) for a, b in pairs[s : s + PB]])
         d = np.abs(np.angle(np.exp(1j * (yaw.astype(np.float64) - ref)))) if len(ref) else np.zeros(0)
         if not (np.isfinite(yaw).all() and (d < 1e-5).all()):
             out.append(f"pairs {s}..: lidar_yaw differs from the yaw of the stored poses")

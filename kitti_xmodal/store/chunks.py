@@ -6,6 +6,7 @@ for an inner chunk, was lost; a chunk that does not decode (checksum, blosc or s
 bad. zarr itself reads an absent chunk as fill values without a word, which is why this scan
 looks at the files as well as decoding them.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ class ChunkProblem:
     detail: str = ""
     owner: tuple[str, int] | None = None  # (done-mask, block) of the block that writes the chunk
 
-    def with_owner(self, mask: str, block: int) -> "ChunkProblem":
+    def with_owner(self, mask: str, block: int) -> ChunkProblem:
         return ChunkProblem(self.array, self.chunk, self.rows, self.kind, self.inner, self.detail, (mask, int(block)))
 
     def __str__(self) -> str:
@@ -78,8 +79,15 @@ def scan_array(arr: zarr.Array, array_dir: Path, decode: bool = True) -> list[Ch
             continue
         if sharding is not None and path.stat().st_size < _index_size(arr, sharding):
             # Named for what it is (a write cut short, a full disk), before a decoder guesses.
-            out.append(ChunkProblem(arr.basename, c, span, "bad",
-                                    detail=f"truncated: {path.stat().st_size} bytes, shorter than its index"))
+            out.append(
+                ChunkProblem(
+                    arr.basename,
+                    c,
+                    span,
+                    "bad",
+                    detail=f"truncated: {path.stat().st_size} bytes, shorter than its index",
+                )
+            )
             continue
         try:
             arr[s:e]
@@ -104,7 +112,11 @@ def _narrow(arr: zarr.Array, c: int, s: int, e: int, exc: BaseException, sharded
             bad.append(ChunkProblem(arr.basename, c, span, "bad", inner=i, detail=_describe(inner_exc)))
     if len(bad) == e - s and e - s > 1:
         # Every inner chunk failing at once points at the shard index (or a truncated file).
-        return [ChunkProblem(arr.basename, c, span, "bad", detail=f"no inner chunk decodes, shard index damaged? {_describe(exc)}")]
+        return [
+            ChunkProblem(
+                arr.basename, c, span, "bad", detail=f"no inner chunk decodes, shard index damaged? {_describe(exc)}"
+            )
+        ]
     return bad or [ChunkProblem(arr.basename, c, span, "bad", detail=_describe(exc))]
 
 
@@ -121,7 +133,7 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
         else:
             f.seek(-index_bytes, 2)
             raw = f.read(index_bytes)
-    index = np.frombuffer(raw[:per_shard * 16], dtype="<u8").reshape(per_shard, 2)
+    index = np.frombuffer(raw[: per_shard * 16], dtype="<u8").reshape(per_shard, 2)
     out = []
     for i in range(min(per_shard, e - s)):
         if index[i, 0] == _NO_CHUNK and index[i, 1] == _NO_CHUNK:
@@ -156,8 +168,9 @@ def _done(mask: zarr.Array) -> np.ndarray:
     return out
 
 
-def scan_sequence(g: zarr.Group, group_dir: Path, cfg, families=("frame", "pair", "corr"),
-                  decode: bool = True) -> list[ChunkProblem]:
+def scan_sequence(
+    g: zarr.Group, group_dir: Path, cfg, families=("frame", "pair", "corr"), decode: bool = True
+) -> list[ChunkProblem]:
     """The bad or missing chunks of one sequence group among those that must be there.
 
     Those are every chunk of the driver-written arrays of ``families``, and the chunks of the

@@ -8,6 +8,7 @@
 Both write into a temporary name first and move the result into place last, so an export cut
 short never leaves a file (or folder) that looks complete.
 """
+
 from __future__ import annotations
 
 import json
@@ -69,7 +70,9 @@ def _array_attrs(spec_name: str, a) -> dict[str, Any]:
     spec = schema.BY_NAME.get(spec_name)
     attrs = dict(a.attrs)
     attrs["dimension_names"] = list(a.metadata.dimension_names or ())
-    attrs["fill_value"] = a.metadata.fill_value.item() if hasattr(a.metadata.fill_value, "item") else a.metadata.fill_value
+    attrs["fill_value"] = (
+        a.metadata.fill_value.item() if hasattr(a.metadata.fill_value, "item") else a.metadata.fill_value
+    )
     if spec is not None:
         attrs["units"] = spec.units
     return attrs
@@ -102,14 +105,19 @@ def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
                     a = seq.group[name]
                     chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
                     multi = np.dtype(a.dtype).itemsize > 1
-                    d = grp.create_dataset(name, shape=a.shape, dtype=np.dtype(a.dtype), chunks=chunks,
-                                           compression="gzip" if a.size else None,
-                                           compression_opts=GZIP_LEVEL if a.size else None,
-                                           shuffle=bool(a.size and multi))
+                    d = grp.create_dataset(
+                        name,
+                        shape=a.shape,
+                        dtype=np.dtype(a.dtype),
+                        chunks=chunks,
+                        compression="gzip" if a.size else None,
+                        compression_opts=GZIP_LEVEL if a.size else None,
+                        shuffle=bool(a.size and multi),
+                    )
                     _write_attrs(d, _array_attrs(name, a))
                     step = (a.shards or a.chunks)[0]  # a whole block at a time
                     for s in range(0, a.shape[0], step):
-                        d[s:s + step] = a[s:s + step]
+                        d[s : s + step] = a[s : s + step]
         os.replace(tmp, h5_path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -144,8 +152,10 @@ def overlapnet_mapping(seq_store) -> np.ndarray:
     t1 is OverlapNet's current frame, t2 its reference frame."""
     ov = np.asarray(seq_store["lidar_overlap"][:], dtype=np.float64)
     if np.isnan(ov).any():
-        raise StoreError(f"{seq_store.path}: sequence {seq_store.name} has no LiDAR overlap labels (made with "
-                         f"pair.lidar_overlap off); prepare it again with --set pair.lidar_overlap=true")
+        raise StoreError(
+            f"{seq_store.path}: sequence {seq_store.name} has no LiDAR overlap labels (made with "
+            f"pair.lidar_overlap off); prepare it again with --set pair.lidar_overlap=true"
+        )
     pairs = np.asarray(seq_store["pairs"][:], dtype=np.int64)
     fid = np.asarray(seq_store["frame_id"][:], dtype=np.int64)
     yaw = np.asarray(seq_store["lidar_yaw"][:], dtype=np.float64)
@@ -163,9 +173,14 @@ def _seq_column(n: int, seq_dir: str) -> np.ndarray:
     return col
 
 
-def overlapnet_depth(scan: np.ndarray, height: int = OVERLAPNET_HEIGHT, width: int = OVERLAPNET_WIDTH,
-                     max_range: float = OVERLAPNET_MAX_RANGE, fov_up_deg: float = 3.0,
-                     fov_down_deg: float = -25.0) -> np.ndarray:
+def overlapnet_depth(
+    scan: np.ndarray,
+    height: int = OVERLAPNET_HEIGHT,
+    width: int = OVERLAPNET_WIDTH,
+    max_range: float = OVERLAPNET_MAX_RANGE,
+    fov_up_deg: float = 3.0,
+    fov_down_deg: float = -25.0,
+) -> np.ndarray:
     """OverlapNet-sized depth image of a raw scan: the toolkit's range projection (data_spec.md
     §3.2, nearest return per pixel) at OverlapNet's size and range limit, -1 where no return."""
     from ..geometry.spherical import range_projection
@@ -175,8 +190,15 @@ def overlapnet_depth(scan: np.ndarray, height: int = OVERLAPNET_HEIGHT, width: i
     return np.where(rng > 0, rng, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
 
 
-def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, root: str | Path | None = None,
-                      val_fraction: float = 0.1, seed: int = 0, overwrite: bool = False) -> dict[str, Any]:
+def export_overlapnet(
+    store_path: str | Path,
+    seq: str,
+    out_dir: str | Path,
+    root: str | Path | None = None,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    overwrite: bool = False,
+) -> dict[str, Any]:
     """Write ``out_dir/<seq>/depth/%06d.npy`` and ``out_dir/<seq>/ground_truth/{train_set,
     validation_set,ground_truth_overlap_yaw}.npz`` (OverlapNet's ``data_root_folder`` layout).
 
@@ -214,12 +236,16 @@ def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, roo
             from ..readers.kitti import read_scan_file
 
             if "/" in seq:
-                raise InputError(Path(root), f"--root re-projects KITTI odometry scans; {seq} is another layout "
-                                             "(export it without --root)")
+                raise InputError(
+                    Path(root),
+                    f"--root re-projects KITTI odometry scans; {seq} is another layout (export it without --root)",
+                )
 
             velo = Path(root) / "sequences" / seq / "velodyne"
             if not velo.is_dir():
-                raise InputError(velo, "velodyne folder is missing (--root must be the KITTI root the store was made from)")
+                raise InputError(
+                    velo, "velodyne folder is missing (--root must be the KITTI root the store was made from)"
+                )
         shape = None
         for row in np.flatnonzero(ok).tolist():
             if velo is not None:
@@ -243,5 +269,12 @@ def export_overlapnet(store_path: str | Path, seq: str, out_dir: str | Path, roo
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return {"dir": final, "frames": int(ok.sum()), "pairs": len(mapping), "train": len(train),
-            "validation": len(val), "depth_shape": shape, "recomputed": velo is not None}
+    return {
+        "dir": final,
+        "frames": int(ok.sum()),
+        "pairs": len(mapping),
+        "train": len(train),
+        "validation": len(val),
+        "depth_shape": shape,
+        "recomputed": velo is not None,
+    }

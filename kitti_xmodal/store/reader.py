@@ -1,8 +1,10 @@
 """Reading a finished label store (for training, evaluation and ``xmodal-info``)."""
+
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import zarr
@@ -80,12 +82,14 @@ class SequenceStore:
         """Every label of pair row ``i`` (correspondences trimmed to their count, or None)."""
         t1, t2 = (int(v) for v in self.group["pairs"][i])
         out: dict[str, Any] = {
-            "t1": t1, "t2": t2,
+            "t1": t1,
+            "t2": t2,
             "distance": float(self.group["pair_distance"][i]),
             "visible_columns": np.asarray(self.group["visible_columns"][i]),
             "view_similarity": np.asarray(self.group["view_similarity"][i]),
             "camera_points": int(self.group["camera_points"][t1]),
-            "corr_image_uv": None, "corr_range_rc": None,
+            "corr_image_uv": None,
+            "corr_range_rc": None,
         }
         q = int(self.group["pair_corr"][i])
         if q >= 0:
@@ -165,14 +169,20 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
         raise StoreError(f"{path}: not a zarr v3 store (no zarr.json)")
     check_format(path, attrs)
     if require_complete and attrs.get(schema.COMPLETE_ATTR) is not True:
-        raise StoreError(f"{path}: store is incomplete (an interrupted or failed run); rerun the same "
-                         f"xmodal-prep command to resume it")
+        raise StoreError(
+            f"{path}: store is incomplete (an interrupted or failed run); rerun the same "
+            f"xmodal-prep command to resume it"
+        )
     try:
         with quiet_consolidated():
             root = zarr.open_group(path, mode="r", use_consolidated=True if require_complete else None)
     except ValueError:
-        raise StoreError(f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
-                         f"rerun the same xmodal-prep command to finish it") from None
+        raise StoreError(
+            f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
+            f"rerun the same xmodal-prep command to finish it"
+        ) from None
     if not list_sequences(root):
-        raise StoreError(f"{path}: store holds no sequence group ({', '.join(g + '/<seq>' for g in schema.DATASET_GROUPS)})")
+        raise StoreError(
+            f"{path}: store holds no sequence group ({', '.join(g + '/<seq>' for g in schema.DATASET_GROUPS)})"
+        )
     return Store(path, root)

@@ -17,10 +17,11 @@ Every chunk (the inner chunks and the index of every shard included) ends with a
 every chunk is stored even when it holds only the fill value, so that a chunk that rots fails
 on read and a chunk that goes missing is told apart from one that was never written.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import zarr.codecs
@@ -32,7 +33,7 @@ FORMAT_VERSION = 2
 #: What changed at each version, for the message that refuses an older store.
 OLDER_VERSIONS = {
     1: "made with the old clipped-row rule, which counted points outside the LiDAR's vertical field of "
-       "view as visible (data_spec.md §3.3)",
+    "view as visible (data_spec.md §3.3)",
 }
 SEQUENCES_GROUP = "kitti"  # KITTI odometry sequences live at STORE/kitti/<seq>
 #: One root group per dataset layout (`kitti_xmodal.readers.registry`): STORE/<group>/<seq>.
@@ -55,6 +56,7 @@ def split_name(name: str) -> tuple[str, str]:
     """(group, sequence) of a store name: ``"00"`` -> ("kitti", "00"), ``"kitti360/0000"`` -> ("kitti360", "0000")."""
     group, _, seq = group_path(name).partition("/")
     return group, seq
+
 
 #: Root attribute written last, by the driver only, once every block of every sequence is done.
 COMPLETE_ATTR = "complete"
@@ -96,33 +98,115 @@ def _none(cfg: PrepConfig) -> tuple[int, ...]:
 
 ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec("frame_id", "frame", "int32", _none, -1, "driver", "KITTI frame number (file stem)", ("frame",)),
-    ArraySpec("pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres", ("frame", "pose_row", "pose_col")),
-    ArraySpec("range", "frame", "float32", lambda c: (c.range.height, c.range.width), 0.0, "worker", "metres, 0 = no return",
-              ("frame", "row", "col"), sharded=True),
-    ArraySpec("image", "frame", "uint8", lambda c: (c.image.height, c.image.width, 3), 0, "worker", "RGB",
-              ("frame", "image_row", "image_col", "channel"), sharded=True),
+    ArraySpec(
+        "pose", "frame", "float64", lambda c: (4, 4), 0.0, "driver", "T_W_C2, metres", ("frame", "pose_row", "pose_col")
+    ),
+    ArraySpec(
+        "range",
+        "frame",
+        "float32",
+        lambda c: (c.range.height, c.range.width),
+        0.0,
+        "worker",
+        "metres, 0 = no return",
+        ("frame", "row", "col"),
+        sharded=True,
+    ),
+    ArraySpec(
+        "image",
+        "frame",
+        "uint8",
+        lambda c: (c.image.height, c.image.width, 3),
+        0,
+        "worker",
+        "RGB",
+        ("frame", "image_row", "image_col", "channel"),
+        sharded=True,
+    ),
     ArraySpec("frame_ok", "frame", "bool", _none, False, "worker", "False = skipped (bad input)", ("frame",)),
     ArraySpec("camera_points", "frame", "int32", _none, 0, "worker", "|P'_t|, points", ("frame",)),
-    ArraySpec("input_digest", "frame", "uint32", lambda c: (2,), 0, "worker", "CRC-32 of the scan and image file bytes, 0 = skipped",
-              ("frame", "input_file")),
-    ArraySpec("input_stat", "frame", "int64", lambda c: (2, 2), -1, "worker", "[size, mtime_ns] of the scan and image as read",
-              ("frame", "input_file", "stat")),
-    ArraySpec("pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2", ("pair", "member")),
+    ArraySpec(
+        "input_digest",
+        "frame",
+        "uint32",
+        lambda c: (2,),
+        0,
+        "worker",
+        "CRC-32 of the scan and image file bytes, 0 = skipped",
+        ("frame", "input_file"),
+    ),
+    ArraySpec(
+        "input_stat",
+        "frame",
+        "int64",
+        lambda c: (2, 2),
+        -1,
+        "worker",
+        "[size, mtime_ns] of the scan and image as read",
+        ("frame", "input_file", "stat"),
+    ),
+    ArraySpec(
+        "pairs", "pair", "int32", lambda c: (2,), -1, "driver", "row of image t1, row of cloud t2", ("pair", "member")
+    ),
     ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres", ("pair",)),
     ArraySpec("pair_corr", "pair", "int32", _none, -1, "driver", "row in the corr_* arrays, -1 = none", ("pair",)),
     ArraySpec("visible_columns", "pair", "uint16", lambda c: (c.range.width,), 0, "worker", "points", ("pair", "col")),
-    ArraySpec("view_similarity", "pair", "float32", lambda c: (c.range.width // c.view.stride,), 0.0, "worker", "ratio in [0, 1]",
-              ("pair", "view")),
-    ArraySpec("lidar_overlap", "pair", "float32", _none, float("nan"), "worker",
-              "ratio in [0, 1], OverlapNet-style overlap of scan t1 with scan t2; NaN = not computed", ("pair",)),
-    ArraySpec("lidar_yaw", "pair", "float32", _none, float("nan"), "worker",
-              "radians in (-pi, pi], yaw of LiDAR t2 relative to LiDAR t1, counter-clockwise from above", ("pair",)),
+    ArraySpec(
+        "view_similarity",
+        "pair",
+        "float32",
+        lambda c: (c.range.width // c.view.stride,),
+        0.0,
+        "worker",
+        "ratio in [0, 1]",
+        ("pair", "view"),
+    ),
+    ArraySpec(
+        "lidar_overlap",
+        "pair",
+        "float32",
+        _none,
+        float("nan"),
+        "worker",
+        "ratio in [0, 1], OverlapNet-style overlap of scan t1 with scan t2; NaN = not computed",
+        ("pair",),
+    ),
+    ArraySpec(
+        "lidar_yaw",
+        "pair",
+        "float32",
+        _none,
+        float("nan"),
+        "worker",
+        "radians in (-pi, pi], yaw of LiDAR t2 relative to LiDAR t1, counter-clockwise from above",
+        ("pair",),
+    ),
     ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays", ("corr",)),
-    ArraySpec("corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc", ("corr",)),
-    ArraySpec("corr_image_uv", "corr", "float32", lambda c: (c.pair.corr_cap, 2), CORR_PAD_UV, "worker", "network-image pixels (u, v)",
-              ("corr", "corr_point", "uv"), sharded=True),
-    ArraySpec("corr_range_rc", "corr", "int16", lambda c: (c.pair.corr_cap, 2), CORR_PAD_RC, "worker", "range-image pixel (row, col)",
-              ("corr", "corr_point", "rc"), sharded=True),
+    ArraySpec(
+        "corr_count", "corr", "int32", _none, 0, "worker", "valid rows of corr_image_uv / corr_range_rc", ("corr",)
+    ),
+    ArraySpec(
+        "corr_image_uv",
+        "corr",
+        "float32",
+        lambda c: (c.pair.corr_cap, 2),
+        CORR_PAD_UV,
+        "worker",
+        "network-image pixels (u, v)",
+        ("corr", "corr_point", "uv"),
+        sharded=True,
+    ),
+    ArraySpec(
+        "corr_range_rc",
+        "corr",
+        "int16",
+        lambda c: (c.pair.corr_cap, 2),
+        CORR_PAD_RC,
+        "worker",
+        "range-image pixel (row, col)",
+        ("corr", "corr_point", "rc"),
+        sharded=True,
+    ),
 )
 DONE_FRAMES = "done_frame_blocks"
 DONE_PAIRS = "done_pair_blocks"
@@ -181,8 +265,9 @@ def storage_codecs(spec: ArraySpec, cfg: PrepConfig, checksum: bool = True) -> d
     if not spec.sharded:
         return {"chunks": expected_chunks(spec, cfg), "compressors": compressors}
     index = [zarr.codecs.BytesCodec(), zarr.codecs.Crc32cCodec()] if checksum else [zarr.codecs.BytesCodec()]
-    sharding = zarr.codecs.ShardingCodec(chunk_shape=expected_chunks(spec, cfg),
-                                         codecs=[zarr.codecs.BytesCodec(), *compressors], index_codecs=index)
+    sharding = zarr.codecs.ShardingCodec(
+        chunk_shape=expected_chunks(spec, cfg), codecs=[zarr.codecs.BytesCodec(), *compressors], index_codecs=index
+    )
     return {"chunks": expected_shards(spec, cfg), "serializer": sharding, "compressors": None}
 
 
@@ -192,14 +277,16 @@ def codec_chains(array) -> dict[str, list[str]]:
     codecs = list(array.metadata.codecs)
     if len(codecs) == 1 and isinstance(codecs[0], zarr.codecs.ShardingCodec):
         sh = codecs[0]
-        return {"chunk": [c.to_dict()["name"] for c in sh.codecs],
-                "index": [c.to_dict()["name"] for c in sh.index_codecs]}
+        return {
+            "chunk": [c.to_dict()["name"] for c in sh.codecs],
+            "index": [c.to_dict()["name"] for c in sh.index_codecs],
+        }
     return {"chunk": [c.to_dict()["name"] for c in codecs]}
 
 
 def corr_chunk_owners(corr_pair: np.ndarray, cfg: PrepConfig) -> np.ndarray:
     """Pair block that writes each correspondence chunk: the one holding the chunk's first row."""
-    first_rows = np.asarray(corr_pair[::cfg.corr_pairs_per_block], dtype=np.int64)
+    first_rows = np.asarray(corr_pair[:: cfg.corr_pairs_per_block], dtype=np.int64)
     return first_rows // cfg.pairs_per_block
 
 

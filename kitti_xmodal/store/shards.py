@@ -9,6 +9,7 @@ array's own codec objects, synchronously, into the bytes zarr writes: the inner 
 (bytes, then Blosc, then CRC-32C), then the index of (offset, length) uint64 pairs with its own
 CRC-32C, at the end (data_spec.md §1). tests/test_shards.py checks the bytes against zarr's.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,7 +29,11 @@ def _plan(arr):
         return None
     inner = list(sh.codecs)
     index = list(sh.index_codecs)
-    if not inner or not isinstance(inner[0], zc.BytesCodec) or not all(isinstance(c, (zc.BloscCodec, zc.Crc32cCodec)) for c in inner[1:]):
+    if (
+        not inner
+        or not isinstance(inner[0], zc.BytesCodec)
+        or not all(isinstance(c, (zc.BloscCodec, zc.Crc32cCodec)) for c in inner[1:])
+    ):
         return None
     if [type(c) for c in index] != [zc.BytesCodec, zc.Crc32cCodec] or index[0].endian.value != "little":
         return None
@@ -55,8 +60,12 @@ def encode_shard(arr, shard: int, rows: np.ndarray) -> bytes | None:
     """
     steps = _plan(arr)
     shard_rows = arr.shards[0] if arr.shards else None
-    if steps is None or shard_rows is None or tuple(arr.chunks) != (1, *arr.shape[1:]) \
-            or tuple(arr.shards[1:]) != tuple(arr.shape[1:]):
+    if (
+        steps is None
+        or shard_rows is None
+        or tuple(arr.chunks) != (1, *arr.shape[1:])
+        or tuple(arr.shards[1:]) != tuple(arr.shape[1:])
+    ):
         return None
     import zarr.codecs as zc
 
@@ -70,7 +79,9 @@ def encode_shard(arr, shard: int, rows: np.ndarray) -> bytes | None:
     for i in range(inside):
         buf = rows[i].tobytes()
         for c in steps:
-            buf = c._blosc_codec.encode(np.frombuffer(buf, np.uint8)) if isinstance(c, zc.BloscCodec) else _with_crc(buf)
+            buf = (
+                c._blosc_codec.encode(np.frombuffer(buf, np.uint8)) if isinstance(c, zc.BloscCodec) else _with_crc(buf)
+            )
             buf = bytes(buf)
         parts.append(buf)
         index[i] = (offset, len(buf))

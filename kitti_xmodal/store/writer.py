@@ -11,6 +11,7 @@ Who writes what is the whole safety story of the store:
 A run killed at any point therefore leaves either a store whose done-masks say exactly which
 blocks to redo, or a finished one; never a store that says it is complete but is not.
 """
+
 from __future__ import annotations
 
 import json
@@ -55,7 +56,9 @@ def read_root_attrs(path: Path) -> dict[str, Any] | None:
 
 def check_format(path: Path, attrs: dict[str, Any]) -> None:
     if attrs.get("format") != schema.FORMAT:
-        raise StoreError(f"{path}: not a {schema.FORMAT} label store (root attribute 'format' is {attrs.get('format')!r})")
+        raise StoreError(
+            f"{path}: not a {schema.FORMAT} label store (root attribute 'format' is {attrs.get('format')!r})"
+        )
     version = attrs.get("format_version")
     if version in schema.OLDER_VERSIONS:
         raise StoreError(
@@ -82,9 +85,13 @@ def comparable_signature(sig: Any, ignore: tuple[tuple[str, ...], ...] = ()) -> 
     return sig
 
 
-def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool,
-                     ignore: tuple[tuple[str, ...], ...] = (),
-                     ignore_if_complete: tuple[tuple[str, ...], ...] = ()) -> tuple[zarr.Group, str]:
+def open_for_writing(
+    out: Path,
+    signature: dict[str, Any],
+    overwrite: bool,
+    ignore: tuple[tuple[str, ...], ...] = (),
+    ignore_if_complete: tuple[tuple[str, ...], ...] = (),
+) -> tuple[zarr.Group, str]:
     """Open (or create) the store for a run with this signature.
 
     Returns the root group and one of ``"new"``, ``"resume"``, ``"finalise"`` (marked complete
@@ -114,18 +121,24 @@ def open_for_writing(out: Path, signature: dict[str, Any], overwrite: bool,
             old = comparable_signature(old_raw, skip)
             new = comparable_signature(signature, skip)
             if old != new:
-                raise StoreError(f"{out}: store was made with other settings, inputs or library versions "
-                                 f"({describe_difference(old, new)}); pass --overwrite to replace it")
+                raise StoreError(
+                    f"{out}: store was made with other settings, inputs or library versions "
+                    f"({describe_difference(old, new)}); pass --overwrite to replace it"
+                )
             return zarr.open_group(out, mode="r+", use_consolidated=False), state
         if overwrite and _is_zarr_dir(out):
             shutil.rmtree(out)
-    root = zarr.open_group(out, mode="w", attributes={
-        "format": schema.FORMAT,
-        "format_version": schema.FORMAT_VERSION,
-        "toolkit_version": TOOLKIT_VERSION,
-        schema.COMPLETE_ATTR: False,
-        "signature": signature,
-    })
+    root = zarr.open_group(
+        out,
+        mode="w",
+        attributes={
+            "format": schema.FORMAT,
+            "format_version": schema.FORMAT_VERSION,
+            "toolkit_version": TOOLKIT_VERSION,
+            schema.COMPLETE_ATTR: False,
+            "signature": signature,
+        },
+    )
     return root, "new"
 
 
@@ -169,9 +182,16 @@ def _create(group: zarr.Group, spec: schema.ArraySpec, length: int, cfg: PrepCon
 
 def _done_mask(group: zarr.Group, name: str, n: int) -> zarr.Array:
     # One element per chunk: each worker flips only its own element.
-    return group.create_array(name, shape=(n,), chunks=(1,), dtype="bool", fill_value=False,
-                              compressors=schema.done_mask_compressors(), dimension_names=schema.DONE_DIMS[name],
-                              overwrite=True)
+    return group.create_array(
+        name,
+        shape=(n,),
+        chunks=(1,),
+        dtype="bool",
+        fill_value=False,
+        compressors=schema.done_mask_compressors(),
+        dimension_names=schema.DONE_DIMS[name],
+        overwrite=True,
+    )
 
 
 def _out(g: zarr.Group, name: str) -> zarr.Array:
@@ -191,10 +211,14 @@ def _write_rows(g: zarr.Group, name: str, start: int, rows: np.ndarray) -> None:
     """
     arr = _out(g, name)
     shard = arr.shards[0] if arr.shards else 0
-    if shard and start % shard == 0 and len(rows) == min(shard, arr.shape[0] - start) \
-            and shards.write_shard(arr, start // shard, rows):
+    if (
+        shard
+        and start % shard == 0
+        and len(rows) == min(shard, arr.shape[0] - start)
+        and shards.write_shard(arr, start // shard, rows)
+    ):
         return
-    arr[start:start + len(rows)] = rows
+    arr[start : start + len(rows)] = rows
 
 
 def write_frame_index(g: zarr.Group, frame_id: np.ndarray, pose: np.ndarray) -> None:
@@ -223,8 +247,9 @@ def set_done(g: zarr.Group, name: str, blocks, value: bool) -> None:
         mask[int(b)] = value
 
 
-def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepConfig,
-                  frame_id: np.ndarray, pose: np.ndarray) -> zarr.Group:
+def init_sequence(
+    root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepConfig, frame_id: np.ndarray, pose: np.ndarray
+) -> zarr.Group:
     """Create (or finish creating) a sequence group and its frame arrays.
 
     The done-mask is created last, so its presence proves the frame arrays are complete.
@@ -242,8 +267,7 @@ def init_sequence(root: zarr.Group, seq: str, attrs: dict[str, Any], cfg: PrepCo
     return g
 
 
-def init_pairs(g: zarr.Group, cfg: PrepConfig, pairs: np.ndarray, distance: np.ndarray,
-               corr_pair: np.ndarray) -> None:
+def init_pairs(g: zarr.Group, cfg: PrepConfig, pairs: np.ndarray, distance: np.ndarray, corr_pair: np.ndarray) -> None:
     """Create the pair and correspondence arrays once the frames (and so the good frames) are known."""
     if schema.DONE_PAIRS in g:
         return
@@ -285,9 +309,16 @@ def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str
     _out(g, schema.DONE_FRAMES)[block] = True
 
 
-def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns: np.ndarray,
-                     view_similarity: np.ndarray, corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]],
-                     lidar_overlap: np.ndarray | None = None, lidar_yaw: np.ndarray | None = None) -> None:
+def write_pair_block(
+    g: zarr.Group,
+    cfg: PrepConfig,
+    block: int,
+    visible_columns: np.ndarray,
+    view_similarity: np.ndarray,
+    corr_rows: dict[int, tuple[int, np.ndarray, np.ndarray]],
+    lidar_overlap: np.ndarray | None = None,
+    lidar_yaw: np.ndarray | None = None,
+) -> None:
     """Write one pair block and the correspondence chunks it owns, then its done-mask element.
 
     ``corr_rows`` maps the first row of each owned correspondence chunk to ``(count, uv, rc)``:
@@ -298,10 +329,12 @@ def write_pair_block(g: zarr.Group, cfg: PrepConfig, block: int, visible_columns
     nan = np.full(len(visible_columns), np.nan, np.float32)
     lidar_overlap = nan if lidar_overlap is None else lidar_overlap
     lidar_yaw = nan if lidar_yaw is None else lidar_yaw
-    _out(g, "visible_columns")[s:s + len(visible_columns)] = np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16)
-    _out(g, "view_similarity")[s:s + len(view_similarity)] = view_similarity.astype(np.float32)
-    _out(g, "lidar_overlap")[s:s + len(lidar_overlap)] = np.asarray(lidar_overlap, np.float32)
-    _out(g, "lidar_yaw")[s:s + len(lidar_yaw)] = np.asarray(lidar_yaw, np.float32)
+    _out(g, "visible_columns")[s : s + len(visible_columns)] = np.minimum(
+        visible_columns, schema.VISIBLE_COLUMNS_MAX
+    ).astype(np.uint16)
+    _out(g, "view_similarity")[s : s + len(view_similarity)] = view_similarity.astype(np.float32)
+    _out(g, "lidar_overlap")[s : s + len(lidar_overlap)] = np.asarray(lidar_overlap, np.float32)
+    _out(g, "lidar_yaw")[s : s + len(lidar_yaw)] = np.asarray(lidar_yaw, np.float32)
     for start, (count, uv, rc) in corr_rows.items():
         e = start + len(count)
         _out(g, "corr_count")[start:e] = count
@@ -331,8 +364,10 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
         with quiet_consolidated():
             zarr.consolidate_metadata(str(out))
     except OSError as exc:
-        raise StoreError(f"{out}: finalising failed ({exc.strerror or exc}); every block is written: free the "
-                         f"space (or fix the problem) and rerun the same xmodal-prep command to finish it") from None
+        raise StoreError(
+            f"{out}: finalising failed ({exc.strerror or exc}); every block is written: free the "
+            f"space (or fix the problem) and rerun the same xmodal-prep command to finish it"
+        ) from None
 
 
 def has_consolidated(path: Path) -> bool:

@@ -5,6 +5,7 @@
 scan, image and per-pixel / per-point object ids). Modules: `scene` (meshes, town builder),
 `sensors` (LiDAR, camera, materials, the embedded KITTI-00 rig), `routes`, `writer`.
 """
+
 from .writer import SynthError, SynthWorld, build_world, generate
 
 __all__ = ["SynthError", "SynthWorld", "build_world", "generate"]

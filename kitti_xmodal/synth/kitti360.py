@@ -21,6 +21,7 @@ image, taken from the same place with fresh sensor noise, and no pose, so frame 
 the KITTI layout renders route frame k: the same town written in both layouts with the same
 mounting (``rig=kitti_sensor_rig()``) gives byte-identical scans and images.
 """
+
 from __future__ import annotations
 
 import os
@@ -65,8 +66,13 @@ KITTI360_T_IMU_C0[:3, 3] = [1.55, 0.0, -0.65]
 
 def kitti360_rig() -> Rig:
     """The KITTI-360-like rig: the route's reference camera is rectified camera 0, which takes the images."""
-    return Rig(K=KITTI360_K.copy(), width=KITTI360_WIDTH, height=KITTI360_HEIGHT,
-               T_C0_L=kitti360_rectified_T_C_L(KITTI360_T_L_C0, KITTI360_R_RECT), T_C0_C=np.eye(4))
+    return Rig(
+        K=KITTI360_K.copy(),
+        width=KITTI360_WIDTH,
+        height=KITTI360_HEIGHT,
+        T_C0_L=kitti360_rectified_T_C_L(KITTI360_T_L_C0, KITTI360_R_RECT),
+        T_C0_C=np.eye(4),
+    )
 
 
 def kitti360_rectified_T_C_L(T_L_C0: np.ndarray, R_rect: np.ndarray) -> np.ndarray:
@@ -109,9 +115,11 @@ def calibration_files(rig: Rig, R_rect: np.ndarray | None = None) -> dict[str, s
     pose_lines = []
     for k, T in enumerate((np.eye(4), cam1, np.eye(4), cam1)):  # 02/03 (fisheyes) are not rendered
         pose_lines.append(f"image_{k:02d}: {_row((KITTI360_T_IMU_C0 @ T)[:3])}")
-    return {"perspective.txt": "\n".join(persp) + "\n",
-            "calib_cam_to_velo.txt": _row(T_L_Cu[:3]) + "\n",
-            "calib_cam_to_pose.txt": "\n".join(pose_lines) + "\n"}
+    return {
+        "perspective.txt": "\n".join(persp) + "\n",
+        "calib_cam_to_velo.txt": _row(T_L_Cu[:3]) + "\n",
+        "calib_cam_to_pose.txt": "\n".join(pose_lines) + "\n",
+    }
 
 
 def stop_plan(n_route: int, stop_at: int | None, stop_frames: int) -> list[tuple[int, int | None, int]]:
@@ -152,12 +160,12 @@ def write_layout(world, tmp: Path, seq: str, frames_plan, R_rect, progress: bool
     R4 = np.eye(4)
     R4[:3, :3] = KITTI360_R_RECT if R_rect is None else R_rect
     T_W_IMU = T_W_C @ R4 @ invert_se3(KITTI360_T_IMU_C0)  # inverse of T_W_IMU · T_IMU_C0 · R_rect⁻¹
-    (poses_dir / "cam0_to_world.txt").write_text(
-        "".join(f"{fid} {_row(T_W_C[i])}\n" for i, fid in posed))
-    (poses_dir / "poses.txt").write_text(
-        "".join(f"{fid} {_row(T_W_IMU[i][:3])}\n" for i, fid in posed))
-    jobs = [(i, key, str(scan_dir / f"{fid:010d}.bin"), str(image_dir / f"{fid:010d}.png"))
-            for i, key, fid, _ in frames_plan]
+    (poses_dir / "cam0_to_world.txt").write_text("".join(f"{fid} {_row(T_W_C[i])}\n" for i, fid in posed))
+    (poses_dir / "poses.txt").write_text("".join(f"{fid} {_row(T_W_IMU[i][:3])}\n" for i, fid in posed))
+    jobs = [
+        (i, key, str(scan_dir / f"{fid:010d}.bin"), str(image_dir / f"{fid:010d}.png"))
+        for i, key, fid, _ in frames_plan
+    ]
     write_frames(world, jobs, progress, workers)
     return drive
 
@@ -181,8 +189,11 @@ def install(tmp: Path, root: Path, drive: str) -> None:
 
 def occupied(root: Path, seq: str) -> list[Path]:
     drive = drive_name(seq)
-    return [p for p in (root / "data_3d_raw" / drive, root / "data_2d_raw" / drive, root / "data_poses" / drive)
-            if p.exists()]
+    return [
+        p
+        for p in (root / "data_3d_raw" / drive, root / "data_2d_raw" / drive, root / "data_poses" / drive)
+        if p.exists()
+    ]
 
 
 TOP_LEVEL = ("calibration", "data_3d_raw", "data_2d_raw", "data_poses")

@@ -7,6 +7,7 @@ The town is built along `extend_path` of the driven path, not the path itself: a
 where the car turned round would show every frame before a U-turn a field at the end of the road,
 and a model trained on such frames learns dead ends (docs/experiments.md, E6).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,8 +38,16 @@ def _segments(frames: int) -> list[tuple]:
     uturn = ("arc", UTURN_RADIUS, np.pi)
     uturn_frames = int(np.ceil(np.pi * UTURN_RADIUS / 0.4))
     L1, L2 = 100.0, 70.0
-    loop = [("line", L1), ("arc", CORNER_RADIUS, -np.pi / 2), ("line", L2), ("arc", CORNER_RADIUS, -np.pi / 2),
-            ("line", L1), ("arc", CORNER_RADIUS, -np.pi / 2), ("line", L2), ("arc", CORNER_RADIUS, -np.pi / 2)]
+    loop = [
+        ("line", L1),
+        ("arc", CORNER_RADIUS, -np.pi / 2),
+        ("line", L2),
+        ("arc", CORNER_RADIUS, -np.pi / 2),
+        ("line", L1),
+        ("arc", CORNER_RADIUS, -np.pi / 2),
+        ("line", L2),
+        ("arc", CORNER_RADIUS, -np.pi / 2),
+    ]
     loop_frames = 2 * L1 + 2 * L2 + int(np.ceil(4 * (np.pi / 2 * CORNER_RADIUS) / 0.8))
     if frames >= loop_frames + uturn_frames + 2 * (L1 + 20):
         rest = frames - loop_frames - uturn_frames
@@ -147,8 +156,9 @@ def _headings(g: np.ndarray, chord: float = 0.5) -> tuple[np.ndarray, np.ndarray
     return h, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
 
 
-def turnarounds(ground: np.ndarray, within: float = 30.0, width: float = 12.0,
-                headings: tuple[np.ndarray, np.ndarray] | None = None) -> list[tuple[int, int]]:
+def turnarounds(
+    ground: np.ndarray, within: float = 30.0, width: float = 12.0, headings: tuple[np.ndarray, np.ndarray] | None = None
+) -> list[tuple[int, int]]:
     """(entry, exit) sample indices of every U-turn of a driven path in the scene frame.
 
     A U-turn is where the heading reverses (to within 18°) over at most ``within`` metres of path
@@ -210,7 +220,7 @@ def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) ->
     h, arc = _headings(g)
     for entry, exit_ in turnarounds(g, headings=(h, arc)):
         ahead = np.r_[h[entry], 0.0]
-        pieces += [g[start:entry + 1], g[entry] + s * ahead, (g[exit_] + s * ahead)[::-1]]
+        pieces += [g[start : entry + 1], g[entry] + s * ahead, (g[exit_] + s * ahead)[::-1]]
         start = entry + 1
     pieces += [g[start:], g[-1] - s * fwd]
     return np.concatenate(pieces)

@@ -10,6 +10,7 @@ be pickled, are built lazily, once per *epoch*: the static town plus the parked 
 epoch. Epochs are how objects differ between two passes of the same street (cars move) while the
 town is still built only once.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -75,8 +76,20 @@ class MeshBuilder:
         z = np.array([0, 0, 0, 0, 1, 1, 1, 1]) * h + base_z
         c, s = np.cos(yaw), np.sin(yaw)
         v = np.stack([center_xy[0] + c * x - s * y, center_xy[1] + s * x + c * y, z], axis=1)
-        t = [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-             [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]
+        t = [
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
+        ]
         self.add_mesh(v, t, obj)
 
     def add_gable(self, obj: int, center_xy, base_z: float, size, yaw: float = 0.0) -> None:
@@ -93,8 +106,13 @@ class MeshBuilder:
     def add_cylinder(self, obj: int, center_xy, base_z: float, radius: float, height: float, sides: int = 8) -> None:
         a = np.arange(sides) * 2 * np.pi / sides
         ring = np.stack([center_xy[0] + radius * np.cos(a), center_xy[1] + radius * np.sin(a)], axis=1)
-        v = np.concatenate([np.c_[ring, np.full(sides, base_z)], np.c_[ring, np.full(sides, base_z + height)],
-                            [[center_xy[0], center_xy[1], base_z + height]]])
+        v = np.concatenate(
+            [
+                np.c_[ring, np.full(sides, base_z)],
+                np.c_[ring, np.full(sides, base_z + height)],
+                [[center_xy[0], center_xy[1], base_z + height]],
+            ]
+        )
         t = []
         for i in range(sides):
             j = (i + 1) % sides
@@ -107,7 +125,7 @@ class MeshBuilder:
         v = v * (1.0 + jitter * rng.uniform(-1, 1, (len(v), 1)))
         self.add_mesh(v * np.asarray(radii) + np.asarray(center), t, obj)
 
-    def build(self) -> "MeshData":
+    def build(self) -> MeshData:
         if self.vertices:
             V = np.concatenate(self.vertices).astype(np.float32)
             T = np.concatenate(self.triangles).astype(np.uint32)
@@ -126,12 +144,43 @@ class MeshData:
 
 def _icosphere() -> tuple[np.ndarray, np.ndarray]:
     """Unit icosahedron subdivided once (42 vertices, 80 faces)."""
-    p = (1 + 5 ** 0.5) / 2
-    v = [[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p],
-         [0, -1, -p], [0, 1, -p], [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]]
-    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    p = (1 + 5**0.5) / 2
+    v = [
+        [-1, p, 0],
+        [1, p, 0],
+        [-1, -p, 0],
+        [1, -p, 0],
+        [0, -1, p],
+        [0, 1, p],
+        [0, -1, -p],
+        [0, 1, -p],
+        [p, 0, -1],
+        [p, 0, 1],
+        [-p, 0, -1],
+        [-p, 0, 1],
+    ]
+    f = [
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ]
     verts = [np.array(x, float) / np.linalg.norm(x) for x in v]
     mid: dict = {}
 
@@ -174,9 +223,14 @@ class GroundMap:
 
     def arrays(self) -> tuple:
         """(origin, resolution, nearest, positions, tangents, arclength) as the kernels take them."""
-        return (np.asarray(self.origin, np.float64), float(self.resolution), np.ascontiguousarray(self.nearest),
-                np.asarray(self.positions, np.float64), np.asarray(self.tangents, np.float64),
-                np.asarray(self.arclength, np.float64))
+        return (
+            np.asarray(self.origin, np.float64),
+            float(self.resolution),
+            np.ascontiguousarray(self.nearest),
+            np.asarray(self.positions, np.float64),
+            np.asarray(self.tangents, np.float64),
+            np.asarray(self.arclength, np.float64),
+        )
 
 
 @dataclass
@@ -198,15 +252,24 @@ class Scene:
     _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_builder(cls, static: MeshBuilder, dynamic: list | None = None, ground: GroundMap | None = None,
-                     objects: MeshBuilder | None = None) -> "Scene":
+    def from_builder(
+        cls,
+        static: MeshBuilder,
+        dynamic: list | None = None,
+        ground: GroundMap | None = None,
+        objects: MeshBuilder | None = None,
+    ) -> Scene:
         """``objects`` holds the object records (defaults to ``static``); dynamic builders share it."""
         rec = objects or static
-        return cls(static=static.build(), dynamic=[d.build() for d in (dynamic or [])],
-                   kinds=np.asarray(rec.kinds, dtype=np.int32),
-                   colors=np.asarray(rec.colors, dtype=np.float32).reshape(-1, 3),
-                   params=np.asarray(rec.params, dtype=np.float32).reshape(-1, 8),
-                   frames=np.asarray(rec.frames, dtype=np.float64).reshape(-1, 4), ground=ground)
+        return cls(
+            static=static.build(),
+            dynamic=[d.build() for d in (dynamic or [])],
+            kinds=np.asarray(rec.kinds, dtype=np.int32),
+            colors=np.asarray(rec.colors, dtype=np.float32).reshape(-1, 3),
+            params=np.asarray(rec.params, dtype=np.float32).reshape(-1, 8),
+            frames=np.asarray(rec.frames, dtype=np.float64).reshape(-1, 4),
+            ground=ground,
+        )
 
     @property
     def epochs(self) -> int:
@@ -241,15 +304,35 @@ class Scene:
 
 # --- the town --------------------------------------------------------------------------------
 
-PALETTE_WALL = np.array([
-    [0.78, 0.72, 0.60], [0.70, 0.70, 0.68], [0.60, 0.30, 0.22], [0.85, 0.83, 0.78], [0.80, 0.70, 0.45],
-    [0.45, 0.50, 0.58], [0.55, 0.45, 0.38], [0.90, 0.88, 0.80], [0.62, 0.55, 0.45], [0.35, 0.35, 0.38],
-    [0.75, 0.55, 0.45], [0.60, 0.68, 0.62],
-])
-PALETTE_CAR = np.array([
-    [0.05, 0.05, 0.06], [0.85, 0.85, 0.86], [0.55, 0.56, 0.58], [0.60, 0.08, 0.06], [0.08, 0.15, 0.45],
-    [0.20, 0.30, 0.22], [0.75, 0.70, 0.55], [0.30, 0.30, 0.32], [0.90, 0.60, 0.10],
-])
+PALETTE_WALL = np.array(
+    [
+        [0.78, 0.72, 0.60],
+        [0.70, 0.70, 0.68],
+        [0.60, 0.30, 0.22],
+        [0.85, 0.83, 0.78],
+        [0.80, 0.70, 0.45],
+        [0.45, 0.50, 0.58],
+        [0.55, 0.45, 0.38],
+        [0.90, 0.88, 0.80],
+        [0.62, 0.55, 0.45],
+        [0.35, 0.35, 0.38],
+        [0.75, 0.55, 0.45],
+        [0.60, 0.68, 0.62],
+    ]
+)
+PALETTE_CAR = np.array(
+    [
+        [0.05, 0.05, 0.06],
+        [0.85, 0.85, 0.86],
+        [0.55, 0.56, 0.58],
+        [0.60, 0.08, 0.06],
+        [0.08, 0.15, 0.45],
+        [0.20, 0.30, 0.22],
+        [0.75, 0.70, 0.55],
+        [0.30, 0.30, 0.32],
+        [0.90, 0.60, 0.10],
+    ]
+)
 PALETTE_ROOF = np.array([[0.45, 0.18, 0.12], [0.25, 0.25, 0.28], [0.40, 0.30, 0.25], [0.30, 0.35, 0.40]])
 PALETTE_SIGN = np.array([[0.80, 0.08, 0.06], [0.05, 0.20, 0.65], [0.95, 0.80, 0.10], [0.95, 0.95, 0.95]])
 
@@ -284,7 +367,7 @@ def build_ground_map(ground_xyz: np.ndarray, margin: float, resolution: float = 
     arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))]
     lo = dense.min(axis=0) - margin
     hi = dense.max(axis=0) + margin
-    W, H = (np.ceil((hi - lo) / resolution).astype(int) + 1)
+    W, H = np.ceil((hi - lo) / resolution).astype(int) + 1
     seeds = np.full((H, W), -1, dtype=np.int32)
     ij = np.floor((dense - lo) / resolution).astype(int)
     # Later samples overwrite earlier ones in the same cell; a fixed order keeps it deterministic.
@@ -374,13 +457,13 @@ class _TownSite:
     lo: np.ndarray  # corner of the corridor's bounding box
     hi: np.ndarray
     margin: float
-    occ: "_Footprints"
+    occ: _Footprints
     objects: MeshBuilder  # object records for every part of the scene, static and dynamic
     cuts: list = field(default_factory=list)  # arc lengths where a district starts
     district_of_cut: np.ndarray | None = None
 
     @classmethod
-    def along(cls, ground_xyz: np.ndarray, seed: int, margin: float = 90.0) -> "_TownSite":
+    def along(cls, ground_xyz: np.ndarray, seed: int, margin: float = 90.0) -> _TownSite:
         rng = np.random.default_rng([int(seed), 0x70FA])
         ground_xyz = np.asarray(ground_xyz, dtype=np.float64)
         gmap = build_ground_map(ground_xyz, margin=margin)
@@ -441,8 +524,9 @@ def _add_terrain(site: _TownSite, flat: bool) -> None:
         hills = np.zeros_like(d0)
     else:
         phase = rng.uniform(0, 2 * np.pi, 4)
-        hills = (np.sin(XX.ravel() / 37.0 + phase[0]) * np.sin(YY.ravel() / 29.0 + phase[1])
-                 + 0.5 * np.sin(XX.ravel() / 13.0 + phase[2]) * np.cos(YY.ravel() / 17.0 + phase[3]))
+        hills = np.sin(XX.ravel() / 37.0 + phase[0]) * np.sin(YY.ravel() / 29.0 + phase[1]) + 0.5 * np.sin(
+            XX.ravel() / 13.0 + phase[2]
+        ) * np.cos(YY.ravel() / 17.0 + phase[3])
         hills = 1.2 * hills * np.clip((d0 - 14.0) / 25.0, 0, 1)
     Z = (base + hills).reshape(XX.shape)
     # Terrain only within the corridor: cells further than the margin from every part of the path
@@ -453,8 +537,11 @@ def _add_terrain(site: _TownSite, flat: bool) -> None:
     vid = lambda i, j: i * nx + j  # noqa: E731
     a, b, c, d = vid(ii, jj), vid(ii, jj + 1), vid(ii + 1, jj + 1), vid(ii + 1, jj)
     ground_obj = static.new_object(GROUND, (0.3, 0.3, 0.3))
-    static.add_mesh(np.stack([XX.ravel(), YY.ravel(), Z.ravel()], axis=1),
-                    np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]), ground_obj)
+    static.add_mesh(
+        np.stack([XX.ravel(), YY.ravel(), Z.ravel()], axis=1),
+        np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]),
+        ground_obj,
+    )
 
 
 def _add_buildings(site: _TownSite) -> None:
@@ -470,11 +557,29 @@ def _add_buildings(site: _TownSite) -> None:
                 s += rng.uniform(10, 30)
                 continue
             if kind == CITY:
-                L, D, Hh, setback, gap = rng.uniform(10, 28), rng.uniform(10, 18), rng.uniform(10, 28), rng.uniform(9, 11), rng.uniform(0, 3)
+                L, D, Hh, setback, gap = (
+                    rng.uniform(10, 28),
+                    rng.uniform(10, 18),
+                    rng.uniform(10, 28),
+                    rng.uniform(9, 11),
+                    rng.uniform(0, 3),
+                )
             elif kind == SUBURB:
-                L, D, Hh, setback, gap = rng.uniform(8, 13), rng.uniform(8, 11), rng.uniform(5, 8), rng.uniform(11, 16), rng.uniform(4, 12)
+                L, D, Hh, setback, gap = (
+                    rng.uniform(8, 13),
+                    rng.uniform(8, 11),
+                    rng.uniform(5, 8),
+                    rng.uniform(11, 16),
+                    rng.uniform(4, 12),
+                )
             else:
-                L, D, Hh, setback, gap = rng.uniform(25, 50), rng.uniform(15, 30), rng.uniform(6, 12), rng.uniform(12, 20), rng.uniform(3, 15)
+                L, D, Hh, setback, gap = (
+                    rng.uniform(25, 50),
+                    rng.uniform(15, 30),
+                    rng.uniform(6, 12),
+                    rng.uniform(12, 20),
+                    rng.uniform(3, 15),
+                )
             p, t = pose_at(s + L / 2)
             nrm = np.array([-t[1], t[0]]) * side
             center = p + nrm * (setback + D / 2)
@@ -486,14 +591,25 @@ def _add_buildings(site: _TownSite) -> None:
                 floor_h = rng.uniform(2.8, 3.6)
                 # params: floor height, window pitch, window width share, window height share,
                 # shop ground floor (0/1), LiDAR reflectance, pattern phase, window tint
-                params = (floor_h, rng.uniform(1.8, 3.5), rng.uniform(0.35, 0.7), rng.uniform(0.35, 0.65),
-                          float(kind == CITY and rng.random() < 0.6), rng.uniform(0.2, 0.55),
-                          rng.uniform(0, 10), rng.uniform(0, 1))
+                params = (
+                    floor_h,
+                    rng.uniform(1.8, 3.5),
+                    rng.uniform(0.35, 0.7),
+                    rng.uniform(0.35, 0.65),
+                    float(kind == CITY and rng.random() < 0.6),
+                    rng.uniform(0.2, 0.55),
+                    rng.uniform(0, 10),
+                    rng.uniform(0, 1),
+                )
                 obj = static.new_object(FACADE, np.clip(wall, 0, 1), params, (center[0], center[1], yaw, z0))
                 static.add_box(obj, center, z0, (L, D, Hh + 0.3), yaw)
                 if kind == SUBURB and rng.random() < 0.8:
-                    roof = static.new_object(FACADE, PALETTE_ROOF[rng.integers(len(PALETTE_ROOF))],
-                                             (100.0, 100.0, 0, 0, 0, 0.3, 0, 0), (center[0], center[1], yaw, z0))
+                    roof = static.new_object(
+                        FACADE,
+                        PALETTE_ROOF[rng.integers(len(PALETTE_ROOF))],
+                        (100.0, 100.0, 0, 0, 0, 0.3, 0, 0),
+                        (center[0], center[1], yaw, z0),
+                    )
                     static.add_gable(roof, center, z0 + Hh + 0.3, (L + 0.6, D + 0.6, rng.uniform(2, 4)), yaw)
             s += L + gap
 
@@ -576,9 +692,12 @@ def _add_fences(site: _TownSite) -> None:
             if occ.free(q, length, 0.3, yaw) and clear_of_path(_rect_points(q, length, 0.3, yaw), 7.5):
                 occ.mark(q, length, 0.3, yaw)
                 hedge = rng.random() < 0.5
-                obj = static.new_object(FOLIAGE if hedge else FENCE,
-                                        (0.12, 0.30, 0.08) if hedge else (0.55, 0.52, 0.45),
-                                        (0, 0, 0, 0, 0, 0.3), (q[0], q[1], yaw, 0.0))
+                obj = static.new_object(
+                    FOLIAGE if hedge else FENCE,
+                    (0.12, 0.30, 0.08) if hedge else (0.55, 0.52, 0.45),
+                    (0, 0, 0, 0, 0, 0.3),
+                    (q[0], q[1], yaw, 0.0),
+                )
                 static.add_box(obj, q, ground_z(q) - 0.2, (length, 0.4 if hedge else 0.08, rng.uniform(1.0, 1.8)), yaw)
             s += length + rng.uniform(5, 20)
         else:

@@ -9,6 +9,7 @@ The rig is KITTI's: the calibration of odometry sequence 00 is embedded below (t
 files are not shipped to users), so the synthetic data exercise the same cam0/cam2 and LiDAR/camera
 conventions as the real data.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -21,17 +22,82 @@ from .scene import Scene
 from .shading import compact_hits, materials, ray_array, shade_pixels
 
 # KITTI odometry sequence 00 calib.txt (3x4 projections of the rectified cameras, and Tr = T_C0_L).
-KITTI00_P = np.array([
-    [7.188560000000e+02, 0.0, 6.071928000000e+02, 0.0, 0.0, 7.188560000000e+02, 1.852157000000e+02, 0.0, 0.0, 0.0, 1.0, 0.0],
-    [7.188560000000e+02, 0.0, 6.071928000000e+02, -3.861448000000e+02, 0.0, 7.188560000000e+02, 1.852157000000e+02, 0.0, 0.0, 0.0, 1.0, 0.0],
-    [7.188560000000e+02, 0.0, 6.071928000000e+02, 4.538225000000e+01, 0.0, 7.188560000000e+02, 1.852157000000e+02, -1.130887000000e-01, 0.0, 0.0, 1.0, 3.779761000000e-03],
-    [7.188560000000e+02, 0.0, 6.071928000000e+02, -3.372877000000e+02, 0.0, 7.188560000000e+02, 1.852157000000e+02, 2.369057000000e+00, 0.0, 0.0, 1.0, 4.915215000000e-03],
-]).reshape(4, 3, 4)
-KITTI00_TR = np.array([
-    4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
-    -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,
-    9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01,
-]).reshape(3, 4)
+KITTI00_P = np.array(
+    [
+        [
+            7.188560000000e02,
+            0.0,
+            6.071928000000e02,
+            0.0,
+            0.0,
+            7.188560000000e02,
+            1.852157000000e02,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+        ],
+        [
+            7.188560000000e02,
+            0.0,
+            6.071928000000e02,
+            -3.861448000000e02,
+            0.0,
+            7.188560000000e02,
+            1.852157000000e02,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+        ],
+        [
+            7.188560000000e02,
+            0.0,
+            6.071928000000e02,
+            4.538225000000e01,
+            0.0,
+            7.188560000000e02,
+            1.852157000000e02,
+            -1.130887000000e-01,
+            0.0,
+            0.0,
+            1.0,
+            3.779761000000e-03,
+        ],
+        [
+            7.188560000000e02,
+            0.0,
+            6.071928000000e02,
+            -3.372877000000e02,
+            0.0,
+            7.188560000000e02,
+            1.852157000000e02,
+            2.369057000000e00,
+            0.0,
+            0.0,
+            1.0,
+            4.915215000000e-03,
+        ],
+    ]
+).reshape(4, 3, 4)
+KITTI00_TR = np.array(
+    [
+        4.276802385584e-04,
+        -9.999672484946e-01,
+        -8.084491683471e-03,
+        -1.198459927713e-02,
+        -7.210626507497e-03,
+        8.081198471645e-03,
+        -9.999413164504e-01,
+        -5.403984729748e-02,
+        9.999738645903e-01,
+        4.859485810390e-04,
+        -7.206933692422e-03,
+        -2.921968648686e-01,
+    ]
+).reshape(3, 4)
 IMAGE_WIDTH, IMAGE_HEIGHT = 1241, 376
 #: Camera 0 height above the road (m), KITTI's 1.65; the LiDAR then sits Tr's 5.4 cm higher.
 CAMERA_HEIGHT = 1.65
@@ -69,8 +135,9 @@ class Rig:
 def kitti_sensor_rig() -> Rig:
     """KITTI-00's rig: camera 2's image (1241x376), the LiDAR at Tr."""
     P, Tr = kitti_rig()
-    return Rig(K=P[2][:, :3].copy(), width=IMAGE_WIDTH, height=IMAGE_HEIGHT, T_C0_L=Tr,
-               T_C0_C=invert_se3(t_c2_c0(P[2])))
+    return Rig(
+        K=P[2][:, :3].copy(), width=IMAGE_WIDTH, height=IMAGE_HEIGHT, T_C0_L=Tr, T_C0_C=invert_se3(t_c2_c0(P[2]))
+    )
 
 
 @dataclass(frozen=True)
@@ -91,10 +158,11 @@ class LidarModel:
     range_noise: float = 0.02  # m, Gaussian along the beam
     dropout: float = 0.015  # share of returns lost anywhere
     glass_dropout: float = 0.4  # glass mostly transmits or reflects the beam away
-    elevations_deg: tuple = field(default_factory=lambda: tuple(
-        np.r_[np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)].round(4)))
+    elevations_deg: tuple = field(
+        default_factory=lambda: tuple(np.r_[np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)].round(4))
+    )
 
-    def noiseless(self) -> "LidarModel":
+    def noiseless(self) -> LidarModel:
         return LidarModel(self.columns, self.max_range, self.min_range, 0.0, 0.0, 0.0, self.elevations_deg)
 
     def directions(self) -> np.ndarray:
@@ -125,7 +193,7 @@ class Appearance:
     grass: tuple = (0.20, 0.32, 0.10)
 
     @classmethod
-    def random(cls, rng: np.random.Generator) -> "Appearance":
+    def random(cls, rng: np.random.Generator) -> Appearance:
         az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(12, 65))
         sun = (np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el))
         warm = rng.uniform(0, 1) * (1 - np.sin(el))  # low sun is warmer
@@ -135,11 +203,15 @@ class Appearance:
         return cls(
             sun_dir=tuple(sun),
             sun_color=tuple(sun_strength * np.array([1.0, 0.93 - 0.15 * warm, 0.85 - 0.3 * warm])),
-            ambient=tuple(np.array([0.30, 0.33, 0.40]) * (rng.uniform(1.4, 1.8) if overcast else rng.uniform(0.8, 1.1))),
+            ambient=tuple(
+                np.array([0.30, 0.33, 0.40]) * (rng.uniform(1.4, 1.8) if overcast else rng.uniform(0.8, 1.1))
+            ),
             exposure=float(rng.uniform(0.65, 1.4)),
             haze_distance=float(rng.uniform(90, 700)),
             haze_color=tuple(haze_c),
-            sky_zenith=tuple(np.array([0.55, 0.58, 0.62]) if overcast else np.array([0.2, 0.4, 0.8]) * rng.uniform(0.8, 1.2)),
+            sky_zenith=tuple(
+                np.array([0.55, 0.58, 0.62]) if overcast else np.array([0.2, 0.4, 0.8]) * rng.uniform(0.8, 1.2)
+            ),
             sky_horizon=tuple(haze_c),
             white_balance=tuple(1.0 + rng.uniform(-0.12, 0.12, 3)),
             grass=tuple(np.clip(np.array([0.20, 0.32, 0.10]) + rng.uniform(-0.06, 0.08, 3) * [1.5, 0.6, 0.5], 0, 1)),
@@ -152,8 +224,9 @@ def rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("ij,kj->ki", R, v)
 
 
-def cast_raw(scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 0,
-             rotation: np.ndarray | None = None) -> tuple[np.ndarray, dict, np.ndarray]:
+def cast_raw(
+    scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 0, rotation: np.ndarray | None = None
+) -> tuple[np.ndarray, dict, np.ndarray]:
     """open3d's answer for K rays from one origin: (rays (K, 6) float32, its output as NumPy arrays,
     tri_object (T,) of the epoch's caster). With ``rotation`` (3, 3), ``directions`` are in the
     sensor frame and are rotated into the scene frame here."""
@@ -167,13 +240,17 @@ def cast_raw(scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: in
         rays = np.empty((len(directions), 6), dtype=np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = directions
-    out = {k: v.numpy() for k, v in rc.cast_rays(o3c.Tensor(rays)).items()
-           if k in ("t_hit", "primitive_ids", "primitive_normals")}
+    out = {
+        k: v.numpy()
+        for k, v in rc.cast_rays(o3c.Tensor(rays)).items()
+        if k in ("t_hit", "primitive_ids", "primitive_normals")
+    }
     return rays, out, tri_object
 
 
-def cast(scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 0,
-         rotation: np.ndarray | None = None) -> dict:
+def cast(
+    scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 0, rotation: np.ndarray | None = None
+) -> dict:
     """Cast K rays from one origin (3,) along ``directions`` (K, 3) (unit: distances in metres),
     given in the scene frame, or in a sensor frame with its ``rotation`` (3, 3) into the scene.
 
@@ -189,7 +266,10 @@ def cast(scene: Scene, origin: np.ndarray, directions: np.ndarray, epoch: int = 
 
 # --- surfaces --------------------------------------------------------------------------------
 
-def surface(scene: Scene, hits: dict, appearance: Appearance | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+
+def surface(
+    scene: Scene, hits: dict, appearance: Appearance | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Material of hit points: (albedo (K, 3) linear RGB, LiDAR reflectance (K,), glass (K,) bool).
 
     Textures are functions of the hit position and the object's record, so the camera and the
@@ -206,13 +286,25 @@ def surface(scene: Scene, hits: dict, appearance: Appearance | None = None) -> t
         ground = (True, *g.arrays())
     else:
         ground = (False, np.zeros(2), 1.0, np.zeros((1, 1), np.int32), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1))
-    materials(obj, np.ascontiguousarray(hits["point"], np.float32), np.ascontiguousarray(hits["normal"], np.float32),
-              scene.kinds, scene.colors, scene.params, scene.frames, *ground, np.asarray(app.grass, np.float64),
-              albedo, refl, glass)
+    materials(
+        obj,
+        np.ascontiguousarray(hits["point"], np.float32),
+        np.ascontiguousarray(hits["normal"], np.float32),
+        scene.kinds,
+        scene.colors,
+        scene.params,
+        scene.frames,
+        *ground,
+        np.asarray(app.grass, np.float64),
+        albedo,
+        refl,
+        glass,
+    )
     return albedo, refl, glass
 
 
 # --- LiDAR -----------------------------------------------------------------------------------
+
 
 @lru_cache(maxsize=4)
 def _beam_directions(model: LidarModel) -> np.ndarray:
@@ -222,8 +314,9 @@ def _beam_directions(model: LidarModel) -> np.ndarray:
     return d
 
 
-def cast_lidar(scene: Scene, T_S_L: np.ndarray, rng: np.random.Generator | None, model: LidarModel = LidarModel(),
-               epoch: int = 0) -> dict:
+def cast_lidar(
+    scene: Scene, T_S_L: np.ndarray, rng: np.random.Generator | None, model: LidarModel = LidarModel(), epoch: int = 0
+) -> dict:
     """One LiDAR sweep.
 
     Returns ``points`` (N, 4) float32 [x, y, z, reflectance] in the LiDAR frame (metres,
@@ -285,9 +378,17 @@ def pixel_rays(K: np.ndarray, width: int = IMAGE_WIDTH, height: int = IMAGE_HEIG
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def render_camera(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appearance: Appearance | None = None,
-                  rng: np.random.Generator | None = None, epoch: int = 0,
-                  width: int = IMAGE_WIDTH, height: int = IMAGE_HEIGHT, rays: np.ndarray | None = None) -> dict:
+def render_camera(
+    scene: Scene,
+    T_S_C: np.ndarray,
+    K: np.ndarray,
+    appearance: Appearance | None = None,
+    rng: np.random.Generator | None = None,
+    epoch: int = 0,
+    width: int = IMAGE_WIDTH,
+    height: int = IMAGE_HEIGHT,
+    rays: np.ndarray | None = None,
+) -> dict:
     """Render one image by casting a ray through every pixel centre.
 
     Returns ``rgb`` (H, W, 3) uint8, ``object`` (H, W) int32 (-1 = sky) and ``distance`` (H, W)
@@ -306,10 +407,28 @@ def render_camera(scene: Scene, T_S_C: np.ndarray, K: np.ndarray, appearance: Ap
     n = 3 * len(d_S)
     noise, off = (_noise_table(n), int(rng.integers(0, n))) if rng is not None else (np.zeros(0, np.float32), 0)
     rgb = np.empty((len(d_S), 3), dtype=np.uint8)
-    shade_pixels(d_S, h, hits["t"], hits["normal"], albedo, glass, f32(app.sun_dir), f32(app.sun_color),
-                 f32(app.ambient), f32(app.sky_horizon), np.float32(app.haze_distance), f32(app.haze_color),
-                 np.asarray(app.sky_horizon, np.float64), np.asarray(app.sky_zenith, np.float64),
-                 np.asarray(app.sun_color, np.float64), app.exposure * f32(app.white_balance), _TONE_LUT, noise, off, rgb)
+    shade_pixels(
+        d_S,
+        h,
+        hits["t"],
+        hits["normal"],
+        albedo,
+        glass,
+        f32(app.sun_dir),
+        f32(app.sun_color),
+        f32(app.ambient),
+        f32(app.sky_horizon),
+        np.float32(app.haze_distance),
+        f32(app.haze_color),
+        np.asarray(app.sky_horizon, np.float64),
+        np.asarray(app.sky_zenith, np.float64),
+        np.asarray(app.sun_color, np.float64),
+        app.exposure * f32(app.white_balance),
+        _TONE_LUT,
+        noise,
+        off,
+        rgb,
+    )
     rgb = rgb.reshape(height, width, 3)
     obj = np.full(len(d_S), -1, dtype=np.int32)
     obj[h] = hits["object"]

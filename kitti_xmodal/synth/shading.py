@@ -10,13 +10,26 @@ because a material rule that flips at a cell boundary would otherwise flip on di
 Object kinds and the street cross-section come from `kitti_xmodal.synth.scene`; lighting
 parameters arrive as plain arrays so that the kernels need no Python objects.
 """
+
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from .scene import (CAR_BODY, CAR_GLASS, FACADE, FENCE, FOLIAGE, GROUND, POLE, ROAD_HALF_WIDTH, SIDEWALK_OUTER,
-                    SIGN, TRUNK, WALL)
+from .scene import (
+    CAR_BODY,
+    CAR_GLASS,
+    FACADE,
+    FENCE,
+    FOLIAGE,
+    GROUND,
+    POLE,
+    ROAD_HALF_WIDTH,
+    SIDEWALK_OUTER,
+    SIGN,
+    TRUNK,
+    WALL,
+)
 
 _M32 = 0xFFFFFFFF
 _F = np.float32
@@ -34,6 +47,7 @@ _KERB_OUTER = ROAD_HALF_WIDTH + 0.25
 # --- hashing ---------------------------------------------------------------------------------
 # A 32-bit mixing hash of integer grid cells, kept in int64 with explicit masks: Numba widens
 # small unsigned integers, and mixing signed with unsigned would turn the arithmetic into floats.
+
 
 @njit(cache=True, inline="always")
 def _mix(h, v, prime):
@@ -83,6 +97,7 @@ def _value_noise(x, y, scale, salt):
 
 # --- rays and hits ---------------------------------------------------------------------------
 
+
 @njit(cache=True, nogil=True)
 def ray_array(origin, R, d):
     """(K, 6) float32 rays [origin, R d_k] for sensor-frame directions d (K, 3), rotated in float64."""
@@ -125,6 +140,7 @@ def compact_hits(t_hit, prim, normals, rays, tri_object):
 
 
 # --- materials -----------------------------------------------------------------------------
+
 
 @njit(cache=True, inline="always")
 def _path_coords(x, y, origin, res, nearest, pos, tan, arc):
@@ -178,8 +194,26 @@ def _ground(x, y, lat, along, fine, grass, out):
 
 
 @njit(cache=True, nogil=True)
-def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_res, g_nearest, g_pos, g_tan,
-              g_arc, grass, albedo, refl, glass):
+def materials(
+    obj,
+    P,
+    N,
+    kinds,
+    colors,
+    params,
+    frames,
+    has_ground,
+    g_origin,
+    g_res,
+    g_nearest,
+    g_pos,
+    g_tan,
+    g_arc,
+    grass,
+    albedo,
+    refl,
+    glass,
+):
     """Albedo (linear RGB), LiDAR reflectance and glass of each hit, into ``albedo``, ``refl``, ``glass``.
 
     Textures are functions of the hit position and the object record, so the camera and the
@@ -194,12 +228,15 @@ def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_
             continue
         kind = kinds[o]
         px, py, pz = P[k, 0], P[k, 1], P[k, 2]
-        fine = _hash3(np.int64(np.floor(px / _F(0.07))), np.int64(np.floor(py / _F(0.07))),
-                      np.int64(np.floor(pz / _F(0.07))), 7)
+        fine = _hash3(
+            np.int64(np.floor(px / _F(0.07))), np.int64(np.floor(py / _F(0.07))), np.int64(np.floor(pz / _F(0.07))), 7
+        )
         r = np.float64(params[o, 5])
         if kind == GROUND:
             if has_ground:
-                lat, along = _path_coords(np.float64(px), np.float64(py), g_origin, g_res, g_nearest, g_pos, g_tan, g_arc)
+                lat, along = _path_coords(
+                    np.float64(px), np.float64(py), g_origin, g_res, g_nearest, g_pos, g_tan, g_arc
+                )
             else:
                 lat, along = 0.0, np.float64(px)
             r = _ground(px, py, lat, along, fine, grass, c)
@@ -219,8 +256,7 @@ def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_
             fu = (u / pr[1]) % 1.0
             fv = (v / pr[0]) % 1.0
             win = vertical and abs(fu - 0.5) < pr[2] / _F(2.0) and abs(fv - 0.55) < pr[3] / _F(2.0) and storey >= 1
-            shop = (vertical and pr[4] > 0.5 and storey == 0 and v > 0.5 and v < pr[0] * _F(0.85)
-                    and fu > 0.08)
+            shop = vertical and pr[4] > 0.5 and storey == 0 and v > 0.5 and v < pr[0] * _F(0.85) and fu > 0.08
             f = 0.9 + 0.2 * fine
             for ch in range(3):
                 c[ch] = colors[o, ch] * f
@@ -261,9 +297,30 @@ def materials(obj, P, N, kinds, colors, params, frames, has_ground, g_origin, g_
 
 # --- camera --------------------------------------------------------------------------------
 
+
 @njit(cache=True, nogil=True)
-def shade_pixels(d_S, index, t, nrm, albedo, glass, sun, sun_col32, ambient, sky_h32, haze_d, haze_c32,
-                 sky_h64, sky_z64, sun_col64, gain, lut, noise, noise_off, rgb):
+def shade_pixels(
+    d_S,
+    index,
+    t,
+    nrm,
+    albedo,
+    glass,
+    sun,
+    sun_col32,
+    ambient,
+    sky_h32,
+    haze_d,
+    haze_c32,
+    sky_h64,
+    sky_z64,
+    sun_col64,
+    gain,
+    lut,
+    noise,
+    noise_off,
+    rgb,
+):
     """Camera pixels from their hits: sun and sky light, glass glint, haze; sky where nothing was hit;
     then exposure and white balance (``gain``), the tone table and the sensor-noise window."""
     n_pix = d_S.shape[0]

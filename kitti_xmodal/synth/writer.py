@@ -11,6 +11,7 @@ Output, exactly as KITTI's odometry benchmark lays it out::
 Everything is written into a hidden folder inside ROOT and moved into place only when every
 frame is done, so a failed or interrupted run leaves nothing half-written behind.
 """
+
 from __future__ import annotations
 
 import os
@@ -27,8 +28,7 @@ from ..errors import XmodalError
 from ..readers.calib import format_odometry_calib
 from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
 from .scene import build_town, epoch_of
-from .sensors import (Appearance, LidarModel, Rig, cast_lidar, kitti_rig, kitti_sensor_rig, pixel_rays,
-                      render_camera)
+from .sensors import Appearance, LidarModel, Rig, cast_lidar, kitti_rig, kitti_sensor_rig, pixel_rays, render_camera
 
 TMP_PREFIX = ".xmodal-synth-"
 #: Parked-car layouts over a sequence: frame i of N sees layout floor(i * EPOCHS / N).
@@ -58,8 +58,9 @@ class SynthWorld:
         the same seed and route show the same town under different light.
     """
 
-    def __init__(self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS,
-                 rig: Rig | None = None):
+    def __init__(
+        self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS, rig: Rig | None = None
+    ):
         self.T_W_C0 = np.asarray(T_W_C0, dtype=np.float64)
         self.seed, self.seq = int(seed), str(seq)
         self.P, self.Tr = kitti_rig()  # what the KITTI layout's calib.txt holds
@@ -99,14 +100,21 @@ class SynthWorld:
         w, h = int(self.rig.width), int(self.rig.height)
         if self._rays is None:
             self._rays = pixel_rays(self.K, w, h)
-        cam = render_camera(self.scene, self.T_S_C2(i), self.K, self.appearance, rng=rng, epoch=e, width=w, height=h,
-                            rays=self._rays)
-        return {"points": scan["points"], "point_object": scan["object"], "rgb": cam["rgb"],
-                "image_object": cam["object"], "image_distance": cam["distance"]}
+        cam = render_camera(
+            self.scene, self.T_S_C2(i), self.K, self.appearance, rng=rng, epoch=e, width=w, height=h, rays=self._rays
+        )
+        return {
+            "points": scan["points"],
+            "point_object": scan["object"],
+            "rgb": cam["rgb"],
+            "image_object": cam["object"],
+            "image_distance": cam["distance"],
+        }
 
 
-def build_world(seq: str = "00", frames: int | None = 200, seed: int = 0,
-                trajectory: str | Path | None = None) -> SynthWorld:
+def build_world(
+    seq: str = "00", frames: int | None = 200, seed: int = 0, trajectory: str | Path | None = None
+) -> SynthWorld:
     """The world `generate` would write, without writing it (tests and notebooks use this)."""
     frames = _check_frames(frames, trajectory)
     poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
@@ -148,10 +156,15 @@ def _check_output(root: Path, seq: str, overwrite: bool) -> None:
     mine = [p for p in (root / "sequences" / seq, root / "poses" / f"{seq}.txt") if p.exists()]
     if mine:
         raise SynthError(root, f"output already holds sequence {seq} ({mine[0]}); pass --overwrite to replace it")
-    other = sorted(p.name for p in root.iterdir() if p.name not in ("sequences", "poses") and not p.name.startswith(TMP_PREFIX))
+    other = sorted(
+        p.name for p in root.iterdir() if p.name not in ("sequences", "poses") and not p.name.startswith(TMP_PREFIX)
+    )
     if other:
-        raise SynthError(root, f"output folder is not empty and is not a KITTI odometry root (it holds {other[0]!r}"
-                               f"{' and more' if len(other) > 1 else ''}); choose an empty folder or pass --overwrite")
+        raise SynthError(
+            root,
+            f"output folder is not empty and is not a KITTI odometry root (it holds {other[0]!r}"
+            f"{' and more' if len(other) > 1 else ''}); choose an empty folder or pass --overwrite",
+        )
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
@@ -164,9 +177,21 @@ def _format_poses(T: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in Ti[:3, :].reshape(-1)) + "\n" for Ti in T)
 
 
-def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0, trajectory=None,
-             overwrite: bool = False, progress: bool = True, workers: int = 1, layout: str = "kitti",
-             rig: Rig | None = None, stop_frames: int = 5, stop_at: int | None = None, r_rect=None) -> Path:
+def generate(
+    out_root,
+    seq: str = "00",
+    frames: int | None = 200,
+    seed: int = 0,
+    trajectory=None,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: int = 1,
+    layout: str = "kitti",
+    rig: Rig | None = None,
+    stop_frames: int = 5,
+    stop_at: int | None = None,
+    r_rect=None,
+) -> Path:
     """Synthesise one sequence in the KITTI odometry layout (or KITTI-360's) under ``out_root``; returns ``out_root``.
 
     Parameters
@@ -195,8 +220,20 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
     trajectory; in both cases before anything is written.
     """
     if layout == "kitti360":
-        return _generate_kitti360(Path(out_root), seq, frames, seed, trajectory, overwrite, progress, workers, rig,
-                                  stop_frames, stop_at, r_rect)
+        return _generate_kitti360(
+            Path(out_root),
+            seq,
+            frames,
+            seed,
+            trajectory,
+            overwrite,
+            progress,
+            workers,
+            rig,
+            stop_frames,
+            stop_at,
+            r_rect,
+        )
     if layout != "kitti":
         raise SynthError(None, f"layout must be kitti or kitti360, got {layout!r}")
     if rig is not None:
@@ -245,8 +282,9 @@ def generate(out_root, seq: str = "00", frames: int | None = 200, seed: int = 0,
     return root
 
 
-def _generate_kitti360(root: Path, seq, frames, seed, trajectory, overwrite, progress, workers, rig, stop_frames,
-                       stop_at, r_rect) -> Path:
+def _generate_kitti360(
+    root: Path, seq, frames, seed, trajectory, overwrite, progress, workers, rig, stop_frames, stop_at, r_rect
+) -> Path:
     from ..errors import InputError
     from ..readers.kitti360 import sequence_number
     from . import kitti360 as k360
@@ -268,10 +306,15 @@ def _generate_kitti360(root: Path, seq, frames, seed, trajectory, overwrite, pro
         mine = k360.occupied(root, seq)
         if mine:
             raise SynthError(root, f"output already holds drive {seq} ({mine[0]}); pass --overwrite to replace it")
-        other = sorted(p.name for p in root.iterdir() if p.name not in k360.TOP_LEVEL and not p.name.startswith(TMP_PREFIX))
+        other = sorted(
+            p.name for p in root.iterdir() if p.name not in k360.TOP_LEVEL and not p.name.startswith(TMP_PREFIX)
+        )
         if other:
-            raise SynthError(root, f"output folder is not empty and is not a KITTI-360 root (it holds {other[0]!r}); "
-                                   f"choose an empty folder or pass --overwrite")
+            raise SynthError(
+                root,
+                f"output folder is not empty and is not a KITTI-360 root (it holds {other[0]!r}); "
+                f"choose an empty folder or pass --overwrite",
+            )
     poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
     if stop_at is not None and not 0 <= int(stop_at) < len(poses):
         raise SynthError(None, f"stop_at must be a route frame 0..{len(poses) - 1}, got {stop_at}")
@@ -281,16 +324,27 @@ def _generate_kitti360(root: Path, seq, frames, seed, trajectory, overwrite, pro
         for name, text in new_calib.items():
             f = root / "calibration" / name
             if f.is_file() and f.read_text() != text:
-                raise SynthError(f, "the root's calibration differs from this rig's (every drive of a KITTI-360 "
-                                    "root shares it); choose another folder or pass --overwrite")
+                raise SynthError(
+                    f,
+                    "the root's calibration differs from this rig's (every drive of a KITTI-360 "
+                    "root shares it); choose another folder or pass --overwrite",
+                )
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
     try:
         if tmp.exists():
             shutil.rmtree(tmp)
         plan = k360.stop_plan(len(world), stop_at, int(stop_frames))
-        drive = k360.write_layout(world, tmp, seq, plan, None if r_rect is None else np.asarray(r_rect, float),
-                                  progress, int(workers), _write_frames)
+        drive = k360.write_layout(
+            world,
+            tmp,
+            seq,
+            plan,
+            None if r_rect is None else np.asarray(r_rect, float),
+            progress,
+            int(workers),
+            _write_frames,
+        )
         k360.install(tmp, root, drive)
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -303,8 +357,10 @@ def _generate_kitti360(root: Path, seq, frames, seed, trajectory, overwrite, pro
 
 def _kitti_jobs(world: SynthWorld, seq_dir: Path) -> list[tuple[int, int, str, str]]:
     """(route frame, noise key, scan path, image path) of every frame in the KITTI layout."""
-    return [(i, i, str(seq_dir / "velodyne" / f"{i:06d}.bin"), str(seq_dir / "image_2" / f"{i:06d}.png"))
-            for i in range(len(world))]
+    return [
+        (i, i, str(seq_dir / "velodyne" / f"{i:06d}.bin"), str(seq_dir / "image_2" / f"{i:06d}.png"))
+        for i in range(len(world))
+    ]
 
 
 def _render_frames(world: SynthWorld, jobs) -> int:
@@ -341,9 +397,16 @@ def _write_frames(world: SynthWorld, jobs, progress: bool, workers: int = 1) -> 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     n = len(jobs)
-    bar = Progress(TextColumn("[bold]xmodal-synth[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), disable=not progress, transient=False,
-                   console=Console(stderr=True))  # stderr: stdout carries results only
+    bar = Progress(
+        TextColumn("[bold]xmodal-synth[/] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeRemainingColumn(),
+        disable=not progress,
+        transient=False,
+        console=Console(stderr=True),
+    )  # stderr: stdout carries results only
     start = time.perf_counter()
     # Chunks in frame order: parked-car epochs are consecutive, so a process rebuilds its caster rarely.
     chunk = 1 if workers == 1 else 8
@@ -364,8 +427,9 @@ def _write_frames(world: SynthWorld, jobs, progress: bool, workers: int = 1) -> 
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # spawn, not fork: open3d and OpenMP/TBB thread pools do not survive a fork reliably.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(world,)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(world,)
+        ) as pool:
             futures = [pool.submit(_worker_chunk, jobs[a:b]) for a, b in spans]
             try:
                 for fut in as_completed(futures):
@@ -380,7 +444,10 @@ def _install(tmp: Path, root: Path, seq: str) -> None:
     """Move the finished sequence into place, replacing an old copy only now."""
     for sub in ("sequences", "poses"):
         (root / sub).mkdir(exist_ok=True)
-    targets = [(tmp / "sequences" / seq, root / "sequences" / seq), (tmp / "poses" / f"{seq}.txt", root / "poses" / f"{seq}.txt")]
+    targets = [
+        (tmp / "sequences" / seq, root / "sequences" / seq),
+        (tmp / "poses" / f"{seq}.txt", root / "poses" / f"{seq}.txt"),
+    ]
     old = tmp / "old"
     old.mkdir()
     for k, (_, dst) in enumerate(targets):

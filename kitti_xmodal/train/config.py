@@ -1,13 +1,15 @@
 """Training settings (paper "Experimental settings"), dumped into every run directory, and how a
 run's (model, training) settings resolve from a preset, a config file and ``KEY=VALUE`` overrides.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import TYPE_CHECKING, Any
 
 from ..config import Bound, Settings, at_least, check_bounds, non_negative, positive, raise_problems
 
@@ -39,7 +41,9 @@ class TrainConfig(Settings):
     include_self: bool = True  # whether (t1, t1) is a positive
     yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
     mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
-    colour_jitter: float = 0.0  # strength of random brightness/contrast/saturation/white balance (XModalDataset); 0 = off
+    colour_jitter: float = (
+        0.0  # strength of random brightness/contrast/saturation/white balance (XModalDataset); 0 = off
+    )
     splice: float = 0.0  # probability of an item spliced from column strips of several frames (XModalDataset); 0 = off
     splice_pieces: int = 2  # frames per spliced item
     min_correspondences: int = 16  # positives need this many stored correspondences
@@ -47,7 +51,9 @@ class TrainConfig(Settings):
     shuffle: bool = True
     num_workers: int = 0
     cache_chunks: int = 4  # decoded store chunks kept per array and worker (speed/memory only)
-    preload: bool = False  # hold the arrays items read whole in memory, per loader process (speed/memory only; XModalDataset)
+    preload: bool = (
+        False  # hold the arrays items read whole in memory, per loader process (speed/memory only; XModalDataset)
+    )
     # run
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
@@ -69,8 +75,10 @@ class TrainConfig(Settings):
             if not isinstance(self.compile, bool):
                 problems.append(f"train.compile={self.compile!r} must be true or false")
             if not self.far_distance > self.positive_distance:
-                problems.append(f"train.positive_distance={self.positive_distance} must be below "
-                                f"train.far_distance={self.far_distance}")
+                problems.append(
+                    f"train.positive_distance={self.positive_distance} must be below "
+                    f"train.far_distance={self.far_distance}"
+                )
         raise_problems(problems)
 
     @classmethod
@@ -120,8 +128,13 @@ def split_assignments(assignments: Iterable[str]) -> tuple[list[str], list[str]]
     return m_set, t_set
 
 
-def resolve_configs(preset: str = "tiny", config_file: str | Path | None = None, assignments: Iterable[str] = (),
-                    epochs: int | None = None, steps: int | None = None) -> tuple["ModelConfig", TrainConfig]:
+def resolve_configs(
+    preset: str = "tiny",
+    config_file: str | Path | None = None,
+    assignments: Iterable[str] = (),
+    epochs: int | None = None,
+    steps: int | None = None,
+) -> tuple[ModelConfig, TrainConfig]:
     """(ModelConfig, TrainConfig) of a run, the one resolution `xmodal-train` and the demo share.
 
     Later wins: the model preset and ``TrainConfig()``'s defaults, the sections of ``config_file``

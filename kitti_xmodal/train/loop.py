@@ -24,6 +24,7 @@ optimiser, scheduler and RNG states continue from the checkpoint.
 Multi-process: run under ``torchrun --nproc_per_node K``; each rank takes its stride of the
 epoch's permutation, DDP averages the gradients (gloo on CPU, NCCL on GPU), rank 0 writes.
 """
+
 from __future__ import annotations
 
 import csv
@@ -34,9 +35,10 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,8 +57,17 @@ CONFIG_NAME = "config.json"
 LOG_NAME = "log.csv"
 
 # Settings that may change between a run and its resumption without changing what it computes.
-_RESUME_FREE = {"epochs", "steps", "num_workers", "cache_chunks", "preload", "log_every", "ckpt_every", "device",
-                "compile"}
+_RESUME_FREE = {
+    "epochs",
+    "steps",
+    "num_workers",
+    "cache_chunks",
+    "preload",
+    "log_every",
+    "ckpt_every",
+    "device",
+    "compile",
+}
 
 
 # ---------------------------------------------------------------------------- model config glue
@@ -122,11 +133,15 @@ def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
     from ..data.dataset import _open_store
 
     if train_cfg.yaw_roll:
-        raise ValueError("model.method=liploc encodes the cloud's forward camera columns, which a yaw roll moves "
-                         "away from the image's view: set train.yaw_roll=false")
+        raise ValueError(
+            "model.method=liploc encodes the cloud's forward camera columns, which a yaw roll moves "
+            "away from the image's view: set train.yaw_roll=false"
+        )
     st = _open_store(dataset.path)
-    spans = [camera_columns(st[s].K_net, st[s].T_L_C2, dataset.stored_image_size[1], dataset.stored_range_size[1])
-             for s in dataset.seqs]
+    spans = [
+        camera_columns(st[s].K_net, st[s].T_L_C2, dataset.stored_image_size[1], dataset.stored_range_size[1])
+        for s in dataset.seqs
+    ]
     return dataclasses.replace(model_cfg, camera_columns=check_same_camera(spans, str(dataset.path)))
 
 
@@ -145,13 +160,15 @@ def _liploc_loss(out, batch, model_cfg, train_cfg):
 METHODS: dict[str, _Method] = {
     "xmodal": _Method(
         fit=lambda model_cfg, dataset, train_cfg: model_cfg,
-        step_module=lambda model, dataset, cfg: _TrainStep(model, dataset.view_width, dataset.view_stride,
-                                                           with_far=cfg.loss_scene),
+        step_module=lambda model, dataset, cfg: _TrainStep(
+            model, dataset.view_width, dataset.view_stride, with_far=cfg.loss_scene
+        ),
         forward=lambda step, batch: step(batch["image"], batch["range_pos"], batch["range_neg"]),
         loss=_xmodal_loss,
     ),
     "liploc": _Method(
-        fit=_liploc_fit, step_module=_liploc_step,
+        fit=_liploc_fit,
+        step_module=_liploc_step,
         forward=lambda step, batch: step(batch["image"], batch["range_pos"]),
         loss=_liploc_loss,
     ),
@@ -277,12 +294,15 @@ def _read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
     except Exception:  # torch raises many types for truncated or foreign files
         # Never pass torch's text on: for a pickle it cannot load safely it advises
         # weights_only=False, which would run whatever code the file holds.
-        raise CheckpointError(f"{path}: not a readable checkpoint (truncated, damaged, or another kind of "
-                              f"file)") from None
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (truncated, damaged, or another kind of file)"
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
         raise CheckpointError(f"{path}: not a kitti-xmodal checkpoint")
     if ck.get("version") != CKPT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {ck.get('version')}, this toolkit reads {CKPT_VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint format version {ck.get('version')}, this toolkit reads {CKPT_VERSION}"
+        )
     for key in ("model_config", "model", "step"):
         if key not in ck:
             raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
@@ -353,8 +373,10 @@ def weights_mismatch(model: nn.Module, state: Any, cfg) -> str | None:
     extra = sorted(set(have) - set(want))
     shape = sorted(k for k in set(want) & set(have) if want[k] != have[k])
     first = (missing or extra or shape)[0]
-    return (f"weights do not fit the {getattr(cfg, 'name', '?')!r} model: {len(missing)} missing, {len(extra)} "
-            f"unexpected, {len(shape)} of another shape (first: {first!r})")
+    return (
+        f"weights do not fit the {getattr(cfg, 'name', '?')!r} model: {len(missing)} missing, {len(extra)} "
+        f"unexpected, {len(shape)} of another shape (first: {first!r})"
+    )
 
 
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -374,15 +396,17 @@ def build_dataset(store, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] 
     if isinstance(store, list):  # several stores (kitti_xmodal.data.multi)
         from ..data.multi import MultiStoreDataset
 
-        return MultiStoreDataset(store, train_cfg, seqs, image_size=model_cfg.image_size,
-                                 range_size=model_cfg.range_size)
+        return MultiStoreDataset(
+            store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size
+        )
     return XModalDataset(store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size)
 
 
 def fit_model_to_store(model_cfg, dataset):
     """Record the store's image and range sizes in the model config (its loss rescales by them)."""
-    return dataclasses.replace(model_cfg, store_image_size=tuple(dataset.stored_image_size),
-                               store_range_size=tuple(dataset.stored_range_size))
+    return dataclasses.replace(
+        model_cfg, store_image_size=tuple(dataset.stored_image_size), store_range_size=tuple(dataset.stored_range_size)
+    )
 
 
 def train(
@@ -461,7 +485,9 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
 def _check_run_dir(out_dir: Path, resume: bool) -> Path:
     ckpt_path = out_dir / CKPT_NAME
     if not resume and ckpt_path.exists():
-        raise ValueError(f"{out_dir} already holds a run ({CKPT_NAME}); pass --resume to continue it or choose another --out")
+        raise ValueError(
+            f"{out_dir} already holds a run ({CKPT_NAME}); pass --resume to continue it or choose another --out"
+        )
     if resume and not ckpt_path.exists():
         raise CheckpointError(f"{ckpt_path}: nothing to resume (no checkpoint in {out_dir})")
     return ckpt_path
@@ -479,8 +505,7 @@ def _plan(store: Path, dataset, train_cfg: TrainConfig, world: int, rank: int):
     """(sampler, batches per epoch, total steps) of the run."""
     from ..data import EpochSampler
 
-    sampler = EpochSampler(len(dataset), seed=train_cfg.seed, shuffle=train_cfg.shuffle,
-                           num_replicas=world, rank=rank)
+    sampler = EpochSampler(len(dataset), seed=train_cfg.seed, shuffle=train_cfg.shuffle, num_replicas=world, rank=rank)
     bpe = sampler.per_rank // train_cfg.batch_size
     if bpe == 0:
         raise StoreError(
@@ -491,24 +516,39 @@ def _plan(store: Path, dataset, train_cfg: TrainConfig, world: int, rank: int):
     return sampler, bpe, total
 
 
-def _resolved_config(store: Path, dataset, model_cfg, train_cfg: TrainConfig, bpe: int, total: int, world: int,
-                     device: torch.device) -> dict[str, Any]:
+def _resolved_config(
+    store: Path, dataset, model_cfg, train_cfg: TrainConfig, bpe: int, total: int, world: int, device: torch.device
+) -> dict[str, Any]:
     return {
         "model": model_config_to_dict(model_cfg),
         "train": train_cfg.to_dict(),
         "store": stores_fingerprint(store, dataset),
-        "data": {"items": len(dataset), "batches_per_epoch": bpe, "total_steps": total,
-                 "image_size": list(dataset.image_size), "range_size": list(dataset.range_size),
-                 "model_view_width": dataset.model_view_width, "model_view_stride": dataset.model_view_stride,
-                 "num_views": dataset.num_views, "dropped_no_far": dataset.dropped_no_far},
+        "data": {
+            "items": len(dataset),
+            "batches_per_epoch": bpe,
+            "total_steps": total,
+            "image_size": list(dataset.image_size),
+            "range_size": list(dataset.range_size),
+            "model_view_width": dataset.model_view_width,
+            "model_view_stride": dataset.model_view_stride,
+            "num_views": dataset.num_views,
+            "dropped_no_far": dataset.dropped_no_far,
+        },
         "world_size": world,
         "device": str(device),
         "toolkit_version": __version__,
     }
 
 
-def _build_run(model_cfg, train_cfg: TrainConfig, dataset, device: torch.device, distributed: bool, is_main: bool,
-               resolved: dict[str, Any]) -> _Run:
+def _build_run(
+    model_cfg,
+    train_cfg: TrainConfig,
+    dataset,
+    device: torch.device,
+    distributed: bool,
+    is_main: bool,
+    resolved: dict[str, Any],
+) -> _Run:
     """The model (fresh weights from the seeded RNG), its step module, optimiser, scheduler, scaler and average."""
     _, build_model = _model_api()
     model = build_model(model_cfg).to(device)
@@ -520,23 +560,41 @@ def _build_run(model_cfg, train_cfg: TrainConfig, dataset, device: torch.device,
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         # Ablations switch whole branches off; unused parameters must not stall the all-reduce.
-        step_mod = DDP(step_mod, device_ids=[device.index] if device.type == "cuda" else None,
-                       find_unused_parameters=True)
+        step_mod = DDP(
+            step_mod, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+        )
     # The fused kernel updates all 270 tensors of `tiny` in one call: 1.7 ms a step instead of 8.7 on 2 CPU cores.
-    opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay,
-                            fused=device.type in ("cpu", "cuda"))
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay, fused=device.type in ("cpu", "cuda")
+    )
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=train_cfg.lr_step_epochs, gamma=train_cfg.lr_gamma)
     # bfloat16 keeps float32's exponent range: no GradScaler (the checkpoint's "scaler" stays None).
     use_amp, amp_dtype, scaler = train_cfg.amp == "bf16", torch.bfloat16, None
     if use_amp and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise ValueError(f"train.amp=bf16: {torch.cuda.get_device_name(device)} has no bfloat16 support; use train.amp=off")
+        raise ValueError(
+            f"train.amp=bf16: {torch.cuda.get_device_name(device)} has no bfloat16 support; use train.amp=off"
+        )
     ema = None
     if train_cfg.ema_decay > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(train_cfg.ema_decay), use_buffers=True)
-    return _Run(model_cfg, train_cfg, model, step_mod, opt, sched, scaler, ema, use_amp, amp_dtype, device,
-                distributed, is_main, resolved)
+    return _Run(
+        model_cfg,
+        train_cfg,
+        model,
+        step_mod,
+        opt,
+        sched,
+        scaler,
+        ema,
+        use_amp,
+        amp_dtype,
+        device,
+        distributed,
+        is_main,
+        resolved,
+    )
 
 
 def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
@@ -553,8 +611,10 @@ def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
             )
     old_name = (ck.get("model_config") or {}).get("name")
     if old_name is not None and old_name != run.model_cfg.name:
-        raise CheckpointError(f"{ckpt_path}: was trained with preset {old_name!r}, not {run.model_cfg.name!r}; "
-                              f"resume with --preset {old_name} or choose another --out")
+        raise CheckpointError(
+            f"{ckpt_path}: was trained with preset {old_name!r}, not {run.model_cfg.name!r}; "
+            f"resume with --preset {old_name} or choose another --out"
+        )
     problem = weights_mismatch(run.model, ck["model"], run.model_cfg)
     if problem:
         raise CheckpointError(f"{ckpt_path}: {problem}")
@@ -587,31 +647,47 @@ def _make_loader(dataset, sampler, train_cfg: TrainConfig, device: torch.device)
     loader_kw: dict[str, Any] = {}
     if train_cfg.num_workers > 0:
         ctx = worker_start_method()
-        loader_kw = {"num_workers": train_cfg.num_workers, "persistent_workers": False,
-                     "multiprocessing_context": ctx}
+        loader_kw = {"num_workers": train_cfg.num_workers, "persistent_workers": False, "multiprocessing_context": ctx}
     # An own generator keeps DataLoader's per-iterator base seed from consuming the global torch
     # RNG, which would make a resumed run's dropout draws differ from an uninterrupted run's.
-    return DataLoader(dataset, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True,
-                      pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(train_cfg.seed),
-                      **loader_kw)
+    return DataLoader(
+        dataset,
+        batch_size=train_cfg.batch_size,
+        sampler=sampler,
+        drop_last=True,
+        pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(train_cfg.seed),
+        **loader_kw,
+    )
 
 
 def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
     if not run.is_main:
         return
-    _atomic_save({
-        "format": CKPT_FORMAT, "version": CKPT_VERSION, "toolkit_version": __version__,
-        "model_config": model_config_to_dict(run.model_cfg), "model": run.model.state_dict(),
-        "optimizer": run.opt.state_dict(), "scheduler": run.sched.state_dict(),
-        "scaler": run.scaler.state_dict() if run.scaler is not None else None,
-        "step": run.step, "epoch": epoch_next, "train_config": run.train_cfg.to_dict(),
-        "store": run.resolved["store"], "rng": _rng_state(),
-        "model_ema": run.ema.module.state_dict() if run.ema is not None else None,
-    }, ckpt_path)
+    _atomic_save(
+        {
+            "format": CKPT_FORMAT,
+            "version": CKPT_VERSION,
+            "toolkit_version": __version__,
+            "model_config": model_config_to_dict(run.model_cfg),
+            "model": run.model.state_dict(),
+            "optimizer": run.opt.state_dict(),
+            "scheduler": run.sched.state_dict(),
+            "scaler": run.scaler.state_dict() if run.scaler is not None else None,
+            "step": run.step,
+            "epoch": epoch_next,
+            "train_config": run.train_cfg.to_dict(),
+            "store": run.resolved["store"],
+            "rng": _rng_state(),
+            "model_ema": run.ema.module.state_dict() if run.ema is not None else None,
+        },
+        ckpt_path,
+    )
 
 
-def _run_steps(run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_path: Path, out_dir: Path,
-               progress: bool) -> None:
+def _run_steps(
+    run: _Run, loader, sampler, dataset, bpe: int, total: int, ckpt_path: Path, out_dir: Path, progress: bool
+) -> None:
     """Steps from ``run.step`` to ``total``: log, show progress and checkpoint as the settings say."""
     cfg = run.train_cfg
     method = METHODS[run.model_cfg.method]
@@ -720,8 +796,13 @@ class _CsvLog:
             self.w.writerows(kept)
 
     def write(self, step: int, epoch: int, lr: float, terms: dict[str, float], elapsed: float) -> None:
-        row = {"step": step, "epoch": epoch, "lr": f"{lr:.6g}", **{k: f"{v:.6g}" for k, v in terms.items()},
-               "elapsed_s": f"{elapsed:.3f}"}
+        row = {
+            "step": step,
+            "epoch": epoch,
+            "lr": f"{lr:.6g}",
+            **{k: f"{v:.6g}" for k, v in terms.items()},
+            "elapsed_s": f"{elapsed:.3f}",
+        }
         if self.w is None:
             self.fields = list(row)
             self.w = csv.DictWriter(self.f, fieldnames=self.fields)
@@ -739,11 +820,25 @@ class _Bar:
         if not enabled:
             return
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         # stderr: stdout carries results only.
-        self.p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          TimeRemainingColumn(), TextColumn("{task.fields[terms]}"), console=Console(stderr=True))
+        self.p = Progress(
+            TextColumn("train"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[terms]}"),
+            console=Console(stderr=True),
+        )
         self.p.start()
         self.task = self.p.add_task("train", total=total, completed=done, terms="")
 

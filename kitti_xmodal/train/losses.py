@@ -27,6 +27,7 @@ log(n+ n-) + 2λ((Δ- - Δ+)/2)²: for the pixel term (λ = 24) 20.3 + log(n+ n-
 view term 7.7 + log(n+ n-) ≈ 15. A run sitting at these values has collapsed to equidistant
 features, whatever the absolute numbers look like.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -69,7 +70,9 @@ def feature_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return sq.clamp(min=1e-12).sqrt()
 
 
-def sample_features(feat: torch.Tensor, xy: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> torch.Tensor:
+def sample_features(
+    feat: torch.Tensor, xy: torch.Tensor, size: tuple[int, int], mode: str = "bilinear"
+) -> torch.Tensor:
     """Features at pixel positions given in another resolution.
 
     feat: (B, C, h, w); xy: (B, n, 2) (x=column, y=row) pixels of an image of `size` (H, W), pixel
@@ -105,12 +108,15 @@ def pixel_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tens
         dist = torch.cat([dist, feature_distance(anchor, far)], -1)
         pos = torch.cat([pos, torch.zeros_like(pos)], -1)
         neg = torch.cat([neg, ok[:, :, None] & far_ok[:, None, :]], -1)
-    loss, valid = circle_loss(dist.flatten(0, 1), pos.flatten(0, 1), neg.flatten(0, 1), *cfg.pixel_margins, cfg.loss_scale)
+    loss, valid = circle_loss(
+        dist.flatten(0, 1), pos.flatten(0, 1), neg.flatten(0, 1), *cfg.pixel_margins, cfg.loss_scale
+    )
     return _mean_over(loss, valid)
 
 
-def _batch_far_clouds(batch, n_img: int, n_clouds: int, min_distance: float, device,
-                      distinct_sequences: bool = False) -> torch.Tensor | None:
+def _batch_far_clouds(
+    batch, n_img: int, n_clouds: int, min_distance: float, device, distinct_sequences: bool = False
+) -> torch.Tensor | None:
     """(B, C) bool: cloud c of the batch's pool (t2 of every item, then t3 of every item) lies
     farther than `min_distance` from image i's camera and in the same sequence, or, with
     `distinct_sequences`, in another sequence at any distance. None when the batch carries no
@@ -152,7 +158,9 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
     """
     views, sim = out_pos["views"], batch["view_sim"]
     if views.shape[:2] != sim.shape:
-        raise ValueError(f"view_sim {tuple(sim.shape)} does not match {views.shape[1]} views: encode t2 with the training stride")
+        raise ValueError(
+            f"view_sim {tuple(sim.shape)} does not match {views.shape[1]} views: encode t2 with the training stride"
+        )
     b, n_v = sim.shape
     clouds = views if out_neg is None else torch.cat([views, out_neg["views"]], 0)  # (C, n_v, d_g), C = B or 2B
     n_c = clouds.shape[0]
@@ -165,8 +173,7 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
     if out_neg is not None:
         neg[torch.arange(b), b + torch.arange(b)] = True  # own t3: every view (scene extension)
     if cfg.loss_batch_negatives and b > 1:
-        far = _batch_far_clouds(batch, b, n_c, cfg.batch_negative_distance, views.device,
-                                cfg.loss_distinct_sequences)
+        far = _batch_far_clouds(batch, b, n_c, cfg.batch_negative_distance, views.device, cfg.loss_distinct_sequences)
         if far is None:
             _warn_no_positions()
         else:
@@ -183,8 +190,12 @@ def _warn_no_positions() -> None:
     global _warned
     if not _warned:
         _warned = True
-        warnings.warn("loss_batch_negatives is on but the batch has no camera positions (xyz_t1, xyz_t2, xyz_t3): "
-                      "using only each item's own clouds", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            "loss_batch_negatives is on but the batch has no camera positions (xyz_t1, xyz_t2, xyz_t3): "
+            "using only each item's own clouds",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def joint_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
