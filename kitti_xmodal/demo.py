@@ -71,7 +71,10 @@ class DemoConfig:
     train_seed: int = 11  # town i has seed train_seed + i
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
-    steps: int = 2000
+    # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
+    # about 1.5x an Intel Xeon's CPU time for the same steps): 1100 steps, where 2000 fitted the Xeon
+    # alone (docs/experiments.md, E10 and E13).
+    steps: int = 1100
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
