@@ -11,9 +11,14 @@
 VENV        ?= .venv
 PY          := $(VENV)/bin/python
 STAMP       := $(VENV)/.installed
+TEST_STAMP  := $(VENV)/.installed-test
 TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=
-EXTRAS      ?= test,faiss,dask,mamba
+# The optional features every command may use; the test tools (pytest, ruff, triton for the
+# interpreter tests of the GPU scan, xarray, ...) come on top for `make test` and `make lint` only,
+# so that `make demo` does not unpack them.
+EXTRAS      ?= faiss,dask,mamba
+TEST_EXTRAS ?= test
 export NUMBA_THREADING_LAYER ?= workqueue
 
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)
@@ -33,19 +38,23 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[$(EXTRAS),$(TEST_EXTRAS)]'
+	touch $(TEST_STAMP)
+
 setup: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/xmodal-demo --out demo_out
 
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
