@@ -137,12 +137,19 @@ def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
             "model.method=liploc encodes the cloud's forward camera columns, which a yaw roll moves "
             "away from the image's view: set train.yaw_roll=false"
         )
-    st = _open_store(dataset.path)
-    spans = [
-        camera_columns(st[s].K_net, st[s].T_L_C2, dataset.stored_image_size[1], dataset.stored_range_size[1])
-        for s in dataset.seqs
-    ]
-    return dataclasses.replace(model_cfg, camera_columns=check_same_camera(spans, str(dataset.path)))
+    # One store, or each store of a MultiStoreDataset: every sequence must crop the same columns.
+    from ..data.multi import MultiStoreDataset
+
+    parts = dataset.parts if isinstance(dataset, MultiStoreDataset) else [dataset]
+    spans = []
+    for part in parts:
+        st = _open_store(part.path)
+        spans += [
+            camera_columns(st[s].K_net, st[s].T_L_C2, part.stored_image_size[1], part.stored_range_size[1])
+            for s in part.seqs
+        ]
+    where = ", ".join(str(p.path) for p in parts)
+    return dataclasses.replace(model_cfg, camera_columns=check_same_camera(spans, where))
 
 
 def _liploc_step(model, dataset, model_cfg):
