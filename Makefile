@@ -22,6 +22,8 @@ TEST_EXTRAS ?= test
 export NUMBA_THREADING_LAYER ?= workqueue
 
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)
+# --no-compile: byte-compiling every installed module (torch has thousands) took over a minute
+# of the set-up; Python compiles the few modules a command imports on first use instead.
 
 .PHONY: setup demo test lint bench clean
 
@@ -33,13 +35,13 @@ $(STAMP): pyproject.toml
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; }
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11) and "kitti-xmodal needs Python 3.11 or newer (zarr 3, tomllib)")'
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(TORCH_INDEX_ARG) '$(TORCH_SPEC)'
-	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
+	$(PY) -m pip install -q --no-compile --upgrade pip
+	$(PY) -m pip install -q --no-compile $(TORCH_INDEX_ARG) '$(TORCH_SPEC)'
+	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install -q -e '.[$(EXTRAS),$(TEST_EXTRAS)]'
+	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS),$(TEST_EXTRAS)]'
 	touch $(TEST_STAMP)
 
 setup: $(STAMP)
