@@ -31,6 +31,21 @@ def _fmt_bytes(n: float) -> str:
 _KEPT = "finished blocks are kept in {out}; rerun the same command to resume"
 
 
+# Options every layout's subcommand takes, declared once.
+_WORKERS = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)")
+_DASK = typer.Option(None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)")
+_OVERWRITE = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs")
+_SKIP_BAD = typer.Option(False, "--skip-bad", help="record frames with bad input as skipped instead of stopping")
+_REPAIR = typer.Option(
+    False,
+    "--repair",
+    help="re-verify every chunk of the store this command made and "
+    "recompute exactly the blocks owning a bad or missing one",
+)
+_DRY_RUN = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing")
+_QUIET = typer.Option(False, "--quiet", help="no progress bars")
+
+
 @app.command()
 @command("prep", kept=_KEPT)
 def kitti(
@@ -39,11 +54,9 @@ def kitti(
     ),
     seq: list[str] = typer.Option(..., "--seq", help="sequence(s), e.g. --seq 00 01 02"),
     out: Path | None = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti.zarr)"),
-    workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
-    dask: str | None = typer.Option(
-        None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
+    workers: int = _WORKERS,
+    dask: str | None = _DASK,
+    overwrite: bool = _OVERWRITE,
     poses: Path | None = typer.Option(
         None, "--poses", help="poses file (e.g. SemanticKITTI poses for 11-21); one sequence only"
     ),
@@ -52,39 +65,13 @@ def kitti(
     set_: list[str] = typer.Option(
         [], "--set", help="override a setting, e.g. --set pair.epsilon=0.5 range.width=1024"
     ),
-    skip_bad: bool = typer.Option(
-        False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"
-    ),
-    repair: bool = typer.Option(
-        False,
-        "--repair",
-        help="re-verify every chunk of the store this command made and "
-        "recompute exactly the blocks owning a bad or missing one",
-    ),
-    dry_run: bool = typer.Option(
-        False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"
-    ),
-    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+    skip_bad: bool = _SKIP_BAD,
+    repair: bool = _REPAIR,
+    dry_run: bool = _DRY_RUN,
+    quiet: bool = _QUIET,
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
-    _prep(
-        "kitti",
-        "KITTI_ROOT",
-        root,
-        seq,
-        out,
-        workers,
-        dask,
-        overwrite,
-        poses,
-        start,
-        stop,
-        set_,
-        skip_bad,
-        repair,
-        dry_run,
-        quiet,
-    )
+    _prep("kitti", "KITTI_ROOT", **locals())
 
 
 @app.command()
@@ -99,11 +86,9 @@ def kitti360(
         ..., "--seq", help="drive number(s), e.g. --seq 0000 0002 (store groups kitti360/0000, ...)"
     ),
     out: Path | None = typer.Option(None, "--out", help="label store to write (a directory, e.g. kitti360.zarr)"),
-    workers: int = typer.Option(1, "--workers", min=1, help="local worker processes (1 = in this process)"),
-    dask: str | None = typer.Option(
-        None, "--dask", help="run on a Dask cluster, e.g. tcp://HOST:8786 (shared filesystem)"
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a store made with other settings or inputs"),
+    workers: int = _WORKERS,
+    dask: str | None = _DASK,
+    overwrite: bool = _OVERWRITE,
     poses: Path | None = typer.Option(
         None,
         "--poses",
@@ -112,39 +97,13 @@ def kitti360(
     start: int | None = typer.Option(None, "--start", help="first posed frame (index into cam0_to_world.txt)"),
     stop: int | None = typer.Option(None, "--stop", help="stop before this posed frame index"),
     set_: list[str] = typer.Option([], "--set", help="override a setting, e.g. --set pair.epsilon=0.5"),
-    skip_bad: bool = typer.Option(
-        False, "--skip-bad", help="record frames with bad input as skipped instead of stopping"
-    ),
-    repair: bool = typer.Option(
-        False,
-        "--repair",
-        help="re-verify every chunk of the store this command made and "
-        "recompute exactly the blocks owning a bad or missing one",
-    ),
-    dry_run: bool = typer.Option(
-        False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing"
-    ),
-    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+    skip_bad: bool = _SKIP_BAD,
+    repair: bool = _REPAIR,
+    dry_run: bool = _DRY_RUN,
+    quiet: bool = _QUIET,
 ) -> None:
     """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
-    _prep(
-        "kitti360",
-        "KITTI360_ROOT",
-        root,
-        seq,
-        out,
-        workers,
-        dask,
-        overwrite,
-        poses,
-        start,
-        stop,
-        set_,
-        skip_bad,
-        repair,
-        dry_run,
-        quiet,
-    )
+    _prep("kitti360", "KITTI360_ROOT", **locals())
 
 
 def _prep(
