@@ -188,7 +188,32 @@ def load_poses(path: str | Path) -> np.ndarray:
     return T
 
 
-class KittiOdometrySequence:
+class InputRecords:
+    """The per-frame input record every reader gives the store (``input_digest`` / ``input_stat``):
+    the (scan, image) paths of a frame and their sizes and mtimes. Needs ``_ids``, ``scan_path``
+    and ``image_path``."""
+
+    def input_paths(self, i: int) -> tuple[Path, Path]:
+        """(scan, image) of the i-th frame: the order of the store's per-frame input records."""
+        fid = int(self._ids[i])
+        return self.scan_path(fid), self.image_path(fid)
+
+    def input_stats(self) -> np.ndarray:
+        """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
+        if getattr(self, "_stats", None) is None:
+            out = np.full((len(self._ids), 2, 2), -1, np.int64)
+            for i in range(len(self._ids)):
+                for k, p in enumerate(self.input_paths(i)):
+                    try:
+                        st = p.stat()
+                    except OSError:
+                        continue
+                    out[i, k] = (st.st_size, st.st_mtime_ns)
+            self._stats = out
+        return self._stats
+
+
+class KittiOdometrySequence(InputRecords):
     """One sequence in the KITTI odometry layout.
 
     Parameters
@@ -321,25 +346,6 @@ class KittiOdometrySequence:
 
     def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]:
         return read_image_record(self.image_path(int(self._ids[i])))
-
-    def input_paths(self, i: int) -> tuple[Path, Path]:
-        """(scan, image) of the i-th frame: the order of the store's per-frame input records."""
-        fid = int(self._ids[i])
-        return self.scan_path(fid), self.image_path(fid)
-
-    def input_stats(self) -> np.ndarray:
-        """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
-        if getattr(self, "_stats", None) is None:
-            out = np.full((len(self._ids), 2, 2), -1, np.int64)
-            for i in range(len(self._ids)):
-                for k, p in enumerate(self.input_paths(i)):
-                    try:
-                        st = p.stat()
-                    except OSError:
-                        continue
-                    out[i, k] = (st.st_size, st.st_mtime_ns)
-            self._stats = out
-        return self._stats
 
     def fingerprint(self) -> str:
         """Hash of the calibration, the poses used, and every input file's name and size.

@@ -40,7 +40,7 @@ import numpy as np
 
 from ..errors import InputError
 from .calib import Calibration, _check_projection, _check_rigid, invert_se3, parse_calib_text
-from .kitti import FileRecord, read_image_record, read_scan_record
+from .kitti import FileRecord, InputRecords, read_image_record, read_scan_record
 
 DRIVE_DATE = "2013_05_28"
 CALIB_FILES = ("perspective.txt", "calib_cam_to_velo.txt")
@@ -156,7 +156,7 @@ def load_cam0_to_world(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return ids_a, T
 
 
-class Kitti360Sequence:
+class Kitti360Sequence(InputRecords):
     """One KITTI-360 drive, behind the same interface as `KittiOdometrySequence` (`SequenceReader`).
 
     Parameters
@@ -266,24 +266,6 @@ class Kitti360Sequence:
                 f"{self.calib_dir / 'perspective.txt'} says {w}x{h}",
             )
         return img, rec
-
-    def input_paths(self, i: int) -> tuple[Path, Path]:
-        fid = int(self._ids[i])
-        return self.scan_path(fid), self.image_path(fid)
-
-    def input_stats(self) -> np.ndarray:
-        """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
-        if getattr(self, "_stats", None) is None:
-            out = np.full((len(self._ids), 2, 2), -1, np.int64)
-            for i in range(len(self._ids)):
-                for k, p in enumerate(self.input_paths(i)):
-                    try:
-                        st = p.stat()
-                    except OSError:
-                        continue
-                    out[i, k] = (st.st_size, st.st_mtime_ns)
-            self._stats = out
-        return self._stats
 
     def fingerprint(self) -> str:
         """Hash of the two calibration files, the poses used, and every input file's name and size."""
