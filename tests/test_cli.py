@@ -613,7 +613,12 @@ def test_every_runtime_import_is_declared():
     repo = Path(__file__).resolve().parents[1]
     project = tomllib.loads((repo / "pyproject.toml").read_text())["project"]
     declared = " ".join(project["dependencies"] + sum(project["optional-dependencies"].values(), [])).lower()
-    distribution = {"cv2": "opencv-python-headless", "distributed": "dask[distributed]", "faiss": "faiss-cpu"}
+    distribution = {
+        "cv2": "opencv-python-headless",
+        "distributed": "dask[distributed]",
+        "faiss": "faiss-cpu",
+        "google_crc32c": "google-crc32c",
+    }
     optional_guarded = {"mamba_ssm"}  # the CUDA kernels: used when present, never required
     stdlib = set(sys.stdlib_module_names)
     found = set()
