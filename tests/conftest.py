@@ -11,7 +11,7 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 # Triton decorates its own library functions when it is first imported, in the mode
 # TRITON_INTERPRET says then: a test that imports triton before the interpreter tests set the
 # variable (any test file, in any order under xdist) would leave those functions compiled-only.
-# Without a CUDA device only the interpreter can run them, so the whole session uses it.
+# Without a CUDA device only the interpreter can run them, so the whole test run uses it.
 if "TRITON_INTERPRET" not in os.environ:
     import torch
 
