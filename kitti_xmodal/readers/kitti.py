@@ -198,6 +198,23 @@ class InputRecords:
         fid = int(self._ids[i])
         return self.scan_path(fid), self.image_path(fid)
 
+    def _require_inputs(self, scans: set, images: set, defined_by: str) -> None:
+        """Refuse a frame of ``_ids`` whose scan or image is absent from the listed frame numbers
+        (``scans``, ``images``) or is not a regular file; ``defined_by`` says why the frame exists."""
+        for fid in self._ids.tolist():
+            for have, path, what in ((scans, self.scan_path(fid), "scan"), (images, self.image_path(fid), "image")):
+                if fid not in have:
+                    raise InputError(
+                        path,
+                        f"{what} file is missing for frame {fid}, {defined_by}; "
+                        "pass --skip-bad to record such frames as skipped",
+                    )
+                if not path.is_file():
+                    raise InputError(
+                        path,
+                        f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})",
+                    )
+
     def input_stats(self) -> np.ndarray:
         """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
         if getattr(self, "_stats", None) is None:
@@ -287,20 +304,7 @@ class KittiOdometrySequence(InputRecords):
         self._poses_cam0 = all_poses[self._ids]
         self._all_pose_count = n
         if require_files:
-            scans, images = set(scan_ids), set(image_ids)
-            for i in self._ids.tolist():
-                for have, path, what in ((scans, self.scan_path(i), "scan"), (images, self.image_path(i), "image")):
-                    if i not in have:
-                        raise InputError(
-                            path,
-                            f"{what} file is missing for frame {i}, which the poses file defines "
-                            f"(frames 0..{n - 1}); pass --skip-bad to record such frames as skipped",
-                        )
-                    if not path.is_file():
-                        raise InputError(
-                            path,
-                            f"{what} path is not a file ({'a directory' if path.is_dir() else 'not a regular file'})",
-                        )
+            self._require_inputs(set(scan_ids), set(image_ids), f"which the poses file defines (frames 0..{n - 1})")
 
     def __len__(self) -> int:
         return len(self._ids)

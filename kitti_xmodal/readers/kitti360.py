@@ -207,16 +207,7 @@ class Kitti360Sequence(InputRecords):
         #: Scans and images of frames without a pose (the car stood still): not used, counted.
         self.unposed_frames = len((scans | images) - posed)
         if require_files:
-            for fid in self._ids.tolist():
-                for have, path, what in ((scans, self.scan_path(fid), "scan"), (images, self.image_path(fid), "image")):
-                    if fid not in have:
-                        raise InputError(
-                            path,
-                            f"{what} file is missing for frame {fid}, which has a pose in "
-                            f"{self.poses_path}; pass --skip-bad to record such frames as skipped",
-                        )
-                    if not path.is_file():
-                        raise InputError(path, f"{what} path is not a file")
+            self._require_inputs(scans, images, f"which has a pose in {self.poses_path}")
 
     def __len__(self) -> int:
         return len(self._ids)
