@@ -21,7 +21,7 @@ import pytest
 
 from kitti_xmodal.config import PREP_BOUNDS, PrepConfig
 from kitti_xmodal.errors import ConfigError, InputError, StoreError, XmodalError
-from kitti_xmodal.prep import pipeline, prepare
+from kitti_xmodal.prep import pipeline, prepare, scratch
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.store import open_store, schema
@@ -177,15 +177,41 @@ def test_scan_edited_in_place_between_runs_is_refused(root, tmp_path, monkeypatc
     assert not np.array_equal(got, open_store(clean_store)["00"].range[3])  # from the edited scan
 
 
-def test_scan_edited_between_the_phases_is_refused_by_the_pair_phase(root, tmp_path, monkeypatch):
-    scan = _seq(root) / "velodyne" / "000002.bin"
+def _edit_between_the_phases(monkeypatch, scan: Path, drop_kept_row: int | None = None) -> None:
     real = pipeline.writer.init_pairs
 
-    def edit_then_init(*a, **k):
+    def edit_then_init(g, *a, **k):
         _scale_in_place(scan)
-        return real(*a, **k)
+        if drop_kept_row is not None:
+            scratch.frame_path(scratch.sequence_dir(Path(g.store.root), "00"), drop_kept_row).unlink()
+        return real(g, *a, **k)
 
     monkeypatch.setattr(pipeline.writer, "init_pairs", edit_then_init)
+
+
+def test_scan_edited_between_the_phases_leaves_a_store_of_the_content_its_frames_read(
+    root, tmp_path, monkeypatch, clean_store
+):
+    # The pair blocks take each frame's geometry from what its frame block computed, so the edit
+    # reaches no label of this run: the store is the clean one, and a rerun sees the edit.
+    scan = _seq(root) / "velodyne" / "000002.bin"
+    out = tmp_path / "p.zarr"
+    with monkeypatch.context() as m:
+        _edit_between_the_phases(m, scan)
+        prepare(root, ["00"], out, config=CFG, progress=False)
+    got, want = open_store(out)["00"], open_store(clean_store)["00"]
+    assert np.array_equal(got.range[:], want.range[:])
+    assert np.array_equal(got.visible_columns[:], want.visible_columns[:])
+    assert np.array_equal(got.corr_image_uv[:], want.corr_image_uv[:])
+    assert not scratch.root(out).exists()
+    with pytest.raises(InputError) as info:
+        prepare(root, ["00"], out, config=CFG, progress=False)
+    assert info.value.path == scan and "content changed" in str(info.value)
+
+
+def test_scan_edited_between_the_phases_is_refused_where_its_geometry_must_be_recomputed(root, tmp_path, monkeypatch):
+    scan = _seq(root) / "velodyne" / "000002.bin"
+    _edit_between_the_phases(monkeypatch, scan, drop_kept_row=2)
     err = _refused(root, tmp_path / "p.zarr")
     assert err.path == scan and "content changed since this store's frame blocks read it" in str(err)
 

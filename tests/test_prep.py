@@ -542,3 +542,65 @@ def test_frame_cache_stays_bounded_and_does_not_change_labels(serial_store, smal
     last = q.pairs[(q.group[schema.DONE_PAIRS].shape[0] - 1) * CFG.pairs_per_block :]
     assert 0 < len(pipeline._FRAMES) <= 3 + len(np.unique(last)) < N_FRAMES
     assert_same_store(serial_store, out)
+
+
+def test_pair_blocks_read_the_geometry_their_frame_blocks_kept(serial_store, small_root, tmp_path, monkeypatch):
+    """Kept, recomputed or a mix of both (one kept file damaged between the phases): one store."""
+    from kitti_xmodal.prep import scratch
+
+    runs = {}
+    for name, keep in (("kept", True), ("recomputed", False), ("damaged", True)):
+        pipeline._FRAMES.clear()
+        out, stats = tmp_path / f"{name}.zarr", {}
+        with monkeypatch.context() as m:
+            if name == "damaged":
+                real = pipeline.writer.init_pairs
+
+                def damage_then_init(g, *a, **k):
+                    path = scratch.frame_path(scratch.sequence_dir(out, "00"), 5)
+                    data = bytearray(path.read_bytes())
+                    data[len(data) // 2] ^= 0xFF
+                    path.write_bytes(bytes(data))
+                    return real(g, *a, **k)
+
+                m.setattr(pipeline.writer, "init_pairs", damage_then_init)
+            prepare(small_root, ["00"], out, config=CFG, progress=False, keep_geometry=keep, stats=stats)
+        assert_same_store(serial_store, out)
+        assert not scratch.root(out).exists()
+        runs[name] = (stats["frames_kept_for_pair_blocks"], stats["frames_computed_in_pair_blocks"])
+    assert runs["kept"] == (N_FRAMES, 0)
+    assert runs["recomputed"] == (0, N_FRAMES)
+    assert runs["damaged"] == (N_FRAMES - 1, 1)
+
+
+def test_a_new_store_starts_without_the_scratch_of_an_earlier_one(small_root, tmp_path, monkeypatch):
+    """A scratch left by a run whose store was then deleted by hand belongs to no run: a run that
+    creates the store afresh removes it before its frame blocks write their own."""
+    from kitti_xmodal.prep import scratch
+
+    out = tmp_path / "s.zarr"
+    stale = scratch.frame_path(scratch.sequence_dir(out, "00"), 40)
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"from a run of another sequence length")
+    seen = {}
+    real = pipeline.writer.init_pairs
+
+    def look_then_init(g, *a, **k):
+        seen["files"] = sorted(p.name for p in stale.parent.iterdir())
+        return real(g, *a, **k)
+
+    monkeypatch.setattr(pipeline.writer, "init_pairs", look_then_init)
+    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    assert seen["files"] == [scratch.frame_path(stale.parent, i).name for i in range(N_FRAMES)]
+    assert not scratch.root(out).exists()
+
+
+def test_runs_of_other_settings_in_one_process_never_share_frames(serial_store, small_root, tmp_path):
+    """The per-process frame cache outlives a run (a notebook's inline runs): its keys carry the
+    settings and the scan's digest, so a second run of other settings computes its own frames."""
+    other = CFG.with_overrides(["range.height=32", "range.fov_up_deg=2.0"])
+    prepare(small_root, ["00"], tmp_path / "a.zarr", config=CFG, progress=False)  # fills the cache
+    after = prepare(small_root, ["00"], tmp_path / "b.zarr", config=other, progress=False)
+    pipeline._FRAMES.clear()
+    alone = prepare(small_root, ["00"], tmp_path / "c.zarr", config=other, progress=False)
+    assert_same_store(alone, after)

@@ -44,6 +44,12 @@ _REPAIR = typer.Option(
 )
 _DRY_RUN = typer.Option(False, "--dry-run", help="print the plan (frames, pairs, blocks, size) and write nothing")
 _QUIET = typer.Option(False, "--quiet", help="no progress bars")
+_NO_SCRATCH = typer.Option(
+    False,
+    "--no-scratch",
+    help="recompute each frame's geometry in the pair phase instead of keeping it beside the store "
+    "in STORE.scratch/ during the run (about 0.7 MB a KITTI frame; slower, no extra disk)",
+)
 
 
 @app.command()
@@ -69,6 +75,7 @@ def kitti(
     repair: bool = _REPAIR,
     dry_run: bool = _DRY_RUN,
     quiet: bool = _QUIET,
+    no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
     _prep("kitti", "KITTI_ROOT", **locals())
@@ -101,6 +108,7 @@ def kitti360(
     repair: bool = _REPAIR,
     dry_run: bool = _DRY_RUN,
     quiet: bool = _QUIET,
+    no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
     _prep("kitti360", "KITTI360_ROOT", **locals())
@@ -123,6 +131,7 @@ def _prep(
     repair,
     dry_run,
     quiet,
+    no_scratch,
 ) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -188,6 +197,7 @@ def _prep(
         stats=stats,
         repair=repair,
         layout=layout,
+        keep_geometry=not no_scratch,
     )
     if repair:
         found = stats.get("repair", {}).get("problems", [])

@@ -48,6 +48,7 @@ from ..readers import KittiOdometrySequence, canonical_sequence
 from ..readers import make_reader as _make_layout_reader
 from ..store import schema, writer
 from ..store.schema import corr_chunk_owners  # noqa: F401 - part of this module's API
+from . import scratch
 
 #: FrameData kept per process between pair blocks (about 1.2 MB each at default sizes). A block
 #: first drops the frames it does not need down to this many, then loads what it needs, so a
@@ -275,7 +276,7 @@ def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, 
 # stats every input file) or recomputing frames for each would dominate small blocks.
 _READERS: dict[str, KittiOdometrySequence] = {}
 _FRAMES: OrderedDict[tuple[str, int], Any] = OrderedDict()
-_FRAME_STATS = {"computed": 0, "hits": 0}
+_FRAME_STATS = {"computed": 0, "kept": 0, "hits": 0}
 
 
 def _reader(args: dict[str, Any], validated: bool = False) -> tuple[str, KittiOdometrySequence]:
@@ -365,15 +366,26 @@ _CHANGED_SINCE_FRAMES = (
 )
 
 
-def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size, digest: int | None = None):
-    k = (key, int(row))
+def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size, digest: int | None = None, kept=None):
+    """FrameData of ``row`` for pair labels: from this process's cache, else from the geometry its
+    frame block kept (``kept``: the scratch directory and settings tag), else recomputed from the scan.
+
+    ``key`` names the reader and the settings; with the scan's digest in the cache key too, a
+    second run in one process (a notebook) never meets frames of other settings or content.
+    """
+    k = (key, int(row), digest)
     fd = _FRAMES.get(k)
     if fd is not None:
         _FRAMES.move_to_end(k)
         _FRAME_STATS["hits"] += 1
         return fd
-    fd = _geometry_frame(reader, row, cfg, raw_size, digest)
-    _FRAME_STATS["computed"] += 1
+    if kept is not None and digest is not None:
+        fd = scratch.load(kept[0], row, digest, kept[1])
+    if fd is not None:
+        _FRAME_STATS["kept"] += 1
+    else:
+        fd = _geometry_frame(reader, row, cfg, raw_size, digest)
+        _FRAME_STATS["computed"] += 1
     _FRAMES[k] = fd
     return fd
 
@@ -411,12 +423,15 @@ class FrameTask:
     raw_image_size: tuple[int, int]
     blocks: list[int]
     skip_bad: bool
+    keep_geometry: bool = True  # write each frame's geometry to the scratch (`scratch`)
 
 
 def run_frame_task(task: FrameTask) -> dict[str, Any]:
     cfg = PrepConfig.from_dict(task.config)
     key, reader = _reader(task.reader_args)
     g = _open_group(task.out, task.seq)
+    keep = scratch.sequence_dir(task.out, task.seq) if task.keep_geometry else None
+    tag = scratch.settings_tag(task.config)
     t0 = time.perf_counter()
     n = len(reader)
     frames = bad = 0
@@ -438,6 +453,8 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
                     raise
                 bad += 1
                 continue
+            if keep is not None:
+                scratch.save(keep, row, fd, recs[0].digest, tag)
             data["range"][j] = fd.range
             data["image"][j] = fd.image
             data["frame_ok"][j] = True
@@ -468,6 +485,7 @@ class PairTask:
     blocks: list[int]
     owned_corr_chunks: dict[int, list[int]]  # pair block -> correspondence chunk indices it writes
     frame_cache: int = DEFAULT_FRAME_CACHE
+    use_geometry: bool = True  # read frames from the scratch the frame blocks wrote (`scratch`)
 
 
 def run_pair_task(task: PairTask) -> dict[str, Any]:
@@ -476,6 +494,8 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
 
     cfg = PrepConfig.from_dict(task.config)
     key, reader = _reader(task.reader_args, validated=True)
+    tag = scratch.settings_tag(task.config)
+    key = f"{key}|{tag}"
     poses = reader.poses
     fids = reader.frame_ids
     g = _open_group(task.out, task.seq)
@@ -483,19 +503,22 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     scan_digest = np.asarray(g["input_digest"][:, 0])  # 4 bytes a frame: read whole, once a task
     PB, CB, cap, W = cfg.pairs_per_block, cfg.corr_pairs_per_block, cfg.pair.corr_cap, cfg.range.width
     t0 = time.perf_counter()
-    computed0 = _FRAME_STATS["computed"]
+    computed0, kept0 = _FRAME_STATS["computed"], _FRAME_STATS["kept"]
     n_pairs = n_corr = 0
     T_L_C2 = np.ascontiguousarray(reader.calib.T_L_C2, dtype=np.float64)
+    kept = (scratch.sequence_dir(task.out, task.seq), tag) if task.use_geometry else None
 
     def frame(row):
-        return _frame(key, reader, int(row), cfg, task.raw_image_size, int(scan_digest[int(row)]))
+        return _frame(key, reader, int(row), cfg, task.raw_image_size, int(scan_digest[int(row)]), kept)
 
-    def labels(t1, t2, with_corr):
+    def labels(t1, t2, with_corr, f1=None, f2=None):
         # The sequence's own name (not its store name): the same drive gives the same labels
         # whichever group holds it.
         seed = pair_seed(cfg.seed, task.reader_args["seq"], fids[t1], fids[t2]) if with_corr else 0
+        f1 = frame(t1) if f1 is None else f1
+        f2 = frame(t2) if f2 is None else f2
         try:
-            return pair_labels(frame(t1), frame(t2), poses[t1], poses[t2], reader.calib, cfg, with_corr, seed)
+            return pair_labels(f1, f2, poses[t1], poses[t2], reader.calib, cfg, with_corr, seed)
         except XmodalError:
             raise
         except Exception as exc:
@@ -526,16 +549,15 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         cam = np.zeros(e - s, np.int64)
         overlap = np.full(e - s, np.nan, np.float32)
         yaw = np.full(e - s, np.nan, np.float32)
-        for j, (t1, t2) in enumerate(pairs):
+        for j, (t1, t2) in enumerate(pairs.tolist()):
             row = s + j
             with_corr = row in need_set
-            lab = labels(int(t1), int(t2), with_corr)
+            f1, f2 = frame(t1), frame(t2)
+            lab = labels(t1, t2, with_corr, f1, f2)
             vc[j] = lab.visible_columns
-            cam[j] = frame(int(t1)).camera_points
+            cam[j] = f1.camera_points
             if cfg.pair.lidar_overlap:
-                overlap[j], yaw[j] = lidar_overlap_yaw(
-                    frame(int(t1)), frame(int(t2)), poses[t1], poses[t2], reader.calib, cfg, T_L_C2
-                )
+                overlap[j], yaw[j] = lidar_overlap_yaw(f1, f2, poses[t1], poses[t2], reader.calib, cfg, T_L_C2)
             if with_corr:
                 corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
         # Rows of owned chunks that lie in later pair blocks: their correspondences only.
@@ -573,6 +595,7 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         "pairs": n_pairs,
         "corr_pairs": n_corr,
         "frames_computed": _FRAME_STATS["computed"] - computed0,
+        "frames_kept": _FRAME_STATS["kept"] - kept0,
         "seconds": time.perf_counter() - t0,
     }
 
@@ -606,7 +629,7 @@ def _runs(blocks: list[int], workers: int) -> list[list[int]]:
     runs: list[list[int]] = []
     i = 0
     while i < len(blocks):
-        size = max(2, (len(blocks) - i) // (2 * workers))
+        size = max(1, (len(blocks) - i) // (2 * workers))
         run = [blocks[i]]
         i += 1
         while i < len(blocks) and len(run) < size and blocks[i] == run[-1] + 1:
@@ -701,6 +724,7 @@ def prepare(
     dask_client=None,
     progress: bool = True,
     frame_cache: int = DEFAULT_FRAME_CACHE,
+    keep_geometry: bool = True,
     stats: dict | None = None,
     repair: bool = False,
     layout: str = "kitti",
@@ -715,8 +739,10 @@ def prepare(
     existing store of the same signature and recomputes exactly the blocks that own a bad or
     missing one (data_spec.md §7). ``layout`` picks the reader of ``root`` (``"kitti"``,
     ``"kitti360"``); ``sources`` (``[(layout, root, seqs), ...]``) writes several layouts into one
-    store (see `make_plan`). ``stats``, if given, receives timings (and, with ``repair``,
-    what was found and recomputed).
+    store (see `make_plan`). ``keep_geometry``: the frame blocks keep each frame's geometry on
+    disk beside the store for the pair blocks (`kitti_xmodal.prep.scratch`, ~0.7 MB a KITTI frame
+    during the run); False recomputes it from the scans instead (slower, no extra disk).
+    ``stats``, if given, receives timings (and, with ``repair``, what was found and recomputed).
     """
     t_start = time.perf_counter()
     if isinstance(seqs, str):
@@ -738,6 +764,7 @@ def prepare(
             dask_client=dask_client,
             progress=progress,
             frame_cache=frame_cache,
+            keep_geometry=keep_geometry,
             repair=repair,
             stats={} if stats is None else stats,
             t_start=t_start,
@@ -761,6 +788,7 @@ class PrepRun:
         dask_client,
         progress: bool,
         frame_cache: int,
+        keep_geometry: bool,
         repair: bool,
         stats: dict,
         t_start: float,
@@ -769,6 +797,7 @@ class PrepRun:
         self.workers, self.overwrite, self.repair = workers, overwrite, repair
         self.dask_address, self.dask_client = dask_address, dask_client
         self.progress, self.frame_cache = progress, frame_cache
+        self.keep_geometry = bool(keep_geometry)
         self.stats, self.t_start = stats, t_start
         self.cfg_dict = self.cfg.to_dict()
         self.groups: dict[str, Any] = {}
@@ -804,6 +833,8 @@ class PrepRun:
         )
         if state != "new":
             check_inputs_unchanged(plan, root_group)
+        else:
+            scratch.remove(self.out)  # one left beside a store deleted by hand is not this run's
         self.stats.update({"state": state, "plan_s": time.perf_counter() - self.t_start})
         if state != "new" and root_group.attrs.get(schema.REPAIR_ATTR):
             self.repair = True  # a repair cut short: only a repair may finish it
@@ -844,7 +875,14 @@ class PrepRun:
             # phase evenly across workers.
             tasks.extend(
                 FrameTask(
-                    str(self.out), sp.name, sp.reader_args, self.cfg_dict, sp.raw_image_size, [b], self.plan.skip_bad
+                    str(self.out),
+                    sp.name,
+                    sp.reader_args,
+                    self.cfg_dict,
+                    sp.raw_image_size,
+                    [b],
+                    self.plan.skip_bad,
+                    self.keep_geometry,
                 )
                 for b in todo
             )
@@ -897,6 +935,7 @@ class PrepRun:
                         run,
                         {b: owned.get(b, []) for b in run},
                         self.frame_cache,
+                        self.keep_geometry,
                     )
                 )
         for res in self.executor.map_unordered(run_pair_task, tasks):
@@ -928,12 +967,15 @@ class PrepRun:
                 },
                 "skipped_frames": _skip_reasons(sp, g, self.cfg),
             }
+        # Before the completion flag: a complete store never holds the scratch.
+        scratch.remove(self.out)
         writer.finalise(self.out, final)
         self.stats.update(
             {
                 "finalise_s": time.perf_counter() - t0,
                 "total_s": time.perf_counter() - self.t_start,
                 "frames_computed_in_pair_blocks": sum(r["frames_computed"] for r in self.pair_results),
+                "frames_kept_for_pair_blocks": sum(r.get("frames_kept", 0) for r in self.pair_results),
                 "executor": self.executor.name,
                 "workers": self.executor.workers,
             }
