@@ -556,7 +556,7 @@ def test_pair_blocks_read_the_geometry_their_frame_blocks_kept(serial_store, sma
             if name == "damaged":
                 real = pipeline.writer.init_pairs
 
-                def damage_then_init(g, *a, **k):
+                def damage_then_init(g, *a, out=out, real=real, **k):
                     path = scratch.frame_path(scratch.sequence_dir(out, "00"), 5)
                     data = bytearray(path.read_bytes())
                     data[len(data) // 2] ^= 0xFF
