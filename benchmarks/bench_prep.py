@@ -19,7 +19,9 @@ pool of ``--workers``), plus the label kernels' compute (``compute_frame`` for e
 ``pair_labels`` for every pair, with correspondences for the pairs within ``corr_distance``)
 divided by the cores. The kernels are timed in CPU time on the distinct inputs (frames linking
 the same files have the same FrameData, so they are computed once) along the real poses, on a
-uniform sample of ``--floor-pairs`` pairs, and scaled to the counts. The prep's wall time over
+uniform sample of ``--floor-pairs`` pairs, and scaled to the counts; they too run on all cores
+at once (each worker of the pool times a share), so that a core is as fast as it is during a
+prep, when the other cores are busy too. The prep's wall time over
 the floor is the ratio the pipeline is judged by (issue target: 1.5); on a shared machine the
 prep's CPU time over the cores is printed beside it.
 """
@@ -133,10 +135,8 @@ def _read_decode(paths: list[tuple[str, str]]) -> float:
     return time.process_time() - t
 
 
-def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int = 0) -> dict:
-    """The floor of a prep of the first ``frames`` frames of ``root``'s sequence 00 (module docstring)."""
-    from concurrent.futures import ProcessPoolExecutor
-
+def _kernel_share(job: tuple) -> dict:
+    """CPU time of the label kernels on this worker's share of the floor's inputs (`measure_floor`)."""
     import cv2
     import numpy as np
 
@@ -144,45 +144,77 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
     from kitti_xmodal.labels import compute_frame, pair_labels
     from kitti_xmodal.prep.pipeline import make_reader, mine, pair_seed
 
+    root, frames, share, workers, n_pairs, seed, repeats = job
+    cv2.setNumThreads(1)
     cfg = PrepConfig()
     reader = make_reader(
         {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
     )
     n = len(reader)
-    paths = [(str(reader.scan_path(int(f))), str(reader.image_path(int(f)))) for f in reader.frame_ids]
-    # 1. Read and decode every input once, on all cores.
-    parts = [paths[i::workers] for i in range(workers)]
-    with ProcessPoolExecutor(workers) as pool:
-        list(pool.map(_read_decode, [p[:2] for p in parts]))  # start the workers and import cv2 first
-        t = time.perf_counter()
-        io_cpu = sum(pool.map(_read_decode, parts))
-        io_s = time.perf_counter() - t
-    # 2. The kernels, in CPU time of this thread, on the distinct inputs.
-    cv2.setNumThreads(1)
+    paths = [(reader.scan_path(int(f)), reader.image_path(int(f))) for f in reader.frame_ids]
     key = [(os.stat(a).st_ino, os.stat(b).st_ino) for a, b in paths]
     distinct: dict = {}
     for row, k in enumerate(key):
         distinct.setdefault(k, row)
-    fd, frame_cpu = {}, 0.0
-    for k, row in distinct.items():
-        scan, img = reader.load_scan(row), reader.load_image(row)
-        compute_frame(scan, img, reader.calib, cfg)  # warm (Numba cache, first-call costs)
-        t = time.thread_time()
-        fd[k] = compute_frame(scan, img, reader.calib, cfg)
-        frame_cpu += time.thread_time() - t
-    frame_cpu *= n / len(distinct)
+    inputs = {k: (reader.load_scan(row), reader.load_image(row)) for k, row in distinct.items()}
+    fd = {k: compute_frame(scan, img, reader.calib, cfg) for k, (scan, img) in inputs.items()}  # warm
+    t = time.thread_time()
+    for _ in range(repeats):
+        for scan, img in inputs.values():
+            compute_frame(scan, img, reader.calib, cfg)
+    frame_cpu = (time.thread_time() - t) / (repeats * len(inputs)) * n
     pairs, dist, corr = mine(reader.poses, np.ones(n, bool), cfg)
     with_corr = np.zeros(len(pairs), bool)
     with_corr[corr] = True
     rng = np.random.default_rng(seed)
     sample = np.sort(rng.choice(len(pairs), size=min(n_pairs, len(pairs)), replace=False))
+    mine_share = sample[share::workers]
     poses, fids = reader.poses, reader.frame_ids
     t = time.thread_time()
-    for i in sample.tolist():
+    for i in mine_share.tolist():
         t1, t2 = int(pairs[i, 0]), int(pairs[i, 1])
         sd = pair_seed(cfg.seed, "00", fids[t1], fids[t2]) if with_corr[i] else 0
         pair_labels(fd[key[t1]], fd[key[t2]], poses[t1], poses[t2], reader.calib, cfg, bool(with_corr[i]), sd)
-    pair_cpu = (time.thread_time() - t) * len(pairs) / max(len(sample), 1)
+    return {
+        "frame_cpu": frame_cpu,
+        "pair_cpu": time.thread_time() - t,
+        "pairs": len(pairs),
+        "sampled": len(sample),
+        "distinct": len(distinct),
+    }
+
+
+def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int = 0) -> dict:
+    """The floor of a prep of the first ``frames`` frames of ``root``'s sequence 00 (module docstring).
+
+    Everything runs on all cores at once, as a prep does: the read+decode on a pool of
+    ``workers`` processes, then the kernels on the same pool, each process timing (in its own
+    CPU time) a share of the sampled pairs and every distinct frame. Measured so, a core's
+    speed is the speed it has while the other cores are busy too (shared caches and memory
+    bandwidth, clock), which is what the prep's workers get.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    from kitti_xmodal.prep.pipeline import make_reader
+
+    reader = make_reader(
+        {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
+    )
+    paths = [(str(reader.scan_path(int(f))), str(reader.image_path(int(f)))) for f in reader.frame_ids]
+    parts = [paths[i::workers] for i in range(workers)]
+    jobs = [(root, frames, share, workers, n_pairs, seed, 3) for share in range(workers)]
+    with ProcessPoolExecutor(workers) as pool:
+        # Start the workers and pay their imports, the Numba cache and first calls first.
+        list(pool.map(_read_decode, [p[:2] for p in parts]))
+        list(pool.map(_kernel_share, [(root, min(frames, 40), s, workers, 50, seed, 1) for s in range(workers)]))
+        # 1. Read and decode every input once, on all cores.
+        t = time.perf_counter()
+        io_cpu = sum(pool.map(_read_decode, parts))
+        io_s = time.perf_counter() - t
+        # 2. The kernels, on all cores.
+        shares = list(pool.map(_kernel_share, jobs))
+    frame_cpu = sum(s["frame_cpu"] for s in shares) / workers  # every share timed every frame
+    pair_cpu = sum(s["pair_cpu"] for s in shares) * shares[0]["pairs"] / max(shares[0]["sampled"], 1)
     floor = io_s + (frame_cpu + pair_cpu) / workers
     # The same in CPU time throughout: on a shared machine, wall time measures the neighbours too.
     floor_cpu = (io_cpu + frame_cpu + pair_cpu) / workers
@@ -193,8 +225,8 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
         "frame_kernels_cpu_s": frame_cpu,
         "pair_kernels_cpu_s": pair_cpu,
         "floor_s": floor,
-        "floor_pairs_sampled": int(len(sample)),
-        "floor_distinct_frames": len(distinct),
+        "floor_pairs_sampled": int(shares[0]["sampled"]),
+        "floor_distinct_frames": int(shares[0]["distinct"]),
     }
 
 

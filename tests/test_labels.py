@@ -407,3 +407,45 @@ def test_mine_pairs_edge_cases():
     assert len(pairs) == 9 and not dist.any()
     with pytest.raises(ValueError):
         mine_pairs(np.zeros((5, 2)), 1.0)
+
+
+# --------------------------------------------------------------------- a pair block at once
+@pytest.mark.parametrize("rule", ["sensor", "clip"])
+def test_a_block_of_pairs_at_once_equals_pair_labels_and_the_reference(calib, street, rule):
+    from kitti_xmodal.labels import visible_columns_block
+
+    cfg = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, fov_rule=rule))
+    lidar = [ref.lidar_pose(0.0), ref.lidar_pose(3.0, 0.4, 0.2), ref.lidar_pose(-6.0, -1.0, math.pi)]
+    scans, frames = zip(*(frame_at(calib, street, T, i + 1, cfg) for i, T in enumerate(lidar)))
+    poses = np.stack([camera_pose(calib, T) for T in lidar])
+    # Rows into the poses of a longer sequence, in any order, repeats and self pairs included.
+    seq_poses = np.concatenate([np.tile(np.eye(4), (5, 1, 1)), poses])
+    local = np.array([[0, 0], [0, 1], [1, 0], [2, 1], [1, 2], [2, 2], [0, 1]])
+    got = visible_columns_block(list(frames), local, local + 5, seq_poses, calib.T_L_C2, cfg)
+    assert got.shape == (len(local), cfg.range.width) and got.dtype == np.int32
+    for (a, b), vc in zip(local.tolist(), got):
+        one = pair_labels(frames[a], frames[b], poses[a], poses[b], calib, cfg)
+        np.testing.assert_array_equal(vc, one.visible_columns)
+    a, b = local[1]
+    exp = ref.pair_labels_from_scans(scans[a], scans[b], IMG_SHAPE, poses[a], poses[b], calib, cfg, False, 0)
+    np.testing.assert_array_equal(got[1], exp["visible_columns"])
+    assert got[1].sum() > 0 and got[0].sum() > got[1].sum()
+    empty = visible_columns_block(list(frames), np.zeros((0, 2), int), np.zeros((0, 2), int), poses, calib.T_L_C2, cfg)
+    assert empty.shape == (0, cfg.range.width)
+
+
+def test_the_seeds_of_a_block_are_numpys_seed_sequence():
+    from kitti_xmodal.labels import pair_seeds
+    from kitti_xmodal.prep.pipeline import pair_seed
+
+    rng = np.random.default_rng(5)
+    f1 = rng.integers(0, 2**32, 300, dtype=np.uint64).astype(np.int64)
+    f2 = rng.integers(0, 5000, 300)
+    f1[:3] = [0, 1, 2**32 - 1]
+    for seed, seq in ((0, "00"), (7, "kitti360/0003"), (2**32 - 1, "05"), (2**40 + 3, "00"), (2**70, "x")):
+        got = pair_seeds(seed, seq, f1, f2)
+        want = [pair_seed(seed, seq, a, b) for a, b in zip(f1.tolist(), f2.tolist())]
+        assert got.tolist() == want, (seed, seq)
+    # Beyond 32 bits a frame id takes NumPy's own path, with the same result.
+    assert pair_seeds(3, "00", [2**33], [4]).tolist() == [pair_seed(3, "00", 2**33, 4)]
+    assert pair_seeds(3, "00", [], []).tolist() == []

@@ -12,6 +12,9 @@ _LAZY = {
     "PairLabels": ".pairs",
     "mine_pairs": ".pairs",
     "pair_labels": ".pairs",
+    "pair_correspondences": ".pairs",
+    "visible_columns_block": ".block",
+    "pair_seeds": ".block",
 }
 
 
@@ -26,8 +29,11 @@ __all__ = [
     "PairLabels",
     "compute_frame",
     "mine_pairs",
+    "pair_correspondences",
     "pair_labels",
+    "pair_seeds",
     "view_similarity",
+    "visible_columns_block",
     "view_sums",
     "warmup",
 ]
@@ -56,6 +62,12 @@ def warmup() -> None:
     f = compute_frame(scan, np.zeros((40, 120, 3), np.uint8), calib, PrepConfig())
     p = pair_labels(f, f, np.eye(4), np.eye(4), calib, PrepConfig(), with_correspondences=True, seed=0)
     view_similarity(p.visible_columns, f.camera_points, 200, 10)
+    from .block import pair_seeds, visible_columns_block
+
+    visible_columns_block(
+        [f], np.zeros((1, 2), np.int64), np.zeros((1, 2), np.int64), np.eye(4)[None], np.eye(4), PrepConfig()
+    )
+    pair_seeds(0, "00", np.zeros(1, np.int64), np.zeros(1, np.int64))
     from .overlap import lidar_overlap_yaw
 
     lidar_overlap_yaw(f, f, np.eye(4), np.eye(4), calib, PrepConfig())

@@ -71,7 +71,28 @@ def pair_labels(
     )
     if not with_correspondences:
         return PairLabels(visible_columns=vis)
-    uv, rcs = sample_visible_correspondences(
+    uv, rcs = _correspondences(f1, f2, T_C1_L2, cfg, seed)
+    return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
+
+
+def pair_correspondences(
+    f1: FrameData,
+    f2: FrameData,
+    T_W_C2_t1: np.ndarray,
+    T_W_C2_t2: np.ndarray,
+    calib: Calibration,
+    cfg: PrepConfig,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The correspondences of `pair_labels` alone: (uv, rc), for pairs whose visible columns
+    come from `kitti_xmodal.labels.block`."""
+    _, T_C1_L2 = pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _T_L_C2(calib))
+    return _correspondences(f1, f2, T_C1_L2, cfg, seed)
+
+
+def _correspondences(f1: FrameData, f2: FrameData, T_C1_L2: np.ndarray, cfg: PrepConfig, seed: int):
+    pc = cfg.pair
+    return sample_visible_correspondences(
         f2.range,
         f2.range_xyz,
         T_C1_L2,
@@ -82,7 +103,6 @@ def pair_labels(
         pc.corr_cap,
         seed_state(seed),
     )
-    return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
 
 
 def mine_pairs(positions: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:

@@ -489,7 +489,7 @@ class PairTask:
 
 
 def run_pair_task(task: PairTask) -> dict[str, Any]:
-    from ..labels import pair_labels, view_similarity
+    from ..labels import pair_correspondences, pair_seeds, view_similarity, visible_columns_block
     from ..labels.overlap import lidar_overlap_yaw
 
     cfg = PrepConfig.from_dict(task.config)
@@ -497,7 +497,7 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     tag = scratch.settings_tag(task.config)
     key = f"{key}|{tag}"
     poses = reader.poses
-    fids = reader.frame_ids
+    fids = np.asarray(reader.frame_ids, np.int64)
     g = _open_group(task.out, task.seq)
     P, Q = g["pairs"].shape[0], g["corr_pair"].shape[0]
     scan_digest = np.asarray(g["input_digest"][:, 0])  # 4 bytes a frame: read whole, once a task
@@ -511,25 +511,12 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     def frame(row):
         return _frame(key, reader, int(row), cfg, task.raw_image_size, int(scan_digest[int(row)]), kept)
 
-    def labels(t1, t2, with_corr, f1=None, f2=None):
-        # The sequence's own name (not its store name): the same drive gives the same labels
-        # whichever group holds it.
-        seed = pair_seed(cfg.seed, task.reader_args["seq"], fids[t1], fids[t2]) if with_corr else 0
-        f1 = frame(t1) if f1 is None else f1
-        f2 = frame(t2) if f2 is None else f2
-        try:
-            return pair_labels(f1, f2, poses[t1], poses[t2], reader.calib, cfg, with_corr, seed)
-        except XmodalError:
-            raise
-        except Exception as exc:
-            exc.add_note(
-                f"while labelling pair (t1 frame {int(fids[t1])}, t2 frame {int(fids[t2])}) of sequence {task.seq}"
-            )
-            raise
+    def note(exc: Exception, what: str) -> None:
+        exc.add_note(f"while labelling {what} of sequence {task.seq}")
 
     for b in task.blocks:
         s, e = b * PB, min((b + 1) * PB, P)
-        pairs = np.asarray(g["pairs"][s:e])
+        pairs = np.asarray(g["pairs"][s:e], np.int64)
         chunks = task.owned_corr_chunks.get(b, [])
         corr_of: dict[int, Any] = {}  # pair row -> (uv, rc) for the correspondence rows this block owns
         need = np.zeros(0, np.int64)
@@ -537,35 +524,54 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
             need = np.concatenate([np.asarray(g["corr_pair"][c * CB : min((c + 1) * CB, Q)]) for c in chunks]).astype(
                 np.int64
             )
-        need_set = set(need.tolist())
         spill = need[(need < s) | (need >= e)]
         spill_pairs = np.zeros((0, 2), np.int64)
         lo = 0
         if len(spill):
             lo, hi = int(spill.min()), int(spill.max()) + 1
-            spill_pairs = np.asarray(g["pairs"][lo:hi])
+            spill_pairs = np.asarray(g["pairs"][lo:hi], np.int64)
         _prune_frames(key, set(np.unique(pairs).tolist()) | set(np.unique(spill_pairs).tolist()), task.frame_cache)
-        vc = np.zeros((e - s, W), np.int32)
-        cam = np.zeros(e - s, np.int64)
+        # Visible columns of the whole block in one call (`kitti_xmodal.labels.block`).
+        uniq = np.unique(pairs)
+        frames = [frame(r) for r in uniq.tolist()]
+        local = np.searchsorted(uniq, pairs)
+        try:
+            vc = visible_columns_block(frames, local, pairs, poses, T_L_C2, cfg)
+        except XmodalError:
+            raise
+        except Exception as exc:
+            note(exc, f"pair block {b} (pair rows {s}..{e - 1})")
+            raise
+        cam = (
+            np.array([f.camera_points for f in frames], np.int64)[local[:, 0]] if len(pairs) else np.zeros(0, np.int64)
+        )
         overlap = np.full(e - s, np.nan, np.float32)
         yaw = np.full(e - s, np.nan, np.float32)
-        for j, (t1, t2) in enumerate(pairs.tolist()):
-            row = s + j
-            with_corr = row in need_set
-            f1, f2 = frame(t1), frame(t2)
-            lab = labels(t1, t2, with_corr, f1, f2)
-            vc[j] = lab.visible_columns
-            cam[j] = f1.camera_points
-            if cfg.pair.lidar_overlap:
-                overlap[j], yaw[j] = lidar_overlap_yaw(f1, f2, poses[t1], poses[t2], reader.calib, cfg, T_L_C2)
-            if with_corr:
-                corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
-        # Rows of owned chunks that lie in later pair blocks: their correspondences only.
-        if len(spill):
-            for row in spill.tolist():
-                t1, t2 = spill_pairs[row - lo]
-                lab = labels(int(t1), int(t2), True)
-                corr_of[row] = (lab.corr_image_uv, lab.corr_range_rc)
+        if cfg.pair.lidar_overlap:
+            for j, (a, c) in enumerate(local.tolist()):
+                t1, t2 = pairs[j]
+                overlap[j], yaw[j] = lidar_overlap_yaw(
+                    frames[a], frames[c], poses[t1], poses[t2], reader.calib, cfg, T_L_C2
+                )
+        # Correspondences of the rows of the chunks this block owns, some in later pair blocks.
+        if len(need):
+            inside = (need >= s) & (need < e)
+            cp = np.empty((len(need), 2), np.int64)
+            cp[inside] = pairs[need[inside] - s]
+            cp[~inside] = spill_pairs[need[~inside] - lo]
+            # The sequence's own name (not its store name): the same drive gives the same labels
+            # whichever group holds it.
+            seeds = pair_seeds(cfg.seed, task.reader_args["seq"], fids[cp[:, 0]], fids[cp[:, 1]])
+            for row, (t1, t2), sd in zip(need.tolist(), cp.tolist(), seeds.tolist()):
+                try:
+                    corr_of[row] = pair_correspondences(
+                        frame(t1), frame(t2), poses[t1], poses[t2], reader.calib, cfg, sd
+                    )
+                except XmodalError:
+                    raise
+                except Exception as exc:
+                    note(exc, f"pair (t1 frame {int(fids[t1])}, t2 frame {int(fids[t2])})")
+                    raise
         vs = (
             view_similarity(vc, cam, cfg.view.width, cfg.view.stride)
             if len(vc)
