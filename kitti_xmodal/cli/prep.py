@@ -48,7 +48,7 @@ _NO_SCRATCH = typer.Option(
     False,
     "--no-scratch",
     help="recompute each frame's geometry in the pair phase instead of keeping it beside the store "
-    "in STORE.scratch/ during the run (about 0.7 MB a KITTI frame; slower, no extra disk)",
+    "in STORE.scratch/ during the run (about 0.8 MB a KITTI frame, 3.7 GB for KITTI-00; slower, no extra disk)",
 )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ..config import FOV_RULES, PrepConfig
 from ..geometry.pinhole import adjust_intrinsics, camera_fov_points, crop_and_resize, crop_box
@@ -45,10 +46,23 @@ def fov_clip(cfg: PrepConfig) -> bool:
     return rule == "clip"
 
 
+@njit(cache=True)
+def _xyz_copy(scan):
+    out = np.empty((scan.shape[0], 3), np.float32)
+    for i in range(scan.shape[0]):
+        out[i, 0] = scan[i, 0]
+        out[i, 1] = scan[i, 1]
+        out[i, 2] = scan[i, 2]
+    return out
+
+
 def _points_of(scan: np.ndarray) -> np.ndarray:
     scan = np.asarray(scan)
     if scan.ndim != 2 or scan.shape[1] < 3:
         raise ValueError(f"scan must be (N, 3) or (N, 4), got shape {scan.shape}")
+    if scan.dtype == np.float32 and scan.shape[1] == 4 and scan.flags.c_contiguous:
+        # NumPy's strided copy of three of four columns costs 1.3 ms a KITTI scan, ten times this.
+        return _xyz_copy(scan)
     return np.ascontiguousarray(scan[:, :3], dtype=np.float32)
 
 

@@ -746,7 +746,7 @@ def prepare(
     missing one (data_spec.md §7). ``layout`` picks the reader of ``root`` (``"kitti"``,
     ``"kitti360"``); ``sources`` (``[(layout, root, seqs), ...]``) writes several layouts into one
     store (see `make_plan`). ``keep_geometry``: the frame blocks keep each frame's geometry on
-    disk beside the store for the pair blocks (`kitti_xmodal.prep.scratch`, ~0.7 MB a KITTI frame
+    disk beside the store for the pair blocks (`kitti_xmodal.prep.scratch`, ~0.8 MB a KITTI frame
     during the run); False recomputes it from the scans instead (slower, no extra disk).
     ``stats``, if given, receives timings (and, with ``repair``, what was found and recomputed).
     """

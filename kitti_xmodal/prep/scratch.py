@@ -15,8 +15,9 @@ creates a store afresh removes any left beside it first (data_spec.md §6).
 
 What a file holds: a magic, a JSON header (the FrameData's scalar fields, the scan's
 ``input_digest``, a tag of the settings that made it, and the dtype and shape of each array), then each array compressed with
-Blosc-LZ4 and byte shuffle (0.67 MB a KITTI frame against 1.16 MB raw, 1.4 ms to write and
-0.5 ms to read, docs/performance.md), then a CRC-32C of header and arrays. A file is written
+Blosc-LZ4 at level 1 without shuffle (0.81 MB a KITTI frame against 1.16 MB raw; 0.9 ms to
+encode and 0.4 ms to decode, where byte shuffle saves 0.13 MB for 0.6 ms more; measured in
+docs/performance.md), then a CRC-32C of header and arrays. A file is written
 under a temporary name and renamed, so a reader sees a whole file or none.
 
 The scratch is a cache, never a source of truth: `load` returns None for a file that is missing,
@@ -67,7 +68,7 @@ def frame_path(directory: str | Path, row: int) -> Path:
 def _codec():
     from numcodecs import Blosc
 
-    return Blosc(cname="lz4", clevel=5, shuffle=Blosc.SHUFFLE)
+    return Blosc(cname="lz4", clevel=1, shuffle=Blosc.NOSHUFFLE)
 
 
 def _crc(data: bytes) -> int:

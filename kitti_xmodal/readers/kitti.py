@@ -119,20 +119,15 @@ def read_scan_record(path: str | Path, check_coverage: bool = True) -> tuple[np.
     pts = buf.view(np.float32).reshape(-1, 4)
     if len(pts) == 0:
         raise InputError(path, "empty scan (0 points)")
-    # Fast path first: the per-point count is only needed for the message (prep reads every scan,
-    # and the per-row reduction costs as much as the file read).
-    if not np.isfinite(pts).all():
-        bad = ~np.isfinite(pts).all(axis=1)
-        raise InputError(path, f"{int(bad.sum())} of {len(pts)} points are NaN or infinite")
+    from ._scan_checks import scan_counts
+
+    # pitch < LOWER_BLOCK_DEG  <=>  z < sin(LOWER_BLOCK_DEG)·r  (asin is monotone): same test,
+    # without an arcsin per point.
+    bad, n_ok, n_below = scan_counts(pts, np.float32(np.sin(np.radians(LOWER_BLOCK_DEG))))
+    if bad:
+        raise InputError(path, f"{bad} of {len(pts)} points are NaN or infinite")
     if check_coverage:
-        # pitch < LOWER_BLOCK_DEG  <=>  z < sin(LOWER_BLOCK_DEG)·r  (asin is monotone): same test,
-        # without an arcsin per point.
-        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-        r = np.sqrt(x * x + y * y + z * z)
-        ok = r > 1e-6
-        n_ok = int(ok.sum())
-        below = (z < np.float32(np.sin(np.radians(LOWER_BLOCK_DEG))) * r) & ok
-        share = float(below.sum()) / n_ok if n_ok else 0.0
+        share = n_below / n_ok if n_ok else 0.0
         if share < LOWER_BLOCK_MIN_SHARE:
             raise InputError(
                 path,

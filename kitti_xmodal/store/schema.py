@@ -230,21 +230,33 @@ def n_blocks(length: int, size: int) -> int:
     return -(-int(length) // int(size))
 
 
-def compressors_for(dtype: str, checksum: bool = True) -> tuple:
-    """Blosc-zstd at level 1, byte shuffle for multi-byte arrays; then a CRC-32C of the
-    compressed bytes.
+#: Blosc codec of each array that does not take the default, (cname, clevel, shuffle), chosen
+#: by measured write cost against size on KITTI blocks (docs/performance.md, "Codecs"): the four
+#: large arrays are written once per block by the prep and read row by row by training, where
+#: LZ4 both encodes 3-4x and decodes 2x faster than zstd. Bit shuffle suits the images (8-bit
+#: RGB: 7 % smaller than zstd alone, at a third of the write cost) and the int16 range pixels of
+#: the correspondences (a third smaller).
+CODECS: dict[str, tuple[str, int, str]] = {
+    "range": ("lz4", 5, "shuffle"),
+    "image": ("lz4", 5, "bitshuffle"),
+    "corr_image_uv": ("lz4", 5, "shuffle"),
+    "corr_range_rc": ("zstd", 1, "bitshuffle"),
+}
 
-    Measured on KITTI blocks (docs/performance.md has the table): level 1 writes range images and
-    visible_columns twice as fast as level 3 for 1-6 % more bytes; for the uint8 images level 3
-    costs 5x the write time of level 1 (0.9 s against 0.18 s a 64-frame block, a sixth of the
-    whole frame phase) for 9 % fewer bytes, so they take level 1 too. LZ4 writes faster still but
-    leaves the images uncompressed. Shuffle does nothing for one-byte types. The checksum comes
-    last so that it covers exactly the bytes on disk: any zarr v3 reader verifies it on every
-    decode, and a flipped byte raises instead of reading back as other metres
-    (benchmarks/bench_checksum.py).
+
+def compressors_for(dtype: str, checksum: bool = True, name: str | None = None) -> tuple:
+    """The Blosc codec of array ``name`` (`CODECS`; by default zstd at level 1, byte shuffle for
+    multi-byte dtypes), then a CRC-32C of the compressed bytes.
+
+    The small arrays keep zstd level 1: their blocks cost milliseconds either way, and it stores
+    visible_columns a third smaller than LZ4. The checksum comes last so that it covers exactly
+    the bytes on disk: any zarr v3 reader verifies it on every decode, and a flipped byte raises
+    instead of reading back as other metres (benchmarks/bench_checksum.py). Which compressor
+    wrote a chunk is the writer's choice; every reader decodes any of them (data_spec.md §1).
     """
-    shuffle = "shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle"
-    blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle=shuffle)
+    default = ("zstd", 1, "shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle")
+    cname, clevel, shuffle = CODECS.get(name, default) if name else default
+    blosc = zarr.codecs.BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle)
     return (blosc, zarr.codecs.Crc32cCodec()) if checksum else (blosc,)
 
 
@@ -261,7 +273,7 @@ def storage_codecs(spec: ArraySpec, cfg: PrepConfig, checksum: bool = True) -> d
     checksums are explicit in the format (not inherited from a zarr default): one at the end of
     each inner chunk's chain and one on the shard index.
     """
-    compressors = compressors_for(spec.dtype, checksum)
+    compressors = compressors_for(spec.dtype, checksum, spec.name)
     if not spec.sharded:
         return {"chunks": expected_chunks(spec, cfg), "compressors": compressors}
     index = [zarr.codecs.BytesCodec(), zarr.codecs.Crc32cCodec()] if checksum else [zarr.codecs.BytesCodec()]
