@@ -1,4 +1,4 @@
-"""Writing one whole shard of a sharded array in one piece.
+"""Writing one whole shard of a sharded array, or one whole chunk of a plain one, in one piece.
 
 zarr encodes a shard inner chunk by inner chunk, each through its asynchronous codec pipeline
 (a thread hop per codec per chunk): about 0.7 ms an inner chunk whatever the codecs, so a
@@ -7,7 +7,10 @@ compression was a tenth (docs/performance.md). The store's sharded
 arrays are written a whole shard at a time by one worker, so the shard is encoded here with the
 array's own codec objects, synchronously, into the bytes zarr writes: the inner chunks in order
 (bytes, then Blosc, then CRC-32C), then the index of (offset, length) uint64 pairs with its own
-CRC-32C, at the end (data_spec.md §1). tests/test_shards.py checks the bytes against zarr's.
+CRC-32C, at the end (data_spec.md §1). A plain array's chunk costs zarr ~3-5 ms a write for
+the same reason (an event-loop hop per codec); `write_chunk` encodes it here too: the whole
+chunk (an edge chunk padded with the fill value to the chunk shape, as zarr stores it), then
+Blosc if the chain has it, then the CRC-32C. tests/test_shards.py checks the bytes against zarr's.
 """
 
 from __future__ import annotations
@@ -96,10 +99,68 @@ def write_shard(arr, shard: int, rows: np.ndarray) -> bool:
     data = encode_shard(arr, shard, rows)
     if data is None:
         return False
+    _store(arr, (int(shard),) + (0,) * (arr.ndim - 1), data)
+    return True
+
+
+def _chain(arr):
+    """The codecs after ``bytes`` of a plain array this module can encode, or None."""
+    import zarr.codecs as zc
+
+    codecs = list(arr.metadata.codecs)
+    if not codecs or not isinstance(codecs[0], zc.BytesCodec) or arr.shards:
+        return None
+    if codecs[0].endian is not None and codecs[0].endian.value != "little":
+        return None
+    rest = codecs[1:]
+    if not all(isinstance(c, (zc.BloscCodec, zc.Crc32cCodec)) for c in rest):
+        return None
+    if np.dtype(arr.dtype).byteorder == ">":
+        return None
+    return rest
+
+
+def encode_chunk(arr, chunk: int, rows: np.ndarray) -> bytes | None:
+    """The stored bytes of chunk ``chunk`` (along the first axis) of plain array ``arr`` holding
+    ``rows``, or None where its layout is not one handled here (chunks split the first axis only)."""
+    steps = _chain(arr)
+    if steps is None or tuple(arr.chunks[1:]) != tuple(arr.shape[1:]):
+        return None
+    import zarr.codecs as zc
+
+    n = arr.chunks[0]
+    inside = min(n, arr.shape[0] - int(chunk) * n)
+    rows = np.asarray(rows, dtype=arr.dtype)
+    if rows.shape != (inside, *arr.shape[1:]):
+        raise ValueError(f"chunk {chunk} of {arr.path} holds {inside} rows of {arr.shape[1:]}, got {rows.shape}")
+    if inside < n:
+        full = np.full((n, *arr.shape[1:]), arr.fill_value, dtype=arr.dtype)
+        full[:inside] = rows
+        rows = full
+    buf = np.ascontiguousarray(rows).tobytes()
+    for c in steps:
+        buf = (
+            bytes(c._blosc_codec.encode(np.frombuffer(buf, np.uint8)))
+            if isinstance(c, zc.BloscCodec)
+            else _with_crc(buf)
+        )
+    return buf
+
+
+def write_chunk(arr, chunk: int, rows: np.ndarray) -> bool:
+    """Store chunk ``chunk`` of plain array ``arr`` from ``rows``; False (nothing written) where
+    `encode_chunk` does not handle the array's layout, so that the caller lets zarr write it."""
+    data = encode_chunk(arr, chunk, rows)
+    if data is None:
+        return False
+    _store(arr, (int(chunk),) + (0,) * (arr.ndim - 1), data)
+    return True
+
+
+def _store(arr, coords: tuple[int, ...], data: bytes) -> None:
     from zarr.core.buffer import default_buffer_prototype
     from zarr.core.sync import sync
 
-    key = arr.metadata.encode_chunk_key((int(shard),) + (0,) * (arr.ndim - 1))
+    key = arr.metadata.encode_chunk_key(coords)
     path = f"{arr.path}/{key}" if arr.path else key
     sync(arr.store.set(path, default_buffer_prototype().buffer.from_bytes(data)))
-    return True

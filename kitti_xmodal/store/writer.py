@@ -206,18 +206,16 @@ def _out(g: zarr.Group, name: str) -> zarr.Array:
 def _write_rows(g: zarr.Group, name: str, start: int, rows: np.ndarray) -> None:
     """``g[name][start:start + len(rows)] = rows`` where rows are one block of the array.
 
-    A block of a sharded array is one whole shard: it is encoded in one piece (`shards`), to the
-    bytes zarr itself would store, without zarr's per-inner-chunk overhead.
+    A block of a sharded array is one whole shard, of a plain array one whole chunk: it is
+    encoded in one piece (`shards`), to the bytes zarr itself would store, without zarr's
+    per-codec and per-inner-chunk overhead.
     """
     arr = _out(g, name)
-    shard = arr.shards[0] if arr.shards else 0
-    if (
-        shard
-        and start % shard == 0
-        and len(rows) == min(shard, arr.shape[0] - start)
-        and shards.write_shard(arr, start // shard, rows)
-    ):
-        return
+    unit = arr.shards[0] if arr.shards else arr.chunks[0]
+    if start % unit == 0 and len(rows) == min(unit, arr.shape[0] - start):
+        write = shards.write_shard if arr.shards else shards.write_chunk
+        if write(arr, start // unit, rows):
+            return
     arr[start : start + len(rows)] = rows
 
 
@@ -306,7 +304,7 @@ def write_frame_block(g: zarr.Group, cfg: PrepConfig, block: int, data: dict[str
         if name in INPUT_RECORD_ARRAYS and name not in data:
             continue  # a store written by other tools (tests' synthetic stores): fill value = not recorded
         _write_rows(g, name, s, data[name])
-    _out(g, schema.DONE_FRAMES)[block] = True
+    _write_rows(g, schema.DONE_FRAMES, block, np.ones(1, bool))
 
 
 def write_pair_block(
@@ -329,18 +327,15 @@ def write_pair_block(
     nan = np.full(len(visible_columns), np.nan, np.float32)
     lidar_overlap = nan if lidar_overlap is None else lidar_overlap
     lidar_yaw = nan if lidar_yaw is None else lidar_yaw
-    _out(g, "visible_columns")[s : s + len(visible_columns)] = np.minimum(
-        visible_columns, schema.VISIBLE_COLUMNS_MAX
-    ).astype(np.uint16)
-    _out(g, "view_similarity")[s : s + len(view_similarity)] = view_similarity.astype(np.float32)
-    _out(g, "lidar_overlap")[s : s + len(lidar_overlap)] = np.asarray(lidar_overlap, np.float32)
-    _out(g, "lidar_yaw")[s : s + len(lidar_yaw)] = np.asarray(lidar_yaw, np.float32)
+    _write_rows(g, "visible_columns", s, np.minimum(visible_columns, schema.VISIBLE_COLUMNS_MAX).astype(np.uint16))
+    _write_rows(g, "view_similarity", s, np.asarray(view_similarity, np.float32))
+    _write_rows(g, "lidar_overlap", s, np.asarray(lidar_overlap, np.float32))
+    _write_rows(g, "lidar_yaw", s, np.asarray(lidar_yaw, np.float32))
     for start, (count, uv, rc) in corr_rows.items():
-        e = start + len(count)
-        _out(g, "corr_count")[start:e] = count
+        _write_rows(g, "corr_count", start, np.asarray(count, np.int32))
         _write_rows(g, "corr_image_uv", start, uv)
         _write_rows(g, "corr_range_rc", start, rc)
-    _out(g, schema.DONE_PAIRS)[block] = True
+    _write_rows(g, schema.DONE_PAIRS, block, np.ones(1, bool))
 
 
 def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
