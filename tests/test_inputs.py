@@ -183,7 +183,8 @@ def _edit_between_the_phases(monkeypatch, scan: Path, drop_kept_row: int | None 
     def edit_then_init(g, *a, **k):
         _scale_in_place(scan)
         if drop_kept_row is not None:
-            scratch.frame_path(scratch.sequence_dir(Path(g.store.root), "00"), drop_kept_row).unlink()
+            d = scratch.sequence_dir(Path(g.store.root), "00")
+            scratch.block_path(d, drop_kept_row // CFG.frames_per_block).unlink()
         return real(g, *a, **k)
 
     monkeypatch.setattr(pipeline.writer, "init_pairs", edit_then_init)

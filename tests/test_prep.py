@@ -557,9 +557,9 @@ def test_pair_blocks_read_the_geometry_their_frame_blocks_kept(serial_store, sma
                 real = pipeline.writer.init_pairs
 
                 def damage_then_init(g, *a, out=out, real=real, **k):
-                    path = scratch.frame_path(scratch.sequence_dir(out, "00"), 5)
+                    path, offset, size = scratch.locate(scratch.sequence_dir(out, "00"), 5, CFG.frames_per_block)
                     data = bytearray(path.read_bytes())
-                    data[len(data) // 2] ^= 0xFF
+                    data[offset + size // 2] ^= 0xFF
                     path.write_bytes(bytes(data))
                     return real(g, *a, **k)
 
@@ -579,7 +579,7 @@ def test_a_new_store_starts_without_the_scratch_of_an_earlier_one(small_root, tm
     from kitti_xmodal.prep import scratch
 
     out = tmp_path / "s.zarr"
-    stale = scratch.frame_path(scratch.sequence_dir(out, "00"), 40)
+    stale = scratch.block_path(scratch.sequence_dir(out, "00"), 40)
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"from a run of another sequence length")
     seen = {}
@@ -591,7 +591,7 @@ def test_a_new_store_starts_without_the_scratch_of_an_earlier_one(small_root, tm
 
     monkeypatch.setattr(pipeline.writer, "init_pairs", look_then_init)
     prepare(small_root, ["00"], out, config=CFG, progress=False)
-    assert seen["files"] == [scratch.frame_path(stale.parent, i).name for i in range(N_FRAMES)]
+    assert seen["files"] == [scratch.block_path(stale.parent, b).name for b in range(N_FRAMES // CFG.frames_per_block)]
     assert not scratch.root(out).exists()
 
 

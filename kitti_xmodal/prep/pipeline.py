@@ -7,16 +7,19 @@
 2. **Frame blocks** (workers): each block of ``frames_per_block`` frames reads its scans and
    images, runs ``compute_frame`` and writes its chunks of ``range``, ``image``, ``frame_ok``,
    ``camera_points`` and the input record (``input_digest``: CRC-32 of the bytes it decoded;
-   ``input_stat``: size and mtime), then its done-mask element.
+   ``input_stat``: size and mtime), keeps each frame's geometry in the scratch beside the store
+   (`kitti_xmodal.prep.scratch`), then writes its done-mask element.
 3. **Pairs** (driver): mine every (t1, t2) within ``max_distance`` among the frames that loaded
    (so pairs never point at a skipped frame), sorted by (t1, t2), and write the pair index arrays.
-4. **Pair blocks** (workers): each block of ``pairs_per_block`` pairs recomputes the FrameData it
-   needs from the raw inputs (an LRU cache per process; pairs sorted by t1 touch few frames;
-   a scan whose digest no longer matches ``input_digest`` stops the run),
-   writes ``visible_columns`` and ``view_similarity``, and the correspondence chunks it owns
-   (a chunk belongs to the pair block holding its first row, so every chunk has one writer).
-5. **Finalise** (driver): check every done-mask, record counts and skipped frames, then the
-   completion flag, then consolidated metadata. A store left complete without consolidated
+4. **Pair blocks** (workers): each block of ``pairs_per_block`` pairs reads the FrameData it
+   needs from the scratch (an LRU cache per process; pairs sorted by t1 touch few frames; a
+   frame the scratch lacks is recomputed from its scan, and a scan whose digest no longer
+   matches ``input_digest`` stops the run), computes the visible columns of the whole block in
+   one call (`kitti_xmodal.labels.block`), writes ``visible_columns`` and ``view_similarity``,
+   and the correspondence chunks it owns (a chunk belongs to the pair block holding its first
+   row, so every chunk has one writer).
+5. **Finalise** (driver): check every done-mask, record counts and skipped frames, remove the
+   scratch, then write the completion flag, then consolidated metadata. A store left complete without consolidated
    metadata is finalised again by the rerun.
 
 ``PrepRun.run`` is these steps, one method each. ``repair`` withdraws the completion flag first,
@@ -380,7 +383,7 @@ def _frame(key: str, reader, row: int, cfg: PrepConfig, raw_size, digest: int | 
         _FRAME_STATS["hits"] += 1
         return fd
     if kept is not None and digest is not None:
-        fd = scratch.load(kept[0], row, digest, kept[1])
+        fd = scratch.load(kept[0], row, digest, kept[1], cfg.frames_per_block)
     if fd is not None:
         _FRAME_STATS["kept"] += 1
     else:
@@ -445,6 +448,7 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
             "input_digest": np.zeros((e - s, 2), np.uint32),
             "input_stat": np.full((e - s, 2, 2), -1, np.int64),
         }
+        geometry: list[tuple[int, bytes]] = []  # this block's records for the scratch
         for j, row in enumerate(range(s, e)):
             try:
                 fd, recs = _load_frame(reader, row, cfg, task.raw_image_size)
@@ -454,7 +458,7 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
                 bad += 1
                 continue
             if keep is not None:
-                scratch.save(keep, row, fd, recs[0].digest, tag)
+                geometry.append((row, scratch.encode(fd, recs[0].digest, tag)))
             data["range"][j] = fd.range
             data["image"][j] = fd.image
             data["frame_ok"][j] = True
@@ -462,6 +466,8 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
             for k, rec in enumerate(recs):
                 data["input_digest"][j, k] = rec.digest
                 data["input_stat"][j, k] = (rec.size, rec.mtime_ns)
+        if keep is not None:
+            scratch.save_block(keep, b, geometry)
         writer.write_frame_block(g, cfg, b, data)
         frames += e - s
     return {

@@ -7,13 +7,16 @@ each frame ~1.4 times on average (the tasks' working sets overlap), about a thir
 time above its floor. So the frame block that computed a frame also writes its geometry here,
 and the pair blocks read it back (~0.5 ms).
 
-Where: ``STORE.scratch/<group path>/<row>.geo`` beside the store (as its lock file is: inside it,
-zarr would warn about a directory that is not part of the hierarchy), one file a frame. The
-driver removes it once every pair block is done and before the store is marked complete, so a
-finished store never has one; a run cut short leaves it for the resumed run, and a run that
-creates a store afresh removes any left beside it first (data_spec.md §6).
+Where: ``STORE.scratch/<group path>/<block>.geo`` beside the store (as its lock file is: inside
+it, zarr would warn about a directory that is not part of the hierarchy), one file a frame
+block (unlinking a file costs ~1 ms here, so one a frame cost 4.5 s of a KITTI-00 run), read
+back one frame at a time through the file's index. The driver removes it once every pair block
+is done and before the store is marked complete, so a finished store never has one; a run cut
+short leaves it for the resumed run, and a run that creates a store afresh removes any left
+beside it first (data_spec.md §7).
 
-What a file holds: a magic, a JSON header (the FrameData's scalar fields, the scan's
+What a file holds: a magic, the number of frames, an index of (row, offset, length), then one
+record a frame. A record holds a magic, a JSON header (the FrameData's scalar fields, the scan's
 ``input_digest``, a tag of the settings that made it, and the dtype and shape of each array), then each array compressed with
 Blosc-LZ4 at level 1 without shuffle (0.81 MB a KITTI frame against 1.16 MB raw; 0.9 ms to
 encode and 0.4 ms to decode, where byte shuffle saves 0.13 MB for 0.6 ms more; measured in
@@ -41,6 +44,8 @@ from ..store import schema
 
 SUFFIX = ".scratch"
 _MAGIC = b"XMGEO\x01"
+_BLOCK_MAGIC = b"XMGEB\x01"
+_ENTRY = np.dtype([("row", "<u8"), ("offset", "<u8"), ("size", "<u8")])
 #: FrameData fields that are arrays stored in the payload; every other field but ``image`` is a
 #: scalar or a short tuple, stored in the header (K_net as exact float64 through JSON's repr).
 _SKIP = ("image",)
@@ -61,8 +66,8 @@ def sequence_dir(out: str | Path, seq: str) -> Path:
     return root(out) / schema.group_path(seq)
 
 
-def frame_path(directory: str | Path, row: int) -> Path:
-    return Path(directory) / f"{int(row):07d}.geo"
+def block_path(directory: str | Path, block: int) -> Path:
+    return Path(directory) / f"{int(block):06d}.geo"
 
 
 def _codec():
@@ -133,21 +138,68 @@ def decode(data: bytes, digest: int, tag: str) -> FrameData | None:
         return None
 
 
-def save(directory: str | Path, row: int, fd: FrameData, digest: int, tag: str) -> None:
-    """Keep ``fd`` (the frame of ``row``, made from a scan of digest ``digest`` under settings
-    ``tag``) for the pair blocks."""
-    path = frame_path(directory, row)
+def save_block(directory: str | Path, block: int, records: list[tuple[int, bytes]]) -> None:
+    """Keep the frames of frame block ``block`` for the pair blocks: ``(row, record)`` each, the
+    record made by `encode` as the frame was computed (a frame that did not load is left out)."""
+    index = np.zeros(len(records), _ENTRY)
+    at = len(_BLOCK_MAGIC) + 4 + index.nbytes
+    for i, (row, rec) in enumerate(records):
+        index[i] = (row, at, len(rec))
+        at += len(rec)
+    path = block_path(directory, block)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
-        f.write(encode(fd, digest, tag))
+        f.write(_BLOCK_MAGIC + len(records).to_bytes(4, "little") + index.tobytes())
+        for _, rec in records:
+            f.write(rec)
     os.replace(tmp, path)
 
 
-def load(directory: str | Path, row: int, digest: int, tag: str) -> FrameData | None:
-    """The kept FrameData of ``row``, or None (module docstring: then recompute it)."""
+#: Index of each block file this process has read, by (path, size, mtime): a pair block reads a
+#: few frames of each of many blocks.
+_INDEXES: dict[tuple[str, int, int], dict[int, tuple[int, int]]] = {}
+
+
+def locate(directory: str | Path, row: int, frames_per_block: int) -> tuple[Path, int, int] | None:
+    """(file, offset, length) of the record of ``row``, or None where there is none."""
+    path = block_path(directory, int(row) // int(frames_per_block))
     try:
-        data = frame_path(directory, row).read_bytes()
+        st = os.stat(path)
+        key = (str(path), st.st_size, st.st_mtime_ns)
+        index = _INDEXES.get(key)
+        if index is None:
+            with open(path, "rb") as f:
+                head = f.read(len(_BLOCK_MAGIC) + 4)
+                if len(head) < len(_BLOCK_MAGIC) + 4 or head[: len(_BLOCK_MAGIC)] != _BLOCK_MAGIC:
+                    return None
+                n = int.from_bytes(head[len(_BLOCK_MAGIC) :], "little")
+                raw = f.read(n * _ENTRY.itemsize)
+            if len(raw) != n * _ENTRY.itemsize:
+                return None
+            entries = np.frombuffer(raw, _ENTRY)
+            if len(entries) != n or (n and int(entries["offset"][-1] + entries["size"][-1]) > st.st_size):
+                return None
+            index = {int(e["row"]): (int(e["offset"]), int(e["size"])) for e in entries}
+            if len(_INDEXES) > 4096:
+                _INDEXES.clear()
+            _INDEXES[key] = index
+    except OSError:
+        return None
+    span = index.get(int(row))
+    return None if span is None else (path, span[0], span[1])
+
+
+def load(directory: str | Path, row: int, digest: int, tag: str, frames_per_block: int) -> FrameData | None:
+    """The kept FrameData of ``row``, or None (module docstring: then recompute it)."""
+    where = locate(directory, row, frames_per_block)
+    if where is None:
+        return None
+    path, offset, size = where
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            data = f.read(size)
     except OSError:
         return None
     return decode(data, digest, tag)
