@@ -1,8 +1,9 @@
 """Cost of the per-frame input digests (data_spec.md §5) against the frame they guard.
 
 Times, on real KITTI raw files, one frame's reads the old way (np.fromfile + cv2.imread, no
-digest) and the new way (one read into a buffer, CRC-32 of it, decode from the buffer), and
-`compute_frame` on the same inputs; prints the digests' share of a frame. Ratios only mean
+digest) and the new way (one read into a buffer, CRC-32C of it, decode from the buffer), and
+`compute_frame` on the same inputs; prints the digests' share of a frame, and zlib's CRC-32
+(the digest of stores made before) beside the CRC-32C. Ratios only mean
 something within one run.
 
     python benchmarks/bench_digest.py [--repeat 20]
@@ -58,8 +59,14 @@ def main() -> None:
 
     pts, img = old_reads()
     raw = [np.fromfile(scan, np.uint8), np.fromfile(image, np.uint8)]
-    t_old, t_new, t_frame, t_crc = _medians(
-        [old_reads, new_reads, lambda: compute_frame(pts, img, calib, cfg), lambda: [content_digest(b) for b in raw]],
+    t_old, t_new, t_frame, t_crc, t_zlib = _medians(
+        [
+            old_reads,
+            new_reads,
+            lambda: compute_frame(pts, img, calib, cfg),
+            lambda: [content_digest(b) for b in raw],
+            lambda: [content_digest(b, "crc32") for b in raw],
+        ],
         args.repeat,
     )
     extra = t_new - t_old
@@ -67,9 +74,11 @@ def main() -> None:
     print(f"reads without digests      {1e3 * t_old:7.2f} ms")
     print(f"reads with digests         {1e3 * t_new:7.2f} ms  (+{1e3 * extra:.2f} ms)")
     print(f"compute_frame              {1e3 * t_frame:7.2f} ms")
-    print(f"CRC-32 of both files alone {1e3 * t_crc:7.2f} ms")
     print(
-        f"CRC-32 / (reads + frame)   {t_crc / (t_old + t_frame):7.1%}   (reads with - without: {extra / (t_old + t_frame):.1%})"
+        f"CRC-32C of both files      {1e3 * t_crc:7.2f} ms  (zlib's CRC-32: {1e3 * t_zlib:.2f} ms, {t_zlib / t_crc:.1f}x)"
+    )
+    print(
+        f"CRC-32C / (reads + frame)  {t_crc / (t_old + t_frame):7.1%}   (reads with - without: {extra / (t_old + t_frame):.1%})"
     )
 
 

@@ -139,16 +139,60 @@ def test_a_directory_named_like_a_scan_is_not_a_file(root, tmp_path):
 
 
 # ---------------------------------------------------------------------- digests of inputs
-def test_input_digests_are_crc32_of_the_files_read(clean_store, base_root):
+def _crc32c(data: bytes) -> int:
+    """CRC-32C (Castagnoli, reflected 0x82F63B78), table-driven: independent of google_crc32c."""
+    table = []
+    for n in range(256):
+        c = n
+        for _ in range(8):
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+        table.append(c)
+    crc = 0xFFFFFFFF
+    for b in data:
+        crc = table[(crc ^ b) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def test_input_digests_are_crc32c_of_the_files_read(clean_store, base_root):
+    assert _crc32c(b"123456789") == 0xE3069283  # the standard check value of CRC-32C
     q = open_store(clean_store)["00"]
     digest, stat = q.group["input_digest"][:], q.group["input_stat"][:]
-    for i in (0, 7, N - 1):
+    assert json.loads(json.dumps(dict(open_store(clean_store).attrs)["signature"]))["input_digest"] == "crc32c"
+    for i in (0, N - 1):
         for k, p in enumerate(
             (_seq(base_root) / "velodyne" / f"{i:06d}.bin", _seq(base_root) / "image_2" / f"{i:06d}.png")
         ):
-            want = binascii.crc32(p.read_bytes())  # an independent CRC-32 implementation
-            assert int(digest[i, k]) == want
+            assert int(digest[i, k]) == _crc32c(p.read_bytes())
             assert stat[i, k].tolist() == [p.stat().st_size, p.stat().st_mtime_ns]
+
+
+def test_a_store_with_zlib_digests_is_still_checked_with_them(clean_store, root, tmp_path):
+    """Stores made before CRC-32C record zlib's CRC-32 and no ``input_digest`` in their signature:
+    a finished one stays finished, and its inputs are checked with the digest it recorded."""
+    import zarr
+
+    out = Path(shutil.copytree(clean_store, tmp_path / "old.zarr"))
+    z = zarr.open_group(out, mode="r+", use_consolidated=False)
+    sig = dict(z.attrs["signature"])
+    del sig["input_digest"]
+    z.attrs["signature"] = sig
+    g = z[schema.group_path("00")]
+    old = np.asarray(g["input_digest"][:])
+    for i in range(N):
+        for k, p in enumerate((_seq(root) / "velodyne" / f"{i:06d}.bin", _seq(root) / "image_2" / f"{i:06d}.png")):
+            old[i, k] = binascii.crc32(p.read_bytes())
+    g["input_digest"][:] = old
+    zarr.consolidate_metadata(out)
+    image = _seq(root) / "image_2" / "000004.png"
+    os.utime(image, ns=(time.time_ns(), time.time_ns()))  # same bytes, new mtime: hashed again
+    stats: dict = {}
+    prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
+    assert stats["state"] == "complete"
+    scan = _seq(root) / "velodyne" / "000009.bin"
+    _scale_in_place(scan)
+    with pytest.raises(InputError) as info:
+        prepare(root, ["00"], out, config=CFG, progress=False)
+    assert info.value.path == scan and "content changed" in str(info.value)
 
 
 class _Interrupt(BaseException):

@@ -6,7 +6,7 @@
    inputs checked against the recorded digests, `check_inputs_unchanged`).
 2. **Frame blocks** (workers): each block of ``frames_per_block`` frames reads its scans and
    images, runs ``compute_frame`` and writes its chunks of ``range``, ``image``, ``frame_ok``,
-   ``camera_points`` and the input record (``input_digest``: CRC-32 of the bytes it decoded;
+   ``camera_points`` and the input record (``input_digest``: CRC-32C of the bytes it decoded;
    ``input_stat``: size and mtime), keeps each frame's geometry in the scratch beside the store
    (`kitti_xmodal.prep.scratch`), then writes its done-mask element.
 3. **Pairs** (driver): mine every (t1, t2) within ``max_distance`` among the frames that loaded
@@ -49,6 +49,7 @@ from ..config import PrepConfig
 from ..errors import ConfigError, InputError, StoreError, XmodalError
 from ..readers import KittiOdometrySequence, canonical_sequence
 from ..readers import make_reader as _make_layout_reader
+from ..readers.kitti import DIGEST
 from ..store import schema, writer
 from ..store.schema import corr_chunk_owners  # noqa: F401 - part of this module's API
 from . import scratch
@@ -99,6 +100,7 @@ class Plan:
             "fingerprints": {s.name: s.fingerprint for s in self.sequences},
             "skip_bad": bool(self.skip_bad),
             "libraries": library_versions(),
+            "input_digest": DIGEST,
         }
 
 
@@ -114,7 +116,9 @@ ARRAY_LIBRARIES = ("numpy", "numba", "opencv")
 #: never imported by prep.
 FREE_LIBRARIES = ("python", "zarr", "open3d")
 SIGNATURE_FREE = tuple(("libraries", name) for name in FREE_LIBRARIES)
-SIGNATURE_ARRAY = tuple(("libraries", name) for name in ARRAY_LIBRARIES)
+#: What a finished store may differ in: nothing is added to it. Its inputs are still checked,
+#: with the digest it recorded (``input_digest``; absent in stores made with zlib's CRC-32).
+SIGNATURE_ARRAY = (*(("libraries", name) for name in ARRAY_LIBRARIES), ("input_digest",))
 
 
 def library_versions() -> dict[str, str | None]:
@@ -1091,6 +1095,7 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
     """
     from ..readers import file_digest
 
+    algorithm = (root_group.attrs.get("signature") or {}).get("input_digest", "crc32")
     for sp in plan.sequences:
         try:
             g = root_group[schema.group_path(sp.name)]
@@ -1116,7 +1121,7 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
             row = int(rows[j])
             path = sp.reader.input_paths(row)[k]
             try:
-                same = file_digest(path) == int(digests[row, k])
+                same = file_digest(path, algorithm) == int(digests[row, k])
             except OSError:
                 same = False
             if not same:

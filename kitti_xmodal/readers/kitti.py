@@ -59,11 +59,12 @@ class SequenceReader(Protocol):
 class FileRecord:
     """What a read saw of one input file: size and mtime (from the open file) and a content digest.
 
-    The digest is the CRC-32 of the bytes the reader decoded, computed from the same buffer (no
+    The digest is the CRC-32C of the bytes the reader decoded, computed from the same buffer (no
     second read); the store keeps it per frame so that a file edited in place, even to the same
-    size, is told apart from the one the store was made from. CRC-32 rather than a
-    cryptographic hash: it guards against accidental edits, not adversaries, and costs 0.3 ms
-    per MB instead of 2 ms for BLAKE2b (benchmarks/bench_digest.py).
+    size, is told apart from the one the store was made from. A CRC rather than a cryptographic
+    hash: it guards against accidental edits, not adversaries. CRC-32C (Castagnoli, the
+    hardware-accelerated one the store's chunks use) rather than zlib's CRC-32: 0.05 ms per MB
+    instead of 0.45 (benchmarks/bench_digest.py); stores made before record zlib's (`DIGESTS`).
     """
 
     size: int
@@ -71,15 +72,31 @@ class FileRecord:
     digest: int  # unsigned 32-bit
 
 
-def content_digest(data) -> int:
-    """zlib's CRC-32 of a buffer (bytes, a NumPy array), as an unsigned int."""
-    return zlib.crc32(data) & 0xFFFFFFFF
+#: The content digests a store may record, by the name in its signature's ``input_digest``
+#: (absent: ``crc32``, the digest of stores made before CRC-32C).
+DIGESTS = {
+    "crc32c": lambda data: _crc32c(data),
+    "crc32": lambda data: zlib.crc32(data) & 0xFFFFFFFF,
+}
+#: The digest this toolkit records.
+DIGEST = "crc32c"
 
 
-def file_digest(path: str | Path) -> int:
+def _crc32c(data) -> int:
+    import google_crc32c
+
+    return int(google_crc32c.value(data))
+
+
+def content_digest(data, algorithm: str = DIGEST) -> int:
+    """The CRC-32C (or ``algorithm`` of `DIGESTS`) of a buffer (bytes, a NumPy array), unsigned."""
+    return DIGESTS[algorithm](data)
+
+
+def file_digest(path: str | Path, algorithm: str = DIGEST) -> int:
     """`content_digest` of a file's bytes (for checks of a file that no decoder reads)."""
     with open(path, "rb") as f:
-        return content_digest(f.read())
+        return content_digest(f.read(), algorithm)
 
 
 def _read_whole(path: Path, what: str) -> tuple[np.ndarray, FileRecord]:
