@@ -181,6 +181,72 @@ def project_block(X, Y, Z, n, height, width, fov_up, fov_down, fov_clip, rows, c
 
 
 @njit(cache=True, error_model="numpy")
+def project_moved_block(flat, T, s0, n, height, width, fov_up, fov_down, fov_clip, rows, cols, r, slow):
+    """`load_block` and the vectorised half of `project_block` in one loop, for points s0 .. s0+n-1.
+
+    flat: the (N, 3) points as one C-contiguous 1-D array; T: (4, 4) float64 to the LiDAR frame;
+    fov_up/fov_down in radians. Writes r[:n] (range, metres, the same float64 value as
+    `load_block` + `project_block`), rows/cols[:n] (int32) and slow[:n]: where slow is set, the
+    pixel must come from `moved_point_pixel` (near a pixel boundary, or r zero or not finite);
+    elsewhere rows/cols are the pixel (rows -1 outside the vertical field of view unless
+    ``fov_clip``; cols is then meaningless).
+
+    Why fused: indexing ``flat`` at s0 + 3k defeats LLVM's vectoriser (it cannot prove the index
+    non-negative), so the separate `load_block` ran scalar at ~3 ns a point; a slice indexed from
+    0 vectorises. int32 outputs and ``np.floor`` (a float, where ``math.floor`` is an int64) keep
+    the float-to-int casts packed: AVX2 has no packed float64-to-int64 conversion.
+    """
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    cs = width / (2.0 * math.pi)
+    rs = height / (fov_up - fov_down)
+    lo = 0.0 if fov_clip else -1.0
+    hi = height - 1.0 if fov_clip else float(height)
+    f = flat[3 * s0 : 3 * (s0 + n)]
+    for k in range(n):
+        px = float(f[3 * k])
+        py = float(f[3 * k + 1])
+        pz = float(f[3 * k + 2])
+        x = t00 * px + t01 * py + t02 * pz + t03
+        y = t10 * px + t11 * py + t12 * pz + t13
+        z = t20 * px + t21 * py + t22 * pz + t23
+        rxy2 = x * x + y * y
+        rr = math.sqrt(rxy2 + z * z)
+        r[k] = rr
+        c = 0.5 * width - atan2_fast(y, x) * cs
+        v = height - (atan2_fast(z, math.sqrt(rxy2)) - fov_down) * rs
+        fc = np.floor(c)
+        fv = np.floor(v)
+        ec = c - fc
+        ev = v - fv
+        # written as "all is well" so that a NaN anywhere lands on the slow path
+        ok = (ec >= _GUARD_PX) & (ec <= 1.0 - _GUARD_PX) & (ev >= _GUARD_PX) & (ev <= 1.0 - _GUARD_PX)
+        slow[k] = not (ok & (rr > 0.0) & (rr < np.inf))
+        cols[k] = np.int32(min(max(fc, 0.0), width - 1.0))
+        row = np.int32(min(max(fv, lo), hi))
+        rows[k] = np.int32(-1) if row == height else row
+
+
+@njit(cache=True, inline="always")
+def moved_point_pixel(flat, T, i, r, height, width, fov_up, fov_down, fov_clip):
+    """(row, col) of point i of ``flat`` moved by T, range r (from `project_moved_block`): the slow path.
+
+    (-1, -1) where r is zero or not finite, or outside the vertical field of view unless ``fov_clip``.
+    """
+    if not (r > 0.0 and r < np.inf):
+        return -1, -1
+    j = 3 * i
+    px = float(flat[j])
+    py = float(flat[j + 1])
+    pz = float(flat[j + 2])
+    x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
+    y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
+    z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+    return spherical_pixel(x, y, z, r, height, width, fov_up, fov_down, fov_clip)
+
+
+@njit(cache=True, error_model="numpy")
 def load_block(flat, T, s0, n, X, Y, Z):
     """X, Y, Z[:n] = T · points[s0:s0 + n] in float64.
 

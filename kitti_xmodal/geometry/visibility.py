@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .spherical import BLOCK, block_buffers, load_block, project_block
+from .spherical import BLOCK, moved_point_pixel, project_moved_block
 
 
 @njit(cache=True)
@@ -29,20 +29,26 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
     width = range_t2.shape[1]
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
-    X, Y, Z, rb, exact, rows, cols = block_buffers()
+    rb = np.empty(BLOCK)
+    slow = np.empty(BLOCK, np.bool_)
+    rows = np.empty(BLOCK, np.int32)
+    cols = np.empty(BLOCK, np.int32)
     flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
     n = points.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(flat, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rows, cols, rb, exact)
+        project_moved_block(flat, T, s0, m, height, width, fu, fd, fov_clip, rows, cols, rb, slow)
         for k in range(m):
-            col = -1
-            if rows[k] >= 0:
-                d = range_t2[rows[k], cols[k]]
+            row = np.int64(rows[k])
+            col = np.int64(cols[k])
+            if slow[k]:
+                row, col = moved_point_pixel(flat, T, s0 + k, rb[k], height, width, fu, fd, fov_clip)
+            vis = -1
+            if row >= 0:
+                d = range_t2[row, col]
                 if d > 0.0 and abs(d - rb[k]) < epsilon:
-                    col = cols[k]
-            out_cols[s0 + k] = col
+                    vis = col
+            out_cols[s0 + k] = vis
 
 
 @njit(cache=True)
@@ -79,23 +85,29 @@ def count_visible_columns(
 ) -> np.ndarray:
     """(W,) int32: visible points (as in `visible_mask`) per range column of range_t2."""
     # The same blocks as `_visible_columns_of`, counted as they are tested: no per-point column
-    # array to allocate, fill and read back (~10 % of the kernel at 15k points).
+    # array to allocate, fill and read back (~10 % of the kernel at 15k points). The count stays
+    # a branch: a branch-free increment (of a dummy column for the points not visible) chains
+    # every increment through one memory cell and measured 1.5x slower.
     height = range_t2.shape[0]
     width = range_t2.shape[1]
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
-    X, Y, Z, rb, exact, rows, cols = block_buffers()
+    rb = np.empty(BLOCK)
+    slow = np.empty(BLOCK, np.bool_)
+    rows = np.empty(BLOCK, np.int32)
+    cols = np.empty(BLOCK, np.int32)
     flat = np.ascontiguousarray(points[:, :3]).reshape(-1)
     n = points.shape[0]
     counts = np.zeros(width, np.int32)
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(flat, T, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rows, cols, rb, exact)
+        project_moved_block(flat, T, s0, m, height, width, fu, fd, fov_clip, rows, cols, rb, slow)
         for k in range(m):
-            row = rows[k]
+            row = np.int64(rows[k])
+            col = np.int64(cols[k])
+            if slow[k]:
+                row, col = moved_point_pixel(flat, T, s0 + k, rb[k], height, width, fu, fd, fov_clip)
             if row >= 0:
-                col = cols[k]
                 d = range_t2[row, col]
                 if d > 0.0 and abs(d - rb[k]) < epsilon:
                     counts[col] += 1
