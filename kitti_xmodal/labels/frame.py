@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import FOV_RULES, PrepConfig
+from ..geometry.correspondences import range_block_bounds
 from ..geometry.pinhole import adjust_intrinsics, camera_fov_points, crop_and_resize, crop_box
 from ..geometry.spherical import range_projection
 from ..readers.calib import Calibration
@@ -25,6 +26,10 @@ class FrameData:
         projection lands in the network image (and whose LiDAR range is within the range limits).
     cam_depth: (h, w) float32 metres, z-buffer of cam_points in the network image, 0 = none.
     camera_points: M = |P'_t|.
+    range_bounds: (ceil(H/8), ceil(W/16), 6) float32, the box of the returns of each block of
+        8 x 16 range pixels (`kitti_xmodal.geometry.correspondences.range_block_bounds`): the
+        correspondence kernel culls with it the blocks that cannot land in image t1. None (a
+        FrameData made by hand) makes `pair_labels` compute it for each pair.
     """
 
     range: np.ndarray
@@ -35,6 +40,7 @@ class FrameData:
     cam_points: np.ndarray
     cam_depth: np.ndarray
     camera_points: int
+    range_bounds: np.ndarray | None = None
 
 
 def fov_clip(cfg: PrepConfig) -> bool:
@@ -97,4 +103,5 @@ def compute_frame(
         cam_points=cam_points,
         cam_depth=cam_depth,
         camera_points=int(cam_points.shape[0]),
+        range_bounds=range_block_bounds(rng, rng_xyz),
     )

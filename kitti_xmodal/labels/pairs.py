@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from ..config import PrepConfig
-from ..geometry.correspondences import sample_visible_correspondences, seed_state
+from ..geometry.correspondences import range_block_bounds, sample_visible_correspondences, seed_state
 from ..geometry.transforms import pair_transforms
 from ..geometry.visibility import count_visible_columns
 from ..readers.calib import Calibration
@@ -48,6 +49,39 @@ def _f64(T) -> np.ndarray:
     return np.ascontiguousarray(T, dtype=np.float64)
 
 
+@njit(cache=True)
+def _pair_kernel(
+    cam_points,
+    range_t2,
+    range_xyz_t2,
+    range_bounds_t2,
+    K_net,
+    depth_t1,
+    T_W_C2_t1,
+    T_W_C2_t2,
+    T_L_C2,
+    fov_up_deg,
+    fov_down_deg,
+    epsilon,
+    clip,
+    with_correspondences,
+    margin,
+    window,
+    cap,
+    seed,
+):
+    # One compiled call a pair: three calls from Python (transforms, visibility,
+    # correspondences) cost ~10 µs of dispatch and argument checks, 3 % of a pair.
+    T_L2_C1, T_C1_L2 = pair_transforms(T_W_C2_t1, T_W_C2_t2, T_L_C2)
+    vis = count_visible_columns(cam_points, T_L2_C1, range_t2, fov_up_deg, fov_down_deg, epsilon, clip)
+    if not with_correspondences:
+        return vis, np.zeros((0, 2), np.float32), np.zeros((0, 2), np.int32)
+    uv, rc = sample_visible_correspondences(
+        range_t2, range_xyz_t2, T_C1_L2, K_net, depth_t1, margin, window, cap, seed, range_bounds_t2
+    )
+    return vis, uv, rc
+
+
 def pair_labels(
     f1: FrameData,
     f2: FrameData,
@@ -65,23 +99,31 @@ def pair_labels(
     and the pair); the draw is described in `kitti_xmodal.geometry.correspondences`.
     """
     rc, pc = cfg.range, cfg.pair
-    T_L2_C1, T_C1_L2 = pair_transforms(_f64(T_W_C2_t1), _f64(T_W_C2_t2), _T_L_C2(calib))
-    vis = count_visible_columns(
-        f1.cam_points, T_L2_C1, f2.range, rc.fov_up_deg, rc.fov_down_deg, pc.epsilon, fov_clip(cfg)
-    )
-    if not with_correspondences:
-        return PairLabels(visible_columns=vis)
-    uv, rcs = sample_visible_correspondences(
+    bounds = f2.range_bounds
+    if bounds is None:  # a FrameData made without compute_frame
+        bounds = range_block_bounds(f2.range, f2.range_xyz)
+    vis, uv, rcs = _pair_kernel(
+        f1.cam_points,
         f2.range,
         f2.range_xyz,
-        T_C1_L2,
+        bounds,
         f1.K_net,
         f1.cam_depth,
+        _f64(T_W_C2_t1),
+        _f64(T_W_C2_t2),
+        _T_L_C2(calib),
+        rc.fov_up_deg,
+        rc.fov_down_deg,
+        pc.epsilon,
+        fov_clip(cfg),
+        bool(with_correspondences),
         pc.occlusion_margin,
         pc.occlusion_window,
         pc.corr_cap,
         seed_state(seed),
     )
+    if not with_correspondences:
+        return PairLabels(visible_columns=vis)
     return PairLabels(visible_columns=vis, corr_image_uv=uv, corr_range_rc=rcs)
 
 
