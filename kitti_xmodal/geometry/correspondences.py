@@ -125,62 +125,61 @@ def _offset_table(window: int):
     return dv, du, bound
 
 
-@njit(cache=True, inline="always")
-def _visible(u, v, z, depth, flat, margin, window, dv, du, flat_off, bound) -> bool:
-    """The depth test of one point (module docstring). flat: depth as 1-D; flat_off: dv·w + du."""
-    # The search visits `window_offsets` outwards and stops once no later pixel can be strictly
-    # nearer (the bound is ~4e-8 below the true one, far above rounding). A point whose window
-    # lies inside the image reads the flat z-buffer without bounds checks (a branch each, and
-    # Numba's wraparound of negative indices, on every read); the others check every pixel.
+@njit(cache=True)
+def _depth_test_into(cu, cv, cz, idx, n, depth, margin, window, out):
+    """out[k] = candidate idx[k] (of cu, cv, cz) is not hidden, for k < n (module docstring)."""
+    # One flat loop, no helper taking arrays: a call per point costs more than the test (Numba
+    # reference-counts array arguments; an inlined helper measured 1.7x slower). The search
+    # visits `window_offsets` outwards and stops once no later pixel can be strictly nearer
+    # (the bound is ~4e-8 below the true one, far above rounding). A point whose window lies
+    # inside the image reads the flat z-buffer without bounds checks; the others check each pixel.
+    if window < 0:
+        for k in range(n):
+            out[k] = True
+        return
+    dv, du, bound = _offset_table(window)
     h = depth.shape[0]
     w = depth.shape[1]
-    pu = int(math.floor(u + 0.5))
-    pv = int(math.floor(v + 0.5))
-    best = np.inf
-    nearest = 0.0
+    flat = np.ascontiguousarray(depth).reshape(-1)
+    flat_off = dv * w + du
     n_off = dv.shape[0]
-    if pu >= window and pu < w - window and pv >= window and pv < h - window:
-        base = pv * w + pu
-        for o in range(n_off):
-            if bound[o] > best:
-                break
-            d = flat[base + flat_off[o]]
-            if d > 0.0:
-                uu = pu + du[o]
+    for k in range(n):
+        i = idx[k]
+        u = cu[i]
+        v = cv[i]
+        pu = int(math.floor(u + 0.5))
+        pv = int(math.floor(v + 0.5))
+        best = np.inf
+        nearest = 0.0
+        if pu >= window and pu < w - window and pv >= window and pv < h - window:
+            base = pv * w + pu
+            for o in range(n_off):
+                if bound[o] > best:
+                    break
+                d = flat[base + flat_off[o]]
+                if d > 0.0:
+                    uu = pu + du[o]
+                    vv = pv + dv[o]
+                    q = (uu - u) * (uu - u) + (vv - v) * (vv - v)
+                    # strict: of equally near pixels the first in `window_offsets` order wins
+                    if q < best:
+                        best = q
+                        nearest = d
+        else:
+            for o in range(n_off):
+                if bound[o] > best:
+                    break
                 vv = pv + dv[o]
-                q = (uu - u) * (uu - u) + (vv - v) * (vv - v)
-                # strict: of equally near pixels the first in `window_offsets` order wins
-                if q < best:
-                    best = q
-                    nearest = d
-    else:
-        for o in range(n_off):
-            if bound[o] > best:
-                break
-            vv = pv + dv[o]
-            uu = pu + du[o]
-            if vv < 0 or vv >= h or uu < 0 or uu >= w:
-                continue
-            d = depth[vv, uu]
-            if d > 0.0:
-                q = (uu - u) * (uu - u) + (vv - v) * (vv - v)
-                if q < best:
-                    best = q
-                    nearest = d
-    return not (nearest > 0.0 and nearest < z - margin)
-
-
-@njit(cache=True)
-def _depth_tester(depth, window):
-    """(flat z-buffer, dv, du, flat offsets, bound) for `_visible`; empty tables for window < 0."""
-    if window < 0:
-        dv = np.zeros(0, np.int64)
-        du = np.zeros(0, np.int64)
-        bound = np.zeros(0)
-    else:
-        dv, du, bound = _offset_table(window)
-    flat_off = dv * depth.shape[1] + du
-    return np.ascontiguousarray(depth).reshape(-1), dv, du, flat_off, bound
+                uu = pu + du[o]
+                if vv < 0 or vv >= h or uu < 0 or uu >= w:
+                    continue
+                d = depth[vv, uu]
+                if d > 0.0:
+                    q = (uu - u) * (uu - u) + (vv - v) * (vv - v)
+                    if q < best:
+                        best = q
+                        nearest = d
+        out[k] = not (nearest > 0.0 and nearest < cz[i] - margin)
 
 
 @njit(cache=True)
@@ -191,14 +190,15 @@ def depth_test(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, margin: float, 
     depth: (h, w) float32 z-buffer of the camera's own points (0 = none); window < 0: no test.
     """
     q = uv.shape[0]
-    out = np.ones(q, np.bool_)
-    if window < 0:
-        return out
-    flat, dv, du, flat_off, bound = _depth_tester(depth, window)
+    out = np.empty(q, np.bool_)
+    cu = np.empty(q)
+    cv = np.empty(q)
+    cz = np.empty(q)
     for k in range(q):
-        out[k] = _visible(
-            float(uv[k, 0]), float(uv[k, 1]), float(z[k]), depth, flat, margin, window, dv, du, flat_off, bound
-        )
+        cu[k] = uv[k, 0]
+        cv[k] = uv[k, 1]
+        cz[k] = z[k]
+    _depth_test_into(cu, cv, cz, np.arange(q), q, depth, margin, window, out)
     return out
 
 
@@ -458,11 +458,12 @@ def _visible_of_candidates(cu, cv, cz, q, depth_t1, margin, window, cap, seed, s
     """(state (Q,) int8, m): `_KEPT` marks all visible candidates, or (``sample``) the seeded
     draw of at most cap; m: how many."""
     state = np.zeros(q, np.int8)
-    flat, dv, du, flat_off, bound = _depth_tester(depth_t1, window)
     m = 0
     if not sample:
+        ok = np.empty(q, np.bool_)
+        _depth_test_into(cu, cv, cz, np.arange(q), q, depth_t1, margin, window, ok)
         for k in range(q):
-            if window < 0 or _visible(cu[k], cv[k], cz[k], depth_t1, flat, margin, window, dv, du, flat_off, bound):
+            if ok[k]:
                 state[k] = _KEPT
                 m += 1
         return state, m
@@ -470,34 +471,38 @@ def _visible_of_candidates(cu, cv, cz, q, depth_t1, margin, window, cap, seed, s
     # first cap visible ones, so a round's tests may run in any order. Run in candidate order,
     # consecutive tests read neighbouring z-buffer rows (2.5x faster than in the drawn order).
     perm = np.arange(q)
+    room = max(0, min(cap, q))
+    batch = np.empty(room, np.int64)
+    ok = np.empty(room, np.bool_)
     rng = seed
     k = 0
     while k < q and m < cap:
         n = min(cap - m, q - k)
-        sweep = n >= _SWEEP_MIN
         for t in range(k, k + n):
             rng, out = splitmix64(rng)
             j = t + uniform_below(out, q - t)
             c = perm[j]
             perm[j] = perm[t]
             perm[t] = c
-            if sweep:
-                state[c] = _PENDING
-            elif window < 0 or _visible(cu[c], cv[c], cz[c], depth_t1, flat, margin, window, dv, du, flat_off, bound):
-                state[c] = _KEPT
-                m += 1
-            else:
-                state[c] = _HIDDEN
-        if sweep:
+        if n >= _SWEEP_MIN:
+            for t in range(k, k + n):
+                state[perm[t]] = _PENDING
+            nb = 0
             for c in range(q):
                 if state[c] == _PENDING:
-                    if window < 0 or _visible(
-                        cu[c], cv[c], cz[c], depth_t1, flat, margin, window, dv, du, flat_off, bound
-                    ):
-                        state[c] = _KEPT
-                        m += 1
-                    else:
-                        state[c] = _HIDDEN
+                    batch[nb] = c
+                    nb += 1
+        else:
+            nb = n
+            for t in range(n):
+                batch[t] = perm[k + t]
+        _depth_test_into(cu, cv, cz, batch, nb, depth_t1, margin, window, ok)
+        for t in range(nb):
+            if ok[t]:
+                state[batch[t]] = _KEPT
+                m += 1
+            else:
+                state[batch[t]] = _HIDDEN
         k += n
     return state, m
 
