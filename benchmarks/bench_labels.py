@@ -8,6 +8,11 @@ the real KITTI raw scans for the per-frame cost. Times are CPU time of the calli
 (time.thread_time, with OpenCV held to one thread), best of several repeats: the machine is
 shared, and wall time there measures the neighbours as much as the code. Prints per-item times, speed-ups, and the projected cost of KITTI-00
 (4541 frames, 394,461 pairs within 20 m, 54,483 within 3 m) on one core.
+
+The kernels read what `compute_frame` computes once per frame (range image, P'_t, z-buffer, and
+the range-block boxes the correspondence kernel culls with, ``FrameData.range_bounds``); the
+per-pair NumPy reference recomputes everything from the raw scans for every pair, and the
+"cached NumPy" rows reuse the same per-frame arrays as the kernels.
 """
 
 from __future__ import annotations
@@ -168,6 +173,7 @@ def main(argv=None):
             f1.cam_depth,
             cfg.pair.occlusion_margin,
             cfg.pair.occlusion_window,
+            f2.range_bounds,
         )
 
     def n_corr(ij):

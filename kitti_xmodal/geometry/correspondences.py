@@ -21,8 +21,10 @@ candidates are visited in a random order (a Fisher-Yates shuffle driven by Split
 ``seed``), and the first ``cap`` that pass the depth test are kept, returned in range-pixel
 order. The first k visible items of a uniformly random order are a uniformly random k-subset of
 the visible ones, so this is a plain seeded draw without replacement; it only spares the depth
-test of candidates that would be thrown away (typically 7 of 8). The shuffle stops at the
-candidate that completes the draw, so no candidate is tested in vain.
+test of candidates that would be thrown away (typically 7 of 8). The draws come in rounds of
+cap - m (m kept so far): whatever their tests say, all of a round's candidates fall within the
+first cap visible ones, so no candidate is tested in vain, and a round may be tested in
+candidate order, where neighbouring tests read neighbouring z-buffer rows.
 
 Culling (speed only; the output is the same bit for bit). The camera sees ~80° of the 360°
 range image and only the band of elevations its crop covers, so most range pixels cannot land in
@@ -53,8 +55,9 @@ _TWO_M53 = 2.0**-53
 #: |(u, v) - pixel centre| <= sqrt(0.5) for the point's own pixel floor(u + 0.5), floor(v + 0.5).
 _HALF_DIAG = 0.7071068
 
-#: Range pixels per block of `range_block_bounds`: rows, columns. 8 x 16 measured best of
-#: 4-16 x 8-64 at 48 x 900 (smaller blocks cull more pixels but cost more box tests a pair).
+#: Range pixels per block of `range_block_bounds`: rows, columns. Smaller blocks cull more
+#: pixels but cost more box tests a pair; 4 x 16 and 8 x 32 measured the same as 8 x 16 within
+#: the noise of a shared machine (48 x 900 range image, 600 x 120 network image).
 BOUND_ROWS = 8
 BOUND_COLS = 16
 

@@ -28,7 +28,10 @@ pairs. The kernels therefore evaluate both angles with a vectorised polynomial (
 1e-8 rad, i.e. below 1e-5 px) and call the exact libm functions only for the points whose pixel
 coordinate lies within `_GUARD_PX` of a pixel boundary (0.4 % of them). The pixel returned is
 therefore the one the formula above gives when evaluated in float64 with libm, at about a third
-of the cost of evaluating it so for every point.
+of the cost of evaluating it so for every point. Any approximation within the guard band gives
+that same pixel, which is what lets the loops be rearranged for speed without changing a label.
+`project_moved_block` (the visibility test's) moves and projects a block in one vectorised loop;
+`load_block` + `project_block` (the per-frame range image's) do the same in two.
 """
 
 from __future__ import annotations
