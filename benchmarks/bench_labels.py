@@ -238,7 +238,7 @@ def main(argv=None):
     ratio_vis, ratio_corr = rows[1][2] / rows[1][1], rows[2][2] / rows[2][1]
     print(
         f"per-pair speed-up vs the per-pair NumPy reference: {ratio_vis:.0f}x (visibility), "
-        f"{ratio_corr:.0f}x (with correspondences); target >= 100x"
+        f"{ratio_corr:.0f}x (with correspondences); target >= 200x"
     )
 
 
