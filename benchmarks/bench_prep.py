@@ -11,6 +11,7 @@ small synthetic sequence is linked instead (and the numbers are not comparable).
     python benchmarks/bench_prep.py --frames 600      # a few minutes: the first 600 frames of the route
 
 ``--compare N`` also runs the first N frames, to show that peak memory does not grow with length.
+An untimed 70-frame prep runs first, so that every timed run finds Numba's cache warm.
 Page cache: ten distinct input files stay cached, so this excludes disk reads of real inputs.
 
 **The floor.** In the same run, on the same inputs, the bench measures what no prep can avoid:
@@ -285,6 +286,12 @@ def main() -> None:
         what = build_inputs(work / "root", args.frames)
         print(f"inputs: {what}; {args.frames} frames written in {time.perf_counter() - t:.1f} s")
         print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
+        # Numba compiles each kernel once per checkout (its on-disk cache is keyed by the source
+        # path): a small prep first, untimed, so that the timed runs and the floor both find the
+        # cache warm, as every run after a user's first does.
+        t = time.perf_counter()
+        run_once(min(args.frames, 70), args.workers, work)
+        print(f"warm-up: a {min(args.frames, 70)}-frame prep (Numba cache) in {time.perf_counter() - t:.1f} s, untimed")
         results = {}
         for n in ([args.compare] if args.compare else []) + [args.frames]:
             runs = []
