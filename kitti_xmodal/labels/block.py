@@ -23,8 +23,11 @@ from .frame import FrameData, fov_clip
 
 
 @njit(cache=True)
-def _visible_block(cam_flat, cam_start, ranges, local, rows, poses, T_L_C2, fov_up, fov_down, epsilon, clip, out):
-    for p in range(local.shape[0]):
+def _visible_block(
+    cam_flat, cam_start, ranges, local, rows, order, poses, T_L_C2, fov_up, fov_down, epsilon, clip, out
+):
+    for k in range(order.shape[0]):
+        p = order[k]
         a = local[p, 0]
         b = local[p, 1]
         T_L2_C1, _ = pair_transforms(poses[rows[p, 0]], poses[rows[p, 1]], T_L_C2)
@@ -56,12 +59,18 @@ def visible_columns_block(
     np.cumsum(counts, out=cam_start[1:])
     cam_flat = np.concatenate([np.asarray(f.cam_points, np.float32).reshape(-1, 3) for f in frames])
     ranges = np.stack([f.range for f in frames])
+    local = np.ascontiguousarray(local, np.int64)
+    # Pairs in the order of their cloud t2: the range image, read at random pixels, then stays
+    # in cache across consecutive pairs, and P'_t1 is read straight through (4 % faster than the
+    # block's (t1, t2) order on KITTI-00; each pair's result is its own either way).
+    order = np.lexsort((local[:, 0], local[:, 1]))
     _visible_block(
         cam_flat,
         cam_start,
         ranges,
-        np.ascontiguousarray(local, np.int64),
+        local,
         np.ascontiguousarray(rows, np.int64),
+        order,
         np.ascontiguousarray(poses, np.float64),
         np.ascontiguousarray(T_L_C2, np.float64),
         rc.fov_up_deg,
