@@ -392,10 +392,23 @@ def test_bad_input_in_a_worker_process_arrives_intact(small_root, tmp_path):
 
 
 # ------------------------------------------------------------------------ several sequences
-def test_two_sequences_and_frame_range(small_root, tmp_path):
+def test_two_sequences_and_frame_range(small_root, tmp_path, monkeypatch):
+    from kitti_xmodal.prep import scratch
+
     root = _copy_root(small_root, tmp_path / "k")
     _write(root, "01", n=6, seed=11)
+    # One sequence after the other: when 01's frame blocks keep their geometry, 00's is gone.
+    kept, real = [], scratch.save_block
+
+    def save_block(directory, block, records):
+        group = Path(directory).parent
+        kept.append((Path(directory).name, sorted(p.name for p in group.iterdir()) if group.exists() else []))
+        return real(directory, block, records)
+
+    monkeypatch.setattr(scratch, "save_block", save_block)
     out = prepare(root, ["00", "01"], tmp_path / "two.zarr", config=CFG, progress=False, start=2, stop=6)
+    assert [k for k in kept if k[0] == "01"] and all(k[1] in ([], ["01"]) for k in kept if k[0] == "01")
+    assert [k for k in kept if k[0] == "00"]
     s = open_store(out)
     assert s.sequences == ["00", "01"]
     assert s["00"].frame_id[:].tolist() == [2, 3, 4, 5]

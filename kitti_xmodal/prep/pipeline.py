@@ -829,11 +829,15 @@ class PrepRun:
         if state == "complete":
             return self.out
         self.executor = make_executor(self.workers, self.dask_address, self.dask_client)
+        self.stats["frames_s"] = self.stats["pairs_s"] = 0.0
         try:
             with _Progress(self.progress) as self.bars:
-                self._frame_blocks()
-                self._pairs()
-                self._pair_blocks()
+                # One sequence after another, so that the scratch holds one sequence at a time.
+                for sp in self.plan.sequences:
+                    self._frame_blocks([sp])
+                    self._pairs([sp])
+                    self._pair_blocks([sp])
+                    scratch.remove(self.out, sp.name)
         finally:
             self.executor.close()
         self._finalise()
@@ -876,11 +880,11 @@ class PrepRun:
         return state
 
     # ---------------------------------------------------------------------- frame blocks
-    def _frame_blocks(self) -> None:
-        """Frame blocks of every sequence in one go: they are independent."""
+    def _frame_blocks(self, sequences: list[SequencePlan]) -> None:
+        """The frame blocks of ``sequences``, in one go: they are independent."""
         t0 = time.perf_counter()
         tasks, bar = [], {}
-        for sp in self.plan.sequences:
+        for sp in sequences:
             g = self.groups[sp.name]
             if self.repair:
                 self._unmark(sp.name, g, ("frame",))
@@ -904,12 +908,12 @@ class PrepRun:
             )
         for res in self.executor.map_unordered(run_frame_task, tasks):
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
-        self.stats["frames_s"] = time.perf_counter() - t0
+        self.stats["frames_s"] += time.perf_counter() - t0
 
     # ------------------------------------------------------------------------------ pairs
-    def _pairs(self) -> None:
+    def _pairs(self, sequences: list[SequencePlan]) -> None:
         """Mine the pairs among the frames that loaded and write the pair index (driver only)."""
-        for sp in self.plan.sequences:
+        for sp in sequences:
             g = self.groups[sp.name]
             ok = np.asarray(g["frame_ok"][:], dtype=bool)
             if schema.DONE_PAIRS not in g:
@@ -926,10 +930,10 @@ class PrepRun:
             self.counts[sp.name] = (int(ok.sum()), int(g["pairs"].shape[0]), int(g["corr_pair"].shape[0]))
 
     # ----------------------------------------------------------------------- pair blocks
-    def _pair_blocks(self) -> None:
+    def _pair_blocks(self, sequences: list[SequencePlan]) -> None:
         t0 = time.perf_counter()
         tasks, bar = [], {}
-        for sp in self.plan.sequences:
+        for sp in sequences:
             g = self.groups[sp.name]
             owners = corr_chunk_owners(np.asarray(g["corr_pair"][:]), self.cfg)
             if self.repair:
@@ -957,7 +961,7 @@ class PrepRun:
         for res in self.executor.map_unordered(run_pair_task, tasks):
             self.pair_results.append(res)
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
-        self.stats["pairs_s"] = time.perf_counter() - t0
+        self.stats["pairs_s"] += time.perf_counter() - t0
 
     # -------------------------------------------------------------------------- finalise
     def _finalise(self) -> None:

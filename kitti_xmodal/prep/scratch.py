@@ -10,8 +10,10 @@ and the pair blocks read it back (~0.5 ms).
 Where: ``STORE.scratch/<group path>/<block>.geo`` beside the store (as its lock file is: inside
 it, zarr would warn about a directory that is not part of the hierarchy), one file a frame
 block (unlinking a file costs ~1 ms here, so one a frame cost 4.5 s of a KITTI-00 run), read
-back one frame at a time through the file's index. The driver removes it once every pair block
-is done and before the store is marked complete, so a finished store never has one; a run cut
+back one frame at a time through the file's index. The prep runs the sequences one after
+another, and the driver removes a sequence's scratch once its pair blocks are done, so the
+scratch holds one sequence at a time; all of it goes before the store is marked complete, so a
+finished store never has one; a run cut
 short leaves it for the resumed run, and a run that creates a store afresh removes any left
 beside it first (data_spec.md §7).
 
@@ -205,7 +207,8 @@ def load(directory: str | Path, row: int, digest: int, tag: str, frames_per_bloc
     return decode(data, digest, tag)
 
 
-def remove(out: str | Path) -> None:
-    """Remove the whole scratch of store ``out`` (the driver: once every pair block is done, and
-    before it creates a store afresh)."""
-    shutil.rmtree(root(out), ignore_errors=True)
+def remove(out: str | Path, seq: str | None = None) -> None:
+    """Remove the scratch of store ``out``: of sequence ``seq`` once its pair blocks are done, or
+    the whole of it (the driver: before the store is marked complete, and before it creates a
+    store afresh)."""
+    shutil.rmtree(root(out) if seq is None else sequence_dir(out, seq), ignore_errors=True)
