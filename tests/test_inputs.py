@@ -183,6 +183,10 @@ def test_a_store_with_zlib_digests_is_still_checked_with_them(clean_store, root,
             old[i, k] = binascii.crc32(p.read_bytes())
     g["input_digest"][:] = old
     zarr.consolidate_metadata(out)
+    _a_touch_is_not_an_edit_and_an_edit_is_refused(root, out)
+
+
+def _a_touch_is_not_an_edit_and_an_edit_is_refused(root: Path, out: Path) -> None:
     image = _seq(root) / "image_2" / "000004.png"
     os.utime(image, ns=(time.time_ns(), time.time_ns()))  # same bytes, new mtime: hashed again
     stats: dict = {}
@@ -263,16 +267,7 @@ def test_scan_edited_between_the_phases_is_refused_where_its_geometry_must_be_re
 
 def test_finished_store_on_edited_inputs_is_refused_and_a_touch_is_not(root, tmp_path, clean_store):
     out = Path(shutil.copytree(clean_store, tmp_path / "f.zarr"))
-    image = _seq(root) / "image_2" / "000004.png"
-    os.utime(image, ns=(time.time_ns(), time.time_ns()))  # same bytes, new mtime: digest agrees
-    stats: dict = {}
-    prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
-    assert stats["state"] == "complete"
-    scan = _seq(root) / "velodyne" / "000009.bin"
-    _scale_in_place(scan)
-    with pytest.raises(InputError) as info:
-        prepare(root, ["00"], out, config=CFG, progress=False)
-    assert info.value.path == scan and "content changed" in str(info.value)
+    _a_touch_is_not_an_edit_and_an_edit_is_refused(root, out)
     assert open_store(out)["00"].n_frames == N  # the store itself stays what it was: consistent, old inputs
 
 

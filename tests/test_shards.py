@@ -90,30 +90,26 @@ def test_chunk_bytes_equal_zarrs(tmp_path, name):
         shards.write_chunk(new, 0, data[:1] if block > 1 else data[:0])
 
 
-def test_sharded_array_is_no_plain_chunk(tmp_path):
-    cfg = PrepConfig()
-    spec = schema.BY_NAME["range"]
+def _array(tmp_path, name: str, length: int):
+    spec, cfg = schema.BY_NAME[name], PrepConfig()
     arr = zarr.create_array(
-        tmp_path / "r.zarr",
-        shape=(70, *spec.tail(cfg)),
+        tmp_path / f"{name}.zarr",
+        shape=(length, *spec.tail(cfg)),
         dtype=spec.dtype,
-        fill_value=0.0,
+        fill_value=spec.fill,
         **schema.storage_codecs(spec, cfg),
     )
-    assert shards.write_chunk(arr, 0, np.zeros((64, *spec.tail(cfg)), np.float32)) is False
+    return arr, np.zeros((min(length, schema.block_size(cfg, spec.family)), *spec.tail(cfg)), spec.dtype)
+
+
+def test_sharded_array_is_no_plain_chunk(tmp_path):
+    arr, rows = _array(tmp_path, "range", 70)
+    assert shards.write_chunk(arr, 0, rows) is False
 
 
 def test_plain_array_left_to_zarr(tmp_path):
-    cfg = PrepConfig()
-    spec = schema.BY_NAME["visible_columns"]
-    arr = zarr.create_array(
-        tmp_path / "v.zarr",
-        shape=(10, *spec.tail(cfg)),
-        dtype=spec.dtype,
-        fill_value=0,
-        **schema.storage_codecs(spec, cfg),
-    )
-    assert shards.write_shard(arr, 0, np.zeros((10, *spec.tail(cfg)), np.uint16)) is False
+    arr, rows = _array(tmp_path, "visible_columns", 10)
+    assert shards.write_shard(arr, 0, rows) is False
 
 
 def test_prep_store_equals_zarrs_own_writes(prep_store, synth_root, tmp_path, monkeypatch):

@@ -49,6 +49,11 @@ def _f64(T) -> np.ndarray:
     return np.ascontiguousarray(T, dtype=np.float64)
 
 
+def _bounds(f2: FrameData) -> np.ndarray:
+    """The block boxes of range image t2 (computed here for a FrameData made without compute_frame)."""
+    return range_block_bounds(f2.range, f2.range_xyz) if f2.range_bounds is None else f2.range_bounds
+
+
 @njit(cache=True)
 def _pair_kernel(
     cam_points,
@@ -99,14 +104,11 @@ def pair_labels(
     and the pair); the draw is described in `kitti_xmodal.geometry.correspondences`.
     """
     rc, pc = cfg.range, cfg.pair
-    bounds = f2.range_bounds
-    if bounds is None:  # a FrameData made without compute_frame
-        bounds = range_block_bounds(f2.range, f2.range_xyz)
     vis, uv, rcs = _pair_kernel(
         f1.cam_points,
         f2.range,
         f2.range_xyz,
-        bounds,
+        _bounds(f2),
         f1.K_net,
         f1.cam_depth,
         _f64(T_W_C2_t1),
@@ -149,13 +151,10 @@ def pair_correspondences(
     """The correspondences of `pair_labels` alone, (uv, rc), in one compiled call: for the pairs
     whose visible columns come from `kitti_xmodal.labels.block`."""
     pc = cfg.pair
-    bounds = f2.range_bounds
-    if bounds is None:
-        bounds = range_block_bounds(f2.range, f2.range_xyz)
     return _correspondence_kernel(
         f2.range,
         f2.range_xyz,
-        bounds,
+        _bounds(f2),
         f1.K_net,
         f1.cam_depth,
         _f64(T_W_C2_t1),
