@@ -39,19 +39,21 @@ __all__ = [
 ]
 
 
-def warmup() -> None:
-    """Compile (or load from Numba's on-disk cache) every kernel the labels use, on a toy frame.
+def warmup(part: str | None = None) -> None:
+    """Compile (or load from Numba's on-disk cache) the kernels the labels use, on a toy frame.
 
-    A cold compile takes 15-30 s; call this once in a driver before starting worker processes,
-    so that the workers load the cache instead of compiling side by side. The kernels are
-    serial (no Numba threading), so calling them before a fork is safe.
+    A cold compile takes 30-40 s in all (`compute_frame` ~8 s, the block visibility ~9 s, the
+    correspondences ~15 s on a 2-core AMD EPYC); a warm cache loads in well under a second.
+    ``part`` picks one group: ``"visibility"`` (`visible_columns_block`, the seeds) or
+    ``"correspondences"`` (`pair_correspondences`), so that two worker processes
+    can compile one each, side by side, and then load the other's from the cache; None: all of
+    them. The kernels are serial (no Numba threading), so calling them before a fork is safe.
     """
     import numpy as np
 
     from ..config import PrepConfig
     from ..readers.calib import Calibration
     from .frame import compute_frame
-    from .pairs import pair_labels
 
     K = np.array([[100.0, 0.0, 60.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
     T_C0_L = np.eye(4)
@@ -59,15 +61,23 @@ def warmup() -> None:
     calib = Calibration(P2=np.hstack([K, np.zeros((3, 1))]), T_C0_L=T_C0_L)
     rng = np.random.default_rng(0)
     scan = np.concatenate([rng.normal(size=(500, 3)) * 10, np.zeros((500, 1))], 1).astype(np.float32)
-    f = compute_frame(scan, np.zeros((40, 120, 3), np.uint8), calib, PrepConfig())
-    p = pair_labels(f, f, np.eye(4), np.eye(4), calib, PrepConfig(), with_correspondences=True, seed=0)
-    view_similarity(p.visible_columns, f.camera_points, 200, 10)
-    from .block import pair_seeds, visible_columns_block
+    cfg = PrepConfig()
+    f = compute_frame(scan, np.zeros((40, 120, 3), np.uint8), calib, cfg)
+    if part in (None, "visibility"):
+        from .block import pair_seeds, visible_columns_block
 
-    visible_columns_block(
-        [f], np.zeros((1, 2), np.int64), np.zeros((1, 2), np.int64), np.eye(4)[None], np.eye(4), PrepConfig()
-    )
-    pair_seeds(0, "00", np.zeros(1, np.int64), np.zeros(1, np.int64))
-    from .overlap import lidar_overlap_yaw
+        one = np.zeros((1, 2), np.int64)
+        vc = visible_columns_block([f], one, one, np.eye(4)[None], np.eye(4), cfg)
+        view_similarity(vc, np.array([f.camera_points]), 200, 10)
+        pair_seeds(0, "00", np.zeros(1, np.int64), np.zeros(1, np.int64))
+    if part in (None, "correspondences"):
+        from .pairs import pair_correspondences
 
-    lidar_overlap_yaw(f, f, np.eye(4), np.eye(4), calib, PrepConfig())
+        pair_correspondences(f, f, np.eye(4), np.eye(4), calib, cfg, 0)
+    if part is None:
+        from .overlap import lidar_overlap_yaw
+        from .pairs import pair_labels
+
+        pair_labels(f, f, np.eye(4), np.eye(4), calib, cfg, with_correspondences=True, seed=0)
+
+        lidar_overlap_yaw(f, f, np.eye(4), np.eye(4), calib, cfg)

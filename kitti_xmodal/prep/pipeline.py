@@ -616,6 +616,14 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
     }
 
 
+def warm_pair_kernels(part: str) -> str:
+    """Compile or load one group of the pair phase's kernels (`kitti_xmodal.labels.warmup`)."""
+    from ..labels import warmup
+
+    warmup(part)
+    return part
+
+
 def mine(poses: np.ndarray, ok: np.ndarray, cfg: PrepConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs among the frames that loaded, as rows of the sequence; and which get correspondences."""
     from ..labels import mine_pairs
@@ -932,6 +940,11 @@ class PrepRun:
     # ----------------------------------------------------------------------- pair blocks
     def _pair_blocks(self, sequences: list[SequencePlan]) -> None:
         t0 = time.perf_counter()
+        if self.executor.workers > 1 and not getattr(self, "_warmed", False):
+            # In a fresh checkout every worker would compile all the pair kernels itself (~25 s);
+            # one group each, side by side, and each then loads the other's from Numba's cache.
+            list(self.executor.map_unordered(warm_pair_kernels, ["correspondences", "visibility"]))
+            self._warmed = True
         tasks, bar = [], {}
         for sp in sequences:
             g = self.groups[sp.name]
