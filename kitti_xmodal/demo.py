@@ -310,6 +310,61 @@ class _Stages:
         self.console.print(f"[green]✓ {title}[/] in {dt:.1f} s (total {time.perf_counter() - self.t_start:.0f} s)")
 
 
+# The training stages of both demos (`run_demo`, `demo_kitti360.run_kitti360_demo`): one
+# definition of each stage's name, settings and dependencies, so that an OUT shares them.
+def stage_synth_train(st: _Stages, cfg: DemoConfig, root: Path, progress: bool, step: str) -> None:
+    from .synth import generate
+
+    def synth_train():
+        for seq, seed in zip(cfg.train_seqs, cfg.train_seeds):
+            generate(
+                root,
+                seq=seq,
+                frames=cfg.train_frames,
+                seed=seed,
+                progress=progress,
+                overwrite=True,
+                workers=cfg.workers,
+            )
+
+    st.run(
+        "synth_train",
+        f"{step} synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
+        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
+        synth_train,
+        root,
+    )
+
+
+def stage_prep_train(st: _Stages, cfg: DemoConfig, root: Path, store: Path, progress: bool, title: str) -> None:
+    from .config import PrepConfig
+    from .prep import prepare
+
+    prep_cfg = PrepConfig()
+    st.run(
+        "prep_train",
+        title,
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        lambda: prepare(root, cfg.train_seqs, store, config=prep_cfg, workers=cfg.workers, progress=progress),
+        store,
+        deps=("synth_train",),
+    )
+
+
+def stage_train(st: _Stages, cfg: DemoConfig, store: Path, run_dir: Path, progress: bool, step: str) -> None:
+    from .train.loop import train
+
+    model_cfg, train_cfg = cfg.train_configs()
+    st.run(
+        "train",
+        f"{step} train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
+        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
+        lambda: train(store, run_dir, model_cfg, train_cfg, progress=progress),
+        run_dir,
+        deps=("prep_train",),
+    )
+
+
 def run_demo(
     out: str | Path = "demo_out",
     config: DemoConfig | None = None,
@@ -345,27 +400,9 @@ def run_demo(
     train_store, test_store = out / "stores" / "train.zarr", out / "stores" / "test.zarr"
     run_dir, eval_dir = out / "run", out / "eval"
     route_file = out / "routes" / "held_out_route.txt"
-    train_seqs, test_seq = cfg.train_seqs, cfg.test_seq
+    test_seq = cfg.test_seq
 
-    def synth_train():
-        for seq, seed in zip(train_seqs, cfg.train_seeds):
-            generate(
-                train_root,
-                seq=seq,
-                frames=cfg.train_frames,
-                seed=seed,
-                progress=progress,
-                overwrite=True,
-                workers=cfg.workers,
-            )
-
-    st.run(
-        "synth_train",
-        f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
-        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
-        synth_train,
-        train_root,
-    )
+    stage_synth_train(st, cfg, train_root, progress, "1/6")
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
@@ -387,15 +424,8 @@ def run_demo(
         synth_test,
         test_root,
     )
+    stage_prep_train(st, cfg, train_root, train_store, progress, "3/6 prepare the training store")
     prep_cfg = PrepConfig()
-    st.run(
-        "prep_train",
-        "3/6 prepare the training store",
-        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-        lambda: prepare(train_root, train_seqs, train_store, config=prep_cfg, workers=cfg.workers, progress=progress),
-        train_store,
-        deps=("synth_train",),
-    )
     st.run(
         "prep_test",
         "4/6 prepare the test store",
@@ -405,15 +435,7 @@ def run_demo(
         deps=("synth_test",),
     )
 
-    model_cfg, train_cfg = cfg.train_configs()
-    st.run(
-        "train",
-        f"5/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
-        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-        lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress),
-        run_dir,
-        deps=("prep_train",),
-    )
+    stage_train(st, cfg, train_store, run_dir, progress, "5/6")
     ckpt = run_dir / "last.pt"
     specs = [f"trained-{cfg.preset}={ckpt}", f"untrained:{cfg.preset}"]
     for name in cfg.extra_runs:

@@ -20,7 +20,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .demo import DemoConfig, _plot_loss, _Stages, _write_poses, held_out_route
+from .demo import (
+    DemoConfig,
+    _plot_loss,
+    _Stages,
+    _write_poses,
+    held_out_route,
+    stage_prep_train,
+    stage_synth_train,
+    stage_train,
+)
 
 #: The drive number of the test drive (KITTI-360's first sequence of Table III).
 TEST_DRIVE = "0000"
@@ -38,7 +47,6 @@ def run_kitti360_demo(
     from .eval.config import EvalConfig
     from .prep import prepare
     from .synth import generate
-    from .train.loop import train
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
     out = Path(out)
@@ -51,45 +59,10 @@ def run_kitti360_demo(
     route_file = out / "routes" / "held_out_route.txt"
 
     # The same stage names, settings and dependencies as `run_demo`: an OUT shares them.
-    def synth_train():
-        for seq, seed in zip(cfg.train_seqs, cfg.train_seeds):
-            generate(
-                train_root,
-                seq=seq,
-                frames=cfg.train_frames,
-                seed=seed,
-                progress=progress,
-                overwrite=True,
-                workers=cfg.workers,
-            )
-
-    st.run(
-        "synth_train",
-        f"1/6 synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
-        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
-        synth_train,
-        train_root,
-    )
+    stage_synth_train(st, cfg, train_root, progress, "1/6")
+    stage_prep_train(st, cfg, train_root, train_store, progress, "2/6 prepare the training store (KITTI layout)")
+    stage_train(st, cfg, train_store, run_dir, progress, "3/6")
     prep_cfg = PrepConfig()
-    st.run(
-        "prep_train",
-        "2/6 prepare the training store (KITTI layout)",
-        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-        lambda: prepare(
-            train_root, cfg.train_seqs, train_store, config=prep_cfg, workers=cfg.workers, progress=progress
-        ),
-        train_store,
-        deps=("synth_train",),
-    )
-    model_cfg, train_cfg = cfg.train_configs()
-    st.run(
-        "train",
-        f"3/6 train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
-        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-        lambda: train(train_store, run_dir, model_cfg, train_cfg, progress=progress),
-        run_dir,
-        deps=("prep_train",),
-    )
 
     def synth_test():
         _write_poses(route_file, held_out_route(cfg.test_frames))
