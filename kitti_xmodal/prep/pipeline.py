@@ -540,9 +540,9 @@ def run_pair_task(task: PairTask) -> dict[str, Any]:
         if len(spill):
             lo, hi = int(spill.min()), int(spill.max()) + 1
             spill_pairs = np.asarray(g["pairs"][lo:hi], np.int64)
-        _prune_frames(key, set(np.unique(pairs).tolist()) | set(np.unique(spill_pairs).tolist()), task.frame_cache)
-        # Visible columns of the whole block in one call (`kitti_xmodal.labels.block`).
         uniq = np.unique(pairs)
+        _prune_frames(key, set(uniq.tolist()) | set(np.unique(spill_pairs).tolist()), task.frame_cache)
+        # Visible columns of the whole block in one call (`kitti_xmodal.labels.block`).
         frames = [frame(r) for r in uniq.tolist()]
         local = np.searchsorted(uniq, pairs)
         try:
