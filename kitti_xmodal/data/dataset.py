@@ -39,6 +39,8 @@ from . import labels_from_store as L
 
 #: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
 _SPLICE_STREAM = 1
+#: ... and of the redraw of a spliced item's far cloud.
+_FAR_STREAM = 2
 
 
 def _open_store(path: Path):
@@ -127,6 +129,7 @@ class _SeqIndex:
     image_shape: tuple[int, int]
     self_rows: np.ndarray  # (N,) pair row of (t, t) with enough correspondences, -1 where none
     splice_cols: np.ndarray | None = None  # (w,) range column of the cut before each image column (splicing only)
+    pair_keys: np.ndarray | None = None  # (P,) t1 * (N + 1) + t2 of every pair, built on first use (`pair_view_sim`)
 
 
 class XModalDataset(Dataset):
@@ -139,6 +142,9 @@ class XModalDataset(Dataset):
         seqs: sequences to use (default: all in the store).
         image_size, range_size: (h, w) / (H, W) of the model inputs (the model config's
             ``image_size`` / ``range_size``); None keeps the stored size.
+        distinct_sequences: every sequence is a different place (the synthetic towns; the model
+            config's ``loss_distinct_sequences``). Splicing then takes its other pieces from any
+            sequence; otherwise only from the item's own sequence, where their distances are known.
 
     Fields of ``config`` it reads:
         view_width, view_stride: L and Δ in columns of the *stored* range image (the paper's
@@ -173,10 +179,13 @@ class XModalDataset(Dataset):
         splice: probability that an item is spliced from `splice_pieces` frames
             (`labels_from_store.splice_frames`): the image is cut at random columns in its middle
             half and the cloud along the same rays, each strip taken from the self pair of another
-            frame (other frames of a sequence lie farther than τd- apart). The positive is then
-            the spliced cloud, t3 stays the first frame's far cloud, and t2 = t1. A training image
-            can then no longer be recognised as a whole, only strip by strip. The choice comes
-            from a generator of its own, so items that are not spliced stay as they were; 0 = off.
+            frame (frames of one sequence lie farther than τd- apart). The positive is then
+            the spliced cloud and t2 = t1; t3 is a cloud of the first piece's sequence farther than
+            τd- from every piece of that sequence. Each piece keeps its own sequence, frame and
+            camera position (``piece_*`` in the item), so the loss can tell which other clouds are
+            far from *every* piece. A training image can then no longer be recognised as a whole,
+            only strip by strip. The choice comes from a generator of its own, so items that are
+            not spliced stay as they were; 0 = off.
         splice_pieces: frames per spliced item (2 or more).
     """
 
@@ -188,8 +197,10 @@ class XModalDataset(Dataset):
         *,
         image_size: tuple[int, int] | None = None,
         range_size: tuple[int, int] | None = None,
+        distinct_sequences: bool = False,
     ):
         cfg = TrainConfig() if config is None else config
+        self.distinct_sequences = bool(distinct_sequences)
         self.config = cfg
         self.path = Path(store)
         self.yaw_roll, self.mirror = bool(cfg.yaw_roll), bool(cfg.mirror)
@@ -404,15 +415,18 @@ class XModalDataset(Dataset):
         si, t1, prow, t3, rng = self.choose(index)
         idx = self._index[si]
         t2 = int(idx.pairs[prow, 1])
-        spliced = self._splice(index) if self.splice else None
-        if spliced is None:
+        plan = self.splice_plan(index) if self.splice else None
+        if plan is None:
             image = self._row(si, "image", t1)  # (h, w, 3) uint8
             rng_pos = np.asarray(self._row(si, "range", t2), np.float32)
             vis, uv, rc = self._pair_labels(si, prow)
             camera_points = idx.camera_points[t1]
+            pieces = [(si, t1)]
         else:
-            image, rng_pos, vis, uv, rc, camera_points = spliced
+            image, rng_pos, vis, uv, rc, camera_points = self._splice(*plan)
             t2 = t1
+            pieces = plan[0]
+            t3 = self._far_from_pieces(index, si, t3, pieces)
         rng_neg = np.asarray(self._row(si, "range", t3), np.float32)
 
         # Coordinates stay in store units: the model config records the store sizes and its
@@ -429,7 +443,8 @@ class XModalDataset(Dataset):
         # Drawn after every other choice (the roll, then the mirror, then the colour jitter), so items
         # without them stay as they were.
         k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.yaw_roll else (0, 0)
-        if self.mirror and rng.random() < 0.5:
+        mirrored = bool(self.mirror and rng.random() < 0.5)
+        if mirrored:
             image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, vis)
             rng_neg = rng_neg[..., ::-1]
         view_sim = L.view_similarity_from_columns(vis, camera_points, self.view_width, self.view_stride)
@@ -461,7 +476,55 @@ class XModalDataset(Dataset):
             "xyz_t2": torch.from_numpy(idx.positions[t2].astype(np.float32)),
             "xyz_t3": torch.from_numpy(idx.positions[t3].astype(np.float32)),
             "seq": self.seqs[si],
+            # what exact labels against clouds of other items or of earlier steps need
+            # (`kitti_xmodal.train.places`, `kitti_xmodal.train.memory`)
+            "seq_id": torch.tensor(si, dtype=torch.int64),
+            "roll_pos": torch.tensor(k_pos, dtype=torch.int64),
+            "roll_neg": torch.tensor(k_neg, dtype=torch.int64),
+            "mirrored": torch.tensor(mirrored),
+            **self._pieces(pieces),
         }
+
+    def _pieces(self, pieces: list[tuple[int, int]]) -> dict[str, torch.Tensor]:
+        """piece_seq_id (P,), piece_t (P,) and piece_xyz (P, 3) of an item, padded with -1 / 0 to P pieces."""
+        p = self.splice_pieces if self.splice else 1
+        seq_id, t = np.full(p, -1, np.int64), np.full(p, -1, np.int64)
+        xyz = np.zeros((p, 3), np.float32)
+        for k, (sj, tj) in enumerate(pieces):
+            seq_id[k], t[k], xyz[k] = sj, tj, self._index[sj].positions[tj]
+        return {
+            "piece_seq_id": torch.from_numpy(seq_id),
+            "piece_t": torch.from_numpy(t),
+            "piece_xyz": torch.from_numpy(xyz),
+        }
+
+    def _far_from_pieces(self, index: int, si: int, t3: int, pieces: list[tuple[int, int]]) -> int:
+        """t3 if it lies farther than τd- from every piece of sequence ``si``, else a cloud that does (or t3 if none)."""
+        idx = self._index[si]
+        own = np.array([idx.positions[t] for s, t in pieces if s == si])
+        far = idx.frame_ok & (np.linalg.norm(idx.positions[:, None] - own[None], axis=-1) > self.far_distance).all(1)
+        if far[t3] or not far.any():
+            return t3
+        choices = np.flatnonzero(far)
+        return int(
+            choices[np.random.default_rng([self.seed, self.epoch, int(index), _FAR_STREAM]).integers(len(choices))]
+        )
+
+    def pair_view_sim(self, seq_id: int, t1: int, t2: int, roll: int = 0, mirrored: bool = False) -> np.ndarray | None:
+        """(n_v,) view similarities of image t1 against cloud t2 of sequence ``seq_id``, rolled by ``roll``
+        view strides and mirrored like a training item; None when the store holds no such pair (> 20 m)."""
+        idx = self._index[seq_id]
+        if idx.pair_keys is None:
+            idx.pair_keys = idx.pairs[:, 0] * (len(idx.positions) + 1) + idx.pairs[:, 1]
+        key = t1 * (len(idx.positions) + 1) + t2
+        row = int(np.searchsorted(idx.pair_keys, key))
+        if row >= len(idx.pair_keys) or idx.pair_keys[row] != key:
+            return None
+        vis = np.asarray(self._row(seq_id, "visible_columns", row))
+        if mirrored:
+            vis = vis[::-1]
+        sim = L.view_similarity_from_columns(vis, idx.camera_points[t1], self.view_width, self.view_stride)
+        return np.roll(sim, int(roll), axis=-1) if roll else sim
 
     def splice_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
         """The generator of item `index`'s splice (a stream apart from `item_rng`'s)."""
@@ -472,8 +535,9 @@ class XModalDataset(Dataset):
         """([(seq index, frame), ...], image cuts) of item `index`'s splice, its own t1 first; None = not spliced.
 
         The cuts are k - 1 distinct image columns in the middle half, increasing. Other frames
-        are drawn from the items; one within τd- of a frame already chosen in the same sequence
-        is drawn again (up to 10 times per piece), so that the strips show different places.
+        are drawn from the items (of the same sequence unless ``distinct_sequences``); one within
+        τd- of a frame already chosen in the same sequence is drawn again (up to 10 times per
+        piece), so that the strips show different places.
         """
         si, t1 = (int(x) for x in self._items[index][:2])
         srng = self.splice_rng(index, epoch)
@@ -486,6 +550,8 @@ class XModalDataset(Dataset):
             if len(plan) == self.splice_pieces:
                 break
             sj, tj = (int(x) for x in self._items[srng.integers(len(self._items))][:2])
+            if sj != si and not self.distinct_sequences:
+                continue  # distances to another sequence's frames are unknown: its piece could show this place
             if self._index[sj].self_rows[tj] < 0 or not np.array_equal(
                 self._index[sj].splice_cols, self._index[si].splice_cols
             ):
@@ -510,12 +576,8 @@ class XModalDataset(Dataset):
             np.asarray(self._row(si, "corr_range_rc", q)[:n]),
         )
 
-    def _splice(self, index: int):
-        """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item, or None."""
-        chosen = self.splice_plan(index)
-        if chosen is None:
-            return None
-        plan, cut_u = chosen
+    def _splice(self, plan: list[tuple[int, int]], cut_u: np.ndarray):
+        """(image, range, visible_columns, corr_uv, corr_rc, camera_points) of a spliced item (`splice_plan`)."""
         frames = []
         for sj, tj in plan:
             vis, uv, rc = self._pair_labels(sj, int(self._index[sj].self_rows[tj]))

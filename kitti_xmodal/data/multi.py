@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from torch.utils.data import Dataset
 
 from ..errors import StoreError
@@ -55,13 +56,16 @@ class MultiStoreDataset(Dataset):
         *,
         image_size=None,
         range_size=None,
+        distinct_sequences: bool = False,
     ):
         self.paths = [Path(p) for p in stores]
         if len(set(p.resolve() for p in self.paths)) != len(self.paths):
             raise StoreError(f"a store is named twice: {[str(p) for p in self.paths]}")
         per_store = stores_sequences(self.paths, seqs)
         self.parts = [
-            XModalDataset(p, config, s, image_size=image_size, range_size=range_size)
+            XModalDataset(
+                p, config, s, image_size=image_size, range_size=range_size, distinct_sequences=distinct_sequences
+            )
             for p, s in zip(self.paths, per_store)
         ]
         first = self.parts[0]
@@ -72,6 +76,7 @@ class MultiStoreDataset(Dataset):
                     f"differ from {first.path}'s {first.stored_image_size}/{first.stored_range_size}"
                 )
         self.offsets = np.cumsum([0] + [len(p) for p in self.parts]).tolist()
+        self.seq_offsets = np.cumsum([0] + [len(p.seqs) for p in self.parts]).tolist()
         for name in (
             "config",
             "stored_image_size",
@@ -111,4 +116,14 @@ class MultiStoreDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         k, j = self.locate(int(index))
-        return self.parts[k][j]
+        item = self.parts[k][j]
+        # Sequence ids count across the stores, so that two stores' "00" stay two places.
+        off = self.seq_offsets[k]
+        item["seq_id"] = item["seq_id"] + off
+        item["piece_seq_id"] = torch.where(item["piece_seq_id"] >= 0, item["piece_seq_id"] + off, -1)
+        return item
+
+    def pair_view_sim(self, seq_id: int, t1: int, t2: int, roll: int = 0, mirrored: bool = False):
+        """`XModalDataset.pair_view_sim` for a sequence id counted across the stores."""
+        k = bisect_right(self.seq_offsets, seq_id) - 1
+        return self.parts[k].pair_view_sim(seq_id - self.seq_offsets[k], t1, t2, roll, mirrored)

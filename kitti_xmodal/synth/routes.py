@@ -65,11 +65,45 @@ def default_route(frames: int) -> np.ndarray:
     """(frames, 4, 4) T_W_C0 of the default route; the first pose is the identity."""
     if frames <= 0:
         raise ValueError(f"frames must be positive, got {frames}")
+    return _drive(_segments(frames), frames, _step)
+
+
+def drive_route(frames: int, seed: int, step: float = 2.0) -> np.ndarray:
+    """(frames, 4, 4) T_W_C0 of a one-way drive through a town: straights of 25-60 m joined by
+    left and right turns (90° corners of radius 10-20 m, or gentle 20-40° bends), ``step`` m a frame.
+
+    Every frame shows another stretch of street, so ``frames`` frames hold about ``frames · step / 10``
+    distinct 10 m places, where the default route's out-and-back pass at 1 m a frame holds a
+    fifth of that. Neighbours ``step`` m apart stay positives (τd+ = 3 m) for steps up to 3 m.
+    The turns' signs alternate more often than not, so the drive zigzags across the map
+    instead of circling back onto itself. The same seed gives the same route.
+    """
+    if frames <= 0:
+        raise ValueError(f"frames must be positive, got {frames}")
+    if not 0 < step <= 3.0:
+        raise ValueError(f"step must be in (0, 3] m so that neighbouring frames stay positives, got {step}")
+    rng = np.random.default_rng([seed, 7])
+    segs, length, sign = [], 0.0, 1.0
+    while length < frames * step + 50:
+        line = float(rng.uniform(25, 60))
+        segs.append(("line", line))
+        sign = -sign if rng.random() < 0.7 else sign
+        if rng.random() < 0.6:
+            r, a = float(rng.uniform(10, 20)), np.pi / 2
+        else:
+            r, a = float(rng.uniform(30, 60)), float(np.radians(rng.uniform(20, 40)))
+        segs.append(("arc", r, sign * a))
+        length += line + r * a
+    return _drive(segs, frames, lambda kind, radius: step)
+
+
+def _drive(segments, frames: int, step_of) -> np.ndarray:
+    """Poses along ("line", length) / ("arc", radius, signed angle) pieces, ``step_of(kind, radius)`` m a frame."""
     xy, yaw = np.array([0.0, -LANE / 2]), 0.0
     out = []
-    for seg in _segments(frames):
+    for seg in segments:
         kind = seg[0]
-        ds = _step(kind, seg[1] if kind == "arc" else 0.0)
+        ds = step_of(kind, seg[1] if kind == "arc" else 0.0)
         length = seg[1] if kind == "line" else abs(seg[2]) * seg[1]
         s = 0.0
         while s < length - 1e-9 and len(out) < frames:

@@ -25,9 +25,19 @@ class TrainConfig(Settings):
     batch_size: int = 8
     lr: float = 1e-4
     weight_decay: float = 1e-2  # AdamW's default; the paper gives none
+    # "step": lr x lr_gamma every lr_step_epochs epochs (StepLR, the default); "cosine": linear
+    # warmup over warmup_steps, then a cosine from lr down to lr x lr_min_ratio at the last step,
+    # stepped every step (kitti_xmodal/train/schedule.py)
+    lr_schedule: str = "step"
     lr_step_epochs: int = 5  # lr x lr_gamma every this many epochs (StepLR)
     lr_gamma: float = 0.8
+    warmup_steps: int = 0  # cosine only
+    lr_min_ratio: float = 0.0  # cosine only
     grad_clip: float = 0.0  # 0 = off; max global gradient norm otherwise
+    # 0 = off; otherwise the view term also takes, for each image, the memory_k hardest labelled
+    # views among the last memory_size clouds of earlier steps (kitti_xmodal/train/memory.py)
+    memory_size: int = 0
+    memory_k: int = 64
     # 0 = off; otherwise the checkpoint also holds an exponential moving average of the weights
     # (this decay per step), which evaluation uses: short runs on little data end wherever the
     # last few noisy batches left them, the average smooths that out.
@@ -70,6 +80,8 @@ class TrainConfig(Settings):
         if not problems:
             if self.epochs == 0 and self.steps == 0:
                 problems.append("train.epochs and train.steps are both 0: one must be positive (steps > 0 wins)")
+            if self.lr_schedule not in ("step", "cosine"):
+                problems.append(f"train.lr_schedule={self.lr_schedule!r} must be 'step' or 'cosine'")
             if self.amp not in ("off", "bf16"):
                 problems.append(f"train.amp={self.amp!r} must be 'off' or 'bf16'")
             if not isinstance(self.compile, bool):
@@ -179,6 +191,10 @@ TRAIN_BOUNDS: dict[str, Bound] = {
     "lr_step_epochs": at_least(1),
     "lr_gamma": Bound(0, 1, lo_open=True),
     "grad_clip": non_negative("0 = off"),
+    "warmup_steps": non_negative("steps", integer=True),
+    "lr_min_ratio": Bound(0, 1, note="of lr"),
+    "memory_size": non_negative("clouds; 0 = off", integer=True),
+    "memory_k": non_negative("views per image", integer=True),
     "ema_decay": Bound(0, 1, hi_open=True, note="0 = off"),
     "n_s": at_least(1, "correspondences per item"),
     "view_width": at_least(1, "stored columns"),

@@ -49,6 +49,7 @@ from torch.utils.data import DataLoader
 from .. import __version__
 from ..errors import CheckpointError, StoreError, XmodalError  # noqa: F401 (CheckpointError: re-exported)
 from .config import TrainConfig
+from .schedule import build_scheduler
 
 CKPT_FORMAT = "kitti-xmodal-checkpoint"
 CKPT_VERSION = 1
@@ -117,15 +118,15 @@ class _Method:
     fit: Callable  # (model_cfg, dataset, train_cfg) -> model_cfg with what it needs from the store; raises ValueError
     step_module: Callable  # (model, dataset, model_cfg) -> nn.Module running every encoder the loss needs
     forward: Callable  # (step_module, batch) -> outputs
-    loss: Callable  # (outputs, batch, model_cfg, train_cfg) -> dict of loss terms with "total"
+    loss: Callable  # (outputs, batch, model_cfg, train_cfg, memory) -> dict of loss terms with "total"
 
 
-def _xmodal_loss(out, batch, model_cfg, train_cfg):
+def _xmodal_loss(out, batch, model_cfg, train_cfg, memory=None):
     from .losses import joint_loss
 
     # The circle loss works on exponentials of scaled similarities: keep it in float32.
     out_img, out_pos, out_neg = ({k: v.float() for k, v in o.items()} if o is not None else None for o in out)
-    return joint_loss(out_img, out_pos, out_neg, batch, model_cfg)
+    return joint_loss(out_img, out_pos, out_neg, batch, model_cfg, memory)
 
 
 def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
@@ -158,7 +159,7 @@ def _liploc_step(model, dataset, model_cfg):
     return LipLocStep(model)
 
 
-def _liploc_loss(out, batch, model_cfg, train_cfg):
+def _liploc_loss(out, batch, model_cfg, train_cfg, memory=None):
     from ..model.liploc import liploc_loss
 
     return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance)
@@ -400,13 +401,16 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
 def build_dataset(store, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
     from ..data import XModalDataset
 
+    kw = {
+        "image_size": model_cfg.image_size,
+        "range_size": model_cfg.range_size,
+        "distinct_sequences": bool(getattr(model_cfg, "loss_distinct_sequences", False)),
+    }
     if isinstance(store, list):  # several stores (kitti_xmodal.data.multi)
         from ..data.multi import MultiStoreDataset
 
-        return MultiStoreDataset(
-            store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size
-        )
-    return XModalDataset(store, train_cfg, seqs, image_size=model_cfg.image_size, range_size=model_cfg.range_size)
+        return MultiStoreDataset(store, train_cfg, seqs, **kw)
+    return XModalDataset(store, train_cfg, seqs, **kw)
 
 
 def fit_model_to_store(model_cfg, dataset):
@@ -469,6 +473,8 @@ class _Run:
     distributed: bool
     is_main: bool
     resolved: dict[str, Any]  # what config.json holds
+    sched_per_step: bool = False  # the schedule steps every step (cosine), else every epoch (StepLR)
+    memory: Any = None  # CloudMemory when train.memory_size > 0 (the main model only)
     step: int = 0
 
 
@@ -480,7 +486,7 @@ def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device,
     model_cfg = method.fit(fit_model_to_store(model_cfg, dataset), dataset, train_cfg)
     sampler, bpe, total = _plan(store, dataset, train_cfg, world, rank)
     resolved = _resolved_config(store, dataset, model_cfg, train_cfg, bpe, total, world, device)
-    run = _build_run(model_cfg, train_cfg, dataset, device, world > 1, rank == 0, resolved)
+    run = _build_run(model_cfg, train_cfg, dataset, device, world > 1, rank == 0, resolved, total)
     if resume:
         _resume(run, ckpt_path, out_dir)
     _write_config(run, out_dir)
@@ -555,6 +561,7 @@ def _build_run(
     distributed: bool,
     is_main: bool,
     resolved: dict[str, Any],
+    total_steps: int,
 ) -> _Run:
     """The model (fresh weights from the seeded RNG), its step module, optimiser, scheduler, scaler and average."""
     _, build_model = _model_api()
@@ -574,7 +581,7 @@ def _build_run(
     opt = torch.optim.AdamW(
         model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay, fused=device.type in ("cpu", "cuda")
     )
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=train_cfg.lr_step_epochs, gamma=train_cfg.lr_gamma)
+    sched, per_step = build_scheduler(opt, train_cfg, total_steps)
     # bfloat16 keeps float32's exponent range: no GradScaler (the checkpoint's "scaler" stays None).
     use_amp, amp_dtype, scaler = train_cfg.amp == "bf16", torch.bfloat16, None
     if use_amp and device.type == "cuda" and not torch.cuda.is_bf16_supported():
@@ -601,6 +608,26 @@ def _build_run(
         distributed,
         is_main,
         resolved,
+        sched_per_step=per_step,
+        memory=_build_memory(model_cfg, train_cfg, dataset),
+    )
+
+
+def _build_memory(model_cfg, train_cfg: TrainConfig, dataset):
+    """The cloud memory of the view term, or None (off, or a method without view descriptors)."""
+    if train_cfg.memory_size <= 0:
+        return None
+    if model_cfg.method != "xmodal":
+        raise ValueError(f"train.memory_size is for model.method=xmodal, not {model_cfg.method!r}")
+    from .memory import CloudMemory
+
+    return CloudMemory(
+        train_cfg.memory_size,
+        train_cfg.memory_k,
+        dataset,
+        train_cfg.far_distance,
+        model_cfg.view_thresholds,
+        model_cfg.loss_distinct_sequences,
     )
 
 
@@ -633,6 +660,10 @@ def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
         raise CheckpointError(f"{ckpt_path}: does not fit this run's model or optimiser ({exc})") from None
     if run.scaler is not None and ck.get("scaler"):
         run.scaler.load_state_dict(ck["scaler"])
+    if run.memory is not None:
+        if ck.get("memory") is None:
+            raise CheckpointError(f"{ckpt_path}: holds no cloud memory to resume")
+        run.memory.load_state_dict(ck["memory"])
     if run.ema is not None:
         if ck.get("model_ema") is None:
             raise CheckpointError(f"{ckpt_path}: holds no moving average of the weights to resume")
@@ -687,6 +718,7 @@ def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
             "store": run.resolved["store"],
             "rng": _rng_state(),
             "model_ema": run.ema.module.state_dict() if run.ema is not None else None,
+            "memory": run.memory.state_dict() if run.memory is not None else None,
         },
         ckpt_path,
     )
@@ -714,8 +746,8 @@ def _run_steps(
                     run.ema.update_parameters(run.model)
                 run.step += 1
                 step = run.step
-                if step % bpe == 0:
-                    run.sched.step()  # StepLR counts epochs
+                if run.sched_per_step or step % bpe == 0:
+                    run.sched.step()  # StepLR counts epochs, the cosine steps
                 terms = _reduce_terms(losses, run.distributed)
                 if logger and (step % cfg.log_every == 0 or step == total):
                     logger.write(step, epoch, lr, terms, time.perf_counter() - t0)
@@ -739,7 +771,7 @@ def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
     ctx = torch.autocast(run.device.type, dtype=run.amp_dtype) if run.use_amp else nullcontext()
     with ctx:
         out = method.forward(run.step_mod, batch)
-    losses = method.loss(out, batch, run.model_cfg, run.train_cfg)
+    losses = method.loss(out, batch, run.model_cfg, run.train_cfg, run.memory)
     total = losses["total"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"loss is {float(total)}; terms: { {k: float(v) for k, v in losses.items()} }")
@@ -757,6 +789,8 @@ def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
         if grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(run.model.parameters(), grad_clip)
         opt.step()
+    if run.memory is not None:  # after the loss: the memory holds earlier steps' clouds only
+        run.memory.push_batch(out[1], out[2], batch)
     return losses
 
 

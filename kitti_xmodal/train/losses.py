@@ -37,6 +37,8 @@ import torch.nn.functional as F
 
 from kitti_xmodal.model.config import ModelConfig
 
+from . import places
+
 _MASKED = -1e9  # finite: an empty row gives softplus(-1e9) = 0 with zero, not NaN, gradients
 
 
@@ -121,6 +123,9 @@ def _batch_far_clouds(
     farther than `min_distance` from image i's camera and in the same sequence, or, with
     `distinct_sequences`, in another sequence at any distance. None when the batch carries no
     camera positions (``xyz_t1``, ``xyz_t2``, ``xyz_t3``)."""
+    pieces = _far_by_pieces(batch, n_img, n_clouds, min_distance, device, distinct_sequences)
+    if pieces is not None:
+        return pieces
     if "xyz_t1" not in batch or "xyz_t2" not in batch:
         return None
     q = batch["xyz_t1"].to(device, torch.float64)
@@ -139,7 +144,27 @@ def _batch_far_clouds(
     return far
 
 
-def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tensor:
+def _far_by_pieces(batch, n_img: int, n_clouds: int, min_distance: float, device, distinct: bool):
+    """`_batch_far_clouds` from the items' pieces (`kitti_xmodal.train.places`): far only if every piece is far."""
+    q = places.item_pieces(batch)
+    if q is None:
+        return None
+    seq, xyz = (t.to(device) for t in q)
+    c_seq, c_xyz = [seq], [xyz]
+    if n_clouds > n_img:
+        f = places.far_cloud_pieces(batch)
+        if f is None:
+            return None
+        width = seq.shape[1]  # t3 has one piece: pad it to the items' piece count
+        f_seq = torch.full((n_img, width), -1, dtype=seq.dtype, device=device)
+        f_xyz = torch.zeros((n_img, width, 3), dtype=xyz.dtype, device=device)
+        f_seq[:, :1], f_xyz[:, :1] = f[0].to(device), f[1].to(device, xyz.dtype)
+        c_seq.append(f_seq)
+        c_xyz.append(f_xyz)
+    return places.far_matrix(seq, xyz, torch.cat(c_seq), torch.cat(c_xyz), min_distance, distinct)
+
+
+def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig, extra=None) -> torch.Tensor:
     """L_v (Eq. 12), or L_v^ms with out_neg: the image descriptor (B, d_g) against t2's views (B, n_v, d_g).
 
     Candidates of image i are the views of every cloud of the batch, (t2 of all items, then t3
@@ -148,13 +173,15 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
     - its own t3 (scene term): all views negative (L_v^ms);
     - with ``cfg.loss_batch_negatives``, the other items' t2 and t3 whose camera lies farther
       than ``cfg.batch_negative_distance`` (τd-) from image i's: all views negative, exactly
-      the paper's definition of a far scene. The paper uses one far cloud per image; these are
+      the paper's definition of a far scene. For spliced items every piece of the cloud must
+      be that far from every piece of the image (`kitti_xmodal.train.places`). The paper uses one far cloud per image; these are
       clouds the batch has already encoded, so they cost one (B, C·n_v) distance matrix.
       Clouds of the other items nearer than τd- carry no labels for image i and are ignored, and
       so are those of another sequence, unless ``cfg.loss_distinct_sequences`` says every
       sequence is a different place (then they are negatives).
     Without ``loss_batch_negatives`` (or without camera positions in the batch) only the own
-    clouds take part, and the loss is the paper's.
+    clouds take part, and the loss is the paper's. ``extra`` = (dist, pos, neg), each (B, M):
+    further candidates of each image (the cloud memory's hardest views).
     """
     views, sim = out_pos["views"], batch["view_sim"]
     if views.shape[:2] != sim.shape:
@@ -179,7 +206,10 @@ def view_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tenso
         else:
             neg |= (far & ~own)[..., None]  # own t3 is far by construction; own t2 keeps its labels
     dist = feature_distance(out_img["global"], clouds.flatten(0, 1))  # (B, C·n_v)
-    loss, valid = circle_loss(dist, pos.flatten(1), neg.flatten(1), *cfg.view_margins, cfg.loss_scale)
+    pos, neg = pos.flatten(1), neg.flatten(1)
+    if extra is not None:  # candidates from outside the batch (`kitti_xmodal.train.memory`)
+        dist, pos, neg = torch.cat([dist, extra[0]], 1), torch.cat([pos, extra[1]], 1), torch.cat([neg, extra[2]], 1)
+    loss, valid = circle_loss(dist, pos, neg, *cfg.view_margins, cfg.loss_scale)
     return _mean_over(loss, valid)
 
 
@@ -198,17 +228,20 @@ def _warn_no_positions() -> None:
         )
 
 
-def joint_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
+def joint_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig, memory=None) -> dict[str, torch.Tensor]:
     """L_joint = L_p^ms + L_v^ms (Eq. 15), with each term switchable (Table IV).
 
     out_img: `encode_image` of t1; out_pos / out_neg: `encode_range` of t2 / t3 at the batch's
     training stride (out_neg may be None when cfg.loss_scene is off). Returns scalar tensors
-    ``pixel``, ``view``, ``total``; a term switched off is a zero tensor.
+    ``pixel``, ``view``, ``total``; a term switched off is a zero tensor. ``memory``
+    (`kitti_xmodal.train.memory.CloudMemory`) adds the hardest clouds of earlier steps to the
+    view term's candidates.
     """
     scene = out_neg if cfg.loss_scene else None
     if cfg.loss_scene and out_neg is None:
         raise ValueError("loss_scene needs the far cloud's outputs (out_neg)")
     zero = out_img["global"].new_zeros((), dtype=torch.promote_types(out_img["global"].dtype, torch.float32))
     pixel = pixel_loss(out_img, out_pos, scene, batch, cfg) if cfg.loss_pixel else zero
-    view = view_loss(out_img, out_pos, scene, batch, cfg) if cfg.loss_view else zero
+    extra = memory.candidates(out_img["global"], batch) if memory is not None and cfg.loss_view else None
+    view = view_loss(out_img, out_pos, scene, batch, cfg, extra) if cfg.loss_view else zero
     return {"pixel": pixel, "view": view, "total": pixel + view}
