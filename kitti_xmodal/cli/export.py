@@ -63,28 +63,72 @@ def overlapnet(
     root: Path | None = typer.Option(
         None,
         "--root",
-        help="KITTI root the store was made from: recompute the depth "
-        "images at OverlapNet's 64x900 from the raw scans (default: "
-        "the store's own range images, at the store's size)",
+        help="KITTI root the store was made from: OverlapNet's own ground truth and images, "
+        "recomputed from the raw scans its way (every pair; depth, normal and intensity at 64x900). "
+        "Default: the store's labels and range images",
     ),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="share of the pairs in validation_set.npz"),
-    seed: int = typer.Option(0, "--seed", help="seed of the train / validation split"),
+    seed: int = typer.Option(0, "--seed", help="seed of the train / validation split (and of --balance)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT/<seq> if it exists"),
+    height: int | None = typer.Option(None, "--height", help="with --root: range image rows [64]"),
+    width: int | None = typer.Option(None, "--width", help="with --root: range image columns [900]"),
+    fov_up: float | None = typer.Option(None, "--fov-up", help="with --root: upper field of view, degrees [3]"),
+    fov_down: float | None = typer.Option(None, "--fov-down", help="with --root: lower field of view, degrees [-25]"),
+    max_range: float | None = typer.Option(None, "--max-range", help="with --root: returns kept below, m [50]"),
+    yaw_bins: int | None = typer.Option(None, "--yaw-bins", help="with --root: yaw bins, the leg_output_width [360]"),
+    every: int | None = typer.Option(
+        None, "--every", help="with --root: every K-th frame is a current frame (paired with all frames) [1]"
+    ),
+    balance: bool = typer.Option(
+        False, "--balance", help="with --root: train / validation from OverlapNet's rebalanced pairs (normalize_data)"
+    ),
 ) -> None:
     """The depth images and ground-truth overlap / yaw files OverlapNet's training reads for one sequence."""
+    from kitti_xmodal.cli._app import usage_error
     from kitti_xmodal.store.export import export_overlapnet
 
+    given = {
+        "--height": height,
+        "--width": width,
+        "--fov-up": fov_up,
+        "--fov-down": fov_down,
+        "--max-range": max_range,
+        "--yaw-bins": yaw_bins,
+        "--every": every,
+        "--balance": balance or None,
+    }
+    exact = {}
+    if root is None:
+        if any(v is not None for v in given.values()):
+            usage_error(f"{', '.join(k for k, v in given.items() if v is not None)}: only with --root")
+    else:
+        from kitti_xmodal.export.overlapnet import DEFAULT, Projection
+
+        proj = Projection(
+            height=DEFAULT.height if height is None else height,
+            width=DEFAULT.width if width is None else width,
+            fov_up_deg=DEFAULT.fov_up_deg if fov_up is None else fov_up,
+            fov_down_deg=DEFAULT.fov_down_deg if fov_down is None else fov_down,
+            max_range=DEFAULT.max_range if max_range is None else max_range,
+        )
+        exact = dict(proj=proj, every=every or 1, balanced=balance, progress=True)
+        if yaw_bins is not None:
+            exact["yaw_bins"] = yaw_bins
     with _store_is_input():
-        r = export_overlapnet(store, seq, out, root=root, val_fraction=val_fraction, seed=seed, overwrite=overwrite)
+        r = export_overlapnet(
+            store, seq, out, root=root, val_fraction=val_fraction, seed=seed, overwrite=overwrite, **exact
+        )
     h, w = r["depth_shape"] or (0, 0)
+    what = "depth, normal and intensity images recomputed from the raw scans" if r["recomputed"] else "depth images"
     typer.echo(
-        f"wrote {r['dir']}: {r['frames']} depth images {h}x{w} "
-        f"({'recomputed from the raw scans' if r['recomputed'] else 'the store range images'}), "
+        f"wrote {r['dir']}: {r['frames']} {what} {h}x{w}, "
         f"{r['pairs']} pairs ({r['train']} train, {r['validation']} validation)"
     )
     if not r["recomputed"] and (h, w) != (64, 900):
         typer.echo(
-            f"note: OverlapNet's network.yml must then set inputShape: [{h}, {w}] (or pass --root for 64x900)", err=True
+            f"note: OverlapNet's network.yml must then set inputShape: [{h}, {w}] and use_normals: False "
+            "(or pass --root for its own 64x900 depth and normals)",
+            err=True,
         )
 
 

@@ -3,7 +3,8 @@
 - ``export_h5``: an HDF5 copy (same groups, names, dtypes, shapes and chunking; gzip), for any
   HDF5 tool; copied block by block, so memory stays at one block.
 - ``export_overlapnet``: the files OverlapNet's training reads for one sequence (range images as
-  ``depth/%06d.npy`` and the ground-truth overlap / yaw mapping in its npz layout).
+  ``depth/%06d.npy`` and the ground-truth overlap / yaw mapping in its npz layout): the store's
+  labels, or with ``root`` OverlapNet's own (`kitti_xmodal.export.overlapnet`).
 
 Both write into a temporary name first and move the result into place last, so an export cut
 short never leaves a file (or folder) that looks complete.
@@ -14,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -167,29 +167,6 @@ def overlapnet_mapping(seq_store) -> np.ndarray:
     return out
 
 
-def _seq_column(n: int, seq_dir: str) -> np.ndarray:
-    col = np.empty((n, 2), dtype=object)
-    col[:] = seq_dir
-    return col
-
-
-def overlapnet_depth(
-    scan: np.ndarray,
-    height: int = OVERLAPNET_HEIGHT,
-    width: int = OVERLAPNET_WIDTH,
-    max_range: float = OVERLAPNET_MAX_RANGE,
-    fov_up_deg: float = 3.0,
-    fov_down_deg: float = -25.0,
-) -> np.ndarray:
-    """OverlapNet-sized depth image of a raw scan: the toolkit's range projection (data_spec.md
-    §3.2, nearest return per pixel) at OverlapNet's size and range limit, -1 where no return."""
-    from ..geometry.spherical import range_projection
-
-    xyz = np.ascontiguousarray(np.asarray(scan)[:, :3], dtype=np.float32)
-    rng, _, _ = range_projection(xyz, height, width, fov_up_deg, fov_down_deg, 0.0, max_range)
-    return np.where(rng > 0, rng, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
-
-
 def export_overlapnet(
     store_path: str | Path,
     seq: str,
@@ -198,83 +175,56 @@ def export_overlapnet(
     val_fraction: float = 0.1,
     seed: int = 0,
     overwrite: bool = False,
+    **exact: Any,
 ) -> dict[str, Any]:
     """Write ``out_dir/<seq>/depth/%06d.npy`` and ``out_dir/<seq>/ground_truth/{train_set,
     validation_set,ground_truth_overlap_yaw}.npz`` (OverlapNet's ``data_root_folder`` layout).
 
-    Depth images: with ``root`` (the KITTI odometry root the store was made from), recomputed
-    from the raw scans at OverlapNet's 64 x 900 and 50 m; without, the store's own range images
-    (H x W of the store, e.g. 48 x 900: set OverlapNet's ``inputShape`` to match). Empty pixels
-    are -1 as in OverlapNet's own depth images. Only frames with ``frame_ok`` are written.
+    With ``root`` (the KITTI odometry root the store was made from) everything is OverlapNet's
+    own, recomputed from the raw scans: `kitti_xmodal.export.overlapnet.export_overlapnet_exact`
+    (``exact`` passes its options on). Without, the store's labels: its own range images (H x W
+    of the store, e.g. 48 x 900: set OverlapNet's ``inputShape`` to match; -1 where no return,
+    frames with ``frame_ok`` only) and its pairs with ``lidar_overlap`` and the yaw bin of
+    ``lidar_yaw``.
 
     npz files: ``overlaps`` (n, 4) float64 rows [frame t1, frame t2, overlap, yaw bin] and
     ``seq`` (n, 2) object array of the sequence folder name; the validation set is a seeded
     random ``val_fraction`` of the pairs, the train set the rest, the full mapping all pairs.
     Returns a summary dict (sizes, counts, paths).
     """
+    from ..export.overlapnet import export_overlapnet_exact, write_ground_truth
+
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction={val_fraction} must lie in [0, 1)")
+    if root is not None:
+        return export_overlapnet_exact(
+            store_path, seq, out_dir, root, val_fraction=val_fraction, seed=seed, overwrite=overwrite, **exact
+        )
+    if exact:
+        raise ValueError(f"{', '.join(sorted(exact))} apply only when recomputing from the raw scans (root=...)")
+    from ..export._folder import staged_folder
+
     store = open_store(store_path)
     q = store[seq]
     mapping = overlapnet_mapping(q)
-    out_dir = Path(out_dir)
     folder = seq.replace("/", "_")  # a KITTI-360 sequence is named kitti360/0000
-    final = out_dir / folder
-    if final.exists() and not overwrite:
-        raise InputError(final, "exists; pass --overwrite to replace it")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(out_dir, "exists and is not a directory")
-    tmp = out_dir / f".{folder}.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        (tmp / "depth").mkdir(parents=True)
-        (tmp / "ground_truth").mkdir()
-        fid = np.asarray(q["frame_id"][:], dtype=np.int64)
-        ok = np.asarray(q["frame_ok"][:], dtype=bool)
-        velo = None
-        if root is not None:
-            from ..readers.kitti import read_scan_file
-
-            if "/" in seq:
-                raise InputError(
-                    Path(root),
-                    f"--root re-projects KITTI odometry scans; {seq} is another layout (export it without --root)",
-                )
-
-            velo = Path(root) / "sequences" / seq / "velodyne"
-            if not velo.is_dir():
-                raise InputError(
-                    velo, "velodyne folder is missing (--root must be the KITTI root the store was made from)"
-                )
-        shape = None
+    fid = np.asarray(q["frame_id"][:], dtype=np.int64)
+    ok = np.asarray(q["frame_ok"][:], dtype=bool)
+    shape = None
+    with staged_folder(out_dir, folder, overwrite, "OverlapNet") as tmp:
+        (tmp / "depth").mkdir()
         for row in np.flatnonzero(ok).tolist():
-            if velo is not None:
-                depth = overlapnet_depth(read_scan_file(velo / f"{int(fid[row]):06d}.bin", check_coverage=False))
-            else:
-                r = np.asarray(q["range"][row])
-                depth = np.where(r > 0, r, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
+            r = np.asarray(q["range"][row])
+            depth = np.where(r > 0, r, np.float32(OVERLAPNET_EMPTY)).astype(np.float32)
             shape = depth.shape
             np.save(tmp / "depth" / f"{int(fid[row]):06d}.npy", depth)
-        order = np.random.default_rng(seed).permutation(len(mapping))
-        n_val = int(len(mapping) * val_fraction)
-        val, train = mapping[np.sort(order[:n_val])], mapping[np.sort(order[n_val:])]
-        for name, rows in (("train_set", train), ("validation_set", val), ("ground_truth_overlap_yaw", mapping)):
-            np.savez_compressed(tmp / "ground_truth" / f"{name}.npz", overlaps=rows, seq=_seq_column(len(rows), seq))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise ExportWriteError(f"{out_dir}: writing the OverlapNet export failed ({exc.strerror or exc})") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        n_train, n_val = write_ground_truth(tmp / "ground_truth", mapping, mapping, folder, val_fraction, seed)
     return {
-        "dir": final,
+        "dir": Path(out_dir) / folder,
         "frames": int(ok.sum()),
         "pairs": len(mapping),
-        "train": len(train),
-        "validation": len(val),
+        "train": n_train,
+        "validation": n_val,
         "depth_shape": shape,
-        "recomputed": velo is not None,
+        "recomputed": False,
     }
