@@ -132,6 +132,27 @@ def overlapnet(
         )
 
 
+@app.command()
+@command("export", kept="an export cut short leaves no partial output")
+def liploc(
+    store: Path = typer.Argument(..., help="finished label store (xmodal-prep)"),
+    seq: str = typer.Option(..., "--seq", help="sequence to export, e.g. 00"),
+    root: Path = typer.Option(..., "--root", help="KITTI root the store was made from (image_2 and velodyne)"),
+    out: Path = typer.Option(..., "--out", help="writes OUT/<seq>/{camera,lidar,frame_id,pose}.npy and liploc.json"),
+    crop: bool = typer.Option(
+        True, "--crop/--no-crop", help="LIP-Loc's crop of the range image (rows 0-31, columns 300-599)"
+    ),
+    size: int = typer.Option(224, "--size", help="side of the square images (LIP-Loc's CFG.size)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT/<seq> if it exists"),
+) -> None:
+    """LIP-Loc's camera and range-image inputs, preprocessed as its KITTI loader does (read with kitti_xmodal.data.liploc)."""
+    from kitti_xmodal.export.liploc import export_liploc
+
+    with _store_is_input():
+        r = export_liploc(store, seq, out, root, crop=crop, size=size, overwrite=overwrite)
+    typer.echo(f"wrote {r['dir']}: {r['frames']} camera and range images {r['size']}x{r['size']}")
+
+
 def main(argv: list[str] | None = None) -> None:
     run(app, "export", argv)
 
