@@ -148,6 +148,18 @@ class ImageConfig:
     anchor: str = "bottom"  # which band to keep: "bottom" or "center"
 
 
+#: The horizontal field of view of KITTI odometry camera 2, degrees: from the left edge of pixel 0
+#: to the right edge of pixel 1240 on the principal row, with sequence 00's ``calib.txt`` (P2: fx =
+#: 718.856 px, cx = 607.1928 px; 1241 px wide), 81.59°. A KITTI store's network image spans it
+#: (the full-width crop), and L = 200 of 900 range columns (80°) is the paper's view of it.
+#: KITTI-360's camera 0 spans 103.7°: its network image is cut to this field instead
+#: (`kitti_xmodal.readers.kitti360.Kitti360Sequence.network_crop`, data_spec.md §3.1), so that a
+#: model trained on KITTI sees objects at the scale it learned and the camera spans the same columns.
+KITTI_CAMERA2_FIELD_DEG = math.degrees(
+    math.atan((607.1928 + 0.5) / 718.856) + math.atan((1241 - 0.5 - 607.1928) / 718.856)
+)
+
+
 @dataclass(frozen=True)
 class ViewConfig:
     """Circular views of the 360° range image (docs/paper-notes.md §3)."""

@@ -3,6 +3,7 @@ drive, stores holding both layouts, training from several stores and the Table I
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -206,7 +207,8 @@ def test_store_groups_and_attributes(tiny_store):
     fid = q["frame_id"][:]
     assert fid[:6].tolist() == [0, 1, 2, 3, 4, 7] and fid[-1] == 31  # KITTI-360's own frame numbers
     a = q.attrs
-    assert a["raw_image_size"] == [376, 1408] and a["crop_box_raw_px"] == [0, 94, 1408, 376]  # 1408/5 = 281.6 -> 282
+    # KITTI camera 2's 81.59° about cx = 682.05: edges 682.05 ∓ 552.55·tan(40.79°) = 205.2, 1158.9 (§3.1)
+    assert a["raw_image_size"] == [376, 1408] and a["crop_box_raw_px"] == [206, 185, 1159, 376]  # 953/5 -> 191 rows
     assert a["layout"] == "kitti360" and a["drive"] == DRIVE and a["unposed_frames"] == 2
     calib, _, _ = load_kitti360_calib(Path(a["poses_file"]).parents[2] / "calibration")
     np.testing.assert_allclose(q.T_L_C2, calib.T_L_C2, atol=1e-12)
@@ -615,3 +617,128 @@ def test_interrupted_run_resumes_to_the_clean_store(tiny_root, tiny_store, tmp_p
     a, b = open_store(tiny_store)["kitti360/0000"], open_store(out)["kitti360/0000"]
     for name in ("range", "visible_columns", "corr_image_uv", "frame_id"):
         np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
+
+
+# ------------------------------------------------------------- the network image at KITTI's angle
+#: KITTI odometry sequence 00's camera 2 (calib.txt P2) and image width, the reference field.
+KITTI_FX, KITTI_CX, KITTI_W = 718.856, 607.1928, 1241
+
+
+def _field(fx: float, cx: float, x0: float, x1: float) -> float:
+    """Degrees between the left edge of raw column x0 and the right edge of column x1 − 1."""
+    return float(np.degrees(np.arctan2(cx - (x0 - 0.5), fx) + np.arctan2((x1 - 0.5) - cx, fx)))
+
+
+def test_crop_spans_kitti_camera2_field_closed_form():
+    """The KITTI-360 crop spans KITTI camera 2's field to 0.1°, about the optical axis, at 5:1; so
+    does its network image (K_net); KITTI's own camera keeps its full-width band."""
+    from kitti_xmodal.config import KITTI_CAMERA2_FIELD_DEG
+    from kitti_xmodal.geometry.pinhole import adjust_intrinsics, crop_box, field_crop_box
+
+    target = _field(KITTI_FX, KITTI_CX, 0, KITTI_W)
+    assert abs(KITTI_CAMERA2_FIELD_DEG - target) < 1e-9 and 81.5 < target < 81.7
+    for fx, cx, cy in ((552.55, 682.05, 238.77), (552.554261, 682.049453, 238.769549), (552.55, 300.0, 238.77)):
+        K = np.array([[fx, 0, cx], [0, fx, cy], [0, 0, 1.0]])
+        assert _field(fx, cx, 0, 1408) > target + 10  # camera 0's full width is wider
+        x0, y0, x1, y1 = field_crop_box(K, 376, 1408, 120, 600, target)
+        assert 0 <= x0 < x1 <= 1408 and y1 == 376  # bottom band
+        assert abs(_field(fx, cx, x0, x1) - target) < 0.1
+        assert abs((x1 - x0) - 5 * (y1 - y0)) <= 2.5  # 5:1 up to the rounding of the height
+        if cx > 600:  # room for both halves: θ/2 either side of the optical axis, to a pixel
+            assert abs(((x0 - 0.5) + (x1 - 0.5)) / 2 - cx) <= 1.0
+        else:  # the left half would leave the image: cut at its edge, the rest to the right
+            assert x0 == 0
+        Kn = adjust_intrinsics(K, (x0, y0, x1, y1), 120, 600)
+        assert abs(_field(Kn[0, 0], Kn[0, 2], 0, 600) - target) < 0.1
+        np.testing.assert_allclose(_field(Kn[0, 0], Kn[0, 2], 0, 600), _field(fx, cx, x0, x1), atol=1e-9)
+    K = np.array([[KITTI_FX, 0, KITTI_CX], [0, KITTI_FX, 185.2157], [0, 0, 1.0]])
+    assert field_crop_box(K, 376, KITTI_W, 120, 600, target) == crop_box(376, KITTI_W, 120, 600) == (0, 128, 1241, 376)
+    narrow = np.array([[900.0, 0, 620], [0, 900, 188], [0, 0, 1.0]])  # 69° across 1241 px
+    with pytest.raises(ValueError, match=r"spans 69\.\d+° .* less than the 81\.59°"):
+        field_crop_box(narrow, 376, 1241, 120, 600, target)
+
+
+def test_store_network_image_and_camera_columns_at_kitti_scale(tiny_root, tiny_store, kitti_store):
+    """Prep applies the crop: the stored image is the recorded box resized, K_net spans KITTI's
+    field, the correspondences project through that K_net, and the camera covers the range
+    columns it covers on KITTI (about 204 of 900, against L = 200)."""
+    from kitti_xmodal.config import KITTI_CAMERA2_FIELD_DEG as target
+    from kitti_xmodal.data import camera_columns
+    from kitti_xmodal.geometry.camera_view import range_pixel_directions
+
+    q, k = open_store(tiny_store)["kitti360/0000"], open_store(kitti_store)["00"]
+    a = q.attrs
+    x0, y0, x1, y1 = a["crop_box_raw_px"]
+    crop = a["image_crop"]
+    assert crop["rule"] == "kitti_camera2_field" and crop["field_deg"] == target
+    K = q.K_raw
+    assert abs(crop["crop_field_deg"] - _field(K[0, 0], K[0, 2], x0, x1)) < 1e-9
+    assert abs(crop["camera_field_deg"] - _field(K[0, 0], K[0, 2], 0, 1408)) < 1e-9
+    Kn = q.K_net
+    assert abs(_field(Kn[0, 0], Kn[0, 2], 0, 600) - target) < 0.1
+    raw = Kitti360Sequence(tiny_root, "0000").load_image(0)
+    want = cv2.resize(np.ascontiguousarray(raw[y0:y1, x0:x1]), (600, 120), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(q["image"][0], want)
+    # Self pairs: each correspondence's range pixel, put back in 3D at its pixel centre, projects
+    # through K_net to its image pixel within the range pixel's own size (~1.5 x 1.8 network px
+    # at the centre, up to 1.7x that at the image's edges).
+    pairs = q["pairs"][:]
+    dirs = range_pixel_directions(48, 900, 3.0, -25.0)
+    T_C_L = np.linalg.inv(q.T_L_C2)
+    errs = []
+    for p in np.flatnonzero((pairs[:, 0] == pairs[:, 1]) & (q["pair_corr"][:] >= 0))[:5]:
+        c = q.pair(int(p))
+        r, col = c["corr_range_rc"][:, 0].astype(int), c["corr_range_rc"][:, 1].astype(int)
+        pts = dirs[r, col] * q["range"][int(pairs[p, 1])][r, col][:, None]
+        cam = pts @ T_C_L[:3, :3].T + T_C_L[:3, 3]
+        uv = cam @ Kn.T
+        errs.append(np.linalg.norm(uv[:, :2] / uv[:, 2:] - c["corr_image_uv"], axis=1))
+    errs = np.concatenate(errs)
+    assert len(errs) > 100 and np.median(errs) < 1.5 and errs.max() < 4.5
+    c0, c1 = camera_columns(q.K_net, q.T_L_C2, 600, 900)
+    k0, k1 = camera_columns(k.K_net, k.T_L_C2, 600, 900)
+    assert (k0, k1) == (349, 554)  # KITTI camera 2: 81.6° of 900 columns, floor and ceil
+    assert abs((c1 - c0) - (k1 - k0)) <= 1 and abs((c1 - c0) - target / 360 * 900) <= 2  # 354..559 here
+    assert abs((c1 - c0) - 200) <= 5  # L = 200 stays the camera's span (full width: 260 columns)
+
+
+def test_kitti360_stores_record_the_crop_and_kitti_stores_do_not(tiny_root, tiny_store, kitti_store, tmp_path):
+    """The crop rule is part of a KITTI-360 store's run record: a store made before it (full-width
+    crop) is refused, not resumed; a KITTI store records nothing new."""
+    sig = open_store(tiny_store).attrs["signature"]
+    assert sig["image_crops"]["kitti360/0000"] == open_store(tiny_store)["kitti360/0000"].attrs["image_crop"]
+    assert "image_crops" not in open_store(kitti_store).attrs["signature"]
+    assert "image_crop" not in open_store(kitti_store)["00"].attrs
+    old = tmp_path / "old.zarr"
+    shutil.copytree(tiny_store, old)
+    meta = json.loads((old / "zarr.json").read_text())
+    del meta["attributes"]["signature"]["image_crops"]
+    (old / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match="image_crops: None -> .*--overwrite"):
+        prepare(tiny_root, ["0000"], old, layout="kitti360", progress=False)
+
+
+def test_synthetic_kitti360_rig_is_cut_to_kitti_field(tmp_path):
+    """`xmodal-synth --layout kitti360`'s camera (1408x376, 104°) gets KITTI camera 2's field, and
+    the same town through KITTI's camera in that layout keeps KITTI's full width."""
+    from kitti_xmodal.config import ImageConfig
+    from kitti_xmodal.synth.kitti360 import calibration_files, kitti360_rig
+    from kitti_xmodal.synth.sensors import kitti_sensor_rig
+
+    for rig, want in ((kitti360_rig(), None), (kitti_sensor_rig(), (0, 128, 1241, 376))):
+        root = tmp_path / str(rig.width)
+        (root / "calibration").mkdir(parents=True)
+        for name, text in calibration_files(rig, np.eye(3)).items():
+            (root / "calibration" / name).write_text(text)
+        for sub in (f"data_3d_raw/{DRIVE}/velodyne_points/data", f"data_2d_raw/{DRIVE}/image_00/data_rect"):
+            (root / sub).mkdir(parents=True)
+        (root / f"data_poses/{DRIVE}").mkdir(parents=True)
+        (root / f"data_poses/{DRIVE}/cam0_to_world.txt").write_text("0 " + " ".join(map(str, np.eye(4).ravel())))
+        r = Kitti360Sequence(root, "0000", require_files=False)
+        box = r.network_crop(ImageConfig())
+        K = rig.K
+        assert abs(_field(K[0, 0], K[0, 2], box[0], box[2]) - _field(KITTI_FX, KITTI_CX, 0, KITTI_W)) < 0.1
+        if want is not None:
+            assert box == want
+        else:
+            assert box[2] - box[0] < 0.7 * rig.width

@@ -5,7 +5,8 @@ integer coordinates, the top-left pixel's centre at (0, 0), so pixel (i, j) cove
 u in [i - 0.5, i + 0.5) and the integer pixel of u is floor(u + 0.5).
 
 The crop (docs/paper-notes.md §9) is a band of the raw image with the aspect of the network input
-(w/h, 5:1 by default) at full width, anchored at the bottom (or centre). Resizing the crop by
+(w/h, 5:1 by default) at full width, anchored at the bottom (or centre); `field_crop_box` cuts it
+to a given horizontal field of view instead (KITTI-360: KITTI camera 2's). Resizing the crop by
 s_x = w / crop_w, s_y = h / crop_h with cv2.INTER_AREA maps a raw pixel centre u to
 (u - x0 + 0.5) s_x - 0.5, hence fx' = fx s_x, cx' = (cx - x0 + 0.5) s_x - 0.5 (same for y).
 """
@@ -43,6 +44,64 @@ def crop_box(
     crop_w = int(round(raw_height * net_width / net_height))
     x0 = (raw_width - crop_w) // 2
     return x0, 0, x0 + crop_w, raw_height
+
+
+def horizontal_field_deg(K: np.ndarray, x0: float, x1: float) -> float:
+    """Horizontal field of view, degrees, of raw columns x0 <= u < x1 on the principal row.
+
+    From the left edge of column x0 (u = x0 − ½) to the right edge of column x1 − 1
+    (u = x1 − ½): atan((cx − x0 + ½)/fx) + atan((x1 − ½ − cx)/fx) (skew is 0 on that row).
+    """
+    fx, cx = float(K[0, 0]), float(K[0, 2])
+    return math.degrees(math.atan((cx - x0 + 0.5) / fx) + math.atan((x1 - 0.5 - cx) / fx))
+
+
+def field_crop_box(
+    K: np.ndarray,
+    raw_height: int,
+    raw_width: int,
+    net_height: int,
+    net_width: int,
+    field_deg: float,
+    anchor: str = "bottom",
+) -> tuple[int, int, int, int]:
+    """Crop (x0, y0, x1, y1) in raw pixels whose horizontal field of view is ``field_deg``.
+
+    Closed form, from the intrinsics K: the crop's edges lie at θ/2 either side of the optical
+    axis, u = cx ∓ fx·tan(θ/2), where both fit in the image; where one would leave it, that edge
+    is the image's and the other lies at the rest of θ from the axis (a camera whose principal
+    point is off-centre: KITTI's own camera 2 spans exactly its full width). Each edge is rounded
+    to the nearest pixel boundary, so the field is within half a pixel per edge of θ (within
+    0.06° for KITTI-360's camera 0). The crop's height is round(width·h/w) (the network aspect,
+    as `crop_box`), the band anchored at the bottom (or centre). A ValueError says why there is
+    no such crop: a camera narrower than θ, or an image too low for the band.
+    """
+    if not 0.0 < field_deg < 180.0:
+        raise ValueError(f"a crop's horizontal field must lie in (0°, 180°), got {field_deg:g}°")
+    if anchor not in ("bottom", "center"):
+        raise ValueError(f"image anchor must be 'bottom' or 'center', got {anchor!r}")
+    fx, cx = float(K[0, 0]), float(K[0, 2])
+    theta = math.radians(field_deg)
+    lo, hi = -0.5, raw_width - 0.5  # the image's edges
+    left, right = cx - fx * math.tan(theta / 2), cx + fx * math.tan(theta / 2)
+    if left < lo:
+        left, right = lo, cx + fx * math.tan(theta - math.atan((cx - lo) / fx))
+    elif right > hi:
+        left, right = cx - fx * math.tan(theta - math.atan((hi - cx) / fx)), hi
+    x0, x1 = int(math.floor(left + 1.0)), int(math.floor(right + 1.0))  # nearest boundary u = x − ½
+    if x0 < 0 or x1 > raw_width:
+        full = horizontal_field_deg(K, 0, raw_width)
+        raise ValueError(
+            f"the camera spans {full:.2f}° across its {raw_width} px, less than the {field_deg:.2f}° asked"
+        )
+    crop_h = int(round((x1 - x0) * net_height / net_width))
+    if crop_h > raw_height:
+        raise ValueError(
+            f"a {x1 - x0} px wide crop at the network aspect {net_width}:{net_height} needs {crop_h} rows, "
+            f"the image has {raw_height}"
+        )
+    y0 = raw_height - crop_h if anchor == "bottom" else (raw_height - crop_h) // 2
+    return x0, y0, x1, y0 + crop_h
 
 
 def crop_and_resize(image: np.ndarray, box: tuple[int, int, int, int], net_height: int, net_width: int) -> np.ndarray:

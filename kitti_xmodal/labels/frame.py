@@ -73,7 +73,13 @@ def _points_of(scan: np.ndarray) -> np.ndarray:
 
 
 def compute_frame(
-    scan: np.ndarray, image: np.ndarray, calib: Calibration, cfg: PrepConfig, *, network_image: bool = True
+    scan: np.ndarray,
+    image: np.ndarray,
+    calib: Calibration,
+    cfg: PrepConfig,
+    *,
+    network_image: bool = True,
+    crop: tuple[int, int, int, int] | None = None,
 ) -> FrameData:
     """Labels of one frame.
 
@@ -81,6 +87,8 @@ def compute_frame(
     image: (Hr, Wr, 3) uint8 raw RGB image of camera 2.
     network_image: False skips the crop and resize (``image`` field None): pair labels need
         only the image's size, and the resize is a quarter of a frame's cost.
+    crop: the raw-pixel box (x0, y0, x1, y1) the layout's reader prescribes (KITTI-360's
+        `network_crop`); None: `crop_box`, the full-width band of ``cfg.image``.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -91,7 +99,13 @@ def compute_frame(
     rng, rng_xyz, _ = range_projection(
         xyz, rc.height, rc.width, rc.fov_up_deg, rc.fov_down_deg, rc.min_range, rc.max_range, clip
     )
-    box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
+    if crop is None:
+        box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
+    else:
+        box = tuple(int(v) for v in crop)
+        x0, y0, x1, y1 = box
+        if not (0 <= x0 < x1 <= image.shape[1] and 0 <= y0 < y1 <= image.shape[0]):
+            raise ValueError(f"crop {box} does not lie in the {image.shape[1]}x{image.shape[0]} image")
     net = crop_and_resize(image, box, ic.height, ic.width) if network_image else None
     K_net = adjust_intrinsics(calib.K, box, ic.height, ic.width)
     # Under the sensor rule P'_t holds only what the range image can hold, so that a cloud paired

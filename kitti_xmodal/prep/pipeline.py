@@ -92,7 +92,7 @@ class Plan:
         A resumed run must match it exactly, except for the libraries in `FREE_LIBRARIES`
         (`SIGNATURE_FREE` lists what the comparison leaves out).
         """
-        return {
+        sig = {
             "format_version": schema.FORMAT_VERSION,
             "toolkit_version": TOOLKIT_VERSION,
             "config": self.config.to_dict(),
@@ -102,6 +102,12 @@ class Plan:
             "libraries": library_versions(),
             "input_digest": DIGEST,
         }
+        # A layout's own crop rule (KITTI-360's `image_crop` attribute), so that a store cut by
+        # another rule is not resumed; absent where every sequence has KITTI's full-width band.
+        crops = {s.name: s.attrs["image_crop"] for s in self.sequences if "image_crop" in s.attrs}
+        if crops:
+            sig["image_crops"] = crops
+        return sig
 
 
 #: Libraries whose version can change the numbers in the arrays: a resume under another version
@@ -249,13 +255,20 @@ def _first_frame(reader, cfg: PrepConfig, skip_bad: bool):
         # A layout that declares its image size (KITTI-360's S_rect_00) checks every image against
         # it; KITTI's first image fixes the size.
         size = getattr(reader, "declared_image_size", None) or (int(img.shape[0]), int(img.shape[1]))
-        return tuple(size), compute_frame(scan, img, reader.calib, cfg)
+        return tuple(size), compute_frame(scan, img, reader.calib, cfg, crop=layout_crop(reader, cfg))
     raise InputError(reader.seq_dir, f"no frame of the sequence can be read (last problem: {last})")
+
+
+def layout_crop(reader, cfg: PrepConfig) -> tuple[int, int, int, int] | None:
+    """The network-image crop a layout's reader prescribes (KITTI-360: KITTI camera 2's field,
+    `Kitti360Sequence.network_crop`), or None: the full-width band of `crop_box`, KITTI's."""
+    crop = getattr(reader, "network_crop", None)
+    return None if crop is None else crop(cfg.image)
 
 
 def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, Any]:
     h, w = sp.raw_image_size
-    extra = reader.extra_attrs() if hasattr(reader, "extra_attrs") else {}
+    extra = reader.extra_attrs(cfg) if hasattr(reader, "extra_attrs") else {}
     return {
         **extra,
         "format": schema.FORMAT,
@@ -310,7 +323,7 @@ def _load_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]):
             f"{raw_size[1]}x{raw_size[0]} (the crop and intrinsics are per sequence)",
         )
     try:
-        fd = compute_frame(scan, image, reader.calib, cfg)
+        fd = compute_frame(scan, image, reader.calib, cfg, crop=layout_crop(reader, cfg))
     except XmodalError:
         raise
     except Exception as exc:
@@ -357,7 +370,7 @@ def _geometry_frame(reader, row: int, cfg: PrepConfig, raw_size: tuple[int, int]
     if digest is not None and int(rec.digest) != int(digest):
         raise InputError(reader.scan_path(fid), _CHANGED_SINCE_FRAMES)
     try:
-        fd = compute_frame(scan, blank, reader.calib, cfg, network_image=False)
+        fd = compute_frame(scan, blank, reader.calib, cfg, network_image=False, crop=layout_crop(reader, cfg))
     except XmodalError:
         raise
     except Exception as exc:

@@ -23,6 +23,11 @@ The image camera is rectified camera 0 (colour on KITTI-360). In the store's voc
 the place of KITTI's camera 2 ("C2": the camera whose images the store holds): `Calibration` gets
 P2 = P_rect_00 (no baseline offset) and T_C0_L = T_C0rect_L, so T_C0_C2 is the identity.
 
+The network image is cut to KITTI camera 2's horizontal field (81.6° of camera 0's 104°), about
+the optical axis, at the network aspect (`Kitti360Sequence.network_crop`; KITTI keeps its full
+width, which spans that field): a model trained on KITTI sees the same angular scale, and the
+camera spans the same range columns as on KITTI (about 204 of 900, against L = 200).
+
 Which frames a drive has: the frames of ``cam0_to_world.txt``. KITTI-360 has no pose while the car
 stands, so scans and images without a pose are normal and are not used (their count is recorded
 in the sequence attributes); a frame with a pose but no scan or image is an error naming the file
@@ -38,12 +43,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import KITTI_CAMERA2_FIELD_DEG, ImageConfig, PrepConfig
 from ..errors import InputError
+from ..geometry.pinhole import field_crop_box, horizontal_field_deg
 from .calib import Calibration, _check_projection, _check_rigid, invert_se3, parse_calib_text
 from .kitti import FileRecord, InputRecords, read_image_record, read_scan_record
 
 DRIVE_DATE = "2013_05_28"
 CALIB_FILES = ("perspective.txt", "calib_cam_to_velo.txt")
+#: The name of the crop rule in the ``image_crop`` attribute: the network image spans KITTI camera 2's field.
+CROP_RULE = "kitti_camera2_field"
 
 
 def drive_name(seq: str) -> str:
@@ -271,14 +280,37 @@ class Kitti360Sequence(InputRecords):
                 h.update(f"{p.name}:{int(stats[i, k, 0])};".encode())
         return h.hexdigest()
 
-    def extra_attrs(self) -> dict:
+    def network_crop(self, image: ImageConfig) -> tuple[int, int, int, int]:
+        """The raw-pixel crop (x0, y0, x1, y1) of the network image: KITTI camera 2's horizontal
+        field (`KITTI_CAMERA2_FIELD_DEG`) about the optical axis, at the network aspect, anchored
+        as ``image.anchor`` says (`field_crop_box`, closed form in the intrinsics; data_spec.md §3.1).
+
+        Camera 0's full 1408 px span 104°; at KITTI's 81.6° a model trained on KITTI sees objects
+        at the scale it learned, and the camera spans the range columns it spans on KITTI.
+        """
+        h, w = self.declared_image_size
+        try:
+            return field_crop_box(self.calib.K, h, w, image.height, image.width, KITTI_CAMERA2_FIELD_DEG, image.anchor)
+        except ValueError as exc:
+            raise InputError(
+                self.calib_dir / "perspective.txt", f"no network crop spans KITTI camera 2's field: {exc}"
+            ) from None
+
+    def extra_attrs(self, cfg: PrepConfig) -> dict:
         """What the store records of a KITTI-360 drive beyond KITTI's attributes."""
+        x0, _, x1, _ = self.network_crop(cfg.image)
         return {
             "layout": self.layout,
             "drive": self.drive,
             "unposed_frames": int(self.unposed_frames),
             "R_rect_00": self.calib_raw["R_rect_00"].tolist(),
             "T_L_C0unrect": self.calib_raw["T_L_C0unrect"].tolist(),
+            "image_crop": {
+                "rule": CROP_RULE,
+                "field_deg": KITTI_CAMERA2_FIELD_DEG,
+                "crop_field_deg": horizontal_field_deg(self.calib.K, x0, x1),
+                "camera_field_deg": horizontal_field_deg(self.calib.K, 0, self.declared_image_size[1]),
+            },
         }
 
 
