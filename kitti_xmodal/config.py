@@ -140,7 +140,8 @@ class ImageConfig:
     The crop keeps the lower band of the image at full width with the aspect ratio of the
     network input (5:1 by default), so resizing does not distort. It is defined relative to the
     image, because KITTI sequences differ in image size; the crop in raw pixels is recorded in
-    each store.
+    each store. A KITTI-360 drive is cut narrower, to KITTI camera 2's field
+    (`KITTI_CAMERA2_FIELD_DEG`), in the same band and aspect.
     """
 
     height: int = 120

@@ -143,7 +143,8 @@ def write_kitti360_report(out: Path, cfg: DemoConfig, results: dict, total_s: fl
         f"Trained on {cfg.train_towns} KITTI-layout town(s) ({cfg.towns_text()}, {cfg.train_frames} frames each, "
         f"KITTI-00's rig: 1241x376 camera 2, the HDL-64E at Tr); tested on a held-out KITTI-360-layout drive "
         f"(drive {TEST_DRIVE}, seed {cfg.test_seed}, {cfg.test_frames} posed frames and a {STOP_FRAMES}-frame stop "
-        f"without poses; 1408x376 rectified camera 0, the Velodyne mounted as KITTI-360's).",
+        f"without poses; 1408x376 rectified camera 0, its network image cut to KITTI camera 2's 81.6° of its 104° "
+        f"as for real KITTI-360, the Velodyne mounted as KITTI-360's).",
         "",
         "Rows: the whole drive, and its first third in recording order (`@third`: store rows 0 .. ceil(N/3) - 1, "
         "queries and database alike; the paper does not say which third).",

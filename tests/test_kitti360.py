@@ -699,7 +699,7 @@ def test_store_network_image_and_camera_columns_at_kitti_scale(tiny_root, tiny_s
     k0, k1 = camera_columns(k.K_net, k.T_L_C2, 600, 900)
     assert (k0, k1) == (349, 554)  # KITTI camera 2: 81.6° of 900 columns, floor and ceil
     assert abs((c1 - c0) - (k1 - k0)) <= 1 and abs((c1 - c0) - target / 360 * 900) <= 2  # 354..559 here
-    assert abs((c1 - c0) - 200) <= 5  # L = 200 stays the camera's span (full width: 260 columns)
+    assert abs((c1 - c0) - 200) <= 5  # L = 200 stays the camera's span (full width: 261 columns)
 
 
 def test_kitti360_stores_record_the_crop_and_kitti_stores_do_not(tiny_root, tiny_store, kitti_store, tmp_path):

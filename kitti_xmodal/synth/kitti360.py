@@ -12,7 +12,9 @@ Written under ROOT for drive ``D = 2013_05_28_drive_<seq>_sync`` (the layout
 The rig is KITTI-360-like: its perspective camera 0 (focal length 552.55 px, 1408x376) with a
 small rectifying rotation, and the Velodyne about 0.8 m behind and 0.18 m above the camera,
 pitched by about 5° relative to it. (The numbers are of the order of KITTI-360's published
-calibration; they are the toolkit's own, not a copy of it.)
+calibration; they are the toolkit's own, not a copy of it.) Its camera spans 103.7° across the
+1408 px; `xmodal-prep kitti360` cuts the network image to KITTI camera 2's 81.6°, as for a real
+drive (`kitti_xmodal.readers.kitti360.Kitti360Sequence.network_crop`): 953x191 px of it.
 
 **Stops.** KITTI-360 has no pose while the car stands. The route stops once, after route frame
 ``stop_at`` (default: the middle), for ``stop_frames`` frames: those frames get a scan and an
