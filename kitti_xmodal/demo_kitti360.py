@@ -46,6 +46,7 @@ def run_kitti360_demo(
     from .eval import evaluate
     from .eval.config import EvalConfig
     from .prep import prepare
+    from .readers.kitti360 import CROP_RULE
     from .synth import generate
 
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
@@ -90,7 +91,9 @@ def run_kitti360_demo(
     st.run(
         "prep_kitti360",
         "5/6 prepare the test store (xmodal-prep kitti360)",
-        {"config": prep_cfg.to_dict(), "workers": cfg.workers},
+        # The crop rule is the reader's, not a setting: named here so that a store cut by an
+        # older rule (full width) is prepared again rather than reused.
+        {"config": prep_cfg.to_dict(), "workers": cfg.workers, "crop": CROP_RULE},
         lambda: prepare(
             test_root,
             [TEST_DRIVE],
