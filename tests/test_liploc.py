@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from kitti_xmodal.model import ModelConfig, build_model
-from kitti_xmodal.model.liploc import LipLocNet, info_nce, model_columns, positive_matrix
+from kitti_xmodal.model.liploc import LipLocNet, info_nce, liploc_loss, model_columns, pair_labels
 from kitti_xmodal.train.config import TrainConfig
 from kitti_xmodal.train.loop import load_checkpoint, train
 
@@ -79,12 +79,99 @@ def test_info_nce_of_one_item_per_place_is_the_two_way_cross_entropy():
     assert float(info_nce(e, e, torch.eye(3, dtype=torch.bool), 0.01)["total"]) < 1e-40
 
 
-def test_positive_matrix_by_distance_within_a_sequence():
-    xyz0 = torch.tensor([[0.0, 0, 0], [10.0, 0, 0], [0.0, 0, 0]])
-    xyz1 = torch.tensor([[2.9, 0, 0], [10.0, 3.1, 0], [0.0, 0, 0]])
-    got = positive_matrix(xyz0, xyz1, ["00", "00", "01"], 3.0)
-    want = torch.tensor([[True, False, False], [False, False, False], [False, False, True]])
-    assert torch.equal(got, want)
+def _np_labels(xyz0, seqs0, xyz1, seqs1, d_pos, d_far, distinct):
+    """The rule, one pair at a time: same town within τd+ positive, beyond τd- negative, in
+    between neither; another town negative only when towns are distinct places."""
+    pos = np.zeros((len(xyz0), len(xyz1)), bool)
+    neg = np.zeros_like(pos)
+    for i in range(len(xyz0)):
+        for j in range(len(xyz1)):
+            if seqs0[i] == seqs1[j]:
+                d = math.dist(xyz0[i], xyz1[j])
+                pos[i, j], neg[i, j] = d <= d_pos, d > d_far
+            else:
+                neg[i, j] = distinct
+    return pos, neg
+
+
+def test_pair_labels_follow_the_rule_on_a_constructed_batch():
+    # Two towns; distances on and around both thresholds; a town "01" whose frame coincides with
+    # one of "00" (poses of two sequences are not comparable).
+    xyz = np.array(
+        [[0, 0, 0], [3, 0, 0], [3.01, 0, 0], [0, 20, 0], [0, 20.01, 0], [12, 0, 0], [0, 0, 0], [50, 0, 0]], float
+    )
+    seqs = ["00", "00", "00", "00", "00", "00", "01", "01"]
+    order = np.random.default_rng(4).permutation(len(xyz))  # the clouds: the same frames in another order
+    clouds, cseqs = xyz[order], [seqs[i] for i in order]
+    for distinct in (False, True):
+        got = pair_labels(torch.tensor(xyz), seqs, torch.tensor(clouds), cseqs, 3.0, 20.0, distinct)
+        want = _np_labels(xyz, seqs, clouds, cseqs, 3.0, 20.0, distinct)
+        assert np.array_equal(got[0].numpy(), want[0]) and np.array_equal(got[1].numpy(), want[1])
+    pos, neg = (t.numpy() for t in pair_labels(torch.tensor(xyz), seqs, torch.tensor(xyz), seqs, 3.0, 20.0))
+    assert pos[0, 1] and not pos[0, 2] and not neg[0, 2]  # 3 m: positive; 3.01 m: left out
+    assert not neg[0, 3] and neg[0, 4]  # 20 m: left out; 20.01 m: negative
+    assert not pos[0, 6] and not neg[0, 6]  # the same coordinates in another town: left out
+
+
+def _np_masked_info_nce(a, b, pos, neg, T):
+    """By hand: per row with a negative, −log(Σ_pos e^s / Σ_(pos or neg) e^s); the mean over those rows."""
+    s = a @ b.T / T
+
+    def one(s, pos, neg):
+        terms = [
+            -math.log(np.exp(s[i][pos[i]]).sum() / np.exp(s[i][pos[i] | neg[i]]).sum())
+            for i in range(len(s))
+            if neg[i].any()
+        ]
+        return sum(terms) / len(terms)
+
+    return one(s, pos, neg), one(s.T, pos.T, neg.T)
+
+
+def test_info_nce_leaves_the_excluded_entries_out():
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(5, 6)), rng.normal(size=(5, 6))
+    pos = np.eye(5, dtype=bool)
+    pos[1, 3] = True
+    neg = ~pos
+    neg[0, 1] = neg[2, :] = False  # image 2 has no negative: it drops out of its direction's mean
+    neg[4, 0] = False
+    T = 0.2
+    out = info_nce(torch.tensor(a), torch.tensor(b), torch.tensor(pos), T, torch.tensor(neg))
+    i2c, c2i = _np_masked_info_nce(a, b, pos, neg, T)
+    assert float(out["image_to_cloud"]) == pytest.approx(i2c, rel=1e-12)
+    assert float(out["cloud_to_image"]) == pytest.approx(c2i, rel=1e-12)
+    # An entry left out does not count at all: moving the excluded pair's cloud changes nothing
+    # in image 0's term, and excluding nothing is the plain loss.
+    plain = info_nce(torch.tensor(a), torch.tensor(b), torch.tensor(pos), T)
+    assert float(plain["total"]) == pytest.approx(0.5 * sum(_np_info_nce(a, b, pos, T)), rel=1e-12)
+    assert float(plain["total"]) != pytest.approx(float(out["total"]))
+    with pytest.raises(ValueError, match="both a positive and a negative"):
+        info_nce(torch.tensor(a), torch.tensor(b), torch.tensor(pos), T, torch.tensor(pos))
+
+
+def test_info_nce_without_negatives_is_zero_and_differentiable():
+    a = torch.randn(3, 4, dtype=torch.float64, requires_grad=True)
+    eye = torch.eye(3, dtype=torch.bool)
+    out = info_nce(a, a.detach(), eye, 0.1, torch.zeros(3, 3, dtype=torch.bool))
+    out["total"].backward()
+    assert float(out["total"].detach()) == 0.0 and torch.equal(a.grad, torch.zeros_like(a))
+
+
+def test_liploc_loss_labels_a_batch_by_its_frames():
+    """Image i of a batch against cloud j: the same rule, its own pair always positive."""
+    cfg = ModelConfig.preset("tiny").with_overrides(["method=liploc", "loss_distinct_sequences=true"])
+    rng = np.random.default_rng(5)
+    xyz1 = torch.tensor([[0.0, 0, 0], [10, 0, 0], [40, 0, 0], [0, 0, 0]])
+    xyz2 = xyz1 + torch.tensor([[2.0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 2, 0]])
+    batch = {"xyz_t1": xyz1, "xyz_t2": xyz2, "seq": ["00", "00", "00", "01"]}
+    d0, d1 = (torch.tensor(rng.normal(size=(4, 8))) for _ in range(2))
+    got = liploc_loss((d0, d1), batch, cfg, 3.0, 20.0)
+    pos, neg = _np_labels(xyz1.numpy(), batch["seq"], xyz2.numpy(), batch["seq"], 3.0, 20.0, True)
+    np.fill_diagonal(pos, True)
+    i2c, c2i = _np_masked_info_nce(d0.numpy(), d1.numpy(), pos, neg, cfg.infonce_temperature)
+    assert float(got["total"]) == pytest.approx(0.5 * (i2c + c2i), rel=1e-6)
+    assert float(got["negatives"]) == pytest.approx(neg.sum(1).mean())  # images 0, 1: 2 each; 2: 3; 3: 3
 
 
 # ------------------------------------------------------------------ the crop
@@ -124,11 +211,17 @@ def _log(run: Path) -> list[dict[str, str]]:
 
 
 def test_a_few_training_steps_give_a_finite_falling_loss(store, tmp_path, one_torch_thread):
+    """The store's frames lie 1 m apart: τd+ = 1 m and τd- = 2.5 m give the first 4 items
+    positives, clouds left out and negatives."""
     mc = ModelConfig.preset("tiny").with_overrides(FAST)
-    tc = TrainConfig(steps=10, batch_size=4, n_s=16, limit=4, seed=0, shuffle=False, lr=1e-3)
+    tc = TrainConfig(
+        steps=10, batch_size=4, n_s=16, limit=4, seed=0, shuffle=False, lr=1e-3, positive_distance=1, far_distance=2.5
+    )
     ck = train(store, tmp_path / "run", mc, tc, progress=False)
-    total = [float(r["total"]) for r in _log(tmp_path / "run")]
+    log = _log(tmp_path / "run")
+    total = [float(r["total"]) for r in log]
     assert len(total) == 10 and all(np.isfinite(total))
+    assert all(0 < float(r["negatives"]) < 3 for r in log)  # some of the 3 other clouds are left out
     assert sum(total[-3:]) / 3 < sum(total[:3]) / 3, total
     model, cfg, meta = load_checkpoint(ck)
     assert isinstance(model, LipLocNet) and cfg.method == "liploc"
@@ -136,10 +229,12 @@ def test_a_few_training_steps_give_a_finite_falling_loss(store, tmp_path, one_to
     assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["camera_columns"] == [349, 554]
 
 
-def test_training_refuses_a_yaw_roll(store, tmp_path):
+def test_training_refuses_a_yaw_roll_and_splicing(store, tmp_path):
     mc = ModelConfig.preset("tiny").with_overrides(FAST)
     with pytest.raises(ValueError, match="yaw_roll=false"):
         train(store, tmp_path / "run", mc, TrainConfig(steps=1, batch_size=2, limit=2, yaw_roll=True), progress=False)
+    with pytest.raises(ValueError, match="splice=0"):
+        train(store, tmp_path / "run", mc, TrainConfig(steps=1, batch_size=2, limit=2, splice=0.5), progress=False)
 
 
 def test_cli_trains_liploc_and_eval_writes_both_rows(store, tmp_path, one_torch_thread):

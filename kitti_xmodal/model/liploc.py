@@ -11,7 +11,11 @@ recorded from the store's K_net and T_L_C2 when training starts:
 rotated by a yaw shows the encoder another part of the scene, which is what the paper's Table II
 tests. Training: symmetric InfoNCE over the batch (`info_nce`), an image and a cloud being
 positives when their frames lie within τd+ (`TrainConfig.positive_distance`, 3 m) in the same
-sequence (`positive_matrix`).
+sequence and negatives when they lie beyond τd- (`TrainConfig.far_distance`, 20 m) or, with
+``loss_distinct_sequences``, in another sequence (`pair_labels`). Clouds in between show part of
+the image's street and are left out of the loss, where CLIP's loss would push them away. A step
+costs little (one image, one cloud crop per item), so the baseline trains at a batch several
+times the main model's: its negatives are the batch's other items.
 
 For evaluation the model answers like `XModalNet` with a single view: ``encode_range`` returns
 ``views`` of shape (B, 1, d_g).
@@ -97,34 +101,66 @@ class LipLocNet(nn.Module):
         return {"global": g, "views": g[:, None]}
 
 
-def positive_matrix(xyz0: torch.Tensor, xyz1: torch.Tensor, seqs: Sequence[str], distance: float) -> torch.Tensor:
-    """(B, B) bool: image i and cloud j are positives (same sequence, camera centres within ``distance`` m).
+def pair_labels(
+    xyz0: torch.Tensor,
+    seqs0: Sequence[str],
+    xyz1: torch.Tensor,
+    seqs1: Sequence[str],
+    positive_distance: float,
+    far_distance: float,
+    distinct_sequences: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(positive, negative), each (B, C) bool: what cloud j is to image i in the InfoNCE.
 
-    xyz0, xyz1: (B, 3) camera centres of the images' and the clouds' frames (world frame of
-    their sequence; two sequences' poses are not comparable, so they are never positives).
+    xyz0 (B, 3), xyz1 (C, 3): camera centres of the images' and the clouds' frames, in the world
+    frame of their sequence (``seqs0``, ``seqs1``). In the same sequence, a cloud within
+    ``positive_distance`` (τd+) of the image is a positive, one beyond ``far_distance`` (τd-) a
+    negative, and one in between neither: it shows part of the same street, so it is left out of
+    the loss. Two sequences' poses live in different world frames, so their distance says
+    nothing: a pair of sequences is left out too, unless ``distinct_sequences`` says every
+    sequence is a different place (synthetic towns of different seeds), when it is a negative.
     """
-    near = torch.cdist(xyz0.double(), xyz1.double()) <= distance
-    idx = {s: k for k, s in enumerate(dict.fromkeys(seqs))}
-    code = torch.tensor([idx[s] for s in seqs], device=xyz0.device)
-    return near & (code[:, None] == code[None, :])
+    d = torch.cdist(xyz0.double(), xyz1.double())
+    codes = {s: k for k, s in enumerate(dict.fromkeys([*seqs0, *seqs1]))}
+    c0 = torch.tensor([codes[s] for s in seqs0], device=xyz0.device)
+    c1 = torch.tensor([codes[s] for s in seqs1], device=xyz0.device)
+    same = c0[:, None] == c1[None, :]
+    positive = same & (d <= positive_distance)
+    negative = (same & (d > far_distance)) | (~same if distinct_sequences else torch.zeros_like(same))
+    return positive, negative
 
 
 def info_nce(
-    desc0: torch.Tensor, desc1: torch.Tensor, positive: torch.Tensor, temperature: float
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    positive: torch.Tensor,
+    temperature: float,
+    negative: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Symmetric InfoNCE with several positives per row (CLIP's loss, LIP-Loc's training objective).
 
-    With s_ij = desc0_i · desc1_j / T: image i's term is −log(Σ_{j pos} e^{s_ij} / Σ_j e^{s_ij}),
-    cloud j's the same over the column; ``total`` is the mean of both directions' means.
-    desc0 (B, d) images, desc1 (B, d) clouds, positive (B, B) bool with a true diagonal.
+    With s_ij = desc0_i · desc1_j / T: image i's term is −log(Σ_{j pos} e^{s_ij} / Σ_{j pos or neg} e^{s_ij}),
+    cloud j's the same over the column. desc0 (B, d) images, desc1 (B, d) clouds, positive (B, B)
+    bool with a true diagonal; ``negative`` (B, B) bool, disjoint from ``positive``, or None for
+    "every other entry". Entries neither positive nor negative are left out of the denominator.
+    Each direction averages over the rows that have a negative (a row without one says nothing:
+    its term is 0); ``total`` is the mean of both directions, 0 when no row has a negative.
     """
     logits = desc0 @ desc1.T / temperature
     neg_inf = torch.finfo(logits.dtype).min
+    if negative is None:
+        negative = ~positive
+    elif bool((negative & positive).any()):
+        raise ValueError("info_nce: an entry is both a positive and a negative")
 
-    def one_way(lg, pos):
-        return (torch.logsumexp(lg, 1) - torch.logsumexp(lg.masked_fill(~pos, neg_inf), 1)).mean()
+    def one_way(lg, pos, neg):
+        rows = neg.any(1) & pos.any(1)
+        term = torch.logsumexp(lg.masked_fill(~(pos | neg), neg_inf), 1) - torch.logsumexp(
+            lg.masked_fill(~pos, neg_inf), 1
+        )
+        return (term * rows).sum() / rows.sum().clamp(min=1)
 
-    i2c, c2i = one_way(logits, positive), one_way(logits.T, positive.T)
+    i2c, c2i = one_way(logits, positive, negative), one_way(logits.T, positive.T, negative.T)
     return {"image_to_cloud": i2c, "cloud_to_image": c2i, "total": 0.5 * (i2c + c2i)}
 
 
@@ -139,9 +175,20 @@ class LipLocStep(nn.Module):
         return self.model.encode_image(image)["global"], self.model.encode_range(range_image)["global"]
 
 
-def liploc_loss(out, batch: dict, cfg: ModelConfig, positive_distance: float) -> dict[str, torch.Tensor]:
-    """`info_nce` of a training batch (XModalDataset's: image t1, positive cloud t2, camera centres)."""
+def liploc_loss(
+    out, batch: dict, cfg: ModelConfig, positive_distance: float, far_distance: float
+) -> dict[str, torch.Tensor]:
+    """`info_nce` of a training batch (XModalDataset's: image t1, positive cloud t2, camera centres)
+    with `pair_labels`' positives and negatives (``cfg.loss_distinct_sequences``: other sequences
+    are negatives); each item's own pair is a positive. Also returns ``negatives``, the mean count
+    per image (a batch too small or too local to teach anything shows there)."""
     d0, d1 = (o.float() for o in out)
-    pos = positive_matrix(batch["xyz_t1"], batch["xyz_t2"], batch["seq"], positive_distance)
-    pos |= torch.eye(len(d0), dtype=torch.bool, device=pos.device)  # an item's own pair is its positive
-    return info_nce(d0, d1, pos, cfg.infonce_temperature)
+    seqs = list(batch["seq"])
+    pos, neg = pair_labels(
+        batch["xyz_t1"], seqs, batch["xyz_t2"], seqs, positive_distance, far_distance, cfg.loss_distinct_sequences
+    )
+    eye = torch.eye(len(d0), dtype=torch.bool, device=pos.device)
+    pos, neg = pos | eye, neg & ~eye  # an item's own pair is its positive
+    out = info_nce(d0, d1, pos, cfg.infonce_temperature, neg)
+    out["negatives"] = neg.sum(1).double().mean().to(out["total"].dtype)
+    return out

@@ -137,6 +137,11 @@ def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
             "model.method=liploc encodes the cloud's forward camera columns, which a yaw roll moves "
             "away from the image's view: set train.yaw_roll=false"
         )
+    if train_cfg.splice:
+        raise ValueError(
+            "model.method=liploc labels a pair by its frames' positions, which a spliced item of several "
+            "frames does not have: set train.splice=0"
+        )
     # One store, or each store of a MultiStoreDataset: every sequence must crop the same columns.
     from ..data.multi import MultiStoreDataset
 
@@ -161,7 +166,7 @@ def _liploc_step(model, dataset, model_cfg):
 def _liploc_loss(out, batch, model_cfg, train_cfg):
     from ..model.liploc import liploc_loss
 
-    return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance)
+    return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance, train_cfg.far_distance)
 
 
 METHODS: dict[str, _Method] = {
