@@ -52,12 +52,16 @@ __all__ = ["DemoConfig", "ABLATIONS", "run_demo", "held_out_route"]
 #: (a view as wide as the range image, so no multi-view matching); "no-geoc": vanilla NetVLAD
 #: (no geometric compensation branch); "cnn": the CNN backbone of Table VI instead of VMamba;
 #: "liploc": the single-view LIP-Loc-style baseline (its cloud crop stays at the forward camera
-#: columns, so it trains without the yaw roll; every other setting as for the main model).
+#: columns, so it trains without the yaw roll; batch 32 of its cheap items, no splicing, no cloud
+#: memory; every other setting as for the main model).
 ABLATIONS: dict[str, tuple[list[str], list[str]]] = {
     "single-360": ([], ["view_width=900", "view_stride=900"]),
     "no-geoc": (["geo_compensation=false"], []),
     "cnn": (["backbone=cnn"], []),
-    "liploc": (["method=liploc"], ["yaw_roll=false"]),
+    # its items are one image and one cloud crop: 32 of them cost about half a main step of 4
+    # (benchmarks/bench_liploc_step.py), and InfoNCE needs the negatives; its labels need one
+    # position per item, so no splicing
+    "liploc": (["method=liploc"], ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0"]),
 }
 #: The baseline `compare` trains next to the main model.
 COMPARE_BASELINE = "liploc"
@@ -69,6 +73,11 @@ class DemoConfig:
     train_frames: int = 80  # per training town
     test_frames: int = 600
     train_seed: int = 11  # town i has seed train_seed + i
+    # "drive": each training town is a one-way drive (`synth.routes.drive_route`) at train_step m a
+    # frame, so every frame shows another stretch of street; "default": the synthesiser's
+    # out-and-back route at 1 m a frame (each place twice, both ways)
+    train_route: str = "drive"
+    train_step: float = 2.0
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
@@ -106,6 +115,8 @@ class DemoConfig:
     compare: bool = False
 
     def __post_init__(self):
+        if self.train_route not in ("drive", "default"):
+            raise ValueError(f"train_route must be 'drive' or 'default', got {self.train_route!r}")
         if self.train_towns < 1:
             raise ValueError(f"train_towns must be at least 1, got {self.train_towns}")
         if self.test_seed in self.train_seeds:
@@ -314,23 +325,32 @@ class _Stages:
 # definition of each stage's name, settings and dependencies, so that an OUT shares them.
 def stage_synth_train(st: _Stages, cfg: DemoConfig, root: Path, progress: bool, step: str) -> None:
     from .synth import generate
+    from .synth.routes import drive_route
 
     def synth_train():
         for seq, seed in zip(cfg.train_seqs, cfg.train_seeds):
+            route = None
+            if cfg.train_route == "drive":  # the poses file stays beside the town, to rerun xmodal-synth on it
+                poses = drive_route(cfg.train_frames, seed=seed, step=cfg.train_step)
+                route = _write_poses(root / "routes" / f"{seq}.txt", poses)
             generate(
                 root,
                 seq=seq,
                 frames=cfg.train_frames,
                 seed=seed,
+                trajectory=route,
                 progress=progress,
                 overwrite=True,
                 workers=cfg.workers,
             )
 
+    settings = {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}
+    if cfg.train_route != "default":
+        settings.update(route=cfg.train_route, step=cfg.train_step)
     st.run(
         "synth_train",
         f"{step} synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})",
-        {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed},
+        settings,
         synth_train,
         root,
     )

@@ -179,8 +179,10 @@ def test_compare_trains_the_baseline_once():
     ref_m, ref_t = DemoConfig().train_configs()
     assert mc.method == "liploc" and not tc.yaw_roll and ref_t.yaw_roll
     # Everything else is the main model's training: same steps, seed, batch, augmentations.
-    assert {k: v for k, v in tc.to_dict().items() if k != "yaw_roll"} == {
-        k: v for k, v in ref_t.to_dict().items() if k != "yaw_roll"
+    own = {"yaw_roll", "splice", "batch_size", "memory_size"}
+    assert (tc.splice, tc.batch_size, tc.memory_size) == (0.0, 32, 0)
+    assert {k: v for k, v in tc.to_dict().items() if k not in own} == {
+        k: v for k, v in ref_t.to_dict().items() if k not in own
     }
 
 

@@ -1,0 +1,176 @@
+"""Learning judged with its spread: the demo's recipe trained with several seeds, tested on several towns.
+
+    python benchmarks/bench_learning.py [--out bench_learning_out] [--seeds 0 1] [--steps N]
+
+Builds (once; reruns reuse finished stages, like the demo) the demo's training store and three
+held-out towns, none of which any training town shares a seed with:
+- A: the demo's own test town (its route, seed 29);
+- B: the same route, seed 31 (other buildings, colours and light on the same road shape);
+- C: a drive along a real KITTI route (the first 600 poses of ``--real-route``, default the
+  KITTI-07 poses beside the project in ../shared, skipped where absent), seed 53.
+Then trains the demo's recipe once per seed and evaluates every run on every town (no random
+yaw: the demo's report gives that). It prints each run's R@1 / R@5 / R@10, the mean and the range
+over the seeds, the random ranking's recall, and whether the mean clears the issue's targets
+(R@1 >= 40, R@5 >= 65, R@10 >= 75 on towns A and B; above the random ranking at every N up to 25),
+and writes the same into OUT/bench_learning.md and OUT/bench_learning.json. It takes about
+(seeds + 1) demos' time: 30-40 minutes on a 2-core machine for two seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TARGETS = {"R@1": 0.40, "R@5": 0.65, "R@10": 0.75}
+N_MAX = 25
+DEFAULT_ROUTE = Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses" / "07.txt"
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("bench_learning_out"))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--steps", type=int, default=None, help="training steps (default: the demo's)")
+    ap.add_argument("--real-route", type=Path, default=DEFAULT_ROUTE, help="KITTI poses file of town C")
+    ap.add_argument("--test-frames", type=int, default=None, help="frames of each test town (default: the demo's)")
+    a = ap.parse_args(argv)
+
+    import dataclasses
+
+    from kitti_xmodal.config import PrepConfig
+    from kitti_xmodal.demo import DemoConfig, _Stages, _write_poses, held_out_route, stage_prep_train, stage_synth_train
+    from kitti_xmodal.eval import evaluate
+    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.synth import generate
+    from kitti_xmodal.train.loop import train
+
+    base = DemoConfig()
+    if a.steps:
+        base = dataclasses.replace(base, steps=a.steps)
+    frames = a.test_frames or base.test_frames
+    out = a.out
+    st = _Stages(out, progress=True)
+    root = out / "towns"
+    stage_synth_train(st, base, root / "train", True, "train towns")
+    stage_prep_train(st, base, root / "train", out / "stores" / "train.zarr", True, "train store")
+
+    route = _write_poses(out / "routes" / "held_out_route.txt", held_out_route(frames))
+    towns = {"A": (route, base.test_seed, "06"), "B": (route, base.test_seed + 2, "06")}
+    if a.real_route.is_file():
+        towns["C"] = (a.real_route, 53, "07")
+    else:
+        print(f"town C skipped: {a.real_route} not found", file=sys.stderr)
+    for name, (traj, seed, seq) in towns.items():
+        town_root, store = root / name, out / "stores" / f"{name}.zarr"
+        st.run(
+            f"synth_{name}",
+            f"town {name}",
+            {"frames": frames, "seed": seed, "route": str(traj)},
+            lambda traj=traj, seed=seed, seq=seq, town_root=town_root: generate(
+                town_root, seq=seq, frames=frames, seed=seed, trajectory=traj, overwrite=True, workers=base.workers
+            ),
+            town_root,
+        )
+        st.run(
+            f"prep_{name}",
+            f"store {name}",
+            {"config": PrepConfig().to_dict()},
+            lambda seq=seq, town_root=town_root, store=store: prepare(
+                town_root, [seq], store, config=PrepConfig(), workers=base.workers, progress=True
+            ),
+            store,
+            deps=(f"synth_{name}",),
+        )
+
+    rows: dict[int, dict[str, dict[str, float]]] = {}
+    chance: dict[str, dict[str, float]] = {}
+    eval_cfg = dataclasses.replace(base.eval_config(), random_yaw=False)
+    for seed in a.seeds:
+        cfg = dataclasses.replace(base, seed=seed)
+        model_cfg, train_cfg = cfg.train_configs()
+        run_dir = out / f"run-seed{seed}"
+        st.run(
+            f"train_{seed}",
+            f"train, seed {seed}",
+            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
+            lambda m=model_cfg, t=train_cfg, d=run_dir: train(out / "stores" / "train.zarr", d, m, t, progress=True),
+            run_dir,
+            deps=("prep_train",),
+        )
+        rows[seed] = {}
+        for name, (_, _, seq) in towns.items():
+            res = evaluate(
+                out / "stores" / f"{name}.zarr",
+                seq,
+                [f"m={run_dir / 'last.pt'}"],
+                out / f"eval-seed{seed}-{name}",
+                eval_cfg,
+                progress=False,
+            )
+            m = res["sequences"][seq]["m"]["standard"]
+            rows[seed][name] = {k: m[k] for k in ("R@1", "R@5", "R@10")}
+            rows[seed][name]["curve"] = m.get("curve")
+            ch = res["chance"][seq]
+            chance[name] = {k: ch[k] for k in ("R@1", "R@5", "R@10")}
+            chance[name]["curve"] = ch.get("curve")
+
+    text = _report(rows, chance, towns, a.seeds, base, _cpu_name())
+    print(text)
+    (out / "bench_learning.md").write_text(text)
+    (out / "bench_learning.json").write_text(json.dumps({"runs": rows, "chance": chance}, indent=2, default=float))
+    return 0
+
+
+def _above_chance(curves: list, chance_curve) -> str:
+    """'yes' when the mean curve is above the random ranking's at every N = 1..N_MAX."""
+    if not curves or chance_curve is None or any(c is None for c in curves):
+        return "n/a"
+    mean = np.mean([np.asarray(c[:N_MAX], float) for c in curves], 0)
+    return "yes" if np.all(mean > np.asarray(chance_curve[:N_MAX], float)) else "no"
+
+
+def _report(rows, chance, towns, seeds, base, cpu) -> str:
+    keys = ("R@1", "R@5", "R@10")
+    lines = [
+        f"# Learning spread: {len(seeds)} training seeds x {len(towns)} held-out towns",
+        "",
+        f"The demo's recipe ({base.steps} steps of {base.batch_size}, {base.train_towns} training towns), {cpu}.",
+        "R@1 / R@5 / R@10 in %, at 10 m, without random yaw.",
+        "",
+        "| town | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | range (R@1, R@5) | random ranking | target met | above chance to N=25 |",
+        "|---|" + "---|" * (len(seeds) + 5),
+    ]
+    for name in towns:
+        runs = [rows[s][name] for s in seeds]
+        mean = {k: float(np.mean([r[k] for r in runs])) for k in keys}
+        rng = {k: (min(r[k] for r in runs), max(r[k] for r in runs)) for k in ("R@1", "R@5")}
+        met = all(mean[k] >= TARGETS[k] for k in keys)
+        cells = [" / ".join(f"{100 * r[k]:.1f}" for k in keys) for r in runs]
+        lines.append(
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {' / '.join(f'{100 * mean[k]:.1f}' for k in keys)}"
+            + f" | {100 * rng['R@1'][0]:.1f}-{100 * rng['R@1'][1]:.1f}, {100 * rng['R@5'][0]:.1f}-{100 * rng['R@5'][1]:.1f}"
+            + f" | {' / '.join(f'{100 * chance[name][k]:.1f}' for k in keys)}"
+            + f" | {'yes' if met else 'no'} | {_above_chance([r.get('curve') for r in runs], chance[name].get('curve'))} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
