@@ -1,6 +1,8 @@
 # Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
 # Both create .venv, install torch before anything that depends on it, then the package with
-# its optional features (faiss, dask, mamba) and the test tools.
+# its optional features (train, synth, faiss, dask, mamba) and the test tools.
+#
+# PYTHON is the interpreter that makes .venv (3.11 or newer), e.g. make test PYTHON=python3.12.
 #
 # Which torch: TORCH_SPEC is the requirement and TORCH_INDEX the package index it comes from.
 # The default (torch==2.13.0 from the default index) is the CPU build wherever that index serves
@@ -8,40 +10,49 @@
 # the CPU index, e.g.
 #   make test TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # or choose another build: make test TORCH_SPEC='torch==2.13.0' TORCH_INDEX=https://download.pytorch.org/whl/cu128
+PYTHON      ?= python3
 VENV        ?= .venv
 PY          := $(VENV)/bin/python
 STAMP       := $(VENV)/.installed
 TEST_STAMP  := $(VENV)/.installed-test
 TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=
-# The optional features every command may use; the test tools (pytest, ruff, triton for the
-# interpreter tests of the GPU scan, xarray, ...) come on top for `make test` and `make lint` only,
-# so that `make demo` does not unpack them.
-EXTRAS      ?= faiss,dask,mamba
+# The optional features every command may use (pyproject.toml: train = torch and the model, synth =
+# open3d, ...); the test tools (pytest, ruff, triton for the interpreter tests of the GPU scan,
+# xarray, ...) come on top for `make test` and `make lint` only, so that `make demo` does not
+# unpack them. EXTRAS= (empty) installs the light package: prep, info and export alone.
+EXTRAS      ?= train,synth,faiss,dask,mamba
 TEST_EXTRAS ?= test
 export NUMBA_THREADING_LAYER ?= workqueue
 
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)
+# torch first (from its own index) and libusb only when an extra that needs them is installed.
+COMMA           := ,
+EXTRA_LIST      := $(subst $(COMMA), ,$(EXTRAS))
+NEEDS_TORCH     := $(filter train mamba all,$(EXTRA_LIST))
+NEEDS_OPEN3D    := $(filter synth all,$(EXTRA_LIST))
+SPACE           := $(subst ,, )
+WITH_TESTS      := $(subst $(SPACE),$(COMMA),$(strip $(EXTRA_LIST) $(subst $(COMMA), ,$(TEST_EXTRAS))))
 # --no-compile: byte-compiling every installed module (torch has thousands) took over a minute
 # of the set-up; Python compiles the few modules a command imports on first use instead.
 
 .PHONY: setup demo test lint bench clean
 
 $(STAMP): pyproject.toml
-	@# open3d needs libusb at import time; install it when the system lacks it.
-	@ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { \
+	@# open3d (the synth extra) needs libusb at import time; install it when the system lacks it.
+	@[ -z "$(NEEDS_OPEN3D)" ] || ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || { \
 	  echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; }
-	test -x $(PY) || python3 -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11) and "kitti-xmodal needs Python 3.11 or newer (zarr 3, tomllib)")'
 	$(PY) -m pip install -q --no-compile --upgrade pip
-	$(PY) -m pip install -q --no-compile $(TORCH_INDEX_ARG) '$(TORCH_SPEC)'
-	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS)]'
+	$(if $(NEEDS_TORCH),$(PY) -m pip install -q --no-compile $(TORCH_INDEX_ARG) '$(TORCH_SPEC)')
+	$(PY) -m pip install -q --no-compile -e '.$(if $(strip $(EXTRAS)),[$(EXTRAS)])'
 	touch $(STAMP)
 
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS),$(TEST_EXTRAS)]'
+	$(PY) -m pip install -q --no-compile -e '.[$(WITH_TESTS)]'
 	touch $(TEST_STAMP)
 
 setup: $(STAMP)

@@ -181,7 +181,9 @@ def command(
                 typer.echo(f"interrupted: {what}", err=True)
                 raise typer.Exit(EXIT_INTERRUPTED) from None
             except Exception as exc:
-                code, message = classify(exc)
+                from kitti_xmodal.optional import as_missing_extra
+
+                code, message = classify(as_missing_extra(exc, f"xmodal-{name}"))
                 if code < 0:
                     raise
                 _fail(code, message, exc, debug)

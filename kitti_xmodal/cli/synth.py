@@ -71,6 +71,9 @@ def synth(
         "half-way, with scans and images but no poses (as in KITTI-360)",
     ),
 ) -> None:
+    from kitti_xmodal.optional import require
+
+    require("synth", "xmodal-synth")  # before the town is built, not at its first ray
     from kitti_xmodal.synth import generate
 
     if frames is None and trajectory is None:
