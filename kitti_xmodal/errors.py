@@ -27,6 +27,16 @@ class StoreError(XmodalError, RuntimeError):
     """A label store is missing, incomplete, of another format version, or does not match."""
 
 
+class StoreInputError(StoreError):
+    """The store a command was given is none it can read: nothing there, not a kitti-xmodal store,
+    another format version, unfinished, or without the sequence asked for.
+
+    Bad input, so exit 2 in every command (``xmodal-info``, ``-train``, ``-eval``, ``-export``).
+    """
+
+    exit_code = 2
+
+
 class ConfigError(XmodalError, ValueError):
     """A setting is outside its valid range, unknown, or inconsistent with another setting."""
 

@@ -562,7 +562,7 @@ def test_cli_reports_a_missing_store_and_missing_checkpoints_clearly(tmp_path, c
         main(
             ["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--untrained", "tiny", "--out", str(tmp_path / "o")]
         )
-    assert e.value.code == 1
+    assert e.value.code == 2
     assert "none.zarr: no label store here" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(["--store", str(tmp_path / "none.zarr"), "--seq", "00", "--out", str(tmp_path / "o")])

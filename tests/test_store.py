@@ -149,7 +149,7 @@ def test_version_1_store_is_refused_naming_the_old_rule_and_the_rebuild(store, t
             read(out)
     assert any("clipped-row rule" in p for p in check_store(out))
     res = CliRunner().invoke(info_cli.app, [str(out)])
-    assert res.exit_code == 1 and "clipped-row rule" in res.output and "xmodal-prep" in res.output
+    assert res.exit_code == 2 and "clipped-row rule" in res.output and "xmodal-prep" in res.output
 
 
 def test_info_names_the_fov_rule(store):

@@ -43,6 +43,25 @@ BROKEN_POOL_MESSAGE = (
 )
 
 
+def _no_value_type_on_flags() -> None:
+    """Typer's rich help prints a value type beside every option, ``--check <bool>`` included,
+    though a flag takes no value (its plain help does not); the help shows none for flags."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "flags_untyped", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else shown(self, ctx)
+
+    display_type_rich.flags_untyped = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_no_value_type_on_flags()
+
+
 class UsageError(Exception):
     """A command line that cannot run as given (exit 2); raised by the commands themselves."""
 

@@ -1,4 +1,4 @@
-"""`xmodal-demo`: the whole pipeline on synthetic towns -> DEMO_OUT/report.md (thin: parse, call, print)."""
+"""The whole pipeline on synthetic towns -> DEMO_OUT/report.md."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def demo_cmd(
     ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
 ) -> None:
-    """Synthesise training towns and a held-out town, prepare, train `tiny`, evaluate, write the report."""
+    """Synthesise training towns and a held-out town, prepare, train the tiny preset, evaluate, write the report."""
     from kitti_xmodal.demo import DemoConfig, run_demo
 
     cfg = DemoConfig.quick() if quick else DemoConfig()

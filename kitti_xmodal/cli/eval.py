@@ -1,4 +1,4 @@
-"""`xmodal-eval`: Recall@N of checkpoints on a prepared sequence (thin: parse, call, print)."""
+"""Recall@N of checkpoints on a prepared sequence."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`xmodal-export`: copy a finished label store into the formats other tools read (thin: parse, call, print).
+"""Copy a finished label store into the formats other tools read.
 
 Exit status: 0 written; 2 bad input (no finished store, no such sequence, a store without the
 labels the format needs, an OverlapNet folder that exists without --overwrite); 1 a failure while
@@ -15,6 +15,7 @@ import typer
 from kitti_xmodal.cli._app import command, run, version_option
 
 app = typer.Typer(add_completion=False, help=__doc__, no_args_is_help=True)
+_QUIET = typer.Option(False, "--quiet", help="no progress bar (it goes to stderr)")
 
 
 @app.callback()
@@ -43,12 +44,13 @@ def _store_is_input():
 def hdf5(
     store: Path = typer.Argument(..., help="finished label store (xmodal-prep)"),
     out: Path = typer.Argument(..., help="HDF5 file to write (replaced if it exists)"),
+    quiet: bool = _QUIET,
 ) -> None:
     """Every array and attribute of the store in one gzip-compressed HDF5 file."""
     from kitti_xmodal.store.export import export_h5
 
     with _store_is_input():
-        path = export_h5(store, out)
+        path = export_h5(store, out, progress=not quiet)
     typer.echo(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB)")
 
 
@@ -70,12 +72,15 @@ def overlapnet(
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="share of the pairs in validation_set.npz"),
     seed: int = typer.Option(0, "--seed", help="seed of the train / validation split"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT/<seq> if it exists"),
+    quiet: bool = _QUIET,
 ) -> None:
     """The depth images and ground-truth overlap / yaw files OverlapNet's training reads for one sequence."""
     from kitti_xmodal.store.export import export_overlapnet
 
     with _store_is_input():
-        r = export_overlapnet(store, seq, out, root=root, val_fraction=val_fraction, seed=seed, overwrite=overwrite)
+        r = export_overlapnet(
+            store, seq, out, root=root, val_fraction=val_fraction, seed=seed, overwrite=overwrite, progress=not quiet
+        )
     h, w = r["depth_shape"] or (0, 0)
     typer.echo(
         f"wrote {r['dir']}: {r['frames']} depth images {h}x{w} "

@@ -1,4 +1,4 @@
-"""`xmodal-info STORE`: what a label store holds; `--check` verifies it (thin: parse, call, print)."""
+"""What a label store holds; --check verifies it."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from kitti_xmodal.cli._app import check_out_path, command, run, usage_error
+from kitti_xmodal.cli._app import check_out_path, classify, command, run, usage_error
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
@@ -118,9 +118,32 @@ def _num(v, fmt: str = ".1f") -> str:
     return "-" if v is None else format(v, fmt)
 
 
-def _print_text(console, doc: dict) -> None:
+#: The width tables may take where stdout is no terminal: unbounded in practice.
+PIPE_WIDTH = 10_000
+
+
+def _console():
+    """A console whose output is never cut: results stay one line, and where stdout is a pipe or
+    a file (where Rich would lay tables out for 80 columns and cut cells, "kitti3…") every
+    table takes the width its cells need."""
+    from rich.console import Console
+
+    console = Console(soft_wrap=True)
+    return console if console.is_terminal else Console(soft_wrap=True, width=PIPE_WIDTH)
+
+
+def _table(title: str, *columns: str):
+    """A table of right-aligned columns ("<name": left-aligned) whose cells fold onto more
+    lines in a narrow terminal rather than lose characters."""
     from rich.table import Table
 
+    t = Table(title=title)
+    for col in columns:
+        t.add_column(col.lstrip("<"), justify="left" if col.startswith("<") else "right", overflow="fold")
+    return t
+
+
+def _print_text(console, doc: dict) -> None:
     console.print(
         f"[bold]{doc['store']}[/bold]  format {doc['format']} v{doc['format_version']}, "
         f"toolkit {doc['toolkit_version']}, complete, {_fmt(doc['bytes_on_disk'])} on disk"
@@ -128,9 +151,9 @@ def _print_text(console, doc: dict) -> None:
     rules = sorted(set(doc["fov_rule"].values()))
     text = FOV_RULE_TEXT.get(rules[0], "?") if len(rules) == 1 else "differs by sequence"
     console.print(f"field-of-view rule: {', '.join(rules)} ({text})", highlight=False)
-    t = Table(title="sequences")
-    for col in ("sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"):
-        t.add_column(col, justify="right")
+    t = _table(
+        "sequences", "sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"
+    )
     for q in doc["sequences"]:
         h, w = q["raw_image_size"] or ["?", "?"]
         t.add_row(
@@ -151,16 +174,12 @@ def _print_text(console, doc: dict) -> None:
                 highlight=False,
             )
     par = doc["parameters"]
-    p = Table(title=f"parameters (sequence {par['sequence']}; every sequence records its own)")
-    p.add_column("setting")
-    p.add_column("value", justify="right")
+    p = _table(f"parameters (sequence {par['sequence']}; every sequence records its own)", "<setting", "value")
     for k, v in _flat(par["config"]):
         p.add_row(k, str(v))
     p.add_row("K_net", str([[round(x, 3) for x in r] for r in par["K_net"]]))
     console.print(p)
-    a = Table(title=f"arrays (sequence {doc['arrays']['sequence']})")
-    for col in ("array", "dtype", "shape", "chunks", "stored"):
-        a.add_column(col, justify="right")
+    a = _table(f"arrays (sequence {doc['arrays']['sequence']})", "array", "dtype", "shape", "chunks", "stored")
     for r in doc["arrays"]["arrays"]:
         a.add_row(r["array"], r["dtype"], str(tuple(r["shape"])), str(tuple(r["chunks"])), _fmt(r["bytes_on_disk"]))
     console.print(a)
@@ -168,13 +187,16 @@ def _print_text(console, doc: dict) -> None:
     rules = st["rules"]
     for name, q in st["sequences"].items():
         v = q["views"]
-        lt = Table(
-            title=f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
-            f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})"
+        lt = _table(
+            f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
+            f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})",
+            "<statistic",
+            "count",
+            "mean",
+            "median",
+            "min",
+            "max",
         )
-        lt.add_column("statistic")
-        for col in ("count", "mean", "median", "min", "max"):
-            lt.add_column(col, justify="right")
         pi = q["positives_per_image"]
         lt.add_row(
             f"positives per image ({pi['images_without_positive']} images without one)",
@@ -237,14 +259,13 @@ def info(
     out: Path | None = typer.Option(None, "--out", help="with --show-pair: the PNG file to write"),
 ) -> None:
     """Print sequences, frames, pairs, parameters, sizes and label statistics of a label store."""
-    from rich.console import Console
-
     from kitti_xmodal.errors import StoreError
     from kitti_xmodal.store import open_store, schema
     from kitti_xmodal.store.check import check_store
 
-    console = Console(soft_wrap=True)  # a line of results stays one line in a file
+    console = _console()
     if check:
+        open_store(store, require_complete=False)  # no store there at all: exit 2, as in every command
         problems = check_store(store, deep=not quick)
         if problems:
             for p in problems:
@@ -261,7 +282,7 @@ def info(
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         _progress_of_unfinished(store)
-        raise typer.Exit(1) from None
+        raise typer.Exit(classify(exc)[0]) from None
     if show_pair is not None:
         from kitti_xmodal.store.show import show_pair as draw
 

@@ -1,4 +1,4 @@
-"""`xmodal-prep`: compute every label of KITTI-format sequences into one zarr store (thin: parse, call, print)."""
+"""Compute every label of KITTI-format sequences into one zarr store (data_spec.md describes it)."""
 
 from __future__ import annotations
 

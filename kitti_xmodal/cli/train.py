@@ -1,4 +1,4 @@
-"""`xmodal-train`: train the cross-modal model on a label store (thin: parse, call, print).
+"""Train the cross-modal model on a label store.
 
 Settings resolve in this order, later winning: the preset, the --config file (JSON or TOML with
 optional "model" and "train" sections, e.g. a previous run's config.json), then --set

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from ..errors import StoreError
+from ..errors import StoreError, StoreInputError
 from ..store.schema import FORMAT_VERSION  # noqa: F401  (re-exported: the version the Dataset reads)
 from ..train.config import TrainConfig
 from . import labels_from_store as L
@@ -216,7 +216,7 @@ class XModalDataset(Dataset):
             try:
                 self.seqs = [store_h.resolve(s) for s in self.seqs]
             except StoreError:
-                raise StoreError(f"{self.path}: no sequence {missing} (the store holds {available})") from None
+                raise StoreInputError(f"{self.path}: no sequence {missing} (the store holds {available})") from None
 
         self._index: list[_SeqIndex] = []
         items: list[tuple[int, int, int, int]] = []  # (seq, t1, first pos row, end pos row)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
-from ..errors import StoreError
+from ..errors import StoreError, StoreInputError
 from .dataset import XModalDataset, _open_store
 
 
@@ -37,7 +37,7 @@ def stores_sequences(paths: Sequence[Path], seqs: Sequence[str] | None) -> list[
                 continue
     missing = [s for s in seqs if s not in found]
     if missing:
-        raise StoreError(f"no store holds sequence(s) {missing} (stores: {', '.join(str(p) for p in paths)})")
+        raise StoreInputError(f"no store holds sequence(s) {missing} (stores: {', '.join(str(p) for p in paths)})")
     empty = [str(p) for p, c in zip(paths, chosen) if not c]
     if empty:
         raise StoreError(f"{empty[0]}: holds none of the sequences {list(seqs)}; name its sequences or leave it out")

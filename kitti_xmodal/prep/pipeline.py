@@ -47,6 +47,7 @@ import numpy as np
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
 from ..errors import ConfigError, InputError, StoreError, XmodalError
+from ..progress import Bars
 from ..readers import KittiOdometrySequence, canonical_sequence
 from ..readers import make_reader as _make_layout_reader
 from ..readers.kitti import DIGEST
@@ -692,47 +693,6 @@ def estimate(plan: Plan) -> list[dict[str, Any]]:
 
 
 # -------------------------------------------------------------------------------------- run
-class _Progress:
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self._p = None
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            # stderr: stdout carries results only (`xmodal-prep ... > file`).
-            self._p = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-                console=Console(stderr=True),
-            )
-            self._p.__enter__()
-        return self
-
-    def add(self, description: str, total: int, completed: int = 0):
-        return None if self._p is None else self._p.add_task(description, total=total, completed=completed)
-
-    def advance(self, task, n: int):
-        if self._p is not None and task is not None:
-            self._p.advance(task, n)
-
-    def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.__exit__(*exc)
-
-
 def prepare(
     root,
     seqs,
@@ -839,7 +799,7 @@ class PrepRun:
         self.executor = make_executor(self.workers, self.dask_address, self.dask_client)
         self.stats["frames_s"] = self.stats["pairs_s"] = 0.0
         try:
-            with _Progress(self.progress) as self.bars:
+            with Bars(self.progress) as self.bars:
                 # One sequence after another, so that the scratch holds one sequence at a time.
                 for sp in self.plan.sequences:
                     self._frame_blocks([sp])

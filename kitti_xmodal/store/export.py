@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, StoreError
+from ..progress import Bars, track
 from . import schema
 from .reader import open_store
 
@@ -78,13 +79,19 @@ def _array_attrs(spec_name: str, a) -> dict[str, Any]:
     return attrs
 
 
-def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
+def _block_rows(a) -> int:
+    """Rows copied at a time: a whole block (shard)."""
+    return max(1, (a.shards or a.chunks)[0])
+
+
+def export_h5(store_path: str | Path, h5_path: str | Path, progress: bool = False) -> Path:
     """Write every array and attribute of a finished store into ``h5_path``.
 
     Attributes: scalars as HDF5 scalars, anything else as a JSON string (named in the object's
     ``_json_attributes``). Datasets: gzip level 4 with the HDF5 shuffle filter (both built into
     every HDF5 library, no plugin needed), the zarr (inner) chunking, and the attributes
-    ``dimension_names``, ``fill_value`` and ``units``.
+    ``dimension_names``, ``fill_value`` and ``units``. ``progress``: a bar on stderr, one step
+    per block copied.
     """
     import h5py
 
@@ -95,13 +102,16 @@ def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
     if not h5_path.parent.is_dir():
         raise InputError(h5_path.parent, "output folder does not exist")
     tmp = h5_path.with_name(h5_path.name + ".partial")
+    names = (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS)
+    blocks = sum(-(-seq.group[n].shape[0] // _block_rows(seq.group[n])) for seq in store for n in names)
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w") as f, Bars(progress) as bars:
+            task = bars.add(f"HDF5 {h5_path.name}", blocks)
             _write_attrs(f, dict(store.attrs))
             for seq in store:
                 grp = f.create_group(schema.group_path(seq.name))
                 _write_attrs(grp, dict(seq.attrs))
-                for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+                for name in names:
                     a = seq.group[name]
                     chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
                     multi = np.dtype(a.dtype).itemsize > 1
@@ -115,9 +125,10 @@ def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
                         shuffle=bool(a.size and multi),
                     )
                     _write_attrs(d, _array_attrs(name, a))
-                    step = (a.shards or a.chunks)[0]  # a whole block at a time
+                    step = _block_rows(a)
                     for s in range(0, a.shape[0], step):
                         d[s : s + step] = a[s : s + step]
+                        bars.advance(task)
         os.replace(tmp, h5_path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -198,6 +209,7 @@ def export_overlapnet(
     val_fraction: float = 0.1,
     seed: int = 0,
     overwrite: bool = False,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Write ``out_dir/<seq>/depth/%06d.npy`` and ``out_dir/<seq>/ground_truth/{train_set,
     validation_set,ground_truth_overlap_yaw}.npz`` (OverlapNet's ``data_root_folder`` layout).
@@ -210,7 +222,8 @@ def export_overlapnet(
     npz files: ``overlaps`` (n, 4) float64 rows [frame t1, frame t2, overlap, yaw bin] and
     ``seq`` (n, 2) object array of the sequence folder name; the validation set is a seeded
     random ``val_fraction`` of the pairs, the train set the rest, the full mapping all pairs.
-    Returns a summary dict (sizes, counts, paths).
+    Returns a summary dict (sizes, counts, paths). ``progress``: a bar on stderr, one step per
+    depth image.
     """
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction={val_fraction} must lie in [0, 1)")
@@ -247,7 +260,7 @@ def export_overlapnet(
                     velo, "velodyne folder is missing (--root must be the KITTI root the store was made from)"
                 )
         shape = None
-        for row in np.flatnonzero(ok).tolist():
+        for row in track(np.flatnonzero(ok).tolist(), f"OverlapNet depth images {folder}", progress):
             if velo is not None:
                 depth = overlapnet_depth(read_scan_file(velo / f"{int(fid[row]):06d}.bin", check_coverage=False))
             else:

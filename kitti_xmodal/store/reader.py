@@ -10,7 +10,7 @@ import numpy as np
 import zarr
 
 from ..config import PrepConfig
-from ..errors import StoreError
+from ..errors import StoreError, StoreInputError
 from . import schema
 from .writer import check_format, quiet_consolidated, read_root_attrs
 
@@ -130,7 +130,7 @@ class Store:
         if len(matches) == 1:
             return matches[0]
         hint = f"; name it by group: {' or '.join(matches)}" if matches else ""
-        raise StoreError(f"{self.path}: no sequence {seq!r} (holds: {', '.join(self.sequences) or 'none'}){hint}")
+        raise StoreInputError(f"{self.path}: no sequence {seq!r} (holds: {', '.join(self.sequences) or 'none'}){hint}")
 
     def __getitem__(self, seq: str) -> SequenceStore:
         name = self.resolve(seq)
@@ -163,13 +163,13 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
     """
     path = Path(path)
     if not path.exists():
-        raise StoreError(f"{path}: no label store here")
+        raise StoreInputError(f"{path}: no label store here")
     attrs = read_root_attrs(path)
     if attrs is None:
-        raise StoreError(f"{path}: not a zarr v3 store (no zarr.json)")
+        raise StoreInputError(f"{path}: not a zarr v3 store (no zarr.json)")
     check_format(path, attrs)
     if require_complete and attrs.get(schema.COMPLETE_ATTR) is not True:
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: store is incomplete (an interrupted or failed run); rerun the same "
             f"xmodal-prep command to resume it"
         )
@@ -177,12 +177,12 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
         with quiet_consolidated():
             root = zarr.open_group(path, mode="r", use_consolidated=True if require_complete else None)
     except ValueError:
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
             f"rerun the same xmodal-prep command to finish it"
         ) from None
     if not list_sequences(root):
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: store holds no sequence group ({', '.join(g + '/<seq>' for g in schema.DATASET_GROUPS)})"
         )
     return Store(path, root)

@@ -26,7 +26,7 @@ import zarr
 
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
-from ..errors import StoreError
+from ..errors import StoreError, StoreInputError
 from . import schema, shards
 
 
@@ -51,23 +51,23 @@ def read_root_attrs(path: Path) -> dict[str, Any] | None:
     try:
         return json.loads(meta.read_text()).get("attributes", {}) or {}
     except (OSError, json.JSONDecodeError) as exc:
-        raise StoreError(f"{meta}: unreadable store metadata ({exc})") from None
+        raise StoreInputError(f"{meta}: unreadable store metadata ({exc})") from None
 
 
 def check_format(path: Path, attrs: dict[str, Any]) -> None:
     if attrs.get("format") != schema.FORMAT:
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: not a {schema.FORMAT} label store (root attribute 'format' is {attrs.get('format')!r})"
         )
     version = attrs.get("format_version")
     if version in schema.OLDER_VERSIONS:
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: store has format version {version}, {schema.OLDER_VERSIONS[version]}; this toolkit "
             f"({TOOLKIT_VERSION}) reads and writes version {schema.FORMAT_VERSION}: rebuild it by rerunning the "
             f"xmodal-prep command that made it with --overwrite"
         )
     if version != schema.FORMAT_VERSION:
-        raise StoreError(
+        raise StoreInputError(
             f"{path}: store has format version {version!r}, this toolkit ({TOOLKIT_VERSION}) reads and writes "
             f"version {schema.FORMAT_VERSION}; prepare it again (with --overwrite) or use a matching toolkit"
         )

@@ -1,0 +1,55 @@
+"""Progress bars on stderr, so that stdout carries results only (``xmodal-prep ... > file``)."""
+
+from __future__ import annotations
+
+
+class Bars:
+    """Rich progress bars (description, bar, done/total, elapsed, remaining); all calls are no-ops
+    when ``enabled`` is False, so library code can report progress unconditionally."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._p = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._p = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+            )
+            self._p.__enter__()
+        return self
+
+    def add(self, description: str, total: int, completed: int = 0):
+        return None if self._p is None else self._p.add_task(description, total=total, completed=completed)
+
+    def advance(self, task, n: int = 1):
+        if self._p is not None and task is not None:
+            self._p.advance(task, n)
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.__exit__(*exc)
+
+
+def track(items, description: str, enabled: bool):
+    """Yield ``items`` (a sized collection), one bar step each."""
+    with Bars(enabled) as bars:
+        task = bars.add(description, len(items))
+        for item in items:
+            yield item
+            bars.advance(task)
