@@ -708,14 +708,23 @@ def _write_report(
         "",
         "## Retrieval examples (trained model)",
         "",
-        "Each row: the query image, then the range images of its three best clouds "
-        "(title green when the cloud lies within the threshold of the query camera).",
+        "Each block: the query image, then the range images of its three best clouds, the view that matched "
+        "in a white box (title green with ✓ when the cloud lies within the threshold of the query camera; "
+        "s: the cosine similarity of the descriptors).",
         "",
         f"![examples, trained](eval/{tr.get('examples_png', '')})",
         "",
         "The same queries with untrained weights:",
         "",
         f"![examples, untrained](eval/{un.get('examples_png', '')})",
+        "",
+        "## Where the trained model succeeds",
+        "",
+        "Every query on the route, coloured by the distance to its top-1 cloud (greens within the threshold), "
+        "and how those distances spread:",
+        "",
+        f"![map of the top-1 distances](eval/{tr.get('map_png', '')})",
+        f"![top-1 distances](eval/{tr.get('top1_histogram_png', '')})",
         "",
     ]
     if loss_png is not None:

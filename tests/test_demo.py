@@ -57,8 +57,15 @@ def test_quick_demo_runs_end_to_end_and_reuses_finished_stages(tmp_path):
     from kitti_xmodal.store import open_store
 
     assert sorted(open_store(out / "stores" / "train.zarr").sequences) == ["00", "01"]
-    for f in ("eval/recall-02.png", "eval/examples-02-trained-tiny.png", "eval/results.json", "loss.png"):
+    figures = (
+        "eval/examples-02-trained-tiny.png",
+        "eval/map-02-trained-tiny.png",
+        "eval/top1-distance-02-trained-tiny.png",
+    )
+    for f in ("eval/recall-02.png", *figures, "eval/results.json", "loss.png"):
         assert (out / f).stat().st_size > 0, f
+    for f in figures:
+        assert f"]({f})" in report, f  # linked from the report
     assert set(summary["stage_seconds"]) == {"synth_train", "synth_test", "prep_train", "prep_test", "train", "eval"}
     res = json.loads((out / "eval" / "results.json").read_text())
     assert res["sequences"]["02"]["trained-tiny"]["random_yaw"] is not None

@@ -22,7 +22,7 @@ class EvalConfig(Settings):
     threshold: float = 10.0  # success radius, metres
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     index: str = "chunked"  # top-K search: chunked (NumPy) | faiss (exact flat index, needs faiss-cpu)
-    examples: int = 4  # queries drawn for the retrieval-examples figure; 0 = no figure
+    examples: int = 4  # queries drawn for the retrieval-examples figure; 0 = none of the per-model figures
     roll_ks: tuple = (1, 5)  # with random_yaw: view rolls k·Δ whose descriptor change is measured
     roll_clouds: int = 16  # with random_yaw: clouds that measurement uses
     lengths: tuple = ("full",)  # sequence lengths evaluated, each its own row: "full", "third" (Table III)

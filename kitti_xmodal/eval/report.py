@@ -1,4 +1,5 @@
-"""Tables, recall plots and retrieval examples from the results of :func:`kitti_xmodal.eval.evaluate`."""
+"""Tables and recall plots from the results of :func:`kitti_xmodal.eval.evaluate` (the per-model
+figures: :mod:`kitti_xmodal.eval.figures`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,26 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["markdown_table", "plot_recall_curves", "plot_examples", "colourise_range"]
+from .figures import colourise_range, plot_examples
+
+__all__ = ["markdown_table", "figure_links", "plot_recall_curves", "plot_examples", "colourise_range"]
+
+#: The figures every model gets per sequence, as (results key, what the link says).
+FIGURES = (
+    ("examples_png", "retrieval examples"),
+    ("map_png", "map of the top-1 distances"),
+    ("top1_histogram_png", "top-1 distance histogram"),
+)
+
+
+def file_part(key: str) -> str:
+    """A results key as part of a file name (store names hold a '/': ``kitti360/0000`` -> ``kitti360-0000``)."""
+    return key.replace("/", "-").replace("@", "-")
+
+
+def recall_png(key: str) -> str:
+    """The file name of the Recall@N plot of a results key."""
+    return f"recall-{file_part(key)}.png"
 
 
 def _pct(v) -> str:
@@ -147,78 +167,14 @@ def recall_figure(results: dict[str, Any], seq: str | None = None):
     return fig
 
 
-def colourise_range(rng: np.ndarray, max_range: float = 50.0) -> np.ndarray:
-    """(H, W) metres -> (H, W, 3) float RGB, near = bright, no return = black."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    from matplotlib import colormaps
-
-    v = np.clip(1.0 - np.asarray(rng) / max_range, 0.0, 1.0)
-    rgb = colormaps["turbo"](v)[..., :3]
-    rgb[np.asarray(rng) <= 0] = 0.0
-    return rgb
-
-
-def plot_examples(
-    images,
-    ranges,
-    query_rows,
-    ranked,
-    scores,
-    query_pos,
-    db_pos,
-    threshold,
-    path,
-    top: int = 3,
-    frame_ids=None,
-) -> Path:
-    """A grid: each row a query image, then its top clouds' range images (green title = within threshold).
-
-    Args:
-        images: (N, h, w, 3) uint8 (zarr or numpy); ranges: (D, H, W) metres.
-        query_rows: which queries to show; ranked / scores: (Q, K) search results.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    rows = list(query_rows)
-    if not rows:
-        raise ValueError("no queries to show")
-    top = min(top, ranked.shape[1])
-    fig, axes = plt.subplots(
-        len(rows),
-        1 + top,
-        figsize=(3.0 * (1 + top) + 1.5, 1.25 * len(rows) + 0.6),
-        dpi=110,
-        squeeze=False,
-        gridspec_kw={"width_ratios": [1.4] + [2.2] * top},
-    )
-    for r, qi in enumerate(rows):
-        ax = axes[r, 0]
-        ax.imshow(np.asarray(images[qi]))
-        fid = "" if frame_ids is None else f" (frame {int(frame_ids[qi])})"
-        ax.set_title(f"query {qi}{fid}", fontsize=7)
-        ax.axis("off")
-        for j in range(top):
-            ax = axes[r, 1 + j]
-            ax.axis("off")
-            ci = int(ranked[qi, j])
-            if ci < 0:
-                continue
-            dist = float(np.linalg.norm(np.asarray(db_pos[ci]) - np.asarray(query_pos[qi])))
-            ok = dist <= threshold
-            ax.imshow(colourise_range(np.asarray(ranges[ci])), aspect="auto", interpolation="nearest")
-            ax.set_title(
-                f"#{j + 1} cloud {ci}: {dist:.1f} m, s={float(scores[qi, j]):.2f}",
-                fontsize=7,
-                color="green" if ok else "red",
-            )
-    fig.suptitle(f"Top-{top} clouds per query (green: within {threshold:g} m)", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+def figure_links(results: dict[str, Any], prefix: str = "") -> str:
+    """A Markdown list: per sequence, the recall plot and each model's figures (paths relative to
+    the eval folder, after ``prefix``)."""
+    lines = []
+    for key, by_model in results["sequences"].items():
+        lines.append(f"- sequence {key}: [Recall@N]({prefix}{recall_png(key)})")
+        for label, r in by_model.items():
+            links = [f"[{text}]({prefix}{r[k]})" for k, text in FIGURES if r.get(k)]
+            if links:
+                lines.append(f"  - {label}: " + ", ".join(links))
+    return "\n".join(lines) + "\n"

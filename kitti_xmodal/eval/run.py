@@ -30,9 +30,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import InputError, StoreError, XmodalError
-from . import report
+from . import figures, report
 from .config import EvalConfig
 from .recall import chance_recall, one_percent_n, recall_from_ranking
+from .report import file_part
 from .retrieve import (
     RotatedScans,
     _import_faiss,
@@ -297,9 +298,9 @@ def evaluate(
                 "frames": int(len(data.rows)),
                 "frame_ids": [int(data.fid[0]), int(data.fid[-1])],
             }
-            report.plot_recall_curves(results, out / f"recall-{file_part(key)}.png", seq=key)
+            report.plot_recall_curves(results, out / report.recall_png(key), seq=key)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
-    (out / "results.md").write_text(report.markdown_table(results))
+    (out / "results.md").write_text(report.markdown_table(results) + "\nFigures:\n\n" + report.figure_links(results))
     return results
 
 
@@ -399,11 +400,6 @@ def schema_split(name: str) -> tuple[str, str]:
 def length_key(seq: str, length: str) -> str:
     """The results key of a sequence at a length: ``00`` (full), ``kitti360/0000@third``."""
     return seq if length == "full" else f"{seq}@{length}"
-
-
-def file_part(key: str) -> str:
-    """A results key as part of a file name (store names hold a '/': ``kitti360/0000`` -> ``kitti360-0000``)."""
-    return key.replace("/", "-").replace("@", "-")
 
 
 def length_rows(n_frames: int, length: str) -> np.ndarray:
@@ -512,8 +508,9 @@ def _evaluate_model(lm: LoadedModel, data: _Sequence, run: _EvalRun) -> dict:
     np.savez(
         run.out / f"ranking-{file_part(s)}-{lm.label}.npz", index=idx, score=sc, rows=data.rows, hit_rank=r["hit_rank"]
     )
-    if cfg.examples:
-        entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, cfg, run.out)
+    if cfg.examples:  # 0: no figures per model (tests, sweeps), only the tables and the recall plot
+        entry["examples_png"] = _plot_examples(data, lm.label, idx, sc, q_desc, d_desc, (vw, vs), cfg, run.out)
+        entry.update(_plot_distances(data, lm.label, idx, r["hit_rank"], cfg.threshold, run.out))
     if cfg.random_yaw:
         entry.update(_random_yaw_entry(lm, data, run, base_key, q_desc, d_desc, (vw, vs), ns, rng_size))
     return entry
@@ -532,14 +529,14 @@ def _recall(idx: np.ndarray, data: _Sequence, ns: list[int], threshold: float) -
     )
 
 
-def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: Path) -> str:
+def _plot_examples(data: _Sequence, label: str, idx, sc, q_desc, d_desc, views, cfg: EvalConfig, out: Path) -> str:
     n = len(data.rows)
-    pick = np.random.default_rng(cfg.seed).choice(n, size=min(cfg.examples, n), replace=False)
+    pick = np.sort(np.random.default_rng(cfg.seed).choice(n, size=min(cfg.examples, n), replace=False))
     name = f"examples-{file_part(data.name)}-{label}.png"
-    report.plot_examples(
+    figures.plot_examples(
         data.images,
         data.ranges,
-        np.sort(pick),
+        pick,
         idx,
         sc,
         data.q_pos,
@@ -548,8 +545,22 @@ def _plot_examples(data: _Sequence, label: str, idx, sc, cfg: EvalConfig, out: P
         out / name,
         top=3,
         frame_ids=data.fid,
+        views=figures.best_views(q_desc, d_desc, pick, idx, 3),
+        view_width=views[0],
+        view_stride=views[1],
     )
     return name
+
+
+def _plot_distances(data: _Sequence, label: str, idx, hit_rank, threshold: float, out: Path) -> dict:
+    """The map and the histogram of the top-1 distances (``map_png``, ``top1_histogram_png``)."""
+    dist = figures.top1_distances(idx, data.q_pos, data.db_pos)
+    counted = np.asarray(hit_rank) >= 0  # queries with a cloud in range: those recall counts
+    part = f"{file_part(data.name)}-{label}"
+    title = f"sequence {data.name}, {label}"
+    figures.plot_trajectory_map(data.q_pos, data.db_pos, dist, counted, threshold, out / f"map-{part}.png", title)
+    figures.plot_top1_histogram(dist, counted, threshold, out / f"top1-distance-{part}.png", title)
+    return {"map_png": f"map-{part}.png", "top1_histogram_png": f"top1-distance-{part}.png"}
 
 
 def _random_yaw_entry(
