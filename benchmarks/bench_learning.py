@@ -28,7 +28,9 @@ import numpy as np
 
 TARGETS = {"R@1": 0.40, "R@5": 0.65, "R@10": 0.75}
 N_MAX = 25
-DEFAULT_ROUTE = Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses" / "07.txt"
+DEFAULT_ROUTE = (
+    Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses" / "07.txt"
+)
 
 
 def _cpu_name() -> str:
@@ -152,7 +154,9 @@ def _report(rows, chance, towns, seeds, base, cpu) -> str:
         f"The demo's recipe ({base.steps} steps of {base.batch_size}, {base.train_towns} training towns), {cpu}.",
         "R@1 / R@5 / R@10 in %, at 10 m, without random yaw.",
         "",
-        "| town | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | range (R@1, R@5) | random ranking | target met | above chance to N=25 |",
+        "| town | "
+        + " | ".join(f"seed {s}" for s in seeds)
+        + " | mean | range (R@1, R@5) | random ranking | target met | above chance to N=25 |",
         "|---|" + "---|" * (len(seeds) + 5),
     ]
     for name in towns:
