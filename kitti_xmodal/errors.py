@@ -33,3 +33,11 @@ class ConfigError(XmodalError, ValueError):
 
 class CheckpointError(XmodalError, ValueError):
     """A file is not a readable kitti-xmodal checkpoint, or does not fit the model asked for."""
+
+
+class DamagedStoreError(StoreError):
+    """A finished label store whose chunks or metadata are lost, damaged or misplaced: our own
+    commands refuse it rather than read it (``xmodal-info --check`` names every problem,
+    ``xmodal-prep ... --repair`` mends it). Bad input, as a malformed input file is: exit 2."""
+
+    exit_code = 2

@@ -223,7 +223,9 @@ def test_pair_dataset_reads_lidar_overlap_and_yaw_where_the_store_has_them(small
         if name not in g:  # a store written before these arrays existed: add them
             g.create_array(name, shape=(P,), dtype="float32")
         g[name][:] = values
-    zarr.consolidate_metadata(copy)
+    from kitti_xmodal.store import writer
+
+    writer.finalise(copy, {"00": {}})  # records the chunks written by hand, then consolidates
     it = PairDataset(copy, "00")[5]
     assert float(it["lidar_overlap"]) == pytest.approx(overlap[5]) and float(it["lidar_yaw"]) == pytest.approx(
         -overlap[5]

@@ -399,3 +399,248 @@ def test_a_disk_full_during_finalisation_is_finished_by_the_rerun(clean, small_r
     stats = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
     assert stats["state"] == "complete"
+
+
+# ------------------------------------------------- readers: no lost or misplaced chunk used
+def _swap(a: Path, b: Path) -> None:
+    t = a.with_name("swap.tmp")
+    a.rename(t)
+    b.rename(a)
+    t.rename(b)
+
+
+def _one_line_exit_2(res) -> str:
+    """The output of a command refused in one line with exit 2, no traceback."""
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit), res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output, res.output
+    return lines[0]
+
+
+HINT = "run `xmodal-info --check {store}`, then `xmodal-prep … --repair`"
+
+
+def test_every_reader_refuses_a_store_with_lost_chunks(clean, tmp_path):
+    """The issue's fault: two chunks removed. Every reader of the package refuses the store at
+    open, in one line naming the store, the arrays and their rows, and what to run."""
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import export as export_cli
+    from kitti_xmodal.cli import info as info_cli
+    from kitti_xmodal.data import FrameDataset, PairDataset, XModalDataset
+    from kitti_xmodal.data.multi import MultiStoreDataset
+    from kitti_xmodal.errors import DamagedStoreError
+    from kitti_xmodal.eval.run import evaluate
+
+    out = _copy(clean, tmp_path)
+    _chunk_file(out, "range", 2).unlink()
+    _chunk_file(out, "visible_columns", 1).unlink()
+    # zarr alone reads the lost rows as zeros.
+    assert not zarr.open_group(out, mode="r")["kitti/00"]["range"][8:12].any()
+    with pytest.raises(DamagedStoreError) as exc:
+        open_store(out)
+    msg = str(exc.value)
+    assert msg.startswith(
+        f"{out}: sequence 00: range rows 8..11 (chunk 2) missing; visible_columns rows 24..47 (chunk 1) missing; "
+    )
+    assert HINT.format(store=out) in msg and "\n" not in msg
+    for make in (
+        lambda: XModalDataset(out),
+        lambda: FrameDataset(out, "00"),
+        lambda: PairDataset(out, "00"),
+        lambda: MultiStoreDataset([out]),
+        lambda: evaluate(out, "00", ["untrained:cnn"], tmp_path / "eval", progress=False),
+    ):
+        with pytest.raises(DamagedStoreError, match="range rows 8..11"):
+            make()
+    runner = CliRunner()
+    assert "range rows 8..11 (chunk 2) missing" in _one_line_exit_2(runner.invoke(info_cli.app, [str(out)]))
+    png = tmp_path / "p.png"
+    _one_line_exit_2(runner.invoke(info_cli.app, [str(out), "--show-pair", "0", "--out", str(png)]))
+    h5 = tmp_path / "d.h5"
+    assert "visible_columns rows 24..47" in _one_line_exit_2(runner.invoke(export_cli.app, ["hdf5", str(out), str(h5)]))
+    assert not h5.exists() and not png.exists()
+
+
+def test_a_swap_of_two_valid_shards_is_refused_named_by_check_and_repaired(clean, small_root, tmp_path):
+    out = _copy(clean, tmp_path)
+    _swap(_chunk_file(out, "range", 2), _chunk_file(out, "range", 3))
+    # Both shards decode: their checksums cover their bytes, not where they sit.
+    zarr.open_group(out, mode="r")["kitti/00"]["range"][:]
+    with pytest.raises(StoreError, match=r"range rows 8..11 \(chunk 2\) of \d+ bytes, \d+ recorded; range rows 12..15"):
+        open_store(out)
+    problems = check_store(out)
+    assert problems[:2] == [
+        f"sequence 00: range chunk {c} (rows {4 * c}..{4 * c + 3}): misplaced (not the chunk recorded at this "
+        "position: moved or replaced)"
+        for c in (2, 3)
+    ]
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert stats["repair"]["recomputed"]["00"]["frame_blocks"] == [2, 3]
+    assert check_store(out) == [] and stats["repair"]["remaining"] == []
+    assert_same_store(clean, out)
+
+
+def test_a_chunk_of_equal_size_in_another_place_is_told_by_its_digest(clean, tmp_path):
+    """Two plain chunks of one size but other bytes: the open test (size, last four bytes) and
+    --check (CRC-32C of the whole file) both tell them apart."""
+    out = _copy(clean, tmp_path)
+    a, b = _chunk_file(out, "frame_id", 0), _chunk_file(out, "frame_id", 1)
+    assert a.stat().st_size == b.stat().st_size and a.read_bytes() != b.read_bytes()
+    _swap(a, b)
+    with pytest.raises(StoreError, match=r"frame_id rows 0..3 \(chunk 0\) not the chunk recorded at this position"):
+        open_store(out)
+    assert "sequence 00: frame_id chunk 0 (rows 0..3): misplaced" in " ".join(check_store(out))
+
+
+def test_a_damaged_chunk_read_names_store_array_and_chunk(clean, tmp_path):
+    """Bytes flipped inside a chunk keep its size and last four bytes: the store opens, and the
+    read that meets the chunk fails in one line naming it (zarr's own error names nothing)."""
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import info as info_cli
+    from kitti_xmodal.errors import DamagedStoreError
+
+    out = _copy(clean, tmp_path)
+    shard = _chunk_file(out, "range", 1)
+    mid = len(shard.read_bytes()) // 2
+    inner = _inner_chunk_at(shard, mid, CFG.frames_per_block)
+    _flip(shard, mid, 3)
+    vc = _chunk_file(out, "visible_columns", 0)
+    _flip(vc, len(vc.read_bytes()) // 2, 1)
+    seq = open_store(out)["00"]
+    row = CFG.frames_per_block + inner
+    with pytest.raises(DamagedStoreError) as exc:
+        seq["range"][row]
+    assert str(exc.value) == (
+        f"{out}: sequence 00: range chunk 1 (rows 4..7), inner chunk {inner} (row {row}): bad (checksum mismatch); "
+        f"{HINT.format(store=out)} (the command that made the store)"
+    )
+    assert np.array_equal(seq["range"][0], zarr.open_group(clean, mode="r")["kitti/00"]["range"][0])  # others read
+    res = CliRunner().invoke(info_cli.app, [str(out)])  # the statistics read visible_columns
+    assert "visible_columns chunk 0 (rows 0..23): bad (checksum mismatch)" in _one_line_exit_2(res)
+
+
+def test_repair_recomputes_a_pair_block_whose_values_do_not_follow(clean, small_root, tmp_path):
+    """A view_similarity chunk that decodes, sits where the inventory says, but holds values of
+    other settings: --check names it, --repair recomputes its block and ends in a clean check."""
+    from kitti_xmodal.store import shards, writer
+
+    out = _copy(clean, tmp_path)
+    arr = zarr.open_group(out, mode="r+")["kitti/00"]["view_similarity"]
+    rows = np.asarray(arr[24:48])
+    assert shards.write_chunk(arr, 1, rows * 0.5)
+    writer.finalise(out, {"00": {}})  # the inventory records the new chunk: only the values tell
+    assert open_store(out)
+    assert check_store(out) == ["sequence 00: pairs 24..: view_similarity does not follow from visible_columns"]
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert stats["repair"]["recomputed"]["00"] == {"frame_blocks": [], "pair_blocks": [1]}
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_repair_that_cannot_mend_a_store_says_so_and_fails(clean, small_root, tmp_path, monkeypatch):
+    from kitti_xmodal.store import shards, writer
+
+    out = _copy(clean, tmp_path)
+    arr = zarr.open_group(out, mode="r+")["kitti/00"]["view_similarity"]
+    assert shards.write_chunk(arr, 1, np.asarray(arr[24:48]) * 0.5)
+    writer.finalise(out, {"00": {}})
+    monkeypatch.setattr(pipeline.PrepRun, "_unmark_values", lambda self, seq, families: [])
+    with pytest.raises(StoreError) as exc:
+        prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True)
+    assert str(exc.value) == (
+        f"{out}: --repair could not repair 1 problem(s): sequence 00: pairs 24..: view_similarity does not follow "
+        f"from visible_columns; `xmodal-info --check {out}` lists them"
+    )
+
+
+# --------------------------------------------------------------------------- metadata
+def _drop_consolidated_entry(store: Path, rel: str) -> None:
+    meta = json.loads((store / "zarr.json").read_text())
+    del meta["consolidated_metadata"]["metadata"][rel]
+    (store / "zarr.json").write_text(json.dumps(meta))
+
+
+def test_lost_or_garbled_metadata_is_named_by_check_and_rewritten_by_repair(clean, small_root, tmp_path):
+    """A lost array zarr.json, a garbled group zarr.json, and an array gone with its folder and
+    its consolidated entry: --check reads every file itself, readers refuse in one line (no
+    KeyError), --repair rewrites the metadata (from the consolidated copy, else the schema) and
+    recomputes the lost chunks."""
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import export as export_cli
+    from kitti_xmodal.cli import info as info_cli
+
+    out = _copy(clean, tmp_path)
+    (_seq_dir(out) / "camera_points" / "zarr.json").unlink()
+    (_seq_dir(out) / "zarr.json").write_text('{"zarr_format": 3, "node_type": "gr')
+    shutil.rmtree(_seq_dir(out) / "view_similarity")
+    _drop_consolidated_entry(out, "kitti/00/view_similarity")
+    problems = check_store(out)
+    assert problems[:3] == [
+        "kitti/00/zarr.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 33 (char 32))",
+        "kitti/00/camera_points/zarr.json: missing (metadata lost)",
+        "kitti/00/view_similarity/zarr.json: missing (metadata lost)",
+    ]
+    runner = CliRunner()
+    for args in ([str(out)], ["hdf5", str(out), str(tmp_path / "x.h5")]):
+        app = info_cli.app if len(args) == 1 else export_cli.app
+        line = _one_line_exit_2(runner.invoke(app, args))
+        assert "array(s) camera_points, view_similarity missing (metadata lost)" in line and "KeyError" not in line
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert stats["repair"]["problems"][:3] == [
+        "kitti/00/zarr.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 33 "
+        "(char 32)); rewritten from the consolidated copy",
+        "kitti/00/camera_points/zarr.json: missing (metadata lost); rewritten from the consolidated copy",
+        "kitti/00/view_similarity/zarr.json: missing (metadata lost); rewritten from the schema",
+    ]
+    assert stats["repair"]["recomputed"]["00"]["pair_blocks"] == list(
+        range(len(list((_seq_dir(clean) / "view_similarity" / "c").iterdir())))
+    )
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+def test_metadata_without_a_consolidated_copy_is_rewritten_from_the_plan(clean, small_root, tmp_path):
+    out = _copy(clean, tmp_path)
+    meta = json.loads((out / "zarr.json").read_text())
+    del meta["consolidated_metadata"]
+    (out / "zarr.json").write_text(json.dumps(meta))
+    (_seq_dir(out) / "zarr.json").write_text("not json")
+    (_seq_dir(out) / "corr_count" / "zarr.json").unlink()
+    assert check_store(out)[:2] == [
+        "kitti/00/zarr.json: unreadable (JSONDecodeError: Expecting value: line 1 column 1 (char 0))",
+        "kitti/00/corr_count/zarr.json: missing (metadata lost)",
+    ]
+    stats: dict = {}
+    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    assert [p.rsplit("; ", 1)[1] for p in stats["repair"]["problems"][:2]] == [
+        "rewritten from the run's plan",
+        "rewritten from the schema",
+    ]
+    assert check_store(out) == []
+    assert_same_store(clean, out)
+
+
+@pytest.mark.parametrize("fault", ["lost", "garbled"])
+def test_a_store_whose_root_metadata_is_unreadable_says_what_to_do(clean, small_root, tmp_path, fault):
+    from typer.testing import CliRunner
+
+    from kitti_xmodal.cli import info as info_cli
+
+    out = _copy(clean, tmp_path)
+    if fault == "lost":
+        (out / "zarr.json").unlink()
+    else:
+        (out / "zarr.json").write_text("{")
+    want = f"and cannot be rebuilt: delete {out} and prepare it again with xmodal-prep"
+    with pytest.raises(StoreError, match=want):
+        open_store(out)
+    res = CliRunner().invoke(info_cli.app, [str(out)])
+    assert res.exit_code == 1 and res.output.count("\n") == 1 and want in res.output
+    with pytest.raises(StoreError, match=want):
+        prepare(small_root, ["00"], out, config=CFG, progress=False, repair=fault == "garbled")

@@ -50,7 +50,7 @@ def _set_root_attr(path: Path, key: str, value) -> None:
 def test_reader_api(store, root):
     s = open_store(store)
     assert s.sequences == ["00"] and len(s) == 1
-    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 2
+    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 3
     q = s["00"]
     assert q.config == CFG and q.fov_rule == "sensor" == q.attrs["config"]["pair"]["fov_rule"]
     calib = load_odometry_calib(root / "sequences" / "00" / "calib.txt")

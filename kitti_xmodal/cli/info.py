@@ -239,7 +239,7 @@ def info(
     """Print sequences, frames, pairs, parameters, sizes and label statistics of a label store."""
     from rich.console import Console
 
-    from kitti_xmodal.errors import StoreError
+    from kitti_xmodal.errors import DamagedStoreError, StoreError
     from kitti_xmodal.store import open_store, schema
     from kitti_xmodal.store.check import check_store
 
@@ -258,6 +258,8 @@ def info(
         usage_error("--show-pair needs --out FILE.png")
     try:
         s = open_store(store)
+    except DamagedStoreError:
+        raise  # one line, exit 2: the command's error handling says it
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         _progress_of_unfinished(store)

@@ -829,6 +829,7 @@ class PrepRun:
         self.pair_results: list[dict[str, Any]] = []
         self.found: list[str] = []  # repair: the bad or missing chunks, one line each
         self.redone: dict[str, dict[str, list[int]]] = {}
+        self.fresh_pairs: set[str] = set()  # repair: sequences whose pair arrays were made afresh
 
     def run(self) -> Path:
         from .executors import make_executor
@@ -859,6 +860,8 @@ class PrepRun:
         root_group, state = writer.open_for_writing(
             self.out, plan.signature, self.overwrite, ignore=SIGNATURE_FREE, ignore_if_complete=SIGNATURE_ARRAY
         )
+        if state != "new" and (self.repair or root_group.attrs.get(schema.REPAIR_ATTR)):
+            self._restore_metadata()  # first: the input check below reads the sequence groups
         if state != "new":
             check_inputs_unchanged(plan, root_group)
         else:
@@ -888,13 +891,17 @@ class PrepRun:
         return state
 
     # ---------------------------------------------------------------------- frame blocks
-    def _frame_blocks(self, sequences: list[SequencePlan]) -> None:
-        """The frame blocks of ``sequences``, in one go: they are independent."""
+    def _frame_blocks(self, sequences: list[SequencePlan], scan: bool = True) -> None:
+        """The frame blocks of ``sequences``, in one go: they are independent.
+
+        A repair first redoes the blocks owning a bad, missing or misplaced chunk (``scan``),
+        then the blocks whose values still do not hold (`_unmark_values`), once.
+        """
         t0 = time.perf_counter()
         tasks, bar = [], {}
         for sp in sequences:
             g = self.groups[sp.name]
-            if self.repair:
+            if self.repair and scan:
                 self._unmark(sp.name, g, ("frame",))
             done = writer.done_blocks(g, schema.DONE_FRAMES)
             todo = [int(b) for b in np.flatnonzero(~done)]
@@ -917,6 +924,10 @@ class PrepRun:
         for res in self.executor.map_unordered(run_frame_task, tasks):
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
         self.stats["frames_s"] += time.perf_counter() - t0
+        if self.repair and scan:
+            again = [sp for sp in sequences if self._unmark_values(sp.name, ("frame",))]
+            if again:
+                self._frame_blocks(again, scan=False)
 
     # ------------------------------------------------------------------------------ pairs
     def _pairs(self, sequences: list[SequencePlan]) -> None:
@@ -933,12 +944,14 @@ class PrepRun:
                     # every pair block is stale, so the pair arrays start afresh.
                     del g[schema.DONE_PAIRS]
                     writer.init_pairs(g, self.cfg, pairs, dist, corr_pair)
+                    self.fresh_pairs.add(sp.name)  # the inventory's pair chunks are of the old arrays
                 else:
                     writer.write_pair_index(g, pairs, dist, corr_pair)
             self.counts[sp.name] = (int(ok.sum()), int(g["pairs"].shape[0]), int(g["corr_pair"].shape[0]))
 
     # ----------------------------------------------------------------------- pair blocks
-    def _pair_blocks(self, sequences: list[SequencePlan]) -> None:
+    def _pair_blocks(self, sequences: list[SequencePlan], scan: bool = True) -> None:
+        """The pair blocks of ``sequences``; a repair redoes blocks as `_frame_blocks` does."""
         t0 = time.perf_counter()
         if self.executor.workers > 1 and not getattr(self, "_warmed", False):
             # In a fresh checkout every worker would compile all the pair kernels itself (~25 s);
@@ -949,7 +962,7 @@ class PrepRun:
         for sp in sequences:
             g = self.groups[sp.name]
             owners = corr_chunk_owners(np.asarray(g["corr_pair"][:]), self.cfg)
-            if self.repair:
+            if self.repair and scan:
                 self._unmark(sp.name, g, ("pair", "corr"))
             owned: dict[int, list[int]] = {}
             for c, b in enumerate(owners.tolist()):
@@ -975,6 +988,10 @@ class PrepRun:
             self.pair_results.append(res)
             self.bars.advance(bar[res["seq"]], len(res["blocks"]))
         self.stats["pairs_s"] += time.perf_counter() - t0
+        if self.repair and scan:
+            again = [sp for sp in sequences if self._unmark_values(sp.name, ("pair", "corr"))]
+            if again:
+                self._pair_blocks(again, scan=False)
 
     # -------------------------------------------------------------------------- finalise
     def _finalise(self) -> None:
@@ -1015,6 +1032,7 @@ class PrepRun:
         )
         if self.repair:
             self.stats["repair"] = {"problems": list(self.found), "recomputed": self.redone}
+            self._verify_repair()
 
     # ---------------------------------------------------------------------------- repair
     def _unmark(self, seq: str, g, families: tuple[str, ...]) -> list[int]:
@@ -1024,11 +1042,14 @@ class PrepRun:
         Every chunk of a redone block is removed, not only the bad one, so the block is written
         afresh (a partial last chunk would otherwise be merged into bytes that do not decode).
         """
-        from ..store.chunks import delete_chunk, scan_sequence
+        from ..store.chunks import scan_sequence
 
         group_dir = self.out / schema.group_path(seq)
         mask = schema.DONE_MASK_OF[families[0]]
-        problems = scan_sequence(g, group_dir, self.cfg, families)
+        inventory = g.attrs.get(schema.INVENTORY_ATTR)
+        if not isinstance(inventory, dict) or (mask == schema.DONE_PAIRS and seq in self.fresh_pairs):
+            inventory = None
+        problems = scan_sequence(g, group_dir, self.cfg, families, inventory=inventory)
         self.found.extend(f"sequence {seq}: {p}" for p in problems)
         # A bad done-mask element is its own block; worker chunks name theirs. (Driver arrays were
         # rewritten from the plan before this scan, so any problem there would be a new fault.)
@@ -1036,8 +1057,34 @@ class PrepRun:
             {p.owner[1] for p in problems if p.owner is not None} | {p.chunk for p in problems if p.array == mask}
         )
         self.redone.setdefault(seq, {})["frame_blocks" if mask == schema.DONE_FRAMES else "pair_blocks"] = blocks
+        self._drop_blocks(seq, g, families, blocks)
+        return blocks
+
+    def _unmark_values(self, seq: str, families: tuple[str, ...]) -> list[int]:
+        """After the chunk repair of ``families``: mark the blocks whose values do not hold (a
+        view_similarity that does not follow from visible_columns, say) as not done, so that
+        they are recomputed too; returns them."""
+        from ..store.check import block_value_problems
+
+        g = self.groups[seq]
+        mask = schema.DONE_MASK_OF[families[0]]
+        found = [(m, b, msg) for m, b, msg in block_value_problems(g, self.cfg, (families[0],)) if m == mask]
+        self.found.extend(f"sequence {seq}: {msg}" for _, _, msg in found)
+        blocks = sorted({b for _, b, _ in found})
+        key = "frame_blocks" if mask == schema.DONE_FRAMES else "pair_blocks"
+        redone = self.redone.setdefault(seq, {})
+        redone[key] = sorted(set(redone.get(key, [])) | set(blocks))
+        self._drop_blocks(seq, g, families, blocks)
+        return blocks
+
+    def _drop_blocks(self, seq: str, g, families: tuple[str, ...], blocks: list[int]) -> None:
+        """Mark ``blocks`` not done, then remove every chunk they write."""
+        from ..store.chunks import delete_chunk
+
         if not blocks:
-            return blocks
+            return
+        group_dir = self.out / schema.group_path(seq)
+        mask = schema.DONE_MASK_OF[families[0]]
         writer.set_done(g, mask, blocks, False)  # first: a crash from here on leaves them to redo
         corr_pair = np.asarray(g["corr_pair"][:]) if "corr" in families else None
         for spec in schema.ARRAYS:
@@ -1048,7 +1095,40 @@ class PrepRun:
             owners = schema.chunk_owners(spec, self.cfg, n_chunks, corr_pair)
             for c in np.flatnonzero(np.isin(owners, blocks)).tolist():
                 delete_chunk(arr, group_dir / spec.name, c)
-        return blocks
+
+    def _restore_metadata(self) -> None:
+        """Rewrite lost or garbled ``zarr.json`` files (`store.metadata.restore`). A pair or
+        correspondence array nothing could restore takes the pair done-mask with it, so that the
+        pair arrays are made afresh and every pair block recomputed."""
+        import shutil
+
+        from ..store import metadata
+
+        plans = {sp.name: (sp.attrs, self.cfg, sp.n_frames) for sp in self.plan.sequences}
+        self.found.extend(metadata.restore(self.out, plans))
+        for sp in self.plan.sequences:
+            seq_dir = self.out / schema.group_path(sp.name)
+            lost = [
+                a.name
+                for a in (*schema.PAIR_ARRAYS, *schema.CORR_ARRAYS)
+                if metadata.read_node(seq_dir / a.name)[0] is None
+            ]
+            if lost and (seq_dir / schema.DONE_PAIRS).is_dir():
+                shutil.rmtree(seq_dir / schema.DONE_PAIRS)
+                self.found.append(f"sequence {sp.name}: {', '.join(lost)} not restorable; the pair arrays start afresh")
+
+    def _verify_repair(self) -> None:
+        """A repair ends in a store that passes ``--check``, or says what it could not repair."""
+        from ..store.check import check_store
+
+        left = check_store(self.out)
+        self.stats["repair"]["remaining"] = left
+        if left:
+            more = f" (and {len(left) - 1} more)" if len(left) > 1 else ""
+            raise StoreError(
+                f"{self.out}: --repair could not repair {len(left)} problem(s): {left[0]}{more}; "
+                f"`xmodal-info --check {self.out}` lists them"
+            )
 
 
 @contextmanager

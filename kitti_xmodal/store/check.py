@@ -17,6 +17,7 @@ from ..config import PrepConfig
 from ..errors import StoreError
 from . import schema
 from .chunks import scan_sequence
+from .metadata import metadata_problems
 from .reader import open_store
 from .writer import quiet_consolidated, read_root_attrs
 
@@ -26,10 +27,23 @@ def check_store(path: str | Path, deep: bool = True) -> list[str]:
     path = Path(path)
     problems: list[str] = []
     try:
-        store = open_store(path, require_complete=False)
+        attrs = read_root_attrs(path)
     except StoreError as exc:
         return [str(exc)]
-    attrs = read_root_attrs(path) or {}
+    if attrs is not None and attrs.get("format") == schema.FORMAT:
+        # From the files themselves: the consolidated copy would hide a lost group or array.
+        problems.extend(metadata_problems(path, attrs))
+        if problems:
+            # zarr itself cannot open what lacks its metadata: the rest waits for the repair.
+            return [
+                *problems,
+                "metadata lost or garbled; other checks skipped; rerun the xmodal-prep command that made the store with --repair to rewrite it",
+            ]
+    try:
+        store = open_store(path, require_complete=False)
+    except StoreError as exc:
+        return [*problems, str(exc)]
+    attrs = attrs or {}
     if attrs.get(schema.COMPLETE_ATTR) is not True:
         problems.append("store is not marked complete (an interrupted or failed run)")
     try:
@@ -94,17 +108,28 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
         for chain, codecs in schema.codec_chains(g[name]).items():
             if not codecs or codecs[-1] != "crc32c":
                 out.append(
-                    f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 2 store checksums every chunk)"
+                    f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 3 store checksums every chunk)"
                 )
     if out:
         return out
+    inventory = attrs.get(schema.INVENTORY_ATTR)
+    if not isinstance(inventory, dict):
+        inventory = None
+        if store.attrs.get(schema.COMPLETE_ATTR) is True:
+            out.append(
+                f"the chunk inventory (attribute {schema.INVENTORY_ATTR!r}) is missing: chunk positions unverified"
+            )
     group_dir = Path(store.path) / schema.group_path(seq)
-    bad = scan_sequence(g, group_dir, cfg, decode=deep)
+    bad = scan_sequence(g, group_dir, cfg, decode=deep, inventory=inventory)
     if bad:
-        return [str(p) for p in bad] + [
-            f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
-            f"the store with --repair to recompute them"
-        ]
+        return (
+            out
+            + [str(p) for p in bad]
+            + [
+                f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
+                f"the store with --repair to recompute them"
+            ]
+        )
     for name, length, size in (
         (schema.DONE_FRAMES, N, cfg.frames_per_block),
         (schema.DONE_PAIRS, P, cfg.pairs_per_block),
@@ -141,14 +166,6 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
     cam = np.asarray(g["camera_points"][:])
     if (cam < 0).any() or (cam[~ok] != 0).any():
         out.append("camera_points negative, or non-zero for a skipped frame")
-    FB = cfg.frames_per_block
-    for s in range(0, N, FB):
-        r = np.asarray(g["range"][s : s + FB])
-        if not np.isfinite(r).all() or (r < 0).any() or (r > cfg.range.max_range * 1.001).any():
-            out.append(f"range rows {s}..{s + len(r) - 1}: values outside [0, max_range] or not finite")
-        if (r[~ok[s : s + FB]] != 0).any():
-            out.append(f"range rows {s}..{s + len(r) - 1}: a skipped frame holds returns")
-    PB = cfg.pairs_per_block
     pairs = np.asarray(g["pairs"][:])
     P = len(pairs)
     dist = np.asarray(g["pair_distance"][:])
@@ -173,50 +190,87 @@ def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
     inv[corr_pair] = np.arange(len(corr_pair))
     if not np.array_equal(inv, pair_corr):
         out.append("pair_corr is not the inverse of corr_pair")
+    out.extend(msg for _, _, msg in block_value_problems(g, cfg))
+    return out
+
+
+def block_value_problems(g, cfg: PrepConfig, families=("frame", "pair")) -> list[tuple[str, int, str]]:
+    """(done-mask, block, problem) of each block whose stored values are impossible or do not follow
+    from one another (view_similarity from visible_columns and camera_points, say): what a chunk
+    scan cannot see, since each chunk decodes. ``--repair`` recomputes these blocks.
+
+    ``families``: ``frame`` checks the frame blocks, ``pair`` the pair blocks and the
+    correspondence chunks they own. Every chunk read must decode (scan first).
+    """
     from ..labels import view_similarity
 
-    for s in range(0, P, PB):
+    out: list[tuple[str, int, str]] = []
+    ok = np.asarray(g["frame_ok"][:], dtype=bool)
+    FB, PB = cfg.frames_per_block, cfg.pairs_per_block
+    if "frame" in families:
+        for b, s in enumerate(range(0, len(ok), FB)):
+            r = np.asarray(g["range"][s : s + FB])
+            if not np.isfinite(r).all() or (r < 0).any() or (r > cfg.range.max_range * 1.001).any():
+                out.append(
+                    (
+                        schema.DONE_FRAMES,
+                        b,
+                        f"range rows {s}..{s + len(r) - 1}: values outside [0, max_range] or not finite",
+                    )
+                )
+            if (r[~ok[s : s + FB]] != 0).any():
+                out.append((schema.DONE_FRAMES, b, f"range rows {s}..{s + len(r) - 1}: a skipped frame holds returns"))
+    if "pair" not in families:
+        return out
+    cam = np.asarray(g["camera_points"][:])
+    pairs = np.asarray(g["pairs"][:])
+    pose = np.asarray(g["pose"][:])
+    for b, s in enumerate(range(0, len(pairs), PB)):
         vc = np.asarray(g["visible_columns"][s : s + PB]).astype(np.int64)
         vs = np.asarray(g["view_similarity"][s : s + PB])
         t1 = pairs[s : s + PB, 0]
         if (vc.sum(1) > cam[t1]).any():
-            out.append(f"pairs {s}..: more visible points than camera points of t1")
+            out.append((schema.DONE_PAIRS, b, f"pairs {s}..: more visible points than camera points of t1"))
         if not (np.isfinite(vs).all() and (vs >= 0).all() and (vs <= 1 + 1e-6).all()):
-            out.append(f"pairs {s}..: view_similarity outside [0, 1]")
+            out.append((schema.DONE_PAIRS, b, f"pairs {s}..: view_similarity outside [0, 1]"))
         ref = view_similarity(vc, cam[t1], cfg.view.width, cfg.view.stride)
         if not np.allclose(ref, vs, atol=1e-5):
-            out.append(f"pairs {s}..: view_similarity does not follow from visible_columns")
-    out.extend(_check_overlap(g, cfg, pairs, pose))
+            out.append((schema.DONE_PAIRS, b, f"pairs {s}..: view_similarity does not follow from visible_columns"))
+    out.extend((schema.DONE_PAIRS, s // PB, msg) for s, msg in _check_overlap(g, cfg, pairs, pose))
+    corr_pair = np.asarray(g["corr_pair"][:])
+    owners = schema.corr_chunk_owners(corr_pair, cfg)
     CB, cap = cfg.corr_pairs_per_block, cfg.pair.corr_cap
-    for s in range(0, len(corr_pair), CB):
-        cnt = np.asarray(g["corr_count"][s : s + CB])
-        uv = np.asarray(g["corr_image_uv"][s : s + CB])
-        rc = np.asarray(g["corr_range_rc"][s : s + CB])
-        if (cnt < 0).any() or (cnt > cap).any():
-            out.append(f"corr rows {s}..: corr_count outside [0, corr_cap]")
-            continue
-        valid = np.arange(cap)[None, :] < cnt[:, None]
-        if (uv[~valid] != schema.CORR_PAD_UV).any() or (rc[~valid] != schema.CORR_PAD_RC).any():
-            out.append(f"corr rows {s}..: padding beyond corr_count is not {schema.CORR_PAD_UV} / {schema.CORR_PAD_RC}")
-        u, r = uv[valid], rc[valid]
-        h, w = cfg.image.height, cfg.image.width
-        if len(u) and ((u[:, 0] < -0.5) | (u[:, 0] >= w - 0.5) | (u[:, 1] < -0.5) | (u[:, 1] >= h - 0.5)).any():
-            out.append(f"corr rows {s}..: an image pixel lies outside the network image")
-        if (
-            len(r)
-            and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any()
-        ):
-            out.append(f"corr rows {s}..: a range pixel lies outside the range image")
+    for c, s in enumerate(range(0, len(corr_pair), CB)):
+        out.extend((schema.DONE_PAIRS, int(owners[c]), msg) for msg in _corr_chunk_problems(g, cfg, s, CB, cap))
     return out
 
 
-def _check_overlap(g, cfg: PrepConfig, pairs: np.ndarray, pose: np.ndarray) -> list[str]:
-    """lidar_overlap in [0, 1] and lidar_yaw equal to the yaw of the stored poses (NaN for both
-    when the store was made with pair.lidar_overlap off)."""
+def _corr_chunk_problems(g, cfg: PrepConfig, s: int, CB: int, cap: int) -> list[str]:
+    cnt = np.asarray(g["corr_count"][s : s + CB])
+    uv = np.asarray(g["corr_image_uv"][s : s + CB])
+    rc = np.asarray(g["corr_range_rc"][s : s + CB])
+    if (cnt < 0).any() or (cnt > cap).any():
+        return [f"corr rows {s}..: corr_count outside [0, corr_cap]"]
+    out = []
+    valid = np.arange(cap)[None, :] < cnt[:, None]
+    if (uv[~valid] != schema.CORR_PAD_UV).any() or (rc[~valid] != schema.CORR_PAD_RC).any():
+        out.append(f"corr rows {s}..: padding beyond corr_count is not {schema.CORR_PAD_UV} / {schema.CORR_PAD_RC}")
+    u, r = uv[valid], rc[valid]
+    h, w = cfg.image.height, cfg.image.width
+    if len(u) and ((u[:, 0] < -0.5) | (u[:, 0] >= w - 0.5) | (u[:, 1] < -0.5) | (u[:, 1] >= h - 0.5)).any():
+        out.append(f"corr rows {s}..: an image pixel lies outside the network image")
+    if len(r) and ((r[:, 0] < 0) | (r[:, 0] >= cfg.range.height) | (r[:, 1] < 0) | (r[:, 1] >= cfg.range.width)).any():
+        out.append(f"corr rows {s}..: a range pixel lies outside the range image")
+    return out
+
+
+def _check_overlap(g, cfg: PrepConfig, pairs: np.ndarray, pose: np.ndarray) -> list[tuple[int, str]]:
+    """(first pair row of the block, problem): lidar_overlap in [0, 1] and lidar_yaw equal to the
+    yaw of the stored poses (NaN for both when the store was made with pair.lidar_overlap off)."""
     from ..geometry.overlap import relative_yaw
     from ..labels.overlap import lidar_T_L1_L2
 
-    out: list[str] = []
+    out: list[tuple[int, str]] = []
     PB = cfg.pairs_per_block
     T_L_C2 = np.asarray(g.attrs.get("T_L_C2", np.eye(4)), dtype=np.float64)
     for s in range(0, len(pairs), PB):
@@ -224,12 +278,12 @@ def _check_overlap(g, cfg: PrepConfig, pairs: np.ndarray, pose: np.ndarray) -> l
         yaw = np.asarray(g["lidar_yaw"][s : s + PB])
         if not cfg.pair.lidar_overlap:
             if not (np.isnan(ov).all() and np.isnan(yaw).all()):
-                out.append(f"pairs {s}..: lidar_overlap / lidar_yaw hold values though pair.lidar_overlap is off")
+                out.append((s, f"pairs {s}..: lidar_overlap / lidar_yaw hold values though pair.lidar_overlap is off"))
             continue
         if not (np.isfinite(ov).all() and (ov >= 0).all() and (ov <= 1).all()):
-            out.append(f"pairs {s}..: lidar_overlap outside [0, 1] or not finite")
+            out.append((s, f"pairs {s}..: lidar_overlap outside [0, 1] or not finite"))
         ref = np.array([relative_yaw(lidar_T_L1_L2(pose[a], pose[b], T_L_C2)) for a, b in pairs[s : s + PB]])
         d = np.abs(np.angle(np.exp(1j * (yaw.astype(np.float64) - ref)))) if len(ref) else np.zeros(0)
         if not (np.isfinite(yaw).all() and (d < 1e-5).all()):
-            out.append(f"pairs {s}..: lidar_yaw differs from the yaw of the stored poses")
+            out.append((s, f"pairs {s}..: lidar_yaw differs from the yaw of the stored poses"))
     return out

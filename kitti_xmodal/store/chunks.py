@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from .inventory import position_problems, span
+
 #: Offset and length of an inner chunk the shard index holds no bytes for (zarr v3 sharding).
 _NO_CHUNK = np.iinfo(np.uint64).max
 _CRC_BYTES = 4
@@ -25,7 +27,7 @@ class ChunkProblem:
     array: str
     chunk: int  # index along the first axis of the stored chunks (for shards: the shard)
     rows: tuple[int, int]  # first and last row of the array that the chunk holds
-    kind: str  # "missing" | "bad"
+    kind: str  # "missing" | "bad" | "misplaced"
     inner: int | None = None  # inner chunk within the shard, when only that one is affected
     detail: str = ""
     owner: tuple[str, int] | None = None  # (done-mask, block) of the block that writes the chunk
@@ -56,11 +58,26 @@ def _sharding(arr: zarr.Array):
     return None
 
 
-def scan_array(arr: zarr.Array, array_dir: Path, decode: bool = True) -> list[ChunkProblem]:
+def scan_array(
+    arr: zarr.Array, array_dir: Path, decode: bool = True, recorded: list | None = None
+) -> list[ChunkProblem]:
     """Every missing or bad chunk of ``arr`` (stored at ``array_dir``), chunked along axis 0 only.
 
-    ``decode=False`` only looks for absent chunk files (fast, no data read).
+    ``decode=False`` only looks for absent chunk files (fast, no data read). ``recorded``: the
+    array's entries of the chunk inventory; a chunk that decodes but is not the file recorded at
+    its position (two shards swapped, a chunk copied from another store) is ``misplaced``.
     """
+    out = _scan_files(arr, array_dir, decode)
+    if recorded is not None:
+        seen = {p.chunk for p in out}
+        for c, detail in position_problems(arr, array_dir, recorded, full=decode).items():
+            if c not in seen:
+                out.append(ChunkProblem(arr.basename, c, span(arr, c), "misplaced", detail=detail))
+        out.sort(key=lambda p: (p.chunk, -1 if p.inner is None else p.inner))
+    return out
+
+
+def _scan_files(arr: zarr.Array, array_dir: Path, decode: bool) -> list[ChunkProblem]:
     n = int(arr.shape[0]) if arr.ndim else 0
     if n == 0 or any(int(s) == 0 for s in arr.shape):
         return []
@@ -92,14 +109,14 @@ def scan_array(arr: zarr.Array, array_dir: Path, decode: bool = True) -> list[Ch
         try:
             arr[s:e]
         except Exception as exc:  # noqa: BLE001 - any decode failure is a bad chunk, never a traceback
-            out.extend(_narrow(arr, c, s, e, exc, sharding is not None))
+            out.extend(narrow(arr, c, s, e, exc, sharding is not None))
             continue
         if sharding is not None:
             out.extend(_absent_inner(arr, sharding, path, c, s, e))
     return out
 
 
-def _narrow(arr: zarr.Array, c: int, s: int, e: int, exc: BaseException, sharded: bool) -> list[ChunkProblem]:
+def narrow(arr: zarr.Array, c: int, s: int, e: int, exc: BaseException, sharded: bool) -> list[ChunkProblem]:
     """Which inner chunks of a shard that failed to decode are bad (the whole chunk, unsharded)."""
     span = (s, e - 1)
     if not sharded:
@@ -169,7 +186,12 @@ def _done(mask: zarr.Array) -> np.ndarray:
 
 
 def scan_sequence(
-    g: zarr.Group, group_dir: Path, cfg, families=("frame", "pair", "corr"), decode: bool = True
+    g: zarr.Group,
+    group_dir: Path,
+    cfg,
+    families=("frame", "pair", "corr"),
+    decode: bool = True,
+    inventory: dict | None = None,
 ) -> list[ChunkProblem]:
     """The bad or missing chunks of one sequence group among those that must be there.
 
@@ -177,6 +199,7 @@ def scan_sequence(
     worker-written ones whose block is marked done (a block not done yet has written nothing).
     A done-mask chunk that does not decode is reported too (its block reads as not done); an
     absent one is a block not written yet. Worker chunks come with their ``owner`` block.
+    ``inventory``: the sequence's chunk inventory (``schema.INVENTORY_ATTR``), where it has one.
     """
     from . import schema
 
@@ -193,7 +216,8 @@ def scan_sequence(
     for spec in schema.ARRAYS:
         if spec.family not in families:
             continue
-        found = scan_array(g[spec.name], group_dir / spec.name, decode)
+        recorded = None if inventory is None else inventory.get(spec.name)
+        found = scan_array(g[spec.name], group_dir / spec.name, decode, recorded)
         if spec.writer == "driver":
             out.extend(found)
             continue

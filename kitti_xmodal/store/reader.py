@@ -10,16 +10,105 @@ import numpy as np
 import zarr
 
 from ..config import PrepConfig
-from ..errors import StoreError
+from ..errors import DamagedStoreError, StoreError
 from . import schema
-from .writer import check_format, quiet_consolidated, read_root_attrs
+from .inventory import REPAIR_HINT, chunk_rows, verify_open
+from .writer import check_format, lost_root_message, quiet_consolidated, read_root_attrs
+
+
+class NamedArray:
+    """A zarr array of a store whose failed chunk reads name the store, array and chunk.
+
+    zarr's own error ("Stored and computed checksum do not match") names none of them; the read
+    that failed is narrowed down to its chunk (`chunks.narrow`) and raised again as one line that
+    says what to run. Everything else is the zarr array's own.
+    """
+
+    __slots__ = ("_arr", "_store", "_seq")
+
+    def __init__(self, arr: zarr.Array, store: Path, seq: str):
+        self._arr, self._store, self._seq = arr, store, seq
+
+    def __getattr__(self, name: str):
+        if name in NamedArray.__slots__:
+            raise AttributeError(name)
+        return getattr(self._arr, name)
+
+    def __len__(self) -> int:
+        return len(self._arr)
+
+    def __repr__(self) -> str:
+        return f"NamedArray({self._arr!r})"
+
+    def __getitem__(self, selection):
+        return self._read(self._arr.__getitem__, selection)
+
+    def get_orthogonal_selection(self, selection, **kwargs):
+        return self._read(lambda sel: self._arr.get_orthogonal_selection(sel, **kwargs), selection)
+
+    def _read(self, fn, selection):
+        try:
+            return fn(selection)
+        except (ValueError, RuntimeError) as exc:
+            if isinstance(exc, StoreError):
+                raise
+            bad = damaged_chunks(self._arr, selection, exc)
+            if not bad:
+                raise
+            where = f"{self._store}: sequence {self._seq}: {bad[0]}"
+            raise DamagedStoreError(f"{where}; {REPAIR_HINT.format(store=self._store)}") from None
+
+
+def damaged_chunks(arr: zarr.Array, selection, exc: BaseException) -> list:
+    """The chunks among those ``selection`` reads that do not decode (empty: the failure was not a chunk's)."""
+    from .chunks import narrow
+
+    first = selection[0] if isinstance(selection, tuple) and selection else selection
+    n = int(arr.shape[0]) if arr.ndim else 0
+    try:
+        rows = np.atleast_1d(np.arange(n)[first])
+    except (IndexError, TypeError, ValueError):
+        return []
+    size = chunk_rows(arr)
+    out = []
+    for c in np.unique(rows // size).tolist():
+        s, e = c * size, min((c + 1) * size, n)
+        try:
+            arr[s:e]
+        except Exception as chunk_exc:  # noqa: BLE001 - any decode failure is this chunk's
+            out.extend(narrow(arr, c, s, e, chunk_exc, arr.shards is not None))
+    return out
+
+
+class NamedGroup:
+    """A sequence group whose arrays are `NamedArray`s; everything else is the zarr group's own."""
+
+    __slots__ = ("_g", "_store", "_seq")
+
+    def __init__(self, g: zarr.Group, store: Path, seq: str):
+        self._g, self._store, self._seq = g, store, seq
+
+    def __getattr__(self, name: str):
+        if name in NamedGroup.__slots__:
+            raise AttributeError(name)
+        return getattr(self._g, name)
+
+    def __getitem__(self, key: str):
+        v = self._g[key]
+        return NamedArray(v, self._store, self._seq) if isinstance(v, zarr.Array) else v
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._g
+
+    def __iter__(self):
+        return iter(self._g)
 
 
 class SequenceStore:
     """One prepared sequence: the arrays of CONTRACTS.md as zarr arrays, plus its parameters."""
 
     def __init__(self, group: zarr.Group, name: str, path: Path):
-        self.group = group
+        self.group = group if isinstance(group, NamedGroup) else NamedGroup(group, path, name)
         self.name = name
         self.path = path
         self.attrs: dict[str, Any] = dict(group.attrs)
@@ -166,7 +255,7 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
         raise StoreError(f"{path}: no label store here")
     attrs = read_root_attrs(path)
     if attrs is None:
-        raise StoreError(f"{path}: not a zarr v3 store (no zarr.json)")
+        raise StoreError(lost_root_message(path) or f"{path}: not a zarr v3 store (no zarr.json)")
     check_format(path, attrs)
     if require_complete and attrs.get(schema.COMPLETE_ATTR) is not True:
         raise StoreError(
@@ -175,7 +264,7 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
         )
     try:
         with quiet_consolidated():
-            root = zarr.open_group(path, mode="r", use_consolidated=True if require_complete else None)
+            root = zarr.open_group(path, mode="r", use_consolidated=True if require_complete else False)
     except ValueError:
         raise StoreError(
             f"{path}: store is incomplete (no consolidated metadata: finalisation did not finish); "
@@ -185,4 +274,8 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
         raise StoreError(
             f"{path}: store holds no sequence group ({', '.join(g + '/<seq>' for g in schema.DATASET_GROUPS)})"
         )
+    if require_complete:
+        # Every reader comes through here: a lost or misplaced chunk is refused before any read.
+        for seq in list_sequences(root):
+            verify_open(path, seq, root[schema.group_path(seq)])
     return Store(path, root)

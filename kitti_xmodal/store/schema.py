@@ -1,4 +1,4 @@
-"""Names, dtypes, shapes and chunking of the label store, format version 2.
+"""Names, dtypes, shapes and chunking of the label store, format version 3.
 
 This module is the single source of truth for the layout; ``data_spec.md`` documents the same
 table for people, and ``xmodal-info --check`` verifies stores against it.
@@ -15,7 +15,10 @@ The done-masks hold one element per block, each element its own chunk, for the s
 
 Every chunk (the inner chunks and the index of every shard included) ends with a CRC-32C, and
 every chunk is stored even when it holds only the fill value, so that a chunk that rots fails
-on read and a chunk that goes missing is told apart from one that was never written.
+on read and a chunk that goes missing is told apart from one that was never written. The
+finalisation records every chunk file's size and digests per position (`INVENTORY_ATTR`,
+`kitti_xmodal.store.inventory`), so that a chunk that is whole but in the wrong place is told
+apart from the right one.
 """
 
 from __future__ import annotations
@@ -29,11 +32,12 @@ import zarr.codecs
 from ..config import PrepConfig
 
 FORMAT = "kitti-xmodal"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: What changed at each version, for the message that refuses an older store.
 OLDER_VERSIONS = {
     1: "made with the old clipped-row rule, which counted points outside the LiDAR's vertical field of "
     "view as visible (data_spec.md §3.3)",
+    2: "made without the chunk inventory that lets readers refuse a lost or misplaced chunk (data_spec.md §7)",
 }
 SEQUENCES_GROUP = "kitti"  # KITTI odometry sequences live at STORE/kitti/<seq>
 #: One root group per dataset layout (`kitti_xmodal.readers.registry`): STORE/<group>/<seq>.
@@ -63,6 +67,9 @@ COMPLETE_ATTR = "complete"
 #: Root attribute present only while ``xmodal-prep --repair`` works on a store (removed by the
 #: finalisation): a rerun of a repair cut short goes on repairing.
 REPAIR_ATTR = "repair_pending"
+#: Sequence-group attribute written by the finalisation: per array, per chunk position, the
+#: chunk file's [size in bytes, last 4 bytes as uint32, CRC-32C of the whole file].
+INVENTORY_ATTR = "chunk_inventory"
 
 #: ``visible_columns`` is stored as uint16; a count never comes near this on KITTI (a range column
 #: spans 0.4° of azimuth), but the writer saturates rather than wrapping around if it ever does.

@@ -27,7 +27,7 @@ import zarr
 from .. import __version__ as TOOLKIT_VERSION
 from ..config import PrepConfig
 from ..errors import StoreError
-from . import schema, shards
+from . import inventory, schema, shards
 
 
 @contextmanager
@@ -50,8 +50,21 @@ def read_root_attrs(path: Path) -> dict[str, Any] | None:
         return None
     try:
         return json.loads(meta.read_text()).get("attributes", {}) or {}
-    except (OSError, json.JSONDecodeError) as exc:
-        raise StoreError(f"{meta}: unreadable store metadata ({exc})") from None
+    except (OSError, json.JSONDecodeError, AttributeError) as exc:
+        raise StoreError(
+            f"{meta}: unreadable store metadata ({exc}); the root records the run (settings, inputs) and cannot "
+            f"be rebuilt: delete {path} and prepare it again with xmodal-prep"
+        ) from None
+
+
+def lost_root_message(path: Path) -> str | None:
+    """What to do with a folder whose root ``zarr.json`` is gone but which holds sequence groups."""
+    if not any((Path(path) / g).is_dir() for g in schema.DATASET_GROUPS):
+        return None
+    return (
+        f"{path}: the store's root zarr.json is lost (its sequence groups are still there); the root records "
+        f"the run (settings, inputs) and cannot be rebuilt: delete {path} and prepare it again with xmodal-prep"
+    )
 
 
 def check_format(path: Path, attrs: dict[str, Any]) -> None:
@@ -106,7 +119,10 @@ def open_for_writing(
         if not out.is_dir():
             raise StoreError(f"{out}: exists and is not a directory")
         if any(out.iterdir()) and not _is_zarr_dir(out):
-            raise StoreError(f"{out}: exists, is not empty and is not a zarr store; refusing to write into it")
+            raise StoreError(
+                lost_root_message(out)
+                or f"{out}: exists, is not empty and is not a zarr store; refusing to write into it"
+            )
         attrs = read_root_attrs(out)
         if attrs is not None and not overwrite:
             check_format(out, attrs)
@@ -348,11 +364,17 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
     Safe to run again on a store it left half-finalised (say a disk that filled while the
     consolidated copy was written): every step rewrites what it writes, so the rerun of the same
     command (``open_for_writing`` returns ``"finalise"`` for such a store) finishes it.
+
+    Each sequence's chunk inventory (`inventory.record`) is taken here, from the files on disk,
+    once no block will be written again. A tool that changes chunks of a finished store by hand
+    calls this again (``finalise(out, {seq: {}})``) to record what it wrote.
     """
     try:
         root = zarr.open_group(out, mode="r+", use_consolidated=False)
         for seq, extra in seq_attrs.items():
-            root[schema.group_path(seq)].attrs.update(extra)
+            g = root[schema.group_path(seq)]
+            recorded = inventory.record(g, Path(out) / schema.group_path(seq))
+            g.attrs.update({**extra, schema.INVENTORY_ATTR: recorded})
         root.attrs.pop(schema.REPAIR_ATTR, None)
         root.attrs[schema.COMPLETE_ATTR] = True
         del root
