@@ -269,7 +269,7 @@ def test_version_1_store_is_not_resumed_and_overwrite_rebuilds_it(serial_store, 
     assert json.loads((out / "zarr.json").read_text())["attributes"]["format_version"] == 1  # left alone
     stats: dict = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, overwrite=True, stats=stats)
-    assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 2
+    assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 3
     assert_same_store(serial_store, out)
 
 

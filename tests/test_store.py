@@ -16,7 +16,7 @@ from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib
-from kitti_xmodal.store import FORMAT_VERSION, open_store, schema
+from kitti_xmodal.store import FORMAT_VERSION, open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -121,7 +121,7 @@ def test_flag_without_consolidated_metadata_is_incomplete(store, tmp_path):
 def test_other_format_version(store, tmp_path):
     out = _copy(store, tmp_path)
     _set_root_attr(out, "format_version", 99)
-    with pytest.raises(StoreError, match="format version 99.*version 2"):
+    with pytest.raises(StoreError, match="format version 99.*version 3"):
         open_store(out)
     assert any("format version 99" in p for p in check_store(out))
 
@@ -168,6 +168,7 @@ def test_check_finds_tampering(store, tmp_path):
     vc = g["visible_columns"][0]
     vc[:50] += 7
     g["visible_columns"][0] = vc
+    writer.finalise(out, {"00": {}})  # the inventory records the edit: only the values tell
     assert any("view_similarity does not follow" in p for p in check_store(out))
 
     out2 = tmp_path / "c2.zarr"
@@ -175,6 +176,7 @@ def test_check_finds_tampering(store, tmp_path):
     g = zarr.open_group(out2, mode="r+", use_consolidated=False)["kitti/00"]
     k = int(np.flatnonzero(g["corr_count"][:] > 3)[0])
     g["corr_count"][k] = 3  # rows beyond the count are now data, not padding
+    writer.finalise(out2, {"00": {}})  # the inventory records the edit: only the values tell
     assert any("padding" in p for p in check_store(out2))
 
     out3 = tmp_path / "c3.zarr"
@@ -182,6 +184,7 @@ def test_check_finds_tampering(store, tmp_path):
     g = zarr.open_group(out3, mode="r+", use_consolidated=False)["kitti/00"]
     d = g["pair_distance"][:]
     g["pair_distance"][0] = d[0] + 5.0
+    writer.finalise(out3, {"00": {}})  # the inventory records the edit: only the values tell
     assert any("pair_distance" in p for p in check_store(out3))
 
 

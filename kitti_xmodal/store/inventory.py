@@ -64,7 +64,9 @@ def record(g: zarr.Group, group_dir: Path) -> dict[str, list[list[int]]]:
     out = {}
     for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
         arr = g[name]
-        out[name] = [file_entry(chunk_path(arr, Path(group_dir) / name, c)) for c in range(n_chunk_files(arr))]
+        files = (chunk_path(arr, Path(group_dir) / name, c) for c in range(n_chunk_files(arr)))
+        # None: a chunk no writer stored (a tool that leaves the input record out, say).
+        out[name] = [file_entry(f) if f.is_file() else None for f in files]
     return out
 
 
@@ -88,7 +90,7 @@ def position_problems(arr: zarr.Array, array_dir: Path, recorded: list | None, f
     out = {}
     for c, want in enumerate(recorded):
         path = chunk_path(arr, array_dir, c)
-        if not path.is_file():
+        if want is None or not path.is_file():
             continue
         differs = file_entry(path) != list(want) if full else bool(_cheap_difference(path, want))
         if differs:
@@ -121,7 +123,7 @@ def verify_open(store_path: Path, seq: str, g: zarr.Group) -> None:
             found.append(f"{name} (the inventory does not list its {n} chunks)")
             continue
         for c, want in enumerate(recorded):
-            problem = _cheap_difference(chunk_path(arr, group_dir / name, c), want)
+            problem = want is not None and _cheap_difference(chunk_path(arr, group_dir / name, c), want)
             if problem:
                 a, b = span(arr, c)
                 found.append(f"{name} rows {a}..{b} (chunk {c}) {problem}")

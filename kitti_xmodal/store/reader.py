@@ -16,35 +16,23 @@ from .inventory import REPAIR_HINT, chunk_rows, verify_open
 from .writer import check_format, lost_root_message, quiet_consolidated, read_root_attrs
 
 
-class NamedArray:
+class NamedArray(zarr.Array):
     """A zarr array of a store whose failed chunk reads name the store, array and chunk.
 
     zarr's own error ("Stored and computed checksum do not match") names none of them; the read
     that failed is narrowed down to its chunk (`chunks.narrow`) and raised again as one line that
-    says what to run. Everything else is the zarr array's own.
+    says what to run. Everything else is the zarr array's own (it is one).
     """
 
-    __slots__ = ("_arr", "_store", "_seq")
-
     def __init__(self, arr: zarr.Array, store: Path, seq: str):
-        self._arr, self._store, self._seq = arr, store, seq
-
-    def __getattr__(self, name: str):
-        if name in NamedArray.__slots__:
-            raise AttributeError(name)
-        return getattr(self._arr, name)
-
-    def __len__(self) -> int:
-        return len(self._arr)
-
-    def __repr__(self) -> str:
-        return f"NamedArray({self._arr!r})"
+        super().__init__(arr._async_array)
+        self._where = (Path(store), str(seq))
 
     def __getitem__(self, selection):
-        return self._read(self._arr.__getitem__, selection)
+        return self._read(super().__getitem__, selection)
 
     def get_orthogonal_selection(self, selection, **kwargs):
-        return self._read(lambda sel: self._arr.get_orthogonal_selection(sel, **kwargs), selection)
+        return self._read(lambda sel: super(NamedArray, self).get_orthogonal_selection(sel, **kwargs), selection)
 
     def _read(self, fn, selection):
         try:
@@ -52,14 +40,15 @@ class NamedArray:
         except (ValueError, RuntimeError) as exc:
             if isinstance(exc, StoreError):
                 raise
-            bad = damaged_chunks(self._arr, selection, exc)
+            plain = zarr.Array(self._async_array)
+            bad = damaged_chunks(plain, selection)
             if not bad:
                 raise
-            where = f"{self._store}: sequence {self._seq}: {bad[0]}"
-            raise DamagedStoreError(f"{where}; {REPAIR_HINT.format(store=self._store)}") from None
+            store, seq = self._where
+            raise DamagedStoreError(f"{store}: sequence {seq}: {bad[0]}; {REPAIR_HINT.format(store=store)}") from None
 
 
-def damaged_chunks(arr: zarr.Array, selection, exc: BaseException) -> list:
+def damaged_chunks(arr: zarr.Array, selection) -> list:
     """The chunks among those ``selection`` reads that do not decode (empty: the failure was not a chunk's)."""
     from .chunks import narrow
 
