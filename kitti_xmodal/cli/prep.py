@@ -199,7 +199,9 @@ def _prep(
         layout=layout,
         keep_geometry=not no_scratch,
     )
-    if repair:
+    if "repair" in stats:  # asked for, or taken up by the run (a damaged record, a repair cut short)
+        for line in stats.get("repair_cause", []) if not repair else []:
+            typer.echo(f"damaged record: {line}; repairing the store")
         found = stats.get("repair", {}).get("problems", [])
         for line in found:
             typer.echo(f"found: {line}")

@@ -837,6 +837,10 @@ class PrepRun:
         if state == "complete":
             return self.out
         self.executor = make_executor(self.workers, self.dask_address, self.dask_client)
+        # A cluster's workers run in folders of their own: a relative path would name other files
+        # there, so the driver resolves every path it sends (local workers share its folder).
+        self.remote = self.executor.name == "dask"
+        self.task_out = str(self.out.absolute() if self.remote else self.out)
         self.stats["frames_s"] = self.stats["pairs_s"] = 0.0
         try:
             with _Progress(self.progress) as self.bars:
@@ -859,13 +863,16 @@ class PrepRun:
         root_group, state = writer.open_for_writing(
             self.out, plan.signature, self.overwrite, ignore=SIGNATURE_FREE, ignore_if_complete=SIGNATURE_ARRAY
         )
+        damaged: list[str] = []
         if state != "new":
-            check_inputs_unchanged(plan, root_group)
+            damaged = check_inputs_unchanged(plan, root_group, complete=state == "complete")
         else:
             scratch.remove(self.out)  # one left beside a store deleted by hand is not this run's
         self.stats.update({"state": state, "plan_s": time.perf_counter() - self.t_start})
         if state != "new" and root_group.attrs.get(schema.REPAIR_ATTR):
             self.repair = True  # a repair cut short: only a repair may finish it
+        if damaged and not self.repair:
+            self._repair_bookkeeping(root_group, state, damaged)
         if self.repair:
             writer.begin_repair(self.out)  # before any change: a crash part way leaves it to the rerun
             state = self.stats["state"] = "repair"
@@ -887,6 +894,35 @@ class PrepRun:
                 writer.write_frame_index(g, sp.frame_ids, sp.poses)
         return state
 
+    def _repair_bookkeeping(self, root_group, state: str, damaged: list[str]) -> None:
+        """A store whose record of its own blocks (which frames loaded, what they read, which
+        blocks are done) is damaged goes on as a repair, which recomputes the owning blocks: a
+        plain resume would trust rows it cannot read, and a finished store would stay broken.
+
+        A finished store made under other array libraries cannot be mended in place, since the
+        recomputed blocks would differ from the others (`SIGNATURE_ARRAY`).
+        """
+        if state == "complete":
+            old = writer.comparable_signature(root_group.attrs.get("signature"), SIGNATURE_FREE)
+            if old != writer.comparable_signature(self.plan.signature, SIGNATURE_FREE):
+                raise StoreError(
+                    f"{self.out}: {damaged[0]}, and the store was made under other library versions "
+                    f"({writer.describe_difference(old, writer.comparable_signature(self.plan.signature, SIGNATURE_FREE))}),"
+                    f" so its blocks cannot be recomputed to match; prepare it again with --overwrite"
+                )
+        self.stats["repair_cause"] = list(damaged)
+        self.repair = True
+
+    def _worker_args(self, sp: SequencePlan) -> dict[str, Any]:
+        """The reader arguments a task carries: absolute paths for a cluster (`run`)."""
+        if not self.remote:
+            return sp.reader_args
+        args = dict(sp.reader_args)
+        for key in ("root", "poses"):
+            if args.get(key) is not None:
+                args[key] = str(Path(args[key]).absolute())
+        return args
+
     # ---------------------------------------------------------------------- frame blocks
     def _frame_blocks(self, sequences: list[SequencePlan]) -> None:
         """The frame blocks of ``sequences``, in one go: they are independent."""
@@ -903,9 +939,9 @@ class PrepRun:
             # phase evenly across workers.
             tasks.extend(
                 FrameTask(
-                    str(self.out),
+                    self.task_out,
                     sp.name,
-                    sp.reader_args,
+                    self._worker_args(sp),
                     self.cfg_dict,
                     sp.raw_image_size,
                     [b],
@@ -960,9 +996,9 @@ class PrepRun:
             for run in _runs(todo, self.executor.workers):
                 tasks.append(
                     PairTask(
-                        str(self.out),
+                        self.task_out,
                         sp.name,
-                        sp.reader_args,
+                        self._worker_args(sp),
                         self.cfg_dict,
                         sp.raw_image_size,
                         run,
@@ -1061,12 +1097,16 @@ def _driver_lock(out: Path):
     never stale, and no read-then-delete race can admit two drivers. The file holds the holder's
     host and pid for the message only. After taking the lock the driver checks that the path
     still names the file it locked (a finishing driver unlinks it), else it locks again.
+
+    The lock belongs to the store, not to the name it was reached by: it lies beside the real
+    path (symlinks resolved), so a second driver through a symlink meets the same lock.
     """
     import fcntl
     import os
     import socket
 
-    lock = out.with_name(out.name + ".lock")
+    real = Path(os.path.realpath(out))
+    lock = real.with_name(real.name + ".lock")
     lock.parent.mkdir(parents=True, exist_ok=True)
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
@@ -1102,38 +1142,92 @@ def _driver_lock(out: Path):
             os.close(fd)
 
 
-def check_inputs_unchanged(plan: Plan, root_group) -> None:
-    """Refuse a resumed or finished store whose inputs changed since its frame blocks read them.
+#: The frame arrays that record what each frame block read: which frames loaded, and the size,
+#: mtime and digest of their inputs. Every rerun reads them first (`check_inputs_unchanged`), so a
+#: damaged chunk of one must not stop it: its rows are unknown, and its block is recomputed.
+BOOKKEEPING_ARRAYS = ("frame_ok", "input_stat", "input_digest")
+
+
+def _read_bookkeeping(g, group_dir: Path, done: np.ndarray) -> tuple[dict[str, np.ndarray], list]:
+    """The bookkeeping arrays of one sequence group, and the absent or bad chunks among those of
+    done frame blocks (`kitti_xmodal.store.chunks.ChunkProblem`, owner set; a chunk is a block).
+
+    The rows of a chunk that does not decode read as the fill value. Cheap when nothing is wrong:
+    one stat per chunk file and one read per array.
+    """
+    from ..store.chunks import scan_array
+
+    values: dict[str, np.ndarray] = {}
+    problems = []
+    for name in BOOKKEEPING_ARRAYS:
+        if name not in g:
+            continue
+        arr = g[name]
+        found = scan_array(arr, group_dir / name, decode=False)
+        try:
+            values[name] = np.asarray(arr[:])
+        except Exception:  # noqa: BLE001 - a chunk that does not decode: find which, read the others
+            found = scan_array(arr, group_dir / name)
+            bad = {p.chunk for p in found}
+            out = np.full(arr.shape, arr.fill_value, dtype=arr.dtype)
+            rows = int(arr.chunks[0])
+            for c in range(schema.n_blocks(arr.shape[0], rows)):
+                if c not in bad:
+                    out[c * rows : (c + 1) * rows] = arr[c * rows : (c + 1) * rows]
+            values[name] = out
+        problems.extend(
+            p.with_owner(schema.DONE_FRAMES, p.chunk) for p in found if p.chunk < len(done) and done[p.chunk]
+        )
+    return values, problems
+
+
+def check_inputs_unchanged(plan: Plan, root_group, complete: bool = False) -> list[str]:
+    """Refuse a resumed or finished store whose inputs changed since its frame blocks read them;
+    return what of the store's own record could not be read (empty: all of it).
 
     The fingerprint sees names and sizes; this sees content, cheaply: a file whose size and
     mtime equal what its frame block recorded (``input_stat``) is taken as unchanged; any other
     is hashed again and compared with ``input_digest``. A finished store rerun on untouched
     inputs therefore costs one stat per file, as before.
+
+    A bookkeeping chunk (`BOOKKEEPING_ARRAYS`) of a done block that is lost or does not decode
+    leaves its rows unverified (their block is to be recomputed from the inputs as they are
+    now), and is returned, one line each. So is, in a ``complete`` store, a done-mask element
+    that does not read as done.
     """
     from ..readers import file_digest
 
     algorithm = (root_group.attrs.get("signature") or {}).get("input_digest", "crc32")
+    damaged: list[str] = []
     for sp in plan.sequences:
         try:
             g = root_group[schema.group_path(sp.name)]
         except KeyError:
             continue
+        if complete:
+            for mask in schema.DONE_ARRAYS:
+                if mask in g:
+                    d = writer.done_blocks(g, mask)
+                    damaged.extend(f"sequence {sp.name}: {mask} element {b}: not done" for b in np.flatnonzero(~d))
         if schema.DONE_FRAMES not in g or "input_digest" not in g:
             continue
         done = writer.done_blocks(g, schema.DONE_FRAMES)
         if not done.any():
             continue
-        rows = np.flatnonzero(
-            np.repeat(done, plan.config.frames_per_block)[: sp.n_frames] & np.asarray(g["frame_ok"][:], dtype=bool)
-        )
+        values, problems = _read_bookkeeping(g, plan.out / schema.group_path(sp.name), done)
+        damaged.extend(f"sequence {sp.name}: {p}" for p in problems)
+        known = np.repeat(done, plan.config.frames_per_block)[: sp.n_frames]
+        for p in problems:
+            known[p.rows[0] : p.rows[1] + 1] = False
+        rows = np.flatnonzero(known & np.asarray(values["frame_ok"], dtype=bool))
         if not len(rows):
             continue
-        recorded = np.asarray(g["input_stat"][:])[rows]
+        recorded = values["input_stat"][rows]
         now = sp.reader.input_stats()[rows]
         suspects = np.argwhere((recorded != now).any(axis=2))
         if not len(suspects):
             continue
-        digests = np.asarray(g["input_digest"][:])
+        digests = values["input_digest"]
         for j, k in suspects.tolist():
             row = int(rows[j])
             path = sp.reader.input_paths(row)[k]
@@ -1148,6 +1242,7 @@ def check_inputs_unchanged(plan: Plan, root_group) -> None:
                     "from the store's input_digest, though name and size agree); restore the "
                     "file, or rerun with --overwrite to prepare the store again",
                 )
+    return damaged
 
 
 def _skip_reasons(sp: SequencePlan, g, cfg: PrepConfig) -> list[dict[str, Any]]:

@@ -151,10 +151,16 @@ def save_block(directory: str | Path, block: int, records: list[tuple[int, bytes
     path = block_path(directory, block)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(_BLOCK_MAGIC + len(records).to_bytes(4, "little") + index.tobytes())
-        for _, rec in records:
-            f.write(rec)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(_BLOCK_MAGIC + len(records).to_bytes(4, "little") + index.tobytes())
+            for _, rec in records:
+                f.write(rec)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)  # a part written before a full disk would only take space
+        from ..store.writer import write_failed
+
+        raise write_failed(path, exc) from None
     os.replace(tmp, path)
 
 

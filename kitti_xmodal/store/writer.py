@@ -102,6 +102,8 @@ def open_for_writing(
     ``ignore_if_complete``: more such paths for a finished store, which nothing will add to.
     """
     out = Path(out)
+    # Through a symlink the store it names is written (and replaced), and the link is kept.
+    target = out.resolve() if out.is_symlink() else out
     if out.exists():
         if not out.is_dir():
             raise StoreError(f"{out}: exists and is not a directory")
@@ -127,9 +129,9 @@ def open_for_writing(
                 )
             return zarr.open_group(out, mode="r+", use_consolidated=False), state
         if overwrite and _is_zarr_dir(out):
-            shutil.rmtree(out)
+            shutil.rmtree(target)
     root = zarr.open_group(
-        out,
+        target,
         mode="w",
         attributes={
             "format": schema.FORMAT,
@@ -212,11 +214,31 @@ def _write_rows(g: zarr.Group, name: str, start: int, rows: np.ndarray) -> None:
     """
     arr = _out(g, name)
     unit = arr.shards[0] if arr.shards else arr.chunks[0]
-    if start % unit == 0 and len(rows) == min(unit, arr.shape[0] - start):
-        write = shards.write_shard if arr.shards else shards.write_chunk
-        if write(arr, start // unit, rows):
-            return
-    arr[start : start + len(rows)] = rows
+    try:
+        if start % unit == 0 and len(rows) == min(unit, arr.shape[0] - start):
+            write = shards.write_shard if arr.shards else shards.write_chunk
+            if write(arr, start // unit, rows):
+                return
+        arr[start : start + len(rows)] = rows
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise write_failed(_array_dir(arr), exc) from None
+
+
+def _array_dir(arr: zarr.Array) -> Path | str:
+    root = getattr(arr.store, "root", None)
+    return Path(str(root)) / arr.path if root is not None else arr.path
+
+
+def write_failed(path: Path | str, exc: OSError) -> StoreError:
+    """The one-line error of a block write that failed (a full disk): an OSError raised during a
+    write names no file, so the path is added here."""
+    problem = (exc.strerror or str(exc) or type(exc).__name__).lower()
+    return StoreError(
+        f"{path}: writing failed ({problem}); the finished blocks are kept: free the space (or fix the "
+        f"problem) and rerun the same xmodal-prep command to resume"
+    )
 
 
 def write_frame_index(g: zarr.Group, frame_id: np.ndarray, pose: np.ndarray) -> None:
