@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Protocol
@@ -78,6 +79,24 @@ def _worker_init(parent: int | None = None) -> None:
         pass
 
 
+#: Warning filter for the resource tracker's "There appear to be N leaked semaphore objects to
+#: clean up at shutdown" (`_quiet_resource_tracker`).
+_TRACKER_FILTER = "ignore:resource_tracker:UserWarning"
+
+
+def _quiet_resource_tracker() -> None:
+    """Keep the resource tracker from adding its own line after a driver killed by a signal.
+
+    The pool's queues hold named semaphores. A driver that dies without unlinking them (SIGTERM,
+    SIGKILL) leaves that to the resource tracker, a process of its own, which then unlinks them
+    and warns that they had leaked: a line on stderr after ours that asks nothing of the user.
+    The tracker takes its warning filters from ``sys.warnoptions`` when it starts, so a filter
+    there silences that warning in the tracker alone (the cleanup still happens).
+    """
+    if _TRACKER_FILTER not in sys.warnoptions:
+        sys.warnoptions.append(_TRACKER_FILTER)
+
+
 class ProcessPoolExecutorAdapter:
     """A local pool of ``workers`` processes, started with *spawn*.
 
@@ -90,6 +109,7 @@ class ProcessPoolExecutorAdapter:
 
     def __init__(self, workers: int):
         self.workers = int(workers)
+        _quiet_resource_tracker()
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers,
             mp_context=multiprocessing.get_context("spawn"),

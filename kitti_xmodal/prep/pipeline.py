@@ -248,9 +248,37 @@ def _first_frame(reader, cfg: PrepConfig, skip_bad: bool):
             continue
         # A layout that declares its image size (KITTI-360's S_rect_00) checks every image against
         # it; KITTI's first image fixes the size.
-        size = getattr(reader, "declared_image_size", None) or (int(img.shape[0]), int(img.shape[1]))
+        declared = getattr(reader, "declared_image_size", None)
+        size = declared or (int(img.shape[0]), int(img.shape[1]))
+        odd = None if declared else _odd_first_image(reader, i, tuple(size))
+        if odd is not None:
+            if not skip_bad:
+                raise odd
+            last = odd
+            continue
         return tuple(size), compute_frame(scan, img, reader.calib, cfg)
     raise InputError(reader.seq_dir, f"no frame of the sequence can be read (last problem: {last})")
+
+
+def _odd_first_image(reader, i: int, size: tuple[int, int]) -> InputError | None:
+    """The error naming image ``i`` where it alone differs in size from the two after it.
+
+    The first image that loads fixes the sequence's size; were it the odd one, every later image
+    would be refused in its place. The sizes of the next two come from their PNG headers.
+    """
+    from ..readers.png import read_header
+
+    ids = reader.frame_ids
+    nxt = [read_header(reader.image_path(int(ids[j]))) for j in (i + 1, i + 2) if j < len(ids)]
+    sizes = {(h.height, h.width) for h in nxt if h is not None}
+    if len(nxt) < 2 or None in nxt or len(sizes) != 1 or size in sizes:
+        return None
+    (h, w) = sizes.pop()
+    return InputError(
+        reader.image_path(int(ids[i])),
+        f"image is {size[1]}x{size[0]} px, the sequence's next images are {w}x{h} "
+        f"(the crop and intrinsics are per sequence)",
+    )
 
 
 def _sequence_attrs(sp: SequencePlan, reader, cfg: PrepConfig, fd) -> dict[str, Any]:

@@ -64,26 +64,54 @@ def invert_se3(T: np.ndarray) -> np.ndarray:
     return out
 
 
+class CalibValues(dict):
+    """The numbers of a calibration file by key; ``text`` keeps the lines that are not numbers
+    (``calib_time: 09-Jan-2012 13:57:47``), so that a key asked for names what it holds instead."""
+
+    def __init__(self):
+        super().__init__()
+        self.text: dict[str, str] = {}
+
+
 def parse_calib_text(text: str, path: str | Path = "<calib>") -> dict[str, np.ndarray]:
-    """Parse ``KEY: v1 v2 ...`` lines into float arrays; non-numeric lines (dates) are skipped."""
-    out: dict[str, np.ndarray] = {}
+    """Parse ``KEY: v1 v2 ...`` lines into float arrays; non-numeric lines (dates) are skipped.
+
+    A line of numbers but for a word (``P2: 7.0 abc 0 ...``, mostly numbers) is a damaged
+    matrix, not a date, and is refused naming the word.
+    """
+    out = CalibValues()
     for lineno, line in enumerate(text.splitlines(), 1):
         if ":" not in line:
             if line.strip():
                 raise InputError(path, f"line {lineno} is not 'KEY: values': {line[:60]!r}")
             continue
         key, _, rest = line.partition(":")
-        try:
-            values = np.array([float(v) for v in rest.split()], dtype=np.float64)
-        except ValueError:
-            continue  # e.g. "calib_time: 09-Jan-2012 13:57:47"
+        words = rest.split()
+        numbers = [_number(v) for v in words]
+        if None in numbers:
+            if sum(v is not None for v in numbers) > len(numbers) / 2:  # a matrix, not a date
+                bad = words[numbers.index(None)]
+                raise InputError(path, f"line {lineno}: {key.strip()} holds {bad[:20]!r}, which is not a number")
+            out.text[key.strip()] = rest.strip()  # e.g. "calib_time: 09-Jan-2012 13:57:47"
+            continue
+        values = np.array(numbers, dtype=np.float64)
         if not np.all(np.isfinite(values)):
             raise InputError(path, f"{key.strip()} holds a non-finite number")
         out[key.strip()] = values
     return out
 
 
+def _number(word: str) -> float | None:
+    try:
+        return float(word)
+    except ValueError:
+        return None
+
+
 def _need(values: dict[str, np.ndarray], key: str, size: int, path) -> np.ndarray:
+    text = getattr(values, "text", {})
+    if key not in values and key in text:
+        raise InputError(path, f"{key} holds {text[key][:40]!r}, not {size} numbers")
     if key not in values:
         raise InputError(path, f"no {key} in calibration (found: {', '.join(sorted(values)) or 'nothing'})")
     v = values[key]

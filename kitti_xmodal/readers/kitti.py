@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from . import png
 from .calib import Calibration, load_odometry_calib
 
 #: A scan with fewer than this share of its points below LOWER_BLOCK_DEG is missing the
@@ -163,6 +164,10 @@ def read_image_record(path: str | Path) -> tuple[np.ndarray, FileRecord]:
     """`read_image_file` and the file's `FileRecord`; decodes the bytes it hashed (cv2.imdecode)."""
     path = Path(path)
     buf, rec = _read_whole(path, "image")
+    if png.is_png(buf):
+        why = png.problem(buf)  # before libpng, which would print its own line first
+        if why is not None:
+            raise InputError(path, why)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if rec.size else None
     if img is None:
         raise InputError(path, "image cannot be decoded")

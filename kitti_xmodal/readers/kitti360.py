@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .calib import Calibration, _check_projection, _check_rigid, invert_se3, parse_calib_text
+from .calib import Calibration, _check_projection, _check_rigid, _need, invert_se3, parse_calib_text
 from .kitti import FileRecord, InputRecords, read_image_record, read_scan_record
 
 DRIVE_DATE = "2013_05_28"
@@ -78,10 +78,7 @@ def load_kitti360_calib(calib_dir: str | Path) -> tuple[Calibration, tuple[int, 
             raise InputError(p, "calibration file is missing" if not p.exists() else "calibration path is not a file")
     values = parse_calib_text(persp.read_text(), persp)
     for key, size in (("P_rect_00", 12), ("R_rect_00", 9), ("S_rect_00", 2)):
-        if key not in values:
-            raise InputError(persp, f"no {key} in calibration (found: {', '.join(sorted(values)) or 'nothing'})")
-        if values[key].size != size:
-            raise InputError(persp, f"{key} has {values[key].size} numbers, expected {size}")
+        _need(values, key, size, persp)
     P = values["P_rect_00"].reshape(3, 4)
     _check_projection(P, persp)
     if np.abs(P[:, 3]).max() > 1e-9:

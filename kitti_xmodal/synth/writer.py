@@ -44,6 +44,13 @@ class SynthError(XmodalError, ValueError):
         super().__init__(f"{self.path}: {problem}" if path is not None else problem)
 
 
+class SynthOutputError(SynthError):
+    """An output that cannot be written (read-only, no permission, a full disk): a failure while
+    running, exit code 1, as every command gives it (docs/cli.md), not bad input."""
+
+    exit_code = 1
+
+
 def _seq_salt(seq: str) -> int:
     return zlib.crc32(seq.encode())  # stable across runs, unlike hash()
 
@@ -150,7 +157,7 @@ def _check_output(root: Path, seq: str, overwrite: bool) -> None:
     if not probe.is_dir():
         raise SynthError(root, f"cannot create the output folder: {probe} is a file, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
-        raise SynthError(root, f"output is not writable (no write permission on {probe})")
+        raise SynthOutputError(root, f"output is not writable ({_why_unwritable(probe)})")
     if not root.exists() or overwrite:
         return
     mine = [p for p in (root / "sequences" / seq, root / "poses" / f"{seq}.txt") if p.exists()]
@@ -165,6 +172,15 @@ def _check_output(root: Path, seq: str, overwrite: bool) -> None:
             f"output folder is not empty and is not a KITTI odometry root (it holds {other[0]!r}"
             f"{' and more' if len(other) > 1 else ''}); choose an empty folder or pass --overwrite",
         )
+
+
+def _why_unwritable(folder: Path) -> str:
+    """Read-only file system or missing permission, as the user fixes them differently."""
+    try:
+        readonly = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        readonly = False
+    return f"{folder} is on a read-only file system" if readonly else f"no write permission on {folder}"
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
@@ -256,7 +272,7 @@ def generate(
                 d.mkdir()
             except OSError as e:
                 _remove_empty(created)
-                raise SynthError(root, f"cannot create the output folder: {e.strerror or e}") from None
+                raise SynthOutputError(root, f"cannot create the output folder: {e.strerror or e}") from None
             created.append(d)
     tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
     try:
@@ -276,7 +292,7 @@ def generate(
         _remove_empty([root / "sequences", root / "poses"] if created else [])
         _remove_empty(created)
         if isinstance(e, OSError):
-            raise SynthError(root, f"writing failed: {e}") from e
+            raise SynthOutputError(root, f"writing failed: {e}") from e
         raise
     shutil.rmtree(tmp, ignore_errors=True)
     return root
@@ -349,7 +365,7 @@ def _generate_kitti360(
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, OSError):
-            raise SynthError(root, f"writing failed: {e}") from e
+            raise SynthOutputError(root, f"writing failed: {e}") from e
         raise
     shutil.rmtree(tmp, ignore_errors=True)
     return root
