@@ -12,6 +12,7 @@ SSM scans, which start at column 0, do not.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -22,6 +23,9 @@ from kitti_xmodal.errors import ConfigError
 def _tuplify(v: Any) -> Any:
     return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
 
+
+#: Where xNetVLAD runs (`ModelConfig.head_grid`): on input pixels, or on the stem grid.
+HEAD_GRIDS = ("pixel", "stem")
 
 #: The methods a ModelConfig can build (`method`): the paper's model and the single-view baseline.
 METHODS = ("xmodal", "liploc")
@@ -62,6 +66,12 @@ class ModelConfig(Settings):
     geo_layers: int = 2
     geo_bins: int = 8  # horizontal bins of the conv branch: its output keeps the left-to-right layout
     efficient_views: bool = True  # Table IV "EFFI": windowed column sums; False crops every view
+    # Where xNetVLAD runs (`HEAD_GRIDS`): "pixel", on the fused features upsampled to input pixels
+    # (the paper's f, H x W x d_f); "stem", on the fused features at the stem grid (stage 0's
+    # resolution), with L and Δ scaled to it, skipping the final upsampling. The pixel term's
+    # features are the same either way (losses.pixel_features). Missing from a config dict
+    # (checkpoints before this setting): "pixel", what those models ran.
+    head_grid: str = "pixel"
 
     # Joint loss (paper Eq. 10-15)
     loss_pixel: bool = True
@@ -108,6 +118,8 @@ class ModelConfig(Settings):
                 f"camera_columns must be () or (c0, c1) with 0 <= c0 < c1 <= c0 + "
                 f"{self.store_range_size[1]}, got {cc!r}"
             )
+        if self.head_grid not in HEAD_GRIDS:
+            raise ConfigError(f"head_grid must be one of {', '.join(map(repr, HEAD_GRIDS))}, got {self.head_grid!r}")
         if self.backbone not in ("vmamba", "cnn"):
             raise ConfigError(f"backbone must be 'vmamba' or 'cnn', got {self.backbone!r}")
         problems = check_bounds(self, MODEL_BOUNDS, "model.")
@@ -176,12 +188,30 @@ class ModelConfig(Settings):
             raise ValueError(f"unknown model settings {sorted(unknown)}")
         return cls(**d)
 
-    def view_geometry(self, view_width: int, view_stride: int) -> tuple[int, int]:
-        """(L, Δ) in store columns -> in this preset's range columns (both must stay whole)."""
-        w, ws = self.range_size[1], self.store_range_size[1]
+    @property
+    def head_width(self) -> int:
+        """Columns of the range map xNetVLAD runs on: the input width, or the stem grid's (`head_grid`)."""
+        w = self.range_size[1]
+        return w if self.head_grid == "pixel" else w // self.range_strides[0][1]
+
+    def view_geometry(self, view_width: int, view_stride: int, grid: str = "input") -> tuple[int, int]:
+        """(L, Δ) in store columns -> in this preset's range columns (``grid="input"``) or in the
+        columns xNetVLAD runs on (``grid="head"``, `head_width`). Both must stay whole on both
+        grids, so one check here also refuses views the head could not place."""
+        if grid not in ("input", "head"):
+            raise ValueError(f"grid must be 'input' or 'head', got {grid!r}")
+        ws = self.store_range_size[1]
+        w, wh = self.range_size[1], self.head_width
         if (view_width * w) % ws or (view_stride * w) % ws:
             raise ValueError(f"views ({view_width}, {view_stride}) of a {ws}-wide store do not scale to width {w}")
-        return view_width * w // ws, view_stride * w // ws
+        if (view_width * wh) % ws or (view_stride * wh) % ws:
+            unit = ws // math.gcd(ws, wh)
+            raise ValueError(
+                f"views ({view_width}, {view_stride}) of a {ws}-wide store do not map to whole columns of the "
+                f"{wh}-column stem grid (model.head_grid=stem): L and Δ must be multiples of {unit} stored columns"
+            )
+        n = w if grid == "input" else wh
+        return view_width * n // ws, view_stride * n // ws
 
 
 #: The valid range of the numeric ModelConfig settings (tuples: every element).

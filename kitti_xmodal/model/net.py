@@ -13,7 +13,7 @@ import torch.nn as nn
 
 from .cnn import ConvBlock
 from .config import ModelConfig
-from .vmamba import Pyramid, VSSBlock
+from .vmamba import Pyramid, VSSBlock, upsample
 from .xnetvlad import XNetVLAD
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -70,32 +70,61 @@ class XModalNet(nn.Module):
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        """image: (B, 3, h, w) RGB in [0, 1] -> feat (B, d_f, h, w) per-pixel unit vectors, global (B, d_g) unit."""
-        feat = unit_channels(self.image_backbone((image - self.mean) / self.std))
-        return {"feat": feat, "global": self.image_vlad(feat)}
+    # The steps of the two encoders, public so that a profile can time each one
+    # (benchmarks/bench_train_step.py): input -> pyramid (`Pyramid.fused`) -> `head_input` -> head.
+    def image_input(self, image: torch.Tensor) -> torch.Tensor:
+        return (image - self.mean) / self.std
 
-    def encode_range(
-        self, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30
-    ) -> dict[str, torch.Tensor]:
-        """range_image: (B, 1, H, W) metres (0 = no return) -> feat (B, d_f, H, W), views (B, n_v, d_g).
-
-        view_width/view_stride are in the store's columns (`cfg.store_range_size`, 900 wide) and are
-        scaled to this preset's width; view j covers columns stride·j … stride·j+width-1 mod W,
-        n_v = W // stride (scaled).
-        """
+    def range_input(self, range_image: torch.Tensor) -> torch.Tensor:
+        """Scaled range and a return mask, so that "no return" is not "0 m away"."""
         if range_image.shape[-1] != self.cfg.range_size[1]:
             # The view scaling assumes the preset's width; another width would silently shift every view.
             raise ValueError(
                 f"range images must be {self.cfg.range_size[1]} columns wide for this model, got {range_image.shape[-1]}"
             )
-        width, stride = self.cfg.view_geometry(view_width, view_stride)
-        x = torch.cat([range_image / self.cfg.range_scale, (range_image > 0).to(range_image.dtype)], 1)
-        feat = unit_channels(self.range_backbone(x))
-        views = (self.range_vlad.views if self.cfg.efficient_views else self.range_vlad.views_naive)(
-            feat, width, stride
-        )
-        return {"feat": feat, "views": views}
+        return torch.cat([range_image / self.cfg.range_scale, (range_image > 0).to(range_image.dtype)], 1)
+
+    def head_input(self, fused: torch.Tensor, size, circular: bool) -> dict[str, torch.Tensor]:
+        """The head's input ``grid`` (B, d_f, h, w) unit vectors, and what the pixel term samples.
+
+        fused: a pyramid's `Pyramid.fused` features; size: the input's (H, W). head_grid "pixel":
+        the fused features upsampled to the input's pixels, ``feat`` (B, d_f, H, W) unit vectors,
+        which are also the head's input. "stem": ``stem_feat``, the fused features themselves (not
+        normalised), and their unit vectors for the head; the pixel term samples ``stem_feat`` as
+        if upsampled (`kitti_xmodal.train.losses.pixel_features`).
+        """
+        if self.cfg.head_grid == "stem":
+            return {"stem_feat": fused, "grid": unit_channels(fused)}
+        feat = unit_channels(upsample(fused, size, circular))
+        return {"feat": feat, "grid": feat}
+
+    def range_views(self, grid: torch.Tensor, width: int, stride: int) -> torch.Tensor:
+        """View descriptors (B, n_v, d_g) of the head's input; width, stride in its columns."""
+        head = self.range_vlad.views if self.cfg.efficient_views else self.range_vlad.views_naive
+        return head(grid, width, stride)
+
+    def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """image: (B, 3, h, w) RGB in [0, 1] -> global (B, d_g) unit, and the pixel term's features
+        (``feat`` (B, d_f, h, w) per-pixel unit vectors, or ``stem_feat``: `head_input`)."""
+        out = self.head_input(self.image_backbone.fused(self.image_input(image)), image.shape[-2:], False)
+        out["global"] = self.image_vlad(out.pop("grid"))
+        return out
+
+    def encode_range(
+        self, range_image: torch.Tensor, view_width: int = 200, view_stride: int = 30
+    ) -> dict[str, torch.Tensor]:
+        """range_image: (B, 1, H, W) metres (0 = no return) -> views (B, n_v, d_g), and the pixel
+        term's features (``feat`` (B, d_f, H, W), or ``stem_feat``: `head_input`).
+
+        view_width/view_stride are in the store's columns (`cfg.store_range_size`, 900 wide) and are
+        scaled to the grid the head runs on (`cfg.head_width`); view j covers the store's columns
+        stride·j … stride·j+width-1 mod W, n_v = W // stride.
+        """
+        x = self.range_input(range_image)
+        width, stride = self.cfg.view_geometry(view_width, view_stride, grid="head")
+        out = self.head_input(self.range_backbone.fused(x), x.shape[-2:], self.cfg.circular_range)
+        out["views"] = self.range_views(out.pop("grid"), width, stride)
+        return out
 
 
 def build_model(cfg: ModelConfig | str) -> nn.Module:

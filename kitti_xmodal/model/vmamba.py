@@ -87,6 +87,36 @@ def upsample(x, size, circular):
     return torch.matmul(rows.T, torch.matmul(x, cols))
 
 
+@functools.lru_cache(maxsize=32)
+def _resize_taps(h, w, size, circular, dtype, device):
+    """`_resize_matrices` as (index, weight) pairs: each output row and column mixes at most two inputs.
+
+    Returns, per axis, (index (n_out, 2) int64, weight (n_out, 2)); a second tap of weight 0 where
+    an output copies one input (edges, equal sizes).
+    """
+    taps = []
+    for m in _resize_matrices(h, w, size, circular, dtype, device):
+        assert int((m != 0).sum(0).max()) <= 2, "bilinear resizing mixes at most two inputs per output"
+        weight, index = m.T.topk(2, dim=1)
+        taps.append((index, weight))
+    return tuple(taps)
+
+
+def upsample_at(x, size, circular, rows, cols):
+    """`upsample(x, size, circular)[b, :, rows[b, i], cols[b, i]]` without computing the whole map.
+
+    x: (B, C, h, w); rows, cols: (B, n) int64 pixel indices at `size`. Returns (B, n, C): the same
+    two-tap weights per axis as `upsample` (its matrices, so its edge and wrap-around convention),
+    applied to the 2x2 inputs each pixel mixes.
+    """
+    b, c, h, w = x.shape
+    (ri, rw), (ci, cw) = _resize_taps(h, w, tuple(size), bool(circular), x.dtype, x.device)
+    index = (ri[rows][..., :, None] * w + ci[cols][..., None, :]).flatten(2)  # (B, n, 4)
+    weight = (rw[rows][..., :, None] * cw[cols][..., None, :]).flatten(2)
+    taps = x.flatten(2).transpose(1, 2)[torch.arange(b, device=x.device)[:, None], index.flatten(1)]  # (B, 4n, C)
+    return (taps.view(b, -1, 4, c) * weight[..., None]).sum(2)
+
+
 def cross_scan(x: torch.Tensor) -> torch.Tensor:
     """(B, d, H, W) -> (B, 4, d, H·W): row-major, column-major, and both reversed."""
     xs = torch.stack([x.flatten(2), x.transpose(2, 3).flatten(2)], 1)
@@ -201,7 +231,13 @@ class Pyramid(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, cin, H, W) -> (B, d_out, H, W) per-pixel features (not normalised)."""
-        size = x.shape[-2:]
+        return upsample(self.fused(x), x.shape[-2:], self.circular)
+
+    def fused(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, cin, H, W) -> (B, d_out, h, w) fused features at the stem grid (stage 0's resolution).
+
+        `forward` is these, upsampled to pixels; `upsample_at` gives that upsampled map at chosen pixels.
+        """
         x = self.stem(x)
         feats = []
         for i, stage in enumerate(self.stages):
@@ -213,4 +249,4 @@ class Pyramid(nn.Module):
         # Fuse at the first stage's resolution, upsample once to pixels: the concatenation at
         # full resolution would cost len(dims)·d_fuse channels per input pixel.
         lat = [upsample(l(f), base, self.circular) if j else l(f) for j, (l, f) in enumerate(zip(self.lateral, feats))]
-        return upsample(self.fuse(torch.cat(lat, 1)), size, self.circular)
+        return self.fuse(torch.cat(lat, 1))

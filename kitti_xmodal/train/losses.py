@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from kitti_xmodal.model.config import ModelConfig
+from kitti_xmodal.model.vmamba import upsample_at
 
 _MASKED = -1e9  # finite: an empty row gives softplus(-1e9) = 0 with zero, not NaN, gradients
 
@@ -80,10 +81,38 @@ def sample_features(
     the same point at any resolution, so store pixels need no explicit rescaling.
     Returns (B, n, C).
     """
+    xy = xy.to(torch.promote_types(feat.dtype, torch.float32))  # float64 features: float64 positions too
     scale = xy.new_tensor([size[1], size[0]])
-    grid = (2 * (xy.float() + 0.5) / scale - 1).unsqueeze(1)  # (B, 1, n, 2)
+    grid = (2 * (xy + 0.5) / scale - 1).unsqueeze(1)  # (B, 1, n, 2)
     out = F.grid_sample(feat, grid.to(feat.dtype), mode=mode, padding_mode="border", align_corners=False)
     return out[:, :, 0].transpose(1, 2)
+
+
+def pixel_features(out, xy: torch.Tensor, size: tuple[int, int], net_size: tuple[int, int], circular: bool):
+    """The pixel term's features of one encoder output at pixel positions xy (B, n, 2) of `size`.
+
+    ``out["feat"]`` (head_grid "pixel"): `sample_features` of the per-pixel unit features.
+    ``out["stem_feat"]`` (head_grid "stem"): the same values without the full-resolution map. The
+    4 network pixels (at `net_size`) that `sample_features` would mix are computed from the stem
+    grid by `upsample_at` (the upsampling's weights, wrapping around the width where `circular`),
+    made unit vectors as the encoder does, and mixed with grid_sample's bilinear weights and
+    border clamping. Returns (B, n, C).
+    """
+    if "feat" in out:
+        return sample_features(out["feat"], xy, size)
+    stem = out["stem_feat"]
+    (h, w), (hs, ws) = net_size, size
+    # grid_sample with align_corners=False: pixel centres at integers at both sizes, clamped to the border.
+    x = ((xy[..., 0].double() + 0.5) * w / ws - 0.5).clamp(0, w - 1)
+    y = ((xy[..., 1].double() + 0.5) * h / hs - 0.5).clamp(0, h - 1)
+    x0, y0 = x.floor().long(), y.floor().long()
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    fx, fy = (x - x0).to(stem.dtype)[..., None], (y - y0).to(stem.dtype)[..., None]
+    rows = torch.stack([y0, y0, y1, y1], -1).flatten(1)  # (B, 4n): the 4 neighbours of each point
+    cols = torch.stack([x0, x1, x0, x1], -1).flatten(1)
+    weight = torch.cat([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], -1)  # (B, n, 4)
+    feat = F.normalize(upsample_at(stem, net_size, circular, rows, cols), dim=-1)  # (B, 4n, C)
+    return (feat.view(*weight.shape, -1) * weight[..., None]).sum(-2)
 
 
 def _mean_over(loss: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -93,16 +122,18 @@ def _mean_over(loss: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 def pixel_loss(out_img, out_pos, out_neg, batch, cfg: ModelConfig) -> torch.Tensor:
     """L_p (Eq. 11), or L_p^ms with out_neg. Anchors: image features at corr_image_uv (B, n_s, 2)."""
     uv, rc, ok = batch["corr_image_uv"], batch["corr_range_rc"], batch["corr_valid"]
-    anchor = F.normalize(sample_features(out_img["feat"], uv, cfg.store_image_size), dim=-1)  # (B, n, C)
+    image_at = lambda out, xy: pixel_features(out, xy, cfg.store_image_size, cfg.image_size, False)
+    range_at = lambda out, xy: pixel_features(out, xy, cfg.store_range_size, cfg.range_size, cfg.circular_range)
+    anchor = F.normalize(image_at(out_img, uv), dim=-1)  # (B, n, C)
     range_xy = rc.flip(-1)  # (row, col) -> (x, y)
-    cand = F.normalize(sample_features(out_pos["feat"], range_xy, cfg.store_range_size), dim=-1)
+    cand = F.normalize(range_at(out_pos, range_xy), dim=-1)
     pix = torch.cdist(uv.float(), uv.float())  # (B, n, n) store image px between correspondences
     both = ok[:, :, None] & ok[:, None, :]
     pos = both & (pix <= cfg.pixel_radii[0])
     neg = both & (pix > cfg.pixel_radii[1])
     dist = feature_distance(anchor, cand)
     if out_neg is not None:
-        far = F.normalize(sample_features(out_neg["feat"], range_xy, cfg.store_range_size), dim=-1)
+        far = F.normalize(range_at(out_neg, range_xy), dim=-1)
         returns = sample_features((batch["range_neg"] > 0).to(far.dtype), range_xy, cfg.store_range_size, "nearest")
         far_ok = ok & (returns[..., 0] > 0)  # (B, n)
         dist = torch.cat([dist, feature_distance(anchor, far)], -1)
