@@ -162,26 +162,22 @@ def _profiled_step(model, cfg, opt, b, parts: _Parts):
 
 
 def profile_part(repeats):
-    """Median forward / backward ms per part, for each head grid, as a table."""
+    """Median forward / backward ms per part, for each head grid (alternating step by step), as a table."""
     grids = ("pixel", "stem")
-    rows = {}
-    for grid in grids:
-        model, cfg, opt, b = _setup(f"head_grid={grid}")
-        _profiled_step(model, cfg, opt, b, _Parts())  # warm-up
-        runs = []
-        for _ in range(repeats):
-            runs.append(_Parts())
-            _profiled_step(model, cfg, opt, b, runs[-1])
-        for name in runs[0].fwd:
-            for kind in ("fwd", "bwd"):
-                rows.setdefault((name, kind), {})[grid] = statistics.median(getattr(r, kind)[name] for r in runs)
-    names = list(dict.fromkeys(n for n, _ in rows))
+    setups = {grid: _setup(f"head_grid={grid}") for grid in grids}
+    runs = {grid: [] for grid in grids}
+    for i in range(repeats + 1):  # the first round warms up
+        for grid in grids:
+            parts = _Parts()
+            _profiled_step(*setups[grid], parts)
+            if i:
+                runs[grid].append(parts)
     print(f"where a step goes (ms, median of {repeats}; forward / backward; head_grid pixel | stem):")
     total = dict.fromkeys(grids, 0.0)
-    for name in names:
+    for name in runs["pixel"][0].fwd:
         cells = []
         for grid in grids:
-            f, bw = rows[(name, "fwd")].get(grid, 0.0), rows[(name, "bwd")].get(grid, 0.0)
+            f, bw = (statistics.median(getattr(r, kind)[name] for r in runs[grid]) for kind in ("fwd", "bwd"))
             total[grid] += f + bw
             cells.append(f"{f:7.1f} / {bw:7.1f}" if name != "optimiser" else f"{f:7.1f}" + " " * 10)
         print(f"  {name:17s} {cells[0]}  | {cells[1]}")

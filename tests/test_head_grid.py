@@ -12,14 +12,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kitti_xmodal.model import ModelConfig, build_model, view_roll_change
+from kitti_xmodal.model import ModelConfig, build_model
 from kitti_xmodal.model.net import unit_channels
 from kitti_xmodal.model.vmamba import upsample, upsample_at
 from kitti_xmodal.train.losses import joint_loss, pixel_features, sample_features
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-TINY = ModelConfig.preset("tiny")
+TINY = ModelConfig.preset("tiny")  # head_grid "stem" by default
 
 
 def _pair(cfg, seed=0):
@@ -148,20 +148,19 @@ def test_efficient_views_equal_cropping_each_view_at_the_stem_grid():
         for j in (0, 41, 75, 89):  # 75 and 89 wrap around the seam
             crop = grid[..., [(j + c) % 90 for c in range(20)]]
             torch.testing.assert_close(fast[:, j], stem.range_vlad(crop), rtol=1e-5, atol=2e-6)
-        stem.cfg = dataclasses.replace(stem.cfg, efficient_views=False)
-        torch.testing.assert_close(stem.encode_range(rng, 200, 30)["views"], fast[:, ::3], rtol=1e-5, atol=2e-6)
 
 
 def test_views_must_map_to_whole_stem_columns():
-    stem = dataclasses.replace(TINY, head_grid="stem")
+    assert (TINY.head_grid, ModelConfig.preset("paper").head_grid) == ("stem", "pixel")
+    stem, pixel = (dataclasses.replace(TINY, head_grid=g) for g in ("stem", "pixel"))
     paper = dataclasses.replace(ModelConfig.preset("paper"), head_grid="stem")
-    assert (stem.head_width, paper.head_width, TINY.head_width) == (90, 450, 450)
+    assert (stem.head_width, paper.head_width, pixel.head_width) == (90, 450, 450)
     # Training (Δ 10) and test (Δ 30) strides, and the single-360 baseline's one view, on both presets.
     assert [stem.view_geometry(200, s, grid="head") for s in (10, 30)] == [(20, 1), (20, 3)]
     assert [paper.view_geometry(200, s, grid="head") for s in (10, 30)] == [(100, 5), (100, 15)]
     assert stem.view_geometry(900, 900, grid="head") == (90, 90) and stem.view_geometry(200, 30) == (100, 15)
     for geometry in [(200, 12), (206, 30)]:  # whole columns at the input (450 wide), not at the stem (90)
-        assert TINY.view_geometry(*geometry)
+        assert pixel.view_geometry(*geometry)
         with pytest.raises(ValueError, match="whole columns of the 90-column stem grid.*multiples of 10 stored"):
             stem.view_geometry(*geometry)
     with pytest.raises(ValueError, match="multiples of 2 stored"):
@@ -203,12 +202,6 @@ def test_a_checkpoint_without_the_setting_keeps_the_pixel_grid(tmp_path):
     assert ModelConfig.from_dict(stem.to_dict()).head_grid == "stem"  # and a new one records it
 
 
-def test_a_circular_cnn_stays_exactly_yaw_equivariant_on_the_stem_grid():
-    _, stem = _pair(TINY.with_overrides(["backbone=cnn"]))
-    moved = view_roll_change(stem, _range(TINY, b=1), 200, 30, shifts=(1, 7))
-    assert moved["max"] < 1e-5 < moved["between_views"]
-
-
 def test_pixel_features_keep_the_full_path_for_pixel_outputs():
     g = torch.Generator().manual_seed(6)
     feat = F.normalize(torch.randn(1, 3, 6, 10, generator=g, dtype=torch.float64), dim=1)
@@ -216,3 +209,18 @@ def test_pixel_features_keep_the_full_path_for_pixel_outputs():
     torch.testing.assert_close(
         pixel_features({"feat": feat}, xy, (12, 20), (6, 10), False), sample_features(feat, xy, (12, 20))
     )
+
+
+def test_training_refuses_a_stride_off_the_stem_grid_before_the_first_step(tmp_path):
+    from test_dataset import make_tiny_store
+    from test_train import SMALL
+
+    from kitti_xmodal.train.config import TrainConfig
+    from kitti_xmodal.train.loop import train
+
+    store = tmp_path / "s.zarr"
+    make_tiny_store(store, n=40, cfg=SMALL, seed=3)
+    tc = TrainConfig(steps=1, batch_size=2, n_s=16, view_stride=12)  # 6 input columns, 1.2 stem columns
+    with pytest.raises(ValueError, match="stem grid"):
+        train(store, tmp_path / "run", TINY, tc, progress=False)
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -102,7 +102,7 @@ def test_config_round_trips_and_overrides():
 
 
 def test_encoder_shapes_and_unit_norms():
-    model = _model().eval()
+    model = _model(["head_grid=pixel"]).eval()  # the stem grid's shapes: tests/test_head_grid.py
     image, rng = _inputs(TINY)
     with torch.no_grad():
         out_i = model.encode_image(image)
@@ -134,9 +134,9 @@ def _batch(cfg, b, n_s, seed):
     )
 
 
-@pytest.mark.parametrize("backbone", ["vmamba", "cnn"])
-def test_every_parameter_receives_gradient(backbone):
-    model = _model([f"backbone={backbone}"])
+@pytest.mark.parametrize("backbone,head_grid", [("vmamba", "stem"), ("cnn", "stem"), ("vmamba", "pixel")])
+def test_every_parameter_receives_gradient(backbone, head_grid):
+    model = _model([f"backbone={backbone}", f"head_grid={head_grid}"])
     batch = _batch(TINY, 2, 128, seed=1)
     out = joint_loss(
         model.encode_image(batch["image"]),
@@ -175,12 +175,13 @@ def test_efficient_views_equal_crop_per_view(geo, w, width, stride):
         torch.testing.assert_close(a, e, rtol=1e-8, atol=1e-10)
 
 
-def test_efficient_views_equal_crop_per_view_in_float32_model():
-    model = _model().eval()
+@pytest.mark.parametrize("head_grid", ["pixel", "stem"])
+def test_efficient_views_equal_crop_per_view_in_float32_model(head_grid):
+    model = _model([f"head_grid={head_grid}"]).eval()
     _, rng = _inputs(TINY)
     with torch.no_grad():
         fast = model.encode_range(rng, 200, 10)["views"]
-        model.cfg = TINY.with_overrides(["efficient_views=false"])
+        model.cfg = model.cfg.with_overrides(["efficient_views=false"])
         naive = model.encode_range(rng, 200, 10)["views"]
     torch.testing.assert_close(fast, naive, rtol=1e-5, atol=2e-6)
 
@@ -238,6 +239,8 @@ def test_efficient_switch_selects_the_crop_path(monkeypatch):
 def test_cnn_with_circular_padding_is_exactly_yaw_equivariant_and_vmamba_is_measured():
     _, rng = _inputs(TINY, b=1)
     cnn = view_roll_change(_model(["backbone=cnn"]).eval(), rng, 200, 30, shifts=(1, 7))
+    on_pixels = view_roll_change(_model(["backbone=cnn", "head_grid=pixel"]).eval(), rng, 200, 30, shifts=(1, 7))
+    assert on_pixels["max"] < 1e-5  # the head on either grid (tiny's default is the stem grid)
     flat = view_roll_change(_model(["backbone=cnn", "circular_range=false"]).eval(), rng, 200, 30, shifts=(1, 7))
     assert cnn["max"] < 1e-5  # every layer commutes with a roll by whole view strides
     assert flat["mean"] > 100 * cnn["max"]  # zero padding at the seam breaks it

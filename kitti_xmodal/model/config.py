@@ -177,6 +177,9 @@ class ModelConfig(Settings):
                 mlp_hidden=128,
                 geo_channels=16,
                 geo_bins=4,
+                # The head at the stem grid (90 of 450 range columns): the training step skips the
+                # final upsampling and runs xNetVLAD on 1/16 of the pixels (docs/paper-notes.md §17).
+                head_grid="stem",
             )
         raise ValueError(f"unknown model preset {name!r}; choose 'tiny' or 'paper'")
 

@@ -128,6 +128,12 @@ def _xmodal_loss(out, batch, model_cfg, train_cfg):
     return joint_loss(out_img, out_pos, out_neg, batch, model_cfg)
 
 
+def _xmodal_fit(model_cfg, dataset, train_cfg: TrainConfig):
+    # Refuse views the head cannot place (model.head_grid=stem needs whole stem columns) before the first step.
+    model_cfg.view_geometry(dataset.view_width, dataset.view_stride)
+    return model_cfg
+
+
 def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
     from ..data.adapters import camera_columns, check_same_camera
     from ..data.dataset import _open_store
@@ -166,7 +172,7 @@ def _liploc_loss(out, batch, model_cfg, train_cfg):
 
 METHODS: dict[str, _Method] = {
     "xmodal": _Method(
-        fit=lambda model_cfg, dataset, train_cfg: model_cfg,
+        fit=_xmodal_fit,
         step_module=lambda model, dataset, cfg: _TrainStep(
             model, dataset.view_width, dataset.view_stride, with_far=cfg.loss_scene
         ),
