@@ -155,6 +155,7 @@ def test_views_must_map_to_whole_stem_columns():
     stem, pixel = (dataclasses.replace(TINY, head_grid=g) for g in ("stem", "pixel"))
     paper = dataclasses.replace(ModelConfig.preset("paper"), head_grid="stem")
     assert (stem.head_width, paper.head_width, pixel.head_width) == (90, 450, 450)
+    assert dataclasses.replace(stem, method="liploc").head_width == 450  # no xNetVLAD: nothing to place
     # Training (Δ 10) and test (Δ 30) strides, and the single-360 baseline's one view, on both presets.
     assert [stem.view_geometry(200, s, grid="head") for s in (10, 30)] == [(20, 1), (20, 3)]
     assert [paper.view_geometry(200, s, grid="head") for s in (10, 30)] == [(100, 5), (100, 15)]

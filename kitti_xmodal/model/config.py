@@ -193,9 +193,11 @@ class ModelConfig(Settings):
 
     @property
     def head_width(self) -> int:
-        """Columns of the range map xNetVLAD runs on: the input width, or the stem grid's (`head_grid`)."""
+        """Columns of the range map xNetVLAD runs on: the input width, or the stem grid's (`head_grid`).
+
+        liploc has no xNetVLAD and ignores the setting."""
         w = self.range_size[1]
-        return w if self.head_grid == "pixel" else w // self.range_strides[0][1]
+        return w if self.head_grid == "pixel" or self.method != "xmodal" else w // self.range_strides[0][1]
 
     def view_geometry(self, view_width: int, view_stride: int, grid: str = "input") -> tuple[int, int]:
         """(L, Δ) in store columns -> in this preset's range columns (``grid="input"``) or in the
