@@ -81,9 +81,10 @@ class DemoConfig:
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
-    # about 1.5x an Intel Xeon's CPU time for the same steps): 1100 steps, where 2000 fitted the Xeon
-    # alone (docs/experiments.md, E10 and E13).
-    steps: int = 1100
+    # about 1.5x an Intel Xeon's CPU time for the same steps). 1100 steps fitted with the head on
+    # input pixels (E13); `tiny` runs it on the stem grid now, 1.3-1.6x cheaper a step, which buys
+    # 1400 (docs/experiments.md, E16).
+    steps: int = 1400
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
@@ -101,7 +102,22 @@ class DemoConfig:
     # for both training seeds. The store is preloaded: a spliced item reads two frames, 3 ms
     # from memory against 30 ms from single-row zarr chunks.
     model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true", "loss_scene=false")
-    train_set: tuple = ("yaw_roll=true", "splice=0.8", "preload=true", "ema_decay=0.995")
+    # Negatives from the whole map: each image also meets the 64 hardest labelled views among the
+    # last 512 clouds (about 128 steps) of a memory (`train.memory_size`, kitti_xmodal/train/memory.py),
+    # where a batch of 4 shows it three other places. A warmup and a cosine stepped every step end
+    # the run on settled weights instead of a flat lr's last noisy batches (E9), and the gradient
+    # norm is capped while the memory's negatives are fresh (E16).
+    train_set: tuple = (
+        "yaw_roll=true",
+        "splice=0.8",
+        "preload=true",
+        "ema_decay=0.995",
+        "lr_schedule=cosine",
+        "warmup_steps=100",
+        "grad_clip=1.0",
+        "memory_size=512",
+        "memory_k=64",
+    )
     n_s: int = 256
     eval_batch: int = 16
     view_stride: int = 30
