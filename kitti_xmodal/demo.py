@@ -554,6 +554,20 @@ def _plot_loss(log_csv: Path, png: Path) -> Path | None:
     return png
 
 
+#: What the demo's recipe gives over training seeds and held-out towns, measured by
+#: `benchmarks/bench_learning.py` (docs/experiments.md, E16): one demo run is one draw from this.
+RECIPE_SPREAD: tuple[str, ...] = ()
+#: The DemoConfig fields RECIPE_SPREAD was measured with; another recipe reports no spread.
+RECIPE_SPREAD_FOR: dict[str, Any] = {}
+
+
+def _spread_section(cfg: DemoConfig) -> list[str]:
+    """The measured spread of this recipe over seeds and towns, where it was measured for these settings."""
+    if not RECIPE_SPREAD or any(getattr(cfg, k) != v for k, v in RECIPE_SPREAD_FOR.items()):
+        return []
+    return ["## How far one run says it", "", *RECIPE_SPREAD, ""]
+
+
 def _verdict(tr: dict, un: dict, chance: dict) -> str:
     """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
     t, u = tr["standard"], un["standard"]
@@ -725,8 +739,13 @@ def _write_report(
         f"Machine: {_machine()}; torch {__import__('torch').__version__}, {threads} threads.",
         "",
         f"Training towns: {cfg.train_towns} synthetic {cfg.towns_text()}, "
-        f"{cfg.train_frames} frames each, the synthesiser's default route. "
-        f"Held-out test town: sequence {seq}, {cfg.test_frames} frames, seed {cfg.test_seed}, "
+        f"{cfg.train_frames} frames each, "
+        + (
+            f"one-way drives at {cfg.train_step:g} m a frame (`towns/train/routes/`). "
+            if cfg.train_route == "drive"
+            else "the synthesiser's default route. "
+        )
+        + f"Held-out test town: sequence {seq}, {cfg.test_frames} frames, seed {cfg.test_seed}, "
         "a route with a left-hand bend (see `routes/held_out_route.txt`). "
         f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}.",
         "",
@@ -739,6 +758,7 @@ def _write_report(
         "",
         _verdict(tr, un, chance),
         "",
+        *_spread_section(cfg),
         *_comparison_section(cfg, by, chance, trained_label),
         f"![Recall@N](eval/recall-{seq}.png)",
         "",
