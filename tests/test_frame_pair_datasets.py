@@ -241,6 +241,72 @@ def test_datasets_pickle_without_a_store_handle(small):
     np.testing.assert_array_equal(again[0]["range1"].numpy(), ds[0]["range1"].numpy())
 
 
+def _double_range(item):  # module level: a transform must pickle into DataLoader workers
+    return {"twice": item["range"] * 2, "row": item["row"]}
+
+
+def test_transform_hook_makes_the_item(small):
+    path, truth = small
+    ds = FrameDataset(path, "00", transform=_double_range)
+    it = ds[4]
+    assert set(it) == {"twice", "row"}
+    np.testing.assert_array_equal(it["twice"][0].numpy(), truth["range"][4] * 2)
+    pairs = PairDataset(path, "00", transform=lambda item: (item["row0"], item["row1"]))
+    assert tuple(int(v) for v in pairs[7]) == tuple(truth["pairs"][7])
+    with pytest.raises(TypeError, match="transform must be callable"):
+        FrameDataset(path, "00", transform="flip")
+
+
+def test_positive_negative_split_by_distance_and_by_view_similarity(small):
+    path, truth = small
+    ds = PairDataset(path, "00", view_width=200, view_stride=30, max_distance=15.0)
+    dist = truth["dist"][ds.rows]
+    pos, neg = ds.positive_negative("distance")
+    np.testing.assert_array_equal(pos, np.flatnonzero(dist <= 3.0))
+    np.testing.assert_array_equal(neg, np.flatnonzero(dist >= 10.0))
+    # The best view's S by hand (Eq. 9, views of 200 columns every 30, wrapping) for L, Δ other than the store's.
+    vis = truth["vis"][ds.rows].astype(np.int64)
+    cam = truth["cam"][truth["pairs"][ds.rows, 0]]
+    cols = (np.arange(30)[:, None] * 30 + np.arange(200)[None]) % 900
+    best = (vis[:, cols].sum(-1) / cam[:, None]).max(1)
+    np.testing.assert_allclose(ds.best_view_similarity(), best, rtol=1e-6)
+    lo, hi = np.quantile(best, [0.3, 0.7])
+    pos, neg = ds.positive_negative("view_similarity", positive=hi, negative=lo)
+    np.testing.assert_array_equal(pos, np.flatnonzero(best >= hi))
+    np.testing.assert_array_equal(neg, np.flatnonzero(best <= lo))
+    with pytest.raises(ValueError, match="overlap"):
+        ds.positive_negative("distance", positive=12.0, negative=5.0)
+    with pytest.raises(ValueError, match="choose one of"):
+        ds.positive_negative("colour")
+    with pytest.raises(StoreError, match="pair.lidar_overlap=true"):  # the tiny store's overlap is NaN
+        ds.positive_negative("lidar_overlap")
+
+
+def test_positive_negative_sampler_draws_its_share_reproducibly(small):
+    from kitti_xmodal.data import PositiveNegativeSampler
+
+    path, truth = small
+    ds = PairDataset(path, "00")
+    sampler = ds.sampler(by="distance", positive_fraction=0.25, num_samples=200, seed=3)
+    pos, neg = ds.positive_negative("distance")
+    order = np.array(list(sampler))
+    assert len(order) == len(sampler) == 200
+    assert np.isin(order, pos).sum() == 50 and np.isin(order, neg).sum() == 150
+    assert len(np.unique(order[np.isin(order, neg)])) == 150  # without replacement while the pool lasts
+    assert np.array_equal(order, list(sampler))  # the same epoch, the same draw
+    sampler.set_epoch(1)
+    assert not np.array_equal(order, list(sampler))
+    small_pool = PositiveNegativeSampler([7, 8], [1, 2, 3], num_samples=10, positive_fraction=0.5)
+    drawn = np.array(list(small_pool))
+    assert sorted(drawn[np.isin(drawn, [7, 8])].tolist()) == [7, 7, 7, 8, 8] or sorted(
+        drawn[np.isin(drawn, [7, 8])].tolist()
+    ) == [7, 7, 8, 8, 8]  # the pool twice over, then one more without replacement
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=8, sampler=sampler)))
+    assert batch["distance"].shape == (8,)
+    with pytest.raises(ValueError, match="no positives"):
+        PositiveNegativeSampler([], [1, 2], positive_fraction=0.5)
+
+
 # ------------------------------------------------------------------ data_spec.md's examples
 def _examples(section: str) -> list[str]:
     text = (REPO / "data_spec.md").read_text()

@@ -242,14 +242,14 @@ def test_overwrite_never_deletes_a_foreign_directory(small_root, tmp_path):
 
 
 def test_store_of_another_format_version_is_refused(serial_store, small_root, tmp_path):
-    out = tmp_path / "v3.zarr"
+    out = tmp_path / "v4.zarr"
     shutil.copytree(serial_store, out)
     meta = json.loads((out / "zarr.json").read_text())
-    meta["attributes"]["format_version"] = 3
+    meta["attributes"]["format_version"] = 4
     (out / "zarr.json").write_text(json.dumps(meta))
-    with pytest.raises(StoreError, match="format version 3"):
+    with pytest.raises(StoreError, match="format version 4"):
         prepare(small_root, ["00"], out, config=CFG, progress=False)
-    with pytest.raises(StoreError, match="format version 3"):
+    with pytest.raises(StoreError, match="format version 4"):
         open_store(out)
 
 
@@ -269,7 +269,7 @@ def test_version_1_store_is_not_resumed_and_overwrite_rebuilds_it(serial_store, 
     assert json.loads((out / "zarr.json").read_text())["attributes"]["format_version"] == 1  # left alone
     stats: dict = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, overwrite=True, stats=stats)
-    assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 2
+    assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 3
     assert_same_store(serial_store, out)
 
 

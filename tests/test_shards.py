@@ -22,8 +22,10 @@ def _files(path: Path) -> dict[str, bytes]:
 @pytest.mark.parametrize("name", SHARDED)
 def test_shard_bytes_equal_zarrs(tmp_path, name):
     # Small blocks keep it fast; 2.5 blocks, so the last shard is partial (its out-of-range
-    # rows must be left out of the index, as zarr leaves them).
-    cfg = PrepConfig().with_overrides(["frames_per_block=4", "corr_pairs_per_block=8"])
+    # rows must be left out of the index, as zarr leaves them). Pair blocks of 96 rows give
+    # visible_columns inner chunks of 32 rows, and the array's end cuts the last one in half
+    # (stored whole, padded with the fill value).
+    cfg = PrepConfig().with_overrides(["frames_per_block=4", "corr_pairs_per_block=8", "pairs_per_block=96"])
     spec = schema.BY_NAME[name]
     block = schema.block_size(cfg, spec.family)
     shape = (block * 2 + block // 2, *spec.tail(cfg))
@@ -108,7 +110,7 @@ def test_sharded_array_is_no_plain_chunk(tmp_path):
 
 
 def test_plain_array_left_to_zarr(tmp_path):
-    arr, rows = _array(tmp_path, "visible_columns", 10)
+    arr, rows = _array(tmp_path, "view_similarity", 10)
     assert shards.write_shard(arr, 0, rows) is False
 
 

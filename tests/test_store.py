@@ -50,7 +50,7 @@ def _set_root_attr(path: Path, key: str, value) -> None:
 def test_reader_api(store, root):
     s = open_store(store)
     assert s.sequences == ["00"] and len(s) == 1
-    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 2
+    assert s.attrs["format"] == "kitti-xmodal" and s.attrs["format_version"] == FORMAT_VERSION == 3
     q = s["00"]
     assert q.config == CFG and q.fov_rule == "sensor" == q.attrs["config"]["pair"]["fov_rule"]
     calib = load_odometry_calib(root / "sequences" / "00" / "calib.txt")
@@ -121,9 +121,18 @@ def test_flag_without_consolidated_metadata_is_incomplete(store, tmp_path):
 def test_other_format_version(store, tmp_path):
     out = _copy(store, tmp_path)
     _set_root_attr(out, "format_version", 99)
-    with pytest.raises(StoreError, match="format version 99.*version 2"):
+    with pytest.raises(StoreError, match="format version 99.*version 3"):
         open_store(out)
     assert any("format version 99" in p for p in check_store(out))
+
+
+def test_version_2_store_is_refused_naming_the_layout_change(store, tmp_path):
+    out = _copy(store, tmp_path)
+    _set_root_attr(out, "format_version", 2)
+    with pytest.raises(
+        StoreError, match=r"format version 2, whose visible_columns hold one pair block per chunk.*--overwrite"
+    ):
+        open_store(out)
 
 
 def _as_version_1(out: Path) -> None:

@@ -57,7 +57,7 @@ def test_run_directory_contents(store, tmp_path):
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["train"]["lr"] == 1e-4 and cfg["train"]["lr_gamma"] == 0.8 and cfg["train"]["lr_step_epochs"] == 5
     assert cfg["model"]["name"] == "tiny" and cfg["store"]["sequences"] == ["00"]
-    assert cfg["store"]["format_version"] == 2 and len(cfg["store"]["signature_sha256"]) == 16
+    assert cfg["store"]["format_version"] == 3 and len(cfg["store"]["signature_sha256"]) == 16
     assert cfg["data"]["num_views"] == 90 and cfg["data"]["batches_per_epoch"] == 3
     rows = _read_log(tmp_path / "run")
     assert [int(r["step"]) for r in rows] == [1, 2, 3]

@@ -14,7 +14,7 @@ from .labels_from_store import (
     splice_frames,
     view_similarity_from_columns,
 )
-from .sampling import EpochSampler
+from .sampling import EpochSampler, PositiveNegativeSampler
 
 __all__ = [
     "XModalDataset",
@@ -22,6 +22,7 @@ __all__ = [
     "PairDataset",
     "camera_columns",
     "EpochSampler",
+    "PositiveNegativeSampler",
     "camera_positions",
     "far_mask",
     "num_views",

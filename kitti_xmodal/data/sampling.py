@@ -74,3 +74,61 @@ class EpochSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return self.per_rank - self.skip
+
+
+class PositiveNegativeSampler(Sampler[int]):
+    """Dataset indices drawn from a pool of positives and a pool of negatives, a set share of each.
+
+    Args:
+        positives, negatives: dataset indices of each pool (e.g. `PairDataset.positive_negative`).
+        num_samples: indices per epoch; default both pools' sizes together.
+        positive_fraction: share of positives, in [0, 1]; round(num_samples · fraction) of the
+            indices are positives, the rest negatives.
+        seed: the draw of epoch e depends on (seed, e) alone (`set_epoch`), as for `EpochSampler`.
+
+    Each pool is drawn without replacement while it lasts (a pool smaller than its share is
+    repeated, whole, as often as it fits, and the rest drawn without replacement), then the
+    positives and negatives are shuffled together.
+    """
+
+    def __init__(
+        self,
+        positives,
+        negatives,
+        num_samples: int | None = None,
+        positive_fraction: float = 0.5,
+        seed: int = 0,
+    ):
+        self.positives = np.asarray(positives, np.int64).ravel()
+        self.negatives = np.asarray(negatives, np.int64).ravel()
+        if not 0.0 <= positive_fraction <= 1.0:
+            raise ValueError(f"positive_fraction must lie in [0, 1], got {positive_fraction}")
+        n = len(self.positives) + len(self.negatives) if num_samples is None else int(num_samples)
+        if n < 1:
+            raise ValueError("cannot sample: no positives and no negatives (or num_samples < 1)")
+        self.num_samples = n
+        self.n_pos = int(round(n * positive_fraction))
+        for name, pool, k in (("positives", self.positives, self.n_pos), ("negatives", self.negatives, n - self.n_pos)):
+            if k and not len(pool):
+                raise ValueError(f"no {name} to draw {k} of (change the thresholds or positive_fraction)")
+        self.seed, self.epoch = int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    @staticmethod
+    def _draw(pool: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+        whole, rest = divmod(k, len(pool)) if len(pool) else (0, 0)
+        return np.concatenate([np.tile(pool, whole), rng.choice(pool, rest, replace=False) if rest else pool[:0]])
+
+    def epoch_indices(self, epoch: int) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, int(epoch)])
+        pos = self._draw(self.positives, self.n_pos, rng)
+        neg = self._draw(self.negatives, self.num_samples - self.n_pos, rng)
+        return rng.permutation(np.concatenate([pos, neg]))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(int(i) for i in self.epoch_indices(self.epoch))
+
+    def __len__(self) -> int:
+        return self.num_samples

@@ -29,15 +29,19 @@ class ChunkProblem:
     inner: int | None = None  # inner chunk within the shard, when only that one is affected
     detail: str = ""
     owner: tuple[str, int] | None = None  # (done-mask, block) of the block that writes the chunk
+    inner_rows: int = 1  # rows per inner chunk (visible_columns: 64)
 
     def with_owner(self, mask: str, block: int) -> ChunkProblem:
-        return ChunkProblem(self.array, self.chunk, self.rows, self.kind, self.inner, self.detail, (mask, int(block)))
+        return ChunkProblem(
+            self.array, self.chunk, self.rows, self.kind, self.inner, self.detail, (mask, int(block)), self.inner_rows
+        )
 
     def __str__(self) -> str:
         where = f"{self.array} chunk {self.chunk} (rows {self.rows[0]}..{self.rows[1]})"
         if self.inner is not None:
-            row = self.rows[0] + self.inner
-            where += f", inner chunk {self.inner} (row {row})"
+            row = self.rows[0] + self.inner * self.inner_rows
+            last = min(row + self.inner_rows - 1, self.rows[1])
+            where += f", inner chunk {self.inner} " + (f"(row {row})" if last == row else f"(rows {row}..{last})")
         text = f"{where}: {self.kind}"
         return f"{text} ({self.detail})" if self.detail else text
 
@@ -105,12 +109,14 @@ def _narrow(arr: zarr.Array, c: int, s: int, e: int, exc: BaseException, sharded
     if not sharded:
         return [ChunkProblem(arr.basename, c, span, "bad", detail=_describe(exc))]
     bad = []
-    for i, row in enumerate(range(s, e)):
+    per = int(arr.chunks[0])  # rows per inner chunk
+    n_inner = -(-(e - s) // per)
+    for i in range(n_inner):
         try:
-            arr[row]
+            arr[s + i * per : min(s + (i + 1) * per, e)]
         except Exception as inner_exc:  # noqa: BLE001
-            bad.append(ChunkProblem(arr.basename, c, span, "bad", inner=i, detail=_describe(inner_exc)))
-    if len(bad) == e - s and e - s > 1:
+            bad.append(ChunkProblem(arr.basename, c, span, "bad", inner=i, detail=_describe(inner_exc), inner_rows=per))
+    if len(bad) == n_inner and n_inner > 1:
         # Every inner chunk failing at once points at the shard index (or a truncated file).
         return [
             ChunkProblem(
@@ -134,10 +140,11 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
             f.seek(-index_bytes, 2)
             raw = f.read(index_bytes)
     index = np.frombuffer(raw[: per_shard * 16], dtype="<u8").reshape(per_shard, 2)
+    per = int(arr.chunks[0])  # rows per inner chunk
     out = []
-    for i in range(min(per_shard, e - s)):
+    for i in range(min(per_shard, -(-(e - s) // per))):
         if index[i, 0] == _NO_CHUNK and index[i, 1] == _NO_CHUNK:
-            out.append(ChunkProblem(arr.basename, c, (s, e - 1), "missing", inner=i))
+            out.append(ChunkProblem(arr.basename, c, (s, e - 1), "missing", inner=i, inner_rows=per))
     return out
 
 

@@ -1,4 +1,4 @@
-"""Names, dtypes, shapes and chunking of the label store, format version 2.
+"""Names, dtypes, shapes and chunking of the label store, format version 3.
 
 This module is the single source of truth for the layout; ``data_spec.md`` documents the same
 table for people, and ``xmodal-info --check`` verifies stores against it.
@@ -20,6 +20,7 @@ on read and a chunk that goes missing is told apart from one that was never writ
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,11 +30,13 @@ import zarr.codecs
 from ..config import PrepConfig
 
 FORMAT = "kitti-xmodal"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: What changed at each version, for the message that refuses an older store.
 OLDER_VERSIONS = {
     1: "made with the old clipped-row rule, which counted points outside the LiDAR's vertical field of "
     "view as visible (data_spec.md §3.3)",
+    2: "whose visible_columns hold one pair block per chunk (reading one pair decoded 4096; version 3 "
+    "shards them, data_spec.md §1)",
 }
 SEQUENCES_GROUP = "kitti"  # KITTI odometry sequences live at STORE/kitti/<seq>
 #: One root group per dataset layout (`kitti_xmodal.readers.registry`): STORE/<group>/<seq>.
@@ -90,6 +93,11 @@ class ArraySpec:
     #: chunk, so that a training read of one frame or pair decodes that row alone instead of the
     #: whole block (measured: 51 ms -> 2.9 ms per image, 23 ms -> 2.4 ms per range image).
     sharded: bool = False
+    #: Rows per inner chunk of a sharded array (at most, `expected_chunks`): one for the frame
+    #: and correspondence rows, which are read one at a time and are large enough alone; more
+    #: for ``visible_columns``, whose 1.8 KB rows would otherwise make a shard of thousands of
+    #: inner chunks, each costing zarr about a millisecond when a whole block is read.
+    inner_rows: int = 1
 
 
 def _none(cfg: PrepConfig) -> tuple[int, ...]:
@@ -150,7 +158,20 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ),
     ArraySpec("pair_distance", "pair", "float32", _none, 0.0, "driver", "metres between camera centres", ("pair",)),
     ArraySpec("pair_corr", "pair", "int32", _none, -1, "driver", "row in the corr_* arrays, -1 = none", ("pair",)),
-    ArraySpec("visible_columns", "pair", "uint16", lambda c: (c.range.width,), 0, "worker", "points", ("pair", "col")),
+    ArraySpec(
+        "visible_columns",
+        "pair",
+        "uint16",
+        lambda c: (c.range.width,),
+        0,
+        "worker",
+        "points",
+        ("pair", "col"),
+        # Format version 3: a shard per pair block of 64-row inner chunks, so that reading one
+        # pair decodes 64 rows (about 15 KB stored) instead of the whole 4096-row block.
+        sharded=True,
+        inner_rows=64,
+    ),
     ArraySpec(
         "view_similarity",
         "pair",
@@ -178,7 +199,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         _none,
         float("nan"),
         "worker",
-        "radians in (-pi, pi], yaw of LiDAR t2 relative to LiDAR t1, counter-clockwise from above",
+        "radians in [-pi, pi], yaw of LiDAR t2 relative to LiDAR t1, counter-clockwise from above",
         ("pair",),
     ),
     ArraySpec("corr_pair", "corr", "int32", _none, -1, "driver", "row in the pair arrays", ("corr",)),
@@ -320,8 +341,11 @@ def expected_shape(spec: ArraySpec, cfg: PrepConfig, n: int, p: int, q: int) -> 
 
 
 def expected_chunks(spec: ArraySpec, cfg: PrepConfig) -> tuple[int, ...]:
-    """The (inner) chunk shape: one row for sharded arrays, one block otherwise."""
-    rows = 1 if spec.sharded else block_size(cfg, spec.family)
+    """The (inner) chunk shape: ``inner_rows`` rows for sharded arrays (fewer where the block
+    size is not a multiple of it: their greatest common divisor, so that inner chunks tile the
+    shard), one block otherwise."""
+    block = block_size(cfg, spec.family)
+    rows = math.gcd(spec.inner_rows, block) if spec.sharded else block
     return (rows, *spec.tail(cfg))
 
 

@@ -20,8 +20,9 @@ import numpy as np
 _MAX_U64 = np.uint64(2**64 - 1)
 
 
-def _plan(arr):
-    """The codecs of a sharded array this module can encode, or None (then zarr writes)."""
+def shard_codecs(arr):
+    """The inner codecs after ``bytes`` of a sharded array whose layout this module (and
+    `kitti_xmodal.store.rows`) handles, or None (then zarr writes or reads it)."""
     import zarr.codecs as zc
 
     codecs = list(arr.metadata.codecs)
@@ -57,16 +58,17 @@ def encode_shard(arr, shard: int, rows: np.ndarray) -> bytes | None:
     """The stored bytes of shard ``shard`` of ``arr`` holding ``rows``, or None where the array's
     layout is not one handled here.
 
-    Only arrays whose inner chunks are whole rows of the shard (chunk shape (1, *tail)) are
-    handled: every inner chunk is then one contiguous row. Rows of the last shard beyond the
-    array's length are not stored (index entry 2^64-1, as zarr leaves them).
+    Only arrays whose inner chunks are whole rows of the shard (chunk shape (c, *tail)) are
+    handled: every inner chunk is then c contiguous rows. Inner chunks wholly beyond the array's
+    length are not stored (index entry 2^64-1, as zarr leaves them); one that the array's end
+    cuts is stored whole, padded with the fill value (as zarr pads it).
     """
-    steps = _plan(arr)
+    steps = shard_codecs(arr)
     shard_rows = arr.shards[0] if arr.shards else None
     if (
         steps is None
         or shard_rows is None
-        or tuple(arr.chunks) != (1, *arr.shape[1:])
+        or tuple(arr.chunks[1:]) != tuple(arr.shape[1:])
         or tuple(arr.shards[1:]) != tuple(arr.shape[1:])
     ):
         return None
@@ -76,14 +78,22 @@ def encode_shard(arr, shard: int, rows: np.ndarray) -> bytes | None:
     inside = min(shard_rows, arr.shape[0] - int(shard) * shard_rows)
     if rows.shape != (inside, *arr.shape[1:]):
         raise ValueError(f"shard {shard} of {arr.path} holds {inside} rows of {arr.shape[1:]}, got {rows.shape}")
+    c = int(arr.chunks[0])
     parts = []
-    index = np.full((shard_rows, 2), _MAX_U64, np.uint64)
+    index = np.full((shard_rows // c, 2), _MAX_U64, np.uint64)
     offset = 0
-    for i in range(inside):
-        buf = rows[i].tobytes()
-        for c in steps:
+    for i in range(-(-inside // c)):
+        piece = rows[i * c : (i + 1) * c]
+        if len(piece) < c:
+            full = np.full((c, *arr.shape[1:]), arr.fill_value, dtype=arr.dtype)
+            full[: len(piece)] = piece
+            piece = full
+        buf = piece.tobytes()
+        for codec in steps:
             buf = (
-                c._blosc_codec.encode(np.frombuffer(buf, np.uint8)) if isinstance(c, zc.BloscCodec) else _with_crc(buf)
+                codec._blosc_codec.encode(np.frombuffer(buf, np.uint8))
+                if isinstance(codec, zc.BloscCodec)
+                else _with_crc(buf)
             )
             buf = bytes(buf)
         parts.append(buf)
