@@ -16,6 +16,7 @@ EXTRAS = {
     "faiss": ("faiss", "faiss-cpu"),
     "dask": ("distributed", "dask[distributed]"),
     "mamba": ("mambapy.pscan", "mambapy"),
+    "xarray": ("xarray", "xarray"),  # with Dask: kitti_xmodal.open_dataset
 }
 
 
