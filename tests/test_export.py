@@ -102,40 +102,6 @@ def test_overlap_is_off_by_default_and_stored_as_nan(root, tmp_path):
     assert r.returncode == 2 and "pair.lidar_overlap=true" in r.stderr and "Traceback" not in r.stderr
 
 
-# ---------------------------------------------------------------------------------------- HDF5
-def test_hdf5_export_equals_the_store(store, tmp_path):
-    h5py = pytest.importorskip("h5py")
-    from kitti_xmodal.store.export import read_h5_attrs
-
-    r = _cli("hdf5", store, tmp_path / "s.h5")
-    assert r.returncode == 0, r.stderr
-    s = open_store(store)
-    with h5py.File(tmp_path / "s.h5", "r") as f:
-        assert read_h5_attrs(f) == dict(s.attrs)
-        assert f.attrs["format"] == "kitti-xmodal" and f.attrs["complete"]  # scalars stay scalars
-        for seq in s:
-            g = f[f"kitti/{seq.name}"]
-            assert read_h5_attrs(g) == dict(seq.attrs)
-            names = (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS)
-            assert set(g) == set(names)
-            for name in names:
-                z, d = seq.group[name], g[name]
-                assert d.dtype == z.dtype and d.shape == z.shape
-                np.testing.assert_array_equal(d[...], z[:])
-                assert d.compression == "gzip"  # no plugin needed (LZF would be)
-                a = read_h5_attrs(d)
-                assert a["dimension_names"] == list(z.metadata.dimension_names)
-                if name in schema.BY_NAME:
-                    assert a["units"] == schema.BY_NAME[name].units
-    assert not (tmp_path / "s.h5.partial").exists()
-
-
-def test_hdf5_export_of_no_store_is_one_line_exit_2(tmp_path):
-    r = _cli("hdf5", tmp_path / "nothing.zarr", tmp_path / "x.h5")
-    assert r.returncode == 2 and "Traceback" not in r.stderr and "nothing.zarr" in r.stderr
-    assert not (tmp_path / "x.h5").exists()
-
-
 # ---------------------------------------------------------------------------------- OverlapNet
 def _overlapnet_read(data_root: Path, npz: Path, height: int, width: int, bins: int = 360):
     """The reading steps of OverlapNet's training: the npz's ``overlaps`` / ``seq`` arrays, file

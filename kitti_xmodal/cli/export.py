@@ -44,7 +44,7 @@ def hdf5(
     store: Path = typer.Argument(..., help="finished label store (xmodal-prep)"),
     out: Path = typer.Argument(..., help="HDF5 file to write (replaced if it exists)"),
 ) -> None:
-    """Every array and attribute of the store in one gzip-compressed HDF5 file."""
+    """Every array and attribute of the store in one netCDF-4 / HDF5 file (dimensions, gzip, Fletcher-32)."""
     from kitti_xmodal.store.export import export_h5
 
     with _store_is_input():

@@ -1,7 +1,8 @@
 """Exports of a finished store into the formats other tools read (data_spec.md §8).
 
-- ``export_h5``: an HDF5 copy (same groups, names, dtypes, shapes and chunking; gzip), for any
-  HDF5 tool; copied block by block, so memory stays at one block.
+- ``export_h5``: a netCDF-4 / HDF5 copy (same groups, names, dimensions, dtypes, shapes and
+  chunking; gzip and Fletcher-32), for xarray, netCDF and HDF5 tools; copied block by block, so
+  memory stays at one block.
 - ``export_overlapnet``: the files OverlapNet's training reads for one sequence (range images as
   ``depth/%06d.npy`` and the ground-truth overlap / yaw mapping in its npz layout).
 
@@ -25,8 +26,15 @@ from . import schema
 from .reader import open_store
 
 #: Name of the HDF5 attribute (on the file, every group and every dataset) listing the attributes
-#: stored as JSON strings (those that are not a scalar number, bool or string).
+#: stored as JSON strings (those that are neither a number, a string nor a numeric array).
 JSON_KEYS_ATTR = "_json_attributes"
+#: Name of the attribute (a JSON object) giving the shape of each attribute that was a numeric
+#: list: netCDF-4 attributes are one-dimensional, so a 3x3 ``K_net`` is stored as its 9 values,
+#: row by row (and a one-element list would read back as a scalar).
+SHAPES_ATTR = "_array_shapes"
+#: Attributes netCDF-4 and HDF5 dimension scales add, which h5py shows and h5netcdf hides.
+_NETCDF_INTERNAL = {"_NCProperties", "_Netcdf4Dimid", "_Netcdf4Coordinates", "_nc3_strict", "CLASS", "NAME"}
+_NETCDF_INTERNAL |= {"DIMENSION_LIST", "REFERENCE_LIST"}
 GZIP_LEVEL = 4
 
 
@@ -35,31 +43,74 @@ class ExportWriteError(StoreError):
 
 
 def _is_scalar(v: Any) -> bool:
-    return isinstance(v, (bool, int, float, str)) and not (isinstance(v, float) and not math.isfinite(v))
+    return (
+        isinstance(v, (int, float, str))
+        and not isinstance(v, bool)
+        and not (isinstance(v, float) and not math.isfinite(v))
+    )
+
+
+def _numeric_array(v: Any) -> np.ndarray | None:
+    """``v`` as an int64 or float64 array when it is a non-empty rectangular list of numbers
+    (no booleans, no None), else None."""
+    if not isinstance(v, (list, tuple)) or not v:
+        return None
+    leaves: list = []
+    stack = [v]
+    while stack:
+        x = stack.pop()
+        if isinstance(x, (list, tuple)):
+            stack.extend(x)
+        elif isinstance(x, bool) or not isinstance(x, (int, float)):
+            return None
+        else:
+            leaves.append(x)
+    try:
+        a = np.asarray(v)
+    except ValueError:  # ragged
+        return None
+    if a.dtype.kind not in "if" or a.size != len(leaves):
+        return None
+    return a.astype(np.int64 if a.dtype.kind == "i" else np.float64)
 
 
 def _write_attrs(obj, attrs: dict[str, Any]) -> None:
-    json_keys = []
+    json_keys, shapes = [], {}
     for k, v in attrs.items():
+        arr = None if _is_scalar(v) else _numeric_array(v)
         if _is_scalar(v):
             obj.attrs[k] = v
+        elif arr is not None:
+            obj.attrs[k] = arr.ravel()
+            shapes[k] = list(arr.shape)  # netCDF stores a scalar as a 1-D attribute of one value too
         else:
             obj.attrs[k] = json.dumps(v)
             json_keys.append(k)
-    obj.attrs[JSON_KEYS_ATTR] = json.dumps(json_keys)
+    if json_keys:
+        obj.attrs[JSON_KEYS_ATTR] = json.dumps(json_keys)
+    if shapes:
+        obj.attrs[SHAPES_ATTR] = json.dumps(shapes)
 
 
 def read_h5_attrs(obj) -> dict[str, Any]:
-    """The attributes of an HDF5 object written by ``export_h5``, JSON strings decoded."""
-    json_keys = set(json.loads(obj.attrs.get(JSON_KEYS_ATTR, "[]")))
+    """The attributes of an HDF5 object written by ``export_h5``, as the store holds them: JSON
+    strings decoded, numeric arrays as (nested) lists in their shapes. Works on h5py and
+    h5netcdf objects."""
+    attrs = dict(obj.attrs)
+    json_keys = set(json.loads(attrs.pop(JSON_KEYS_ATTR, "[]")))
+    shapes = json.loads(attrs.pop(SHAPES_ATTR, "{}"))
     out = {}
-    for k, v in obj.attrs.items():
-        if k == JSON_KEYS_ATTR:
+    for k, v in attrs.items():
+        if k in _NETCDF_INTERNAL:
             continue
         if isinstance(v, bytes):
             v = v.decode()
         if k in json_keys:
             v = json.loads(v)
+        elif k in shapes:
+            v = np.asarray(v).reshape(shapes[k]).tolist()
+        elif isinstance(v, np.ndarray) and v.size == 1:
+            v = v.item()
         elif isinstance(v, np.generic):
             v = v.item()
         out[k] = v
@@ -67,26 +118,43 @@ def read_h5_attrs(obj) -> dict[str, Any]:
 
 
 def _array_attrs(spec_name: str, a) -> dict[str, Any]:
-    spec = schema.BY_NAME.get(spec_name)
+    from .cf import cf_attrs
+
     attrs = dict(a.attrs)
-    attrs["dimension_names"] = list(a.metadata.dimension_names or ())
     attrs["fill_value"] = (
         a.metadata.fill_value.item() if hasattr(a.metadata.fill_value, "item") else a.metadata.fill_value
     )
-    if spec is not None:
-        attrs["units"] = spec.units
+    attrs.update(cf_attrs(spec_name))
     return attrs
 
 
-def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
-    """Write every array and attribute of a finished store into ``h5_path``.
+def _dimensions(g, names) -> dict[str, int]:
+    """The netCDF dimensions of a sequence group: each dimension name with its one length (§2)."""
+    dims: dict[str, int] = {}
+    for name in names:
+        a = g[name]
+        for dim, n in zip(a.metadata.dimension_names, a.shape):
+            if dims.setdefault(dim, int(n)) != int(n):
+                raise StoreError(f"{g.name}: dimension {dim!r} has lengths {dims[dim]} and {n} (data_spec.md §2)")
+    return dims
 
-    Attributes: scalars as HDF5 scalars, anything else as a JSON string (named in the object's
-    ``_json_attributes``). Datasets: gzip level 4 with the HDF5 shuffle filter (both built into
-    every HDF5 library, no plugin needed), the zarr (inner) chunking, and the attributes
-    ``dimension_names``, ``fill_value`` and ``units``.
+
+def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
+    """Write every array and attribute of a finished store into ``h5_path``, a netCDF-4 file.
+
+    Written through h5netcdf, so each sequence group holds the store's dimensions (§2) as
+    netCDF dimension scales and every array is a variable over them: ``xarray.open_dataset(...,
+    engine="h5netcdf", group="kitti/00")`` and netCDF-4 tools see the store's dimension names.
+    Attributes: numbers and strings as they are, numeric lists as numeric arrays (matrices
+    flattened row by row, their shapes in ``_array_shapes``), anything else (dicts, booleans,
+    lists holding null) as a JSON string named in ``_json_attributes``. Datasets: the zarr
+    (inner) chunking, the HDF5 shuffle filter for multi-byte dtypes, gzip level 4 and a
+    Fletcher-32 checksum of every chunk (all built into every HDF5 library, no plugin), and the
+    attributes ``units`` (CF, where the array has units), ``long_name`` and ``fill_value``. Bool
+    arrays (netCDF has no bool) are int8 0/1 with the attribute ``dtype = "bool"``, which xarray
+    decodes back to bool.
     """
-    import h5py
+    import h5netcdf
 
     store = open_store(store_path)
     h5_path = Path(h5_path)
@@ -95,29 +163,36 @@ def export_h5(store_path: str | Path, h5_path: str | Path) -> Path:
     if not h5_path.parent.is_dir():
         raise InputError(h5_path.parent, "output folder does not exist")
     tmp = h5_path.with_name(h5_path.name + ".partial")
+    names = (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS)
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5netcdf.File(tmp, "w") as f:
             _write_attrs(f, dict(store.attrs))
             for seq in store:
                 grp = f.create_group(schema.group_path(seq.name))
                 _write_attrs(grp, dict(seq.attrs))
-                for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
+                grp.dimensions = _dimensions(seq.group, names)
+                for name in names:
                     a = seq.group[name]
-                    chunks = tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)) if a.size else None
-                    multi = np.dtype(a.dtype).itemsize > 1
-                    d = grp.create_dataset(
+                    is_bool = np.dtype(a.dtype) == np.bool_
+                    dtype = np.dtype(np.int8) if is_bool else np.dtype(a.dtype)
+                    v = grp.create_variable(
                         name,
-                        shape=a.shape,
-                        dtype=np.dtype(a.dtype),
-                        chunks=chunks,
-                        compression="gzip" if a.size else None,
-                        compression_opts=GZIP_LEVEL if a.size else None,
-                        shuffle=bool(a.size and multi),
+                        tuple(a.metadata.dimension_names),
+                        dtype=dtype,
+                        chunks=tuple(max(1, min(c, s)) for c, s in zip(a.chunks, a.shape)),
+                        compression="gzip",
+                        compression_opts=GZIP_LEVEL,
+                        shuffle=dtype.itemsize > 1,
+                        fletcher32=True,
                     )
-                    _write_attrs(d, _array_attrs(name, a))
+                    attrs = _array_attrs(name, a)
+                    if is_bool:
+                        attrs["dtype"] = "bool"
+                        attrs["fill_value"] = int(attrs["fill_value"])
+                    _write_attrs(v, attrs)
                     step = (a.shards or a.chunks)[0]  # a whole block at a time
                     for s in range(0, a.shape[0], step):
-                        d[s : s + step] = a[s : s + step]
+                        v[s : s + step] = np.asarray(a[s : s + step]).astype(dtype, copy=False)
         os.replace(tmp, h5_path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
