@@ -70,7 +70,7 @@ def synth_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def prep_store(synth_root, tmp_path_factory) -> Path:
-    """A label store prepared from `synth_root` with default settings (format version 2)."""
+    """A label store prepared from `synth_root` with default settings (the current format version)."""
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.prep import prepare
 

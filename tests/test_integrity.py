@@ -25,7 +25,7 @@ from kitti_xmodal.store.check import check_store
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
 SETS = ["--set", "frames_per_block=4", "--set", "pairs_per_block=24", "--set", "corr_pairs_per_block=5"]
 N_FRAMES = 16
-SHARDED = ("range", "image", "corr_image_uv", "corr_range_rc")
+SHARDED = ("range", "image", "corr_image_uv", "corr_range_rc", "visible_columns")  # data_spec.md §1
 
 
 @pytest.fixture(scope="module")

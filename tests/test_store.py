@@ -199,7 +199,8 @@ def test_chunks_align_with_blocks(store):
     # Writers own whole blocks: a block is one chunk, or one shard of one-row chunks.
     assert q.range.shards[0] == q.image.shards[0] == q.frame_ok.chunks[0] == CFG.frames_per_block
     assert q.range.chunks[0] == q.image.chunks[0] == 1
-    assert q.visible_columns.chunks[0] == q.pairs.chunks[0] == CFG.pairs_per_block
+    assert q.visible_columns.shards[0] == q.pairs.chunks[0] == CFG.pairs_per_block
+    assert q.visible_columns.chunks[0] == 32  # gcd(64, 32): 64-row inner chunks where blocks allow
     assert q.corr_image_uv.shards == (CFG.corr_pairs_per_block, CFG.pair.corr_cap, 2)
     assert q.corr_image_uv.chunks == (1, CFG.pair.corr_cap, 2)
     assert q.group[schema.DONE_PAIRS].chunks == (1,)
