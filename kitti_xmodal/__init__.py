@@ -38,6 +38,7 @@ _LAZY = {
     "FrameDataset": ".data",
     "PairDataset": ".data",
     "load_checkpoint": ".train.loop",
+    "open_dataset": ".store.labelled",
     "evaluate": ".eval",
     "EvalConfig": ".eval",
     "ModelConfig": ".model",

@@ -126,6 +126,15 @@ def test_other_format_version(store, tmp_path):
     assert any("format version 99" in p for p in check_store(out))
 
 
+def test_version_2_store_is_refused_naming_the_layout_change(store, tmp_path):
+    out = _copy(store, tmp_path)
+    _set_root_attr(out, "format_version", 2)
+    with pytest.raises(
+        StoreError, match=r"format version 2, whose visible_columns hold one pair block per chunk.*--overwrite"
+    ):
+        open_store(out)
+
+
 def _as_version_1(out: Path) -> None:
     """Make a copy look like a store of format version 1 (made before the field-of-view rule)."""
     _set_root_attr(out, "format_version", 1)
@@ -193,7 +202,8 @@ def test_chunks_align_with_blocks(store):
     # Writers own whole blocks: a block is one chunk, or one shard of one-row chunks.
     assert q.range.shards[0] == q.image.shards[0] == q.frame_ok.chunks[0] == CFG.frames_per_block
     assert q.range.chunks[0] == q.image.chunks[0] == 1
-    assert q.visible_columns.chunks[0] == q.pairs.chunks[0] == CFG.pairs_per_block
+    assert q.visible_columns.shards[0] == q.pairs.chunks[0] == CFG.pairs_per_block
+    assert q.visible_columns.chunks[0] == 32  # gcd(64, 32): 64-row inner chunks where blocks allow
     assert q.corr_image_uv.shards == (CFG.corr_pairs_per_block, CFG.pair.corr_cap, 2)
     assert q.corr_image_uv.chunks == (1, CFG.pair.corr_cap, 2)
     assert q.group[schema.DONE_PAIRS].chunks == (1,)

@@ -46,7 +46,7 @@ def hdf5(
     out: Path = typer.Argument(..., help="HDF5 file to write (replaced if it exists)"),
     quiet: bool = _QUIET,
 ) -> None:
-    """Every array and attribute of the store in one gzip-compressed HDF5 file."""
+    """Every array and attribute of the store in one netCDF-4 / HDF5 file (dimensions, gzip, Fletcher-32)."""
     from kitti_xmodal.store.export import export_h5
 
     with _store_is_input():
