@@ -640,7 +640,7 @@ def test_a_store_whose_root_metadata_is_unreadable_says_what_to_do(clean, small_
     want = f"and cannot be rebuilt: delete {out} and prepare it again with xmodal-prep"
     with pytest.raises(StoreError, match=want):
         open_store(out)
-    res = CliRunner().invoke(info_cli.app, [str(out)])
-    assert res.exit_code == 1 and res.output.count("\n") == 1 and want in res.output
+    res = CliRunner().invoke(info_cli.app, [str(out)])  # an unreadable input store: exit 2 (docs/cli.md)
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and want in res.output
     with pytest.raises(StoreError, match=want):
         prepare(small_root, ["00"], out, config=CFG, progress=False, repair=fault == "garbled")
