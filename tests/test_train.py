@@ -170,6 +170,25 @@ def test_resume_equals_uninterrupted(store, tmp_path):
     assert ca["scheduler"] == cb["scheduler"] and ca["step"] == cb["step"] == 4
 
 
+def test_the_cloud_memory_is_checkpointed_and_survives_resume(store, tmp_path):
+    # the memory's negatives change the loss from the second step on, so a resume that lost it would differ
+    mem = dict(memory_size=3, memory_k=8)
+    mc, _ = _cfgs()
+    straight = train(store, tmp_path / "a", mc, _cfgs(steps=4, **mem)[1], progress=False)
+    train(store, tmp_path / "b", mc, _cfgs(steps=2, **mem)[1], progress=False)
+    resumed = train(store, tmp_path / "b", mc, _cfgs(steps=4, **mem)[1], resume=True, progress=False)
+    pa, pb = _params(straight), _params(resumed)
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=1e-5, atol=1e-6, msg=k)
+    ck = torch.load(straight, weights_only=True)  # what load_checkpoint and --resume read
+    # 4 steps of 2 items, each pushing its t2 and its t3 (the scene term encodes it)
+    assert ck["memory"]["count"] == 16 and ck["memory"]["views"].shape[0] == 3
+    plain = train(store, tmp_path / "c", mc, _cfgs(steps=4)[1], progress=False)
+    assert torch.load(plain, weights_only=True)["memory"] is None
+    assert any(not torch.equal(pa[k], _params(plain)[k]) for k in pa)  # the memory took part
+    load_checkpoint(straight)
+
+
 def test_ema_is_the_moving_average_and_survives_resume(store, tmp_path):
     """ema_decay d: after the first step the average is the weights themselves, after step k
     it is d * average + (1 - d) * weights (checked against the raw weights each step left)."""

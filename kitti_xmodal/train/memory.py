@@ -167,7 +167,13 @@ class CloudMemory:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        return {"views": self.views, "meta": self.meta, "count": self.count}
+        # tensors only: checkpoints are read with torch.load(weights_only=True), which refuses numpy arrays
+        return {
+            "views": self.views,
+            "meta": {k: torch.from_numpy(v.copy()) for k, v in self.meta.items()},
+            "count": self.count,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.views, self.meta, self.count = state["views"], dict(state["meta"]), int(state["count"])
+        self.views, self.count = state["views"], int(state["count"])
+        self.meta = {k: np.asarray(v.numpy() if torch.is_tensor(v) else v) for k, v in state["meta"].items()}
