@@ -73,18 +73,18 @@ class DemoConfig:
     train_frames: int = 80  # per training town
     test_frames: int = 600
     train_seed: int = 11  # town i has seed train_seed + i
-    # "drive": each training town is a one-way drive (`synth.routes.drive_route`) at train_step m a
-    # frame, so every frame shows another stretch of street; "default": the synthesiser's
-    # out-and-back route at 1 m a frame (each place twice, both ways)
-    train_route: str = "drive"
+    # "default": the synthesiser's out-and-back route at 1 m a frame (each place twice, both ways);
+    # "drive": each training town a one-way drive (`synth.routes.drive_route`) at train_step m a
+    # frame, 4.7x the distinct 10 m places for the same frames (E16)
+    train_route: str = "default"
     train_step: float = 2.0
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
-    # about 1.5x an Intel Xeon's CPU time for the same steps). 1100 steps fitted with the head on
-    # input pixels (E13); `tiny` runs it on the stem grid now, 1.3-1.6x cheaper a step, which buys
-    # 1400 (docs/experiments.md, E16).
-    steps: int = 1400
+    # about 1.5x an Intel Xeon's CPU time for the same steps): 1100 steps, where 2000 fitted the Xeon
+    # alone (docs/experiments.md, E10 and E13). E16's recipe (one-way drives, the cloud memory, a
+    # cosine, the stem grid, 1400 steps) fell to the random ranking, so the demo keeps E13's.
+    steps: int = 1100
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # Settings measured to keep the descriptors from collapsing in a short CPU run (the paper's
@@ -101,23 +101,16 @@ class DemoConfig:
     # instead of 0.31. At equal time (2000 steps against 1400) that was better on both test towns
     # for both training seeds. The store is preloaded: a spliced item reads two frames, 3 ms
     # from memory against 30 ms from single-row zarr chunks.
-    model_set: tuple = ("loss_scale=8", "loss_batch_negatives=true", "loss_distinct_sequences=true", "loss_scene=false")
-    # Negatives from the whole map: each image also meets the 64 hardest labelled views among the
-    # last 512 clouds (about 128 steps) of a memory (`train.memory_size`, kitti_xmodal/train/memory.py),
-    # where a batch of 4 shows it three other places. A warmup and a cosine stepped every step end
-    # the run on settled weights instead of a flat lr's last noisy batches (E9), and the gradient
-    # norm is capped while the memory's negatives are fresh (E16).
-    train_set: tuple = (
-        "yaw_roll=true",
-        "splice=0.8",
-        "preload=true",
-        "ema_decay=0.995",
-        "lr_schedule=cosine",
-        "warmup_steps=100",
-        "grad_clip=1.0",
-        "memory_size=512",
-        "memory_k=64",
+    # `tiny` runs xNetVLAD on the stem grid by default (docs/paper-notes.md §17); the demo's recipe
+    # was measured on input pixels, and no run has shown the stem grid learns as well (E16).
+    model_set: tuple = (
+        "loss_scale=8",
+        "loss_batch_negatives=true",
+        "loss_distinct_sequences=true",
+        "loss_scene=false",
+        "head_grid=pixel",
     )
+    train_set: tuple = ("yaw_roll=true", "splice=0.8", "preload=true", "ema_decay=0.995")
     n_s: int = 256
     eval_batch: int = 16
     view_stride: int = 30
@@ -554,20 +547,6 @@ def _plot_loss(log_csv: Path, png: Path) -> Path | None:
     return png
 
 
-#: What the demo's recipe gives over training seeds and held-out towns, measured by
-#: `benchmarks/bench_learning.py` (docs/experiments.md, E16): one demo run is one draw from this.
-RECIPE_SPREAD: tuple[str, ...] = ()
-#: The DemoConfig fields RECIPE_SPREAD was measured with; another recipe reports no spread.
-RECIPE_SPREAD_FOR: dict[str, Any] = {}
-
-
-def _spread_section(cfg: DemoConfig) -> list[str]:
-    """The measured spread of this recipe over seeds and towns, where it was measured for these settings."""
-    if not RECIPE_SPREAD or any(getattr(cfg, k) != v for k, v in RECIPE_SPREAD_FOR.items()):
-        return []
-    return ["## How far one run says it", "", *RECIPE_SPREAD, ""]
-
-
 def _verdict(tr: dict, un: dict, chance: dict) -> str:
     """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
     t, u = tr["standard"], un["standard"]
@@ -758,7 +737,6 @@ def _write_report(
         "",
         _verdict(tr, un, chance),
         "",
-        *_spread_section(cfg),
         *_comparison_section(cfg, by, chance, trained_label),
         f"![Recall@N](eval/recall-{seq}.png)",
         "",

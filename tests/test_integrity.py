@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -519,7 +520,11 @@ def test_a_damaged_chunk_read_names_store_array_and_chunk(clean, tmp_path):
     )
     assert np.array_equal(seq["range"][0], zarr.open_group(clean, mode="r")["kitti/00"]["range"][0])  # others read
     res = CliRunner().invoke(info_cli.app, [str(out)])  # the statistics read visible_columns
-    assert "visible_columns chunk 0 (rows 0..23): bad (checksum mismatch)" in _one_line_exit_2(res)
+    # visible_columns is sharded (format 3): the message names the shard and the inner chunk
+    assert re.search(
+        r"visible_columns chunk 0 \(rows 0\.\.23\), inner chunk \d+ \(rows \d+\.\.\d+\): bad \(checksum mismatch\)",
+        _one_line_exit_2(res),
+    )
 
 
 def test_repair_recomputes_a_pair_block_whose_values_do_not_follow(clean, small_root, tmp_path):

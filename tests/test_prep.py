@@ -184,7 +184,7 @@ def test_interrupted_run_resumes_to_the_same_store(serial_store, small_root, tmp
 
     res = CliRunner().invoke(info_cli.app, [str(out)])
     label = "frame blocks" if phase == "write_frame_block" else "pair blocks"
-    assert res.exit_code == 1 and "incomplete" in res.output
+    assert res.exit_code == 2 and "incomplete" in res.output  # an unfinished store is bad input (docs/cli.md)
     assert f"{label} {calls}/{g[mask].shape[0]} done" in res.output
     stats: dict = {}
     prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)

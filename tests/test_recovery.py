@@ -245,9 +245,11 @@ def test_a_full_disk_in_a_block_names_the_path_and_the_rerun_resumes(clean, smal
         if phase == "frames":  # range: the first array of a frame block, sharded
             _full_disk_in(m, shards, "write_shard", after=2)
             where = out / "kitti" / "00" / "range"
-        elif phase == "pairs":  # visible_columns: the first array of a pair block, plain chunks
+        elif (
+            phase == "pairs"
+        ):  # view_similarity: the first plain-chunk array of a pair block (visible_columns is sharded)
             m.setattr(pipeline.writer, "init_pairs", _wrap_after(pipeline.writer.init_pairs, m, shards))
-            where = out / "kitti" / "00" / "visible_columns"
+            where = out / "kitti" / "00" / "view_similarity"
         else:
             m.setattr(scratch, "open", _full_file, raising=False)  # the builtin, as scratch sees it
             where = scratch.block_path(scratch.sequence_dir(out, "00"), 0)

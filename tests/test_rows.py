@@ -106,7 +106,9 @@ def test_a_lost_inner_chunk_is_an_error_not_fill_values(small, tmp_path):
     body = index.astype("<u8").tobytes()
     raw[-(16 * per + 4) :] = body + np.uint32(google_crc32c.value(body)).tobytes()
     f.write_bytes(bytes(raw))
-    reader = RowReader(open_store(out)["00"]["visible_columns"], str(out))
+    with pytest.raises(StoreError, match="visible_columns rows 0..255 \\(chunk 0\\) not the chunk recorded"):
+        open_store(out)  # the inventory refuses the store first; the row reader is the second line of defence
+    reader = RowReader(open_store(out, require_complete=False)["00"]["visible_columns"], str(out))
     with pytest.raises(StoreError, match="row 70: missing from shard 0"):
         reader(70)
     assert [str(p) for p in _scan(out, "visible_columns")] == [
@@ -114,4 +116,4 @@ def test_a_lost_inner_chunk_is_an_error_not_fill_values(small, tmp_path):
     ]
     _shard_file(out, "range", 0).unlink()
     with pytest.raises(StoreError, match="range row 3: shard file .* is missing"):
-        RowReader(open_store(out)["00"]["range"], str(out))(3)
+        RowReader(open_store(out, require_complete=False)["00"]["range"], str(out))(3)

@@ -130,7 +130,8 @@ def test_version_2_store_is_refused_naming_the_layout_change(store, tmp_path):
     out = _copy(store, tmp_path)
     _set_root_attr(out, "format_version", 2)
     with pytest.raises(
-        StoreError, match=r"format version 2, whose visible_columns hold one pair block per chunk.*--overwrite"
+        StoreError,
+        match=r"format version 2, made without the chunk inventory.*whose visible_columns hold one pair block per chunk.*--overwrite",
     ):
         open_store(out)
 

@@ -379,7 +379,7 @@ def test_cli_smoke_and_errors(store, tmp_path):
     assert len(_read_log(tmp_path / "run")) == 3
 
     r = CliRunner().invoke(app, ["--store", str(tmp_path / "none.zarr"), "--out", str(tmp_path / "x"), "--steps", "1"])
-    assert r.exit_code == 1 and "no label store" in r.output
+    assert r.exit_code == 2 and "no label store" in r.output  # a missing store is bad input in every command
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--steps", "1", "--epochs", "1"])
     assert r.exit_code == 2 and "not both" in r.output
     r = CliRunner().invoke(app, ["--store", str(store), "--out", str(tmp_path / "x"), "--set", "nonsense=1"])

@@ -156,7 +156,7 @@ def liploc(
     size: int = typer.Option(224, "--size", help="side of the square images (LIP-Loc's CFG.size)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace OUT/<seq> if it exists"),
 ) -> None:
-    """LIP-Loc's camera and range-image inputs, preprocessed as its KITTI loader does (read with kitti_xmodal.data.liploc)."""
+    """LIP-Loc's camera and range-image inputs, preprocessed as its KITTI loader does (read them with LipLocDataset)."""
     from kitti_xmodal.export.liploc import export_liploc
 
     with _store_is_input():

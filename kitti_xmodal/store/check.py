@@ -35,7 +35,13 @@ def check_store(path: str | Path, deep: bool = True) -> list[str]:
         problems.extend(metadata_problems(path, attrs))
         if problems:
             # zarr itself cannot open what lacks its metadata: the rest waits for the repair.
+            unfinished = (
+                []
+                if attrs.get(schema.COMPLETE_ATTR) is True
+                else ["store is not marked complete (an interrupted or failed run)"]
+            )
             return [
+                *unfinished,
                 *problems,
                 "metadata lost or garbled; other checks skipped; rerun the xmodal-prep command that made the store with --repair to rewrite it",
             ]
