@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 
@@ -34,13 +33,9 @@ DEFAULT_ROUTE = (
 
 
 def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    from kitti_xmodal.machine import cpu_name
+
+    return cpu_name("unknown CPU")
 
 
 def main(argv=None) -> int:

@@ -32,7 +32,6 @@ Without a store (the demo writes one), the loader part is skipped.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from collections import defaultdict
@@ -252,13 +251,9 @@ def loader_part(store, items):
 
 
 def _cpu_name():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    from kitti_xmodal.machine import cpu_name
+
+    return cpu_name("unknown CPU")
 
 
 PARTS = ("profile", "grid", "paths", "loader")
