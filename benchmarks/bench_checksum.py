@@ -17,21 +17,18 @@ import argparse
 import functools
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
 from kitti_xmodal.config import PrepConfig  # noqa: E402
 from kitti_xmodal.prep import prepare  # noqa: E402
-from kitti_xmodal.prep.testing import straight_route, write_sequence  # noqa: E402
 from kitti_xmodal.store import open_store, schema  # noqa: E402
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence  # noqa: E402
 
 
 def _du(path: Path) -> int:

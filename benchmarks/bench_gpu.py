@@ -32,8 +32,6 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 NO_GPU = "bench_gpu: no CUDA GPU found; nothing measured"
 PRESET = "paper"  # --preset tiny --device cpu checks the script itself on a machine without a GPU
 _PEAK = [0]  # bytes: the most GPU memory allocated at once during the run

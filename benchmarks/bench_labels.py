@@ -1,4 +1,4 @@
-"""Label kernels against the plain NumPy per-pair reference (tests/numpy_reference.py), same process.
+"""Label kernels against the plain NumPy per-pair reference (kitti_xmodal/testing/numpy_reference.py), same process.
 
     NUMBA_THREADING_LAYER=workqueue .venv/bin/python benchmarks/bench_labels.py [--pairs N] [--quick]
 
@@ -20,18 +20,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-import numpy_reference as ref  # noqa: E402
 
 from kitti_xmodal.config import PrepConfig  # noqa: E402
 from kitti_xmodal.geometry import (
@@ -41,6 +37,7 @@ from kitti_xmodal.geometry import (
     lidar_t2_from_camera_t1,
 )
 from kitti_xmodal.labels import compute_frame, pair_labels, view_similarity  # noqa: E402
+from kitti_xmodal.testing import numpy_reference as ref  # noqa: E402
 
 KITTI00 = dict(frames=4541, pairs=394_461, corr_pairs=54_483)
 

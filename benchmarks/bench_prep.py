@@ -23,7 +23,7 @@ the same files have the same FrameData, so they are computed once) along the rea
 uniform sample of ``--floor-pairs`` pairs, and scaled to the counts; they too run on all cores
 at once (each worker of the pool times a share), so that a core is as fast as it is during a
 prep, when the other cores are busy too. The prep's wall time over
-the floor is the ratio the pipeline is judged by (issue target: 1.5); on a shared machine the
+the floor is the ratio the pipeline is judged by (its target: at most 1.5); on a shared machine the
 prep's CPU time over the cores is printed beside it.
 """
 
@@ -41,7 +41,6 @@ from pathlib import Path
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 SHARED = Path(os.environ.get("XMODAL_SHARED", REPO.parent / "shared")) / "kitti-samples"
 
 
@@ -52,8 +51,8 @@ def _du(path: Path) -> int:
 def build_inputs(root: Path, frames: int) -> str:
     import numpy as np
 
-    from kitti_xmodal.prep.testing import link_sequence, write_sequence
     from kitti_xmodal.readers import load_poses
+    from kitti_xmodal.testing.fixtures import link_sequence, write_sequence
 
     poses_file = SHARED / "odometry" / "poses" / "00.txt"
     raw = SHARED / "raw" / "2011_09_26"
@@ -87,8 +86,7 @@ def run_once(frames: int, workers: int, work: Path) -> dict:
     out_json = work / f"result_{frames}.json"
     shutil.rmtree(work / f"store_{frames}.zarr", ignore_errors=True)  # a repeat must not find it complete
     code = f"""
-import json, os, resource, sys, time
-sys.path.insert(0, {str(REPO)!r})
+import json, os, resource, time
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import prepare
 stats = {{}}

@@ -1,5 +1,5 @@
 """One synthetic frame (LiDAR sweep and 1241x376 camera image) with the compiled shading kernels
-against the whole-array NumPy formulation they replaced (tests/synth_shading_reference.py).
+against the whole-array NumPy formulation they replaced (kitti_xmodal/testing/synth_shading_reference.py).
 
 Both paths cast the same rays with open3d; they differ in what happens to the hits (compaction,
 materials, light, tone). The two alternate frame by frame, so a busy machine slows both alike.
@@ -13,20 +13,15 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-import synth_shading_reference as ref  # noqa: E402
 
 from kitti_xmodal.synth import build_world  # noqa: E402
 from kitti_xmodal.synth.sensors import LidarModel, cast, cast_lidar, pixel_rays, render_camera, rotate  # noqa: E402
+from kitti_xmodal.testing import synth_shading_reference as ref  # noqa: E402
 
 
 def _timed(fn):

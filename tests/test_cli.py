@@ -226,7 +226,7 @@ def test_train_set_with_several_values_reaches_both_configs(small_store, tmp_pat
 
 
 def test_prep_set_with_several_values(tmp_path, capsys, monkeypatch):
-    from kitti_xmodal.prep.testing import straight_route, write_sequence
+    from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
     root = tmp_path / "kitti"
     write_sequence(root, "00", n=6, poses_cam0=straight_route(6, step=3.0), seed=1, rays=(32, 120))
@@ -314,7 +314,7 @@ def _argv(cmd: str, store: Path, root: Path, out: Path) -> list[str]:
 
 @pytest.fixture(scope="module")
 def small_root(tmp_path_factory) -> Path:
-    from kitti_xmodal.prep.testing import straight_route, write_sequence
+    from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
     root = tmp_path_factory.mktemp("kitti")
     write_sequence(root, "00", n=6, poses_cam0=straight_route(6, step=3.0), seed=1, rays=(32, 120))

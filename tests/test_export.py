@@ -13,16 +13,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import overlap_reference as oref
 import pytest
 import zarr
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
+from kitti_xmodal.testing import overlap_reference as oref
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=16, corr_pairs_per_block=8).with_overrides(

@@ -14,9 +14,9 @@ import zarr
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.export import read_h5_attrs
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 h5py = pytest.importorskip("h5py")
 REPO = Path(__file__).resolve().parents[1]

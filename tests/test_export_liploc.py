@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import write_sequence
+from kitti_xmodal.testing.fixtures import write_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 IMAGENET = (np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225]))

@@ -16,9 +16,9 @@ import pytest
 
 from kitti_xmodal.export import overlapnet as on
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.readers.kitti import load_poses
+from kitti_xmodal.testing.fixtures import write_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 N = 9

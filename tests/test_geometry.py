@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy_reference as ref
 import pytest
 
 from kitti_xmodal.geometry import (
@@ -27,6 +26,7 @@ from kitti_xmodal.geometry import (
     visible_mask,
 )
 from kitti_xmodal.geometry.spherical import _GUARD_PX
+from kitti_xmodal.testing import numpy_reference as ref
 
 H, W, FU, FD = 48, 900, 3.0, -25.0
 

@@ -22,10 +22,10 @@ import pytest
 from kitti_xmodal.config import PREP_BOUNDS, PrepConfig
 from kitti_xmodal.errors import ConfigError, InputError, StoreError, XmodalError
 from kitti_xmodal.prep import pipeline, prepare, scratch
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
 N = 16

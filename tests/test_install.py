@@ -31,7 +31,7 @@ def call(module, argv):
             raise SystemExit(f"{module} {argv}: exit {e.code}")
 
 tmp = Path(sys.argv[1])
-from kitti_xmodal.prep.testing import straight_route, write_sequence
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 write_sequence(tmp / "kitti", "00", n=5, poses_cam0=straight_route(5, step=3.0), seed=1, rays=(32, 120))
 for m in ("prep", "info", "export"):

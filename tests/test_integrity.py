@@ -17,9 +17,9 @@ import zarr
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import pipeline, prepare
-from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
+from kitti_xmodal.testing.fixtures import assert_same_store, straight_route, write_sequence
 
 # Small blocks: 16 frames make 4 frame blocks, several pair blocks and correspondence chunks, and
 # some correspondence chunks are owned by a pair block other than the one of their rows.

@@ -17,10 +17,10 @@ from typer.testing import CliRunner
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import write_kitti360_drive, write_sequence
 from kitti_xmodal.readers import Kitti360Sequence, load_kitti360_calib
 from kitti_xmodal.readers.calib import invert_se3
 from kitti_xmodal.store import open_store
+from kitti_xmodal.testing.fixtures import write_kitti360_drive, write_sequence
 
 DRIVE = "2013_05_28_drive_0000_sync"
 UNPOSED = (5, 6)  # frames where the car stands: scans and images, no pose

@@ -6,12 +6,12 @@ import dataclasses
 import math
 
 import numpy as np
-import numpy_reference as ref
 import pytest
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.geometry import crop_and_resize
 from kitti_xmodal.labels import compute_frame, mine_pairs, pair_labels, view_similarity
+from kitti_xmodal.testing import numpy_reference as ref
 
 CFG = PrepConfig()
 IMG_SHAPE = (376, 1241)

@@ -21,10 +21,10 @@ from typer.testing import CliRunner
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib
 from kitti_xmodal.readers.kitti import read_image_record
 from kitti_xmodal.store import open_store
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
 N = 6

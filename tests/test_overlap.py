@@ -5,14 +5,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy_reference as ref
-import overlap_reference as oref
 import pytest
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.geometry.overlap import moved_range_image, relative_yaw, scan_overlap
 from kitti_xmodal.labels import compute_frame
 from kitti_xmodal.labels.overlap import lidar_overlap_yaw, lidar_T_L1_L2
+from kitti_xmodal.testing import numpy_reference as ref
+from kitti_xmodal.testing import overlap_reference as oref
 
 CFG = PrepConfig()
 RC = CFG.range

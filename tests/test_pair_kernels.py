@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import numpy_reference as ref
 import pytest
 
 from kitti_xmodal.geometry import (
@@ -28,6 +27,7 @@ from kitti_xmodal.geometry import (
     visible_mask,
 )
 from kitti_xmodal.geometry.correspondences import candidates, range_block_bounds
+from kitti_xmodal.testing import numpy_reference as ref
 
 H, W, FU, FD = 48, 900, 3.0, -25.0
 h, w = 120, 600

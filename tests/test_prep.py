@@ -13,10 +13,10 @@ import pytest
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
 from kitti_xmodal.prep import pipeline, prepare
-from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib, load_poses
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
+from kitti_xmodal.testing.fixtures import assert_same_store, straight_route, write_sequence
 
 # Small blocks, so that even 16 frames make several frame, pair and correspondence blocks, and
 # correspondence chunks straddle pair blocks (the "spill" path of the chunk ownership rule).

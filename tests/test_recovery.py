@@ -24,10 +24,10 @@ from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import pipeline, prepare
 from kitti_xmodal.prep.executors import InlineExecutor
-from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.check import check_store
 from kitti_xmodal.store.writer import quiet_consolidated
+from kitti_xmodal.testing.fixtures import assert_same_store, straight_route, write_sequence
 
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
 SETS = ["--set", "frames_per_block=4", "--set", "pairs_per_block=24", "--set", "corr_pairs_per_block=5"]

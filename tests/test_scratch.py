@@ -12,8 +12,8 @@ import pytest
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.labels import compute_frame
 from kitti_xmodal.prep import scratch
-from kitti_xmodal.prep.testing import write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
+from kitti_xmodal.testing.fixtures import write_sequence
 
 CFG = PrepConfig()
 TAG = scratch.settings_tag(CFG.to_dict())

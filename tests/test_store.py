@@ -14,10 +14,10 @@ import zarr
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib
 from kitti_xmodal.store import FORMAT_VERSION, open_store, schema, writer
 from kitti_xmodal.store.check import check_store
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = PrepConfig(frames_per_block=5, pairs_per_block=32, corr_pairs_per_block=8)

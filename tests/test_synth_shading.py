@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synth_shading_reference import _hash, _value_noise, cast_reference, render_camera_reference, surface_reference
 
 from kitti_xmodal.synth import build_world
 from kitti_xmodal.synth.scene import CAR_BODY, CAR_GLASS, FACADE, FOLIAGE, GROUND, KIND_NAMES, WALL, MeshBuilder, Scene
 from kitti_xmodal.synth.sensors import Appearance, LidarModel, cast, pixel_rays, render_camera, rotate, surface
 from kitti_xmodal.synth.shading import _hash2, _hash3, ray_array
 from kitti_xmodal.synth.shading import _value_noise as value_noise_kernel
+from kitti_xmodal.testing.synth_shading_reference import (
+    _hash,
+    _value_noise,
+    cast_reference,
+    render_camera_reference,
+    surface_reference,
+)
 
 FRAMES = (3, 31, 58)  # the way out, the U-turn, the way back of conftest's 60-frame town
 

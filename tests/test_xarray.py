@@ -13,8 +13,8 @@ import kitti_xmodal
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.optional import MissingExtraError
 from kitti_xmodal.prep import prepare
-from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.store import schema
+from kitti_xmodal.testing.fixtures import straight_route, write_sequence
 
 xr = pytest.importorskip("xarray")
 pytest.importorskip("dask.array")

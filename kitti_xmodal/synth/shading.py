@@ -5,7 +5,7 @@ the ray casting itself and two thirds of a synthetic frame; one loop per hit doe
 arithmetic with one pass over memory. The arithmetic keeps NumPy's precisions step by step
 (float32 where NumPy computed a float32 array with a Python scalar, float64 where it promoted),
 because a material rule that flips at a cell boundary would otherwise flip on different hits:
-``tests/synth_shading_reference.py`` holds the whole-array formulation, and test_synth_shading.py compares.
+``kitti_xmodal/testing/synth_shading_reference.py`` holds the whole-array formulation, and test_synth_shading.py compares.
 
 Object kinds and the street cross-section come from `kitti_xmodal.synth.scene`; lighting
 parameters arrive as plain arrays so that the kernels need no Python objects.

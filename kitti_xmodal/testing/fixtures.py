@@ -1,4 +1,4 @@
-"""Small KITTI-layout sequences for the prep tests and benchmark (not a substitute for `synth`).
+"""Small KITTI-layout sequences for the tests and benchmarks (not a substitute for `synth`).
 
 The scans come from an analytic ray-cast of a fixed world (a ground plane and vertical poles
 along the route), so nearby frames see the same surfaces and the labels behave like real ones

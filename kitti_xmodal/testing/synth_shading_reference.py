@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kitti_xmodal.synth.scene import (
+from ..synth.scene import (
     CAR_BODY,
     CAR_GLASS,
     FACADE,
@@ -26,7 +26,7 @@ from kitti_xmodal.synth.scene import (
     WALL,
     Scene,
 )
-from kitti_xmodal.synth.sensors import (
+from ..synth.sensors import (
     _TONE_LUT,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
