@@ -24,6 +24,8 @@ use, so that ``import kitti_xmodal`` stays light and works without the extras.
 
 from importlib import import_module
 
+# The one place the version is written: pyproject.toml reads it from here, and the store
+# signature, checkpoints and every `--version` report it.
 __version__ = "0.1.0"
 
 # name -> the module that defines it (relative to this package)

@@ -117,3 +117,23 @@ def test_a_typo_in_an_import_is_not_taken_for_a_missing_extra():
     assert as_missing_extra(exc, "x") is exc
     assert isinstance(as_missing_extra(ModuleNotFoundError("", name="torch.nn"), "x"), MissingExtraError)
     assert isinstance(as_missing_extra(ModuleNotFoundError("", name="matplotlib.pyplot"), "x"), MissingExtraError)
+
+
+def test_the_version_is_written_once_and_every_command_reports_it(capsys):
+    """pyproject.toml takes the version from kitti_xmodal.__version__; the installed metadata, the
+    package and each console script's --version all say the same."""
+    from importlib import metadata
+
+    import kitti_xmodal
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert "version" not in project["project"] and "version" in project["project"]["dynamic"]
+    assert project["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "kitti_xmodal.__version__"}
+    assert metadata.version("kitti-xmodal") == kitti_xmodal.__version__
+    scripts = [ep for ep in metadata.distribution("kitti-xmodal").entry_points if ep.group == "console_scripts"]
+    assert {ep.name for ep in scripts} >= {"xmodal-prep", "xmodal-info", "xmodal-export", "xmodal-train"}
+    for ep in scripts:
+        with pytest.raises(SystemExit) as e:
+            ep.load()(["--version"])
+        assert e.value.code in (0, None), ep.name
+        assert capsys.readouterr().out.strip() == f"{ep.name} {metadata.version('kitti-xmodal')}"
