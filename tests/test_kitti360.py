@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
+from kitti_xmodal.geometry import invert_se3
 from kitti_xmodal.prep import prepare
 from kitti_xmodal.readers import Kitti360Sequence, load_kitti360_calib
-from kitti_xmodal.readers.calib import invert_se3
 from kitti_xmodal.store import open_store
 from kitti_xmodal.testing.fixtures import write_kitti360_drive, write_sequence
 

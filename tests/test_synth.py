@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from kitti_xmodal.errors import InputError
+from kitti_xmodal.geometry import invert_se3
 from kitti_xmodal.readers import KittiOdometrySequence, load_odometry_calib, load_poses
-from kitti_xmodal.readers.calib import invert_se3
 from kitti_xmodal.synth import SynthError, build_world, generate
 from kitti_xmodal.synth.routes import T_S_W
 from kitti_xmodal.synth.scene import FACADE, GROUND, WALL, MeshBuilder, Scene

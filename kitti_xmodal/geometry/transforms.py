@@ -8,9 +8,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..readers.calib import invert_se3
-
 __all__ = ["invert_se3", "transform_points", "pair_transforms", "lidar_t2_from_camera_t1", "camera_t1_from_lidar_t2"]
+
+
+def invert_se3(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (or a stack of them, shape (..., 4, 4))."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3:]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3:] = -Rt @ t
+    out[..., 3, 3] = 1.0
+    return out
 
 
 @njit(cache=True)

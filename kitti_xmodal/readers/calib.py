@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transforms import invert_se3
 
 
 @dataclass(frozen=True)
@@ -49,19 +50,6 @@ class Calibration:
     def T_L_C2(self) -> np.ndarray:
         """The paper's T_LC: camera 2 -> LiDAR."""
         return invert_se3(self.T_C2_L)
-
-
-def invert_se3(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform (or a stack of them, shape (..., 4, 4))."""
-    T = np.asarray(T, dtype=np.float64)
-    R = T[..., :3, :3]
-    t = T[..., :3, 3:]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3:] = -Rt @ t
-    out[..., 3, 3] = 1.0
-    return out
 
 
 class CalibValues(dict):

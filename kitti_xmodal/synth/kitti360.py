@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..readers.calib import invert_se3
+from ..geometry.transforms import invert_se3
 from ..readers.kitti360 import drive_name, sequence_number
 from .sensors import Rig
 

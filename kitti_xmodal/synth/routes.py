@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..readers.calib import invert_se3
+from ..geometry.transforms import invert_se3
 from ..readers.kitti import load_poses
 from .sensors import CAMERA_HEIGHT
 

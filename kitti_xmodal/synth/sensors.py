@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..readers.calib import invert_se3
+from ..geometry.transforms import invert_se3
 from .scene import Scene
 from .shading import compact_hits, materials, ray_array, shade_pixels
 
