@@ -112,7 +112,7 @@ def _read_whole(path: Path, what: str) -> tuple[np.ndarray, FileRecord]:
         with open(path, "rb", buffering=0) as f:
             st = os.fstat(f.fileno())
             buf = np.empty(st.st_size, np.uint8)
-            n = f.readinto(buf)
+            n = f.readinto(buf.data)
     except OSError as exc:
         raise InputError(path, f"{what} file cannot be read ({exc.strerror or exc})") from None
     if n != st.st_size:
@@ -205,10 +205,52 @@ def load_poses(path: str | Path) -> np.ndarray:
     return T
 
 
-class InputRecords:
-    """The per-frame input record every reader gives the store (``input_digest`` / ``input_stat``):
-    the (scan, image) paths of a frame and their sizes and mtimes. Needs ``_ids``, ``scan_path``
-    and ``image_path``."""
+class SequenceBase:
+    """What the readers of every layout share: the frames by position (``_ids``, ``_poses_cam0``),
+    their scans and images with their `FileRecord`, and the per-frame input records the store keeps
+    (``input_digest`` / ``input_stat``): the (scan, image) paths of a frame and their sizes and
+    mtimes. A layout sets ``_ids``, ``_poses_cam0`` and ``check_coverage`` and names its files
+    (`scan_path`, `image_path`)."""
+
+    _ids: np.ndarray
+    _poses_cam0: np.ndarray
+    _stats: np.ndarray  # input_stats(), once taken
+    check_coverage: bool
+
+    def scan_path(self, frame_id: int) -> Path:
+        raise NotImplementedError
+
+    def image_path(self, frame_id: int) -> Path:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @property
+    def frame_ids(self) -> np.ndarray:
+        return self._ids
+
+    def load_scan(self, i: int) -> np.ndarray:
+        """Scan of the i-th frame of this reader (not frame id i), (N, 4) float32."""
+        return self.read_scan(i)[0]
+
+    def load_image(self, i: int) -> np.ndarray:
+        return self.read_image(i)[0]
+
+    def read_scan(self, i: int) -> tuple[np.ndarray, FileRecord]:
+        """`load_scan` and the `FileRecord` of the bytes it decoded."""
+        return read_scan_record(self.scan_path(int(self._ids[i])), check_coverage=self.check_coverage)
+
+    def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]:
+        return read_image_record(self.image_path(int(self._ids[i])))
+
+    def _hash_inputs(self, h) -> None:
+        """Feed every input file's name and size to the hash ``h`` (-1: missing, only with
+        require_files=False), in the order of the store's per-frame records."""
+        stats = self.input_stats()
+        for i in range(len(self._ids)):
+            for k, p in enumerate(self.input_paths(i)):
+                h.update(f"{p.name}:{int(stats[i, k, 0])};".encode())
 
     def input_paths(self, i: int) -> tuple[Path, Path]:
         """(scan, image) of the i-th frame: the order of the store's per-frame input records."""
@@ -234,7 +276,8 @@ class InputRecords:
 
     def input_stats(self) -> np.ndarray:
         """(N, 2, 2) int64: [size, mtime_ns] of each frame's (scan, image); -1 where missing."""
-        if getattr(self, "_stats", None) is None:
+        out = getattr(self, "_stats", None)
+        if out is None:
             out = np.full((len(self._ids), 2, 2), -1, np.int64)
             for i in range(len(self._ids)):
                 for k, p in enumerate(self.input_paths(i)):
@@ -244,10 +287,10 @@ class InputRecords:
                         continue
                     out[i, k] = (st.st_size, st.st_mtime_ns)
             self._stats = out
-        return self._stats
+        return out
 
 
-class KittiOdometrySequence(InputRecords):
+class KittiOdometrySequence(SequenceBase):
     """One sequence in the KITTI odometry layout.
 
     Parameters
@@ -323,18 +366,11 @@ class KittiOdometrySequence(InputRecords):
         if require_files:
             self._require_inputs(set(scan_ids), set(image_ids), f"which the poses file defines (frames 0..{n - 1})")
 
-    def __len__(self) -> int:
-        return len(self._ids)
-
     def scan_path(self, frame_id: int) -> Path:
         return self.velo_dir / f"{frame_id:06d}.bin"
 
     def image_path(self, frame_id: int) -> Path:
         return self.image_dir / f"{frame_id:06d}.png"
-
-    @property
-    def frame_ids(self) -> np.ndarray:
-        return self._ids
 
     @property
     def poses_cam0(self) -> np.ndarray:
@@ -354,20 +390,6 @@ class KittiOdometrySequence(InputRecords):
             raise InputError(self.image_path(int(self._ids[0])), "image cannot be decoded")
         return int(img.shape[0]), int(img.shape[1])
 
-    def load_scan(self, i: int) -> np.ndarray:
-        """Scan of the i-th frame of this reader (not frame id i), (N, 4) float32."""
-        return self.read_scan(i)[0]
-
-    def load_image(self, i: int) -> np.ndarray:
-        return self.read_image(i)[0]
-
-    def read_scan(self, i: int) -> tuple[np.ndarray, FileRecord]:
-        """`load_scan` and the `FileRecord` of the bytes it decoded."""
-        return read_scan_record(self.scan_path(int(self._ids[i])), check_coverage=self.check_coverage)
-
-    def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]:
-        return read_image_record(self.image_path(int(self._ids[i])))
-
     def fingerprint(self) -> str:
         """Hash of the calibration, the poses used, and every input file's name and size.
 
@@ -378,10 +400,7 @@ class KittiOdometrySequence(InputRecords):
         h = hashlib.sha256()
         h.update((self.seq_dir / "calib.txt").read_bytes())
         h.update(np.ascontiguousarray(self._poses_cam0).tobytes())
-        stats = self.input_stats()
-        for i in range(len(self._ids)):
-            for k, p in enumerate(self.input_paths(i)):
-                h.update(f"{p.name}:{int(stats[i, k, 0])};".encode())  # -1: missing (only with require_files=False)
+        self._hash_inputs(h)
         return h.hexdigest()
 
 

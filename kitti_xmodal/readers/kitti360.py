@@ -46,8 +46,9 @@ import numpy as np
 from ..config import KITTI_CAMERA2_FIELD_DEG, ImageConfig, PrepConfig
 from ..errors import InputError
 from ..geometry.pinhole import field_crop_box, horizontal_field_deg
-from .calib import Calibration, _check_projection, _check_rigid, _need, invert_se3, parse_calib_text
-from .kitti import FileRecord, InputRecords, read_image_record, read_scan_record
+from ..geometry.transforms import invert_se3
+from .calib import Calibration, _check_projection, _check_rigid, _need, parse_calib_text
+from .kitti import FileRecord, SequenceBase
 
 DRIVE_DATE = "2013_05_28"
 CALIB_FILES = ("perspective.txt", "calib_cam_to_velo.txt")
@@ -162,7 +163,7 @@ def load_cam0_to_world(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return ids_a, T
 
 
-class Kitti360Sequence(InputRecords):
+class Kitti360Sequence(SequenceBase):
     """One KITTI-360 drive, behind the same interface as `KittiOdometrySequence` (`SequenceReader`).
 
     Parameters
@@ -207,16 +208,13 @@ class Kitti360Sequence(InputRecords):
         self._ids = all_ids[sel]
         if len(self._ids) == 0:
             raise InputError(self.poses_path, f"no frames in range [{start}, {stop}) of its {len(all_ids)} poses")
-        self._poses = all_poses[sel]
+        self._poses_cam0 = all_poses[sel]
         scans, images = set(_frame_numbers(self.velo_dir, ".bin")), set(_frame_numbers(self.image_dir, ".png"))
         posed = set(all_ids.tolist())
         #: Scans and images of frames without a pose (the car stood still): not used, counted.
         self.unposed_frames = len((scans | images) - posed)
         if require_files:
             self._require_inputs(scans, images, f"which has a pose in {self.poses_path}")
-
-    def __len__(self) -> int:
-        return len(self._ids)
 
     def scan_path(self, frame_id: int) -> Path:
         return self.velo_dir / f"{int(frame_id):010d}.bin"
@@ -225,36 +223,24 @@ class Kitti360Sequence(InputRecords):
         return self.image_dir / f"{int(frame_id):010d}.png"
 
     @property
-    def frame_ids(self) -> np.ndarray:
-        return self._ids
-
-    @property
     def poses_cam0(self) -> np.ndarray:
         """(N, 4, 4) T_W_C0rect, as in ``cam0_to_world.txt``."""
-        return self._poses
+        return self._poses_cam0
 
     @property
     def poses(self) -> np.ndarray:
         """(N, 4, 4) pose of the image camera: rectified camera 0 itself."""
-        return self._poses
+        return self._poses_cam0
 
     @cached_property
     def image_size(self) -> tuple[int, int]:
         """(height, width) of the images, from ``S_rect_00`` (each image is checked against it)."""
         return self.declared_image_size
 
-    def load_scan(self, i: int) -> np.ndarray:
-        return self.read_scan(i)[0]
-
-    def load_image(self, i: int) -> np.ndarray:
-        return self.read_image(i)[0]
-
-    def read_scan(self, i: int) -> tuple[np.ndarray, FileRecord]:
-        return read_scan_record(self.scan_path(int(self._ids[i])), check_coverage=self.check_coverage)
-
     def read_image(self, i: int) -> tuple[np.ndarray, FileRecord]:
+        """The image and its `FileRecord`, refused where its size is not the calibration's."""
+        img, rec = super().read_image(i)
         path = self.image_path(int(self._ids[i]))
-        img, rec = read_image_record(path)
         h, w = self.declared_image_size
         if img.shape[:2] != (h, w):
             raise InputError(
@@ -270,11 +256,8 @@ class Kitti360Sequence(InputRecords):
         for name in CALIB_FILES:
             h.update((self.calib_dir / name).read_bytes())
         h.update(self._ids.tobytes())
-        h.update(np.ascontiguousarray(self._poses).tobytes())
-        stats = self.input_stats()
-        for i in range(len(self._ids)):
-            for k, p in enumerate(self.input_paths(i)):
-                h.update(f"{p.name}:{int(stats[i, k, 0])};".encode())
+        h.update(np.ascontiguousarray(self._poses_cam0).tobytes())
+        self._hash_inputs(h)
         return h.hexdigest()
 
     def network_crop(self, image: ImageConfig) -> tuple[int, int, int, int]:
