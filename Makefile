@@ -19,10 +19,12 @@ TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=
 # The optional features every command may use (pyproject.toml: train = torch and the model, synth =
 # open3d, ...); the test tools (pytest, ruff, triton for the interpreter tests of the GPU scan,
-# xarray, ...) come on top for `make test` and `make lint` only, so that `make demo` does not
+# xarray, mypy, ...) come on top for `make test` and `make lint` only, so that `make demo` does not
 # unpack them. EXTRAS= (empty) installs the light package: prep, info and export alone.
 EXTRAS      ?= train,synth,faiss,dask,mamba
 TEST_EXTRAS ?= test
+# What `make lint` type-checks (mypy, configured in pyproject.toml): one word per module or package.
+TYPED       := kitti_xmodal/config.py kitti_xmodal/store kitti_xmodal/readers
 export NUMBA_THREADING_LAYER ?= workqueue
 
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)
@@ -61,11 +63,13 @@ demo: $(STAMP)
 	$(VENV)/bin/xmodal-demo --out demo_out
 
 test: $(TEST_STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=20
 
+# The same ruff checks run on every commit after `pre-commit install` (.pre-commit-config.yaml).
 lint: $(TEST_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(PY) -m mypy $(TYPED)
 
 bench: $(TEST_STAMP)
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

@@ -12,13 +12,16 @@ import json
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar
 
 from .errors import ConfigError
 
 
 class Settings:
     """What every typed settings dataclass offers: dict/JSON round trip and ``key=value`` overrides."""
+
+    # Declared for the type checker: every subclass is a dataclass (see `dataclasses.asdict`).
+    __dataclass_fields__: ClassVar[dict[str, Any]]
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -107,7 +110,7 @@ def check_bounds(obj: Any, rules: dict[str, Bound], prefix: str = "") -> list[st
         for part in key.split("."):
             value = getattr(value, part)
         values = value if isinstance(value, (tuple, list)) and bound.choices is None else (value,)
-        flat = []
+        flat: list[Any] = []
         for v in values:  # nested tuples such as strides ((4, 2), ...)
             flat.extend(v if isinstance(v, (tuple, list)) else (v,))
         if not flat or not all(bound.ok(v) for v in flat):
@@ -306,7 +309,7 @@ def apply_overrides(cfg, assignments: Iterable[str]):
 
 def _replace_path(obj, path: list[str], text: str, full_key: str):
     name = path[0]
-    if not dataclasses.is_dataclass(obj) or name not in {f.name for f in fields(obj)}:
+    if not dataclasses.is_dataclass(obj) or isinstance(obj, type) or name not in {f.name for f in fields(obj)}:
         raise ConfigError(f"unknown setting {full_key!r}")
     current = getattr(obj, name)
     if len(path) == 1:

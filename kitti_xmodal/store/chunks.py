@@ -11,10 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zarr
 
+from . import schema
 from .inventory import position_problems, span
 
 #: Offset and length of an inner chunk the shard index holds no bytes for (zarr v3 sharding).
@@ -48,6 +50,13 @@ class ChunkProblem:
         return f"{text} ({self.detail})" if self.detail else text
 
 
+def _shard_rows(arr: zarr.Array) -> int:
+    """Rows per shard of a sharded array."""
+    shards = arr.shards
+    assert shards is not None, f"{arr.basename} is not sharded"
+    return int(shards[0])
+
+
 def _describe(exc: BaseException) -> str:
     msg = str(exc).splitlines()[0] if str(exc) else ""
     if "checksum" in msg.lower():
@@ -56,7 +65,8 @@ def _describe(exc: BaseException) -> str:
 
 
 def _sharding(arr: zarr.Array):
-    codecs = list(arr.metadata.codecs)
+    metadata: Any = arr.metadata  # a v3 array's: the store is zarr v3 throughout
+    codecs = list(metadata.codecs)
     if len(codecs) == 1 and isinstance(codecs[0], zarr.codecs.ShardingCodec):
         return codecs[0]
     return None
@@ -86,7 +96,7 @@ def _scan_files(arr: zarr.Array, array_dir: Path, decode: bool) -> list[ChunkPro
     if n == 0 or any(int(s) == 0 for s in arr.shape):
         return []
     sharding = _sharding(arr)
-    rows = int(arr.shards[0]) if sharding is not None else int(arr.chunks[0])
+    rows = _shard_rows(arr) if sharding is not None else int(arr.chunks[0])
     tail = (0,) * (arr.ndim - 1)
     out: list[ChunkProblem] = []
     for c in range(-(-n // rows)):
@@ -148,7 +158,7 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
 
     Called only after the shard decoded, so its index passed its own checksum.
     """
-    per_shard = int(arr.shards[0]) // int(arr.chunks[0])
+    per_shard = _shard_rows(arr) // int(arr.chunks[0])
     index_bytes = _index_size(arr, sharding)
     with open(path, "rb") as f:
         if sharding.index_location.value == "start":
@@ -166,7 +176,7 @@ def _absent_inner(arr: zarr.Array, sharding, path: Path, c: int, s: int, e: int)
 
 
 def _index_size(arr: zarr.Array, sharding) -> int:
-    per_shard = int(arr.shards[0]) // int(arr.chunks[0])
+    per_shard = _shard_rows(arr) // int(arr.chunks[0])
     return per_shard * 16 + (_CRC_BYTES if _index_has_crc(sharding) else 0)
 
 
@@ -178,7 +188,7 @@ def scan_group(g: zarr.Group, group_dir: Path, names, decode: bool = True) -> li
     """``scan_array`` for each array ``names`` of group ``g`` (stored at ``group_dir``)."""
     out: list[ChunkProblem] = []
     for name in names:
-        out.extend(scan_array(g[name], Path(group_dir) / name, decode))
+        out.extend(scan_array(schema.array_of(g, name), Path(group_dir) / name, decode))
     return out
 
 
@@ -208,7 +218,6 @@ def scan_sequence(
     absent one is a block not written yet. Worker chunks come with their ``owner`` block.
     ``inventory``: the sequence's chunk inventory (``schema.INVENTORY_ATTR``), where it has one.
     """
-    from . import schema
 
     group_dir = Path(group_dir)
     out: list[ChunkProblem] = []
@@ -217,14 +226,15 @@ def scan_sequence(
         mask = schema.DONE_MASK_OF[fam]
         if mask in done or mask not in g:
             continue
-        done[mask] = _done(g[mask])
-        out.extend(p for p in scan_array(g[mask], group_dir / mask, decode) if p.kind == "bad")
+        done[mask] = _done(schema.array_of(g, mask))
+        out.extend(p for p in scan_array(schema.array_of(g, mask), group_dir / mask, decode) if p.kind == "bad")
     corr_pair = None
     for spec in schema.ARRAYS:
         if spec.family not in families:
             continue
         recorded = None if inventory is None else inventory.get(spec.name)
-        found = scan_array(g[spec.name], group_dir / spec.name, decode, recorded)
+        arr = schema.array_of(g, spec.name)
+        found = scan_array(arr, group_dir / spec.name, decode, recorded)
         if spec.writer == "driver":
             out.extend(found)
             continue
@@ -233,17 +243,17 @@ def scan_sequence(
             continue
         if spec.family == "corr" and corr_pair is None:
             try:
-                corr_pair = np.asarray(g["corr_pair"][:])
+                corr_pair = np.asarray(schema.array_of(g, "corr_pair")[:])
             except Exception:  # noqa: BLE001 - reported as corr_pair's own bad chunk; owners unknown
                 out.extend(found)
                 continue
-        owners = schema.chunk_owners(spec, cfg, -(-g[spec.name].shape[0] // _rows(g[spec.name])), corr_pair)
+        owners = schema.chunk_owners(spec, cfg, -(-arr.shape[0] // _rows(arr)), corr_pair)
         out.extend(p.with_owner(mask, owners[p.chunk]) for p in found if done[mask][owners[p.chunk]])
     return out
 
 
 def _rows(arr: zarr.Array) -> int:
-    return int(arr.shards[0]) if arr.shards is not None else int(arr.chunks[0])
+    return _shard_rows(arr) if arr.shards is not None else int(arr.chunks[0])
 
 
 def delete_chunk(arr: zarr.Array, array_dir: Path, chunk: int) -> None:

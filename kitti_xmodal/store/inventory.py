@@ -59,11 +59,11 @@ def file_entry(path: Path) -> list[int]:
     return [len(raw), tail, int(google_crc32c.value(raw))]
 
 
-def record(g: zarr.Group, group_dir: Path) -> dict[str, list[list[int]]]:
+def record(g: zarr.Group, group_dir: Path) -> dict[str, list[list[int] | None]]:
     """The inventory of one sequence group as stored (every chunk file of every array)."""
-    out = {}
+    out: dict[str, list[list[int] | None]] = {}
     for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
-        arr = g[name]
+        arr = schema.array_of(g, name)
         files = (chunk_path(arr, Path(group_dir) / name, c) for c in range(n_chunk_files(arr)))
         # None: a chunk no writer stored (a tool that leaves the input record out, say).
         out[name] = [file_entry(f) if f.is_file() else None for f in files]
@@ -116,7 +116,7 @@ def verify_open(store_path: Path, seq: str, g: zarr.Group) -> None:
         )
     found = []
     for name in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS):
-        arr = g[name]
+        arr = schema.array_of(g, name)
         recorded = inventory.get(name)
         n = n_chunk_files(arr)
         if not isinstance(recorded, list) or len(recorded) != n:

@@ -86,7 +86,7 @@ def restore(path: Path, plans: dict[str, tuple[dict[str, Any], PrepConfig, int]]
     """
     path = Path(path)
     cons = consolidated_entries(path)
-    done = []
+    done: list[str] = []
     for rel, kind in expected_nodes(path, list(plans)):
         doc, problem = read_node(path / rel)
         if doc is not None and doc.get("node_type") == kind:

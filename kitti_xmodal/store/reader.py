@@ -212,7 +212,7 @@ class Store:
 
     def __getitem__(self, seq: str) -> SequenceStore:
         name = self.resolve(seq)
-        return SequenceStore(self.root[schema.group_path(name)], name, self.path)
+        return SequenceStore(schema.group_of(self.root, schema.group_path(name)), name, self.path)
 
     def __iter__(self) -> Iterator[SequenceStore]:
         return (self[s] for s in self.sequences)
@@ -226,7 +226,7 @@ class Store:
 
 def list_sequences(root: zarr.Group) -> list[str]:
     """Store names (`schema.store_name`) of every sequence group, KITTI's first, then by group."""
-    names = []
+    names: list[str] = []
     for group, g in sorted(root.groups(), key=lambda kv: (kv[0] != schema.SEQUENCES_GROUP, kv[0])):
         names.extend(schema.store_name(group, seq) for seq, _ in sorted(g.groups()))
     return names
@@ -266,5 +266,5 @@ def open_store(path: str | Path, require_complete: bool = True) -> Store:
     if require_complete:
         # Every reader comes through here: a lost or misplaced chunk is refused before any read.
         for seq in list_sequences(root):
-            verify_open(path, seq, root[schema.group_path(seq)])
+            verify_open(path, seq, schema.group_of(root, schema.group_path(seq)))
     return Store(path, root)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,7 @@ class RowReader:
             and [type(c).__name__ for c in steps] == ["BloscCodec", "Crc32cCodec"]
         )
         self.directory = directory if fast else None
-        self._blosc = steps[0]._blosc_codec if fast else None
+        self._blosc: Any = steps[0]._blosc_codec if fast else None
         self.shard_rows = int(arr.shards[0]) if fast else 0
         self.chunk_rows = int(arr.chunks[0])
         self._index: dict[int, np.ndarray] = {}

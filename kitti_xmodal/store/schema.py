@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import zarr.codecs
@@ -56,6 +57,16 @@ def group_path(name: str) -> str:
     """The zarr path of the group of a sequence named ``name`` (`store_name`): ``kitti/00``, ``kitti360/0000``."""
     name = str(name)
     return name if "/" in name else f"{SEQUENCES_GROUP}/{name}"
+
+
+def array_of(g: zarr.Group, name: str) -> zarr.Array:
+    """Array ``name`` of group ``g``, typed as an array: the format fixes which names are arrays."""
+    return cast(zarr.Array, g[name])
+
+
+def group_of(root: zarr.Group, path: str) -> zarr.Group:
+    """Group ``path`` of ``root``, typed as a group: the format fixes which names are groups."""
+    return cast(zarr.Group, root[path])
 
 
 def split_name(name: str) -> tuple[str, str]:
@@ -263,7 +274,8 @@ def n_blocks(length: int, size: int) -> int:
 #: LZ4 both encodes 3-4x and decodes 2x faster than zstd. Bit shuffle suits the images (8-bit
 #: RGB: 7 % smaller than zstd alone, at a third of the write cost) and the int16 range pixels of
 #: the correspondences (a third smaller).
-CODECS: dict[str, tuple[str, int, str]] = {
+# (cname, clevel, shuffle) in BloscCodec's spelling.
+CODECS: dict[str, tuple[Any, int, Any]] = {
     "range": ("lz4", 5, "shuffle"),
     "image": ("lz4", 5, "bitshuffle"),
     "corr_image_uv": ("lz4", 5, "shuffle"),
@@ -281,7 +293,7 @@ def compressors_for(dtype: str, checksum: bool = True, name: str | None = None) 
     instead of reading back as other metres (benchmarks/bench_checksum.py). Which compressor
     wrote a chunk is the writer's choice; every reader decodes any of them (data_spec.md §1).
     """
-    default = ("zstd", 1, "shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle")
+    default: tuple[Any, int, Any] = ("zstd", 1, "shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle")
     cname, clevel, shuffle = CODECS.get(name, default) if name else default
     blosc = zarr.codecs.BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle)
     return (blosc, zarr.codecs.Crc32cCodec()) if checksum else (blosc,)
@@ -303,7 +315,7 @@ def storage_codecs(spec: ArraySpec, cfg: PrepConfig, checksum: bool = True) -> d
     compressors = compressors_for(spec.dtype, checksum, spec.name)
     if not spec.sharded:
         return {"chunks": expected_chunks(spec, cfg), "compressors": compressors}
-    index = [zarr.codecs.BytesCodec(), zarr.codecs.Crc32cCodec()] if checksum else [zarr.codecs.BytesCodec()]
+    index: list[Any] = [zarr.codecs.BytesCodec(), zarr.codecs.Crc32cCodec()] if checksum else [zarr.codecs.BytesCodec()]
     sharding = zarr.codecs.ShardingCodec(
         chunk_shape=expected_chunks(spec, cfg), codecs=[zarr.codecs.BytesCodec(), *compressors], index_codecs=index
     )
@@ -317,10 +329,10 @@ def codec_chains(array) -> dict[str, list[str]]:
     if len(codecs) == 1 and isinstance(codecs[0], zarr.codecs.ShardingCodec):
         sh = codecs[0]
         return {
-            "chunk": [c.to_dict()["name"] for c in sh.codecs],
-            "index": [c.to_dict()["name"] for c in sh.index_codecs],
+            "chunk": [str(c.to_dict()["name"]) for c in sh.codecs],
+            "index": [str(c.to_dict()["name"]) for c in sh.index_codecs],
         }
-    return {"chunk": [c.to_dict()["name"] for c in codecs]}
+    return {"chunk": [str(c.to_dict()["name"]) for c in codecs]}
 
 
 def corr_chunk_owners(corr_pair: np.ndarray, cfg: PrepConfig) -> np.ndarray:
@@ -334,6 +346,8 @@ def chunk_owners(spec: ArraySpec, cfg: PrepConfig, n_chunks: int, corr_pair: np.
     worker-written array: frame and pair arrays hold one block per chunk or shard, correspondence
     chunks belong to the pair block of their first row (``corr_chunk_owners``)."""
     if spec.family == "corr":
+        if corr_pair is None:
+            raise ValueError(f"the owners of {spec.name}'s chunks follow corr_pair, which was not given")
         return corr_chunk_owners(corr_pair, cfg)
     return np.arange(n_chunks, dtype=np.int64)
 

@@ -15,6 +15,8 @@ Blosc if the chain has it, then the CRC-32C. tests/test_shards.py checks the byt
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 _MAX_U64 = np.uint64(2**64 - 1)
@@ -32,7 +34,7 @@ def shard_codecs(arr):
     if sh.index_location.value != "end":
         return None
     inner = list(sh.codecs)
-    index = list(sh.index_codecs)
+    index: list[Any] = list(sh.index_codecs)
     if (
         not inner
         or not isinstance(inner[0], zc.BytesCodec)

@@ -218,7 +218,7 @@ def _out(g: zarr.Group, name: str) -> zarr.Array:
     zarr skips such chunks by default, and a skipped chunk is indistinguishable from a lost one;
     storing every chunk lets ``--check`` and ``--repair`` treat any absent chunk as lost.
     """
-    return g[name].with_config({"write_empty_chunks": True})
+    return schema.array_of(g, name).with_config({"write_empty_chunks": True})
 
 
 def _write_rows(g: zarr.Group, name: str, start: int, rows: np.ndarray) -> None:
@@ -292,8 +292,8 @@ def init_sequence(
     """
     group, leaf = schema.split_name(seq)
     seqs = root.require_group(group)
-    if leaf in seqs and schema.DONE_FRAMES in seqs[leaf]:
-        return seqs[leaf]
+    if leaf in seqs and schema.DONE_FRAMES in schema.group_of(seqs, leaf):
+        return schema.group_of(seqs, leaf)
     g = seqs.create_group(leaf, attributes=attrs, overwrite=True)
     n = len(frame_id)
     for spec in schema.FRAME_ARRAYS:
@@ -318,7 +318,7 @@ def init_pairs(g: zarr.Group, cfg: PrepConfig, pairs: np.ndarray, distance: np.n
 
 def done_blocks(g: zarr.Group, name: str) -> np.ndarray:
     """The done-mask as a bool array; an unreadable element (a write cut short) counts as not done."""
-    arr = g[name]
+    arr = schema.array_of(g, name)
     try:
         return np.asarray(arr[:], dtype=bool)
     except Exception:
@@ -394,7 +394,7 @@ def finalise(out: Path, seq_attrs: dict[str, dict[str, Any]]) -> None:
     try:
         root = zarr.open_group(out, mode="r+", use_consolidated=False)
         for seq, extra in seq_attrs.items():
-            g = root[schema.group_path(seq)]
+            g = schema.group_of(root, schema.group_path(seq))
             recorded = inventory.record(g, Path(out) / schema.group_path(seq))
             g.attrs.update({**extra, schema.INVENTORY_ATTR: recorded})
         root.attrs.pop(schema.REPAIR_ATTR, None)
