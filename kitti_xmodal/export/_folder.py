@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from ..atomic import replacing
 from ..errors import InputError
 
 
@@ -27,17 +27,11 @@ def staged_folder(out_dir: str | Path, name: str, overwrite: bool, what: str) ->
         raise InputError(out_dir, "exists and is not a directory")
     if final.exists() and not overwrite:
         raise InputError(final, "exists; pass --overwrite to replace it")
-    tmp = out_dir / f".{name}.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
+    partial = out_dir / f".{name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)  # left by a run that was killed
     try:
-        tmp.mkdir(parents=True)
-        yield tmp
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        with replacing(final, partial) as tmp:
+            tmp.mkdir(parents=True)
+            yield tmp
     except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise ExportWriteError(f"{out_dir}: writing the {what} export failed ({exc.strerror or exc})") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..atomic import replacing
 from ..errors import InputError, StoreError
 from ..progress import Bars, track
 from . import schema
@@ -168,11 +168,11 @@ def export_h5(store_path: str | Path, h5_path: str | Path, progress: bool = Fals
         raise InputError(h5_path, "is a directory; give the HDF5 file to write")
     if not h5_path.parent.is_dir():
         raise InputError(h5_path.parent, "output folder does not exist")
-    tmp = h5_path.with_name(h5_path.name + ".partial")
+    partial = h5_path.with_name(h5_path.name + ".partial")
     names = (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS)
     blocks = sum(-(-seq.group[n].shape[0] // _block_rows(seq.group[n])) for seq in store for n in names)
     try:
-        with h5netcdf.File(tmp, "w") as f, Bars(progress) as bars:
+        with replacing(h5_path, partial) as tmp, h5netcdf.File(tmp, "w") as f, Bars(progress) as bars:
             task = bars.add(f"HDF5 {h5_path.name}", blocks)
             _write_attrs(f, dict(store.attrs))
             for seq in store:
@@ -202,13 +202,8 @@ def export_h5(store_path: str | Path, h5_path: str | Path, progress: bool = Fals
                     for s in range(0, a.shape[0], step):
                         v[s : s + step] = np.asarray(a[s : s + step]).astype(dtype, copy=False)
                         bars.advance(task)
-        os.replace(tmp, h5_path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise ExportWriteError(f"{h5_path}: writing the HDF5 export failed ({exc.strerror or exc})") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return h5_path
 
 

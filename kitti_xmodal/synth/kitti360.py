@@ -26,12 +26,12 @@ mounting (``rig=kitti_sensor_rig()``) gives byte-identical scans and images.
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import replace_together
 from ..geometry.transforms import invert_se3
 from ..readers.kitti360 import drive_name, sequence_number
 from .sensors import Rig
@@ -175,18 +175,12 @@ def write_layout(world, tmp: Path, seq: str, frames_plan, R_rect, progress: bool
 def install(tmp: Path, root: Path, drive: str) -> None:
     """Move the staged drive into ``root``, replacing an old copy of it only now; calibration is
     shared by every drive of a KITTI-360 root, so it is replaced too."""
-    old = tmp / "old"
-    old.mkdir()
     moves = [(tmp / "calibration", root / "calibration")]
     for top in ("data_3d_raw", "data_2d_raw", "data_poses"):
         (root / top).mkdir(parents=True, exist_ok=True)
         moves.append((tmp / top / drive, root / top / drive))
-    for k, (_, dst) in enumerate(moves):
-        if dst.exists() or dst.is_symlink():
-            os.replace(dst, old / str(k))
-    for src, dst in moves:
-        os.replace(src, dst)
-    shutil.rmtree(old, ignore_errors=True)
+    replace_together(moves, tmp / "old")
+    shutil.rmtree(tmp / "old", ignore_errors=True)
 
 
 def occupied(root: Path, seq: str) -> list[Path]:

@@ -19,6 +19,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .ground import path_coords  # the materials kernel inlines the same function
+
 # Object kinds: what a surface is made of. Sensors map kinds (plus the per-object parameters)
 # to colour, LiDAR reflectance and dropout.
 GROUND, FACADE, TRUNK, FOLIAGE, POLE, SIGN, CAR_BODY, CAR_GLASS, WALL, FENCE = range(10)
@@ -217,8 +219,6 @@ class GroundMap:
 
     def lookup(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lateral offset, +left, m; along-path coordinate, m) for (K, 2) points."""
-        from .shading import path_coords  # the materials kernel inlines the same function
-
         return path_coords(np.ascontiguousarray(xy, dtype=np.float64), *self.arrays())
 
     def arrays(self) -> tuple:

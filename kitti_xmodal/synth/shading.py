@@ -1,4 +1,4 @@
-"""Compiled kernels of the synthetic sensors: rays, hit compaction, ground coordinates, materials, camera light.
+"""Compiled kernels of the synthetic sensors: rays, hit compaction, materials, camera light.
 
 The NumPy formulation of these steps (whole-array passes, one per texture rule) cost four times
 the ray casting itself and two thirds of a synthetic frame; one loop per hit does the same
@@ -7,8 +7,9 @@ arithmetic with one pass over memory. The arithmetic keeps NumPy's precisions st
 because a material rule that flips at a cell boundary would otherwise flip on different hits:
 ``kitti_xmodal/testing/synth_shading_reference.py`` holds the whole-array formulation, and test_synth_shading.py compares.
 
-Object kinds and the street cross-section come from `kitti_xmodal.synth.scene`; lighting
-parameters arrive as plain arrays so that the kernels need no Python objects.
+Object kinds and the street cross-section come from `kitti_xmodal.synth.scene`, a ground point's
+place beside the driven path from `kitti_xmodal.synth.ground`; lighting parameters arrive as
+plain arrays so that the kernels need no Python objects.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .ground import _path_coords
 from .scene import (
     CAR_BODY,
     CAR_GLASS,
@@ -140,27 +142,6 @@ def compact_hits(t_hit, prim, normals, rays, tri_object):
 
 
 # --- materials -----------------------------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def _path_coords(x, y, origin, res, nearest, pos, tan, arc):
-    """(lateral offset, +left; along-path coordinate) of ground point (x, y), metres, from the
-    nearest driven-path sample in the raster (`scene.GroundMap`)."""
-    H, W = nearest.shape
-    ix = min(max(np.int64(np.floor((x - origin[0]) / res)), 0), W - 1)
-    iy = min(max(np.int64(np.floor((y - origin[1]) / res)), 0), H - 1)
-    j = nearest[iy, ix]
-    dx, dy = x - pos[j, 0], y - pos[j, 1]
-    return tan[j, 0] * dy - tan[j, 1] * dx, arc[j] + (tan[j, 0] * dx + tan[j, 1] * dy)
-
-
-@njit(cache=True)
-def path_coords(xy, origin, res, nearest, pos, tan, arc):
-    """`_path_coords` of every row of ``xy`` (K, 2) float64: (lateral (K,), along (K,))."""
-    lat, along = np.empty(xy.shape[0]), np.empty(xy.shape[0])
-    for k in range(xy.shape[0]):
-        lat[k], along[k] = _path_coords(xy[k, 0], xy[k, 1], origin, res, nearest, pos, tan, arc)
-    return lat, along
 
 
 @njit(cache=True, inline="always")

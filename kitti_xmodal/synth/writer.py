@@ -16,15 +16,18 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 import zlib
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..atomic import replace_together
 from ..errors import XmodalError
+from ..progress import Bars
 from ..readers.calib import format_odometry_calib
 from .routes import default_route, extend_path, load_trajectory, scene_frame_poses
 from .scene import build_town, epoch_of
@@ -254,30 +257,49 @@ def generate(
         raise SynthError(None, f"layout must be kitti or kitti360, got {layout!r}")
     if rig is not None:
         raise SynthError(None, "rig is a setting of the kitti360 layout (the KITTI layout writes KITTI-00's rig)")
-    root = Path(out_root)
-    seq = _check_seq(seq)
-    frames = _check_frames(frames, trajectory)
+    return _generate_kitti(Path(out_root), seq, frames, seed, trajectory, overwrite, progress, workers)
+
+
+def _check_seed_and_workers(seed, workers) -> None:
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise SynthError(None, f"seed must be a non-negative whole number, got {seed!r}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise SynthError(None, f"workers must be at least 1, got {workers!r}")
-    _check_output(root, seq, overwrite)
-    poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
-    world = SynthWorld(poses, seed=seed, seq=seq)
 
-    created: list[Path] = []
-    for d in reversed([root, *root.parents]):
-        if not d.exists():
-            try:
-                d.mkdir()
-            except OSError as e:
-                _remove_empty(created)
-                raise SynthOutputError(root, f"cannot create the output folder: {e.strerror or e}") from None
-            created.append(d)
+
+@contextmanager
+def _staged(root: Path, seq: str, on_failure: Callable[[], None] = lambda: None) -> Iterator[Path]:
+    """Yield the hidden folder inside ``root`` that a sequence is written to before it is moved
+    into place; it is removed either way. A failure runs ``on_failure`` (to remove the folders
+    this run created), and an OSError becomes `SynthOutputError`."""
     tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
     try:
         if tmp.exists():
             shutil.rmtree(tmp)
+        yield tmp
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        on_failure()
+        if isinstance(e, OSError):
+            raise SynthOutputError(root, f"writing failed: {e}") from e
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _generate_kitti(root: Path, seq, frames, seed, trajectory, overwrite, progress, workers) -> Path:
+    seq = _check_seq(seq)
+    frames = _check_frames(frames, trajectory)
+    _check_seed_and_workers(seed, workers)
+    _check_output(root, seq, overwrite)
+    poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
+    world = SynthWorld(poses, seed=seed, seq=seq)
+    created = _create_output(root)
+
+    def undo() -> None:
+        _remove_empty([root / "sequences", root / "poses"] if created else [])
+        _remove_empty(created)
+
+    with _staged(root, seq, undo) as tmp:
         seq_tmp = tmp / "sequences" / seq
         (seq_tmp / "velodyne").mkdir(parents=True)
         (seq_tmp / "image_2").mkdir()
@@ -287,15 +309,21 @@ def generate(
         (tmp / "poses" / f"{seq}.txt").write_text(_format_poses(world.T_W_C0))
         _write_frames(world, _kitti_jobs(world, seq_tmp), progress, int(workers))
         _install(tmp, root, seq)
-    except BaseException as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        _remove_empty([root / "sequences", root / "poses"] if created else [])
-        _remove_empty(created)
-        if isinstance(e, OSError):
-            raise SynthOutputError(root, f"writing failed: {e}") from e
-        raise
-    shutil.rmtree(tmp, ignore_errors=True)
     return root
+
+
+def _create_output(root: Path) -> list[Path]:
+    """Create ``root`` and its missing parents; returns those it created, outermost first."""
+    created: list[Path] = []
+    for d in reversed([root, *root.parents]):
+        if not d.exists():
+            try:
+                d.mkdir()
+            except OSError as e:
+                _remove_empty(created)
+                raise SynthOutputError(root, f"cannot create the output folder: {e.strerror or e}") from None
+            created.append(d)
+    return created
 
 
 def _generate_kitti360(
@@ -310,46 +338,17 @@ def _generate_kitti360(
     except InputError as exc:
         raise SynthError(None, exc.problem) from None
     frames = _check_frames(frames, trajectory)
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise SynthError(None, f"seed must be a non-negative whole number, got {seed!r}")
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise SynthError(None, f"workers must be at least 1, got {workers!r}")
+    _check_seed_and_workers(seed, workers)
     if isinstance(stop_frames, bool) or not isinstance(stop_frames, (int, np.integer)) or stop_frames < 0:
         raise SynthError(None, f"stop_frames must be a whole number >= 0, got {stop_frames!r}")
-    if root.exists() and not root.is_dir():
-        raise SynthError(root, "output exists and is not a folder")
-    if root.exists() and not overwrite:
-        mine = k360.occupied(root, seq)
-        if mine:
-            raise SynthError(root, f"output already holds drive {seq} ({mine[0]}); pass --overwrite to replace it")
-        other = sorted(
-            p.name for p in root.iterdir() if p.name not in k360.TOP_LEVEL and not p.name.startswith(TMP_PREFIX)
-        )
-        if other:
-            raise SynthError(
-                root,
-                f"output folder is not empty and is not a KITTI-360 root (it holds {other[0]!r}); "
-                f"choose an empty folder or pass --overwrite",
-            )
+    _check_kitti360_output(root, seq, overwrite)
     poses = load_trajectory(trajectory, frames) if trajectory is not None else default_route(frames)
     if stop_at is not None and not 0 <= int(stop_at) < len(poses):
         raise SynthError(None, f"stop_at must be a route frame 0..{len(poses) - 1}, got {stop_at}")
     world = SynthWorld(poses, seed=seed, seq=seq, rig=k360.kitti360_rig() if rig is None else rig)
-    new_calib = k360.calibration_files(world.rig, r_rect)
-    if (root / "calibration").is_dir() and not overwrite:
-        for name, text in new_calib.items():
-            f = root / "calibration" / name
-            if f.is_file() and f.read_text() != text:
-                raise SynthError(
-                    f,
-                    "the root's calibration differs from this rig's (every drive of a KITTI-360 "
-                    "root shares it); choose another folder or pass --overwrite",
-                )
+    _check_calibration(root, k360.calibration_files(world.rig, r_rect), overwrite)
     root.mkdir(parents=True, exist_ok=True)
-    tmp = root / f"{TMP_PREFIX}{seq}.{os.getpid()}.tmp"
-    try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
+    with _staged(root, seq) as tmp:
         plan = k360.stop_plan(len(world), stop_at, int(stop_frames))
         drive = k360.write_layout(
             world,
@@ -362,13 +361,41 @@ def _generate_kitti360(
             _write_frames,
         )
         k360.install(tmp, root, drive)
-    except BaseException as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, OSError):
-            raise SynthOutputError(root, f"writing failed: {e}") from e
-        raise
-    shutil.rmtree(tmp, ignore_errors=True)
     return root
+
+
+def _check_kitti360_output(root: Path, seq: str, overwrite: bool) -> None:
+    """Refuse an output that is a file, or (without ``overwrite``) one holding this drive or
+    anything that is not a KITTI-360 root."""
+    from . import kitti360 as k360
+
+    if root.exists() and not root.is_dir():
+        raise SynthError(root, "output exists and is not a folder")
+    if not root.exists() or overwrite:
+        return
+    mine = k360.occupied(root, seq)
+    if mine:
+        raise SynthError(root, f"output already holds drive {seq} ({mine[0]}); pass --overwrite to replace it")
+    other = sorted(p.name for p in root.iterdir() if p.name not in k360.TOP_LEVEL and not p.name.startswith(TMP_PREFIX))
+    if other:
+        raise SynthError(
+            root,
+            f"output folder is not empty and is not a KITTI-360 root (it holds {other[0]!r}); "
+            f"choose an empty folder or pass --overwrite",
+        )
+
+
+def _check_calibration(root: Path, new_calib: dict[str, str], overwrite: bool) -> None:
+    """Refuse (without ``overwrite``) a root whose calibration files differ from this rig's."""
+    if (root / "calibration").is_dir() and not overwrite:
+        for name, text in new_calib.items():
+            f = root / "calibration" / name
+            if f.is_file() and f.read_text() != text:
+                raise SynthError(
+                    f,
+                    "the root's calibration differs from this rig's (every drive of a KITTI-360 "
+                    "root shares it); choose another folder or pass --overwrite",
+                )
 
 
 def _kitti_jobs(world: SynthWorld, seq_dir: Path) -> list[tuple[int, int, str, str]]:
@@ -409,35 +436,17 @@ def _worker_chunk(jobs) -> int:
 
 
 def _write_frames(world: SynthWorld, jobs, progress: bool, workers: int = 1) -> None:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+    """Render and write ``jobs`` (`_render_frames`) in this process or in ``workers`` spawned
+    ones, with a progress bar on stderr."""
     n = len(jobs)
-    bar = Progress(
-        TextColumn("[bold]xmodal-synth[/] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]}"),
-        TimeRemainingColumn(),
-        disable=not progress,
-        transient=False,
-        console=Console(stderr=True),
-    )  # stderr: stdout carries results only
-    start = time.perf_counter()
     # Chunks in frame order: parked-car epochs are consecutive, so a process rebuilds its caster rarely.
     chunk = 1 if workers == 1 else 8
     spans = [(a, min(a + chunk, n)) for a in range(0, n, chunk)]
-    with bar:
-        task = bar.add_task(f"sequence {world.seq}", total=n, rate="")
-
-        def advance(k):
-            bar.update(task, advance=k)
-            done = bar.tasks[0].completed
-            bar.update(task, rate=f"{done / (time.perf_counter() - start):.2f} frames/s")
-
+    with Bars(progress) as bars:
+        task = bars.add(f"xmodal-synth sequence {world.seq}", n)
         if workers == 1:
             for a, b in spans:
-                advance(_render_frames(world, jobs[a:b]))
+                bars.advance(task, _render_frames(world, jobs[a:b]))
             return
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -449,7 +458,7 @@ def _write_frames(world: SynthWorld, jobs, progress: bool, workers: int = 1) -> 
             futures = [pool.submit(_worker_chunk, jobs[a:b]) for a, b in spans]
             try:
                 for fut in as_completed(futures):
-                    advance(fut.result())
+                    bars.advance(task, fut.result())
             except BaseException:
                 for fut in futures:
                     fut.cancel()
@@ -464,13 +473,7 @@ def _install(tmp: Path, root: Path, seq: str) -> None:
         (tmp / "sequences" / seq, root / "sequences" / seq),
         (tmp / "poses" / f"{seq}.txt", root / "poses" / f"{seq}.txt"),
     ]
-    old = tmp / "old"
-    old.mkdir()
-    for k, (_, dst) in enumerate(targets):
-        if dst.exists() or dst.is_symlink():
-            os.replace(dst, old / str(k))
-    for src, dst in targets:
-        os.replace(src, dst)
+    replace_together(targets, tmp / "old")
 
 
 def _remove_empty(dirs: list[Path]) -> None:
