@@ -10,7 +10,7 @@ held-out towns, none of which any training town shares a seed with:
   KITTI-07 poses beside the project in ../shared, skipped where absent), seed 53.
 Then trains the demo's recipe once per seed and evaluates every run on every town (no random
 yaw: the demo's report gives that). It prints each run's R@1 / R@5 / R@10, the mean and the range
-over the seeds, the random ranking's recall, and whether the mean clears the issue's targets
+over the seeds, the random ranking's recall, and whether the mean clears the recall targets
 (R@1 >= 40, R@5 >= 65, R@10 >= 75 on towns A and B; above the random ranking at every N up to 25),
 and writes the same into OUT/bench_learning.md and OUT/bench_learning.json. It takes about
 (seeds + 1) demos' time: 30-40 minutes on a 2-core machine for two seeds.

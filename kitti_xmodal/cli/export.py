@@ -87,8 +87,28 @@ def overlapnet(
     quiet: bool = _QUIET,
 ) -> None:
     """The depth images and ground-truth overlap / yaw files OverlapNet's training reads for one sequence."""
-    from kitti_xmodal.cli._app import usage_error
     from kitti_xmodal.store.export import export_overlapnet
+
+    exact = _recompute_options(root, height, width, fov_up, fov_down, max_range, yaw_bins, every, balance)
+    with _store_is_input():
+        r = export_overlapnet(
+            store,
+            seq,
+            out,
+            root=root,
+            val_fraction=val_fraction,
+            seed=seed,
+            overwrite=overwrite,
+            progress=not quiet,
+            **exact,
+        )
+    _report_overlapnet(r)
+
+
+def _recompute_options(root, height, width, fov_up, fov_down, max_range, yaw_bins, every, balance) -> dict:
+    """The options of ``overlapnet --root`` as `export_overlapnet` arguments; a usage error where
+    one is given without --root."""
+    from kitti_xmodal.cli._app import usage_error
 
     given = {
         "--height": height,
@@ -117,18 +137,11 @@ def overlapnet(
         exact = dict(proj=proj, every=every or 1, balanced=balance)
         if yaw_bins is not None:
             exact["yaw_bins"] = yaw_bins
-    with _store_is_input():
-        r = export_overlapnet(
-            store,
-            seq,
-            out,
-            root=root,
-            val_fraction=val_fraction,
-            seed=seed,
-            overwrite=overwrite,
-            progress=not quiet,
-            **exact,
-        )
+    return exact
+
+
+def _report_overlapnet(r: dict) -> None:
+    """The result line, and what OverlapNet's own settings must then say."""
     h, w = r["depth_shape"] or (0, 0)
     what = "depth, normal and intensity images recomputed from the raw scans" if r["recomputed"] else "depth images"
     typer.echo(

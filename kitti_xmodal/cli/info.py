@@ -144,13 +144,15 @@ def _table(title: str, *columns: str):
 
 
 def _print_text(console, doc: dict) -> None:
+    """The human-readable report: summary and sequences, settings and arrays, label statistics,
+    skipped frames."""
     console.print(
         f"[bold]{doc['store']}[/bold]  format {doc['format']} v{doc['format_version']}, "
         f"toolkit {doc['toolkit_version']}, complete, {_fmt(doc['bytes_on_disk'])} on disk"
     )
-    rules = sorted(set(doc["fov_rule"].values()))
-    text = FOV_RULE_TEXT.get(rules[0], "?") if len(rules) == 1 else "differs by sequence"
-    console.print(f"field-of-view rule: {', '.join(rules)} ({text})", highlight=False)
+    fov_rules = sorted(set(doc["fov_rule"].values()))
+    text = FOV_RULE_TEXT.get(fov_rules[0], "?") if len(fov_rules) == 1 else "differs by sequence"
+    console.print(f"field-of-view rule: {', '.join(fov_rules)} ({text})", highlight=False)
     t = _table(
         "sequences", "sequence", "frames", "skipped", "pairs", "corr pairs", "raw image", "crop box (raw px)", "size"
     )
@@ -173,6 +175,17 @@ def _print_text(console, doc: dict) -> None:
                 f"sequence {q['sequence']}: {q['unposed_frames']} scans/images without a pose, not used",
                 highlight=False,
             )
+    _print_settings(console, doc)
+    rules = doc["statistics"]["rules"]
+    for name, q in doc["statistics"]["sequences"].items():
+        _print_labels(console, name, q, rules)
+    for q in doc["sequences"]:
+        for sk in q["skipped_frames"]:
+            console.print(f"sequence {q['sequence']}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
+
+
+def _print_settings(console, doc: dict) -> None:
+    """The parameters and the arrays of the first sequence."""
     par = doc["parameters"]
     p = _table(f"parameters (sequence {par['sequence']}; every sequence records its own)", "<setting", "value")
     for k, v in _flat(par["config"]):
@@ -183,60 +196,58 @@ def _print_text(console, doc: dict) -> None:
     for r in doc["arrays"]["arrays"]:
         a.add_row(r["array"], r["dtype"], str(tuple(r["shape"])), str(tuple(r["chunks"])), _fmt(r["bytes_on_disk"]))
     console.print(a)
-    st = doc["statistics"]
-    rules = st["rules"]
-    for name, q in st["sequences"].items():
-        v = q["views"]
-        lt = _table(
-            f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
-            f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})",
-            "<statistic",
-            "count",
-            "mean",
-            "median",
-            "min",
-            "max",
-        )
-        pi = q["positives_per_image"]
+
+
+def _print_labels(console, name: str, q: dict, rules: dict) -> None:
+    """The label statistics of one sequence: a table and the revisit line."""
+    v = q["views"]
+    lt = _table(
+        f"labels of sequence {name} (pairs t1 != t2 of usable frames; best of the stored views, "
+        f"L = {v['width']}, Δ = {v['stride']}; positive: S >= τs+ = {rules['tau_s_pos']})",
+        "<statistic",
+        "count",
+        "mean",
+        "median",
+        "min",
+        "max",
+    )
+    pi = q["positives_per_image"]
+    lt.add_row(
+        f"positives per image ({pi['images_without_positive']} images without one)",
+        str(pi["count"]),
+        _num(pi["mean"]),
+        _num(pi["median"]),
+        _num(pi["min"], ".0f"),
+        _num(pi["max"], ".0f"),
+    )
+    cp = q["correspondences_per_pair"]
+    lt.add_row(
+        f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})",
+        str(cp["count"]),
+        _num(cp["mean"]),
+        _num(cp["median"]),
+        _num(cp["min"], ".0f"),
+        _num(cp["max"], ".0f"),
+    )
+    for b in q["best_view_similarity_by_distance"]:
+        lo, hi = b["band_m"]
+        frac = "-" if b["positive_fraction"] is None else f"{100 * b['positive_fraction']:.0f}% positive"
         lt.add_row(
-            f"positives per image ({pi['images_without_positive']} images without one)",
-            str(pi["count"]),
-            _num(pi["mean"]),
-            _num(pi["median"]),
-            _num(pi["min"], ".0f"),
-            _num(pi["max"], ".0f"),
+            f"best-view S, {lo:g}-{hi:g} m ({frac})",
+            str(b["count"]),
+            _num(b["mean"], ".3f"),
+            _num(b["median"], ".3f"),
+            _num(b["min"], ".3f"),
+            _num(b["max"], ".3f"),
         )
-        cp = q["correspondences_per_pair"]
-        lt.add_row(
-            f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})",
-            str(cp["count"]),
-            _num(cp["mean"]),
-            _num(cp["median"]),
-            _num(cp["min"], ".0f"),
-            _num(cp["max"], ".0f"),
-        )
-        for b in q["best_view_similarity_by_distance"]:
-            lo, hi = b["band_m"]
-            frac = "-" if b["positive_fraction"] is None else f"{100 * b['positive_fraction']:.0f}% positive"
-            lt.add_row(
-                f"best-view S, {lo:g}-{hi:g} m ({frac})",
-                str(b["count"]),
-                _num(b["mean"], ".3f"),
-                _num(b["median"], ".3f"),
-                _num(b["min"], ".3f"),
-                _num(b["max"], ".3f"),
-            )
-        console.print(lt)
-        rv = q["revisit_pairs"]
-        console.print(
-            f"sequence {name}: {q['pairs']} pairs, {q['positives']} positive; revisits (frames more than "
-            f"{rules['revisit_frames']} apart): {rv['pairs']} pairs, {rv['positives']} positive, from "
-            f"{rv['images']} images",
-            highlight=False,
-        )
-    for q in doc["sequences"]:
-        for sk in q["skipped_frames"]:
-            console.print(f"sequence {q['sequence']}: frame {sk['frame_id']} skipped: {sk['reason']}", highlight=False)
+    console.print(lt)
+    rv = q["revisit_pairs"]
+    console.print(
+        f"sequence {name}: {q['pairs']} pairs, {q['positives']} positive; revisits (frames more than "
+        f"{rules['revisit_frames']} apart): {rv['pairs']} pairs, {rv['positives']} positive, from "
+        f"{rv['images']} images",
+        highlight=False,
+    )
 
 
 @app.command()

@@ -1,4 +1,4 @@
-"""The label store: a chunked zarr v3 directory store, format version 1 (see data_spec.md)."""
+"""The label store: a chunked zarr v3 directory store, format version 3 (`schema.FORMAT_VERSION`; see data_spec.md)."""
 
 from .reader import SequenceStore, Store, open_store
 from .schema import FORMAT, FORMAT_VERSION

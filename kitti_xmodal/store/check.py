@@ -88,6 +88,37 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
     missing = [n for n in (*schema.ARRAY_NAMES, *schema.DONE_ARRAYS) if n not in g]
     if missing:
         return out + [f"arrays missing: {', '.join(missing)}"]
+    out += _check_layout(g, cfg)
+    if out:
+        return out
+    inventory = attrs.get(schema.INVENTORY_ATTR)
+    if not isinstance(inventory, dict):
+        inventory = None
+        if store.attrs.get(schema.COMPLETE_ATTR) is True:
+            out.append(
+                f"the chunk inventory (attribute {schema.INVENTORY_ATTR!r}) is missing: chunk positions unverified"
+            )
+    group_dir = Path(store.path) / schema.group_path(seq)
+    bad = scan_sequence(g, group_dir, cfg, decode=deep, inventory=inventory)
+    if bad:
+        return (
+            out
+            + [str(p) for p in bad]
+            + [
+                f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
+                f"the store with --repair to recompute them"
+            ]
+        )
+    ok = np.asarray(g["frame_ok"][:], dtype=bool)
+    out += _check_counts(g, attrs, cfg, ok)
+    if out or not deep:
+        return out
+    return _check_values(g, cfg, ok)
+
+
+def _check_layout(g, cfg: PrepConfig) -> list[str]:
+    """Shapes, dtypes, chunking, dimension names and checksummed codec chains against the schema."""
+    out: list[str] = []
     N, P, Q = g["frame_id"].shape[0], g["pairs"].shape[0], g["corr_pair"].shape[0]
     for spec in schema.ARRAYS:
         a = g[spec.name]
@@ -116,26 +147,13 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
                 out.append(
                     f"{name}: {chain} codecs {codecs} do not end with crc32c (a format version 3 store checksums every chunk)"
                 )
-    if out:
-        return out
-    inventory = attrs.get(schema.INVENTORY_ATTR)
-    if not isinstance(inventory, dict):
-        inventory = None
-        if store.attrs.get(schema.COMPLETE_ATTR) is True:
-            out.append(
-                f"the chunk inventory (attribute {schema.INVENTORY_ATTR!r}) is missing: chunk positions unverified"
-            )
-    group_dir = Path(store.path) / schema.group_path(seq)
-    bad = scan_sequence(g, group_dir, cfg, decode=deep, inventory=inventory)
-    if bad:
-        return (
-            out
-            + [str(p) for p in bad]
-            + [
-                f"{len(bad)} bad or missing chunk(s); value checks skipped; rerun the xmodal-prep command that made "
-                f"the store with --repair to recompute them"
-            ]
-        )
+    return out
+
+
+def _check_counts(g, attrs: dict, cfg: PrepConfig, ok: np.ndarray) -> list[str]:
+    """Done-masks complete, and the recorded counts and skipped frames those of the arrays."""
+    out: list[str] = []
+    N, P, Q = g["frame_id"].shape[0], g["pairs"].shape[0], g["corr_pair"].shape[0]
     for name, length, size in (
         (schema.DONE_FRAMES, N, cfg.frames_per_block),
         (schema.DONE_PAIRS, P, cfg.pairs_per_block),
@@ -146,7 +164,6 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
         if not d.all():
             out.append(f"{name}: {int((~d).sum())} of {len(d)} blocks not done")
     counts = attrs.get("counts") or {}
-    ok = np.asarray(g["frame_ok"][:], dtype=bool)
     expect = {"frames": N, "pairs": P, "corr_pairs": Q, "frames_ok": int(ok.sum()), "frames_skipped": int((~ok).sum())}
     for k, v in expect.items():
         if counts.get(k) != v:
@@ -154,9 +171,7 @@ def _check_sequence(store, seq: str, deep: bool) -> list[str]:
     skipped = attrs.get("skipped_frames", [])
     if sorted(int(s["row"]) for s in skipped) != np.flatnonzero(~ok).tolist():
         out.append("skipped_frames does not list exactly the frames with frame_ok False")
-    if out or not deep:
-        return out
-    return _check_values(g, cfg, ok)
+    return out
 
 
 def _check_values(g, cfg: PrepConfig, ok: np.ndarray) -> list[str]:

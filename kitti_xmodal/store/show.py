@@ -41,7 +41,6 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
     rng = np.asarray(g["range"][t2], dtype=np.float32)
     frame_id = (int(g["frame_id"][t1]), int(g["frame_id"][t2]))
     cfg = seq.config
-    H, W = rng.shape
     L, step = cfg.view.width, cfg.view.stride
     s = np.asarray(p["view_similarity"], dtype=np.float64)
     best = int(np.argmax(s)) if s.size else 0
@@ -55,29 +54,49 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
         fontsize=10,
     )
 
-    ax_img.imshow(image)
-    ax_img.set_title(f"image t1 (network input {image.shape[1]}x{image.shape[0]})", fontsize=9)
-    valid = np.zeros(0, dtype=bool)
+    corr = _draw_image(ax_img, image, p)
+    _draw_range(fig, ax_rng, rng, corr, best * step, L)
+    _draw_columns(ax_col, np.asarray(p["visible_columns"], dtype=np.int64), rng.shape[1], best * step, L)
+    _draw_similarity(ax_s, s, tau_neg, step, L)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))  # room for the title
+    out = Path(out)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def _draw_image(ax, image: np.ndarray, p: dict) -> tuple:
+    """Image t1 with its pixel correspondences; returns (valid, range (row, col), colour range)
+    of the correspondences, for the range image to draw the same ones in the same colours."""
+    ax.imshow(image)
+    ax.set_title(f"image t1 (network input {image.shape[1]}x{image.shape[0]})", fontsize=9)
+    valid, rc, c_lo, c_hi = np.zeros(0, dtype=bool), None, 0, 0
     if p["corr_image_uv"] is not None and len(p["corr_image_uv"]):
         uv, rc = p["corr_image_uv"], p["corr_range_rc"]
         valid = (uv[:, 0] >= 0) & (rc[:, 0] >= 0)
         if valid.any():
             # The colour spans the columns present, so that neighbouring columns differ visibly.
             c_lo, c_hi = int(rc[valid, 1].min()), int(rc[valid, 1].max()) + 1
-        ax_img.scatter(
+        ax.scatter(
             uv[valid, 0], uv[valid, 1], c=rc[valid, 1], cmap="turbo", vmin=c_lo, vmax=c_hi, s=6, edgecolors="none"
         )
-        ax_img.set_title(f"image t1 with {int(valid.sum())} pixel correspondences (colour = range column)", fontsize=9)
+        ax.set_title(f"image t1 with {int(valid.sum())} pixel correspondences (colour = range column)", fontsize=9)
     else:
-        ax_img.set_title("image t1 (no pixel correspondences: the pair is farther than corr_distance)", fontsize=9)
-    ax_img.set_axis_off()
+        ax.set_title("image t1 (no pixel correspondences: the pair is farther than corr_distance)", fontsize=9)
+    ax.set_axis_off()
+    return valid, rc, c_lo, c_hi
 
+
+def _draw_range(fig, ax, rng: np.ndarray, corr: tuple, first: int, L: int) -> None:
+    """Range image t2 with the correspondences and the best view (columns from ``first``) shaded."""
+    valid, rc, c_lo, c_hi = corr
+    H, W = rng.shape
     shown = np.where(rng > 0, rng, np.nan)
-    im = ax_rng.imshow(shown, cmap="viridis", aspect="auto", interpolation="nearest")
+    im = ax.imshow(shown, cmap="viridis", aspect="auto", interpolation="nearest")
     # An inset colour bar: a side bar would narrow this axis and misalign its columns with the plot below.
-    fig.colorbar(im, cax=ax_rng.inset_axes((1.003, 0.0, 0.008, 1.0)), label="m")
+    fig.colorbar(im, cax=ax.inset_axes((1.003, 0.0, 0.008, 1.0)), label="m")
     if valid.any():
-        ax_rng.scatter(
+        ax.scatter(
             rc[valid, 1],
             rc[valid, 0],
             c=rc[valid, 1],
@@ -88,35 +107,32 @@ def show_pair(seq, row: int, out: str | Path, tau_neg: float = 0.2) -> Path:
             edgecolors="k",
             linewidths=0.2,
         )
-    for a, b in _view_spans(best * step, L, W):
-        ax_rng.axvspan(a - 0.5, b - 0.5, facecolor="tab:orange", alpha=0.15, edgecolor="tab:orange", lw=1.5)
-    ax_rng.set_title(
-        f"range image t2 ({W}x{H}; shaded: best view, columns {best * step}..{(best * step + L - 1) % W})", fontsize=9
-    )
-    ax_rng.set_xlim(-0.5, W - 0.5)
-    ax_rng.set_yticks([])
+    for a, b in _view_spans(first, L, W):
+        ax.axvspan(a - 0.5, b - 0.5, facecolor="tab:orange", alpha=0.15, edgecolor="tab:orange", lw=1.5)
+    ax.set_title(f"range image t2 ({W}x{H}; shaded: best view, columns {first}..{(first + L - 1) % W})", fontsize=9)
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_yticks([])
 
-    vc = np.asarray(p["visible_columns"], dtype=np.int64)
-    ax_col.bar(np.arange(W), vc, width=1.0, color="tab:blue")
-    for a, b in _view_spans(best * step, L, W):
-        ax_col.axvspan(a - 0.5, b - 0.5, color="tab:orange", alpha=0.2)
-    ax_col.set_xlim(-0.5, W - 0.5)
-    ax_col.set_title(f"visible points of P'_t1 per range column of t2 ({int(vc.sum())} in all)", fontsize=9)
-    ax_col.set_xlabel("range column")
 
+def _draw_columns(ax, vc: np.ndarray, W: int, first: int, L: int) -> None:
+    """Visible points of P'_t1 per range column of t2 (``W`` columns), the best view shaded."""
+    ax.bar(np.arange(W), vc, width=1.0, color="tab:blue")
+    for a, b in _view_spans(first, L, W):
+        ax.axvspan(a - 0.5, b - 0.5, color="tab:orange", alpha=0.2)
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_title(f"visible points of P'_t1 per range column of t2 ({int(vc.sum())} in all)", fontsize=9)
+    ax.set_xlabel("range column")
+
+
+def _draw_similarity(ax, s: np.ndarray, tau_neg: float, step: int, L: int) -> None:
+    """S per view, coloured by the positive and negative thresholds."""
     colours = np.where(s >= TAU_S_POS, "tab:green", np.where(s <= tau_neg, "tab:red", "tab:gray"))
-    ax_s.bar(np.arange(len(s)), s, width=0.9, color=colours)
-    ax_s.axhline(TAU_S_POS, color="tab:green", lw=0.8, ls="--", label=f"τs+ = {TAU_S_POS}")
-    ax_s.axhline(tau_neg, color="tab:red", lw=0.8, ls="--", label=f"τs- = {tau_neg}")
-    ax_s.set_ylim(0, 1.02)
-    ax_s.set_xlim(-0.5, max(len(s), 1) - 0.5)
-    ax_s.set_xlabel(f"view j (columns {step}·j .. {step}·j + {L - 1}, wrapping)")
-    ax_s.set_ylabel("S")
-    ax_s.legend(loc="upper right", fontsize=8)
-    ax_s.set_title(f"S per view ({len(s)} views, L = {L}, Δ = {step})", fontsize=9)
-
-    fig.tight_layout(rect=(0, 0, 1, 0.97))  # room for the title
-    out = Path(out)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    ax.bar(np.arange(len(s)), s, width=0.9, color=colours)
+    ax.axhline(TAU_S_POS, color="tab:green", lw=0.8, ls="--", label=f"τs+ = {TAU_S_POS}")
+    ax.axhline(tau_neg, color="tab:red", lw=0.8, ls="--", label=f"τs- = {tau_neg}")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(-0.5, max(len(s), 1) - 0.5)
+    ax.set_xlabel(f"view j (columns {step}·j .. {step}·j + {L - 1}, wrapping)")
+    ax.set_ylabel("S")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"S per view ({len(s)} views, L = {L}, Δ = {step})", fontsize=9)
