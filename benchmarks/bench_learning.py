@@ -50,7 +50,10 @@ def main(argv=None) -> int:
     import dataclasses
 
     from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.demo import DemoConfig, _Stages, _write_poses, held_out_route, stage_prep_train, stage_synth_train
+    from kitti_xmodal.demo import DemoConfig, held_out_route
+    from kitti_xmodal.demo.routes import _write_poses
+    from kitti_xmodal.demo.runner import _Stages
+    from kitti_xmodal.demo.stages import DemoRun, prep_train, synth_train
     from kitti_xmodal.eval import evaluate
     from kitti_xmodal.prep import prepare
     from kitti_xmodal.synth import generate
@@ -63,8 +66,9 @@ def main(argv=None) -> int:
     out = a.out
     st = _Stages(out, progress=True)
     root = out / "towns"
-    stage_synth_train(st, base, root / "train", True, "train towns")
-    stage_prep_train(st, base, root / "train", out / "stores" / "train.zarr", True, "train store")
+    demo = DemoRun(st, base, out, progress=True)  # its training towns: root / "train"
+    synth_train(demo, "train towns")
+    prep_train(demo, "train", title="store")
 
     route = _write_poses(out / "routes" / "held_out_route.txt", held_out_route(frames))
     towns = {"A": (route, base.test_seed, "06"), "B": (route, base.test_seed + 2, "06")}

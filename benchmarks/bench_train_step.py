@@ -1,6 +1,6 @@
 """One training step of the demo's `tiny` model: where its time goes, the head's grid, earlier code paths; the loader.
 
-All model parts run the demo's recipe (the `tiny` preset with `DemoConfig.model_set`, batch 4,
+All model parts run the demo's recipe (the `tiny` preset with `DemoConfig.model_overrides`, batch 4,
 n_s 256, training stride Δ 10) on one fixed batch, with fused AdamW as the training loop uses it.
 
 Profile: one step cut into its parts, each timed forward and backward: the image and range
@@ -44,14 +44,14 @@ import torch.nn.functional as F
 import kitti_xmodal.model.net as net
 import kitti_xmodal.model.vmamba as vmamba
 from kitti_xmodal.demo import DemoConfig
-from kitti_xmodal.model import ModelConfig, build_model
+from kitti_xmodal.model import build_model
 from kitti_xmodal.train.losses import joint_loss, pixel_loss, view_loss
 
 BATCH, N_S, VIEW_WIDTH, VIEW_STRIDE = 4, DemoConfig.n_s, 200, 10
 
 
 def _cfg(*overrides):
-    return ModelConfig.preset(DemoConfig.preset).with_overrides(list(DemoConfig.model_set) + list(overrides))
+    return DemoConfig().train_configs()[0].with_overrides(list(overrides))
 
 
 def _batch(cfg, batch=BATCH, n_s=N_S):

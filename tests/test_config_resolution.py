@@ -1,14 +1,15 @@
-"""One typed configuration: `xmodal-train` and the demo resolve settings through one library
-function, and evaluation records its `EvalConfig` in the results file."""
+"""One typed configuration: `xmodal-train`, given the command line the demo shows, resolves the
+settings the demo trains with, and evaluation records its `EvalConfig` in the results file."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
-from kitti_xmodal.demo import ABLATIONS, DemoConfig
+from kitti_xmodal.demo import ABLATIONS, Ablation, DemoConfig
 from kitti_xmodal.eval.config import EvalConfig
 from kitti_xmodal.model import ModelConfig
 from kitti_xmodal.train import config as train_config
@@ -17,16 +18,17 @@ from kitti_xmodal.train.config import TrainConfig
 
 def _demo_configs_by_hand(cfg: DemoConfig, ablation: str | None = None):
     """What the demo trains, written out field by field (independent of `resolve_configs`)."""
-    m_extra, t_extra = ABLATIONS[ablation] if ablation else ([], [])
-    model = ModelConfig.preset(cfg.preset).with_overrides(list(cfg.model_set) + m_extra)
-    train = TrainConfig(
+    extra = ABLATIONS[ablation] if ablation else Ablation()
+    model = dataclasses.replace(ModelConfig.preset(cfg.preset), **{**cfg.model_overrides, **extra.model})
+    own = dict(
         steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, n_s=cfg.n_s, seed=cfg.seed, ckpt_every=max(1, cfg.steps)
-    ).with_overrides(list(cfg.train_set) + t_extra)
+    )
+    train = TrainConfig(**{**own, **cfg.train_overrides, **extra.train})
     return model, train
 
 
 @pytest.mark.parametrize("ablation", [None, "single-360", "no-geoc"])
-def test_cli_and_demo_resolve_the_same_configs_through_one_function(monkeypatch, tmp_path, ablation):
+def test_cli_given_the_demos_arguments_resolves_the_demos_configs(monkeypatch, tmp_path, ablation):
     from typer.testing import CliRunner
 
     from kitti_xmodal.cli.train import app
@@ -67,7 +69,8 @@ def test_cli_and_demo_resolve_the_same_configs_through_one_function(monkeypatch,
     r = CliRunner().invoke(app, argv)
     assert r.exit_code == 0, r.output
 
-    assert len(calls) == 2 and calls[0] == calls[1]  # the demo's call, then the CLI's
+    # The demo lays its typed settings over the preset; the CLI resolves the --set strings it shows.
+    assert len(calls) == 1 and calls[0] == demo
     assert trained == [demo]
     assert demo == _demo_configs_by_hand(cfg, ablation)
     # The inputs matter: another step count resolves to another config.

@@ -8,7 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from kitti_xmodal.demo import DemoConfig, _Stages, held_out_route, run_demo
+from kitti_xmodal.demo import DemoConfig, held_out_route, run_demo
+from kitti_xmodal.demo.runner import _Stages
 
 
 def test_held_out_route_is_a_valid_kitti_trajectory_with_an_opposite_direction_revisit():
@@ -116,12 +117,12 @@ def test_training_towns_get_their_own_seeds_and_the_test_town_stays_out():
     assert cfg.train_seqs == ["00", "01", "02"] and cfg.train_seeds == [5, 6, 7] and cfg.test_seq == "03"
     with pytest.raises(ValueError, match="test_seed 6 is also a training town"):
         DemoConfig(train_towns=3, train_seed=5, test_seed=6)
-    with pytest.raises(ValueError, match="train_towns must be at least 1"):
+    with pytest.raises(ValueError, match="train_towns=0 must be an integer >= 1"):
         DemoConfig(train_towns=0)
 
 
 def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
-    from kitti_xmodal.demo import _verdict
+    from kitti_xmodal.demo.report import _verdict
 
     chance = {"R@1": 0.19, "R@5": 0.64}
     un = {"standard": {"R@1": 0.20, "R@5": 0.57}}

@@ -543,7 +543,7 @@ def test_kitti360_demo_smoke(tmp_path, monkeypatch):
 
     import kitti_xmodal.synth as synth
     from kitti_xmodal.demo import DemoConfig
-    from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+    from kitti_xmodal.demo.kitti360 import run_kitti360_demo
 
     def fake_generate(out, seq, frames, seed, layout="kitti", **kw):
         if layout == "kitti360":
@@ -566,7 +566,7 @@ def test_kitti360_demo_smoke(tmp_path, monkeypatch):
     reason="set XMODAL_DEMO_SMOKE=1 to run the real quick KITTI-360 demo (a few minutes)",
 )
 def test_kitti360_demo_quick_for_real(tmp_path):
-    from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+    from kitti_xmodal.demo.kitti360 import run_kitti360_demo
 
     res = run_kitti360_demo(tmp_path / "demo", quick=True, progress=False)
     assert set(res["sequences"]) == {"kitti360/0000", "kitti360/0000@third"}

@@ -79,7 +79,7 @@ def demo_cmd(
     if kitti360:
         import shutil
 
-        from kitti_xmodal.demo_kitti360 import run_kitti360_demo
+        from kitti_xmodal.demo.kitti360 import run_kitti360_demo
 
         if fresh and out.exists():
             shutil.rmtree(out)
