@@ -7,6 +7,7 @@ Defaults follow ``docs/paper-notes.md`` (settings table and points 2, 5, 6, 9).
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import json
 import math
@@ -204,12 +205,32 @@ class PrepConfig(Settings):
     corr_pairs_per_block: int = 256  # correspondence-array chunks
     seed: int = 0  # the subsampling of correspondences above corr_cap
 
+    def __post_init__(self):
+        if not _OVERRIDING.get():
+            self.validate()
+
     def validate(self) -> None:
         """Refuse a setting outside its range (`PREP_BOUNDS`) or inconsistent with another."""
         raise_problems(prep_problems(self))
 
+    def with_overrides(self, assignments: Iterable[str]) -> PrepConfig:
+        """`Settings.with_overrides`, checked once all are applied: settings that only make sense
+        together (a new width and its new stride) are inconsistent one at a time."""
+        token = _OVERRIDING.set(True)
+        try:
+            out = apply_overrides(self, assignments)
+        finally:
+            _OVERRIDING.reset(token)
+        out.validate()
+        return out
 
-#: The valid range of every PrepConfig setting, checked before any work (data_spec.md §5).
+
+#: True while `PrepConfig.with_overrides` builds its intermediate configs, which it checks once
+#: at the end instead.
+_OVERRIDING: contextvars.ContextVar[bool] = contextvars.ContextVar("prep_config_overriding", default=False)
+
+
+#: The valid range of every PrepConfig setting, checked when a config is made (data_spec.md §5).
 PREP_BOUNDS: dict[str, Bound] = {
     "range.height": at_least(1, "rows of the range image"),
     "range.width": at_least(1, "columns of the range image"),

@@ -14,6 +14,16 @@ from kitti_xmodal.geometry import crop_and_resize
 from kitti_xmodal.labels import compute_frame, mine_pairs, pair_labels, view_similarity
 
 CFG = PrepConfig()
+
+
+def _unchecked(cfg: PrepConfig, **pair) -> PrepConfig:
+    """``cfg`` with pair settings that PrepConfig's own check refuses, set past it: what the
+    kernels do with them (an occlusion window of -1 turns the depth test off)."""
+    out = dataclasses.replace(cfg)
+    object.__setattr__(out, "pair", dataclasses.replace(cfg.pair, **pair))
+    return out
+
+
 IMG_SHAPE = (376, 1241)
 
 
@@ -160,7 +170,7 @@ def test_clip_rule_adds_exactly_the_points_outside_the_fov_that_meet_a_border_ro
 
 
 def test_fov_rule_must_be_known(calib):
-    bad = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, fov_rule="wide"))
+    bad = _unchecked(CFG, fov_rule="wide")
     with pytest.raises(ValueError, match="fov_rule"):
         compute_frame(np.zeros((10, 4), np.float32), blank_image(), calib, bad)
 
@@ -327,7 +337,7 @@ def test_correspondences_hidden_behind_a_nearer_surface_are_removed(calib):
     _, f2 = frame_at(calib, boxes, T2, 2)
     P1, P2 = camera_pose(calib, T1), camera_pose(calib, T2)
     cfg_all = dataclasses.replace(CFG, pair=dataclasses.replace(CFG.pair, corr_cap=10**6))
-    cfg_off = dataclasses.replace(cfg_all, pair=dataclasses.replace(cfg_all.pair, occlusion_window=-1))
+    cfg_off = _unchecked(cfg_all, occlusion_window=-1)
     everything = pair_labels(f1, f2, P1, P2, calib, cfg_off, True, 0)
     kept = pair_labels(f1, f2, P1, P2, calib, cfg_all, True, 0)
     rc = everything.corr_range_rc
@@ -379,7 +389,7 @@ def test_real_scan_paired_with_itself(kitti_raw_drive):
     assert int(np.argmax(S)) == 35 and S[35] > 0.85
     # Paired with itself, the camera sees what the LiDAR saw (up to the 27 cm between them):
     # the depth test keeps nearly every correspondence.
-    off = dataclasses.replace(big, pair=dataclasses.replace(big.pair, occlusion_window=-1))
+    off = _unchecked(big, occlusion_window=-1)
     everything = pair_labels(f, f, P, P, calib, off, True, 0)
     assert len(p.corr_range_rc) > 0.97 * len(everything.corr_range_rc) > 3000
 
@@ -436,7 +446,7 @@ def test_a_block_of_pairs_at_once_equals_pair_labels_and_the_reference(calib, st
 
 def test_the_seeds_of_a_block_are_numpys_seed_sequence():
     from kitti_xmodal.labels import pair_seeds
-    from kitti_xmodal.prep.pipeline import pair_seed
+    from kitti_xmodal.prep.tasks import pair_seed
 
     rng = np.random.default_rng(5)
     f1 = rng.integers(0, 2**32, 300, dtype=np.uint64).astype(np.int64)
