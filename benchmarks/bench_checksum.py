@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from kitti_xmodal.config import PrepConfig  # noqa: E402
-from kitti_xmodal.prep import prepare  # noqa: E402
+from kitti_xmodal.prep import PrepOptions, prepare  # noqa: E402
 from kitti_xmodal.prep.testing import straight_route, write_sequence  # noqa: E402
 from kitti_xmodal.store import open_store, schema  # noqa: E402
 
@@ -54,10 +54,10 @@ def prep_cpu(root: Path, out: Path, checksum: bool) -> float:
     shutil.rmtree(out, ignore_errors=True)
     t = time.process_time()
     if checksum:
-        prepare(root, ["00"], out, config=PrepConfig(), progress=False)
+        prepare(root, ["00"], out, config=PrepConfig(), options=PrepOptions(progress=False))
     else:
         with _without_checksums():
-            prepare(root, ["00"], out, config=PrepConfig(), progress=False)
+            prepare(root, ["00"], out, config=PrepConfig(), options=PrepOptions(progress=False))
     return time.process_time() - t
 
 

@@ -43,14 +43,16 @@ FLOOR = 200.0  # items/s, one process
 def demo_store(tmp: Path) -> Path:
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.synth import generate
 
     cfg = DemoConfig()
     print(f"synthesising the demo's training town 00 ({cfg.train_frames} frames, seed {cfg.train_seed}) ...")
     generate(tmp / "root", seq="00", frames=cfg.train_frames, seed=cfg.train_seed, progress=False, workers=1)
     print("preparing it with the demo's settings ...")
-    return prepare(tmp / "root", ["00"], tmp / "train.zarr", config=PrepConfig(), progress=False)
+    return prepare(
+        tmp / "root", ["00"], tmp / "train.zarr", config=PrepConfig(), options=PrepOptions(progress=False)
+    ).store
 
 
 def version2_columns(ds: PairDataset, tmp: Path) -> zarr.Array:

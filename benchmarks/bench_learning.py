@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig, _Stages, _write_poses, held_out_route, stage_prep_train, stage_synth_train
     from kitti_xmodal.eval import evaluate
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.synth import generate
     from kitti_xmodal.train.loop import train
 
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
             f"store {name}",
             {"config": PrepConfig().to_dict()},
             lambda seq=seq, town_root=town_root, store=store: prepare(
-                town_root, [seq], store, config=PrepConfig(), workers=base.workers, progress=True
+                town_root, [seq], store, config=PrepConfig(), options=PrepOptions(workers=base.workers, progress=True)
             ),
             store,
             deps=(f"synth_{name}",),

@@ -29,14 +29,17 @@ import numpy as np  # noqa: E402
 
 def prep_cpu(root: Path, out: Path, frames: int, on: bool) -> dict:
     from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
 
     cfg = PrepConfig().with_overrides([f"pair.lidar_overlap={'true' if on else 'false'}"])
-    stats: dict = {}
     t = time.process_time()
-    prepare(
-        str(root), ["00"], str(out), config=cfg, workers=1, stop=frames, progress=False, stats=stats, overwrite=True
-    )
+    stats = prepare(
+        str(root),
+        ["00"],
+        str(out),
+        config=cfg,
+        options=PrepOptions(workers=1, stop=frames, progress=False, overwrite=True),
+    ).stats
     stats["cpu_s"] = time.process_time() - t
     return stats
 

@@ -90,11 +90,10 @@ def run_once(frames: int, workers: int, work: Path) -> dict:
 import json, os, resource, sys, time
 sys.path.insert(0, {str(REPO)!r})
 from kitti_xmodal.config import PrepConfig
-from kitti_xmodal.prep import prepare
-stats = {{}}
+from kitti_xmodal.prep import PrepOptions, prepare
 t = time.perf_counter()
-prepare({str(work / "root")!r}, ['00'], {str(work / f"store_{frames}.zarr")!r}, config=PrepConfig(), workers={workers},
-        stop={frames}, progress=False, stats=stats)
+stats = prepare({str(work / "root")!r}, ['00'], {str(work / f"store_{frames}.zarr")!r}, config=PrepConfig(),
+                options=PrepOptions(workers={workers}, stop={frames}, progress=False)).stats
 stats['wall_s'] = time.perf_counter() - t
 me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
 stats['driver_maxrss_mb'] = me.ru_maxrss / 1024
@@ -143,7 +142,8 @@ def _kernel_share(job: tuple) -> dict:
 
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.labels import compute_frame, pair_labels
-    from kitti_xmodal.prep.pipeline import make_reader, mine, pair_seed
+    from kitti_xmodal.prep.plan import make_reader, mine
+    from kitti_xmodal.prep.tasks import pair_seed
 
     root, frames, share, workers, n_pairs, seed, repeats = job
     cv2.setNumThreads(1)
@@ -196,7 +196,7 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    from kitti_xmodal.prep.pipeline import make_reader
+    from kitti_xmodal.prep.plan import make_reader
 
     reader = make_reader(
         {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}

@@ -29,6 +29,8 @@ __version__ = "0.1.0"
 # name -> the module that defines it (relative to this package)
 _LAZY = {
     "prepare": ".prep",
+    "PrepOptions": ".prep",
+    "PrepResult": ".prep",
     "PrepConfig": ".config",
     "open_store": ".store",
     "check_store": ".store.check",

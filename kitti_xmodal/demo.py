@@ -367,14 +367,16 @@ def stage_synth_train(st: _Stages, cfg: DemoConfig, root: Path, progress: bool, 
 
 def stage_prep_train(st: _Stages, cfg: DemoConfig, root: Path, store: Path, progress: bool, title: str) -> None:
     from .config import PrepConfig
-    from .prep import prepare
+    from .prep import PrepOptions, prepare
 
     prep_cfg = PrepConfig()
     st.run(
         "prep_train",
         title,
         {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-        lambda: prepare(root, cfg.train_seqs, store, config=prep_cfg, workers=cfg.workers, progress=progress),
+        lambda: prepare(
+            root, cfg.train_seqs, store, config=prep_cfg, options=PrepOptions(workers=cfg.workers, progress=progress)
+        ),
         store,
         deps=("synth_train",),
     )
@@ -412,7 +414,7 @@ def run_demo(
 
     from .config import PrepConfig
     from .eval import evaluate
-    from .prep import prepare
+    from .prep import PrepOptions, prepare
     from .synth import generate
     from .train.loop import train
 
@@ -459,7 +461,13 @@ def run_demo(
         "prep_test",
         "4/6 prepare the test store",
         {"config": prep_cfg.to_dict(), "workers": cfg.workers},
-        lambda: prepare(test_root, [test_seq], test_store, config=prep_cfg, workers=cfg.workers, progress=progress),
+        lambda: prepare(
+            test_root,
+            [test_seq],
+            test_store,
+            config=prep_cfg,
+            options=PrepOptions(workers=cfg.workers, progress=progress),
+        ),
         test_store,
         deps=("synth_test",),
     )

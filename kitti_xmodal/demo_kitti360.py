@@ -45,7 +45,7 @@ def run_kitti360_demo(
     from .config import PrepConfig
     from .eval import evaluate
     from .eval.config import EvalConfig
-    from .prep import prepare
+    from .prep import PrepOptions, prepare
     from .readers.kitti360 import CROP_RULE
     from .synth import generate
 
@@ -99,9 +99,7 @@ def run_kitti360_demo(
             [TEST_DRIVE],
             test_store,
             config=prep_cfg,
-            workers=cfg.workers,
-            progress=progress,
-            layout="kitti360",
+            options=PrepOptions(workers=cfg.workers, progress=progress, layout="kitti360"),
         ),
         test_store,
         deps=("synth_kitti360",),

@@ -72,8 +72,8 @@ def synth_root(tmp_path_factory) -> Path:
 def prep_store(synth_root, tmp_path_factory) -> Path:
     """A label store prepared from `synth_root` with default settings (the current format version)."""
     from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
 
     out = tmp_path_factory.mktemp("store") / "synth.zarr"
-    prepare(synth_root, seqs=["00"], out=out, config=PrepConfig(), workers=1, progress=False)
+    prepare(synth_root, seqs=["00"], out=out, config=PrepConfig(), options=PrepOptions(workers=1, progress=False))
     return out

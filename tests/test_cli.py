@@ -498,11 +498,13 @@ def test_label_statistics_equal_a_numpy_count(tiny_store):
 
 
 def test_info_json_holds_what_the_text_shows(small_root, tmp_path, capsys):
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.store import open_store
     from kitti_xmodal.store.stats import store_stats
 
-    path = prepare(small_root, ["00"], tmp_path / "p.zarr", config=PrepConfig(), progress=False)
+    path = prepare(
+        small_root, ["00"], tmp_path / "p.zarr", config=PrepConfig(), options=PrepOptions(progress=False)
+    ).store
     code, out, err = _run_main("info", [str(path), "--json"], capsys)
     assert code == 0, err
     doc = json.loads(out)

@@ -18,7 +18,7 @@ import pytest
 import zarr
 
 from kitti_xmodal.config import PrepConfig
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.store import open_store, schema
@@ -39,7 +39,9 @@ def root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def store(root, tmp_path_factory) -> Path:
-    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, progress=False)
+    return prepare(
+        root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, options=PrepOptions(progress=False)
+    ).store
 
 
 def _cli(*args, cwd=None):
@@ -93,7 +95,7 @@ def test_store_overlap_equals_the_reference_on_the_raw_scans(store, root):
 def test_overlap_is_off_by_default_and_stored_as_nan(root, tmp_path):
     cfg = PrepConfig(frames_per_block=4, pairs_per_block=16, corr_pairs_per_block=8)
     assert cfg.pair.lidar_overlap is False
-    out = prepare(root, ["00"], tmp_path / "off.zarr", config=cfg, progress=False, stop=3)
+    out = prepare(root, ["00"], tmp_path / "off.zarr", config=cfg, options=PrepOptions(progress=False, stop=3)).store
     q = open_store(out)["00"]
     assert np.isnan(q["lidar_overlap"][:]).all() and np.isnan(q["lidar_yaw"][:]).all()
     assert check_store(out) == []
@@ -192,6 +194,7 @@ def test_xarray_opens_a_sequence_as_a_labelled_dataset(store):
 def test_a_lost_overlap_chunk_is_found_and_repaired(store, root, tmp_path):
     import shutil
 
+    from kitti_xmodal.prep import PrepOptions
     from kitti_xmodal.prep import prepare as _prepare
 
     out = tmp_path / "d.zarr"
@@ -205,7 +208,7 @@ def test_a_lost_overlap_chunk_is_found_and_repaired(store, root, tmp_path):
     problems = check_store(out)
     assert any("lidar_overlap chunk 1" in p and "missing" in p for p in problems)
     assert any("lidar_yaw chunk 2" in p for p in problems)
-    _prepare(root, ["00"], out, config=CFG, progress=False, repair=True)
+    _prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True))
     assert check_store(out) == []
     a, b = open_store(store)["00"], open_store(out)["00"]
     for name in ("lidar_overlap", "lidar_yaw", "visible_columns"):

@@ -13,7 +13,7 @@ import pytest
 import zarr
 
 from kitti_xmodal.config import PrepConfig
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.store import open_store, schema
 from kitti_xmodal.store.export import read_h5_attrs
@@ -37,7 +37,7 @@ def _cli(*args):
 def exported(tmp_path_factory) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("h5")
     write_sequence(tmp / "kitti", "00", n=6, poses_cam0=straight_route(6, step=1.0), seed=2, rays=(64, 300))
-    store = prepare(tmp / "kitti", ["00"], tmp / "s.zarr", config=CFG, progress=False)
+    store = prepare(tmp / "kitti", ["00"], tmp / "s.zarr", config=CFG, options=PrepOptions(progress=False)).store
     r = _cli("hdf5", store, tmp / "s.h5")
     assert r.returncode == 0, r.stderr
     assert not (tmp / "s.h5.partial").exists()

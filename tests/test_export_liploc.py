@@ -16,7 +16,7 @@ import pytest
 import torch
 from PIL import Image
 
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import write_sequence
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,7 +55,7 @@ def root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def store(root, tmp_path_factory) -> Path:
-    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", progress=False)
+    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", options=PrepOptions(progress=False)).store
 
 
 def _cli(*args):

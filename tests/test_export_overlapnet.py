@@ -15,7 +15,7 @@ import overlapnet_reference as onr
 import pytest
 
 from kitti_xmodal.export import overlapnet as on
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
 from kitti_xmodal.readers.kitti import load_poses
@@ -57,7 +57,7 @@ def root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def store(root, tmp_path_factory) -> Path:
-    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", progress=False)
+    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", options=PrepOptions(progress=False)).store
 
 
 @pytest.fixture(scope="module")

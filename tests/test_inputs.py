@@ -21,10 +21,11 @@ import pytest
 
 from kitti_xmodal.config import PREP_BOUNDS, PrepConfig
 from kitti_xmodal.errors import ConfigError, InputError, StoreError, XmodalError
-from kitti_xmodal.prep import pipeline, prepare, scratch
+from kitti_xmodal.prep import PrepOptions, prepare, scratch
+from kitti_xmodal.prep import plan as prep_plan
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import KittiOdometrySequence
-from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store import open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 
 CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
@@ -47,7 +48,7 @@ def root(base_root, tmp_path) -> Path:
 @pytest.fixture(scope="module")
 def clean_store(base_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("clean") / "c.zarr"
-    prepare(base_root, ["00"], out, config=CFG, progress=False)
+    prepare(base_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     return out
 
 
@@ -57,7 +58,7 @@ def _seq(root: Path) -> Path:
 
 def _refused(root: Path, out: Path, **kw) -> InputError:
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], out, config=CFG, progress=False, **kw)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, **kw))
     if out.exists():  # never a store that looks complete
         with pytest.raises(StoreError):
             open_store(out)
@@ -85,7 +86,9 @@ def test_missing_scan_is_refused_naming_it(root, tmp_path):
 def test_missing_scan_with_skip_bad_is_a_skipped_frame(root, tmp_path):
     scan = _seq(root) / "velodyne" / "000011.bin"
     scan.unlink()
-    q = open_store(prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, progress=False, skip_bad=True))["00"]
+    q = open_store(
+        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, options=PrepOptions(progress=False, skip_bad=True)).store
+    )["00"]
     assert q.frame_id[:].tolist() == list(range(N))  # frame 11 keeps its row: nothing shifts
     assert q.frame_ok[:].tolist() == [i != 11 for i in range(N)]
     (skipped,) = q.attrs["skipped_frames"]
@@ -133,7 +136,9 @@ def test_a_directory_named_like_a_scan_is_not_a_file(root, tmp_path):
     scan.mkdir()
     err = _refused(root, tmp_path / "s.zarr")
     assert err.path == scan and "not a file (a directory)" in str(err) and "missing" not in str(err)
-    q = open_store(prepare(root, ["00"], tmp_path / "k.zarr", config=CFG, progress=False, skip_bad=True))["00"]
+    q = open_store(
+        prepare(root, ["00"], tmp_path / "k.zarr", config=CFG, options=PrepOptions(progress=False, skip_bad=True)).store
+    )["00"]
     (skipped,) = q.attrs["skipped_frames"]
     assert skipped["frame_id"] == 5 and "not a file (a directory)" in skipped["reason"]
 
@@ -189,13 +194,12 @@ def test_a_store_with_zlib_digests_is_still_checked_with_them(clean_store, root,
 def _a_touch_is_not_an_edit_and_an_edit_is_refused(root: Path, out: Path) -> None:
     image = _seq(root) / "image_2" / "000004.png"
     os.utime(image, ns=(time.time_ns(), time.time_ns()))  # same bytes, new mtime: hashed again
-    stats: dict = {}
-    prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "complete"
     scan = _seq(root) / "velodyne" / "000009.bin"
     _scale_in_place(scan)
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], out, config=CFG, progress=False)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == scan and "content changed" in str(info.value)
 
 
@@ -207,7 +211,7 @@ def _stop_after_frame_phase(monkeypatch):
     def stop(*a, **k):
         raise _Interrupt()
 
-    monkeypatch.setattr(pipeline.writer, "init_pairs", stop)
+    monkeypatch.setattr(writer, "init_pairs", stop)
 
 
 def test_scan_edited_in_place_between_runs_is_refused(root, tmp_path, monkeypatch, clean_store):
@@ -215,18 +219,18 @@ def test_scan_edited_in_place_between_runs_is_refused(root, tmp_path, monkeypatc
     with monkeypatch.context() as m:
         _stop_after_frame_phase(m)
         with pytest.raises(_Interrupt):
-            prepare(root, ["00"], out, config=CFG, progress=False)
+            prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     scan = _seq(root) / "velodyne" / "000003.bin"
     _scale_in_place(scan)
     err = _refused(root, out)
     assert err.path == scan and "content changed" in str(err) and "--overwrite" in str(err)
-    prepare(root, ["00"], out, config=CFG, progress=False, overwrite=True)
+    prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, overwrite=True))
     got = open_store(out)["00"].range[3]
     assert not np.array_equal(got, open_store(clean_store)["00"].range[3])  # from the edited scan
 
 
 def _edit_between_the_phases(monkeypatch, scan: Path, drop_kept_row: int | None = None) -> None:
-    real = pipeline.writer.init_pairs
+    real = writer.init_pairs
 
     def edit_then_init(g, *a, **k):
         _scale_in_place(scan)
@@ -235,7 +239,7 @@ def _edit_between_the_phases(monkeypatch, scan: Path, drop_kept_row: int | None 
             scratch.block_path(d, drop_kept_row // CFG.frames_per_block).unlink()
         return real(g, *a, **k)
 
-    monkeypatch.setattr(pipeline.writer, "init_pairs", edit_then_init)
+    monkeypatch.setattr(writer, "init_pairs", edit_then_init)
 
 
 def test_scan_edited_between_the_phases_leaves_a_store_of_the_content_its_frames_read(
@@ -247,14 +251,14 @@ def test_scan_edited_between_the_phases_leaves_a_store_of_the_content_its_frames
     out = tmp_path / "p.zarr"
     with monkeypatch.context() as m:
         _edit_between_the_phases(m, scan)
-        prepare(root, ["00"], out, config=CFG, progress=False)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     got, want = open_store(out)["00"], open_store(clean_store)["00"]
     assert np.array_equal(got.range[:], want.range[:])
     assert np.array_equal(got.visible_columns[:], want.visible_columns[:])
     assert np.array_equal(got.corr_image_uv[:], want.corr_image_uv[:])
     assert not scratch.root(out).exists()
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], out, config=CFG, progress=False)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == scan and "content changed" in str(info.value)
 
 
@@ -273,7 +277,7 @@ def test_finished_store_on_edited_inputs_is_refused_and_a_touch_is_not(root, tmp
 
 # -------------------------------------------------------------------- library versions
 def _interrupted(root: Path, out: Path, monkeypatch) -> None:
-    real = pipeline.writer.write_frame_block
+    real = writer.write_frame_block
     n = {"calls": 0}
 
     def one_block(*a, **k):
@@ -283,14 +287,14 @@ def _interrupted(root: Path, out: Path, monkeypatch) -> None:
         return real(*a, **k)
 
     with monkeypatch.context() as m:
-        m.setattr(pipeline.writer, "write_frame_block", one_block)
+        m.setattr(writer, "write_frame_block", one_block)
         with pytest.raises(_Interrupt):
-            prepare(root, ["00"], out, config=CFG, progress=False)
+            prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
 
 
 def _versions_with(monkeypatch, **change):
-    real = pipeline.library_versions()
-    monkeypatch.setattr(pipeline, "library_versions", lambda: {**real, **change})
+    real = prep_plan.library_versions()
+    monkeypatch.setattr(prep_plan, "library_versions", lambda: {**real, **change})
 
 
 def test_signature_records_library_versions(clean_store):
@@ -311,7 +315,7 @@ def test_resume_under_another_array_library_is_refused(lib, root, tmp_path, monk
     _interrupted(root, out, monkeypatch)
     _versions_with(monkeypatch, **{lib: "0.0.1"})
     with pytest.raises(StoreError, match=rf"libraries\.{lib}: .* -> '0\.0\.1'.*--overwrite"):
-        prepare(root, ["00"], out, config=CFG, progress=False)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
 
 
 def test_versions_that_cannot_change_arrays_may_differ(root, tmp_path, monkeypatch, clean_store):
@@ -319,8 +323,7 @@ def test_versions_that_cannot_change_arrays_may_differ(root, tmp_path, monkeypat
     _interrupted(root, out, monkeypatch)
     with monkeypatch.context() as m:
         _versions_with(m, python="3.99.0", zarr="9.9", open3d=None)
-        stats: dict = {}
-        prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
+        stats = prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
         assert stats["state"] == "resume" and check_store(out) == []
     for name in schema.ARRAY_NAMES:
         assert np.array_equal(
@@ -331,15 +334,14 @@ def test_versions_that_cannot_change_arrays_may_differ(root, tmp_path, monkeypat
     # a finished store stays finished under a new numba: nothing is added to it, nothing mixes
     with monkeypatch.context() as m:
         _versions_with(m, numba="0.0.1")
-        stats = {}
-        prepare(root, ["00"], out, config=CFG, progress=False, stats=stats)
+        stats = prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
         assert stats["state"] == "complete"
 
 
 # ------------------------------------------------------------------------- driver lock
 def _lock_contender(out: str, rounds: int, barrier, results) -> None:
     from kitti_xmodal.errors import StoreError as SE
-    from kitti_xmodal.prep.pipeline import _driver_lock
+    from kitti_xmodal.prep.run import _driver_lock
 
     for _ in range(rounds):
         barrier.wait()  # both try at once

@@ -43,7 +43,7 @@ call("kitti_xmodal.cli.prep", ["kitti", "--root", str(tmp / "kitti"), "--seq", "
 call("kitti_xmodal.cli.info", [store])
 call("kitti_xmodal.cli.info", ["--check", store])
 call("kitti_xmodal.cli.export", ["hdf5", store, str(tmp / "s.h5")])
-import kitti_xmodal, kitti_xmodal.store, kitti_xmodal.prep.executors, kitti_xmodal.prep.pipeline, kitti_xmodal.optional
+import kitti_xmodal, kitti_xmodal.store, kitti_xmodal.prep.executors, kitti_xmodal.prep.run, kitti_xmodal.optional
 heavy = sys.argv[2].split(",")
 print("HEAVY=" + json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in heavy)))
 """

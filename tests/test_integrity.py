@@ -16,9 +16,10 @@ import zarr
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
-from kitti_xmodal.prep import pipeline, prepare
+from kitti_xmodal.prep import PrepOptions, prepare
+from kitti_xmodal.prep.run import PrepRun
 from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
-from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store import open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 
 # Small blocks: 16 frames make 4 frame blocks, several pair blocks and correspondence chunks, and
@@ -39,7 +40,7 @@ def small_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def clean(small_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("clean") / "s.zarr"
-    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     return out
 
 
@@ -229,7 +230,7 @@ def _damage_three(out: Path) -> None:
 
 def _count_block_writes(monkeypatch) -> dict[str, list[int]]:
     written: dict[str, list[int]] = {"frames": [], "pairs": []}
-    real_f, real_p = pipeline.writer.write_frame_block, pipeline.writer.write_pair_block
+    real_f, real_p = writer.write_frame_block, writer.write_pair_block
 
     def frame_block(g, cfg, block, *a, **k):
         written["frames"].append(int(block))
@@ -239,8 +240,8 @@ def _count_block_writes(monkeypatch) -> dict[str, list[int]]:
         written["pairs"].append(int(block))
         return real_p(g, cfg, block, *a, **k)
 
-    monkeypatch.setattr(pipeline.writer, "write_frame_block", frame_block)
-    monkeypatch.setattr(pipeline.writer, "write_pair_block", pair_block)
+    monkeypatch.setattr(writer, "write_frame_block", frame_block)
+    monkeypatch.setattr(writer, "write_pair_block", pair_block)
     return written
 
 
@@ -251,8 +252,7 @@ def test_repair_recomputes_exactly_the_owning_blocks_and_equals_a_clean_run(clea
     corr_pair = np.asarray(zarr.open_group(clean, mode="r")["kitti/00"]["corr_pair"][:])
     corr_owner = int(corr_pair[1 * CFG.corr_pairs_per_block]) // CFG.pairs_per_block
     written = _count_block_writes(monkeypatch)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert sorted(written["frames"]) == [1]
     assert sorted(written["pairs"]) == sorted({2, corr_owner})
     assert stats["repair"]["recomputed"] == {"00": {"frame_blocks": [1], "pair_blocks": sorted({2, corr_owner})}}
@@ -270,8 +270,7 @@ def test_repair_rewrites_driver_arrays_and_redoes_a_block_whose_mask_is_bad(clea
     _chunk_file(out, "frame_ok", 2).unlink()
     _chunk_file(out, "image", 2).write_bytes(b"")  # a shard cut to nothing: rewritten, not merged into
     written = _count_block_writes(monkeypatch)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True))
     assert sorted(written["frames"]) == [2] and sorted(written["pairs"]) == [3]
     assert check_store(out) == []
     assert_same_store(clean, out)
@@ -280,14 +279,14 @@ def test_repair_rewrites_driver_arrays_and_redoes_a_block_whose_mask_is_bad(clea
 def test_repair_with_worker_processes(clean, small_root, tmp_path):
     out = _copy(clean, tmp_path)
     _damage_three(out)
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, workers=2)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True, workers=2))
     assert check_store(out) == []
     assert_same_store(clean, out)
 
 
 def test_check_of_an_interrupted_store_reports_unwritten_blocks_not_missing_chunks(small_root, tmp_path, monkeypatch):
     out = tmp_path / "cut.zarr"
-    real = pipeline.writer.write_pair_block
+    real = writer.write_pair_block
     calls = {"n": 0}
 
     def cut(*a, **k):
@@ -296,9 +295,9 @@ def test_check_of_an_interrupted_store_reports_unwritten_blocks_not_missing_chun
         calls["n"] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(pipeline.writer, "write_pair_block", cut)
+    monkeypatch.setattr(writer, "write_pair_block", cut)
     with pytest.raises(_Interrupt):
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     problems = check_store(out)
     assert any("not marked complete" in p for p in problems)
     assert any("done_pair_blocks" in p and "blocks not done" in p for p in problems)
@@ -308,8 +307,7 @@ def test_check_of_an_interrupted_store_reports_unwritten_blocks_not_missing_chun
 def test_repair_of_a_sound_store_changes_no_array(clean, small_root, tmp_path, monkeypatch):
     out = _copy(clean, tmp_path)
     written = _count_block_writes(monkeypatch)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert written == {"frames": [], "pairs": []} and stats["repair"]["problems"] == []
     assert check_store(out) == []
     assert_same_store(clean, out)
@@ -323,9 +321,9 @@ def test_repair_uncompletes_the_store_first_and_a_cut_repair_resumes(clean, smal
         raise _Interrupt()
 
     with monkeypatch.context() as m:
-        m.setattr(pipeline.writer, "write_frame_block", killed)
+        m.setattr(writer, "write_frame_block", killed)
         with pytest.raises(_Interrupt):
-            prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True)
+            prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True))
     # Cut short: no reader takes it for finished, and the repair's own marks survive.
     with pytest.raises(StoreError, match="incomplete"):
         open_store(out)
@@ -333,8 +331,7 @@ def test_repair_uncompletes_the_store_first_and_a_cut_repair_resumes(clean, smal
     assert not np.asarray(zarr.open_group(out, mode="r")["kitti/00"][schema.DONE_FRAMES][1])
     # The rerun goes on repairing, even without --repair: the pair blocks that were not yet
     # marked when the repair was cut still hold their bad chunks.
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "repair"
     assert schema.REPAIR_ATTR not in json.loads((out / "zarr.json").read_text())["attributes"]
     assert check_store(out) == []
@@ -386,19 +383,17 @@ def test_a_disk_full_during_finalisation_is_finished_by_the_rerun(clean, small_r
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(*a, **k)
 
-    monkeypatch.setattr(pipeline.writer.zarr, "consolidate_metadata", full_disk)
+    monkeypatch.setattr(writer.zarr, "consolidate_metadata", full_disk)
     with pytest.raises(StoreError, match="No space left on device.*rerun the same xmodal-prep command"):
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert json.loads((out / "zarr.json").read_text())["attributes"]["complete"] is True
     with pytest.raises(StoreError, match="rerun the same xmodal-prep command to finish it"):
         open_store(out)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "finalise" and calls["n"] == 2
     assert check_store(out) == []
     assert_same_store(clean, out)
-    stats = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "complete"
 
 
@@ -476,8 +471,7 @@ def test_a_swap_of_two_valid_shards_is_refused_named_by_check_and_repaired(clean
         "position: moved or replaced)"
         for c in (2, 3)
     ]
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert stats["repair"]["recomputed"]["00"]["frame_blocks"] == [2, 3]
     assert check_store(out) == [] and stats["repair"]["remaining"] == []
     assert_same_store(clean, out)
@@ -539,8 +533,7 @@ def test_repair_recomputes_a_pair_block_whose_values_do_not_follow(clean, small_
     writer.finalise(out, {"00": {}})  # the inventory records the new chunk: only the values tell
     assert open_store(out)
     assert check_store(out) == ["sequence 00: pairs 24..: view_similarity does not follow from visible_columns"]
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert stats["repair"]["recomputed"]["00"] == {"frame_blocks": [], "pair_blocks": [1]}
     assert check_store(out) == []
     assert_same_store(clean, out)
@@ -553,9 +546,9 @@ def test_repair_that_cannot_mend_a_store_says_so_and_fails(clean, small_root, tm
     arr = zarr.open_group(out, mode="r+")["kitti/00"]["view_similarity"]
     assert shards.write_chunk(arr, 1, np.asarray(arr[24:48]) * 0.5)
     writer.finalise(out, {"00": {}})
-    monkeypatch.setattr(pipeline.PrepRun, "_unmark_values", lambda self, seq, families: [])
+    monkeypatch.setattr(PrepRun, "_unmark_values", lambda self, seq, families: [])
     with pytest.raises(StoreError) as exc:
-        prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True))
     assert str(exc.value) == (
         f"{out}: --repair could not repair 1 problem(s): sequence 00: pairs 24..: view_similarity does not follow "
         f"from visible_columns; `xmodal-info --check {out}` lists them"
@@ -595,8 +588,7 @@ def test_lost_or_garbled_metadata_is_named_by_check_and_rewritten_by_repair(clea
         app = info_cli.app if len(args) == 1 else export_cli.app
         line = _one_line_exit_2(runner.invoke(app, args))
         assert "array(s) camera_points, view_similarity missing (metadata lost)" in line and "KeyError" not in line
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert stats["repair"]["problems"][:3] == [
         "kitti/00/zarr.json: unreadable (JSONDecodeError: Unterminated string starting at: line 1 column 33 "
         "(char 32)); rewritten from the consolidated copy",
@@ -621,8 +613,7 @@ def test_metadata_without_a_consolidated_copy_is_rewritten_from_the_plan(clean, 
         "kitti/00/zarr.json: unreadable (JSONDecodeError: Expecting value: line 1 column 1 (char 0))",
         "kitti/00/corr_count/zarr.json: missing (metadata lost)",
     ]
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, repair=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=True)).stats
     assert [p.rsplit("; ", 1)[1] for p in stats["repair"]["problems"][:2]] == [
         "rewritten from the run's plan",
         "rewritten from the schema",
@@ -648,4 +639,4 @@ def test_a_store_whose_root_metadata_is_unreadable_says_what_to_do(clean, small_
     res = CliRunner().invoke(info_cli.app, [str(out)])  # an unreadable input store: exit 2 (docs/cli.md)
     assert res.exit_code == 2 and res.output.count("\n") == 1 and want in res.output
     with pytest.raises(StoreError, match=want):
-        prepare(small_root, ["00"], out, config=CFG, progress=False, repair=fault == "garbled")
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, repair=fault == "garbled"))

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import write_kitti360_drive, write_sequence
 from kitti_xmodal.readers import Kitti360Sequence, load_kitti360_calib
 from kitti_xmodal.readers.calib import invert_se3
@@ -44,7 +44,7 @@ def tiny_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def tiny_store(tiny_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("k360store") / "k360.zarr"
-    prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False)
+    prepare(tiny_root, ["0000"], out, options=PrepOptions(layout="kitti360", progress=False))
     return out
 
 
@@ -54,7 +54,7 @@ def kitti_store(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("kroot")
     write_sequence(root, "00", n=30, seed=4, image_size=(376, 1241))
     out = tmp_path_factory.mktemp("kstore") / "kitti.zarr"
-    prepare(root, ["00"], out, progress=False)
+    prepare(root, ["00"], out, options=PrepOptions(progress=False))
     return out
 
 
@@ -179,7 +179,7 @@ def test_image_of_another_size_is_refused_naming_it(tiny_root, tmp_path):
     bad = root / f"data_2d_raw/{DRIVE}/image_00/data_rect/0000000010.png"
     cv2.imwrite(str(bad), np.zeros((370, 1408, 3), np.uint8))
     with pytest.raises(InputError, match="S_rect_00") as e:
-        prepare(root, ["0000"], tmp_path / "s.zarr", layout="kitti360", progress=False)
+        prepare(root, ["0000"], tmp_path / "s.zarr", options=PrepOptions(layout="kitti360", progress=False))
     assert Path(e.value.path) == bad and "1408x370" in str(e.value)
 
 
@@ -187,8 +187,10 @@ def test_skip_bad_records_a_posed_frame_without_scan(tiny_root, tmp_path):
     root = _copy(tiny_root, tmp_path)
     (root / f"data_3d_raw/{DRIVE}/velodyne_points/data/0000000008.bin").unlink()
     with pytest.raises(InputError, match="scan file is missing for frame 8"):
-        prepare(root, ["0000"], tmp_path / "a.zarr", layout="kitti360", progress=False)
-    out = prepare(root, ["0000"], tmp_path / "b.zarr", layout="kitti360", progress=False, skip_bad=True)
+        prepare(root, ["0000"], tmp_path / "a.zarr", options=PrepOptions(layout="kitti360", progress=False))
+    out = prepare(
+        root, ["0000"], tmp_path / "b.zarr", options=PrepOptions(layout="kitti360", progress=False, skip_bad=True)
+    ).store
     q = open_store(out)["kitti360/0000"]
     row = int(np.flatnonzero(q["frame_id"][:] == 8)[0])
     assert not q["frame_ok"][row] and q["frame_ok"][:].sum() == 29
@@ -265,7 +267,9 @@ def test_cli_bad_input_is_one_line_exit_2(tiny_root, tmp_path):
 
 
 def test_workers_give_the_inline_store(tiny_root, tiny_store, tmp_path):
-    out = prepare(tiny_root, ["0000"], tmp_path / "w.zarr", layout="kitti360", workers=2, progress=False)
+    out = prepare(
+        tiny_root, ["0000"], tmp_path / "w.zarr", options=PrepOptions(layout="kitti360", workers=2, progress=False)
+    ).store
     a, b = open_store(tiny_store)["kitti360/0000"], open_store(out)["kitti360/0000"]
     for name in ("range", "image", "visible_columns", "view_similarity", "corr_image_uv", "corr_range_rc", "pose"):
         np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
@@ -278,9 +282,8 @@ def test_one_store_holds_both_layouts(tiny_root, tmp_path):
         None,
         [],
         tmp_path / "both.zarr",
-        progress=False,
-        sources=[("kitti", kroot, ["0000"]), ("kitti360", tiny_root, ["0000"])],
-    )
+        options=PrepOptions(progress=False, sources=[("kitti", kroot, ["0000"]), ("kitti360", tiny_root, ["0000"])]),
+    ).store
     st = open_store(out)
     assert st.sequences == ["0000", "kitti360/0000"]
     assert st["0000"].dataset == "kitti" and st["kitti/0000"].name == "0000"
@@ -316,8 +319,10 @@ def synth_pair(tmp_path_factory):
         stop_at=2,
     )
     cfg = PrepConfig()
-    a = prepare(base / "kitti", ["0000"], base / "a.zarr", config=cfg, progress=False)
-    b = prepare(base / "k360", ["0000"], base / "b.zarr", config=cfg, progress=False, layout="kitti360")
+    a = prepare(base / "kitti", ["0000"], base / "a.zarr", config=cfg, options=PrepOptions(progress=False)).store
+    b = prepare(
+        base / "k360", ["0000"], base / "b.zarr", config=cfg, options=PrepOptions(progress=False, layout="kitti360")
+    ).store
     return base, a, b
 
 
@@ -519,7 +524,12 @@ def test_train_cli_several_stores_and_one_store_with_both_groups(kitti_store, ti
     root = Path(open_store(tiny_store)["kitti360/0000"].attrs["poses_file"]).parents[2]
     kroot = tmp_path / "kitti"
     write_sequence(kroot, "00", n=30, seed=4, image_size=(376, 1241))
-    prepare(None, [], both, progress=False, sources=[("kitti", kroot, ["00"]), ("kitti360", root, ["0000"])])
+    prepare(
+        None,
+        [],
+        both,
+        options=PrepOptions(progress=False, sources=[("kitti", kroot, ["00"]), ("kitti360", root, ["0000"])]),
+    )
     ck = train(both, tmp_path / "b", mc, tc, progress=False, seqs=["00", "kitti360/0000"])
     assert ck.is_file()
     assert json.loads((tmp_path / "b" / "config.json").read_text())["store"]["sequences"] == ["00", "kitti360/0000"]
@@ -597,22 +607,21 @@ def test_random_yaw_reprojects_kitti360_scans_at_a_length(tiny_root, tiny_store,
 
 
 def test_interrupted_run_resumes_to_the_clean_store(tiny_root, tiny_store, tmp_path, monkeypatch):
-    import kitti_xmodal.prep.pipeline as pipeline
+    import kitti_xmodal.prep.run as prep_run
 
-    real = pipeline.run_pair_task
+    real = prep_run.run_pair_task
 
     def dies(task):
         raise RuntimeError("killed in the pair phase")
 
-    monkeypatch.setattr(pipeline, "run_pair_task", dies)
+    monkeypatch.setattr(prep_run, "run_pair_task", dies)
     out = tmp_path / "r.zarr"
     with pytest.raises(RuntimeError, match="killed"):
-        prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False)
+        prepare(tiny_root, ["0000"], out, options=PrepOptions(layout="kitti360", progress=False))
     with pytest.raises(StoreError, match="incomplete"):
         open_store(out)
-    monkeypatch.setattr(pipeline, "run_pair_task", real)
-    stats: dict = {}
-    prepare(tiny_root, ["0000"], out, layout="kitti360", progress=False, stats=stats)
+    monkeypatch.setattr(prep_run, "run_pair_task", real)
+    stats = prepare(tiny_root, ["0000"], out, options=PrepOptions(layout="kitti360", progress=False)).stats
     assert stats["state"] != "new"
     a, b = open_store(tiny_store)["kitti360/0000"], open_store(out)["kitti360/0000"]
     for name in ("range", "visible_columns", "corr_image_uv", "frame_id"):
@@ -715,7 +724,7 @@ def test_kitti360_stores_record_the_crop_and_kitti_stores_do_not(tiny_root, tiny
     del meta["attributes"]["signature"]["image_crops"]
     (old / "zarr.json").write_text(json.dumps(meta))
     with pytest.raises(StoreError, match="image_crops: None -> .*--overwrite"):
-        prepare(tiny_root, ["0000"], old, layout="kitti360", progress=False)
+        prepare(tiny_root, ["0000"], old, options=PrepOptions(layout="kitti360", progress=False))
 
 
 def test_synthetic_kitti360_rig_is_cut_to_kitti_field(tmp_path):

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib
 from kitti_xmodal.readers.kitti import read_image_record
@@ -165,13 +165,15 @@ def _resize_image(path: Path, dw: int) -> tuple[int, int]:
 def test_an_odd_sized_first_image_is_the_one_named(root, tmp_path):
     w, h = _resize_image(_image(root, 0), 3)
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, progress=False)
+        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == _image(root, 0)
     assert info.value.problem == (
         f"image is {w + 3}x{h} px, the sequence's next images are {w}x{h} (the crop and intrinsics are per sequence)"
     )
     # With --skip-bad it is the one frame skipped, for that reason.
-    out = prepare(root, ["00"], tmp_path / "k.zarr", config=CFG, progress=False, skip_bad=True)
+    out = prepare(
+        root, ["00"], tmp_path / "k.zarr", config=CFG, options=PrepOptions(progress=False, skip_bad=True)
+    ).store
     seq = open_store(out)["00"]
     assert seq.frame_ok[:].tolist() == [False] + [True] * (N - 1)
     [skipped] = seq.attrs["skipped_frames"]
@@ -181,7 +183,7 @@ def test_an_odd_sized_first_image_is_the_one_named(root, tmp_path):
 def test_a_later_odd_sized_image_is_still_the_one_named(root, tmp_path):
     w, h = _resize_image(_image(root, 4), -2)
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, progress=False)
+        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == _image(root, 4) and info.value.problem.startswith(f"image is {w - 2}x{h} px")
 
 

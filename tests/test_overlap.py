@@ -168,7 +168,7 @@ def test_overlapnet_yaw_index_reference():
 
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
 def test_a_bad_overlap_epsilon_is_refused_before_any_work(value):
-    from kitti_xmodal.prep.pipeline import check_config
+    from kitti_xmodal.prep.plan import check_config
 
     with pytest.raises(ValueError, match="overlap_epsilon"):
         check_config(PrepConfig().with_overrides([f"pair.overlap_epsilon={value}"]))

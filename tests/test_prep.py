@@ -12,10 +12,12 @@ import pytest
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError, StoreError
-from kitti_xmodal.prep import pipeline, prepare
+from kitti_xmodal.prep import PrepOptions, prepare
+from kitti_xmodal.prep import run as prep_run
+from kitti_xmodal.prep import tasks as prep_tasks
 from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib, load_poses
-from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store import open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 
 # Small blocks, so that even 16 frames make several frame, pair and correspondence blocks, and
@@ -39,7 +41,7 @@ def small_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def serial_store(small_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("serial") / "s.zarr"
-    prepare(small_root, ["00"], out, config=CFG, workers=1, progress=False)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(workers=1, progress=False))
     return out
 
 
@@ -108,7 +110,7 @@ def test_labels_equal_the_kernels(serial_store, small_root):
     for row in (0, 7, len(pairs) // 2, len(pairs) - 1):
         t1, t2 = pairs[row]
         near = q.pair_corr[row] >= 0
-        seed = pipeline.pair_seed(CFG.seed, "00", t1, t2)
+        seed = prep_tasks.pair_seed(CFG.seed, "00", t1, t2)
         lab = pair_labels(frames[t1], frames[t2], r.poses[t1], r.poses[t2], r.calib, CFG, bool(near), seed)
         np.testing.assert_array_equal(q.visible_columns[row], lab.visible_columns)
         np.testing.assert_allclose(
@@ -127,7 +129,9 @@ def test_labels_equal_the_kernels(serial_store, small_root):
 
 # ------------------------------------------------------------------------- executors agree
 def test_two_workers_equal_serial(serial_store, small_root, tmp_path):
-    out = prepare(small_root, ["00"], tmp_path / "p.zarr", config=CFG, workers=2, progress=False)
+    out = prepare(
+        small_root, ["00"], tmp_path / "p.zarr", config=CFG, options=PrepOptions(workers=2, progress=False)
+    ).store
     assert_same_store(serial_store, out)
 
 
@@ -137,11 +141,21 @@ def test_dask_local_cluster_equals_serial(serial_store, small_root, tmp_path):
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as c:
         # By address, as `--dask tcp://HOST:PORT` does: the pipeline makes and closes its own client.
         out = prepare(
-            small_root, ["00"], tmp_path / "d.zarr", config=CFG, dask_address=c.scheduler_address, progress=False
-        )
+            small_root,
+            ["00"],
+            tmp_path / "d.zarr",
+            config=CFG,
+            options=PrepOptions(dask_address=c.scheduler_address, progress=False),
+        ).store
         assert_same_store(serial_store, out)
         with distributed.Client(c) as client:  # and with a client the caller owns
-            out2 = prepare(small_root, ["00"], tmp_path / "d2.zarr", config=CFG, dask_client=client, progress=False)
+            out2 = prepare(
+                small_root,
+                ["00"],
+                tmp_path / "d2.zarr",
+                config=CFG,
+                options=PrepOptions(dask_client=client, progress=False),
+            ).store
             assert client.status == "running"
     assert_same_store(serial_store, out2)
 
@@ -152,7 +166,7 @@ class _Interrupt(BaseException):
 
 
 def _interrupt_after(monkeypatch, fn_name: str, calls: int):
-    real = getattr(pipeline.writer, fn_name)
+    real = getattr(writer, fn_name)
     state = {"n": 0}
 
     def wrapped(*a, **k):
@@ -161,7 +175,7 @@ def _interrupt_after(monkeypatch, fn_name: str, calls: int):
         state["n"] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(pipeline.writer, fn_name, wrapped)
+    monkeypatch.setattr(writer, fn_name, wrapped)
 
 
 @pytest.mark.parametrize("phase,calls", [("write_frame_block", 2), ("write_pair_block", 2)])
@@ -170,7 +184,7 @@ def test_interrupted_run_resumes_to_the_same_store(serial_store, small_root, tmp
     with monkeypatch.context() as m:
         _interrupt_after(m, phase, calls)
         with pytest.raises(_Interrupt):
-            prepare(small_root, ["00"], out, config=CFG, progress=False)
+            prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     with pytest.raises(StoreError, match="incomplete"):
         open_store(out)
     problems = check_store(out)
@@ -186,8 +200,7 @@ def test_interrupted_run_resumes_to_the_same_store(serial_store, small_root, tmp
     label = "frame blocks" if phase == "write_frame_block" else "pair blocks"
     assert res.exit_code == 2 and "incomplete" in res.output  # an unfinished store is bad input (docs/cli.md)
     assert f"{label} {calls}/{g[mask].shape[0]} done" in res.output
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "resume"
     assert_same_store(serial_store, out)
     assert check_store(out) == []
@@ -202,33 +215,37 @@ def test_torn_done_mask_counts_as_not_done(serial_store, small_root, tmp_path):
     chunk = out / "kitti" / "00" / schema.DONE_PAIRS / "c" / "1"
     chunk.write_bytes(b"\x01\x02")  # a write cut short: not a valid chunk
     (out / "kitti" / "00" / "visible_columns" / "c" / "1" / "0").unlink()  # and that block's data lost
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "resume"
     assert_same_store(serial_store, out)
 
 
 def test_finished_store_rerun_does_nothing(serial_store, small_root):
     before = {p: p.stat().st_mtime_ns for p in serial_store.rglob("*") if p.is_file()}
-    stats: dict = {}
-    prepare(small_root, ["00"], serial_store, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], serial_store, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "complete"
     assert before == {p: p.stat().st_mtime_ns for p in serial_store.rglob("*") if p.is_file()}
 
 
 def test_changed_settings_or_inputs_are_refused(serial_store, small_root, tmp_path):
     with pytest.raises(StoreError, match=r"pair\.epsilon: 1\.0 -> 0\.5.*--overwrite"):
-        prepare(small_root, ["00"], serial_store, config=CFG.with_overrides(["pair.epsilon=0.5"]), progress=False)
+        prepare(
+            small_root,
+            ["00"],
+            serial_store,
+            config=CFG.with_overrides(["pair.epsilon=0.5"]),
+            options=PrepOptions(progress=False),
+        )
     root = _copy_root(small_root, tmp_path / "k")
     out = tmp_path / "c.zarr"
-    prepare(root, ["00"], out, config=CFG, progress=False, stop=8)
+    prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, stop=8))
     with pytest.raises(StoreError, match="fingerprint"):
-        prepare(root, ["00"], out, config=CFG, progress=False, stop=9)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, stop=9))
     scan = root / "sequences" / "00" / "velodyne" / "000003.bin"
     scan.write_bytes(scan.read_bytes()[:-16])  # a different (still valid) input file
     with pytest.raises(StoreError, match="fingerprint"):
-        prepare(root, ["00"], out, config=CFG, progress=False, stop=8)
-    prepare(root, ["00"], out, config=CFG, progress=False, stop=8, overwrite=True)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, stop=8))
+    prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False, stop=8, overwrite=True))
     assert open_store(out)["00"].n_frames == 8
 
 
@@ -237,7 +254,7 @@ def test_overwrite_never_deletes_a_foreign_directory(small_root, tmp_path):
     out.mkdir()
     (out / "thesis.tex").write_text("precious")
     with pytest.raises(StoreError, match="not a zarr store"):
-        prepare(small_root, ["00"], out, config=CFG, progress=False, overwrite=True)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, overwrite=True))
     assert (out / "thesis.tex").read_text() == "precious"
 
 
@@ -248,7 +265,7 @@ def test_store_of_another_format_version_is_refused(serial_store, small_root, tm
     meta["attributes"]["format_version"] = 4
     (out / "zarr.json").write_text(json.dumps(meta))
     with pytest.raises(StoreError, match="format version 4"):
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     with pytest.raises(StoreError, match="format version 4"):
         open_store(out)
 
@@ -265,20 +282,29 @@ def test_version_1_store_is_not_resumed_and_overwrite_rebuilds_it(serial_store, 
     del meta["attributes"]["signature"]["config"]["pair"]["fov_rule"]
     (out / "zarr.json").write_text(json.dumps(meta))
     with pytest.raises(StoreError, match="format version 1, made with the old clipped-row rule.*--overwrite"):
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert json.loads((out / "zarr.json").read_text())["attributes"]["format_version"] == 1  # left alone
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, overwrite=True, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, overwrite=True)).stats
     assert stats["state"] == "new" and open_store(out).attrs["format_version"] == 3
     assert_same_store(serial_store, out)
 
 
 def test_bad_settings_are_refused_before_any_work(small_root, tmp_path):
     with pytest.raises(ValueError, match="view.stride"):
-        prepare(small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["view.stride=7"]), progress=False)
+        prepare(
+            small_root,
+            ["00"],
+            tmp_path / "x.zarr",
+            config=CFG.with_overrides(["view.stride=7"]),
+            options=PrepOptions(progress=False),
+        )
     with pytest.raises(ValueError, match="pair.fov_rule='wide' must be one of 'sensor', 'clip'"):
         prepare(
-            small_root, ["00"], tmp_path / "x.zarr", config=CFG.with_overrides(["pair.fov_rule=wide"]), progress=False
+            small_root,
+            ["00"],
+            tmp_path / "x.zarr",
+            config=CFG.with_overrides(["pair.fov_rule=wide"]),
+            options=PrepOptions(progress=False),
         )
     assert not (tmp_path / "x.zarr").exists()
 
@@ -338,7 +364,7 @@ def test_bad_input_names_the_file_and_leaves_no_complete_store(kind, small_root,
     root, path = _bad_case(kind, small_root, tmp_path, request)
     out = tmp_path / "bad.zarr"
     with pytest.raises(InputError, match=MESSAGES[kind]) as info:
-        prepare(root, ["00"], out, config=CFG, progress=False)
+        prepare(root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == path
     assert str(path) in str(info.value)
     if out.exists():
@@ -350,7 +376,9 @@ def test_bad_input_names_the_file_and_leaves_no_complete_store(kind, small_root,
 @pytest.mark.parametrize("kind", ["truncated", "nan", "empty", "missing_image", "cut_short"])
 def test_skip_bad_records_the_frame_and_its_reason(kind, small_root, tmp_path, request):
     root, path = _bad_case(kind, small_root, tmp_path, request)
-    out = prepare(root, ["00"], tmp_path / "skip.zarr", config=CFG, progress=False, skip_bad=True, workers=1)
+    out = prepare(
+        root, ["00"], tmp_path / "skip.zarr", config=CFG, options=PrepOptions(progress=False, skip_bad=True, workers=1)
+    ).store
     q = open_store(out)["00"]
     ok = q.frame_ok[:]
     assert ok.tolist() == [i != 5 for i in range(N_FRAMES)]
@@ -368,7 +396,7 @@ def test_skip_bad_records_the_frame_and_its_reason(kind, small_root, tmp_path, r
 def test_skip_bad_does_not_hide_sequence_level_problems(kind, small_root, tmp_path, request):
     root, path = _bad_case(kind, small_root, tmp_path, request)
     with pytest.raises(InputError) as info:
-        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, progress=False, skip_bad=True)
+        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, options=PrepOptions(progress=False, skip_bad=True))
     assert info.value.path == path
 
 
@@ -379,7 +407,7 @@ def test_image_of_another_size_is_refused(small_root, tmp_path):
     img = root / "sequences" / "00" / "image_2" / "000006.png"
     cv2.imwrite(str(img), np.zeros((100, 300, 3), np.uint8))
     with pytest.raises(InputError, match="300x100 px") as info:
-        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, progress=False)
+        prepare(root, ["00"], tmp_path / "s.zarr", config=CFG, options=PrepOptions(progress=False))
     assert info.value.path == img
 
 
@@ -387,7 +415,7 @@ def test_bad_input_in_a_worker_process_arrives_intact(small_root, tmp_path):
     root = _copy_root(small_root, tmp_path / "k")
     path = _damage("truncated", root)
     with pytest.raises(InputError, match="truncated") as info:
-        prepare(root, ["00"], tmp_path / "w.zarr", config=CFG, progress=False, workers=2)
+        prepare(root, ["00"], tmp_path / "w.zarr", config=CFG, options=PrepOptions(progress=False, workers=2))
     assert info.value.path == path
 
 
@@ -406,7 +434,9 @@ def test_two_sequences_and_frame_range(small_root, tmp_path, monkeypatch):
         return real(directory, block, records)
 
     monkeypatch.setattr(scratch, "save_block", save_block)
-    out = prepare(root, ["00", "01"], tmp_path / "two.zarr", config=CFG, progress=False, start=2, stop=6)
+    out = prepare(
+        root, ["00", "01"], tmp_path / "two.zarr", config=CFG, options=PrepOptions(progress=False, start=2, stop=6)
+    ).store
     assert [k for k in kept if k[0] == "01"] and all(k[1] in ([], ["01"]) for k in kept if k[0] == "01")
     assert [k for k in kept if k[0] == "00"]
     s = open_store(out)
@@ -491,13 +521,14 @@ def test_killed_run_resumes_to_the_same_store(serial_store, small_root, tmp_path
     child = f"""
 import time
 from kitti_xmodal.config import PrepConfig
-from kitti_xmodal.prep import pipeline, prepare
-real = pipeline.writer.write_pair_block
+from kitti_xmodal.prep import PrepOptions, prepare
+from kitti_xmodal.store import writer
+real = writer.write_pair_block
 def slow(*a, **k):
     real(*a, **k)
     time.sleep(0.5)  # leaves time to be killed between blocks, or in the middle of the next one
-pipeline.writer.write_pair_block = slow
-prepare({str(small_root)!r}, ["00"], {str(out)!r}, config=PrepConfig.from_dict({CFG.to_dict()!r}), progress=False)
+writer.write_pair_block = slow
+prepare({str(small_root)!r}, ["00"], {str(out)!r}, config=PrepConfig.from_dict({CFG.to_dict()!r}), options=PrepOptions(progress=False))
 """
     proc = subprocess.Popen([sys.executable, "-c", child])
     done_dir = out / "kitti" / "00" / schema.DONE_PAIRS / "c"
@@ -513,8 +544,7 @@ prepare({str(small_root)!r}, ["00"], {str(out)!r}, config=PrepConfig.from_dict({
         open_store(out)
     n_done = int(np.asarray(open_store(out, require_complete=False)["00"].group[schema.DONE_PAIRS][:]).sum())
     assert 2 <= n_done < open_store(serial_store)["00"].group[schema.DONE_PAIRS].shape[0]
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["state"] == "resume"
     assert_same_store(serial_store, out)
 
@@ -525,35 +555,37 @@ def test_poses_from_another_file_or_the_sequence_folder(small_root, tmp_path):
     moved = tmp_path / "semantic_poses_00.txt"
     shutil.move(root / "poses" / "00.txt", moved)
     with pytest.raises(InputError, match="poses file is missing"):
-        prepare(root, ["00"], tmp_path / "a.zarr", config=CFG, progress=False)
-    a = prepare(root, ["00"], tmp_path / "a.zarr", config=CFG, progress=False, poses=moved)
+        prepare(root, ["00"], tmp_path / "a.zarr", config=CFG, options=PrepOptions(progress=False))
+    a = prepare(root, ["00"], tmp_path / "a.zarr", config=CFG, options=PrepOptions(progress=False, poses=moved)).store
     assert open_store(a)["00"].attrs["poses_file"] == str(moved)
     shutil.copyfile(moved, root / "sequences" / "00" / "poses.txt")
-    b = prepare(root, ["00"], tmp_path / "b.zarr", config=CFG, progress=False)
+    b = prepare(root, ["00"], tmp_path / "b.zarr", config=CFG, options=PrepOptions(progress=False)).store
     np.testing.assert_array_equal(open_store(a)["00"].pose[:], open_store(b)["00"].pose[:])
     with pytest.raises(ValueError, match="several sequences"):
-        prepare(root, ["00", "01"], tmp_path / "c.zarr", config=CFG, progress=False, poses=moved)
+        prepare(root, ["00", "01"], tmp_path / "c.zarr", config=CFG, options=PrepOptions(progress=False, poses=moved))
 
 
 def test_a_second_driver_is_refused_and_a_stale_lock_taken_over(small_root, tmp_path):
     out = tmp_path / "l.zarr"
     lock = tmp_path / "l.zarr.lock"
-    with pipeline._driver_lock(out):  # a live driver (flock is per open file: this process counts as another)
+    with prep_run._driver_lock(out):  # a live driver (flock is per open file: this process counts as another)
         with pytest.raises(StoreError, match="another xmodal-prep"):
-            prepare(small_root, ["00"], out, config=CFG, progress=False)
+            prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert not out.exists()
     lock.write_text("otherhost 999999999")  # left behind by a dead driver: no process holds its flock
-    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert not lock.exists() and check_store(out) == []
 
 
 def test_frame_cache_stays_bounded_and_does_not_change_labels(serial_store, small_root, tmp_path):
     """Memory per worker is the frame cache: bounded by its capacity plus one block's own frames."""
-    pipeline._FRAMES.clear()
-    out = prepare(small_root, ["00"], tmp_path / "tiny.zarr", config=CFG, progress=False, frame_cache=3)
+    prep_tasks._FRAMES.clear()
+    out = prepare(
+        small_root, ["00"], tmp_path / "tiny.zarr", config=CFG, options=PrepOptions(progress=False, frame_cache=3)
+    ).store
     q = open_store(out)["00"]
     last = q.pairs[(q.group[schema.DONE_PAIRS].shape[0] - 1) * CFG.pairs_per_block :]
-    assert 0 < len(pipeline._FRAMES) <= 3 + len(np.unique(last)) < N_FRAMES
+    assert 0 < len(prep_tasks._FRAMES) <= 3 + len(np.unique(last)) < N_FRAMES
     assert_same_store(serial_store, out)
 
 
@@ -563,11 +595,11 @@ def test_pair_blocks_read_the_geometry_their_frame_blocks_kept(serial_store, sma
 
     runs = {}
     for name, keep in (("kept", True), ("recomputed", False), ("damaged", True)):
-        pipeline._FRAMES.clear()
-        out, stats = tmp_path / f"{name}.zarr", {}
+        prep_tasks._FRAMES.clear()
+        out = tmp_path / f"{name}.zarr"
         with monkeypatch.context() as m:
             if name == "damaged":
-                real = pipeline.writer.init_pairs
+                real = writer.init_pairs
 
                 def damage_then_init(g, *a, out=out, real=real, **k):
                     path, offset, size = scratch.locate(scratch.sequence_dir(out, "00"), 5, CFG.frames_per_block)
@@ -576,8 +608,10 @@ def test_pair_blocks_read_the_geometry_their_frame_blocks_kept(serial_store, sma
                     path.write_bytes(bytes(data))
                     return real(g, *a, **k)
 
-                m.setattr(pipeline.writer, "init_pairs", damage_then_init)
-            prepare(small_root, ["00"], out, config=CFG, progress=False, keep_geometry=keep, stats=stats)
+                m.setattr(writer, "init_pairs", damage_then_init)
+            stats = prepare(
+                small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False, keep_geometry=keep)
+            ).stats
         assert_same_store(serial_store, out)
         assert not scratch.root(out).exists()
         runs[name] = (stats["frames_kept_for_pair_blocks"], stats["frames_computed_in_pair_blocks"])
@@ -596,14 +630,14 @@ def test_a_new_store_starts_without_the_scratch_of_an_earlier_one(small_root, tm
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"from a run of another sequence length")
     seen = {}
-    real = pipeline.writer.init_pairs
+    real = writer.init_pairs
 
     def look_then_init(g, *a, **k):
         seen["files"] = sorted(p.name for p in stale.parent.iterdir())
         return real(g, *a, **k)
 
-    monkeypatch.setattr(pipeline.writer, "init_pairs", look_then_init)
-    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    monkeypatch.setattr(writer, "init_pairs", look_then_init)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     assert seen["files"] == [scratch.block_path(stale.parent, b).name for b in range(N_FRAMES // CFG.frames_per_block)]
     assert not scratch.root(out).exists()
 
@@ -612,8 +646,8 @@ def test_runs_of_other_settings_in_one_process_never_share_frames(serial_store, 
     """The per-process frame cache outlives a run (a notebook's inline runs): its keys carry the
     settings and the scan's digest, so a second run of other settings computes its own frames."""
     other = CFG.with_overrides(["range.height=32", "range.fov_up_deg=2.0"])
-    prepare(small_root, ["00"], tmp_path / "a.zarr", config=CFG, progress=False)  # fills the cache
-    after = prepare(small_root, ["00"], tmp_path / "b.zarr", config=other, progress=False)
-    pipeline._FRAMES.clear()
-    alone = prepare(small_root, ["00"], tmp_path / "c.zarr", config=other, progress=False)
+    prepare(small_root, ["00"], tmp_path / "a.zarr", config=CFG, options=PrepOptions(progress=False))  # fills the cache
+    after = prepare(small_root, ["00"], tmp_path / "b.zarr", config=other, options=PrepOptions(progress=False)).store
+    prep_tasks._FRAMES.clear()
+    alone = prepare(small_root, ["00"], tmp_path / "c.zarr", config=other, options=PrepOptions(progress=False)).store
     assert_same_store(alone, after)

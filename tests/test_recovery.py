@@ -22,10 +22,11 @@ from typer.testing import CliRunner
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
-from kitti_xmodal.prep import pipeline, prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.executors import InlineExecutor
+from kitti_xmodal.prep.run import _driver_lock
 from kitti_xmodal.prep.testing import assert_same_store, straight_route, write_sequence
-from kitti_xmodal.store import open_store, schema
+from kitti_xmodal.store import open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 from kitti_xmodal.store.writer import quiet_consolidated
 
@@ -44,7 +45,7 @@ def small_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def clean(small_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("clean") / "s.zarr"
-    prepare(small_root, ["00"], out, config=CFG, progress=False)
+    prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     return out
 
 
@@ -71,7 +72,7 @@ def _damage(store: Path, name: str, chunk: int, how: str) -> None:
 
 def _count_block_writes(monkeypatch) -> dict[str, list[int]]:
     written: dict[str, list[int]] = {"frames": [], "pairs": []}
-    real_f, real_p = pipeline.writer.write_frame_block, pipeline.writer.write_pair_block
+    real_f, real_p = writer.write_frame_block, writer.write_pair_block
 
     def frame_block(g, cfg, block, *a, **k):
         written["frames"].append(int(block))
@@ -81,8 +82,8 @@ def _count_block_writes(monkeypatch) -> dict[str, list[int]]:
         written["pairs"].append(int(block))
         return real_p(g, cfg, block, *a, **k)
 
-    monkeypatch.setattr(pipeline.writer, "write_frame_block", frame_block)
-    monkeypatch.setattr(pipeline.writer, "write_pair_block", pair_block)
+    monkeypatch.setattr(writer, "write_frame_block", frame_block)
+    monkeypatch.setattr(writer, "write_pair_block", pair_block)
     return written
 
 
@@ -108,8 +109,7 @@ def test_a_rerun_recomputes_the_blocks_of_a_damaged_record(
     out = _copy(clean, tmp_path)
     _damage(out, name, chunk, how)
     written = _count_block_writes(monkeypatch)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["repair_cause"] == [f"sequence 00: {cause}"]
     assert stats["state"] == "repair"
     assert sorted(written["frames"]) == frames and sorted(written["pairs"]) == pairs
@@ -152,14 +152,13 @@ def test_a_resume_recomputes_a_done_block_whose_record_is_damaged(clean, small_r
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(pipeline.writer, "init_pairs", stop)  # every frame block done, no pair block
+        m.setattr(writer, "init_pairs", stop)  # every frame block done, no pair block
         with pytest.raises(KeyboardInterrupt):
-            prepare(small_root, ["00"], out, config=CFG, progress=False)
+            prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     _damage(out, "input_digest", 1, "bad")
     _damage(out, "frame_ok", 3, "lost")
     written = _count_block_writes(monkeypatch)
-    stats: dict = {}
-    prepare(small_root, ["00"], out, config=CFG, progress=False, stats=stats)
+    stats = prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False)).stats
     assert stats["repair_cause"] == [
         "sequence 00: frame_ok chunk 3 (rows 12..15): missing",
         "sequence 00: input_digest chunk 1 (rows 4..7): bad (checksum mismatch)",
@@ -179,7 +178,7 @@ def test_a_finished_store_of_other_array_libraries_with_a_damaged_record_is_refu
         zarr.consolidate_metadata(str(out))
     _damage(out, "frame_ok", 1, "bad")
     with pytest.raises(StoreError) as info:
-        prepare(small_root, ["00"], out, config=CFG, progress=False)
+        prepare(small_root, ["00"], out, config=CFG, options=PrepOptions(progress=False))
     msg = str(info.value)
     assert msg.startswith(f"{out}: sequence 00: frame_ok chunk 1 (rows 4..7): bad (checksum mismatch)")
     assert "libraries.numba: '0.0.1' ->" in msg and msg.endswith("prepare it again with --overwrite")
@@ -194,10 +193,10 @@ def test_the_lock_follows_the_store_not_the_name(tmp_path):
     link.symlink_to(real)  # dangling until the store exists
     (tmp_path / "via").symlink_to(real.parent)  # a symlinked folder above the store
     lock = f"{os.path.realpath(real)}.lock"
-    with pipeline._driver_lock(real):
+    with _driver_lock(real):
         for other in (link, tmp_path / "via" / "s.zarr"):
             with pytest.raises(StoreError, match=f"another xmodal-prep .* lock is {re.escape(lock)}\\)$"):
-                with pipeline._driver_lock(other):
+                with _driver_lock(other):
                     pass
     assert not (tmp_path / "link.zarr.lock").exists() and not Path(lock).exists()
 
@@ -208,7 +207,7 @@ def test_a_second_driver_through_a_symlink_is_refused_and_overwrite_through_it_w
     real = _copy(clean, tmp_path, "real.zarr")
     link = tmp_path / "link.zarr"
     link.symlink_to(real)
-    with pipeline._driver_lock(real):
+    with _driver_lock(real):
         res = CliRunner().invoke(prep_cli.app, _args(small_root, link))
     assert res.exit_code == 1 and res.output.startswith(f"error: {link}: another xmodal-prep (")
     # --overwrite through the link replaces the store it leads to; the link stays a link.
@@ -248,7 +247,7 @@ def test_a_full_disk_in_a_block_names_the_path_and_the_rerun_resumes(clean, smal
         elif (
             phase == "pairs"
         ):  # view_similarity: the first plain-chunk array of a pair block (visible_columns is sharded)
-            m.setattr(pipeline.writer, "init_pairs", _wrap_after(pipeline.writer.init_pairs, m, shards))
+            m.setattr(writer, "init_pairs", _wrap_after(writer.init_pairs, m, shards))
             where = out / "kitti" / "00" / "view_similarity"
         else:
             m.setattr(scratch, "open", _full_file, raising=False)  # the builtin, as scratch sees it
@@ -323,7 +322,13 @@ def test_relative_paths_reach_cluster_workers_resolved(clean, small_root, tmp_pa
     elsewhere.mkdir()
     monkeypatch.setattr(executors, "make_executor", lambda *a, **k: _ClusterElsewhere(elsewhere))
     monkeypatch.chdir(small_root.parent)
-    prepare(Path(small_root.name), ["00"], Path("rel.zarr"), config=CFG, progress=False, dask_address="tcp://x:1")
+    prepare(
+        Path(small_root.name),
+        ["00"],
+        Path("rel.zarr"),
+        config=CFG,
+        options=PrepOptions(progress=False, dask_address="tcp://x:1"),
+    )
     assert not any(elsewhere.iterdir())  # nothing went to the worker's own folder
     out = small_root.parent / "rel.zarr"
     assert check_store(out) == []

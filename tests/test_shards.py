@@ -117,12 +117,12 @@ def test_plain_array_left_to_zarr(tmp_path):
 def test_prep_store_equals_zarrs_own_writes(prep_store, synth_root, tmp_path, monkeypatch):
     """The store prepared with whole-shard and whole-chunk writes equals, file for file, one that
     zarr wrote."""
-    from kitti_xmodal.prep import prepare
+    from kitti_xmodal.prep import PrepOptions, prepare
 
     monkeypatch.setattr(shards, "write_shard", lambda arr, shard, rows: False)
     monkeypatch.setattr(shards, "write_chunk", lambda arr, chunk, rows: False)
     out = tmp_path / "zarr_writes.zarr"
-    prepare(synth_root, seqs=["00"], out=out, config=PrepConfig(), workers=1, progress=False)
+    prepare(synth_root, seqs=["00"], out=out, config=PrepConfig(), options=PrepOptions(workers=1, progress=False))
     for name in (*SHARDED, *PLAIN, *schema.DONE_ARRAYS):
         a = _files(prep_store / "kitti" / "00" / name / "c")
         b = _files(out / "kitti" / "00" / name / "c")

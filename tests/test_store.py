@@ -13,7 +13,7 @@ import zarr
 
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.readers import load_odometry_calib
 from kitti_xmodal.store import FORMAT_VERSION, open_store, schema, writer
@@ -32,7 +32,9 @@ def root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def store(root, tmp_path_factory) -> Path:
-    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, progress=False)
+    return prepare(
+        root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, options=PrepOptions(progress=False)
+    ).store
 
 
 def _copy(store: Path, tmp_path: Path) -> Path:

@@ -12,7 +12,7 @@ import zarr
 import kitti_xmodal
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.optional import MissingExtraError
-from kitti_xmodal.prep import prepare
+from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.testing import straight_route, write_sequence
 from kitti_xmodal.store import schema
 
@@ -27,7 +27,9 @@ def store(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("kitti")
     write_sequence(root, "00", n=10, poses_cam0=straight_route(10, step=2.0), seed=4, rays=(64, 300))
     # Frames 3..9: frame ids differ from rows, so a coordinate that were rows would be caught.
-    return prepare(root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, progress=False, start=3)
+    return prepare(
+        root, ["00"], tmp_path_factory.mktemp("st") / "s.zarr", config=CFG, options=PrepOptions(progress=False, start=3)
+    ).store
 
 
 def test_coordinates_select_by_frame_id_pair_endpoints_and_direction(store):

@@ -78,7 +78,23 @@ def kitti(
     no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
-    _prep("kitti", "KITTI_ROOT", **locals())
+    from kitti_xmodal.prep import PrepOptions
+
+    root, cfg = _root_folder(root, "KITTI_ROOT"), _settings(set_)
+    options = PrepOptions(
+        workers=workers,
+        overwrite=overwrite,
+        repair=repair,
+        poses=poses,
+        start=start,
+        stop=stop,
+        skip_bad=skip_bad,
+        layout="kitti",
+        dask_address=dask,
+        progress=not quiet,
+        keep_geometry=not no_scratch,
+    )
+    _prep(root, seq, out, cfg, options, dry_run)
 
 
 @app.command()
@@ -111,94 +127,98 @@ def kitti360(
     no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
-    _prep("kitti360", "KITTI360_ROOT", **locals())
+    from kitti_xmodal.prep import PrepOptions
+
+    root, cfg = _root_folder(root, "KITTI360_ROOT"), _settings(set_)
+    options = PrepOptions(
+        workers=workers,
+        overwrite=overwrite,
+        repair=repair,
+        poses=poses,
+        start=start,
+        stop=stop,
+        skip_bad=skip_bad,
+        layout="kitti360",
+        dask_address=dask,
+        progress=not quiet,
+        keep_geometry=not no_scratch,
+    )
+    _prep(root, seq, out, cfg, options, dry_run)
 
 
-def _prep(
-    layout,
-    env_name,
-    root,
-    seq,
-    out,
-    workers,
-    dask,
-    overwrite,
-    poses,
-    start,
-    stop,
-    set_,
-    skip_bad,
-    repair,
-    dry_run,
-    quiet,
-    no_scratch,
-) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.prep import plan_only, prepare
-
-    # Results on stdout, progress and errors on stderr: `> file` captures the results only.
-    console = Console(soft_wrap=True)  # a line of results stays one line in a file
+def _root_folder(root: Path | None, env_name: str) -> Path:
+    """``--root``, else the folder the environment variable ``env_name`` names."""
     if root is None:
         env = os.environ.get(env_name)
         if not env:
             usage_error(f"give --root or set {env_name}")
         root = Path(env)
-    cfg = PrepConfig().with_overrides(set_)
+    return root
+
+
+def _settings(assignments: list[str]):
+    from kitti_xmodal.config import PrepConfig
+
+    return PrepConfig().with_overrides(assignments)
+
+
+def _prep(root: Path, seq: list[str], out: Path | None, cfg, options, dry_run: bool) -> None:
+    """Print the plan (``--dry-run``), or prepare the store and say what was done."""
+    from rich.console import Console
+
+    from kitti_xmodal.prep import prepare
+
+    # Results on stdout, progress and errors on stderr: `> file` captures the results only.
+    console = Console(soft_wrap=True)  # a line of results stays one line in a file
     if dry_run:
-        plan, est = plan_only(root, seq, cfg, poses=poses, start=start, stop=stop, skip_bad=skip_bad, layout=layout)
-        table = Table(title=f"plan for {root}")
-        for col in (
-            "sequence",
-            "frames",
-            "pairs",
-            "corr pairs",
-            "frame blocks",
-            "pair blocks",
-            "corr chunks",
-            "raw image",
-            "size (uncompressed)",
-        ):
-            table.add_column(col, justify="right")
-        for e in est:
-            table.add_row(
-                e["sequence"],
-                str(e["frames"]),
-                str(e["pairs"]),
-                str(e["corr_pairs"]),
-                str(e["frame_blocks"]),
-                str(e["pair_blocks"]),
-                str(e["corr_chunks"]),
-                f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}",
-                _fmt_bytes(e["bytes_uncompressed"]),
-            )
-        console.print(table)
-        console.print(f"settings: {cfg.to_json()}")
+        _print_plan(console, root, seq, cfg, options)
         return
     if out is None:
         usage_error("give --out STORE")
     check_out_path(out)
-    stats: dict = {}
-    path = prepare(
-        root,
-        seq,
-        out,
-        config=cfg,
-        workers=workers,
-        overwrite=overwrite,
-        poses=poses,
-        start=start,
-        stop=stop,
-        skip_bad=skip_bad,
-        dask_address=dask,
-        progress=not quiet,
-        stats=stats,
-        repair=repair,
-        layout=layout,
-        keep_geometry=not no_scratch,
-    )
+    result = prepare(root, seq, out, config=cfg, options=options)
+    _report(console, result, options.repair)
+
+
+def _print_plan(console, root: Path, seq: list[str], cfg, options) -> None:
+    """The plan's table (frames, pairs, blocks, size) and the resolved settings, on stdout."""
+    from rich.table import Table
+
+    from kitti_xmodal.prep import plan_only
+
+    _, est = plan_only(root, seq, cfg, options)
+    table = Table(title=f"plan for {root}")
+    for col in (
+        "sequence",
+        "frames",
+        "pairs",
+        "corr pairs",
+        "frame blocks",
+        "pair blocks",
+        "corr chunks",
+        "raw image",
+        "size (uncompressed)",
+    ):
+        table.add_column(col, justify="right")
+    for e in est:
+        table.add_row(
+            e["sequence"],
+            str(e["frames"]),
+            str(e["pairs"]),
+            str(e["corr_pairs"]),
+            str(e["frame_blocks"]),
+            str(e["pair_blocks"]),
+            str(e["corr_chunks"]),
+            f"{e['raw_image_size'][1]}x{e['raw_image_size'][0]}",
+            _fmt_bytes(e["bytes_uncompressed"]),
+        )
+    console.print(table)
+    console.print(f"settings: {cfg.to_json()}")
+
+
+def _report(console, result, repair: bool) -> None:
+    """What the run did: the repair's findings, nothing to do, or the store written."""
+    stats, path = result.stats, result.store
     if "repair" in stats:  # asked for, or taken up by the run (a damaged record, a repair cut short)
         for line in stats.get("repair_cause", []) if not repair else []:
             typer.echo(f"damaged record: {line}; repairing the store")
