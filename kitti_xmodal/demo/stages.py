@@ -59,9 +59,10 @@ Stage = Callable[[DemoRun, str], None]
 
 def _prepare_store(root: Path, seqs: Sequence[str], store: Path, config, workers: int, progress: bool, layout: str):
     """The one call of `prepare` in the demo (both layouts)."""
-    from ..prep import prepare
+    from ..prep import PrepOptions, prepare
 
-    return prepare(root, seqs, store, config=config, workers=workers, progress=progress, layout=layout)
+    options = PrepOptions(workers=workers, progress=progress, layout=layout)
+    return prepare(root, seqs, store, config=config, options=options).store
 
 
 def prep_stage(
