@@ -149,7 +149,7 @@ def test_dataset_splice_on_prepared_store(prep_store):
         (frames, cut_u) = chosen
         (_, a), (_, b) = frames
         it = ds[index]
-        assert int(it["t1"]) == int(it["t2"]) == a and np.linalg.norm(pos[a] - pos[b]) > ds.far_distance
+        assert int(it["t1"]) == int(it["t2"]) == a and np.linalg.norm(pos[a] - pos[b]) > ds.config.far_distance
         np.testing.assert_array_equal(it["xyz_t2"].numpy(), it["xyz_t1"].numpy())
         u = int(cut_u[0])
         c = int(np.floor(range_column_of_image_column(u - 0.5, st.K_net, st.T_L_C2, W) + 0.5))
@@ -178,7 +178,8 @@ def test_dataset_splice_on_prepared_store(prep_store):
         assert np.all((px < u) == (col < c)) and np.all(r[rows, col] > 0)
         # the far cloud is the first frame's, as without splicing
         assert (
-            int(it["t3"]) == int(plain[index]["t3"]) and np.linalg.norm(pos[int(it["t3"])] - pos[a]) > ds.far_distance
+            int(it["t3"]) == int(plain[index]["t3"])
+            and np.linalg.norm(pos[int(it["t3"])] - pos[a]) > ds.config.far_distance
         )
     assert spliced >= 3
     # the same item twice is the same splice

@@ -34,8 +34,8 @@ from torch.utils.data import Dataset
 
 from ..errors import StoreError, StoreInputError
 from ..store.schema import FORMAT_VERSION  # noqa: F401  (re-exported: the version the Dataset reads)
-from ..train.config import TrainConfig
 from . import labels_from_store as L
+from .config import DataConfig
 
 #: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
 _SPLICE_STREAM = 1
@@ -136,9 +136,10 @@ class XModalDataset(Dataset):
     """Training items over one or more sequences of a label store.
 
     Args:
-        store: path of the store (opened lazily per process).
-        config: the training settings (`TrainConfig`, which validates them); the dataset reads
-            its data fields, listed below. Default: ``TrainConfig()``.
+        store: path of the store, or the store opened (`kitti_xmodal.store.open_store`); items
+            open it by path in each process that reads them.
+        config: the data settings (`DataConfig`, which validates them; a `TrainConfig` is one),
+            listed below. Default: ``DataConfig()``.
         seqs: sequences to use (default: all in the store).
         image_size, range_size: (h, w) / (H, W) of the model inputs (the model config's
             ``image_size`` / ``range_size``); None keeps the stored size.
@@ -146,7 +147,7 @@ class XModalDataset(Dataset):
             config's ``loss_distinct_sequences``). Splicing then takes its other pieces from any
             sequence; otherwise only from the item's own sequence, where their distances are known.
 
-    Fields of ``config`` it reads:
+    Fields of ``config``:
         view_width, view_stride: L and Δ in columns of the *stored* range image (the paper's
             200 / 10 on 900 columns); the model sees them scaled to its own range width, see
             `model_view_width` / `model_view_stride`.
@@ -191,50 +192,60 @@ class XModalDataset(Dataset):
 
     def __init__(
         self,
-        store: str | Path,
-        config: TrainConfig | None = None,
+        store: str | Path | Any,
+        config: DataConfig | None = None,
         seqs: Sequence[str] | None = None,
         *,
         image_size: tuple[int, int] | None = None,
         range_size: tuple[int, int] | None = None,
         distinct_sequences: bool = False,
     ):
-        cfg = TrainConfig() if config is None else config
+        self.config = DataConfig() if config is None else config
         self.distinct_sequences = bool(distinct_sequences)
-        self.config = cfg
-        self.path = Path(store)
-        self.yaw_roll, self.mirror = bool(cfg.yaw_roll), bool(cfg.mirror)
-        self.colour_jitter = float(cfg.colour_jitter)
-        self.splice, self.splice_pieces = float(cfg.splice), int(cfg.splice_pieces)
-        self.view_width, self.view_stride = int(cfg.view_width), int(cfg.view_stride)
-        self.n_s = int(cfg.n_s)
-        self.positive_distance = float(cfg.positive_distance)
-        self.far_distance = float(cfg.far_distance)
-        self.seed = int(cfg.seed)
+        # An opened store (`kitti_xmodal.store.open_store`) is read here and kept as `store` for the
+        # process that built the dataset; items reopen it by path in each process (`_seq`).
+        self.store = _open_store(Path(store)) if isinstance(store, (str, Path)) else store
+        self.path = Path(self.store.path)
         self.epoch = 0
         self._store = None
-        self.cache_chunks = int(cfg.cache_chunks)
-        self.preload = bool(cfg.preload)
         self._cache: _ChunkCache | None = None
         self._arrays: dict = {}
         self._seq_handles: dict = {}
+        self.seqs = self._resolve_sequences(seqs)
+        self._index = [
+            self._build_index(self.store[name], name, self.config.include_self, self.config.min_correspondences)
+            for name in self.seqs
+        ]
+        self._items, self.dropped_no_far = self._list_items()
+        self._set_sizes(image_size, range_size)
 
-        store_h = _open_store(self.path)
-        available = list(store_h.sequences)
-        self.seqs = list(seqs) if seqs else available
-        missing = [s for s in self.seqs if s not in available]
-        if missing:  # "kitti/00" or a bare "0000" that one group holds name a listed sequence
-            try:
-                self.seqs = [store_h.resolve(s) for s in self.seqs]
-            except StoreError:
-                raise StoreInputError(f"{self.path}: no sequence {missing} (the store holds {available})") from None
+    @property
+    def view_width(self) -> int:
+        """L, in stored range columns (the training view width)."""
+        return int(self.config.view_width)
 
-        self._index: list[_SeqIndex] = []
-        items: list[tuple[int, int, int, int]] = []  # (seq, t1, first pos row, end pos row)
+    @property
+    def view_stride(self) -> int:
+        """Δ, in stored range columns (the training view stride)."""
+        return int(self.config.view_stride)
+
+    # ---------------------------------------------------------------- construction
+    def _resolve_sequences(self, seqs: Sequence[str] | None) -> list[str]:
+        available = list(self.store.sequences)
+        chosen = list(seqs) if seqs else available
+        missing = [s for s in chosen if s not in available]
+        if not missing:
+            return chosen
+        try:  # "kitti/00" or a bare "0000" that one group holds name a listed sequence
+            return [self.store.resolve(s) for s in chosen]
+        except StoreError:
+            raise StoreInputError(f"{self.path}: no sequence {missing} (the store holds {available})") from None
+
+    def _list_items(self) -> tuple[np.ndarray, int]:
+        """((n, 4) int64 rows of (seq, t1, first pos row, end pos row), images dropped for want of a far cloud)."""
+        items: list[tuple[int, int, int, int]] = []
         no_far = 0
-        for si, name in enumerate(self.seqs):
-            idx = self._build_index(store_h[name], name, cfg.include_self, cfg.min_correspondences)
-            self._index.append(idx)
+        for si, idx in enumerate(self._index):
             t1s = idx.pairs[idx.pos_rows, 0]
             if len(t1s) == 0:
                 continue
@@ -244,21 +255,22 @@ class XModalDataset(Dataset):
             for a, b in zip(starts, ends):
                 t1 = int(t1s[a])
                 # A far cloud must exist for the scene term; frames without one are dropped.
-                if not np.any(np.linalg.norm(ok_pos - idx.positions[t1], axis=1) > self.far_distance):
+                if not np.any(np.linalg.norm(ok_pos - idx.positions[t1], axis=1) > self.config.far_distance):
                     no_far += 1
                     continue
                 items.append((si, t1, int(a), int(b)))
         if not items:
             raise StoreError(
                 f"{self.path}: empty split for sequences {self.seqs}: no image has both a positive "
-                f"cloud within {self.positive_distance} m (with correspondences) and a cloud farther "
-                f"than {self.far_distance} m ({no_far} images had a positive but no far cloud)"
+                f"cloud within {self.config.positive_distance} m (with correspondences) and a cloud farther "
+                f"than {self.config.far_distance} m ({no_far} images had a positive but no far cloud)"
             )
-        if cfg.limit:
-            items = items[: cfg.limit]
-        self._items = np.asarray(items, np.int64)
-        self.dropped_no_far = no_far
+        if self.config.limit:
+            items = items[: self.config.limit]
+        return np.asarray(items, np.int64), no_far
 
+    def _set_sizes(self, image_size, range_size) -> None:
+        """The stored and model input sizes, and the view setting scaled to the model's range width."""
         shapes = {i.range_shape for i in self._index}
         ishapes = {i.image_shape for i in self._index}
         if len(shapes) > 1 or len(ishapes) > 1:
@@ -278,7 +290,6 @@ class XModalDataset(Dataset):
         self.model_view_width, self.model_view_stride = int(round(mw)), int(round(ms))
         self.num_views = L.num_views(self.stored_range_size[1], self.view_stride)
 
-    # ---------------------------------------------------------------- construction
     def _build_index(self, sq, name: str, include_self: bool, min_corr: int) -> _SeqIndex:
         for req in ("corr_pair", "pair_corr", "corr_count", "corr_image_uv", "corr_range_rc"):
             try:
@@ -286,7 +297,7 @@ class XModalDataset(Dataset):
             except StoreError:
                 raise StoreError(
                     f"{self.path}: sequence {name} has no pixel correspondences (array {req!r} missing); "
-                    f"prepare it with correspondences for pairs within {self.positive_distance} m"
+                    f"prepare it with correspondences for pairs within {self.config.positive_distance} m"
                 ) from None
         pose = np.asarray(_arr(sq, "pose")[...])
         positions = L.camera_positions(pose)
@@ -299,7 +310,7 @@ class XModalDataset(Dataset):
         if len(corr_count) == 0 or corr_count.sum() == 0:
             raise StoreError(
                 f"{self.path}: sequence {name} holds no pixel correspondences; training needs pairs "
-                f"within {self.positive_distance} m with correspondences"
+                f"within {self.config.positive_distance} m with correspondences"
             )
         if len(pair_corr) != len(pairs):
             raise StoreError(
@@ -317,7 +328,7 @@ class XModalDataset(Dataset):
             pair_corr,
             corr_count,
             frame_ok,
-            self.positive_distance,
+            self.config.positive_distance,
             min_corr,
             include_self,
         )
@@ -328,7 +339,7 @@ class XModalDataset(Dataset):
         own = own[corr_count[pair_corr[own]] >= max(min_corr, 1)]
         own = own[frame_ok[pairs[own, 0]]]
         self_rows[pairs[own, 0]] = own
-        splice_cols = self._splice_columns(sq, name, img_shape, rng_shape) if self.splice else None
+        splice_cols = self._splice_columns(sq, name, img_shape, rng_shape) if self.config.splice else None
         return _SeqIndex(
             name,
             positions,
@@ -364,6 +375,7 @@ class XModalDataset(Dataset):
     def __getstate__(self) -> dict[str, Any]:
         # zarr handles (and whatever the store reader caches) stay in the process that opened them.
         state = self.__dict__.copy()
+        state["store"] = None
         state["_store"] = None
         state["_cache"] = None
         state["_arrays"] = {}
@@ -373,7 +385,7 @@ class XModalDataset(Dataset):
     def _seq(self, si: int):
         if self._store is None:
             self._store = _open_store(self.path)
-            self._cache = _ChunkCache(self.cache_chunks, whole=self.preload)
+            self._cache = _ChunkCache(self.config.cache_chunks, whole=self.config.preload)
             self._arrays = {}
             self._seq_handles = {}
         if si not in self._seq_handles:
@@ -397,7 +409,7 @@ class XModalDataset(Dataset):
     def item_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
         """The generator of item `index` in `epoch` (default: the current epoch)."""
         e = self.epoch if epoch is None else int(epoch)
-        return np.random.default_rng([self.seed, e, int(index)])
+        return np.random.default_rng([int(self.config.seed), e, int(index)])
 
     def choose(self, index: int, epoch: int | None = None) -> tuple[int, int, int, int, np.random.Generator]:
         """(seq index, t1, positive pair row, t3, rng) of an item, without reading any image."""
@@ -407,7 +419,7 @@ class XModalDataset(Dataset):
         idx = self._index[si]
         rng = self.item_rng(index, epoch)
         prow = int(idx.pos_rows[a + rng.integers(b - a)])
-        far = np.flatnonzero(L.far_mask(idx.positions, t1, self.far_distance, idx.frame_ok))
+        far = np.flatnonzero(L.far_mask(idx.positions, t1, self.config.far_distance, idx.frame_ok))
         t3 = int(far[rng.integers(len(far))])
         return si, t1, prow, t3, rng
 
@@ -415,7 +427,7 @@ class XModalDataset(Dataset):
         si, t1, prow, t3, rng = self.choose(index)
         idx = self._index[si]
         t2 = int(idx.pairs[prow, 1])
-        plan = self.splice_plan(index) if self.splice else None
+        plan = self.splice_plan(index) if self.config.splice else None
         if plan is None:
             image = self._row(si, "image", t1)  # (h, w, 3) uint8
             rng_pos = np.asarray(self._row(si, "range", t2), np.float32)
@@ -434,7 +446,7 @@ class XModalDataset(Dataset):
         uv_s, rc_s, valid = L.draw_correspondence_anchors(
             uv,
             rc,
-            self.n_s,
+            self.config.n_s,
             rng,
             image_size=self.stored_image_size,
             range_size=self.stored_range_size,
@@ -442,13 +454,13 @@ class XModalDataset(Dataset):
         n_views = vis.shape[-1] // self.view_stride  # what view_similarity_from_columns returns
         # Drawn after every other choice (the roll, then the mirror, then the colour jitter), so items
         # without them stay as they were.
-        k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.yaw_roll else (0, 0)
-        mirrored = bool(self.mirror and rng.random() < 0.5)
+        k_pos, k_neg = (int(k) for k in rng.integers(0, n_views, size=2)) if self.config.yaw_roll else (0, 0)
+        mirrored = bool(self.config.mirror and rng.random() < 0.5)
         if mirrored:
             image, uv_s, rc_s, rng_pos, vis = L.mirror_pair(np.asarray(image), uv_s, rc_s, valid, rng_pos, vis)
             rng_neg = rng_neg[..., ::-1]
         view_sim = L.view_similarity_from_columns(vis, camera_points, self.view_width, self.view_stride)
-        if self.yaw_roll:
+        if self.config.yaw_roll:
             rng_pos, view_sim, rc_s = L.roll_yaw(rng_pos, view_sim, rc_s, valid, k_pos, self.view_stride)
             rng_neg = np.roll(rng_neg, k_neg * self.view_stride, axis=-1)
         # Transposing the uint8 array before the float conversion keeps the conversion contiguous.
@@ -458,8 +470,8 @@ class XModalDataset(Dataset):
                 0
             ]
             img = img.clamp_(0.0, 1.0)
-        if self.colour_jitter:
-            img = jitter_colour(img, rng, self.colour_jitter)
+        if self.config.colour_jitter:
+            img = jitter_colour(img, rng, self.config.colour_jitter)
         return {
             "image": img.contiguous(),
             "range_pos": self._resize_range(rng_pos),
@@ -487,7 +499,7 @@ class XModalDataset(Dataset):
 
     def _pieces(self, pieces: list[tuple[int, int]]) -> dict[str, torch.Tensor]:
         """piece_seq_id (P,), piece_t (P,) and piece_xyz (P, 3) of an item, padded with -1 / 0 to P pieces."""
-        p = self.splice_pieces if self.splice else 1
+        p = self.config.splice_pieces if self.config.splice else 1
         seq_id, t = np.full(p, -1, np.int64), np.full(p, -1, np.int64)
         xyz = np.zeros((p, 3), np.float32)
         for k, (sj, tj) in enumerate(pieces):
@@ -502,12 +514,18 @@ class XModalDataset(Dataset):
         """t3 if it lies farther than τd- from every piece of sequence ``si``, else a cloud that does (or t3 if none)."""
         idx = self._index[si]
         own = np.array([idx.positions[t] for s, t in pieces if s == si])
-        far = idx.frame_ok & (np.linalg.norm(idx.positions[:, None] - own[None], axis=-1) > self.far_distance).all(1)
+        far = idx.frame_ok & (
+            np.linalg.norm(idx.positions[:, None] - own[None], axis=-1) > self.config.far_distance
+        ).all(1)
         if far[t3] or not far.any():
             return t3
         choices = np.flatnonzero(far)
         return int(
-            choices[np.random.default_rng([self.seed, self.epoch, int(index), _FAR_STREAM]).integers(len(choices))]
+            choices[
+                np.random.default_rng([int(self.config.seed), self.epoch, int(index), _FAR_STREAM]).integers(
+                    len(choices)
+                )
+            ]
         )
 
     def pair_view_sim(self, seq_id: int, t1: int, t2: int, roll: int = 0, mirrored: bool = False) -> np.ndarray | None:
@@ -529,7 +547,7 @@ class XModalDataset(Dataset):
     def splice_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
         """The generator of item `index`'s splice (a stream apart from `item_rng`'s)."""
         e = self.epoch if epoch is None else int(epoch)
-        return np.random.default_rng([self.seed, e, int(index), _SPLICE_STREAM])
+        return np.random.default_rng([int(self.config.seed), e, int(index), _SPLICE_STREAM])
 
     def splice_plan(self, index: int, epoch: int | None = None) -> tuple[list[tuple[int, int]], np.ndarray] | None:
         """([(seq index, frame), ...], image cuts) of item `index`'s splice, its own t1 first; None = not spliced.
@@ -541,13 +559,13 @@ class XModalDataset(Dataset):
         """
         si, t1 = (int(x) for x in self._items[index][:2])
         srng = self.splice_rng(index, epoch)
-        if srng.random() >= self.splice or self._index[si].self_rows[t1] < 0:
+        if srng.random() >= self.config.splice or self._index[si].self_rows[t1] < 0:
             return None
         w = self.stored_image_size[1]
-        cut_u = np.sort(srng.choice(np.arange(w // 4 + 1, w - w // 4), self.splice_pieces - 1, replace=False))
+        cut_u = np.sort(srng.choice(np.arange(w // 4 + 1, w - w // 4), self.config.splice_pieces - 1, replace=False))
         plan = [(si, t1)]
-        for _ in range(10 * self.splice_pieces):
-            if len(plan) == self.splice_pieces:
+        for _ in range(10 * self.config.splice_pieces):
+            if len(plan) == self.config.splice_pieces:
                 break
             sj, tj = (int(x) for x in self._items[srng.integers(len(self._items))][:2])
             if sj != si and not self.distinct_sequences:
@@ -557,10 +575,13 @@ class XModalDataset(Dataset):
             ):
                 continue  # no self pair, or another camera calibration (its cuts would fall elsewhere)
             pos = self._index[sj].positions[tj]
-            if any(a == sj and np.linalg.norm(self._index[a].positions[b] - pos) <= self.far_distance for a, b in plan):
+            if any(
+                a == sj and np.linalg.norm(self._index[a].positions[b] - pos) <= self.config.far_distance
+                for a, b in plan
+            ):
                 continue
             plan.append((sj, tj))
-        return (plan, cut_u) if len(plan) == self.splice_pieces else None
+        return (plan, cut_u) if len(plan) == self.config.splice_pieces else None
 
     def _row(self, si: int, name: str, i: int) -> np.ndarray:
         arr = self._array(si, self._seq(si), name)  # opens the store (and the cache) on first use

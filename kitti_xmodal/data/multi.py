@@ -19,17 +19,18 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import StoreError, StoreInputError
+from .config import DataConfig
 from .dataset import XModalDataset, _open_store
 
 
-def stores_sequences(paths: Sequence[Path], seqs: Sequence[str] | None) -> list[list[str] | None]:
-    """Per store, the sequences of ``seqs`` it holds (None: all of them)."""
+def stores_sequences(stores: Sequence, seqs: Sequence[str] | None) -> list[list[str] | None]:
+    """Per opened store, the sequences of ``seqs`` it holds (None: all of them)."""
     if not seqs:
-        return [None] * len(paths)
-    chosen: list[list[str]] = [[] for _ in paths]
+        return [None] * len(stores)
+    paths = [Path(st.path) for st in stores]
+    chosen: list[list[str]] = [[] for _ in stores]
     found = set()
-    for k, p in enumerate(paths):
-        st = _open_store(p)
+    for k, st in enumerate(stores):
         for s in seqs:
             try:
                 chosen[k].append(st.resolve(s))
@@ -50,23 +51,25 @@ class MultiStoreDataset(Dataset):
 
     def __init__(
         self,
-        stores: Sequence[str | Path],
-        config=None,
+        stores: Sequence[str | Path | Any],
+        config: DataConfig | None = None,
         seqs: Sequence[str] | None = None,
         *,
         image_size=None,
         range_size=None,
         distinct_sequences: bool = False,
     ):
-        self.paths = [Path(p) for p in stores]
+        self.paths = [Path(s) if isinstance(s, (str, Path)) else Path(s.path) for s in stores]
         if len(set(p.resolve() for p in self.paths)) != len(self.paths):
             raise StoreError(f"a store is named twice: {[str(p) for p in self.paths]}")
-        per_store = stores_sequences(self.paths, seqs)
+        # Each store is opened once, here; its XModalDataset reads the same handle.
+        opened = [_open_store(p) if isinstance(s, (str, Path)) else s for p, s in zip(self.paths, stores)]
+        per_store = stores_sequences(opened, seqs)
         self.parts = [
             XModalDataset(
-                p, config, s, image_size=image_size, range_size=range_size, distinct_sequences=distinct_sequences
+                st, config, s, image_size=image_size, range_size=range_size, distinct_sequences=distinct_sequences
             )
-            for p, s in zip(self.paths, per_store)
+            for st, s in zip(opened, per_store)
         ]
         first = self.parts[0]
         for p in self.parts[1:]:
@@ -88,7 +91,6 @@ class MultiStoreDataset(Dataset):
             "model_view_width",
             "model_view_stride",
             "num_views",
-            "seed",
         ):
             setattr(self, name, getattr(first, name))
         self.dropped_no_far = sum(p.dropped_no_far for p in self.parts)

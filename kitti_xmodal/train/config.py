@@ -11,14 +11,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..config import Bound, Settings, at_least, check_bounds, non_negative, positive, raise_problems
+from ..config import Bound, at_least, check_bounds, non_negative, positive, raise_problems
+from ..data.config import DATA_BOUNDS, DataConfig, data_relations
 
 if TYPE_CHECKING:
     from ..model.config import ModelConfig
 
 
 @dataclass(frozen=True)
-class TrainConfig(Settings):
+class TrainConfig(DataConfig):
+    """Training settings: the data settings of `DataConfig` (``train_cfg.data``) and those of the run."""
+
     # length: `steps` > 0 wins over `epochs`; an epoch is one pass over the items (per rank)
     epochs: int = 10
     steps: int = 0
@@ -42,30 +45,10 @@ class TrainConfig(Settings):
     # (this decay per step), which evaluation uses: short runs on little data end wherever the
     # last few noisy batches left them, the average smooths that out.
     ema_decay: float = 0.0
-    # data
-    n_s: int = 512  # sampled pixel correspondences per item
-    view_width: int = 200  # L, in columns of the stored range image
-    view_stride: int = 10  # Δ at training time, in stored columns (testing uses 30)
-    positive_distance: float = 3.0  # τd+, metres
-    far_distance: float = 20.0  # τd-, metres
-    include_self: bool = True  # whether (t1, t1) is a positive
-    yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
-    mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
-    colour_jitter: float = (
-        0.0  # strength of random brightness/contrast/saturation/white balance (XModalDataset); 0 = off
-    )
-    splice: float = 0.0  # probability of an item spliced from column strips of several frames (XModalDataset); 0 = off
-    splice_pieces: int = 2  # frames per spliced item
-    min_correspondences: int = 16  # positives need this many stored correspondences
-    limit: int = 0  # 0 = all items; otherwise the first `limit` (a fixed small subset)
+    # data: the fields of DataConfig (n_s, view_width, ..., preload, seed) come first; then the loader's
     shuffle: bool = True
     num_workers: int = 0
-    cache_chunks: int = 4  # decoded store chunks kept per array and worker (speed/memory only)
-    preload: bool = (
-        False  # hold the arrays items read whole in memory, per loader process (speed/memory only; XModalDataset)
-    )
-    # run
-    seed: int = 0
+    # run (and `seed`, a DataConfig field)
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     # "off" | "bf16": autocast to bfloat16 (docs/gpu.md). Applied on CPU too, where it was measured
     # no faster; bfloat16 keeps float32's exponent range, so no loss scaling is needed.
@@ -86,11 +69,7 @@ class TrainConfig(Settings):
                 problems.append(f"train.amp={self.amp!r} must be 'off' or 'bf16'")
             if not isinstance(self.compile, bool):
                 problems.append(f"train.compile={self.compile!r} must be true or false")
-            if not self.far_distance > self.positive_distance:
-                problems.append(
-                    f"train.positive_distance={self.positive_distance} must be below "
-                    f"train.far_distance={self.far_distance}"
-                )
+            problems += data_relations(self, "train.")
         raise_problems(problems)
 
     @classmethod
@@ -196,19 +175,8 @@ TRAIN_BOUNDS: dict[str, Bound] = {
     "memory_size": non_negative("clouds; 0 = off", integer=True),
     "memory_k": non_negative("views per image", integer=True),
     "ema_decay": Bound(0, 1, hi_open=True, note="0 = off"),
-    "n_s": at_least(1, "correspondences per item"),
-    "view_width": at_least(1, "stored columns"),
-    "view_stride": at_least(1, "stored columns"),
-    "positive_distance": positive("τd+, metres"),
-    "far_distance": positive("τd-, metres"),
-    "colour_jitter": Bound(0, 1, hi_open=True, note="0 = off"),
-    "splice": Bound(0, 1, note="a probability"),
-    "splice_pieces": at_least(2),
-    "min_correspondences": non_negative(integer=True),
-    "limit": non_negative("0 = all items", integer=True),
+    **DATA_BOUNDS,
     "num_workers": non_negative(integer=True),
-    "cache_chunks": non_negative(integer=True),
-    "seed": non_negative(integer=True),
     "log_every": at_least(1),
     "ckpt_every": at_least(1),
 }
