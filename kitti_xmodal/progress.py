@@ -4,11 +4,13 @@ from __future__ import annotations
 
 
 class Bars:
-    """Rich progress bars (description, bar, done/total, elapsed, remaining); all calls are no-ops
-    when ``enabled`` is False, so library code can report progress unconditionally."""
+    """Rich progress bars (description, bar, done/total, elapsed, remaining, and with ``postfix``
+    a live text after them, such as the training loss); all calls are no-ops when ``enabled`` is
+    False, so library code can report progress unconditionally."""
 
-    def __init__(self, enabled: bool):
+    def __init__(self, enabled: bool, postfix: bool = False):
         self.enabled = enabled
+        self.postfix = postfix
         self._p = None
 
     def __enter__(self):
@@ -23,23 +25,34 @@ class Bars:
                 TimeRemainingColumn,
             )
 
-            self._p = Progress(
+            columns = [
                 TextColumn("{task.description}"),
                 BarColumn(),
                 MofNCompleteColumn(),
                 TimeElapsedColumn(),
                 TimeRemainingColumn(),
-                console=Console(stderr=True),
-            )
+            ]
+            if self.postfix:
+                columns.append(TextColumn("{task.fields[postfix]}"))
+            self._p = Progress(*columns, console=Console(stderr=True))
             self._p.__enter__()
         return self
 
     def add(self, description: str, total: int, completed: int = 0):
-        return None if self._p is None else self._p.add_task(description, total=total, completed=completed)
+        if self._p is None:
+            return None
+        extra = {"postfix": ""} if self.postfix else {}
+        return self._p.add_task(description, total=total, completed=completed, **extra)
 
     def advance(self, task, n: int = 1):
         if self._p is not None and task is not None:
             self._p.advance(task, n)
+
+    def update(self, task, completed: int, postfix: str = ""):
+        """Set a bar's count (and, with ``postfix``, its text)."""
+        if self._p is not None and task is not None:
+            extra = {"postfix": postfix} if self.postfix else {}
+            self._p.update(task, completed=completed, **extra)
 
     def __exit__(self, *exc):
         if self._p is not None:

@@ -636,10 +636,10 @@ def test_every_runtime_import_is_declared():
 def test_a_full_disk_while_saving_a_checkpoint_names_the_file(tmp_path, monkeypatch):
     import torch
 
-    from kitti_xmodal.train import loop
+    from kitti_xmodal.train import checkpoint
 
     ckpt = tmp_path / "last.pt"
-    loop._atomic_save({"step": 1}, ckpt)
+    checkpoint.write_checkpoint({"step": 1}, ckpt)
 
     class FullDisk:
         def __init__(self, path, mode):
@@ -655,9 +655,9 @@ def test_a_full_disk_while_saving_a_checkpoint_names_the_file(tmp_path, monkeypa
         def write(self, data):
             raise OSError(errno.ENOSPC, "No space left on device")  # as the OS reports it: no file name
 
-    monkeypatch.setattr(loop, "open", FullDisk, raising=False)
+    monkeypatch.setattr(checkpoint, "open", FullDisk, raising=False)
     with pytest.raises(OSError) as e:
-        loop._atomic_save({"step": 2}, ckpt)
+        checkpoint.write_checkpoint({"step": 2}, ckpt)
     assert e.value.errno == errno.ENOSPC and e.value.filename == str(tmp_path / "last.pt.tmp")
     assert _app.classify(e.value) == (1, f"{tmp_path / 'last.pt.tmp'}: no space left on device")
     assert not (tmp_path / "last.pt.tmp").exists()

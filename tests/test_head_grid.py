@@ -182,7 +182,7 @@ def test_eval_refuses_a_test_stride_off_the_stem_grid(tmp_path):
 
 
 def test_a_checkpoint_without_the_setting_keeps_the_pixel_grid(tmp_path):
-    from kitti_xmodal.train.loop import CKPT_FORMAT, CKPT_VERSION, load_checkpoint
+    from kitti_xmodal.train.checkpoint import CKPT_FORMAT, CKPT_VERSION, load_checkpoint
 
     old = TINY.to_dict()
     del old["head_grid"]  # written before the setting existed

@@ -20,8 +20,10 @@ from kitti_xmodal.config import Bound, Settings, at_least, check_bounds, non_neg
 from kitti_xmodal.errors import ConfigError
 
 
-def _tuplify(v: Any) -> Any:
-    return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
+def tuplify(v: Any) -> Any:
+    """Lists and tuples, nested to any depth, as tuples (JSON and ``--set`` give lists; frozen
+    settings and ``random.setstate`` want tuples); anything else as it is."""
+    return tuple(tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
 #: Where xNetVLAD runs (`ModelConfig.head_grid`): on input pixels, or on the stem grid.
@@ -103,7 +105,7 @@ class ModelConfig(Settings):
 
     def __post_init__(self):
         for f in fields(self):  # JSON and --set give lists; keep the dataclass hashable
-            object.__setattr__(self, f.name, _tuplify(getattr(self, f.name)))
+            object.__setattr__(self, f.name, tuplify(getattr(self, f.name)))
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if not self.infonce_temperature > 0:

@@ -5,17 +5,12 @@ Run directory (RUN_DIR):
   world size and device, written before the first step;
 - ``log.csv``: one row per logged step with every loss term (averaged over ranks), the learning
   rate, the epoch and the wall time;
-- ``last.pt``: the checkpoint (see `save_checkpoint`), rewritten atomically every
+- ``last.pt``: the checkpoint (`kitti_xmodal.train.checkpoint`), rewritten atomically every
   ``ckpt_every`` steps and at the end.
 
-Checkpoint format (a dict saved with `torch.save`, loadable with ``weights_only=True``):
-``format`` = "kitti-xmodal-checkpoint", ``version`` = 1, ``model_config`` (ModelConfig as a
-plain dict), ``model`` (state dict), ``optimizer``, ``scheduler``, ``scaler`` (or None),
-``step`` (steps done), ``epoch`` (epoch of the next step), ``train_config``, ``store`` (path,
-sequences, fingerprints), ``rng`` (torch, CUDA, numpy, python states), ``toolkit_version``, and
-``model_ema`` (state dict of the weights' exponential moving average, or None when
-``ema_decay`` is 0). `load_checkpoint` rebuilds the model from it for evaluation, from the
-averaged weights where there are any.
+The checkpoint's format, and reading it back (`load_checkpoint`), are in
+`kitti_xmodal.train.checkpoint`; the stores a run reads, and their fingerprint, in
+`kitti_xmodal.train.stores`.
 
 Resume: the data order depends only on (seed, epoch, index) and the sampler skips the batches an
 epoch has already run, so a resumed run sees the same batches as an uninterrupted one, and the
@@ -29,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import io
 import json
 import os
 import random
@@ -47,44 +41,30 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..errors import CheckpointError, StoreError, XmodalError  # noqa: F401 (CheckpointError: re-exported)
+from ..errors import CheckpointError, StoreError
+from ..progress import Bars
+from .checkpoint import (
+    CKPT_FORMAT,
+    CKPT_VERSION,
+    RESUME_FREE,
+    comparable,
+    load_checkpoint,
+    read_checkpoint,
+    rng_state,
+    set_rng_state,
+    weights_mismatch,
+    write_checkpoint,
+)
 from .config import TrainConfig
 from .schedule import build_scheduler
+from .stores import TrainingData, fit_model_to_store, store_paths, training_data
 
-CKPT_FORMAT = "kitti-xmodal-checkpoint"
-CKPT_VERSION = 1
+# `load_checkpoint` and `CheckpointError` were first documented here (docs/CONTRACTS.md).
+__all__ = ["train", "load_checkpoint", "CheckpointError", "pick_device", "worker_start_method", "METHODS"]
+
 CKPT_NAME = "last.pt"
 CONFIG_NAME = "config.json"
 LOG_NAME = "log.csv"
-
-# Settings that may change between a run and its resumption without changing what it computes.
-_RESUME_FREE = {
-    "epochs",
-    "steps",
-    "num_workers",
-    "cache_chunks",
-    "preload",
-    "log_every",
-    "ckpt_every",
-    "device",
-    "compile",
-}
-
-
-# ---------------------------------------------------------------------------- model config glue
-def _model_api():
-    from ..model import ModelConfig, build_model
-
-    return ModelConfig, build_model
-
-
-def model_config_to_dict(cfg) -> dict[str, Any]:
-    return cfg.to_dict()
-
-
-def model_config_from_dict(d: dict[str, Any]):
-    ModelConfig, _ = _model_api()
-    return ModelConfig.from_dict(d)
 
 
 # ---------------------------------------------------------------------------- the step module
@@ -137,7 +117,6 @@ def _xmodal_fit(model_cfg, dataset, train_cfg: TrainConfig):
 
 def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
     from ..data.adapters import camera_columns, check_same_camera
-    from ..data.dataset import _open_store
 
     if train_cfg.yaw_roll:
         raise ValueError(
@@ -155,7 +134,7 @@ def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
     parts = dataset.parts if isinstance(dataset, MultiStoreDataset) else [dataset]
     spans = []
     for part in parts:
-        st = _open_store(part.path)
+        st = part.store  # the store the dataset was built from, opened once
         spans += [
             camera_columns(st[s].K_net, st[s].T_L_C2, part.stored_image_size[1], part.stored_range_size[1])
             for s in part.seqs
@@ -229,208 +208,7 @@ def worker_start_method() -> str | None:
     return None if layer == "workqueue" else "spawn"
 
 
-def _store_paths(store) -> Path | list[Path]:
-    """One store as a Path; several (a list or tuple of more than one) as a list of Paths."""
-    if isinstance(store, (list, tuple)):
-        paths = [Path(p) for p in store]
-        if not paths:
-            raise ValueError("no store given")
-        return paths if len(paths) > 1 else paths[0]
-    return Path(store)
-
-
-def stores_fingerprint(store, dataset) -> dict[str, Any]:
-    """`store_fingerprint` of one store, or of each of several (``paths`` and ``parts``, in order)."""
-    if not isinstance(store, list):
-        return store_fingerprint(store, dataset.seqs)
-    parts = [store_fingerprint(p, d.seqs) for p, d in zip(store, dataset.parts)]
-    return {"path": [p.pop("path") for p in parts], "sequences": list(dataset.seqs), "parts": parts}
-
-
-def store_fingerprint(store_path: Path, seqs: Sequence[str]) -> dict[str, Any]:
-    """What identifies the training data: path, sequences, format version and a hash of the
-    store's run signature (its settings and the fingerprints of its inputs)."""
-    import hashlib
-
-    from ..data.dataset import _open_store
-
-    st = _open_store(store_path)
-    attrs = dict(st.attrs or {})
-    sig = json.dumps(attrs.get("signature"), sort_keys=True, default=str)
-    return {
-        "path": str(Path(store_path).resolve()),
-        "sequences": list(seqs),
-        "format_version": attrs.get("format_version"),
-        "toolkit_version": attrs.get("toolkit_version"),
-        "signature_sha256": hashlib.sha256(sig.encode()).hexdigest()[:16],
-    }
-
-
-def _rng_state() -> dict[str, Any]:
-    st = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "numpy": [st[0], torch.from_numpy(st[1].astype(np.int64)), int(st[2]), int(st[3]), float(st[4])],
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(s: dict[str, Any]) -> None:
-    torch.set_rng_state(s["torch"])
-    if s.get("cuda") and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["cuda"])
-    n = s["numpy"]
-    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
-    random.setstate(_tuplify(s["python"]))
-
-
-def _tuplify(x):
-    return tuple(_tuplify(v) for v in x) if isinstance(x, (list, tuple)) else x
-
-
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    # Serialised in memory first: torch's own file writer turns a full disk into a RuntimeError
-    # without the reason, while a plain write raises the OSError that names the problem.
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.getbuffer())
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror, str(tmp)) from exc
-    os.replace(tmp, path)  # a crash mid-write leaves the previous checkpoint intact
-
-
-def _read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no checkpoint there")
-    try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception:  # torch raises many types for truncated or foreign files
-        # Never pass torch's text on: for a pickle it cannot load safely it advises
-        # weights_only=False, which would run whatever code the file holds.
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint (truncated, damaged, or another kind of file)"
-        ) from None
-    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
-        raise CheckpointError(f"{path}: not a kitti-xmodal checkpoint")
-    if ck.get("version") != CKPT_VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint format version {ck.get('version')}, this toolkit reads {CKPT_VERSION}"
-        )
-    for key in ("model_config", "model", "step"):
-        if key not in ck:
-            raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
-    return ck
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", weights: str = "auto"):
-    """Rebuild a trained model from a checkpoint.
-
-    Args:
-        weights: "auto" (the moving average where the run kept one, else the last weights),
-            "last" or "ema" (an error if the run kept no average).
-    Returns:
-        (model in eval mode, ModelConfig, meta) where meta holds ``step``, ``epoch``,
-        ``train_config`` (dict), ``store`` (path, sequences, fingerprints),
-        ``toolkit_version`` and ``weights`` ("ema" or "last": which were loaded).
-    Raises:
-        CheckpointError for a missing, truncated or foreign file, or weights that do not fit
-        the recorded model config.
-    """
-    if weights not in ("auto", "last", "ema"):
-        raise ValueError(f"weights must be 'auto', 'last' or 'ema', got {weights!r}")
-    ck = _read_checkpoint(Path(path), map_location)
-    ema = ck.get("model_ema")
-    if weights == "ema" and ema is None:
-        raise CheckpointError(f"{path}: holds no moving average of the weights (trained with ema_decay=0)")
-    use_ema = ema is not None and weights != "last"
-    _, build_model = _model_api()
-    try:
-        cfg = model_config_from_dict(ck["model_config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: its model config is not valid here: {exc}") from None
-    model = build_model(cfg)
-    state = ema if use_ema else ck["model"]
-    problem = weights_mismatch(model, state, cfg)
-    if problem:
-        raise CheckpointError(f"{path}: {problem}")
-    model.load_state_dict(state)
-    model.to(map_location).eval()
-    meta = {k: ck.get(k) for k in ("step", "epoch", "train_config", "store", "toolkit_version")}
-    meta["weights"] = "ema" if use_ema else "last"
-    return model, cfg, meta
-
-
-def weights_mismatch(model: nn.Module, state: Any, cfg) -> str | None:
-    """One line saying why ``state`` cannot load into ``model`` (built from ``cfg``), or None.
-
-    torch's own message lists every missing and unexpected key (kilobytes for a swapped preset);
-    this names the preset the weights belong to where one fits, else counts the differences.
-    """
-    if not isinstance(state, dict):
-        return "holds no state dict of weights"
-    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    have = {k: tuple(getattr(v, "shape", ())) for k, v in state.items()}
-    if want == have:
-        return None
-    ModelConfig, build_model = _model_api()
-    for name in ("tiny", "paper"):
-        if name == getattr(cfg, "name", None):
-            continue
-        try:
-            other = build_model(ModelConfig.preset(name)).state_dict()
-        except Exception:
-            continue
-        if {k: tuple(v.shape) for k, v in other.items()} == have:
-            return f"holds weights of preset {name!r}, not of the {cfg.name!r} model its config describes"
-    missing = sorted(set(want) - set(have))
-    extra = sorted(set(have) - set(want))
-    shape = sorted(k for k in set(want) & set(have) if want[k] != have[k])
-    first = (missing or extra or shape)[0]
-    return (
-        f"weights do not fit the {getattr(cfg, 'name', '?')!r} model: {len(missing)} missing, {len(extra)} "
-        f"unexpected, {len(shape)} of another shape (first: {first!r})"
-    )
-
-
-def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
-    train = {k: v for k, v in cfg["train"].items() if k not in _RESUME_FREE}
-    store = {k: v for k, v in cfg["store"].items() if k != "path"}  # a moved store is the same data
-    try:  # a run started before a model setting existed recorded no value for it: compare with its default
-        model = json.loads(json.dumps(model_config_from_dict(cfg["model"]).to_dict()))
-    except (TypeError, ValueError):
-        model = cfg["model"]
-    return {"model": model, "train": train, "store": store, "world_size": cfg.get("world_size")}
-
-
 # ---------------------------------------------------------------------------- the loop
-def build_dataset(store, model_cfg, train_cfg: TrainConfig, seqs: Sequence[str] | None = None):
-    from ..data import XModalDataset
-
-    kw = {
-        "image_size": model_cfg.image_size,
-        "range_size": model_cfg.range_size,
-        "distinct_sequences": bool(getattr(model_cfg, "loss_distinct_sequences", False)),
-    }
-    if isinstance(store, list):  # several stores (kitti_xmodal.data.multi)
-        from ..data.multi import MultiStoreDataset
-
-        return MultiStoreDataset(store, train_cfg, seqs, **kw)
-    return XModalDataset(store, train_cfg, seqs, **kw)
-
-
-def fit_model_to_store(model_cfg, dataset):
-    """Record the store's image and range sizes in the model config (its loss rescales by them)."""
-    return dataclasses.replace(
-        model_cfg, store_image_size=tuple(dataset.stored_image_size), store_range_size=tuple(dataset.stored_range_size)
-    )
-
-
 def train(
     store: str | Path,
     out_dir: str | Path,
@@ -447,9 +225,11 @@ def train(
     Raises StoreError for an unusable store, CheckpointError for a bad resume, ValueError for
     an existing run directory without ``resume``.
     """
-    store, out_dir = _store_paths(store), Path(out_dir)
+    paths, out_dir = store_paths(store), Path(out_dir)
     if isinstance(model_cfg, str):
-        model_cfg = _model_api()[0].preset(model_cfg)
+        from ..model import ModelConfig
+
+        model_cfg = ModelConfig.preset(model_cfg)
     world, rank, local = _dist_env()
     distributed = world > 1
     device = pick_device(train_cfg.device, local)
@@ -460,7 +240,7 @@ def train(
     if device.type == "cuda":
         torch.cuda.set_device(device)
     try:
-        return _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank)
+        return _train(paths, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank)
     finally:
         if owns_group:
             dist.destroy_process_group()
@@ -489,14 +269,15 @@ class _Run:
     step: int = 0
 
 
-def _train(store, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank) -> Path:
+def _train(paths, out_dir, model_cfg, train_cfg, resume, progress, seqs, device, world, rank) -> Path:
     ckpt_path = _check_run_dir(out_dir, resume)
     _seed_everything(train_cfg)
     method = METHODS[model_cfg.method]
-    dataset = build_dataset(store, model_cfg, train_cfg, seqs)
+    data = training_data(paths, model_cfg, train_cfg.data, seqs)
+    dataset = data.dataset
     model_cfg = method.fit(fit_model_to_store(model_cfg, dataset), dataset, train_cfg)
-    sampler, bpe, total = _plan(store, dataset, train_cfg, world, rank)
-    resolved = _resolved_config(store, dataset, model_cfg, train_cfg, bpe, total, world, device)
+    sampler, bpe, total = _plan(paths, dataset, train_cfg, world, rank)
+    resolved = _resolved_config(data, model_cfg, train_cfg, bpe, total, world, device)
     run = _build_run(model_cfg, train_cfg, dataset, device, world > 1, rank == 0, resolved, total)
     if resume:
         _resume(run, ckpt_path, out_dir)
@@ -525,7 +306,7 @@ def _seed_everything(train_cfg: TrainConfig) -> None:
         torch.use_deterministic_algorithms(True)
 
 
-def _plan(store: Path, dataset, train_cfg: TrainConfig, world: int, rank: int):
+def _plan(store: Path | list[Path], dataset, train_cfg: TrainConfig, world: int, rank: int):
     """(sampler, batches per epoch, total steps) of the run."""
     from ..data import EpochSampler
 
@@ -541,12 +322,14 @@ def _plan(store: Path, dataset, train_cfg: TrainConfig, world: int, rank: int):
 
 
 def _resolved_config(
-    store: Path, dataset, model_cfg, train_cfg: TrainConfig, bpe: int, total: int, world: int, device: torch.device
+    data: TrainingData, model_cfg, train_cfg: TrainConfig, bpe: int, total: int, world: int, device: torch.device
 ) -> dict[str, Any]:
+    """What config.json holds: the settings, the store's fingerprint, and what they made of the data."""
+    dataset = data.dataset
     return {
-        "model": model_config_to_dict(model_cfg),
+        "model": model_cfg.to_dict(),
         "train": train_cfg.to_dict(),
-        "store": stores_fingerprint(store, dataset),
+        "store": data.fingerprint,
         "data": {
             "items": len(dataset),
             "batches_per_epoch": bpe,
@@ -575,7 +358,8 @@ def _build_run(
     total_steps: int,
 ) -> _Run:
     """The model (fresh weights from the seeded RNG), its step module, optimiser, scheduler, scaler and average."""
-    _, build_model = _model_api()
+    from ..model import build_model
+
     model = build_model(model_cfg).to(device)
     # encode_range takes (L, Δ) in store columns and scales them to the preset itself.
     step_mod = METHODS[model_cfg.method].step_module(model, dataset, model_cfg)
@@ -645,14 +429,14 @@ def _build_memory(model_cfg, train_cfg: TrainConfig, dataset):
 def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
     """Load the checkpoint's weights, optimiser, scheduler, scaler, average and RNG states into ``run``,
     after checking that the run's settings are those it was started with."""
-    ck = _read_checkpoint(ckpt_path, "cpu")
+    ck = read_checkpoint(ckpt_path, "cpu")
     old_cfg_path = out_dir / CONFIG_NAME
     if old_cfg_path.exists():
         old = json.loads(old_cfg_path.read_text())
-        if _comparable(old) != _comparable(json.loads(json.dumps(run.resolved, default=str))):
+        if comparable(old) != comparable(json.loads(json.dumps(run.resolved, default=str))):
             raise CheckpointError(
                 f"{out_dir}: the run was started with other model, training or store settings or world size "
-                f"(see {old_cfg_path}); only {sorted(_RESUME_FREE)} may change on --resume"
+                f"(see {old_cfg_path}); only {sorted(RESUME_FREE)} may change on --resume"
             )
     old_name = (ck.get("model_config") or {}).get("name")
     if old_name is not None and old_name != run.model_cfg.name:
@@ -680,7 +464,7 @@ def _resume(run: _Run, ckpt_path: Path, out_dir: Path) -> None:
             raise CheckpointError(f"{ckpt_path}: holds no moving average of the weights to resume")
         run.ema.module.load_state_dict(ck["model_ema"])
         run.ema.n_averaged.fill_(int(ck["step"]))
-    _set_rng_state(ck["rng"])
+    set_rng_state(ck["rng"])
     run.step = int(ck["step"])
 
 
@@ -713,12 +497,12 @@ def _make_loader(dataset, sampler, train_cfg: TrainConfig, device: torch.device)
 def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
     if not run.is_main:
         return
-    _atomic_save(
+    write_checkpoint(
         {
             "format": CKPT_FORMAT,
             "version": CKPT_VERSION,
             "toolkit_version": __version__,
-            "model_config": model_config_to_dict(run.model_cfg),
+            "model_config": run.model_cfg.to_dict(),
             "model": run.model.state_dict(),
             "optimizer": run.opt.state_dict(),
             "scheduler": run.sched.state_dict(),
@@ -727,7 +511,7 @@ def _save(run: _Run, ckpt_path: Path, epoch_next: int) -> None:
             "epoch": epoch_next,
             "train_config": run.train_cfg.to_dict(),
             "store": run.resolved["store"],
-            "rng": _rng_state(),
+            "rng": rng_state(),
             "model_ema": run.ema.module.state_dict() if run.ema is not None else None,
             "memory": run.memory.state_dict() if run.memory is not None else None,
         },
@@ -742,35 +526,36 @@ def _run_steps(
     cfg = run.train_cfg
     method = METHODS[run.model_cfg.method]
     logger = _CsvLog(out_dir / LOG_NAME, resume_from=run.step) if run.is_main else None
-    bar = _Bar(total, run.step, enabled=progress and run.is_main)
     t0 = time.perf_counter()
     run.step_mod.train()
     try:
-        while run.step < total:
-            epoch, offset = divmod(run.step, bpe)
-            sampler.set_epoch(epoch, skip=offset * cfg.batch_size)
-            dataset.set_epoch(epoch)
-            for batch in loader:
-                lr = run.opt.param_groups[0]["lr"]
-                losses = _one_step(run, method, batch)
-                if run.ema is not None:
-                    run.ema.update_parameters(run.model)
-                run.step += 1
-                step = run.step
-                if run.sched_per_step or step % bpe == 0:
-                    run.sched.step()  # StepLR counts epochs, the cosine steps
-                terms = _reduce_terms(losses, run.distributed)
-                if logger and (step % cfg.log_every == 0 or step == total):
-                    logger.write(step, epoch, lr, terms, time.perf_counter() - t0)
-                bar.update(step, terms, lr, epoch)
-                if step % cfg.ckpt_every == 0 or step == total:
-                    _save(run, ckpt_path, step // bpe)
-                if step >= total:
-                    break
+        with Bars(progress and run.is_main, postfix=True) as bars:
+            bar = bars.add("train", total, completed=run.step)
+            while run.step < total:
+                epoch, offset = divmod(run.step, bpe)
+                sampler.set_epoch(epoch, skip=offset * cfg.batch_size)
+                dataset.set_epoch(epoch)
+                for batch in loader:
+                    lr = run.opt.param_groups[0]["lr"]
+                    losses = _one_step(run, method, batch)
+                    if run.ema is not None:
+                        run.ema.update_parameters(run.model)
+                    run.step += 1
+                    step = run.step
+                    if run.sched_per_step or step % bpe == 0:
+                        run.sched.step()  # StepLR counts epochs, the cosine steps
+                    terms = _reduce_terms(losses, run.distributed)
+                    if logger and (step % cfg.log_every == 0 or step == total):
+                        logger.write(step, epoch, lr, terms, time.perf_counter() - t0)
+                    if bars.enabled:
+                        bars.update(bar, step, _bar_text(terms, lr, epoch))
+                    if step % cfg.ckpt_every == 0 or step == total:
+                        _save(run, ckpt_path, step // bpe)
+                    if step >= total:
+                        break
         if run.distributed:
             _check_in_sync(run.model)
     finally:
-        bar.close()
         if logger:
             logger.close()
     if run.distributed:
@@ -866,40 +651,5 @@ class _CsvLog:
         self.f.close()
 
 
-class _Bar:
-    def __init__(self, total: int, done: int, enabled: bool):
-        self.enabled = enabled
-        if not enabled:
-            return
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        # stderr: stdout carries results only.
-        self.p = Progress(
-            TextColumn("train"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            TextColumn("{task.fields[terms]}"),
-            console=Console(stderr=True),
-        )
-        self.p.start()
-        self.task = self.p.add_task("train", total=total, completed=done, terms="")
-
-    def update(self, step: int, terms: dict[str, float], lr: float, epoch: int) -> None:
-        if not self.enabled:
-            return
-        text = " ".join(f"{k}={v:.4f}" for k, v in terms.items()) + f" lr={lr:.2e} ep={epoch}"
-        self.p.update(self.task, completed=step, terms=text)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.p.stop()
+def _bar_text(terms: dict[str, float], lr: float, epoch: int) -> str:
+    return " ".join(f"{k}={v:.4f}" for k, v in terms.items()) + f" lr={lr:.2e} ep={epoch}"
