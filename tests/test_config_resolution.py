@@ -102,11 +102,11 @@ def test_dataset_settings_are_checked_once_by_train_config():
 
 def test_eval_config_checks_its_ranges():
     for bad, msg in (
-        ({"batch": 0}, "batch must be at least 1"),
+        ({"batch": 0}, "batch=0 must be an integer >= 1"),
         ({"view_stride": 0}, "view_stride"),
-        ({"threshold": 0.0}, "threshold must be positive"),
+        ({"threshold": 0.0}, "threshold=0.0 must be a number > 0"),
         ({"seed": -1}, "seed"),
-        ({"index": "annoy"}, "unknown search index 'annoy'"),
+        ({"index": "annoy"}, "index='annoy' must be one of 'chunked', 'faiss'"),
         ({"device": "tpu"}, "device"),
         ({"examples": -1}, "examples"),
         ({"roll_ks": (1, 0)}, "roll_ks"),
@@ -137,7 +137,7 @@ def test_eval_cli_refuses_batch_zero_in_one_line(tmp_path):
             "0",
         ],
     )
-    assert r.exit_code != 0 and "batch must be at least 1" in r.output and "Traceback" not in r.output
+    assert r.exit_code != 0 and "batch=0 must be an integer >= 1" in r.output and "Traceback" not in r.output
 
 
 def test_eval_config_round_trips_through_the_results_file(tmp_path):

@@ -408,13 +408,13 @@ def _default_sized_store(tmp_path, n=5):
 
 
 def _save_checkpoint(path, cfg, train_cfg=None, ema_seed=None):
-    """A checkpoint in the format of kitti_xmodal.train.loop (what `load_checkpoint` reads);
+    """A checkpoint in the format of kitti_xmodal.train.checkpoint (what `load_checkpoint` reads);
     with ``ema_seed``, its moving average holds the weights that seed builds."""
     import torch
 
     from kitti_xmodal.model import build_model
+    from kitti_xmodal.train.checkpoint import CKPT_FORMAT, CKPT_VERSION
     from kitti_xmodal.train.config import TrainConfig
-    from kitti_xmodal.train.loop import CKPT_FORMAT, CKPT_VERSION
 
     torch.manual_seed(0)
     model = build_model(cfg)
@@ -624,7 +624,7 @@ def test_reprojected_scans_follow_the_stores_fov_rule(tmp_path, rule):
 
 
 def test_hubness_counts_the_clouds_that_top_every_list():
-    from kitti_xmodal.eval.run import hubness
+    from kitti_xmodal.eval.entries import hubness
 
     # 4 queries over 10 clouds, top 3: clouds 7 and 8 sit in every list, the rest vary.
     idx = np.array([[7, 8, 0], [8, 7, 1], [7, 2, 8], [3, 8, 7]])

@@ -544,9 +544,9 @@ def test_eval_batch_0_is_a_bad_setting(tmp_path):
     from kitti_xmodal.eval import EvalConfig, evaluate
 
     for kw, match in (
-        ({"batch": 0}, "batch must be at least 1"),
-        ({"threshold": -1.0}, "threshold must be positive"),
-        ({"view_stride": 0}, "view_stride must be at least 1"),
+        ({"batch": 0}, "batch=0 must be an integer >= 1"),
+        ({"threshold": -1.0}, "threshold=-1.0 must be a number > 0"),
+        ({"view_stride": 0}, "view_stride=0 must be an integer >= 1"),
     ):
         with pytest.raises(ConfigError, match=match):
             evaluate(

@@ -527,7 +527,7 @@ def test_train_cli_several_stores_and_one_store_with_both_groups(kitti_store, ti
 
 def test_eval_lengths_setting_is_checked():
     from kitti_xmodal.eval.config import EvalConfig
-    from kitti_xmodal.eval.run import length_rows
+    from kitti_xmodal.eval.sequences import length_rows
 
     assert EvalConfig(lengths=["full", "third"]).lengths == ("full", "third")
     with pytest.raises(ValueError, match="lengths"):

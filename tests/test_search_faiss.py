@@ -10,7 +10,7 @@ import pytest
 faiss = pytest.importorskip("faiss")
 
 from kitti_xmodal.eval.recall import rank_clouds  # noqa: E402
-from kitti_xmodal.eval.retrieve import dense_cloud_scores, search, search_faiss  # noqa: E402
+from kitti_xmodal.eval.retrieve import dense_cloud_scores, search  # noqa: E402
 
 
 def _grid_descriptors(rng, shape, levels=64):
@@ -43,7 +43,7 @@ class _Recorder:
 
 def _assert_same(query, views, k, qfid=None, dfid=None, **kw):
     a_i, a_s = search(query, views, k, qfid, dfid)
-    b_i, b_s = search_faiss(query, views, k, qfid, dfid, **kw)
+    b_i, b_s = search(query, views, k, qfid, dfid, index="faiss", **kw)
     assert b_i.dtype == np.int64 and b_s.dtype == np.float32
     np.testing.assert_array_equal(b_i, a_i)
     np.testing.assert_array_equal(b_s, a_s)
@@ -100,7 +100,7 @@ def test_faiss_equals_dense_ranking_with_ties_and_removal():
     dfid = rng.permutation(60)[:nd]
     dfid[:5] = qfid[:5]
     dense, dense_s = rank_clouds(dense_cloud_scores(query, views), qfid, dfid, 12)
-    idx, sc = search_faiss(query, views, 12, qfid, dfid, first_views=3)
+    idx, sc = search(query, views, 12, qfid, dfid, first_views=3, index="faiss")
     np.testing.assert_array_equal(idx, dense)
     np.testing.assert_array_equal(sc, dense_s.astype(np.float32))
     assert idx[5, 0] == 3 and idx[5, 1] == 20  # tied duplicates: ascending cloud index
@@ -124,7 +124,7 @@ def test_default_k_prime_needs_no_growth_without_ties(monkeypatch):
     rec = _Recorder(monkeypatch)
     rng = np.random.default_rng(2)
     views, query = _normalised(rng, (60, 6, 16)), _normalised(rng, (9, 16))
-    _, sc = search_faiss(query, views, 5, np.arange(9), np.arange(60))
+    _, sc = search(query, views, 5, np.arange(9), np.arange(60), index="faiss")
     assert rec.ks == [6 * 6 + 1] and np.isfinite(sc).all()
 
 
@@ -181,7 +181,7 @@ def test_faiss_equals_chunked_search_on_normalised_float_descriptors(nd, nv, d, 
     fid = np.arange(max(nd, nq))
     qfid, dfid = fid[:nq], fid[:nd]
     a_i, a_s = search(query, views, k, qfid, dfid)
-    b_i, b_s = search_faiss(query, views, k, qfid, dfid, query_block=7, first_views=2)
+    b_i, b_s = search(query, views, k, qfid, dfid, query_block=7, first_views=2, index="faiss")
     np.testing.assert_allclose(b_s, a_s, rtol=0, atol=1e-5)
     exact = np.einsum("qc,dvc->qdv", query.astype(np.float64), views.astype(np.float64)).max(axis=2)
     exact[qfid[:, None] == dfid[None, :]] = -np.inf
@@ -203,9 +203,9 @@ def test_faiss_reads_a_memmap_and_rejects_bad_shapes(tmp_path):
     query = _grid_descriptors(rng, (5, 8))
     _assert_same(query, mm, 4, cloud_block=4)
     with pytest.raises(ValueError, match="views"):
-        search_faiss(np.zeros((2, 8), np.float32), np.zeros((3, 2, 4), np.float32), 1)
+        search(np.zeros((2, 8), np.float32), np.zeros((3, 2, 4), np.float32), 1, index="faiss")
     with pytest.raises(ValueError, match="k >= 1"):
-        search_faiss(query, views, 0)
+        search(query, views, 0, index="faiss")
 
 
 def test_missing_faiss_names_the_package(monkeypatch):
@@ -213,7 +213,7 @@ def test_missing_faiss_names_the_package(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "faiss", None)  # `import faiss` now fails as if it were not installed
     with pytest.raises(ImportError, match=r"faiss-cpu.*kitti-xmodal\[faiss\]|kitti-xmodal\[faiss\].*faiss-cpu"):
-        search_faiss(np.eye(2, dtype=np.float32), np.eye(2, dtype=np.float32)[:, None], 1)
+        search(np.eye(2, dtype=np.float32), np.eye(2, dtype=np.float32)[:, None], 1, index="faiss")
 
 
 # ----------------------------------------------------------------------------- evaluate and the CLI
@@ -252,7 +252,7 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
     from kitti_xmodal.cli.eval import main
     from kitti_xmodal.eval import EvalConfig, evaluate
 
-    with pytest.raises(ValueError, match="unknown search index 'annoy'.*chunked, faiss"):
+    with pytest.raises(ValueError, match="index='annoy' must be one of 'chunked', 'faiss'"):
         evaluate(
             _FakeStore(tmp_path / "fake.zarr"),
             "07",
@@ -277,4 +277,4 @@ def test_evaluate_and_cli_reject_an_unknown_index(tmp_path, capsys):
             ]
         )
     assert e.value.code == 2  # a bad setting is bad input
-    assert "unknown search index 'annoy'" in capsys.readouterr().err
+    assert "index='annoy' must be one of 'chunked', 'faiss'" in capsys.readouterr().err

@@ -1,10 +1,13 @@
-"""Evaluation: Recall@N with multi-view matching (recall), descriptors and chunked search (retrieve),
-tables, plots and examples (report), and the protocol over checkpoints (run.evaluate)."""
+"""Evaluation: Recall@N with multi-view matching (recall), descriptors and the multi-view search
+(retrieve), the models (models) and sequences (sequences) evaluated, each model's results entry
+(entries), tables, plots and examples (report, figures), and the protocol over checkpoints
+(run.evaluate)."""
 
 from .config import EvalConfig
+from .models import UNTRAINED_PREFIX, CheckpointMismatchError, LoadedModel, load_model
 from .recall import one_percent_n, rank_clouds, recall_at_n, recall_from_ranking
 from .retrieve import random_yaw_shifts, roll_columns, search
-from .run import UNTRAINED_PREFIX, CheckpointMismatchError, LoadedModel, evaluate, load_model
+from .run import evaluate
 
 __all__ = [
     "evaluate",

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..config import Settings
-from ..errors import ConfigError
+from ..config import Bound, Settings, at_least, check_bounds, non_negative, positive, raise_problems
 from .retrieve import SEARCH_INDEXES
 
-#: Sequence lengths a run can evaluate (`kitti_xmodal.eval.run.length_rows`): the whole sequence, and
+#: Sequence lengths a run can evaluate (`kitti_xmodal.eval.sequences.length_rows`): the whole sequence, and
 #: its first third in recording order (the paper's Table III "1/3 length", docs/training.md).
 LENGTHS = ("full", "third")
 
@@ -31,29 +30,25 @@ class EvalConfig(Settings):
         # A results file holds the rolls as a JSON list; a tuple keeps the config hashable and equal.
         object.__setattr__(self, "roll_ks", tuple(int(k) for k in self.roll_ks))
         object.__setattr__(self, "lengths", tuple(str(v) for v in self.lengths))
-        checks = [
-            (self.view_stride >= 1, "view_stride must be at least 1"),
-            (self.batch >= 1, "batch must be at least 1"),
-            (self.threshold > 0, "threshold must be positive"),
-            (self.seed >= 0, "seed must be >= 0"),
-            (
-                self.index in SEARCH_INDEXES,
-                f"unknown search index {self.index!r}; choose one of {', '.join(SEARCH_INDEXES)}",
-            ),
-            (
-                self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
-                f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}",
-            ),
-            (self.examples >= 0, "examples must be >= 0"),
-            (all(k >= 1 for k in self.roll_ks), "roll_ks must be positive"),
-            (self.roll_clouds >= 1, "roll_clouds must be at least 1"),
-            (
-                len(self.lengths) >= 1
-                and all(v in LENGTHS for v in self.lengths)
-                and len(set(self.lengths)) == len(self.lengths),
-                f"lengths must be distinct values of {', '.join(LENGTHS)}, got {list(self.lengths)}",
-            ),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(f"EvalConfig: {msg}")
+        # No rolls at all is a choice (no roll measurement), not a roll out of range.
+        rules = EVAL_BOUNDS if self.roll_ks else {k: b for k, b in EVAL_BOUNDS.items() if k != "roll_ks"}
+        problems = check_bounds(self, rules)
+        if not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
+            problems.append(f"device={self.device!r} must be auto, cpu, cuda or cuda:N")
+        lengths = self.lengths
+        if not (lengths and all(v in LENGTHS for v in lengths) and len(set(lengths)) == len(lengths)):
+            problems.append(f"lengths={list(lengths)} must be distinct values of {', '.join(LENGTHS)}")
+        raise_problems(problems)
+
+
+#: The valid range of every EvalConfig setting with one, checked when a config is made.
+EVAL_BOUNDS: dict[str, Bound] = {
+    "view_stride": at_least(1, "Δ, stored range columns"),
+    "seed": non_negative(integer=True),
+    "batch": at_least(1, "images / clouds per forward pass"),
+    "threshold": positive("success radius, metres"),
+    "index": Bound(choices=SEARCH_INDEXES, note="the top-K search"),
+    "examples": non_negative("queries of the examples figure; 0 = none", integer=True),
+    "roll_ks": at_least(1, "view rolls k·Δ"),
+    "roll_clouds": at_least(1),
+}

@@ -106,8 +106,6 @@ def plot_examples(
             (len(query_rows), top)) and the view geometry, to outline the columns that matched.
     """
     plt = _plt()
-    from matplotlib.patches import Rectangle
-
     rows = list(query_rows)
     if not rows:
         raise ValueError("no queries to show")
@@ -139,34 +137,54 @@ def plot_examples(
                 ax.axis("off")
                 continue
             rng = np.asarray(ranges[ci])
-            ax.imshow(colourise_range(rng), aspect="auto", interpolation="nearest")
-            dist = float(np.linalg.norm(np.asarray(db_pos[ci]) - np.asarray(query_pos[qi])))
-            ok = dist <= threshold
-            colour = GOOD if ok else BAD
-            cf = "" if frame_ids is None else f" (frame {int(frame_ids[ci])})"
-            ax.set_title(
-                f"{'✓' if ok else '✗'} #{j + 1}: cloud {ci}{cf}, {dist:.1f} m away, s = {float(scores[qi, j]):.2f}",
-                fontsize=8,
-                color=colour,
-                loc="left",
-                pad=2,
-            )
-            for side in ax.spines.values():
-                side.set_edgecolor(colour)
-                side.set_linewidth(2)
+            _draw_cloud(ax, rng, j, ci, qi, float(scores[qi, j]), query_pos, db_pos, threshold, frame_ids)
             v = -1 if views is None else int(views[r, j])
             if v >= 0 and view_width and view_stride:
-                h, w = rng.shape
-                spans = _view_spans(v, view_width, view_stride, w)
-                veil = np.zeros((1, w, 4))
-                veil[..., 3] = 0.6  # the rest of the panorama dimmed, so the matched view stands out
-                for a, b in spans:
-                    veil[:, a:b, 3] = 0.0
-                    ax.add_patch(Rectangle((a - 0.5, -0.5), b - a, h, fill=False, edgecolor="white", linewidth=2.5))
-                ax.imshow(veil, aspect="auto", interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+                _outline_view(ax, rng.shape, v, view_width, view_stride)
+    legend = _examples_legend(top, threshold, views is not None and view_width, view_width)
+    fig.text(0.01, 0.01, "\n".join(textwrap.wrap(legend, 170)), fontsize=8, va="bottom")
+    fig.suptitle(f"Top-{top} clouds per query", fontsize=11, x=0.01, ha="left")
+    return _save(fig, path)
+
+
+def _draw_cloud(ax, rng, j, ci, qi, score, query_pos, db_pos, threshold, frame_ids) -> None:
+    """Cloud ``ci``, ranked ``j`` for query ``qi``: its range image, framed green within the threshold, else red."""
+    ax.imshow(colourise_range(rng), aspect="auto", interpolation="nearest")
+    dist = float(np.linalg.norm(np.asarray(db_pos[ci]) - np.asarray(query_pos[qi])))
+    ok = dist <= threshold
+    colour = GOOD if ok else BAD
+    cf = "" if frame_ids is None else f" (frame {int(frame_ids[ci])})"
+    ax.set_title(
+        f"{'✓' if ok else '✗'} #{j + 1}: cloud {ci}{cf}, {dist:.1f} m away, s = {score:.2f}",
+        fontsize=8,
+        color=colour,
+        loc="left",
+        pad=2,
+    )
+    for side in ax.spines.values():
+        side.set_edgecolor(colour)
+        side.set_linewidth(2)
+
+
+def _outline_view(ax, shape, v, view_width, view_stride) -> None:
+    """Box view ``v`` of a range image of ``shape`` and dim the rest of the panorama."""
+    from matplotlib.patches import Rectangle
+
+    h, w = shape
+    spans = _view_spans(v, view_width, view_stride, w)
+    veil = np.zeros((1, w, 4))
+    veil[..., 3] = 0.6  # the rest of the panorama dimmed, so the matched view stands out
+    for a, b in spans:
+        veil[:, a:b, 3] = 0.0
+        ax.add_patch(Rectangle((a - 0.5, -0.5), b - a, h, fill=False, edgecolor="white", linewidth=2.5))
+    ax.imshow(veil, aspect="auto", interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+
+
+def _examples_legend(top, threshold, with_views, view_width) -> str:
+    """What the examples figure shows, in words (printed under it)."""
     view_note = (
         f"Bright, in a white box: the view (L = {view_width} of the columns) whose descriptor matched the query best; "
-        if views is not None and view_width
+        if with_views
         else ""
     )
     legend = (
@@ -176,9 +194,7 @@ def plot_examples(
         f"s = the cosine similarity of the query's descriptor and that view's descriptor (1 = the same "
         f"direction), the score the ranking sorts by."
     )
-    fig.text(0.01, 0.01, "\n".join(textwrap.wrap(legend, 170)), fontsize=8, va="bottom")
-    fig.suptitle(f"Top-{top} clouds per query", fontsize=11, x=0.01, ha="left")
-    return _save(fig, path)
+    return legend
 
 
 def _map_axes(db_pos: np.ndarray) -> tuple[int, int]:

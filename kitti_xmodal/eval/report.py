@@ -31,7 +31,7 @@ def recall_png(key: str) -> str:
 
 
 def _pct(v) -> str:
-    if v is None or (isinstance(v, float) and np.isnan(v)):
+    if v is None or v != v:  # none measured, or NaN
         return "–"
     return f"{100.0 * v:.1f}"
 
@@ -178,3 +178,35 @@ def figure_links(results: dict[str, Any], prefix: str = "") -> str:
             if links:
                 lines.append(f"  - {label}: " + ", ".join(links))
     return "\n".join(lines) + "\n"
+
+
+def json_default(o):
+    """`json.dumps`'s ``default`` for results: NumPy scalars and arrays as plain numbers and lists."""
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def model_line(label: str, e: dict) -> str:
+    """The line printed per model and sequence: recalls in %, random-yaw recalls, speed."""
+    st = e["standard"]
+    txt = f"  {label}: R@1 {_pct(st['R@1'])}  R@5 {_pct(st['R@5'])}  R@10 {_pct(st['R@10'])}  R@1% {_pct(st['R@1%'])}"
+    if "random_yaw" in e:
+        y = e["random_yaw"]
+        txt += f"  | random yaw R@1 {_pct(y['R@1'])}  R@1% {_pct(y['R@1%'])}"
+    sp = e["speed"]
+    return txt + f"  | {sp['ms_per_image']:.1f} ms/image, {sp['ms_per_cloud']:.1f} ms/cloud"
+
+
+def console_say(progress: bool):
+    """A print function onto stderr (rich markup), or one that prints nothing without ``progress``."""
+    if not progress:
+        return lambda *_: None
+    from rich.console import Console
+
+    c = Console(stderr=True)
+    return c.print

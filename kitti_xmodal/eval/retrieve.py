@@ -7,8 +7,8 @@ whatever the map size: a map of a million view descriptors (33k clouds x 30 view
 = 1 GB of descriptors) is searched with about 64 MB of scratch at the default block sizes. A
 running top-k per query is merged block by block with the tie rule of
 :mod:`kitti_xmodal.eval.recall` (descending score, then ascending cloud index), so the chunked
-result equals the dense ranking exactly. :func:`search_faiss` returns the same ranking from a FAISS
-exact inner-product index (optional ``faiss-cpu``).
+result equals the dense ranking exactly. ``search(..., index="faiss")`` returns the same ranking
+from a FAISS exact inner-product index (optional ``faiss-cpu``).
 
 Descriptors: images and range images are read from the store in contiguous batches, encoded
 under ``torch.no_grad``, and timed per item for the speed figure.
@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 
+from ..progress import Bars
+
 __all__ = [
     "search",
-    "search_faiss",
     "SEARCH_INDEXES",
     "dense_cloud_scores",
     "random_yaw_shifts",
@@ -67,6 +67,9 @@ def _search_inputs(query, views, k, query_frame_id, db_frame_id):
     return query, k, np.asarray(query_frame_id), np.asarray(db_frame_id)
 
 
+SEARCH_INDEXES = ("chunked", "faiss")
+
+
 def search(
     query: np.ndarray,
     views: np.ndarray,
@@ -75,27 +78,47 @@ def search(
     db_frame_id: np.ndarray | None = None,
     query_block: int = 256,
     cloud_block: int = 2048,
+    index: str = "chunked",
+    first_views: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k clouds for every query by chunked matrix products.
+    """Top-k clouds for every query, by descending best-view score, then ascending cloud index.
 
     Args:
         query: (Q, d) query descriptors.
         views: (D, n_v, d) view descriptors of every cloud (an ``np.memmap`` works too).
         k: list length; clipped to D.
         query_frame_id, db_frame_id: when given, the cloud with the query's frame id is removed.
-        query_block, cloud_block: block sizes; they change memory, not results.
+        query_block, cloud_block: block sizes; they change memory, not results (with FAISS:
+            queries per call, fewer once k' is large, and clouds added to the index per step).
+        index: "chunked" (blocked matrix products in NumPy, nothing to install) or "faiss" (an
+            exact FAISS inner-product index, the optional ``faiss-cpu``; `_faiss_top_clouds`).
+            Same ranking; FAISS's scores may differ in the last float32 bits, and clouds whose
+            scores differ by that little may then swap.
+        first_views: with FAISS, the first k' views asked per query; by default (k + 1) n_v + 1.
 
     Returns:
         (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
     """
-    query, k, query_frame_id, db_frame_id = _search_inputs(query, views, k, query_frame_id, db_frame_id)
+    if index not in SEARCH_INDEXES:
+        raise ValueError(f"unknown search index {index!r}; choose one of {', '.join(SEARCH_INDEXES)}")
+    faiss = _import_faiss() if index == "faiss" else None  # named before any input is looked at
+    query, k, q_fid, db_fid = _search_inputs(query, views, k, query_frame_id, db_frame_id)
+    if faiss is not None:
+        idx, sc = _faiss_top_clouds(faiss, query, views, k, q_fid, db_fid, query_block, cloud_block, first_views)
+    else:
+        idx, sc = _chunked_top_clouds(query, views, k, q_fid, db_fid, query_block, cloud_block)
+    return np.where(np.isneginf(sc), -1, idx), sc
+
+
+def _chunked_top_clouds(query, views, k, query_frame_id, db_frame_id, query_block, cloud_block):
+    """`search` by chunked matrix products: a running top-k per query block, merged cloud block by cloud block."""
     exclude = query_frame_id is not None
     nq, d = query.shape
     nd, nv, _ = views.shape
-    best_i = np.full((nq, 0), -1, dtype=np.int64)
-    best_s = np.full((nq, 0), -np.inf, dtype=np.float32)
-    best_i = [best_i[q0 : q0 + query_block] for q0 in range(0, nq, query_block)]
-    best_s = [best_s[q0 : q0 + query_block] for q0 in range(0, nq, query_block)]
+    if not nq:  # no query blocks at all; concatenate needs at least one
+        return np.empty((0, k), dtype=np.int64), np.empty((0, k), dtype=np.float32)
+    best_i = [np.full((len(query[q0 : q0 + query_block]), 0), -1, dtype=np.int64) for q0 in range(0, nq, query_block)]
+    best_s = [np.full((len(b), 0), -np.inf, dtype=np.float32) for b in best_i]
     for c0 in range(0, nd, cloud_block):
         block = np.asarray(views[c0 : c0 + cloud_block], dtype=np.float32)
         nc = len(block)
@@ -108,15 +131,7 @@ def search(
                 s[query_frame_id[q0 : q0 + query_block, None] == db_frame_id[None, c0 : c0 + nc]] = -np.inf
             cand_i = np.broadcast_to(cols, s.shape)
             best_i[b], best_s[b] = _merge_topk(best_i[b], best_s[b], cand_i, s, k)
-    if not nq:  # no query blocks at all; concatenate needs at least one
-        return np.empty((0, k), dtype=np.int64), np.empty((0, k), dtype=np.float32)
-    idx = np.concatenate(best_i, axis=0)
-    sc = np.concatenate(best_s, axis=0)
-    idx = np.where(np.isneginf(sc), -1, idx)
-    return idx, sc
-
-
-SEARCH_INDEXES = ("chunked", "faiss")
+    return np.concatenate(best_i, axis=0), np.concatenate(best_s, axis=0)
 
 
 def _import_faiss():
@@ -161,27 +176,18 @@ def _clouds_from_views(s, v, nd, nv, k, q_fid, db_fid):
     return idx, out, final
 
 
-def search_faiss(
-    query: np.ndarray,
-    views: np.ndarray,
-    k: int,
-    query_frame_id: np.ndarray | None = None,
-    db_frame_id: np.ndarray | None = None,
-    query_block: int = 256,
-    cloud_block: int = 2048,
-    first_views: int | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k clouds for every query from a FAISS exact inner-product index; same result as :func:`search`.
+def _faiss_top_clouds(faiss, query, views, k, q_fid, db_fid, query_block, cloud_block, first_views):
+    """`search` from a FAISS exact inner-product index over every view.
 
     Why: for maps too large for the chunked path's time (its memory is already bounded). Both
     pay the same exact (Q x D·n_v) product; FAISS then selects the top views in multithreaded
     C++ where the chunked path merges blocks in single-threaded NumPy, and its index is the
     usual starting point for faster (GPU or approximate) searches. On one thread it is not
     faster: measured on a 2-core Intel Xeon with OMP_NUM_THREADS=1, 2000 queries x 8000
-    clouds x 30 views x 256 floats took 5.3 s against 4.4 s for :func:`search`; any gain needs
-    more cores and was not measured. It needs the optional ``faiss-cpu`` package and holds a
-    float32 copy of all D·n_v view descriptors in memory (``views`` may be an ``np.memmap``; it is
-    read in blocks of ``cloud_block`` clouds).
+    clouds x 30 views x 256 floats took 5.3 s against 4.4 s for the chunked search; any gain
+    needs more cores and was not measured. It holds a float32 copy of all D·n_v view
+    descriptors in memory (``views`` may be an ``np.memmap``; it is read in blocks of
+    ``cloud_block`` clouds).
 
     Exact, not approximate: an ``IndexFlatIP`` over every view returns the top k' views per query;
     views map to clouds (a cloud's first, i.e. best, returned view is its score), the query's own
@@ -190,24 +196,10 @@ def search_faiss(
     view scores at most that, so it can neither beat nor tie the list); otherwise k' doubles, per
     query block and only for the queries still lacking, until that holds or all views were
     returned. Many top views of one cloud, or heavy ties (a collapsed model), only make k' grow.
-
-    Scores come from FAISS, so they may differ from :func:`search`'s in the last float32 bits,
-    and clouds whose scores differ by that little may then swap; on exactly representable
-    descriptors the two results are identical.
-
-    Args:
-        query, views, k, query_frame_id, db_frame_id: as :func:`search`.
-        query_block: queries per FAISS call (fewer once k' is large, so a call returns at most
-            ``query_block * cloud_block`` results).
-        cloud_block: clouds added to the index per step.
-        first_views: the first k'; by default (k + 1) n_v + 1, which always holds k clouds other
-            than the query's own, so k' grows only where scores tie at the last returned view.
-
-    Returns:
-        (index (Q, k) int64, score (Q, k) float32), -1 / -inf where fewer than k candidates remain.
+    The first k', (k + 1) n_v + 1 by default, always holds k clouds other than the query's own,
+    so k' grows only where scores tie at the last returned view. On exactly representable
+    descriptors the result is the chunked search's, bit for bit.
     """
-    faiss = _import_faiss()
-    query, k, q_fid, db_fid = _search_inputs(query, views, k, query_frame_id, db_frame_id)
     nq, d = query.shape
     nd, nv, _ = views.shape
     index = faiss.IndexFlatIP(d)
@@ -243,7 +235,6 @@ def search_faiss(
                 kv = min(n, 2 * kv)
     finally:
         faiss.cvar.distance_compute_blas_threshold = blas_threshold
-    idx = np.where(np.isneginf(sc), -1, idx)
     return idx, sc
 
 
@@ -269,39 +260,6 @@ def roll_columns(range_images: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     for i, s in enumerate(np.asarray(shifts)):
         out[i] = np.roll(range_images[i], int(s), axis=-1)
     return out
-
-
-def _progress(progress: bool, description: str, total: int):
-    if not progress:
-        return nullcontext(None)
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    # stderr: stdout carries results only.
-    p = Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-    )
-    return _Bar(p, description, total)
-
-
-class _Bar:
-    def __init__(self, p, description, total):
-        self.p, self.description, self.total = p, description, total
-
-    def __enter__(self):
-        self.p.__enter__()
-        self.task = self.p.add_task(self.description, total=self.total)
-        return self
-
-    def advance(self, n):
-        self.p.advance(self.task, n)
-
-    def __exit__(self, *exc):
-        return self.p.__exit__(*exc)
 
 
 class _Clock:
@@ -368,7 +326,8 @@ def encode_images(
     n = images.shape[0]
     out = None
     clock = _Clock()
-    with _progress(progress, description, n) as bar, torch.no_grad():
+    with Bars(progress) as bars, torch.no_grad():  # bars on stderr: stdout carries results only
+        bar = bars.add(description, n)
         for s0, s1 in _batches(n, batch):
             arr = np.asarray(images[s0:s1])
             x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
@@ -380,8 +339,7 @@ def encode_images(
             if out is None:
                 out = np.empty((n, g.shape[1]), dtype=np.float32)
             out[s0:s1] = g
-            if bar is not None:
-                bar.advance(s1 - s0)
+            bars.advance(bar, s1 - s0)
     return out, clock.per_item()
 
 
@@ -410,7 +368,8 @@ def encode_clouds(
     n = ranges.shape[0]
     out = None
     clock = _Clock()
-    with _progress(progress, description, n) as bar, torch.no_grad():
+    with Bars(progress) as bars, torch.no_grad():  # bars on stderr: stdout carries results only
+        bar = bars.add(description, n)
         for s0, s1 in _batches(n, batch):
             arr = np.asarray(ranges[s0:s1], dtype=np.float32)
             if shifts is not None:
@@ -425,8 +384,7 @@ def encode_clouds(
             if out is None:
                 out = np.empty((n,) + v.shape[1:], dtype=np.float32)
             out[s0:s1] = v
-            if bar is not None:
-                bar.advance(s1 - s0)
+            bars.advance(bar, s1 - s0)
     return out, clock.per_item()
 
 
