@@ -206,7 +206,9 @@ def test_a_spliced_items_far_cloud_is_redrawn_away_from_every_piece():
     # frames along a line 5 m apart: pieces at 0 m and 50 m; only frames beyond 70 m are far from both
     positions = np.stack([np.arange(30) * 5.0, np.zeros(30), np.zeros(30)], 1)
     fake = SimpleNamespace(
-        _index=[SimpleNamespace(positions=positions, frame_ok=np.ones(30, bool))], far_distance=20.0, seed=0, epoch=0
+        _index=[SimpleNamespace(positions=positions, frame_ok=np.ones(30, bool))],
+        config=SimpleNamespace(far_distance=20.0, seed=0),
+        epoch=0,
     )
     pieces = [(0, 0), (0, 10)]
     for index in range(20):
