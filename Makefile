@@ -24,7 +24,7 @@ TORCH_INDEX ?=
 EXTRAS      ?= train,synth,faiss,dask,mamba
 TEST_EXTRAS ?= test
 # What `make lint` type-checks (mypy, configured in pyproject.toml): one word per module or package.
-TYPED       := kitti_xmodal/config.py kitti_xmodal/store kitti_xmodal/readers
+TYPED       := kitti_xmodal/config.py kitti_xmodal/store kitti_xmodal/readers kitti_xmodal/data
 export NUMBA_THREADING_LAYER ?= workqueue
 
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url $(TORCH_INDEX),)

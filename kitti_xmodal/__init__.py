@@ -41,7 +41,7 @@ _LAZY = {
     "XModalDataset": ".data",
     "FrameDataset": ".data",
     "PairDataset": ".data",
-    "load_checkpoint": ".train.loop",
+    "load_checkpoint": ".train.checkpoint",
     "open_dataset": ".store.labelled",
     "evaluate": ".eval",
     "EvalConfig": ".eval",

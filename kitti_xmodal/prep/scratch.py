@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import replacing
 from ..labels.frame import FrameData
 from ..store import schema
 
@@ -150,18 +151,16 @@ def save_block(directory: str | Path, block: int, records: list[tuple[int, bytes
         at += len(rec)
     path = block_path(directory, block)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(_BLOCK_MAGIC + len(records).to_bytes(4, "little") + index.tobytes())
-            for _, rec in records:
-                f.write(rec)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)  # a part written before a full disk would only take space
-        from ..store.writer import write_failed
+    with replacing(path) as tmp:  # a part written before a full disk goes, so it takes no space
+        try:
+            with open(tmp, "wb") as f:
+                f.write(_BLOCK_MAGIC + len(records).to_bytes(4, "little") + index.tobytes())
+                for _, rec in records:
+                    f.write(rec)
+        except OSError as exc:
+            from ..store.writer import write_failed
 
-        raise write_failed(path, exc) from None
-    os.replace(tmp, path)
+            raise write_failed(path, exc) from None
 
 
 #: Index of each block file this process has read, by (path, size, mtime): a pair block reads a

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..atomic import replacing
 from ..errors import CheckpointError
 from ..model.config import tuplify
 
@@ -69,13 +69,12 @@ def write_checkpoint(obj: Any, path: Path) -> None:
     # without the reason, while a plain write raises the OSError that names the problem.
     buf = io.BytesIO()
     torch.save(obj, buf)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.getbuffer())
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror, str(tmp)) from exc
-    os.replace(tmp, path)
+    with replacing(path, tmp):
+        try:
+            with open(tmp, "wb") as f:
+                f.write(buf.getbuffer())
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, str(tmp)) from exc
 
 
 def read_checkpoint(path: Path, map_location="cpu") -> dict[str, Any]:
