@@ -146,3 +146,19 @@ def test_the_cli_refuses_a_bad_value_in_one_line_with_exit_2(tmp_path):
 def test_replace_checks_the_new_values_too():
     with pytest.raises(ConfigError, match="batch_size=0"):
         dataclasses.replace(DemoConfig.quick(), batch_size=0)
+
+
+# ----------------------------------------------------------------- the recipe's spread in the report
+def test_the_report_places_a_run_within_or_outside_the_measured_spread():
+    """Town A's measured R@1 runs are 18.5% and 10.5%: a default run at 15% lies within, one at 30%
+    above; a run of other settings is told the spread is for comparison only."""
+    from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
+
+    assert RECIPE_SPREAD[0].low_high(0) == (0.105, 0.185)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.15}))
+    assert "lies within the range measured on town A (10.5-18.5%)" in inside
+    assert "| A: the demo's own test town | 18.5 / 37.3 / 46.8 | 10.5 / 22.8 / 32.7 | 14.5 / 30.0 / 39.8 |" in inside
+    assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
+    assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.05}))  # another seed: same recipe
+    other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))
+    assert "differ from the measured recipe" in other and "lies within" not in other

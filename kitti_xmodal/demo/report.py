@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ABLATIONS, COMPARE_BASELINE, DemoConfig, assignments
+from .spread import spread_lines
 
 __all__ = ["comparison_table", "plot_loss", "write_report"]
 
@@ -336,6 +337,7 @@ def write_report(
     lines = [
         *_header_lines(cfg, seq, threads),
         *_recall_lines(cfg, results, seq),
+        *spread_lines(cfg, tr["standard"]),
         *_figure_lines(seq, tr, un, loss_png),
         *_time_lines(times, total, cpu),
         *_ablation_lines(cfg),

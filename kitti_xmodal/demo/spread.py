@@ -1,0 +1,94 @@
+"""How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17), set beside the run.
+
+One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
+the same town, and the towns differ more than the seeds. The report prints the measured spread so
+that a reader does not take the demo's single run for the recipe's recall.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import DemoConfig
+
+
+@dataclass(frozen=True)
+class TownSpread:
+    """Recall (R@1, R@5, R@10 as fractions) of each training seed on one held-out town."""
+
+    town: str
+    description: str
+    runs: tuple[tuple[float, float, float], ...]
+    chance: tuple[float, float, float]
+
+    def mean(self) -> tuple[float, ...]:
+        return tuple(sum(r[k] for r in self.runs) / len(self.runs) for k in range(3))
+
+    def low_high(self, k: int) -> tuple[float, float]:
+        values = [r[k] for r in self.runs]
+        return min(values), max(values)
+
+
+#: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-21, 2-core AMD EPYC, docs/experiments.md
+#: E17): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw.
+RECIPE_SPREAD = (
+    TownSpread("A", "the demo's own test town", ((0.185, 0.373, 0.468), (0.105, 0.228, 0.327)), (0.063, 0.278, 0.480)),
+    TownSpread("B", "the same route, seed 31", ((0.137, 0.235, 0.333), (0.152, 0.308, 0.390)), (0.063, 0.278, 0.480)),
+    TownSpread(
+        "C", "the real KITTI-07 route, seed 53", ((0.060, 0.163, 0.287), (0.035, 0.140, 0.203)), (0.051, 0.228, 0.399)
+    ),
+)
+#: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
+SPREAD_SOURCE = "2 training seeds, 2-core AMD EPYC, `benchmarks/bench_learning.py` (docs/experiments.md E17)"
+
+
+def same_recipe(cfg: DemoConfig) -> bool:
+    """Whether ``cfg`` trains as the default demo does (what RECIPE_SPREAD measured) and tests on its town."""
+    d = DemoConfig()
+    same_towns = (cfg.train_towns, cfg.train_frames, cfg.train_seed, cfg.train_route, cfg.test_frames, cfg.test_seed)
+    default_towns = (d.train_towns, d.train_frames, d.train_seed, d.train_route, d.test_frames, d.test_seed)
+    return (
+        same_towns == default_towns
+        and cfg.train_configs()[1].steps == d.train_configs()[1].steps
+        and (_without_seed(cfg) == _without_seed(d))
+    )
+
+
+def _without_seed(cfg: DemoConfig):
+    model, train = cfg.train_configs()
+    return model, train.to_dict() | {"seed": None}
+
+
+def spread_lines(cfg: DemoConfig, trained: dict) -> list[str]:
+    """The report's section: the recipe's spread per town, and where this run's R@1 falls on town A."""
+    pc = lambda v: f"{100 * v:.1f}"  # noqa: E731
+    rows = []
+    for t in RECIPE_SPREAD:
+        lo, hi = t.low_high(0)
+        rows.append(
+            f"| {t.town}: {t.description} | "
+            + " | ".join(" / ".join(pc(v) for v in run) for run in t.runs)
+            + f" | {' / '.join(pc(v) for v in t.mean())} | {pc(lo)}-{pc(hi)} | {' / '.join(pc(v) for v in t.chance)} |"
+        )
+    seeds = " | ".join(f"seed {i}" for i in range(len(RECIPE_SPREAD[0].runs)))
+    lines = [
+        "## How far one run goes",
+        "",
+        f"The recipe's recall over training seeds and held-out towns ({SPREAD_SOURCE}); R@1 / R@5 / R@10 in %:",
+        "",
+        f"| town | {seeds} | mean | R@1 range | random ranking |",
+        "|---|" + "---|" * (len(RECIPE_SPREAD[0].runs) + 3),
+        *rows,
+        "",
+    ]
+    lo, hi = RECIPE_SPREAD[0].low_high(0)
+    r1 = trained["R@1"]
+    if not same_recipe(cfg):
+        where = "This run's settings differ from the measured recipe, so the spread is for comparison only."
+    elif lo <= r1 <= hi:
+        where = f"This run's R@1 ({pc(r1)}%) lies within the range measured on town A ({pc(lo)}-{pc(hi)}%)."
+    else:
+        side = "above" if r1 > hi else "below"
+        where = f"This run's R@1 ({pc(r1)}%) lies {side} the range measured on town A ({pc(lo)}-{pc(hi)}%)."
+    return lines + [where + " A single run is one draw of this spread.", ""]
