@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
+
 
 class Bars:
     """Rich progress bars (description, bar, done/total, elapsed, remaining, and with ``postfix``
@@ -11,7 +16,7 @@ class Bars:
     def __init__(self, enabled: bool, postfix: bool = False):
         self.enabled = enabled
         self.postfix = postfix
-        self._p = None
+        self._p: Progress | None = None
 
     def __enter__(self):
         if self.enabled:
@@ -41,7 +46,7 @@ class Bars:
     def add(self, description: str, total: int, completed: int = 0):
         if self._p is None:
             return None
-        extra = {"postfix": ""} if self.postfix else {}
+        extra: dict[str, Any] = {"postfix": ""} if self.postfix else {}
         return self._p.add_task(description, total=total, completed=completed, **extra)
 
     def advance(self, task, n: int = 1):
@@ -51,7 +56,7 @@ class Bars:
     def update(self, task, completed: int, postfix: str = ""):
         """Set a bar's count (and, with ``postfix``, its text)."""
         if self._p is not None and task is not None:
-            extra = {"postfix": postfix} if self.postfix else {}
+            extra: dict[str, Any] = {"postfix": postfix} if self.postfix else {}
             self._p.update(task, completed=completed, **extra)
 
     def __exit__(self, *exc):

@@ -140,7 +140,8 @@ class FrameDataset(_StoreDataset):
         self.rows = np.flatnonzero(np.asarray(self.sq["frame_ok"][:], dtype=bool))
         self.frame_ids = self.frame_id[self.rows]
         if depth_image:
-            self._dirs = range_pixel_directions(*self.range_size, *self.fov)
+            height, width = self.range_size
+            self._dirs = range_pixel_directions(height, width, *self.fov)
             self._T_C_L = np.linalg.inv(self.T_L_C2)
 
     def __len__(self) -> int:
@@ -295,13 +296,13 @@ class PairDataset(_StoreDataset):
             pos, neg = score <= pos_t, score >= neg_t
         else:
             if by == "lidar_overlap":
-                score = self.optional.get("lidar_overlap")
-                if score is None or np.isnan(score).all():
+                overlap = self.optional.get("lidar_overlap")
+                if overlap is None or np.isnan(overlap).all():
                     raise StoreError(
                         f"{self.path}: sequence {self.seq} has no LiDAR overlap labels (prepare it with "
                         f"--set pair.lidar_overlap=true)"
                     )
-                score = score[self.rows]
+                score = overlap[self.rows]
             else:
                 score = self.best_view_similarity()
             pos, neg = score >= pos_t, score <= neg_t

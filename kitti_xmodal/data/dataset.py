@@ -25,7 +25,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -37,13 +37,16 @@ from ..store.schema import FORMAT_VERSION  # noqa: F401  (re-exported: the versi
 from . import labels_from_store as L
 from .config import DataConfig
 
+if TYPE_CHECKING:
+    from ..store import Store
+
 #: Fourth entry of a splice generator's seed: keeps its draws apart from the item's own.
 _SPLICE_STREAM = 1
 #: ... and of the redraw of a spliced item's far cloud.
 _FAR_STREAM = 2
 
 
-def _open_store(path: Path):
+def _open_store(path: Path) -> Store:
     from ..store import open_store
 
     return open_store(path)
@@ -207,7 +210,7 @@ class XModalDataset(Dataset):
         self.store = _open_store(Path(store)) if isinstance(store, (str, Path)) else store
         self.path = Path(self.store.path)
         self.epoch = 0
-        self._store = None
+        self._store: Store | None = None
         self._cache: _ChunkCache | None = None
         self._arrays: dict = {}
         self._seq_handles: dict = {}
@@ -332,8 +335,9 @@ class XModalDataset(Dataset):
             min_corr,
             include_self,
         )
-        rng_shape = tuple(int(x) for x in _arr(sq, "range").shape[1:3])
-        img_shape = tuple(int(x) for x in _arr(sq, "image").shape[1:3])
+        rng_h, rng_w = _arr(sq, "range").shape[1:3]
+        img_h, img_w = _arr(sq, "image").shape[1:3]
+        rng_shape, img_shape = (int(rng_h), int(rng_w)), (int(img_h), int(img_w))
         self_rows = np.full(len(positions), -1, np.int64)
         own = np.flatnonzero((pairs[:, 0] == pairs[:, 1]) & (pair_corr >= 0))
         own = own[corr_count[pair_corr[own]] >= max(min_corr, 1)]
@@ -570,9 +574,7 @@ class XModalDataset(Dataset):
             sj, tj = (int(x) for x in self._items[srng.integers(len(self._items))][:2])
             if sj != si and not self.distinct_sequences:
                 continue  # distances to another sequence's frames are unknown: its piece could show this place
-            if self._index[sj].self_rows[tj] < 0 or not np.array_equal(
-                self._index[sj].splice_cols, self._index[si].splice_cols
-            ):
+            if self._index[sj].self_rows[tj] < 0 or not np.array_equal(self._splice_cols(sj), self._splice_cols(si)):
                 continue  # no self pair, or another camera calibration (its cuts would fall elsewhere)
             pos = self._index[sj].positions[tj]
             if any(
@@ -585,6 +587,7 @@ class XModalDataset(Dataset):
 
     def _row(self, si: int, name: str, i: int) -> np.ndarray:
         arr = self._array(si, self._seq(si), name)  # opens the store (and the cache) on first use
+        assert self._cache is not None
         return self._cache.row(arr, f"{si}/{name}", i)
 
     def _pair_labels(self, si: int, prow: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -612,8 +615,16 @@ class XModalDataset(Dataset):
                     int(self._index[sj].camera_points[tj]),
                 )
             )
+        images, ranges, visible, corr_uv, corr_rc, camera_points = (list(part) for part in zip(*frames))
         si = plan[0][0]  # the cuts follow the first frame's camera (splice_plan mixes no other calibration)
-        return L.splice_frames(*(list(part) for part in zip(*frames)), cut_u, self._index[si].splice_cols[cut_u])
+        return L.splice_frames(
+            images, ranges, visible, corr_uv, corr_rc, camera_points, cut_u, self._splice_cols(si)[cut_u]
+        )
+
+    def _splice_cols(self, si: int) -> np.ndarray:
+        cols = self._index[si].splice_cols
+        assert cols is not None  # every sequence has them once splicing is on, and only then is a splice planned
+        return cols
 
     def _resize_range(self, r: np.ndarray) -> torch.Tensor:
         t = torch.from_numpy(np.ascontiguousarray(r))[None]  # (1, H, W)

@@ -23,7 +23,7 @@ from .config import DataConfig
 from .dataset import XModalDataset, _open_store
 
 
-def stores_sequences(stores: Sequence, seqs: Sequence[str] | None) -> list[list[str] | None]:
+def stores_sequences(stores: Sequence, seqs: Sequence[str] | None) -> Sequence[list[str] | None]:
     """Per opened store, the sequences of ``seqs`` it holds (None: all of them)."""
     if not seqs:
         return [None] * len(stores)

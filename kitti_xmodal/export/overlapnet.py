@@ -34,12 +34,15 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import njit
 
 from ..errors import InputError, StoreError
+
+if TYPE_CHECKING:
+    from rich.progress import Progress, TaskID
 
 #: A moved pixel matches the current one within this many metres (fixed in OverlapNet).
 MATCH_THRESHOLD = 1.0
@@ -209,7 +212,7 @@ def overlap_matrix(
     proj: Projection = DEFAULT,
     progress: Callable[[int], None] | None = None,
     scratch: Path | None = None,
-    name_of: Callable[[int], str] = str,
+    name_of: Callable[[int], str | Path] = str,
 ) -> np.ndarray:
     """(len(current), N) OverlapNet overlaps of each current frame (indices into the N frames)
     with every frame. ``load_xyz(i)``: frame i's raw points (M, 3); ``poses_L``: (N, 4, 4) T_W_L.
@@ -225,6 +228,7 @@ def overlap_matrix(
     abs_down, fov = proj.angles()
     n, nc = len(poses_L), len(current)
     shape = (nc, proj.height, proj.width)
+    cur: np.ndarray  # a memmap under `scratch`, else in memory
     if scratch is not None:
         cur = np.lib.format.open_memmap(Path(scratch) / "current_range.npy", "w+", np.float32, shape)
     else:
@@ -248,7 +252,7 @@ def overlap_matrix(
             # current frame, two matrix products (the same BLAS rounding, so a point on a pixel
             # boundary, or a (0, 0, 0) point that moves to ~1e-15 m, lands where it does there).
             world = poses_L[j].dot(_homogeneous(xyz).T)
-        for k in near:
+        for k in near.tolist():
             m = inv_cur[k].dot(world)
             moved = _range_image(m[0], m[1], m[2], proj.height, proj.width, abs_down, fov, proj.max_range)
             out[k, j] = _matches(cur[k], moved, MATCH_THRESHOLD) / valid[k]
@@ -397,7 +401,8 @@ class _Progress:
 
     def __init__(self, enabled: bool, total: int, label: str):
         self.enabled, self.total, self.label = enabled, total, label
-        self._p = self._task = None
+        self._p: Progress | None = None
+        self._task: TaskID | None = None
 
     def __enter__(self):
         if self.enabled:
@@ -410,6 +415,7 @@ class _Progress:
 
     def advance(self, n: int = 1) -> None:
         if self._p is not None:
+            assert self._task is not None  # added with the bar in __enter__
             self._p.advance(self._task, n)
 
     def __exit__(self, *exc):

@@ -47,7 +47,7 @@ def _visible_columns_of(points, T, range_t2, fov_up_deg, fov_down_deg, epsilon, 
             if row >= 0:
                 d = range_t2[row, col]
                 if d > 0.0 and abs(d - rb[k]) < epsilon:
-                    vis = col
+                    vis = col  # type: ignore[assignment]  # Numba unifies the literal -1 and col as int64
             out_cols[s0 + k] = vis
 
 

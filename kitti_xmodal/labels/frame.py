@@ -102,8 +102,8 @@ def compute_frame(
     if crop is None:
         box = crop_box(image.shape[0], image.shape[1], ic.height, ic.width, ic.anchor)
     else:
-        box = tuple(int(v) for v in crop)
-        x0, y0, x1, y1 = box
+        x0, y0, x1, y1 = tuple(int(v) for v in crop)
+        box = (x0, y0, x1, y1)
         if not (0 <= x0 < x1 <= image.shape[1] and 0 <= y0 < y1 <= image.shape[0]):
             raise ValueError(f"crop {box} does not lie in the {image.shape[1]}x{image.shape[0]} image")
     net = crop_and_resize(image, box, ic.height, ic.width) if network_image else None
