@@ -101,66 +101,11 @@ def surface_reference(
 
     g = np.nonzero(kind == GROUND)[0]
     if len(g):
-        x, y = P[g, 0], P[g, 1]
-        if scene.ground is not None:
-            lat, along = scene.ground.lookup(P[g, :2])
-        else:
-            lat, along = np.zeros(len(g)), x
-        alat = np.abs(lat)
-        grain = 0.85 + 0.3 * fine[g]
-        road = alat < ROAD_HALF_WIDTH
-        side = (alat >= ROAD_HALF_WIDTH) & (alat < SIDEWALK_OUTER)
-        grass = alat >= SIDEWALK_OUTER
-        c = np.zeros((len(g), 3))
-        r = np.zeros(len(g))
-        ir, isd, ig = np.nonzero(road)[0], np.nonzero(side)[0], np.nonzero(grass)[0]
-        patch = _value_noise(x[ir], y[ir], 6.0, 11)
-        c[ir] = (0.16 + 0.06 * patch)[:, None] * grain[ir, None]
-        r[ir] = 0.12 + 0.08 * patch
-        tiles = (np.floor(along[isd] * 2) + np.floor(lat[isd] * 2)) % 2
-        c[isd] = (0.48 + 0.06 * tiles)[:, None] * grain[isd, None] * [1.0, 0.98, 0.94]
-        r[isd] = 0.32
-        kerb = (alat >= ROAD_HALF_WIDTH) & (alat < ROAD_HALF_WIDTH + 0.25)
-        c[kerb] = 0.62
-        n1 = _value_noise(x[ig], y[ig], 3.0, 21)
-        n2 = _value_noise(x[ig], y[ig], 0.5, 22)
-        c[ig] = np.asarray(app.grass) * (0.6 + 0.5 * n1[:, None] + 0.3 * n2[:, None])
-        r[ig] = 0.22 + 0.15 * n2
-        # Lane markings: dashed centre line 1.75 m left of the path, solid edge lines near the kerb.
-        centre = (np.abs(lat - 1.75) < 0.07) & ((along % 12.0) < 4.0)
-        edge = np.abs(alat - (ROAD_HALF_WIDTH - 0.3)) < 0.08
-        mark = road & (centre | edge)
-        c[mark] = 0.85
-        r[mark] = 0.75
-        albedo[g], refl[g] = c, r
+        albedo[g], refl[g] = _ground_surface(scene, P[g], fine[g], app)
 
     f = np.nonzero(kind == FACADE)[0]
     if len(f):
-        pr = scene.params[obj[f]]
-        fr = scene.frames[obj[f]]
-        dx, dy = P[f, 0] - fr[:, 0], P[f, 1] - fr[:, 1]
-        cy, sy = np.cos(fr[:, 2]), np.sin(fr[:, 2])
-        lx, ly = cy * dx + sy * dy, -sy * dx + cy * dy
-        nlx = cy * N[f, 0] + sy * N[f, 1]
-        u = np.where(np.abs(nlx) > 0.7, ly, lx) + pr[:, 6]
-        v = P[f, 2] - fr[:, 3]
-        vertical = np.abs(N[f, 2]) < 0.5
-        floor = np.floor(v / pr[:, 0])
-        fu = (u / pr[:, 1]) % 1.0
-        fv = (v / pr[:, 0]) % 1.0
-        win = vertical & (np.abs(fu - 0.5) < pr[:, 2] / 2) & (np.abs(fv - 0.55) < pr[:, 3] / 2) & (floor >= 1)
-        shop = vertical & (pr[:, 4] > 0.5) & (floor == 0) & (v > 0.5) & (v < pr[:, 0] * 0.85) & (fu > 0.08)
-        lit = _hash(np.floor(u / pr[:, 1]), floor, obj[f], salt=3)
-        c = albedo[f] * (0.9 + 0.2 * fine[f, None])
-        wc = np.stack([0.10 + 0.25 * pr[:, 7], 0.13 + 0.15 * lit, 0.18 + 0.1 * pr[:, 7]], axis=1) * (
-            0.6 + 0.8 * lit[:, None]
-        )
-        c[win | shop] = wc[win | shop]
-        roof = ~vertical
-        c[roof & (pr[:, 0] < 50)] = 0.32 + 0.1 * fine[f][roof & (pr[:, 0] < 50), None]
-        albedo[f] = c
-        glass[f] = win | shop
-        refl[f] = np.where(win | shop, 0.06, refl[f])
+        albedo[f], glass[f], refl[f] = _facade_surface(scene, obj[f], P[f], N[f], fine[f], albedo[f], refl[f])
 
     for kd, amp in (
         (FOLIAGE, 0.45),
@@ -185,6 +130,69 @@ def surface_reference(
         albedo[cb[wheel]] = 0.04
     glass |= kind == CAR_GLASS
     return np.clip(albedo, 0, 1), np.clip(refl, 0, 1), glass
+
+
+def _ground_surface(scene: Scene, Pg: np.ndarray, fine_g: np.ndarray, app: Appearance) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo and reflectance of ground hits: road with lane markings, sidewalk tiles, kerb, grass."""
+    x, y = Pg[:, 0], Pg[:, 1]
+    if scene.ground is not None:
+        lat, along = scene.ground.lookup(Pg[:, :2])
+    else:
+        lat, along = np.zeros(len(Pg)), x
+    alat = np.abs(lat)
+    grain = 0.85 + 0.3 * fine_g
+    road = alat < ROAD_HALF_WIDTH
+    side = (alat >= ROAD_HALF_WIDTH) & (alat < SIDEWALK_OUTER)
+    grass = alat >= SIDEWALK_OUTER
+    c = np.zeros((len(Pg), 3))
+    r = np.zeros(len(Pg))
+    ir, isd, ig = np.nonzero(road)[0], np.nonzero(side)[0], np.nonzero(grass)[0]
+    patch = _value_noise(x[ir], y[ir], 6.0, 11)
+    c[ir] = (0.16 + 0.06 * patch)[:, None] * grain[ir, None]
+    r[ir] = 0.12 + 0.08 * patch
+    tiles = (np.floor(along[isd] * 2) + np.floor(lat[isd] * 2)) % 2
+    c[isd] = (0.48 + 0.06 * tiles)[:, None] * grain[isd, None] * [1.0, 0.98, 0.94]
+    r[isd] = 0.32
+    kerb = (alat >= ROAD_HALF_WIDTH) & (alat < ROAD_HALF_WIDTH + 0.25)
+    c[kerb] = 0.62
+    n1 = _value_noise(x[ig], y[ig], 3.0, 21)
+    n2 = _value_noise(x[ig], y[ig], 0.5, 22)
+    c[ig] = np.asarray(app.grass) * (0.6 + 0.5 * n1[:, None] + 0.3 * n2[:, None])
+    r[ig] = 0.22 + 0.15 * n2
+    # Lane markings: dashed centre line 1.75 m left of the path, solid edge lines near the kerb.
+    centre = (np.abs(lat - 1.75) < 0.07) & ((along % 12.0) < 4.0)
+    edge = np.abs(alat - (ROAD_HALF_WIDTH - 0.3)) < 0.08
+    mark = road & (centre | edge)
+    c[mark] = 0.85
+    r[mark] = 0.75
+    return c, r
+
+
+def _facade_surface(scene, obj_f, Pf, Nf, fine_f, albedo_f, refl_f) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Albedo, glass and reflectance of facade hits: windows by floor, shop fronts, roofs."""
+    pr = scene.params[obj_f]
+    fr = scene.frames[obj_f]
+    dx, dy = Pf[:, 0] - fr[:, 0], Pf[:, 1] - fr[:, 1]
+    cy, sy = np.cos(fr[:, 2]), np.sin(fr[:, 2])
+    lx, ly = cy * dx + sy * dy, -sy * dx + cy * dy
+    nlx = cy * Nf[:, 0] + sy * Nf[:, 1]
+    u = np.where(np.abs(nlx) > 0.7, ly, lx) + pr[:, 6]
+    v = Pf[:, 2] - fr[:, 3]
+    vertical = np.abs(Nf[:, 2]) < 0.5
+    floor = np.floor(v / pr[:, 0])
+    fu = (u / pr[:, 1]) % 1.0
+    fv = (v / pr[:, 0]) % 1.0
+    win = vertical & (np.abs(fu - 0.5) < pr[:, 2] / 2) & (np.abs(fv - 0.55) < pr[:, 3] / 2) & (floor >= 1)
+    shop = vertical & (pr[:, 4] > 0.5) & (floor == 0) & (v > 0.5) & (v < pr[:, 0] * 0.85) & (fu > 0.08)
+    lit = _hash(np.floor(u / pr[:, 1]), floor, obj_f, salt=3)
+    c = albedo_f * (0.9 + 0.2 * fine_f[:, None])
+    wc = np.stack([0.10 + 0.25 * pr[:, 7], 0.13 + 0.15 * lit, 0.18 + 0.1 * pr[:, 7]], axis=1) * (
+        0.6 + 0.8 * lit[:, None]
+    )
+    c[win | shop] = wc[win | shop]
+    roof = ~vertical
+    c[roof & (pr[:, 0] < 50)] = 0.32 + 0.1 * fine_f[roof & (pr[:, 0] < 50), None]
+    return c, win | shop, np.where(win | shop, 0.06, refl_f)
 
 
 def render_camera_reference(
