@@ -40,7 +40,7 @@ RECIPE_SPREAD = (
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
-SPREAD_SOURCE = "2 training seeds, 2-core AMD EPYC, `benchmarks/bench_learning.py` (docs/experiments.md E17)"
+SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E17"
 
 
 def same_recipe(cfg: DemoConfig) -> bool:
@@ -85,7 +85,10 @@ def spread_lines(cfg: DemoConfig, trained: dict) -> list[str]:
     lo, hi = RECIPE_SPREAD[0].low_high(0)
     r1 = trained["R@1"]
     if not same_recipe(cfg):
-        where = "This run's settings differ from the measured recipe, so the spread is for comparison only."
+        return lines + [
+            "This run's settings differ from the measured recipe, so the spread is for comparison only.",
+            "",
+        ]
     elif lo <= r1 <= hi:
         where = f"This run's R@1 ({pc(r1)}%) lies within the range measured on town A ({pc(lo)}-{pc(hi)}%)."
     else:
