@@ -216,12 +216,22 @@ class SequenceBase:
     _poses_cam0: np.ndarray
     _stats: np.ndarray  # input_stats(), once taken
     check_coverage: bool
+    velo_dir: Path
+    image_dir: Path
+    #: digits of a frame's file name (000042.bin in KITTI odometry, 0000000042.bin in KITTI-360)
+    id_digits: int = 6
 
     def scan_path(self, frame_id: int) -> Path:
-        raise NotImplementedError
+        return self.velo_dir / f"{int(frame_id):0{self.id_digits}d}.bin"
 
     def image_path(self, frame_id: int) -> Path:
-        raise NotImplementedError
+        return self.image_dir / f"{int(frame_id):0{self.id_digits}d}.png"
+
+    @property
+    def poses_cam0(self) -> np.ndarray:
+        """(N, 4, 4) camera-0 poses as the layout's poses file stores them (T_W_C0; KITTI-360:
+        T_W_C0rect, as in ``cam0_to_world.txt``)."""
+        return self._poses_cam0
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -365,17 +375,6 @@ class KittiOdometrySequence(SequenceBase):
         self._all_pose_count = n
         if require_files:
             self._require_inputs(set(scan_ids), set(image_ids), f"which the poses file defines (frames 0..{n - 1})")
-
-    def scan_path(self, frame_id: int) -> Path:
-        return self.velo_dir / f"{frame_id:06d}.bin"
-
-    def image_path(self, frame_id: int) -> Path:
-        return self.image_dir / f"{frame_id:06d}.png"
-
-    @property
-    def poses_cam0(self) -> np.ndarray:
-        """(N, 4, 4) T_W_C0 as stored in the poses file."""
-        return self._poses_cam0
 
     @cached_property
     def poses(self) -> np.ndarray:

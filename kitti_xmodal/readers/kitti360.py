@@ -176,6 +176,8 @@ class Kitti360Sequence(SequenceBase):
         default); False (prep ``--skip-bad``) leaves a missing file to `read_scan` / `read_image`.
     """
 
+    id_digits = 10
+
     layout = "kitti360"
 
     def __init__(
@@ -215,17 +217,6 @@ class Kitti360Sequence(SequenceBase):
         self.unposed_frames = len((scans | images) - posed)
         if require_files:
             self._require_inputs(scans, images, f"which has a pose in {self.poses_path}")
-
-    def scan_path(self, frame_id: int) -> Path:
-        return self.velo_dir / f"{int(frame_id):010d}.bin"
-
-    def image_path(self, frame_id: int) -> Path:
-        return self.image_dir / f"{int(frame_id):010d}.png"
-
-    @property
-    def poses_cam0(self) -> np.ndarray:
-        """(N, 4, 4) T_W_C0rect, as in ``cam0_to_world.txt``."""
-        return self._poses_cam0
 
     @property
     def poses(self) -> np.ndarray:
