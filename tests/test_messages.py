@@ -18,23 +18,20 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import InputError
 from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.readers import load_odometry_calib
 from kitti_xmodal.readers.kitti import read_image_record
 from kitti_xmodal.store import open_store
-from kitti_xmodal.testing.fixtures import straight_route, write_sequence
+from kitti_xmodal.testing.fixtures import small_blocks_config, write_straight_sequence
 
-CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
+CFG = small_blocks_config()
 N = 6
 
 
 @pytest.fixture(scope="module")
 def base_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("kitti")
-    write_sequence(root, "00", n=N, poses_cam0=straight_route(N, step=3.0), seed=3, rays=(64, 240))
-    return root
+    return write_straight_sequence(tmp_path_factory.mktemp("kitti"), N)
 
 
 @pytest.fixture

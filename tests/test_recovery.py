@@ -20,7 +20,6 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.errors import StoreError
 from kitti_xmodal.prep import PrepOptions, prepare
 from kitti_xmodal.prep.executors import InlineExecutor
@@ -28,18 +27,20 @@ from kitti_xmodal.prep.run import _driver_lock
 from kitti_xmodal.store import open_store, schema, writer
 from kitti_xmodal.store.check import check_store
 from kitti_xmodal.store.writer import quiet_consolidated
-from kitti_xmodal.testing.fixtures import assert_same_store, straight_route, write_sequence
+from kitti_xmodal.testing.fixtures import (
+    assert_same_store,
+    small_blocks_config,
+    write_straight_sequence,
+)
 
-CFG = PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
+CFG = small_blocks_config()
 SETS = ["--set", "frames_per_block=4", "--set", "pairs_per_block=24", "--set", "corr_pairs_per_block=5"]
 N_FRAMES = 16
 
 
 @pytest.fixture(scope="module")
 def small_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("kitti")
-    write_sequence(root, "00", n=N_FRAMES, poses_cam0=straight_route(N_FRAMES, step=3.0), seed=3, rays=(64, 240))
-    return root
+    return write_straight_sequence(tmp_path_factory.mktemp("kitti"), N_FRAMES)
 
 
 @pytest.fixture(scope="module")

@@ -261,3 +261,17 @@ def write_kitti360_drive(
         fid += 1
     (poses_dir / "cam0_to_world.txt").write_text("".join(lines))
     return root
+
+
+def small_blocks_config():
+    """Settings with tiny blocks (4 frames, 24 pairs, 5 correspondence pairs), so that a 16-frame
+    sequence has several blocks of each kind to damage, resume or repair."""
+    from ..config import PrepConfig
+
+    return PrepConfig(frames_per_block=4, pairs_per_block=24, corr_pairs_per_block=5)
+
+
+def write_straight_sequence(root: Path, n: int, seq: str = "00") -> Path:
+    """Sequence ``seq`` of ``n`` frames 3 m apart on a straight road (seed 3, 64 x 240 rays)."""
+    write_sequence(root, seq, n=n, poses_cam0=straight_route(n, step=3.0), seed=3, rays=(64, 240))
+    return root
