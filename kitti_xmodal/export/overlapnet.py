@@ -34,15 +34,13 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numba import njit
 
 from ..errors import InputError, StoreError
-
-if TYPE_CHECKING:
-    from rich.progress import Progress, TaskID
+from ..progress import Bars
 
 #: A moved pixel matches the current one within this many metres (fixed in OverlapNet).
 MATCH_THRESHOLD = 1.0
@@ -369,8 +367,12 @@ def export_overlapnet_exact(
         return read_scan_file(paths[i], check_coverage=False)[:, :3].astype(np.float64)
 
     current = list(range(0, len(fid), every))
-    bar = _Progress(progress, len(fid) * 2, f"OverlapNet {seq}")
-    with bar, staged_folder(out_dir, seq, overwrite, "OverlapNet") as tmp:
+    with Bars(progress) as bars, staged_folder(out_dir, seq, overwrite, "OverlapNet") as tmp:
+        task = bars.add(f"OverlapNet {seq}", len(fid) * 2)
+
+        def advance(n: int) -> None:
+            bars.advance(task, n)
+
         for sub in ("depth", "normal", "intensity"):
             (tmp / sub).mkdir()
         for f, path in zip(fid, paths):
@@ -378,8 +380,8 @@ def export_overlapnet_exact(
             np.save(tmp / "depth" / f"{int(f):06d}.npy", rng)
             np.save(tmp / "normal" / f"{int(f):06d}.npy", normal_image(rng, vertex))
             np.save(tmp / "intensity" / f"{int(f):06d}.npy", intensity)
-            bar.advance(1)
-        ov = overlap_matrix(load_xyz, poses_L, current, proj, bar.advance, scratch=tmp, name_of=lambda i: paths[i])
+            advance(1)
+        ov = overlap_matrix(load_xyz, poses_L, current, proj, advance, scratch=tmp, name_of=lambda i: paths[i])
         (tmp / "current_range.npy").unlink()
         rows = mapping_rows(ov, poses_L, current, fid, yaw_bins)
         pool = balance(rows, np.random.default_rng(seed)) if balanced else rows
@@ -394,31 +396,3 @@ def export_overlapnet_exact(
         "depth_shape": (proj.height, proj.width),
         "recomputed": True,
     }
-
-
-class _Progress:
-    """A rich progress bar on stderr when asked for, else nothing."""
-
-    def __init__(self, enabled: bool, total: int, label: str):
-        self.enabled, self.total, self.label = enabled, total, label
-        self._p: Progress | None = None
-        self._task: TaskID | None = None
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import Progress
-
-            self._p = Progress(transient=True)
-            self._p.__enter__()
-            self._task = self._p.add_task(self.label, total=self.total)
-        return self
-
-    def advance(self, n: int = 1) -> None:
-        if self._p is not None:
-            assert self._task is not None  # added with the bar in __enter__
-            self._p.advance(self._task, n)
-
-    def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.__exit__(*exc)
-        return False
