@@ -198,6 +198,11 @@ def _print_settings(console, doc: dict) -> None:
     console.print(a)
 
 
+def _count_cells(d: dict) -> tuple[str, ...]:
+    """count, mean, median, min, max of a per-item count (min and max are whole numbers)."""
+    return str(d["count"]), _num(d["mean"]), _num(d["median"]), _num(d["min"], ".0f"), _num(d["max"], ".0f")
+
+
 def _print_labels(console, name: str, q: dict, rules: dict) -> None:
     """The label statistics of one sequence: a table and the revisit line."""
     v = q["views"]
@@ -212,23 +217,9 @@ def _print_labels(console, name: str, q: dict, rules: dict) -> None:
         "max",
     )
     pi = q["positives_per_image"]
-    lt.add_row(
-        f"positives per image ({pi['images_without_positive']} images without one)",
-        str(pi["count"]),
-        _num(pi["mean"]),
-        _num(pi["median"]),
-        _num(pi["min"], ".0f"),
-        _num(pi["max"], ".0f"),
-    )
+    lt.add_row(f"positives per image ({pi['images_without_positive']} images without one)", *_count_cells(pi))
     cp = q["correspondences_per_pair"]
-    lt.add_row(
-        f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})",
-        str(cp["count"]),
-        _num(cp["mean"]),
-        _num(cp["median"]),
-        _num(cp["min"], ".0f"),
-        _num(cp["max"], ".0f"),
-    )
+    lt.add_row(f"correspondences per pair ({cp['at_cap']} at the cap of {cp['cap']})", *_count_cells(cp))
     for b in q["best_view_similarity_by_distance"]:
         lo, hi = b["band_m"]
         frac = "-" if b["positive_fraction"] is None else f"{100 * b['positive_fraction']:.0f}% positive"

@@ -78,22 +78,8 @@ def kitti(
     no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI odometry sequences: range images, network images, pairs, views, correspondences."""
-    from kitti_xmodal.prep import PrepOptions
-
     root, cfg = _root_folder(root, "KITTI_ROOT"), _settings(set_)
-    options = PrepOptions(
-        workers=workers,
-        overwrite=overwrite,
-        repair=repair,
-        poses=poses,
-        start=start,
-        stop=stop,
-        skip_bad=skip_bad,
-        layout="kitti",
-        dask_address=dask,
-        progress=not quiet,
-        keep_geometry=not no_scratch,
-    )
+    options = _options("kitti", workers, dask, overwrite, poses, start, stop, skip_bad, repair, quiet, no_scratch)
     _prep(root, seq, out, cfg, options, dry_run)
 
 
@@ -127,10 +113,16 @@ def kitti360(
     no_scratch: bool = _NO_SCRATCH,
 ) -> None:
     """Prepare KITTI-360 drives (posed frames of rectified camera 0 and the Velodyne) into groups kitti360/<drive>."""
+    root, cfg = _root_folder(root, "KITTI360_ROOT"), _settings(set_)
+    options = _options("kitti360", workers, dask, overwrite, poses, start, stop, skip_bad, repair, quiet, no_scratch)
+    _prep(root, seq, out, cfg, options, dry_run)
+
+
+def _options(layout, workers, dask, overwrite, poses, start, stop, skip_bad, repair, quiet, no_scratch):
+    """The `PrepOptions` of a subcommand's flags (both layouts take the same ones)."""
     from kitti_xmodal.prep import PrepOptions
 
-    root, cfg = _root_folder(root, "KITTI360_ROOT"), _settings(set_)
-    options = PrepOptions(
+    return PrepOptions(
         workers=workers,
         overwrite=overwrite,
         repair=repair,
@@ -138,12 +130,11 @@ def kitti360(
         start=start,
         stop=stop,
         skip_bad=skip_bad,
-        layout="kitti360",
+        layout=layout,
         dask_address=dask,
         progress=not quiet,
         keep_geometry=not no_scratch,
     )
-    _prep(root, seq, out, cfg, options, dry_run)
 
 
 def _root_folder(root: Path | None, env_name: str) -> Path:

@@ -178,8 +178,9 @@ def pair_seed(seed: int, seq: str, frame_id1: int, frame_id2: int) -> int:
 
 
 @dataclass
-class FrameTask:
-    """Frame blocks of one sequence for one worker call (`run_frame_task`)."""
+class _BlockTask:
+    """What every worker call needs: the store, the sequence, how to rebuild its reader, the
+    settings (as a dict, so the task pickles plainly) and the blocks to write."""
 
     out: str
     seq: str
@@ -187,6 +188,12 @@ class FrameTask:
     config: dict[str, Any]
     raw_image_size: tuple[int, int]
     blocks: list[int]
+
+
+@dataclass
+class FrameTask(_BlockTask):
+    """Frame blocks of one sequence for one worker call (`run_frame_task`)."""
+
     skip_bad: bool
     keep_geometry: bool = True  # write each frame's geometry to the scratch (`scratch`)
 
@@ -244,15 +251,9 @@ def run_frame_task(task: FrameTask) -> dict[str, Any]:
 
 
 @dataclass
-class PairTask:
+class PairTask(_BlockTask):
     """Consecutive pair blocks of one sequence for one worker call (`run_pair_task`)."""
 
-    out: str
-    seq: str
-    reader_args: dict[str, Any]
-    config: dict[str, Any]
-    raw_image_size: tuple[int, int]
-    blocks: list[int]
     owned_corr_chunks: dict[int, list[int]]  # pair block -> correspondence chunk indices it writes
     frame_cache: int = DEFAULT_FRAME_CACHE
     use_geometry: bool = True  # read frames from the scratch the frame blocks wrote (`scratch`)
