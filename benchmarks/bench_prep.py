@@ -1,30 +1,47 @@
-"""KITTI-00-sized prep run: time, throughput, store size and peak memory.
+"""KITTI-00-sized prep run on distinct frames: time, throughput, store size and peak memory, against the run's floor.
 
-The sequence follows the real poses of KITTI odometry 00 (4541 frames, ~394k pairs within 20 m,
-~54k within 3 m) with the real calibration of 00; its frames are hard links to the ten real
-scans and images of ``../shared/kitti-samples/raw`` (real sizes and point counts, so the kernels
-cost what they cost on KITTI; the labels themselves are meaningless, since the scans do not
-match the poses). This measures the pipeline, not the synthetic world. Without ../shared, a
-small synthetic sequence is linked instead (and the numbers are not comparable).
+**Inputs.** By default (``--inputs drive``) a synthetic drive along the real poses of KITTI odometry
+00 (4541 frames, ~394k pairs within 20 m, ~54k within 3 m), made by ``xmodal-synth --trajectory``:
+every frame has its own scan (~118k points, 1.9 MB) and its own image (0.84 MB PNG), and each
+scan's geometry is what the LiDAR saw at that pose, so the pair kernels meet as many distinct
+geometries as on a real drive and the labels mean something. Synthesis takes ~10 minutes on two
+cores; the drive is kept in ``--inputs-dir`` (default ``~/.cache/kitti-xmodal/bench-prep``) and
+reused by later runs. Without ../shared (no real poses) the drive follows the synthesiser's own
+route instead.
+
+``--inputs linked`` is the older mode: the frames are hard links to the ten real scans and images
+of ``../shared/kitti-samples/raw``. It costs nothing to build, but it hides two things: every read
+after the first ten hits the page cache, and the kernels reuse ten geometries that stay in the
+CPU's caches, so both the prep and its floor run faster than on a real drive.
 
     python benchmarks/bench_prep.py [--frames 4541] [--workers 2] [--compare 1500] [--repeat 1]
-    python benchmarks/bench_prep.py --frames 600      # a few minutes: the first 600 frames of the route
+    python benchmarks/bench_prep.py --frames 1500      # the first 1500 poses of the route
+    python benchmarks/bench_prep.py --inputs linked    # the hard-link mode
 
 ``--compare N`` also runs the first N frames, to show that peak memory does not grow with length.
 An untimed 70-frame prep runs first, so that every timed run finds Numba's cache warm.
-Page cache: ten distinct input files stay cached, so this excludes disk reads of real inputs.
+
+**Page cache.** Before the prep and again before the floor, dirty pages are flushed (``sync``), so
+that neither pays for writing back what an earlier step wrote (a just-synthesised drive is 12 GB,
+and writing it back slowed a prep right after it by 18 %). ``--page-cache warm`` (default): every
+input file is then read through once, so both find the inputs in memory and neither pays the
+disk (12 GB of KITTI-00-sized inputs fit in 24 GB). ``--page-cache cold`` drops the page cache before
+each instead (needs root), so both read every input from disk.
 
 **The floor.** In the same run, on the same inputs, the bench measures what no prep can avoid:
 reading every scan and decoding every image once, on all cores at once (wall time of a process
-pool of ``--workers``), plus the label kernels' compute (``compute_frame`` for every frame,
-``pair_labels`` for every pair, with correspondences for the pairs within ``corr_distance``)
-divided by the cores. The kernels are timed in CPU time on the distinct inputs (frames linking
-the same files have the same FrameData, so they are computed once) along the real poses, on a
-uniform sample of ``--floor-pairs`` pairs, and scaled to the counts; they too run on all cores
-at once (each worker of the pool times a share), so that a core is as fast as it is during a
-prep, when the other cores are busy too. The prep's wall time over
-the floor is the ratio the pipeline is judged by (its target: at most 1.5); on a shared machine the
-prep's CPU time over the cores is printed beside it.
+pool of ``--workers``), plus the label kernels' compute divided by the cores. The kernels are
+timed in CPU time on a uniform sample of ``--floor-blocks`` of the prep's own pair blocks (4096
+pairs each): every frame a block touches is computed (``compute_frame`` with the real image,
+timed per frame), then the block is labelled as a prep's pair block labels it, in one call of
+the block kernel (``visible_columns_block``, in its cache-friendly order) and the view
+similarity, plus ``pair_correspondences`` for the block's pairs within ``corr_distance``. The
+per-frame, per-pair and per-correspondence costs are scaled to the whole sequence's counts. The
+frames are distinct, so their geometry is as cold in the CPU's caches as a real drive's. The
+pool's workers each time a share at once, so that a core is as fast as it is during a prep,
+when the other cores are busy too. The prep's wall time over the floor is the ratio the
+pipeline is judged by (its target: at most 1.5); on a shared machine the prep's CPU time over
+the cores is printed beside it.
 """
 
 from __future__ import annotations
@@ -48,21 +65,27 @@ def _du(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def build_inputs(root: Path, frames: int) -> str:
+def _real_poses():
+    poses_file = SHARED / "odometry" / "poses" / "00.txt"
+    return poses_file if poses_file.is_file() else None
+
+
+def build_linked(root: Path, frames: int) -> str:
+    """Frames hard-linked to the ten real KITTI samples along the real poses (module docstring)."""
     import numpy as np
 
     from kitti_xmodal.readers import load_poses
     from kitti_xmodal.testing.fixtures import link_sequence, write_sequence
 
-    poses_file = SHARED / "odometry" / "poses" / "00.txt"
+    poses_file = _real_poses()
     raw = SHARED / "raw" / "2011_09_26"
-    if poses_file.is_file() and raw.is_dir():
+    if poses_file is not None and raw.is_dir():
         poses = load_poses(poses_file)[:frames]
         scans = [raw / "velodyne_points" / "data" / f"{i:010d}.bin" for i in range(10)]
         images = [raw / "image_02" / "data" / f"{i:010d}.png" for i in range(10)]
         calib = (SHARED / "odometry" / "sequences" / "00" / "calib.txt").read_text()
         link_sequence(root, "00", poses, scans, images, calib)
-        return "real KITTI scans/images (raw 2011_09_26, 10 frames linked) along poses/00.txt"
+        return "LINKED: real KITTI scans/images (raw 2011_09_26, 10 frames hard-linked) along poses/00.txt"
     src = root / "_src"
     write_sequence(src, "00", n=10, seed=0, image_size=(376, 1241), rays=(64, 1800))
     poses = np.tile(np.eye(4), (frames, 1, 1))
@@ -76,10 +99,59 @@ def build_inputs(root: Path, frames: int) -> str:
         sorted((seq / "image_2").glob("*.png")),
         (seq / "calib.txt").read_text(),
     )
-    return "SYNTHETIC fallback (../shared missing): straight route, 10 synthetic frames linked"
+    return "LINKED, SYNTHETIC fallback (../shared missing): straight route, 10 synthetic frames hard-linked"
 
 
-def run_once(frames: int, workers: int, work: Path) -> dict:
+#: The town's seed of the benchmark drive: one no demo or test uses.
+DRIVE_SEED = 47
+
+
+def build_drive(cache: Path, frames: int, workers: int) -> tuple[Path, str]:
+    """A synthetic drive of ``frames`` distinct frames along KITTI-00's poses, made once and kept
+    in ``cache`` (a folder per length and seed; complete when its ``.complete`` marker exists)."""
+    from kitti_xmodal.synth import generate
+
+    poses = _real_poses()
+    route = "poses/00.txt" if poses is not None else "the synthesiser's route"
+    root = cache / f"drive-{'kitti00' if poses is not None else 'synth'}-{frames}-seed{DRIVE_SEED}"
+    what = f"DISTINCT: {frames} synthetic frames (xmodal-synth, seed {DRIVE_SEED}) along {route}"
+    if (root / ".complete").is_file():
+        return root, what + f", reused from {root}"
+    shutil.rmtree(root, ignore_errors=True)
+    t = time.perf_counter()
+    generate(root, "00", frames, DRIVE_SEED, trajectory=poses, overwrite=True, progress=True, workers=workers)
+    (root / ".complete").write_text("")
+    return root, what + f", synthesised in {time.perf_counter() - t:.0f} s into {root}"
+
+
+def settle_page_cache(root: Path, frames: int, mode: str) -> str:
+    """Put the inputs' page cache in the state ``mode`` names before a timed phase (module docstring)."""
+    from kitti_xmodal.prep.plan import make_reader
+
+    # Dirty pages of earlier writes (the drive's synthesis, an earlier run's store) would be
+    # written back during the timed phase, on its cores: flush them first, in either mode.
+    os.sync()
+    if mode == "cold":
+        try:
+            Path("/proc/sys/vm/drop_caches").write_text("3\n")
+        except OSError as exc:
+            raise SystemExit(
+                f"--page-cache cold: cannot drop the page cache ({exc}); run as root or use warm"
+            ) from None
+        return "page cache dropped"
+    reader = make_reader(
+        {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
+    )
+    t, n = time.perf_counter(), 0
+    for f in reader.frame_ids:
+        for path in (reader.scan_path(int(f)), reader.image_path(int(f))):
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 22):
+                    n += len(chunk)
+    return f"inputs read through once ({n / 2**30:.1f} GiB in {time.perf_counter() - t:.1f} s)"
+
+
+def run_once(root: Path, frames: int, workers: int, work: Path) -> dict:
     """One prep run in a fresh child process, so its peak memory is its own."""
     import subprocess
 
@@ -90,7 +162,7 @@ import json, os, resource, time
 from kitti_xmodal.config import PrepConfig
 from kitti_xmodal.prep import PrepOptions, prepare
 t = time.perf_counter()
-stats = prepare({str(work / "root")!r}, ['00'], {str(work / f"store_{frames}.zarr")!r}, config=PrepConfig(),
+stats = prepare({str(root)!r}, ['00'], {str(work / f"store_{frames}.zarr")!r}, config=PrepConfig(),
                 options=PrepOptions(workers={workers}, stop={frames}, progress=False)).stats
 stats['wall_s'] = time.perf_counter() - t
 me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -120,100 +192,124 @@ json.dump(stats, open({str(out_json)!r}, 'w'))
 
 
 def _read_decode(paths: list[tuple[str, str]]) -> float:
-    """Read and decode ``paths``; returns the CPU seconds it took."""
+    """Read ``paths`` and decode the images as the readers do (`png.decode_rgb`); returns the CPU seconds."""
     import cv2
     import numpy as np
+
+    from kitti_xmodal.readers.png import decode_rgb
 
     cv2.setNumThreads(1)
     t = time.process_time()
     for scan, image in paths:
         np.fromfile(scan, dtype=np.float32)
-        if cv2.imread(image, cv2.IMREAD_COLOR) is None:
+        if decode_rgb(np.fromfile(image, dtype=np.uint8)) is None:
             raise RuntimeError(f"{image}: cannot decode")
     return time.process_time() - t
 
 
 def _kernel_share(job: tuple) -> dict:
-    """CPU time of the label kernels on this worker's share of the floor's inputs (`measure_floor`)."""
+    """CPU time of the label kernels on this worker's share of the floor's pair blocks (`measure_floor`)."""
     import cv2
     import numpy as np
 
     from kitti_xmodal.config import PrepConfig
-    from kitti_xmodal.labels import compute_frame, pair_labels
+    from kitti_xmodal.labels import (
+        compute_frame,
+        pair_correspondences,
+        pair_seeds,
+        view_similarity,
+        visible_columns_block,
+    )
     from kitti_xmodal.prep.plan import make_reader, mine
-    from kitti_xmodal.prep.tasks import pair_seed
 
-    root, frames, share, workers, n_pairs, seed, repeats = job
+    root, frames, blocks = job
     cv2.setNumThreads(1)
     cfg = PrepConfig()
     reader = make_reader(
         {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
     )
-    n = len(reader)
-    paths = [(reader.scan_path(int(f)), reader.image_path(int(f))) for f in reader.frame_ids]
-    key = [(os.stat(a).st_ino, os.stat(b).st_ino) for a, b in paths]
-    distinct: dict = {}
-    for row, k in enumerate(key):
-        distinct.setdefault(k, row)
-    inputs = {k: (reader.load_scan(row), reader.load_image(row)) for k, row in distinct.items()}
-    fd = {k: compute_frame(scan, img, reader.calib, cfg) for k, (scan, img) in inputs.items()}  # warm
-    t = time.thread_time()
-    for _ in range(repeats):
-        for scan, img in inputs.values():
-            compute_frame(scan, img, reader.calib, cfg)
-    frame_cpu = (time.thread_time() - t) / (repeats * len(inputs)) * n
-    pairs, dist, corr = mine(reader.poses, np.ones(n, bool), cfg)
+    pairs, _, corr = mine(reader.poses, np.ones(len(reader), bool), cfg)
     with_corr = np.zeros(len(pairs), bool)
     with_corr[corr] = True
-    rng = np.random.default_rng(seed)
-    sample = np.sort(rng.choice(len(pairs), size=min(n_pairs, len(pairs)), replace=False))
-    mine_share = sample[share::workers]
-    poses, fids = reader.poses, reader.frame_ids
-    t = time.thread_time()
-    for i in mine_share.tolist():
-        t1, t2 = int(pairs[i, 0]), int(pairs[i, 1])
-        sd = pair_seed(cfg.seed, "00", fids[t1], fids[t2]) if with_corr[i] else 0
-        pair_labels(fd[key[t1]], fd[key[t2]], poses[t1], poses[t2], reader.calib, cfg, bool(with_corr[i]), sd)
-    return {
-        "frame_cpu": frame_cpu,
-        "pair_cpu": time.thread_time() - t,
-        "pairs": len(pairs),
-        "sampled": len(sample),
-        "distinct": len(distinct),
-    }
+    poses, fids = reader.poses, np.asarray(reader.frame_ids, np.int64)
+    T_L_C2 = np.ascontiguousarray(reader.calib.T_L_C2, np.float64)
+    out = {"frame_cpu": 0.0, "frames_timed": 0, "pair_cpu": 0.0, "pairs_timed": 0, "corr_cpu": 0.0, "corr_timed": 0}
+    for b in blocks:
+        s, e = b * cfg.pairs_per_block, min((b + 1) * cfg.pairs_per_block, len(pairs))
+        blk = np.asarray(pairs[s:e], np.int64)
+        uniq = np.unique(blk)
+        fd = []
+        for f in uniq.tolist():
+            scan, image = reader.load_scan(f), reader.load_image(f)  # untimed: the floor's read+decode
+            t = time.thread_time()
+            fd.append(compute_frame(scan, image, reader.calib, cfg))
+            out["frame_cpu"] += time.thread_time() - t
+        out["frames_timed"] += len(uniq)
+        local = np.searchsorted(uniq, blk)
+        cam = np.array([f.camera_points for f in fd], np.int64)[local[:, 0]]
+        t = time.thread_time()  # what a pair block computes: the block kernel, then view similarity
+        vc = visible_columns_block(fd, local, blk, poses, T_L_C2, cfg)
+        view_similarity(vc, cam, cfg.view.width, cfg.view.stride)
+        out["pair_cpu"] += time.thread_time() - t
+        out["pairs_timed"] += e - s
+        rows = np.flatnonzero(with_corr[s:e])
+        seeds = pair_seeds(cfg.seed, "00", fids[blk[rows, 0]], fids[blk[rows, 1]])
+        t = time.thread_time()
+        for r, sd in zip(rows.tolist(), seeds.tolist()):
+            a, c = local[r]
+            pair_correspondences(fd[a], fd[c], poses[blk[r, 0]], poses[blk[r, 1]], reader.calib, cfg, sd)
+        out["corr_cpu"] += time.thread_time() - t
+        out["corr_timed"] += len(rows)
+    return {**out, "pairs": len(pairs), "corr_pairs": len(corr), "n": len(reader)}
 
 
-def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int = 0) -> dict:
+def measure_floor(root: Path, frames: int, workers: int, n_blocks: int, seed: int = 0) -> dict:
     """The floor of a prep of the first ``frames`` frames of ``root``'s sequence 00 (module docstring).
 
     Everything runs on all cores at once, as a prep does: the read+decode on a pool of
     ``workers`` processes, then the kernels on the same pool, each process timing (in its own
-    CPU time) a share of the sampled pairs and every distinct frame. Measured so, a core's
-    speed is the speed it has while the other cores are busy too (shared caches and memory
-    bandwidth, clock), which is what the prep's workers get.
+    CPU time) a share of the sampled pair blocks. Measured so, a core's speed is the speed it
+    has while the other cores are busy too (shared caches and memory bandwidth, clock), which
+    is what the prep's workers get.
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    from kitti_xmodal.prep.plan import make_reader
+    import numpy as np
+
+    from kitti_xmodal.config import PrepConfig
+    from kitti_xmodal.prep.plan import make_reader, mine
 
     reader = make_reader(
         {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
     )
+    n = len(reader)
     paths = [(str(reader.scan_path(int(f))), str(reader.image_path(int(f)))) for f in reader.frame_ids]
     parts = [paths[i::workers] for i in range(workers)]
-    jobs = [(root, frames, share, workers, n_pairs, seed, 3) for share in range(workers)]
+    n_pairs = len(mine(reader.poses, np.ones(n, bool), PrepConfig())[0])
+    total_blocks = -(-n_pairs // PrepConfig().pairs_per_block)
+    # A uniform sample of whole blocks, without the last (shorter) one.
+    pool_of = max(total_blocks - 1, 1)
+    blocks = np.sort(np.random.default_rng(seed).choice(pool_of, size=min(n_blocks, pool_of), replace=False))
+    jobs = [(root, frames, blocks[share::workers].tolist()) for share in range(workers)]
     with ProcessPoolExecutor(workers) as pool:
         # Start the workers and pay their imports, the Numba cache and first calls first.
         list(pool.map(_read_decode, [p[:2] for p in parts]))
-        list(pool.map(_kernel_share, [(root, min(frames, 40), s, workers, 50, seed, 1) for s in range(workers)]))
+        list(pool.map(_kernel_share, [(root, min(frames, 40), [0]) for _ in range(workers)]))
         # 1. Read and decode every input once, on all cores.
         t = time.perf_counter()
         io_cpu = sum(pool.map(_read_decode, parts))
         io_s = time.perf_counter() - t
         # 2. The kernels, on all cores.
         shares = list(pool.map(_kernel_share, jobs))
-    frame_cpu = sum(s["frame_cpu"] for s in shares) / workers  # every share timed every frame
-    pair_cpu = sum(s["pair_cpu"] for s in shares) * shares[0]["pairs"] / max(shares[0]["sampled"], 1)
+
+    def total(key):
+        return sum(s[key] for s in shares)
+
+    frame_ms = 1e3 * total("frame_cpu") / max(total("frames_timed"), 1)
+    pair_ms = 1e3 * total("pair_cpu") / max(total("pairs_timed"), 1)
+    corr_ms = 1e3 * total("corr_cpu") / max(total("corr_timed"), 1)
+    frame_cpu = frame_ms * n / 1e3
+    pair_cpu = (pair_ms * n_pairs + corr_ms * shares[0]["corr_pairs"]) / 1e3
     floor = io_s + (frame_cpu + pair_cpu) / workers
     # The same in CPU time throughout: on a shared machine, wall time measures the neighbours too.
     floor_cpu = (io_cpu + frame_cpu + pair_cpu) / workers
@@ -224,8 +320,13 @@ def measure_floor(root: Path, frames: int, workers: int, n_pairs: int, seed: int
         "frame_kernels_cpu_s": frame_cpu,
         "pair_kernels_cpu_s": pair_cpu,
         "floor_s": floor,
-        "floor_pairs_sampled": int(shares[0]["sampled"]),
-        "floor_distinct_frames": int(shares[0]["distinct"]),
+        "floor_blocks": len(blocks),
+        "floor_pairs_timed": total("pairs_timed"),
+        "floor_corr_timed": total("corr_timed"),
+        "floor_frames_timed": total("frames_timed"),
+        "frame_ms": frame_ms,
+        "pair_ms": pair_ms,
+        "corr_ms": corr_ms,
     }
 
 
@@ -233,6 +334,11 @@ def report_floor(s: dict, f: dict, workers: int) -> None:
     print(
         f"  floor {f['floor_s']:.1f} s = read+decode every input once on {workers} cores {f['io_s']:.1f} s "
         f"+ kernels ({f['frame_kernels_cpu_s']:.1f} frame + {f['pair_kernels_cpu_s']:.1f} pair core-s) / {workers}"
+    )
+    print(
+        f"  kernels timed on {f['floor_blocks']} pair blocks: {f['floor_frames_timed']} frames at "
+        f"{f['frame_ms']:.2f} ms, {f['floor_pairs_timed']} pairs at {f['pair_ms']:.3f} ms, "
+        f"{f['floor_corr_timed']} correspondence pairs at {f['corr_ms']:.3f} ms more (CPU time)"
     )
     print(
         f"  prep {s['wall_s']:.1f} s / floor {f['floor_s']:.1f} s = ratio {s['wall_s'] / f['floor_s']:.2f} (wall time; target 1.5)"
@@ -272,37 +378,55 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=4541)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--inputs", choices=("drive", "linked"), default="drive", help="distinct synthetic frames, or hard links"
+    )
+    ap.add_argument(
+        "--inputs-dir",
+        type=Path,
+        default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "kitti-xmodal" / "bench-prep",
+        help="where the synthetic drive is kept between runs",
+    )
+    ap.add_argument("--page-cache", choices=("warm", "cold"), default="warm")
     ap.add_argument("--compare", type=int, default=0, help="also run the first N frames (memory vs length)")
     ap.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one, removed)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--repeat", type=int, default=1, help="prep runs of the full length; the fastest counts")
-    ap.add_argument("--floor-pairs", type=int, default=6000, help="pairs sampled to time the pair kernels")
+    ap.add_argument("--floor-blocks", type=int, default=8, help="pair blocks sampled to time the kernels")
+    ap.add_argument("--no-floor", action="store_true", help="time the prep alone")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_prep_"))
     try:
         t = time.perf_counter()
-        what = build_inputs(work / "root", args.frames)
-        print(f"inputs: {what}; {args.frames} frames written in {time.perf_counter() - t:.1f} s")
+        if args.inputs == "drive":
+            root, what = build_drive(args.inputs_dir, args.frames, args.workers)
+        else:
+            root = work / "root"
+            what = build_linked(root, args.frames)
+        print(f"inputs: {what}; ready in {time.perf_counter() - t:.1f} s")
         print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start")
         # Numba compiles each kernel once per checkout (its on-disk cache is keyed by the source
         # path): a small prep first, untimed, so that the timed runs and the floor both find the
         # cache warm, as every run after a user's first does.
         t = time.perf_counter()
-        run_once(min(args.frames, 70), args.workers, work)
+        run_once(root, min(args.frames, 70), args.workers, work)
         print(f"warm-up: a {min(args.frames, 70)}-frame prep (Numba cache) in {time.perf_counter() - t:.1f} s, untimed")
         results = {}
         for n in ([args.compare] if args.compare else []) + [args.frames]:
             runs = []
             for r in range(args.repeat if n == args.frames else 1):
+                print(f"page cache: {settle_page_cache(root, n, args.page_cache)}")
                 print(f"run: first {n} frames" + (f" ({r + 1} of {args.repeat})" if args.repeat > 1 else ""))
-                runs.append(run_once(n, args.workers, work))
+                runs.append(run_once(root, n, args.workers, work))
                 report(runs[-1])
             results[n] = min(runs, key=lambda s: s["wall_s"])
         full = results[args.frames]
-        print(f"floor: first {args.frames} frames (load average {os.getloadavg()[0]:.1f})")
-        floor = measure_floor(work / "root", args.frames, args.workers, args.floor_pairs)
-        full["floor"] = floor
-        report_floor(full, floor, args.workers)
+        if not args.no_floor:
+            print(f"page cache: {settle_page_cache(root, args.frames, args.page_cache)}")
+            print(f"floor: first {args.frames} frames (load average {os.getloadavg()[0]:.1f})")
+            floor = measure_floor(root, args.frames, args.workers, args.floor_blocks)
+            full["floor"] = floor
+            report_floor(full, floor, args.workers)
         ok_time = full["wall_s"] < 300 if args.frames >= 4541 else True
         print(f"  uncontended 2-core estimate: {full['cpu_s'] / 2:.0f} s (CPU time / 2)")
         ok_mem = full["peak_total_mb"] < 4096

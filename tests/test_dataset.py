@@ -549,6 +549,30 @@ def test_error_empty_split(tmp_path):
         _ds(path)
 
 
+def test_require_far_false_keeps_images_without_a_far_cloud(tiny, tmp_path):
+    """Without the scene term no far cloud is drawn, so short towns need not have one: every image
+    with a positive is kept, those the filter keeps still draw a t3 beyond 20 m, and those
+    without one take t3 = t1."""
+    path, truth = tiny
+    kept = _ds(path)
+    every = _ds(path, require_far=False)
+    assert every.dropped_no_far == 0
+    # every frame of the 40-frame line has its self pair, so every frame is an image now
+    assert [int(every._items[i, 1]) for i in range(len(every))] == list(range(40))
+    by_t1 = {int(every._items[i, 1]): i for i in range(len(every))}
+    for i in range(len(kept)):
+        t1 = int(kept._items[i, 1])
+        far = np.flatnonzero(np.abs(np.arange(40) - t1) > 20)  # the tiny line: 1 m a frame
+        assert int(every.choose(by_t1[t1])[3]) in far.tolist()
+    for t1 in (19, 20):  # no frame of the line lies farther than 20 m from these
+        assert int(every.choose(by_t1[t1])[3]) == t1
+        item = every[by_t1[t1]]
+        assert int(item["t3"]) == t1
+    short = tmp_path / "short.zarr"
+    make_tiny_store(short, n=15)  # shorter than 20 m: refused with the filter, trained on without it
+    assert len(_ds(short, require_far=False)) == 15
+
+
 def test_error_other_format_version(tmp_path):
     path = tmp_path / "v0.zarr"
     make_tiny_store(path, n=25)

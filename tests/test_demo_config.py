@@ -18,7 +18,6 @@ STRING_MODEL_SET = (
     "loss_batch_negatives=true",
     "loss_distinct_sequences=true",
     "loss_scene=false",
-    "head_grid=pixel",
 )
 STRING_TRAIN_SET = ("yaw_roll=true", "splice=0.8", "preload=true", "ema_decay=0.995")
 STRING_ABLATIONS = {
@@ -150,14 +149,14 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 18.5% and 10.5%: a default run at 15% lies within, one at 30%
+    """Town A's measured R@1 runs are 22.3% and 21.0%: a default run at 21.5% lies within, one at 30%
     above; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.105, 0.185)
-    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.15}))
-    assert "lies within the range measured on town A (10.5-18.5%)" in inside
-    assert "| A: the demo's own test town | 18.5 / 37.3 / 46.8 | 10.5 / 22.8 / 32.7 | 14.5 / 30.0 / 39.8 |" in inside
+    assert RECIPE_SPREAD[0].low_high(0) == (0.210, 0.223)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.215}))
+    assert "lies within the range measured on town A (21.0-22.3%)" in inside
+    assert "| A: the demo's own test town | 22.3 / 40.3 / 53.2 | 21.0 / 41.2 / 51.5 | 21.6 / 40.8 / 52.4 |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
     assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.05}))  # another seed: same recipe
     other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))

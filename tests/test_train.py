@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -277,6 +278,9 @@ def test_without_the_scene_term_the_far_cloud_is_not_encoded(store, tmp_path, mo
     assert seen and set(seen) == {2}
     rows = _read_log(tmp_path / "noscene")
     assert len(rows) == 3 and all(np.isfinite(float(r["total"])) for r in rows)
+    # keeping images without a far cloud is refused where the scene term would need one
+    with pytest.raises(ValueError, match="require_far"):
+        train(store, tmp_path / "nofar", mc, dataclasses.replace(tc, require_far=False), progress=False)
 
 
 # ------------------------------------------------------------------ DDP

@@ -20,6 +20,7 @@ class DataConfig(Settings):
     positive_distance: float = 3.0  # τd+, metres
     far_distance: float = 20.0  # τd-, metres
     include_self: bool = True  # whether (t1, t1) is a positive
+    require_far: bool = True  # keep only images with a cloud of their own sequence beyond τd- (the scene term's t3)
     yaw_roll: bool = False  # rotate clouds t2/t3 by random multiples of the view stride (XModalDataset)
     mirror: bool = False  # mirror half the items left-right, image and clouds together (XModalDataset)
     colour_jitter: float = (

@@ -257,10 +257,12 @@ class XModalDataset(Dataset):
             ok_pos = idx.positions[idx.frame_ok]
             for a, b in zip(starts, ends):
                 t1 = int(t1s[a])
-                # A far cloud must exist for the scene term; frames without one are dropped.
+                # The scene term needs a far cloud: without one the image is dropped, unless the
+                # run has no scene term (require_far=False), which then keeps it with t3 = t1.
                 if not np.any(np.linalg.norm(ok_pos - idx.positions[t1], axis=1) > self.config.far_distance):
-                    no_far += 1
-                    continue
+                    if self.config.require_far:
+                        no_far += 1
+                        continue
                 items.append((si, t1, int(a), int(b)))
         if not items:
             raise StoreError(
@@ -424,7 +426,8 @@ class XModalDataset(Dataset):
         rng = self.item_rng(index, epoch)
         prow = int(idx.pos_rows[a + rng.integers(b - a)])
         far = np.flatnonzero(L.far_mask(idx.positions, t1, self.config.far_distance, idx.frame_ok))
-        t3 = int(far[rng.integers(len(far))])
+        # No far cloud (kept by require_far=False): t3 = t1 stands in, a cloud no scene term reads.
+        t3 = int(far[rng.integers(len(far))]) if len(far) else t1
         return si, t1, prow, t3, rng
 
     def __getitem__(self, index: int) -> dict[str, Any]:

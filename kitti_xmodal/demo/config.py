@@ -61,15 +61,14 @@ TRAIN_ROUTES = ("drive", "default")
 # its far negatives already, and a step costs 0.22 s instead of 0.31. At equal time (2000 steps
 # against 1400) that was better on both test towns for both training seeds. The store is
 # preloaded: a spliced item reads two frames, 3 ms from memory against 30 ms from single-row zarr
-# chunks. `tiny` runs xNetVLAD on the stem grid by default (docs/paper-notes.md §17); the demo's
-# recipe was measured on input pixels, and no run has shown the stem grid learns as well (E16).
+# chunks. xNetVLAD runs on the stem grid, `tiny`'s default (docs/paper-notes.md §17): a step costs
+# half a step on input pixels, and at 2200 steps on sixteen towns it carried over as well (E20).
 def _recipe_model() -> dict[str, Any]:
     return {
         "loss_scale": 8.0,
         "loss_batch_negatives": True,
         "loss_distinct_sequences": True,
         "loss_scene": False,
-        "head_grid": "pixel",
     }
 
 
@@ -81,8 +80,10 @@ def _recipe_train() -> dict[str, Any]:
 class DemoConfig:
     """Frame counts, seeds, the training recipe and the evaluation of one demo run."""
 
-    train_towns: int = 6
-    train_frames: int = 80  # per training town
+    # Sixteen short towns rather than six long ones, for twice the synthesis: more towns is what
+    # carried over to a town of another seed (E17, E20)
+    train_towns: int = 16
+    train_frames: int = 60  # per training town
     test_frames: int = 600
     train_seed: int = 11  # town i has seed train_seed + i
     # "default": the synthesiser's out-and-back route at 1 m a frame (each place twice, both ways);
@@ -93,10 +94,10 @@ class DemoConfig:
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
-    # about 1.5x an Intel Xeon's CPU time for the same steps): 1100 steps, where 2000 fitted the Xeon
-    # alone (docs/experiments.md, E10 and E13). E16's recipe (one-way drives, the cloud memory, a
-    # cosine, the stem grid, 1400 steps) fell to the random ranking, so the demo keeps E13's.
-    steps: int = 1100
+    # about 1.5x an Intel Xeon's CPU time for the same steps). On the stem grid 2200 steps cost what
+    # 1100 cost on input pixels (E13's budget), and doubling the steps doubled R@1 on two held-out
+    # towns (docs/experiments.md, E20).
+    steps: int = 2200
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # ModelConfig and TrainConfig fields laid over the preset and the training settings above

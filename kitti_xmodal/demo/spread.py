@@ -1,8 +1,8 @@
 """How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
-held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17), set beside the run.
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17 and E20), set beside the run.
 
 One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
-the same town, and the towns differ more than the seeds. The report prints the measured spread so
+the same town (E17, E20), and the towns differ more than the seeds. The report prints the measured spread so
 that a reader does not take the demo's single run for the recipe's recall.
 """
 
@@ -30,17 +30,17 @@ class TownSpread:
         return min(values), max(values)
 
 
-#: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-21, 2-core AMD EPYC, docs/experiments.md
-#: E17): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw.
+#: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-22, 2-core AMD EPYC, docs/experiments.md
+#: E20): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.185, 0.373, 0.468), (0.105, 0.228, 0.327)), (0.063, 0.278, 0.480)),
-    TownSpread("B", "the same route, seed 31", ((0.137, 0.235, 0.333), (0.152, 0.308, 0.390)), (0.063, 0.278, 0.480)),
+    TownSpread("A", "the demo's own test town", ((0.223, 0.403, 0.532), (0.210, 0.412, 0.515)), (0.063, 0.278, 0.480)),
+    TownSpread("B", "the same route, seed 31", ((0.313, 0.497, 0.590), (0.258, 0.408, 0.500)), (0.063, 0.278, 0.480)),
     TownSpread(
-        "C", "the real KITTI-07 route, seed 53", ((0.060, 0.163, 0.287), (0.035, 0.140, 0.203)), (0.051, 0.228, 0.399)
+        "C", "the real KITTI-07 route, seed 53", ((0.135, 0.242, 0.342), (0.057, 0.102, 0.167)), (0.051, 0.228, 0.399)
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
-SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E17"
+SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E20"
 
 
 def same_recipe(cfg: DemoConfig) -> bool:

@@ -161,17 +161,17 @@ def read_image_file(path: str | Path) -> np.ndarray:
 
 
 def read_image_record(path: str | Path) -> tuple[np.ndarray, FileRecord]:
-    """`read_image_file` and the file's `FileRecord`; decodes the bytes it hashed (cv2.imdecode)."""
+    """`read_image_file` and the file's `FileRecord`; decodes the bytes it hashed (`png.decode_rgb`)."""
     path = Path(path)
     buf, rec = _read_whole(path, "image")
     if png.is_png(buf):
         why = png.problem(buf)  # before libpng, which would print its own line first
         if why is not None:
             raise InputError(path, why)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if rec.size else None
+    img = png.decode_rgb(buf) if rec.size else None
     if img is None:
         raise InputError(path, "image cannot be decoded")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), rec
+    return img, rec
 
 
 def load_poses(path: str | Path) -> np.ndarray:

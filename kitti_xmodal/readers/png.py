@@ -3,8 +3,13 @@
 libpng prints its own line on stderr ("libpng error: IDAT: CRC error") before OpenCV returns
 nothing, so a damaged image would show a line of libpng's ahead of ours. Walking the chunks
 first (PNG specification §5: length, type, data, CRC-32 of type and data) finds a truncated or
-damaged file, and a greyscale one, without calling libpng at all; the pixels of a whole file are
-still decoded by OpenCV, so they are what they always were.
+damaged file, and a greyscale one, without calling libpng at all.
+
+`decode_rgb` then decodes a whole file. An 8-bit RGB PNG (KITTI's and KITTI-360's camera images)
+goes through libspng (the ``pyspng`` wheel) where it is installed: about 1.5 times faster than
+OpenCV's libpng on KITTI-sized images, and the same pixels, which tests/test_png_decode.py checks
+against OpenCV on real and synthetic images. Every other image (palette, 16-bit, another format)
+and every platform without the wheel goes through OpenCV, as before.
 """
 
 from __future__ import annotations
@@ -12,6 +17,13 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
+
+try:  # libspng; wheels exist for Linux x86-64, macOS arm64 and Windows (pyproject.toml)
+    import pyspng as _spng
+except ImportError:  # pragma: no cover - platforms without the wheel decode through OpenCV
+    _spng = None
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: IHDR colour types (PNG specification §11.2.2).
@@ -83,3 +95,29 @@ def problem(data) -> str | None:
             f"images must be colour (RGB), as KITTI's image_2 are"
         )
     return None
+
+
+def is_rgb8(data) -> bool:
+    """Whether the PNG bytes ``data`` (signature checked) declare 8-bit RGB (colour type 2, bit depth 8)."""
+    try:
+        head = _header(memoryview(data), "file")
+    except ValueError:
+        return False
+    return head.colour_type == RGB and head.bit_depth == 8
+
+
+def decode_rgb(data: np.ndarray, fast: bool = True) -> np.ndarray | None:
+    """(H, W, 3) uint8 RGB pixels of the encoded image ``data`` (a uint8 buffer), or None where
+    it cannot be decoded. ``fast``: 8-bit RGB PNGs through libspng where installed (module
+    docstring); False decodes every image through OpenCV."""
+    import cv2
+
+    if fast and _spng is not None and is_png(data) and is_rgb8(data):
+        try:
+            img = _spng.load(data.tobytes() if isinstance(data, np.ndarray) else bytes(data))
+        except Exception:  # libspng's error for a stream it cannot decode; OpenCV says None
+            return None
+        if img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8:
+            return img
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if len(data) else None
+    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

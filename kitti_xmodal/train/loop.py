@@ -112,6 +112,11 @@ def _xmodal_loss(out, batch, model_cfg, train_cfg, memory=None):
 def _xmodal_fit(model_cfg, dataset, train_cfg: TrainConfig):
     # Refuse views the head cannot place (model.head_grid=stem needs whole stem columns) before the first step.
     model_cfg.view_geometry(dataset.view_width, dataset.view_stride)
+    if model_cfg.loss_scene and not train_cfg.require_far:
+        raise ValueError(
+            "train.require_far=false keeps images without a far cloud t3, which the scene term needs: "
+            "set model.loss_scene=false too, or keep train.require_far=true"
+        )
     return model_cfg
 
 
