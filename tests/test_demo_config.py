@@ -149,15 +149,15 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 22.3% and 21.0%: a default run at 21.5% lies within, one at 30%
+    """Town A's measured R@1 runs are 36.2% and 24.7%: a default run at 30% lies within, one at 40%
     above; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.210, 0.223)
-    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.215}))
-    assert "lies within the range measured on town A (21.0-22.3%)" in inside
-    assert "| A: the demo's own test town | 22.3 / 40.3 / 53.2 | 21.0 / 41.2 / 51.5 | 21.6 / 40.8 / 52.4 |" in inside
-    assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
+    assert RECIPE_SPREAD[0].low_high(0) == (0.247, 0.362)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
+    assert "lies within the range measured on town A (24.7-36.2%)" in inside
+    assert "| A: the demo's own test town | 36.2 / 56.2 / 68.5 | 24.7 / 44.5 / 55.2 | 30.4 / 50.4 / 61.9 |" in inside
+    assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.40}))
     assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.05}))  # another seed: same recipe
     other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))
     assert "differ from the measured recipe" in other and "lies within" not in other

@@ -421,29 +421,52 @@ def test_bad_input_in_a_worker_process_arrives_intact(small_root, tmp_path):
 
 # ------------------------------------------------------------------------ several sequences
 def test_two_sequences_and_frame_range(small_root, tmp_path, monkeypatch):
+    from kitti_xmodal.prep import run as prep_run
     from kitti_xmodal.prep import scratch
 
     root = _copy_root(small_root, tmp_path / "k")
     _write(root, "01", n=6, seed=11)
-    # One sequence after the other: when 01's frame blocks keep their geometry, 00's is gone.
     kept, real = [], scratch.save_block
 
     def save_block(directory, block, records):
-        group = Path(directory).parent
-        kept.append((Path(directory).name, sorted(p.name for p in group.iterdir()) if group.exists() else []))
-        return real(directory, block, records)
+        real(directory, block, records)
+        # what the scratch holds once this block's geometry is kept
+        kept.append((Path(directory).name, sorted(p.name for p in Path(directory).parent.iterdir())))
 
     monkeypatch.setattr(scratch, "save_block", save_block)
-    out = prepare(
-        root, ["00", "01"], tmp_path / "two.zarr", config=CFG, options=PrepOptions(progress=False, start=2, stop=6)
-    ).store
+    opts = PrepOptions(progress=False, start=2, stop=6)
+    # Two 4-frame sequences share a batch: their frame blocks run together, both kept at once.
+    together = prepare(root, ["00", "01"], tmp_path / "two.zarr", config=CFG, options=opts).store
+    assert any(k[1] == ["00", "01"] for k in kept)
+    # One batch a sequence (a sequence as long as the batch size): when 01's frame blocks keep
+    # their geometry, 00's is gone.
+    kept.clear()
+    monkeypatch.setattr(prep_run, "BATCH_BLOCKS", 0)
+    alone = prepare(root, ["00", "01"], tmp_path / "alone.zarr", config=CFG, options=opts).store
     assert [k for k in kept if k[0] == "01"] and all(k[1] in ([], ["01"]) for k in kept if k[0] == "01")
     assert [k for k in kept if k[0] == "00"]
-    s = open_store(out)
-    assert s.sequences == ["00", "01"]
-    assert s["00"].frame_id[:].tolist() == [2, 3, 4, 5]
-    assert s["01"].n_frames == 4
-    assert check_store(out) == []
+    assert_same_store(alone, together)
+    for out in (together, alone):
+        s = open_store(out)
+        assert s.sequences == ["00", "01"]
+        assert s["00"].frame_id[:].tolist() == [2, 3, 4, 5]
+        assert s["01"].n_frames == 4
+        assert check_store(out) == []
+
+
+def test_sequence_batches_gather_short_sequences_until_the_batch_is_full():
+    from types import SimpleNamespace
+
+    from kitti_xmodal.prep.run import sequence_batches
+
+    seqs = [SimpleNamespace(name=str(i), n_frames=n) for i, n in enumerate([60, 60, 60, 4541, 30, 2000, 10])]
+    names = [[sp.name for sp in b] for b in sequence_batches(seqs, 128)]
+    # at most 128 frames a batch, or one sequence that is longer alone
+    assert names == [["0", "1"], ["2"], ["3"], ["4"], ["5"], ["6"]]
+    names = [[sp.name for sp in b] for b in sequence_batches(seqs, 1024)]
+    assert names == [["0", "1", "2"], ["3"], ["4"], ["5"], ["6"]]
+    assert [[sp.name for sp in b] for b in sequence_batches(seqs, 0)] == [[sp.name] for sp in seqs]
+    assert sequence_batches([], 128) == []
 
 
 # ---------------------------------------------------------------------------------- CLI

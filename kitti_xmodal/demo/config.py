@@ -62,7 +62,7 @@ TRAIN_ROUTES = ("drive", "default")
 # against 1400) that was better on both test towns for both training seeds. The store is
 # preloaded: a spliced item reads two frames, 3 ms from memory against 30 ms from single-row zarr
 # chunks. xNetVLAD runs on the stem grid, `tiny`'s default (docs/paper-notes.md §17): a step costs
-# half a step on input pixels, and at 2200 steps on sixteen towns it carried over as well (E20).
+# 0.6 of a step on input pixels, and at 2200 steps on sixteen towns it carried over as well (E20).
 def _recipe_model() -> dict[str, Any]:
     return {
         "loss_scale": 8.0,
@@ -94,10 +94,10 @@ class DemoConfig:
     test_seed: int = 29  # another town: other buildings, colours, lighting
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
-    # about 1.5x an Intel Xeon's CPU time for the same steps). On the stem grid 2200 steps cost what
-    # 1100 cost on input pixels (E13's budget), and doubling the steps doubled R@1 on two held-out
-    # towns (docs/experiments.md, E20).
-    steps: int = 2200
+    # about 1.5x an Intel Xeon's CPU time for the same steps). A step on the stem grid costs 0.6 of
+    # one on input pixels, so 3300 steps cost about what 2000 did; from 1100 to 3300 steps the
+    # mean R@1 on two held-out towns rose from 15-19 % to 30-34 % (docs/experiments.md, E20).
+    steps: int = 3300
     batch_size: int = 4
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # ModelConfig and TrainConfig fields laid over the preset and the training settings above

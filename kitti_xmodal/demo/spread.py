@@ -33,10 +33,10 @@ class TownSpread:
 #: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-22, 2-core AMD EPYC, docs/experiments.md
 #: E20): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.223, 0.403, 0.532), (0.210, 0.412, 0.515)), (0.063, 0.278, 0.480)),
-    TownSpread("B", "the same route, seed 31", ((0.313, 0.497, 0.590), (0.258, 0.408, 0.500)), (0.063, 0.278, 0.480)),
+    TownSpread("A", "the demo's own test town", ((0.362, 0.562, 0.685), (0.247, 0.445, 0.552)), (0.063, 0.278, 0.480)),
+    TownSpread("B", "the same route, seed 31", ((0.382, 0.545, 0.662), (0.303, 0.487, 0.610)), (0.063, 0.278, 0.480)),
     TownSpread(
-        "C", "the real KITTI-07 route, seed 53", ((0.135, 0.242, 0.342), (0.057, 0.102, 0.167)), (0.051, 0.228, 0.399)
+        "C", "the real KITTI-07 route, seed 53", ((0.122, 0.253, 0.343), (0.022, 0.072, 0.132)), (0.051, 0.228, 0.399)
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.

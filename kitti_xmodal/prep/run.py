@@ -100,12 +100,14 @@ class PrepRun:
         self.stats["frames_s"] = self.stats["pairs_s"] = 0.0
         try:
             with Bars(opts.progress) as self.bars:
-                # One sequence after another, so that the scratch holds one sequence at a time.
-                for sp in self.plan.sequences:
-                    self._frame_blocks([sp])
-                    self._pairs([sp])
-                    self._pair_blocks([sp])
-                    scratch.remove(self.out, sp.name)
+                # One batch of sequences after another, so that the scratch holds one batch at a
+                # time; short sequences share a batch, so that their few blocks keep every worker busy.
+                for batch in sequence_batches(self.plan.sequences, self.cfg.frames_per_block * BATCH_BLOCKS):
+                    self._frame_blocks(batch)
+                    self._pairs(batch)
+                    self._pair_blocks(batch)
+                    for sp in batch:
+                        scratch.remove(self.out, sp.name)
         finally:
             self.executor.close()
         self._finalise()
@@ -420,6 +422,31 @@ class PrepRun:
                 f"{self.out}: --repair could not repair {len(left)} problem(s): {left[0]}{more}; "
                 f"`xmodal-info --check {self.out}` lists them"
             )
+
+
+#: Frame blocks a batch of short sequences gathers (`sequence_batches`): 16 blocks of 64 frames,
+#: about 1 GB of scratch at KITTI's size.
+BATCH_BLOCKS = 16
+
+
+def sequence_batches(sequences: list[SequencePlan], frames: int) -> list[list[SequencePlan]]:
+    """Consecutive sequences in batches of at most ``frames`` frames; a longer sequence is a batch
+    of its own, so a KITTI run still holds one sequence's scratch at a time.
+
+    Sixteen 60-frame towns, prepared one by one, had one frame block and one pair block each, so
+    one of two workers waited throughout: the demo's 960 training frames took 36.6 s, against
+    22.2 s in one batch (2-core AMD EPYC). The store is the same whichever way the blocks are
+    grouped: each block writes its own chunks.
+    """
+    batches: list[list[SequencePlan]] = []
+    size = 0
+    for sp in sequences:
+        if not batches or size + sp.n_frames > frames:
+            batches.append([])
+            size = 0
+        batches[-1].append(sp)
+        size += sp.n_frames
+    return batches
 
 
 def _runs(blocks: list[int], workers: int) -> list[list[int]]:

@@ -10,9 +10,10 @@ and the pair blocks read it back (~0.5 ms).
 Where: ``STORE.scratch/<group path>/<block>.geo`` beside the store (as its lock file is: inside
 it, zarr would warn about a directory that is not part of the hierarchy), one file a frame
 block (unlinking a file costs ~1 ms here, so one a frame cost 4.5 s of a KITTI-00 run), read
-back one frame at a time through the file's index. The prep runs the sequences one after
-another, and the driver removes a sequence's scratch once its pair blocks are done, so the
-scratch holds one sequence at a time; all of it goes before the store is marked complete, so a
+back one frame at a time through the file's index. The prep runs the sequences one batch
+after another (a long sequence alone, short ones together up to 1024 frames,
+`kitti_xmodal.prep.run.sequence_batches`), and the driver removes a batch's scratch once its pair
+blocks are done, so the scratch holds one batch at a time; all of it goes before the store is marked complete, so a
 finished store never has one; a run cut
 short leaves it for the resumed run, and a run that creates a store afresh removes any left
 beside it first (data_spec.md §7).
