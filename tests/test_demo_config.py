@@ -149,15 +149,15 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 36.2% and 24.7%: a default run at 30% lies within, one at 40%
+    """Town A's measured R@1 runs are 23.0% and 23.0%: a default run at 23% lies within, one at 30%
     above; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.247, 0.362)
-    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
-    assert "lies within the range measured on town A (24.7-36.2%)" in inside
-    assert "| A: the demo's own test town | 36.2 / 56.2 / 68.5 | 24.7 / 44.5 / 55.2 | 30.4 / 50.4 / 61.9 |" in inside
-    assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.40}))
-    assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.05}))  # another seed: same recipe
+    assert RECIPE_SPREAD[0].low_high(0) == (0.230, 0.230)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.23}))
+    assert "lies within the range measured on town A (23.0-23.0%)" in inside
+    assert "| A: the demo's own test town | 23.0 / 41.2 / 53.7 | 23.0 / 40.2 / 52.0 | 23.0 / 40.7 / 52.8 |" in inside
+    assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
+    assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.195}))  # another seed: same recipe
     other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))
     assert "differ from the measured recipe" in other and "lies within" not in other

@@ -31,9 +31,10 @@ class TownSpread:
 
 
 #: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-22, 2-core AMD EPYC, docs/experiments.md
-#: E20): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw.
+#: E20): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw; town A is
+#: the demo's own test town (sequence 16, seed 29), B and C are E17's.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.362, 0.562, 0.685), (0.247, 0.445, 0.552)), (0.063, 0.278, 0.480)),
+    TownSpread("A", "the demo's own test town", ((0.230, 0.412, 0.537), (0.230, 0.402, 0.520)), (0.063, 0.278, 0.480)),
     TownSpread("B", "the same route, seed 31", ((0.382, 0.545, 0.662), (0.303, 0.487, 0.610)), (0.063, 0.278, 0.480)),
     TownSpread(
         "C", "the real KITTI-07 route, seed 53", ((0.122, 0.253, 0.343), (0.022, 0.072, 0.132)), (0.051, 0.228, 0.399)
