@@ -4,7 +4,8 @@
 
 Builds (once; reruns reuse finished stages, like the demo) the demo's training store and three
 held-out towns, none of which any training town shares a seed with:
-- A: the demo's own test town (its route, seed 29);
+- A: the demo's own test town (its route, seed 29, its sequence name: the synthesiser lights a town
+  by its sequence name, so with sixteen training towns this is sequence 16, E20's A');
 - B: the same route, seed 31 (other buildings, colours and light on the same road shape);
 - C: a drive along a real KITTI route (the first 600 poses of ``--real-route``, default the
   KITTI-07 poses beside the project in ../shared, skipped where absent), seed 53.
@@ -71,7 +72,9 @@ def main(argv=None) -> int:
     prep_train(demo, "train", title="store")
 
     route = _write_poses(out / "routes" / "held_out_route.txt", held_out_route(frames))
-    towns = {"A": (route, base.test_seed, "06"), "B": (route, base.test_seed + 2, "06")}
+    # A is the demo's own test town, under its sequence name (the synthesiser lights a town by it);
+    # B keeps the name "06" that E17 measured it under.
+    towns = {"A": (route, base.test_seed, base.test_seq), "B": (route, base.test_seed + 2, "06")}
     if a.real_route.is_file():
         towns["C"] = (a.real_route, 53, "07")
     else:
