@@ -65,19 +65,15 @@ def _du(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def _real_poses():
-    poses_file = SHARED / "odometry" / "poses" / "00.txt"
-    return poses_file if poses_file.is_file() else None
-
-
 def build_linked(root: Path, frames: int) -> str:
     """Frames hard-linked to the ten real KITTI samples along the real poses (module docstring)."""
     import numpy as np
 
     from kitti_xmodal.readers import load_poses
+    from kitti_xmodal.testing.drives import shared_poses
     from kitti_xmodal.testing.fixtures import link_sequence, write_sequence
 
-    poses_file = _real_poses()
+    poses_file = shared_poses(REPO)
     raw = SHARED / "raw" / "2011_09_26"
     if poses_file is not None and raw.is_dir():
         poses = load_poses(poses_file)[:frames]
@@ -100,55 +96,6 @@ def build_linked(root: Path, frames: int) -> str:
         (seq / "calib.txt").read_text(),
     )
     return "LINKED, SYNTHETIC fallback (../shared missing): straight route, 10 synthetic frames hard-linked"
-
-
-#: The town's seed of the benchmark drive: one no demo or test uses.
-DRIVE_SEED = 47
-
-
-def build_drive(cache: Path, frames: int, workers: int) -> tuple[Path, str]:
-    """A synthetic drive of ``frames`` distinct frames along KITTI-00's poses, made once and kept
-    in ``cache`` (a folder per length and seed; complete when its ``.complete`` marker exists)."""
-    from kitti_xmodal.synth import generate
-
-    poses = _real_poses()
-    route = "poses/00.txt" if poses is not None else "the synthesiser's route"
-    root = cache / f"drive-{'kitti00' if poses is not None else 'synth'}-{frames}-seed{DRIVE_SEED}"
-    what = f"DISTINCT: {frames} synthetic frames (xmodal-synth, seed {DRIVE_SEED}) along {route}"
-    if (root / ".complete").is_file():
-        return root, what + f", reused from {root}"
-    shutil.rmtree(root, ignore_errors=True)
-    t = time.perf_counter()
-    generate(root, "00", frames, DRIVE_SEED, trajectory=poses, overwrite=True, progress=True, workers=workers)
-    (root / ".complete").write_text("")
-    return root, what + f", synthesised in {time.perf_counter() - t:.0f} s into {root}"
-
-
-def settle_page_cache(root: Path, frames: int, mode: str) -> str:
-    """Put the inputs' page cache in the state ``mode`` names before a timed phase (module docstring)."""
-    from kitti_xmodal.prep.plan import make_reader
-
-    # Dirty pages of earlier writes (the drive's synthesis, an earlier run's store) would be
-    # written back during the timed phase, on its cores: flush them first, in either mode.
-    os.sync()
-    if mode == "cold":
-        try:
-            Path("/proc/sys/vm/drop_caches").write_text("3\n")
-        except OSError as exc:
-            raise SystemExit(
-                f"--page-cache cold: cannot drop the page cache ({exc}); run as root or use warm"
-            ) from None
-        return "page cache dropped"
-    reader = make_reader(
-        {"root": str(root), "seq": "00", "poses": None, "start": None, "stop": frames, "skip_bad": False}
-    )
-    t, n = time.perf_counter(), 0
-    for f in reader.frame_ids:
-        for path in (reader.scan_path(int(f)), reader.image_path(int(f))):
-            with open(path, "rb") as fh:
-                while chunk := fh.read(1 << 22):
-                    n += len(chunk)
-    return f"inputs read through once ({n / 2**30:.1f} GiB in {time.perf_counter() - t:.1f} s)"
 
 
 def run_once(root: Path, frames: int, workers: int, work: Path) -> dict:
@@ -375,6 +322,8 @@ def report(s: dict) -> None:
 
 
 def main() -> None:
+    from kitti_xmodal.testing.drives import DEFAULT_CACHE, build_drive, settle_page_cache, shared_poses
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=4541)
     ap.add_argument("--workers", type=int, default=2)
@@ -384,7 +333,7 @@ def main() -> None:
     ap.add_argument(
         "--inputs-dir",
         type=Path,
-        default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "kitti-xmodal" / "bench-prep",
+        default=DEFAULT_CACHE,
         help="where the synthetic drive is kept between runs",
     )
     ap.add_argument("--page-cache", choices=("warm", "cold"), default="warm")
@@ -399,7 +348,7 @@ def main() -> None:
     try:
         t = time.perf_counter()
         if args.inputs == "drive":
-            root, what = build_drive(args.inputs_dir, args.frames, args.workers)
+            root, what = build_drive(args.inputs_dir, args.frames, args.workers, shared_poses(REPO))
         else:
             root = work / "root"
             what = build_linked(root, args.frames)

@@ -21,13 +21,11 @@ import cProfile
 import os
 import pstats
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 #: (row, floor?, functions whose cumulative time the row sums, functions it subtracts (called inside those)).
 #: A function is (file suffix, name); "~" names a built-in.
@@ -90,19 +88,17 @@ def categorise(stats: pstats.Stats) -> tuple[list[tuple[str, bool, float]], floa
 
 
 def main() -> None:
-    import bench_prep
+    from kitti_xmodal.testing.drives import DEFAULT_CACHE, build_drive, settle_page_cache, shared_poses
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1500)
-    ap.add_argument("--inputs-dir", type=Path, default=None, help="as bench_prep.py's (default: its default)")
+    ap.add_argument(
+        "--inputs-dir", type=Path, default=DEFAULT_CACHE, help="where the drive is kept (as bench_prep.py's)"
+    )
     ap.add_argument("--top", type=int, default=0, help="also print the top N functions by own time")
     ap.add_argument("--dump", type=Path, default=None, help="write the raw profile here (pstats)")
     args = ap.parse_args()
-    cache = (
-        args.inputs_dir
-        or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "kitti-xmodal" / "bench-prep"
-    )
-    root, what = bench_prep.build_drive(cache, args.frames, 2)
+    root, what = build_drive(args.inputs_dir, args.frames, 2, shared_poses(Path(__file__).resolve().parents[1]))
     print(f"inputs: {what}")
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.prep import PrepOptions, prepare
@@ -117,7 +113,7 @@ def main() -> None:
             config=PrepConfig(),
             options=PrepOptions(workers=1, stop=40, progress=False),
         )
-        print(f"page cache: {bench_prep.settle_page_cache(root, args.frames, 'warm')}")
+        print(f"page cache: {settle_page_cache(root, args.frames, 'warm')}")
         prof = cProfile.Profile()
         t = time.perf_counter()
         prof.enable()
