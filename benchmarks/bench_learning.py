@@ -2,13 +2,15 @@
 
     python benchmarks/bench_learning.py [--out bench_learning_out] [--seeds 0 1] [--steps N]
 
-Builds (once; reruns reuse finished stages, like the demo) the demo's training store and three
+Builds (once; reruns reuse finished stages, like the demo) the demo's training store and four
 held-out towns, none of which any training town shares a seed with:
-- A: the demo's own test town (its route, seed 29, its sequence name: the synthesiser lights a town
-  by its sequence name, so with sixteen training towns this is sequence 16, E20's A');
-- B: the same route, seed 31 (other buildings, colours and light on the same road shape);
-- C: a drive along a real KITTI route (the first 600 poses of ``--real-route``, default the
-  KITTI-07 poses beside the project in ../shared, skipped where absent), seed 53.
+- A: the demo's own test town (its route with its hills, seed 29, its sequence name: the
+  synthesiser lights a town by its sequence name, so with sixteen training towns this is sequence 16);
+- B: the same route level, seed 31 (other buildings, colours and light on the same road shape);
+- C and D: drives along real KITTI routes (the first frames of ``--real-route``, default the
+  KITTI-07 poses beside the project in ../shared, seed 53; and of ``--real-route-d``, default
+  KITTI-05's, seed 67), each skipped where its poses file is absent. A town on a real route has
+  no U-turn and no way back, and its streets bend as a real town's do.
 Then trains the demo's recipe once per seed and evaluates every run on every town (no random
 yaw: the demo's report gives that). It prints each run's R@1 / R@5 / R@10, the mean and the range
 over the seeds, the random ranking's recall, and whether the mean clears the recall targets
@@ -28,9 +30,10 @@ import numpy as np
 
 TARGETS = {"R@1": 0.40, "R@5": 0.65, "R@10": 0.75}
 N_MAX = 25
-DEFAULT_ROUTE = (
-    Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses" / "07.txt"
-)
+POSES_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses"
+#: The towns along real KITTI routes: name -> (poses file, seed, sequence name), each skipped where
+#: its poses file is absent.
+REAL_ROUTES = {"C": (POSES_DIR / "07.txt", 53, "07"), "D": (POSES_DIR / "05.txt", 67, "05")}
 
 
 def _cpu_name() -> str:
@@ -44,7 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("bench_learning_out"))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the demo's)")
-    ap.add_argument("--real-route", type=Path, default=DEFAULT_ROUTE, help="KITTI poses file of town C")
+    ap.add_argument("--real-route", type=Path, default=None, help="KITTI poses file of town C (default: KITTI-07's)")
+    ap.add_argument("--real-route-d", type=Path, default=None, help="KITTI poses file of town D (default: KITTI-05's)")
     ap.add_argument("--test-frames", type=int, default=None, help="frames of each test town (default: the demo's)")
     a = ap.parse_args(argv)
 
@@ -58,6 +62,7 @@ def main(argv=None) -> int:
     from kitti_xmodal.eval import evaluate
     from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.synth import generate
+    from kitti_xmodal.synth.routes import with_attitude
     from kitti_xmodal.train.loop import train
 
     base = DemoConfig()
@@ -72,13 +77,21 @@ def main(argv=None) -> int:
     prep_train(demo, "train", title="store")
 
     route = _write_poses(out / "routes" / "held_out_route.txt", held_out_route(frames))
+    # A drives as the demo's test town does (its hills and attitude); B keeps the level route
+    route_a = _write_poses(
+        out / "routes" / "held_out_route_a.txt",
+        with_attitude(held_out_route(frames), base.test_seed, base.test_attitude),
+    )
     # A is the demo's own test town, under its sequence name (the synthesiser lights a town by it);
     # B keeps the name "06" that E17 measured it under.
-    towns = {"A": (route, base.test_seed, base.test_seq), "B": (route, base.test_seed + 2, "06")}
-    if a.real_route.is_file():
-        towns["C"] = (a.real_route, 53, "07")
-    else:
-        print(f"town C skipped: {a.real_route} not found", file=sys.stderr)
+    towns = {"A": (route_a, base.test_seed, base.test_seq), "B": (route, base.test_seed + 2, "06")}
+    for name, given in (("C", a.real_route), ("D", a.real_route_d)):
+        poses, seed, seq = REAL_ROUTES[name]
+        poses = given or poses
+        if poses.is_file():
+            towns[name] = (poses, seed, seq)
+        else:
+            print(f"town {name} skipped: {poses} not found", file=sys.stderr)
     for name, (traj, seed, seq) in towns.items():
         town_root, store = root / name, out / "stores" / f"{name}.zarr"
         st.run(

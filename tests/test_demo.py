@@ -217,3 +217,34 @@ def test_quick_demo_compare_writes_table_ii(tmp_path):
     _, ref_cfg, ref_meta = load_checkpoint(out / "run" / "last.pt")
     assert cfg.method == "liploc" and meta["step"] == ref_meta["step"] == DemoConfig.quick().steps
     assert meta["train_config"]["seed"] == ref_meta["train_config"]["seed"]
+
+
+@pytest.mark.parametrize("route", ["default", "drive"])
+def test_training_towns_are_synthesised_along_routes_with_the_asked_attitude(tmp_path, monkeypatch, route):
+    """With train_attitude each training town's poses file is its route with `with_attitude` of its
+    own seed laid over it, and xmodal-synth is given that file."""
+    import kitti_xmodal.synth as synth
+    from kitti_xmodal.demo.stages import DemoRun, synth_train
+    from kitti_xmodal.readers import load_poses
+    from kitti_xmodal.synth.routes import default_route, drive_route, with_attitude
+
+    calls = []
+    monkeypatch.setattr(synth, "generate", lambda root, **kw: calls.append(kw))
+    cfg = DemoConfig(train_towns=2, train_frames=40, train_route=route, train_attitude=1.5)
+    run = DemoRun(_Stages(tmp_path, progress=False), cfg, tmp_path, progress=False)
+    synth_train(run, "1/1")
+    assert [c["seed"] for c in calls] == cfg.train_seeds
+    for c in calls:
+        level = default_route(40) if route == "default" else drive_route(40, seed=c["seed"], step=cfg.train_step)
+        np.testing.assert_allclose(load_poses(c["trajectory"]), with_attitude(level, c["seed"], 1.5), atol=1e-6)
+    calls.clear()
+    synth_train(
+        DemoRun(
+            _Stages(tmp_path / "level", progress=False),
+            DemoConfig(train_towns=1, train_route="default", train_attitude=0.0),
+            tmp_path / "level",
+            False,
+        ),
+        "1/1",
+    )
+    assert calls[0]["trajectory"] is None  # level default route: the synthesiser's own

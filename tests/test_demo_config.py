@@ -88,6 +88,9 @@ BAD_VALUES = {
     "train_seed": -1,
     "train_route": "loop",
     "train_step": 0.0,
+    "train_attitude": -1.0,
+    "train_attitude_share": 1.5,
+    "test_attitude": 11.0,
     "test_seed": 1.5,
     "steps": 0,
     "batch_size": 0,
@@ -149,15 +152,35 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 23.0% and 23.0%: a default run at 23% lies within, one at 30%
+    """Town A's measured R@1 runs are 17.0% and 16.2%: a default run at 16.5% lies within, one at 30%
     above; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.230, 0.230)
-    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.23}))
-    assert "lies within the range measured on town A (23.0-23.0%)" in inside
-    assert "| A: the demo's own test town | 23.0 / 41.2 / 53.7 | 23.0 / 40.2 / 52.0 | 23.0 / 40.7 / 52.8 |" in inside
+    assert RECIPE_SPREAD[0].low_high(0) == (0.162, 0.170)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.165}))
+    assert "lies within the range measured on town A (16.2-17.0%)" in inside
+    assert "| A: the demo's own test town | 17.0 / 39.5 / 56.0 | 16.2 / 35.7 / 54.2 | 16.6 / 37.6 / 55.1 |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
-    assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.195}))  # another seed: same recipe
+    assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.10}))  # another seed: same recipe
+    for changed in (DemoConfig(steps=200), DemoConfig(train_attitude=DemoConfig().train_attitude + 1.0)):
+        other = "\n".join(spread_lines(changed, {"R@1": 0.15}))
+        assert "differ from the measured recipe" in other and "lies within" not in other
     other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))
     assert "differ from the measured recipe" in other and "lies within" not in other
+
+
+def test_the_attitude_share_picks_evenly_spread_towns():
+    def hilly(share, towns=8):
+        return [
+            i
+            for i, a in enumerate(
+                DemoConfig(train_towns=towns, train_attitude=2.0, train_attitude_share=share).train_attitudes
+            )
+            if a
+        ]
+
+    assert hilly(1.0) == list(range(8)) and hilly(0.0) == []
+    assert hilly(0.5) == [1, 3, 5, 7]
+    assert hilly(0.25) == [3, 7]
+    assert len(hilly(0.3, towns=10)) == 3
+    assert DemoConfig(train_towns=3, train_attitude=0.0, train_attitude_share=0.5).train_attitudes == [0.0] * 3

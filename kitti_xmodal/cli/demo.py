@@ -26,6 +26,21 @@ def demo_cmd(
     ),
     train_towns: int | None = typer.Option(None, "--train-towns", help="number of training towns (one seed each)"),
     train_frames: int | None = typer.Option(None, "--train-frames", help="frames of each training town"),
+    train_route: str | None = typer.Option(
+        None,
+        "--train-route",
+        help="training towns' route: 'drive' (one-way drives with turns) or 'default' (out and back)",
+    ),
+    train_attitude: float | None = typer.Option(
+        None,
+        "--train-attitude",
+        help="degrees of road grade and body roll on the training routes, as on real drives (0 = level)",
+    ),
+    train_attitude_share: float | None = typer.Option(
+        None,
+        "--train-attitude-share",
+        help="share of the training towns that get --train-attitude (spread evenly; the others stay level)",
+    ),
     test_frames: int | None = typer.Option(None, "--test-frames", help="frames of the held-out test town"),
     steps: int | None = typer.Option(None, "--steps", help="training steps"),
     batch_size: int | None = typer.Option(None, "--batch-size", help="training batch size"),
@@ -62,6 +77,9 @@ def demo_cmd(
     given = {
         "train_towns": train_towns,
         "train_frames": train_frames,
+        "train_route": train_route,
+        "train_attitude": train_attitude,
+        "train_attitude_share": train_attitude_share,
         "test_frames": test_frames,
         "steps": steps,
         "batch_size": batch_size,

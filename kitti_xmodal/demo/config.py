@@ -81,7 +81,7 @@ class DemoConfig:
     """Frame counts, seeds, the training recipe and the evaluation of one demo run."""
 
     # Sixteen short towns rather than six long ones, for twice the synthesis: more towns is what
-    # carried over to a town of another seed (E17, E20)
+    # carried over to a town of another seed (E17, E20); one-way drives with hills (E21)
     train_towns: int = 16
     train_frames: int = 60  # per training town
     test_frames: int = 600
@@ -89,9 +89,21 @@ class DemoConfig:
     # "default": the synthesiser's out-and-back route at 1 m a frame (each place twice, both ways);
     # "drive": each training town a one-way drive (`synth.routes.drive_route`) at train_step m a
     # frame, 4.7x the distinct 10 m places for the same frames (E16)
-    train_route: str = "default"
+    train_route: str = "drive"
     train_step: float = 2.0
+    # Degrees (standard deviation) of road grade and body roll of the training towns' cars
+    # (`synth.routes.with_attitude`); 0 = the synthesiser's level routes. A model trained on level
+    # towns is at chance on towns along real KITTI routes and carries over to the same routes
+    # levelled; with 2° it clears chance there (docs/experiments.md, E21).
+    train_attitude: float = 2.0
+    # The share of the training towns that get it, spread evenly (0.5: every second town, from the
+    # second); the others stay level.
+    train_attitude_share: float = 1.0
     test_seed: int = 29  # another town: other buildings, colours, lighting
+    # Degrees of road grade and body roll of the held-out route (`synth.routes.with_attitude`, with
+    # the test seed); 0 = level. The training towns' 2°, so that the test town drives like them
+    # and like a real drive (E21).
+    test_attitude: float = 2.0
     preset: str = "tiny"
     # The 15 minutes must hold on the slower of the two 2-core machines measured (an AMD EPYC takes
     # about 1.5x an Intel Xeon's CPU time for the same steps). A step on the stem grid costs 0.6 of
@@ -141,6 +153,16 @@ class DemoConfig:
     @property
     def train_seeds(self) -> list[int]:
         return [self.train_seed + i for i in range(self.train_towns)]
+
+    @property
+    def train_attitudes(self) -> list[float]:
+        """Each training town's attitude in degrees: train_attitude for a share
+        train_attitude_share of them, spread evenly over the towns, 0 (level) for the others."""
+        share = self.train_attitude_share
+        return [
+            self.train_attitude if int((i + 1) * share + 1e-9) > int(i * share + 1e-9) else 0.0
+            for i in range(self.train_towns)
+        ]
 
     @property
     def train_seqs(self) -> list[str]:
@@ -223,7 +245,10 @@ DEMO_BOUNDS: dict[str, Bound] = {
     "train_seed": non_negative(integer=True),
     "train_route": Bound(choices=TRAIN_ROUTES),
     "train_step": positive("metres a frame of a one-way drive"),
+    "train_attitude": Bound(0, 10, note="degrees of grade and roll; 0 = level"),
+    "train_attitude_share": Bound(0, 1, note="share of the training towns with train_attitude"),
     "test_seed": non_negative(integer=True),
+    "test_attitude": Bound(0, 10, note="degrees of grade and roll; 0 = level"),
     "steps": at_least(1),
     "batch_size": at_least(1),
     "lr": positive(),

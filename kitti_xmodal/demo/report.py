@@ -200,12 +200,21 @@ def _header_lines(cfg: DemoConfig, seq: str, threads: int) -> list[str]:
         f"Training towns: {cfg.train_towns} synthetic {cfg.towns_text()}, "
         f"{cfg.train_frames} frames each, "
         + (
-            f"one-way drives at {cfg.train_step:g} m a frame (`towns/train/routes/`). "
+            f"one-way drives at {cfg.train_step:g} m a frame (`towns/train/routes/`)"
             if cfg.train_route == "drive"
-            else "the synthesiser's default route. "
+            else "the synthesiser's default route"
+        )
+        + (
+            f", with hills and about {cfg.train_attitude:g}° of body roll and pitch"
+            + (f" in {sum(1 for a in cfg.train_attitudes if a)} of them" if cfg.train_attitude_share < 1 else "")
+            + ". "
+            if any(cfg.train_attitudes)
+            else ". "
         )
         + f"Held-out test town: sequence {seq}, {cfg.test_frames} frames, seed {cfg.test_seed}, "
-        "a route with a left-hand bend (see `routes/held_out_route.txt`). "
+        "a route with a left-hand bend"
+        + (f", hills and about {cfg.test_attitude:g}° of body roll and pitch" if cfg.test_attitude else "")
+        + " (see `routes/held_out_route.txt`). "
         f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}.",
         "",
     ]

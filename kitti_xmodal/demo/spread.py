@@ -1,5 +1,5 @@
 """How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
-held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17 and E20), set beside the run.
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20 and E21), set beside the run.
 
 One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
 the same town (E17, E20), and the towns differ more than the seeds. The report prints the measured spread so
@@ -30,25 +30,43 @@ class TownSpread:
         return min(values), max(values)
 
 
-#: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-22, 2-core AMD EPYC, docs/experiments.md
-#: E20): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw; town A is
-#: the demo's own test town (sequence 16, seed 29), B and C are E17's.
+#: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-25, 2-core AMD EPYC, docs/experiments.md
+#: E21): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw; town A is
+#: the demo's own test town (its route with hills, seed 29, sequence 16), B the same route level
+#: with seed 31, C and D towns along real KITTI routes.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.230, 0.412, 0.537), (0.230, 0.402, 0.520)), (0.063, 0.278, 0.480)),
-    TownSpread("B", "the same route, seed 31", ((0.382, 0.545, 0.662), (0.303, 0.487, 0.610)), (0.063, 0.278, 0.480)),
+    TownSpread("A", "the demo's own test town", ((0.170, 0.395, 0.560), (0.162, 0.357, 0.542)), (0.063, 0.278, 0.480)),
     TownSpread(
-        "C", "the real KITTI-07 route, seed 53", ((0.122, 0.253, 0.343), (0.022, 0.072, 0.132)), (0.051, 0.228, 0.399)
+        "B", "the same route level, seed 31", ((0.158, 0.357, 0.483), (0.138, 0.270, 0.370)), (0.063, 0.278, 0.480)
+    ),
+    TownSpread(
+        "C", "the real KITTI-07 route, seed 53", ((0.162, 0.332, 0.447), (0.217, 0.377, 0.485)), (0.051, 0.228, 0.399)
+    ),
+    TownSpread(
+        "D", "the real KITTI-05 route, seed 67", ((0.257, 0.483, 0.628), (0.275, 0.493, 0.667)), (0.050, 0.227, 0.399)
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
-SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E20"
+SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E21"
 
 
 def same_recipe(cfg: DemoConfig) -> bool:
     """Whether ``cfg`` trains as the default demo does (what RECIPE_SPREAD measured) and tests on its town."""
     d = DemoConfig()
-    same_towns = (cfg.train_towns, cfg.train_frames, cfg.train_seed, cfg.train_route, cfg.test_frames, cfg.test_seed)
-    default_towns = (d.train_towns, d.train_frames, d.train_seed, d.train_route, d.test_frames, d.test_seed)
+
+    def towns(c: DemoConfig) -> tuple:
+        drive = (c.train_step,) if c.train_route == "drive" else ()
+        return (
+            c.train_towns,
+            c.train_frames,
+            c.train_seed,
+            c.train_route,
+            c.train_attitude,
+            c.test_frames,
+            c.test_seed,
+        ) + drive
+
+    same_towns, default_towns = towns(cfg), towns(d)
     return (
         same_towns == default_towns
         and cfg.train_configs()[1].steps == d.train_configs()[1].steps

@@ -90,17 +90,23 @@ def prep_stage(
 
 def synth_train(run: DemoRun, step: str) -> None:
     """The training towns: sequences 00, 01, ... of one KITTI-layout folder, seeds train_seed, +1, ..."""
-    from ..synth.routes import drive_route
+    from ..synth.routes import default_route, drive_route, with_attitude
 
     cfg, root = run.cfg, run.train_root
 
     def work():
         from ..synth import generate
 
-        for seq, seed in zip(cfg.train_seqs, cfg.train_seeds):
+        for seq, seed, attitude in zip(cfg.train_seqs, cfg.train_seeds, cfg.train_attitudes):
             route = None
-            if cfg.train_route == "drive":  # the poses file stays beside the town, to rerun xmodal-synth on it
-                poses = drive_route(cfg.train_frames, seed=seed, step=cfg.train_step)
+            if cfg.train_route == "drive" or attitude:
+                poses = (
+                    drive_route(cfg.train_frames, seed=seed, step=cfg.train_step)
+                    if cfg.train_route == "drive"
+                    else default_route(cfg.train_frames)
+                )
+                poses = with_attitude(poses, seed, attitude)
+                # the poses file stays beside the town, to rerun xmodal-synth on it
                 route = _write_poses(root / "routes" / f"{seq}.txt", poses)
             generate(
                 root,
@@ -116,6 +122,8 @@ def synth_train(run: DemoRun, step: str) -> None:
     settings = {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}
     if cfg.train_route != "default":
         settings.update(route=cfg.train_route, step=cfg.train_step)
+    if any(cfg.train_attitudes):
+        settings.update(attitudes=cfg.train_attitudes)
     title = f"{step} synthesise {cfg.train_towns} training town(s) ({cfg.train_frames} frames each, {cfg.towns_text()})"
     run.st.run("synth_train", title, settings, work, root)
 
@@ -143,14 +151,17 @@ def train_model(run: DemoRun, step: str) -> None:
 
 
 def synth_held_out(run: DemoRun, name: str, title: str, root: Path, seq: str, settings: dict, **layout) -> None:
-    """The held-out town on `held_out_route` with seed test_seed (its poses in OUT/routes);
+    """The held-out town on `held_out_route` (with test_attitude's hills) with seed test_seed (its poses in OUT/routes);
     ``layout``: `generate`'s layout arguments (the KITTI-360 drive's)."""
     cfg = run.cfg
+    if cfg.test_attitude:
+        settings = {**settings, "attitude": cfg.test_attitude}
 
     def work():
         from ..synth import generate
+        from ..synth.routes import with_attitude
 
-        _write_poses(run.route_file, held_out_route(cfg.test_frames))
+        _write_poses(run.route_file, with_attitude(held_out_route(cfg.test_frames), cfg.test_seed, cfg.test_attitude))
         generate(
             root,
             seq=seq,

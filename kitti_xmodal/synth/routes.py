@@ -258,3 +258,85 @@ def extend_path(ground: np.ndarray, length: float = 100.0, step: float = 1.0) ->
         start = entry + 1
     pieces += [g[start:], g[-1] - s * fwd]
     return np.concatenate(pieces)
+
+
+def _smooth_signal(s: np.ndarray, rng: np.random.Generator, std: float, wavelengths: tuple[float, float]) -> np.ndarray:
+    """A smooth random signal over arc length ``s`` (m): four sinusoids of wavelengths drawn in
+    ``wavelengths``, random phases, of standard deviation about ``std``, zero at s = 0."""
+    lam = rng.uniform(*wavelengths, 4)
+    phase = rng.uniform(0, 2 * np.pi, 4)
+    # each sin(.) - sin(phase) has variance 1/2 + sin²(phase), 1 on average over the phases: four
+    # of them sum to variance 4
+    return std * (np.sin(2 * np.pi * s[:, None] / lam + phase) - np.sin(phase)).sum(1) / 2.0
+
+
+class _Hills:
+    """A smooth random height field H(x, y) over the scene's ground plane: four plane waves of
+    wavelengths 80-400 m in random directions. Each wave's amplitude is set so that its slope along
+    a random heading has variance ``grade``² / 4, so the road's grade along any drive has a
+    standard deviation of about ``grade`` radians."""
+
+    def __init__(self, rng: np.random.Generator, grade: float):
+        self.lam = rng.uniform(80.0, 400.0, 4)
+        ang = rng.uniform(0, 2 * np.pi, 4)
+        self.dirs = np.stack([np.cos(ang), np.sin(ang)], 1)  # (4, 2)
+        self.phase = rng.uniform(0, 2 * np.pi, 4)
+        # slope of a * sin(k u.p + φ) along h: a k cos(.) (u.h), variance a² k² / 2 · 1/2
+        self.amp = grade * self.lam / (2 * np.pi)
+
+    def _arg(self, xy):
+        return 2 * np.pi * (xy @ self.dirs.T) / self.lam + self.phase
+
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        return (self.amp * np.sin(self._arg(xy))).sum(1)
+
+    def grade(self, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """The slope dH/ds along the unit ``heading`` (N, 2) at ``xy`` (N, 2)."""
+        k = 2 * np.pi / self.lam
+        return (self.amp * k * np.cos(self._arg(xy)) * (heading @ self.dirs.T)).sum(1)
+
+
+def with_attitude(T_W_C0: np.ndarray, seed: int, attitude: float) -> np.ndarray:
+    """``T_W_C0`` (N, 4, 4) driven over hills, with a real car's body roll and pitch.
+
+    The synthetic routes are level and almost upright (0.3° of roll and pitch), while a real
+    drive's camera is not: KITTI's odometry poses hold 1.3-3.0° (standard deviation) of roll and
+    1.1-3.5° of pitch in every sequence but 04, and a model trained on level towns falls to chance
+    on a town built along a real route, though it carries over to the same route levelled
+    (docs/experiments.md, E21). This adds
+    - hills: a smooth random height field over the ground plane (`_Hills`), whose grade along the
+      drive has a standard deviation of about ``attitude`` degrees. The height is a function of
+      the place, so a route that comes back along a street meets it at the same height, and the
+      camera pitches with the road (the town's ground follows the route's heights);
+    - the car's body roll (about ``attitude`` degrees, wavelengths 15-80 m of driving) and extra
+      pitch (half of that, 10-50 m) against the road, smooth random functions of the arc length.
+    Heading and the horizontal path are kept, and the first pose stays the identity (the town is
+    built level with it). ``attitude`` = 0 returns the poses unchanged; the same seed gives the
+    same hills and attitudes.
+    """
+    T_W_C0 = np.asarray(T_W_C0, dtype=np.float64)
+    if attitude < 0:
+        raise ValueError(f"attitude must be >= 0 degrees, got {attitude}")
+    if attitude == 0 or len(T_W_C0) == 0:
+        return T_W_C0.copy()
+    T_S_C0 = T_S_W @ T_W_C0
+    xy = T_S_C0[:, :2, 3]
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+    fwd = T_S_C0[:, :3, :3] @ np.array([0.0, 0.0, 1.0])  # camera z in S
+    psi = np.arctan2(fwd[:, 1], fwd[:, 0])
+    heading = np.stack([np.cos(psi), np.sin(psi)], 1)
+    rng = np.random.default_rng([int(seed), 0xA77])
+    a = np.radians(attitude)
+    hills = _Hills(rng, a)
+    # less the plane through the start that has the field's slope there, so that the first pose
+    # is level (the town is built level with it) and the heights stay a function of the place
+    g0 = hills.grade(xy[:1], heading[:1])[0]
+    height = hills.height(xy) - hills.height(xy[:1]) - g0 * ((xy - xy[0]) @ heading[0])
+    grade = hills.grade(xy, heading) - g0 * (heading @ heading[0])
+    pitch = np.arctan(grade) + _smooth_signal(s, rng, a / 2, (10.0, 50.0))
+    roll = _smooth_signal(s, rng, a, (15.0, 80.0))
+    out = np.tile(np.eye(4), (len(T_W_C0), 1, 1))
+    for k in range(len(T_W_C0)):
+        out[k, :3, :3] = _rot_z(psi[k]) @ _rot_y(-pitch[k]) @ _rot_x(roll[k]) @ R_S_W
+        out[k, :3, 3] = [xy[k, 0], xy[k, 1], T_S_C0[k, 2, 3] + height[k]]
+    return invert_se3(out[0]) @ out
