@@ -162,7 +162,12 @@ def test_the_report_places_a_run_within_or_outside_the_measured_spread():
     assert "| A: the demo's own test town | 17.0 / 39.5 / 56.0 | 16.2 / 35.7 / 54.2 | 16.6 / 37.6 / 55.1 |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
     assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.10}))  # another seed: same recipe
-    for changed in (DemoConfig(steps=200), DemoConfig(train_attitude=DemoConfig().train_attitude + 1.0)):
+    for changed in (
+        DemoConfig(steps=200),
+        DemoConfig(train_attitude=DemoConfig().train_attitude + 1.0),
+        DemoConfig(train_attitude_share=0.5),
+        DemoConfig(test_attitude=0.0),
+    ):
         other = "\n".join(spread_lines(changed, {"R@1": 0.15}))
         assert "differ from the measured recipe" in other and "lies within" not in other
     other = "\n".join(spread_lines(DemoConfig(steps=200), {"R@1": 0.15}))

@@ -61,7 +61,8 @@ def same_recipe(cfg: DemoConfig) -> bool:
             c.train_frames,
             c.train_seed,
             c.train_route,
-            c.train_attitude,
+            tuple(c.train_attitudes),
+            c.test_attitude,
             c.test_frames,
             c.test_seed,
         ) + drive
