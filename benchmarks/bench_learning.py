@@ -54,6 +54,8 @@ def main(argv=None) -> int:
 
     import dataclasses
 
+    import torch
+
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig, held_out_route
     from kitti_xmodal.demo.routes import _write_poses
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
     from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.synth import generate
     from kitti_xmodal.synth.routes import with_attitude
-    from kitti_xmodal.train.loop import train
+    from kitti_xmodal.train.processes import train_processes
 
     base = DemoConfig()
     if a.steps:
@@ -124,8 +126,16 @@ def main(argv=None) -> int:
         st.run(
             f"train_{seed}",
             f"train, seed {seed}",
-            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-            lambda m=model_cfg, t=train_cfg, d=run_dir: train(out / "stores" / "train.zarr", d, m, t, progress=True),
+            {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "processes": cfg.train_processes},
+            # as the demo trains: its processes of one torch thread each (DemoConfig.train_processes)
+            lambda m=model_cfg, t=train_cfg, d=run_dir: train_processes(
+                out / "stores" / "train.zarr",
+                d,
+                m,
+                t,
+                cfg.train_processes,
+                1 if cfg.train_processes > 1 else torch.get_num_threads(),
+            ),
             run_dir,
             deps=("prep_train",),
         )

@@ -229,7 +229,7 @@ def test_training_towns_are_synthesised_along_routes_with_the_asked_attitude(tmp
     from kitti_xmodal.synth.routes import default_route, drive_route, with_attitude
 
     calls = []
-    monkeypatch.setattr(synth, "generate", lambda root, **kw: calls.append(kw))
+    monkeypatch.setattr(synth, "generate_towns", lambda root, towns, **kw: calls.extend(towns))
     cfg = DemoConfig(train_towns=2, train_frames=40, train_route=route, train_attitude=1.5)
     run = DemoRun(_Stages(tmp_path, progress=False), cfg, tmp_path, progress=False)
     synth_train(run, "1/1")

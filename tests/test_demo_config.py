@@ -94,6 +94,7 @@ BAD_VALUES = {
     "test_seed": 1.5,
     "steps": 0,
     "batch_size": 0,
+    "train_processes": 0,
     "lr": 0.0,
     "n_s": 0,
     "eval_batch": 0,
@@ -152,14 +153,14 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 17.0% and 16.2%: a default run at 16.5% lies within, one at 30%
-    above; a run of other settings is told the spread is for comparison only."""
+    """Town A's measured R@1 runs are 22.8% and 16.0%: a default run at 16.5% lies within, one at 30%
+    above, one at 10% below; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.162, 0.170)
+    assert RECIPE_SPREAD[0].low_high(0) == (0.160, 0.228)
     inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.165}))
-    assert "lies within the range measured on town A (16.2-17.0%)" in inside
-    assert "| A: the demo's own test town | 17.0 / 39.5 / 56.0 | 16.2 / 35.7 / 54.2 | 16.6 / 37.6 / 55.1 |" in inside
+    assert "lies within the range measured on town A (16.0-22.8%)" in inside
+    assert "| A: the demo's own test town | 22.8 / 43.8 / 56.2 | 16.0 / 36.7 / 52.8 | 19.4 / 40.2 / 54.5 |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
     assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.10}))  # another seed: same recipe
     for changed in (
@@ -167,6 +168,7 @@ def test_the_report_places_a_run_within_or_outside_the_measured_spread():
         DemoConfig(train_attitude=DemoConfig().train_attitude + 1.0),
         DemoConfig(train_attitude_share=0.5),
         DemoConfig(test_attitude=0.0),
+        DemoConfig(train_processes=1),
     ):
         other = "\n".join(spread_lines(changed, {"R@1": 0.15}))
         assert "differ from the measured recipe" in other and "lies within" not in other

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from kitti_xmodal.errors import InputError
 from kitti_xmodal.geometry import invert_se3
 from kitti_xmodal.readers import KittiOdometrySequence, load_odometry_calib, load_poses
-from kitti_xmodal.synth import SynthError, build_world, generate
+from kitti_xmodal.synth import SynthError, build_world, generate, generate_towns
 from kitti_xmodal.synth.routes import T_S_W
 from kitti_xmodal.synth.scene import FACADE, GROUND, WALL, MeshBuilder, Scene
 from kitti_xmodal.synth.sensors import LidarModel, cast_lidar, kitti_rig, render_camera
@@ -333,6 +333,51 @@ def test_determinism_byte_identical(tmp_path):
     assert len(d1) == 4 * 2 + 3 and d1 == d2
     assert d1["sequences/03/image_2/000000.png"] != d3["sequences/03/image_2/000000.png"]
     assert d1["sequences/03/velodyne/000000.bin"] != d3["sequences/03/velodyne/000000.bin"]
+
+
+def _digest(root):
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_towns_in_parallel_are_the_towns_written_alone(tmp_path):
+    """generate_towns over two processes writes, file for file, what generate writes for each town
+    on its own; a route file is followed as generate follows it."""
+    n = 3
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 2, 3] = np.arange(n) * 2.0
+    route = tmp_path / "route.txt"
+    route.write_text("".join(" ".join(f"{v:.12e}" for v in t[:3].ravel()) + "\n" for t in T))
+    towns = [
+        {"seq": "00", "frames": 3, "seed": 5},
+        {"seq": "01", "frames": None, "seed": 6, "trajectory": route},
+        {"seq": "02", "frames": 2, "seed": 7},
+    ]
+    alone = tmp_path / "alone"
+    for t in towns:
+        generate(alone, **t, progress=False)
+    together = generate_towns(tmp_path / "together", towns, workers=2, progress=False)
+    d_alone, d_together = _digest(alone), _digest(together)
+    assert len(d_alone) == (3 + 3 + 2) * 2 + 3 * 3 and d_alone == d_together
+
+
+def test_towns_are_all_checked_before_any_is_written(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 0 0\n")
+    out = tmp_path / "out"
+    good = {"seq": "00", "frames": 2, "seed": 1}
+    with pytest.raises(InputError, match="bad.txt"):
+        generate_towns(out, [good, {"seq": "01", "frames": None, "trajectory": bad}], workers=2, progress=False)
+    with pytest.raises(SynthError, match="asked for twice"):
+        generate_towns(out, [good, dict(good)], workers=2, progress=False)
+    with pytest.raises(SynthError, match="unknown setting 'frame'"):
+        generate_towns(out, [good, {"seq": "01", "frame": 2}], workers=2, progress=False)
+    with pytest.raises(SynthError, match="workers"):
+        generate_towns(out, [good], workers=0, progress=False)
+    assert not out.exists()
 
 
 def test_trajectory_is_followed_and_town_avoids_the_path(tmp_path):

@@ -325,6 +325,21 @@ def test_ddp_two_gloo_processes(store, tmp_path):
     model, _, meta = load_checkpoint(run / "last.pt")
     assert meta["step"] == 3
 
+    # train_processes starts the same two ranks from Python: the same run, weight for weight
+    from kitti_xmodal.train.config import resolve_configs
+    from kitti_xmodal.train.processes import train_processes
+
+    mc, tc = resolve_configs("tiny", assignments=["batch_size=2", "n_s=32", "limit=6", "device=cpu"], steps=3)
+    ck = train_processes(store, tmp_path / "spawned", mc, tc, processes=2, threads=1, progress=False)
+    assert json.loads((tmp_path / "spawned" / "config.json").read_text())["world_size"] == 2
+    ours, theirs = _params(ck), _params(run / "last.pt")
+    assert ours.keys() == theirs.keys()
+    for k in ours:
+        assert torch.equal(ours[k], theirs[k]), k
+    # an error in the ranks comes back as itself, not as the launcher's summary
+    with pytest.raises(StoreError):
+        train_processes(tmp_path / "missing.zarr", tmp_path / "bad", mc, tc, processes=2, progress=False)
+
 
 # ------------------------------------------------------------------ CLI
 def test_cli_smoke_and_errors(store, tmp_path):

@@ -110,7 +110,11 @@ class DemoConfig:
     # one on input pixels, so 3300 steps cost about what 2000 did; from 1100 to 3300 steps the
     # mean R@1 on two held-out towns rose from 15-19 % to 30-34 % (docs/experiments.md, E20).
     steps: int = 3300
-    batch_size: int = 4
+    batch_size: int = 4  # items a step in each training process
+    # Training processes, one torch thread each, averaging their gradients (DDP over gloo;
+    # `train.processes`): on 2 cores two processes of batch 4 do 1.9x the items of one process on
+    # two threads in the same time (docs/experiments.md, E22). 1 = one process on all threads.
+    train_processes: int = 2
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # ModelConfig and TrainConfig fields laid over the preset and the training settings above
     # (`_recipe_model`, `_recipe_train`: why these)
@@ -184,8 +188,20 @@ class DemoConfig:
         """A smoke run (tests): tiny towns, a handful of steps; the numbers mean nothing."""
         # 64 frames: the shortest default route with clouds more than 20 m apart (the far negatives).
         return cls(
-            train_towns=2, train_frames=64, test_frames=30, steps=4, batch_size=2, n_s=64, eval_batch=8, workers=1
+            train_towns=2,
+            train_frames=64,
+            test_frames=30,
+            steps=4,
+            batch_size=2,
+            train_processes=1,
+            n_s=64,
+            eval_batch=8,
+            workers=1,
         )
+
+    def batch_text(self) -> str:
+        """The items of a step, as the report and the progress say them ("2 x 4", or "4")."""
+        return f"{self.train_processes} x {self.batch_size}" if self.train_processes > 1 else f"{self.batch_size}"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -251,6 +267,7 @@ DEMO_BOUNDS: dict[str, Bound] = {
     "test_attitude": Bound(0, 10, note="degrees of grade and roll; 0 = level"),
     "steps": at_least(1),
     "batch_size": at_least(1),
+    "train_processes": at_least(1, "processes, one torch thread each"),
     "lr": positive(),
     "n_s": at_least(1, "correspondences per item"),
     "eval_batch": at_least(1),

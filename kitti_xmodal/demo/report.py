@@ -215,7 +215,9 @@ def _header_lines(cfg: DemoConfig, seq: str, threads: int) -> list[str]:
         "a route with a left-hand bend"
         + (f", hills and about {cfg.test_attitude:g}° of body roll and pitch" if cfg.test_attitude else "")
         + " (see `routes/held_out_route.txt`). "
-        f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}.",
+        f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_text()}"
+        + (f" ({cfg.train_processes} training processes of one torch thread, DDP)" if cfg.train_processes > 1 else "")
+        + f", lr {cfg.lr:g}.",
         "",
     ]
 

@@ -1,5 +1,5 @@
 """How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
-held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20 and E21), set beside the run.
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20-E22), set beside the run.
 
 One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
 the same town (E17, E20), and the towns differ more than the seeds. The report prints the measured spread so
@@ -31,23 +31,23 @@ class TownSpread:
 
 
 #: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-25, 2-core AMD EPYC, docs/experiments.md
-#: E21): the default DemoConfig's training, seeds 0 and 1, evaluated without random yaw; town A is
+#: E22): the default DemoConfig's training (two processes of batch 4), seeds 0 and 1, evaluated without random yaw; town A is
 #: the demo's own test town (its route with hills, seed 29, sequence 16), B the same route level
 #: with seed 31, C and D towns along real KITTI routes.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.170, 0.395, 0.560), (0.162, 0.357, 0.542)), (0.063, 0.278, 0.480)),
+    TownSpread("A", "the demo's own test town", ((0.228, 0.438, 0.562), (0.160, 0.367, 0.528)), (0.063, 0.278, 0.480)),
     TownSpread(
-        "B", "the same route level, seed 31", ((0.158, 0.357, 0.483), (0.138, 0.270, 0.370)), (0.063, 0.278, 0.480)
+        "B", "the same route level, seed 31", ((0.217, 0.423, 0.645), (0.215, 0.338, 0.442)), (0.063, 0.278, 0.480)
     ),
     TownSpread(
-        "C", "the real KITTI-07 route, seed 53", ((0.162, 0.332, 0.447), (0.217, 0.377, 0.485)), (0.051, 0.228, 0.399)
+        "C", "the real KITTI-07 route, seed 53", ((0.260, 0.417, 0.537), (0.248, 0.403, 0.535)), (0.051, 0.228, 0.399)
     ),
     TownSpread(
-        "D", "the real KITTI-05 route, seed 67", ((0.257, 0.483, 0.628), (0.275, 0.493, 0.667)), (0.050, 0.227, 0.399)
+        "D", "the real KITTI-05 route, seed 67", ((0.357, 0.545, 0.647), (0.292, 0.555, 0.700)), (0.050, 0.227, 0.399)
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
-SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E21"
+SPREAD_SOURCE = "2 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E22"
 
 
 def same_recipe(cfg: DemoConfig) -> bool:
@@ -70,6 +70,7 @@ def same_recipe(cfg: DemoConfig) -> bool:
     same_towns, default_towns = towns(cfg), towns(d)
     return (
         same_towns == default_towns
+        and cfg.train_processes == d.train_processes  # each process's batch: another count, another step
         and cfg.train_configs()[1].steps == d.train_configs()[1].steps
         and (_without_seed(cfg) == _without_seed(d))
     )

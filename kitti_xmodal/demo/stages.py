@@ -95,8 +95,9 @@ def synth_train(run: DemoRun, step: str) -> None:
     cfg, root = run.cfg, run.train_root
 
     def work():
-        from ..synth import generate
+        from ..synth import generate_towns
 
+        towns = []
         for seq, seed, attitude in zip(cfg.train_seqs, cfg.train_seeds, cfg.train_attitudes):
             route = None
             if cfg.train_route == "drive" or attitude:
@@ -108,16 +109,9 @@ def synth_train(run: DemoRun, step: str) -> None:
                 poses = with_attitude(poses, seed, attitude)
                 # the poses file stays beside the town, to rerun xmodal-synth on it
                 route = _write_poses(root / "routes" / f"{seq}.txt", poses)
-            generate(
-                root,
-                seq=seq,
-                frames=cfg.train_frames,
-                seed=seed,
-                trajectory=route,
-                progress=run.progress,
-                overwrite=True,
-                workers=cfg.workers,
-            )
+            towns.append({"seq": seq, "frames": cfg.train_frames, "seed": seed, "trajectory": route, "overwrite": True})
+        # whole towns in parallel: a short town's frames spread over processes gain nothing
+        generate_towns(root, towns, workers=cfg.workers, progress=run.progress)
 
     settings = {"towns": cfg.train_towns, "frames": cfg.train_frames, "seed": cfg.train_seed}
     if cfg.train_route != "default":
@@ -134,17 +128,28 @@ def prep_train(run: DemoRun, step: str, title: str = "prepare the training store
     prep_stage(run, "prep_train", f"{step} {title}", towns, run.train_store)
 
 
+def _train(run: DemoRun, out_dir: Path, model_cfg, train_cfg) -> Path:
+    """One training run of the demo: in ``train_processes`` one-thread processes (DDP), or here."""
+    import torch
+
+    from ..train.processes import train_processes
+
+    cfg = run.cfg
+    threads = 1 if cfg.train_processes > 1 else torch.get_num_threads()
+    return train_processes(
+        run.train_store, out_dir, model_cfg, train_cfg, cfg.train_processes, threads, progress=run.progress
+    )
+
+
 def train_model(run: DemoRun, step: str) -> None:
     """The preset trained with the demo's recipe (`DemoConfig.train_configs`) into OUT/run."""
-    from ..train.loop import train
-
     cfg = run.cfg
     model_cfg, train_cfg = cfg.train_configs()
     run.st.run(
         "train",
-        f"{step} train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_size})",
-        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict()},
-        lambda: train(run.train_store, run.run_dir, model_cfg, train_cfg, progress=run.progress),
+        f"{step} train the {cfg.preset!r} preset ({cfg.steps} steps of {cfg.batch_text()})",
+        {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "processes": cfg.train_processes},
+        lambda: _train(run, run.run_dir, model_cfg, train_cfg),
         run.run_dir,
         deps=("prep_train",),
     )
@@ -220,8 +225,6 @@ def prep_test(run: DemoRun, step: str) -> None:
 
 def train_extra_runs(run: DemoRun, step: str) -> None:
     """Each ablation, and the baseline of ``compare``, trained like the model into OUT/run-NAME."""
-    from ..train.loop import train
-
     cfg = run.cfg
     for name in cfg.extra_runs:
         a_model, a_train = cfg.train_configs(name)
@@ -229,10 +232,8 @@ def train_extra_runs(run: DemoRun, step: str) -> None:
         run.st.run(
             f"train_{name}",
             f"{step} train the ablation {name!r} ({cfg.steps} steps)",
-            {"model": a_model.to_dict(), "train": a_train.to_dict()},
-            lambda a_model=a_model, a_train=a_train, a_dir=a_dir: train(
-                run.train_store, a_dir, a_model, a_train, progress=run.progress
-            ),
+            {"model": a_model.to_dict(), "train": a_train.to_dict(), "processes": cfg.train_processes},
+            lambda a_model=a_model, a_train=a_train, a_dir=a_dir: _train(run, a_dir, a_model, a_train),
             a_dir,
             deps=("prep_train",),
         )

@@ -17,10 +17,11 @@ from __future__ import annotations
 import os
 import shutil
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -260,6 +261,78 @@ def generate(
     return _generate_kitti(Path(out_root), seq, frames, seed, trajectory, overwrite, progress, workers)
 
 
+def generate_towns(out_root, towns: Sequence[Mapping[str, Any]], workers: int = 1, progress: bool = True) -> Path:
+    """Synthesise several KITTI-layout sequences under one root; returns ``out_root``.
+
+    ``towns``: one mapping of `generate`'s arguments per sequence (``seq``, ``frames``, ``seed``,
+    ``trajectory``, ``overwrite``). With at least as many towns as ``workers``, whole towns run in
+    ``workers`` spawned processes, one frame at a time each: a short town spends most of its time
+    starting processes and building its ray casters when its frames are spread over processes
+    instead (a 60-frame town took as long on two processes as on one). With fewer towns, each is
+    written in turn with its frames spread over ``workers``. The files are those `generate` writes
+    for each town alone.
+
+    Every town's arguments and output are checked before anything is written. Each sequence is
+    installed whole when its frames are done, so a failure leaves the towns finished before it
+    in place and nothing half-written (the error names the failing sequence).
+    """
+    root = Path(out_root)
+    specs = [dict(t) for t in towns]
+    seqs: list[str] = []
+    frames: list[int] = []
+    for spec in specs:
+        unknown = sorted(set(spec) - _TOWN_KEYS)
+        if unknown:
+            raise SynthError(
+                None, f"generate_towns: unknown setting {unknown[0]!r} (known: {', '.join(sorted(_TOWN_KEYS))})"
+            )
+        seq = _check_seq(spec.get("seq", "00"))
+        n = _check_frames(spec.get("frames", 200), spec.get("trajectory"))
+        _check_seed_and_workers(spec.get("seed", 0), workers)
+        _check_output(root, seq, bool(spec.get("overwrite", False)))
+        if spec.get("trajectory") is not None:  # a malformed file stops the run before any town is written
+            n = len(load_trajectory(spec["trajectory"], n))
+        seqs.append(seq)
+        frames.append(n)
+    if len(set(seqs)) != len(seqs):
+        dup = next(s for s in seqs if seqs.count(s) > 1)
+        raise SynthError(root, f"sequence {dup} is asked for twice")
+    if workers == 1 or len(specs) < workers:
+        for spec in specs:
+            generate(root, **spec, progress=progress, workers=workers)
+        return root
+    created = _create_output(root)  # once, here: processes creating it together would race
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    try:
+        with (
+            Bars(progress) as bars,
+            ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool,
+        ):
+            task = bars.add(f"xmodal-synth {len(specs)} sequences", sum(frames))
+            futures = {pool.submit(_generate_town, root, spec): n for spec, n in zip(specs, frames)}
+            try:
+                for fut in as_completed(futures):
+                    fut.result()
+                    bars.advance(task, futures[fut])
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    except BaseException:
+        _remove_empty(created)
+        raise
+    return root
+
+
+_TOWN_KEYS = {"seq", "frames", "seed", "trajectory", "overwrite"}
+
+
+def _generate_town(root: Path, spec: Mapping[str, Any]) -> Path:
+    return generate(root, **spec, progress=False, workers=1)
+
+
 def _check_seed_and_workers(seed, workers) -> None:
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise SynthError(None, f"seed must be a non-negative whole number, got {seed!r}")
@@ -484,4 +557,4 @@ def _remove_empty(dirs: list[Path]) -> None:
             pass
 
 
-__all__ = ["SynthError", "SynthWorld", "build_world", "generate"]
+__all__ = ["SynthError", "SynthWorld", "build_world", "generate", "generate_towns"]
