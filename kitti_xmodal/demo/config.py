@@ -112,8 +112,9 @@ class DemoConfig:
     steps: int = 3300
     batch_size: int = 4  # items a step in each training process
     # Training processes, one torch thread each, averaging their gradients (DDP over gloo;
-    # `train.processes`): on 2 cores two processes of batch 4 do 1.9x the items of one process on
-    # two threads in the same time (docs/experiments.md, E22). 1 = one process on all threads.
+    # `train.processes`): on 2 cores they see 1.5x the items a second of one process on two
+    # threads and twice the items a step, which carried over better on every held-out town for
+    # the same steps (docs/experiments.md, E22). 1 = one process on all threads.
     train_processes: int = 2
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # ModelConfig and TrainConfig fields laid over the preset and the training settings above

@@ -1,8 +1,8 @@
 """Training in several processes of one machine, started from Python instead of ``torchrun``.
 
-On a small CPU, PyTorch's threads help the demo's small tensors little: a step of batch 4 on
-two threads took 0.89 times as long as on one (2-core AMD EPYC, docs/experiments.md, E22). Two
-one-thread processes under DDP, each with its own batch, do about twice the items in that time.
+On a small CPU, PyTorch's threads help the demo's small tensors little: a `tiny` step of batch 4
+on two threads took 0.89 times as long as on one (2-core AMD EPYC, docs/experiments.md, E22).
+Two one-thread processes under DDP, each with its own batch, saw 1.5 times the items a second.
 `train_processes` starts such processes with the same `train` as ``torchrun`` would run (each
 rank takes its stride of the epoch's permutation, DDP averages the gradients, rank 0 writes the
 run directory), so the run is the one ``torchrun --nproc_per_node K xmodal-train ...`` gives.
@@ -52,13 +52,25 @@ def train_processes(
     ctx = mp.get_context("spawn")
     errors = ctx.SimpleQueue()
     args = (processes, _free_port(), threads, errors, store, out_dir, model_cfg, train_cfg, resume, progress, seqs)
+    # The processes inherit the environment at their start, before torch's C++ logging is set up.
+    # DDP keeps find_unused_parameters on (ablations switch whole branches off), and its reducer
+    # then says once per process, at warning level, that the full model left nothing unused; a
+    # level the user set is kept.
+    saved = os.environ.get(_CPP_LOG)
+    os.environ.setdefault(_CPP_LOG, "ERROR")
     try:
         mp.start_processes(_rank_main, args=args, nprocs=processes, join=True, start_method="spawn")
     except (mp.ProcessRaisedException, mp.ProcessExitedException) as failure:
         if not errors.empty():
             raise errors.get() from None  # the rank's own exception, not the launcher's summary
         raise RuntimeError(f"a training process failed: {failure}") from None
+    finally:
+        if saved is None:
+            os.environ.pop(_CPP_LOG, None)
     return Path(out_dir) / "last.pt"
+
+
+_CPP_LOG = "TORCH_CPP_LOG_LEVEL"
 
 
 def _free_port() -> int:
