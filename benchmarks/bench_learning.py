@@ -2,21 +2,22 @@
 
     python benchmarks/bench_learning.py [--out bench_learning_out] [--seeds 0 1] [--steps N]
 
-Builds (once; reruns reuse finished stages, like the demo) the demo's training store and four
+Builds (once; reruns reuse finished stages, like the demo) the demo's training store and six
 held-out towns, none of which any training town shares a seed with:
 - A: the demo's own test town (its route with its hills, seed 29, its sequence name: the
   synthesiser lights a town by its sequence name, so with sixteen training towns this is sequence 16);
 - B: the same route level, seed 31 (other buildings, colours and light on the same road shape);
-- C and D: drives along real KITTI routes (the first frames of ``--real-route``, default the
-  KITTI-07 poses beside the project in ../shared, seed 53; and of ``--real-route-d``, default
-  KITTI-05's, seed 67), each skipped where its poses file is absent. A town on a real route has
+- C, D, E and F: drives along real KITTI routes (the first frames of ``--real-route``, default the
+  KITTI-07 poses beside the project in ../shared, seed 53; of ``--real-route-d``, default
+  KITTI-05's, seed 67; of KITTI-00's, seed 71; of KITTI-08's, seed 73), each skipped where its
+  poses file is absent. A town on a real route has
   no U-turn and no way back, and its streets bend as a real town's do.
 Then trains the demo's recipe once per seed and evaluates every run on every town (no random
 yaw: the demo's report gives that). It prints each run's R@1 / R@5 / R@10, the mean and the range
 over the seeds, the random ranking's recall, and whether the mean clears the recall targets
 (R@1 >= 40, R@5 >= 65, R@10 >= 75 on towns A and B; above the random ranking at every N up to 25),
 and writes the same into OUT/bench_learning.md and OUT/bench_learning.json. It takes about
-(seeds + 1) demos' time: 30-40 minutes on a 2-core machine for two seeds.
+(seeds + 1) demos' time: over an hour on a 2-core machine for two seeds.
 """
 
 from __future__ import annotations
@@ -33,7 +34,12 @@ N_MAX = 25
 POSES_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses"
 #: The towns along real KITTI routes: name -> (poses file, seed, sequence name), each skipped where
 #: its poses file is absent.
-REAL_ROUTES = {"C": (POSES_DIR / "07.txt", 53, "07"), "D": (POSES_DIR / "05.txt", 67, "05")}
+REAL_ROUTES = {
+    "C": (POSES_DIR / "07.txt", 53, "07"),
+    "D": (POSES_DIR / "05.txt", 67, "05"),
+    "E": (POSES_DIR / "00.txt", 71, "00"),
+    "F": (POSES_DIR / "08.txt", 73, "08"),
+}
 
 
 def _cpu_name() -> str:
@@ -87,7 +93,7 @@ def main(argv=None) -> int:
     # A is the demo's own test town, under its sequence name (the synthesiser lights a town by it);
     # B keeps the name "06" that E17 measured it under.
     towns = {"A": (route_a, base.test_seed, base.test_seq), "B": (route, base.test_seed + 2, "06")}
-    for name, given in (("C", a.real_route), ("D", a.real_route_d)):
+    for name, given in (("C", a.real_route), ("D", a.real_route_d), ("E", None), ("F", None)):
         poses, seed, seq = REAL_ROUTES[name]
         poses = given or poses
         if poses.is_file():

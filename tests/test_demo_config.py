@@ -157,7 +157,7 @@ def test_the_report_places_a_run_within_or_outside_the_measured_spread():
     above, one at 10% below; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.160, 0.228)
+    assert RECIPE_SPREAD[0].low_high(0) == (0.1600, 0.2283)
     inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.165}))
     assert "lies within the range measured on town A (16.0-22.8%)" in inside
     assert "| A: the demo's own test town | 22.8 / 43.8 / 56.2 | 16.0 / 36.7 / 52.8 | 19.4 / 40.2 / 54.5 |" in inside

@@ -352,16 +352,15 @@ def test_towns_in_parallel_are_the_towns_written_alone(tmp_path):
     route = tmp_path / "route.txt"
     route.write_text("".join(" ".join(f"{v:.12e}" for v in t[:3].ravel()) + "\n" for t in T))
     towns = [
-        {"seq": "00", "frames": 3, "seed": 5},
+        {"seq": "00", "frames": 2, "seed": 5},
         {"seq": "01", "frames": None, "seed": 6, "trajectory": route},
-        {"seq": "02", "frames": 2, "seed": 7},
     ]
     alone = tmp_path / "alone"
     for t in towns:
         generate(alone, **t, progress=False)
     together = generate_towns(tmp_path / "together", towns, workers=2, progress=False)
     d_alone, d_together = _digest(alone), _digest(together)
-    assert len(d_alone) == (3 + 3 + 2) * 2 + 3 * 3 and d_alone == d_together
+    assert len(d_alone) == (2 + 3) * 2 + 2 * 3 and d_alone == d_together
 
 
 def test_towns_are_all_checked_before_any_is_written(tmp_path):

@@ -33,17 +33,43 @@ class TownSpread:
 #: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-25, 2-core AMD EPYC, docs/experiments.md
 #: E22): the default DemoConfig's training (two processes of batch 4), seeds 0 and 1, evaluated without random yaw; town A is
 #: the demo's own test town (its route with hills, seed 29, sequence 16), B the same route level
-#: with seed 31, C and D towns along real KITTI routes.
+#: with seed 31, C to F towns along real KITTI routes.
 RECIPE_SPREAD = (
-    TownSpread("A", "the demo's own test town", ((0.228, 0.438, 0.562), (0.160, 0.367, 0.528)), (0.063, 0.278, 0.480)),
     TownSpread(
-        "B", "the same route level, seed 31", ((0.217, 0.423, 0.645), (0.215, 0.338, 0.442)), (0.063, 0.278, 0.480)
+        "A",
+        "the demo's own test town",
+        ((0.2283, 0.4383, 0.5617), (0.1600, 0.3667, 0.5283)),
+        (0.0629, 0.2780, 0.4798),
     ),
     TownSpread(
-        "C", "the real KITTI-07 route, seed 53", ((0.260, 0.417, 0.537), (0.248, 0.403, 0.535)), (0.051, 0.228, 0.399)
+        "B",
+        "the same route level, seed 31",
+        ((0.2167, 0.4233, 0.6450), (0.2150, 0.3383, 0.4417)),
+        (0.0629, 0.2780, 0.4799),
     ),
     TownSpread(
-        "D", "the real KITTI-05 route, seed 67", ((0.357, 0.545, 0.647), (0.292, 0.555, 0.700)), (0.050, 0.227, 0.399)
+        "C",
+        "the real KITTI-07 route, seed 53",
+        ((0.2600, 0.4167, 0.5367), (0.2483, 0.4033, 0.5350)),
+        (0.0510, 0.2278, 0.3990),
+    ),
+    TownSpread(
+        "D",
+        "the real KITTI-05 route, seed 67",
+        ((0.3567, 0.5450, 0.6467), (0.2917, 0.5550, 0.7000)),
+        (0.0505, 0.2267, 0.3991),
+    ),
+    TownSpread(
+        "E",
+        "the real KITTI-00 route, seed 71",
+        ((0.3833, 0.6200, 0.7233), (0.3017, 0.5917, 0.6983)),
+        (0.0598, 0.2582, 0.4386),
+    ),
+    TownSpread(
+        "F",
+        "the real KITTI-08 route, seed 73",
+        ((0.2450, 0.5067, 0.6117), (0.2133, 0.4050, 0.5050)),
+        (0.0409, 0.1845, 0.3281),
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
