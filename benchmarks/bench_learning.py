@@ -60,8 +60,6 @@ def main(argv=None) -> int:
 
     import dataclasses
 
-    import torch
-
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig, held_out_route
     from kitti_xmodal.demo.routes import _write_poses
@@ -135,12 +133,7 @@ def main(argv=None) -> int:
             {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "processes": cfg.train_processes},
             # as the demo trains: its processes of one torch thread each (DemoConfig.train_processes)
             lambda m=model_cfg, t=train_cfg, d=run_dir: train_processes(
-                out / "stores" / "train.zarr",
-                d,
-                m,
-                t,
-                cfg.train_processes,
-                1 if cfg.train_processes > 1 else torch.get_num_threads(),
+                out / "stores" / "train.zarr", d, m, t, cfg.train_processes
             ),
             run_dir,
             deps=("prep_train",),

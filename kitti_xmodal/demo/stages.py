@@ -130,14 +130,10 @@ def prep_train(run: DemoRun, step: str, title: str = "prepare the training store
 
 def _train(run: DemoRun, out_dir: Path, model_cfg, train_cfg) -> Path:
     """One training run of the demo: in ``train_processes`` one-thread processes (DDP), or here."""
-    import torch
-
     from ..train.processes import train_processes
 
-    cfg = run.cfg
-    threads = 1 if cfg.train_processes > 1 else torch.get_num_threads()
     return train_processes(
-        run.train_store, out_dir, model_cfg, train_cfg, cfg.train_processes, threads, progress=run.progress
+        run.train_store, out_dir, model_cfg, train_cfg, run.cfg.train_processes, progress=run.progress
     )
 
 

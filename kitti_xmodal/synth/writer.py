@@ -14,6 +14,7 @@ frame is done, so a failed or interrupted run leaves nothing half-written behind
 
 from __future__ import annotations
 
+import inspect
 import os
 import shutil
 import zlib
@@ -277,20 +278,21 @@ def generate_towns(out_root, towns: Sequence[Mapping[str, Any]], workers: int = 
     in place and nothing half-written (the error names the failing sequence).
     """
     root = Path(out_root)
-    specs = [dict(t) for t in towns]
+    for t in towns:
+        unknown = sorted(set(t) - set(_TOWN_DEFAULTS))
+        if unknown:
+            raise SynthError(
+                None, f"generate_towns: unknown setting {unknown[0]!r} (known: {', '.join(sorted(_TOWN_DEFAULTS))})"
+            )
+    specs = [{**_TOWN_DEFAULTS, **t} for t in towns]
     seqs: list[str] = []
     frames: list[int] = []
     for spec in specs:
-        unknown = sorted(set(spec) - _TOWN_KEYS)
-        if unknown:
-            raise SynthError(
-                None, f"generate_towns: unknown setting {unknown[0]!r} (known: {', '.join(sorted(_TOWN_KEYS))})"
-            )
-        seq = _check_seq(spec.get("seq", "00"))
-        n = _check_frames(spec.get("frames", 200), spec.get("trajectory"))
-        _check_seed_and_workers(spec.get("seed", 0), workers)
-        _check_output(root, seq, bool(spec.get("overwrite", False)))
-        if spec.get("trajectory") is not None:  # a malformed file stops the run before any town is written
+        seq = _check_seq(spec["seq"])
+        n = _check_frames(spec["frames"], spec["trajectory"])
+        _check_seed_and_workers(spec["seed"], workers)
+        _check_output(root, seq, bool(spec["overwrite"]))
+        if spec["trajectory"] is not None:  # a malformed file stops the run before any town is written
             n = len(load_trajectory(spec["trajectory"], n))
         seqs.append(seq)
         frames.append(n)
@@ -326,7 +328,12 @@ def generate_towns(out_root, towns: Sequence[Mapping[str, Any]], workers: int = 
     return root
 
 
-_TOWN_KEYS = {"seq", "frames", "seed", "trajectory", "overwrite"}
+#: The settings a town of generate_towns may give, with generate's own defaults.
+_TOWN_DEFAULTS = {
+    k: p.default
+    for k, p in inspect.signature(generate).parameters.items()
+    if k in ("seq", "frames", "seed", "trajectory", "overwrite")
+}
 
 
 def _generate_town(root: Path, spec: Mapping[str, Any]) -> Path:

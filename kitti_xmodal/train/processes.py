@@ -31,7 +31,7 @@ def train_processes(
     model_cfg,
     train_cfg: TrainConfig,
     processes: int = 2,
-    threads: int = 1,
+    threads: int | None = None,
     resume: bool = False,
     progress: bool = True,
     seqs: Sequence[str] | None = None,
@@ -39,9 +39,12 @@ def train_processes(
     """`train` in ``processes`` spawned processes of ``threads`` torch threads each (gloo on CPU,
     one GPU each on CUDA); returns the path of ``last.pt``. ``train_cfg.batch_size`` is each
     process's batch, so a step averages the gradients of ``processes x batch_size`` items.
-    With ``processes=1`` it trains here, on ``threads`` threads."""
+    With ``processes=1`` it trains here, on ``threads`` threads. ``threads`` defaults to one a
+    process, or to torch's current count when training here."""
     if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
         raise ValueError(f"processes must be a whole number of at least 1, got {processes!r}")
+    if threads is None:
+        threads = 1 if processes > 1 else torch.get_num_threads()
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be a whole number of at least 1, got {threads!r}")
     if processes == 1:
