@@ -145,7 +145,8 @@ class ImageConfig:
     network input (5:1 by default), so resizing does not distort. It is defined relative to the
     image, because KITTI sequences differ in image size; the crop in raw pixels is recorded in
     each store. A KITTI-360 drive is cut narrower, to KITTI camera 2's field
-    (`KITTI_CAMERA2_FIELD_DEG`), in the same band and aspect.
+    (`KITTI_CAMERA2_FIELD_DEG`), at the same aspect, in the band that looks as high above the
+    LiDAR's level as KITTI's (`KITTI_CAMERA2_TOP_ELEVATION_DEG`).
     """
 
     height: int = 120
@@ -163,6 +164,16 @@ class ImageConfig:
 KITTI_CAMERA2_FIELD_DEG = math.degrees(
     math.atan((607.1928 + 0.5) / 718.856) + math.atan((1241 - 0.5 - 607.1928) / 718.856)
 )
+
+#: How far above the LiDAR's horizontal plane the top edge of KITTI's network image looks, degrees:
+#: the band's top row 128 of 376 (the bottom band of 248 rows, edge at v = 127.5) lies
+#: atan((cy - 127.5) / fy) above camera 2's axis (sequence 00's P2: cy = 185.2157 px, fy = 718.856
+#: px), and that axis points 0.41° below the LiDAR's level (the z component of the axis in the
+#: LiDAR frame is -0.0072069, from the same calib.txt's Tr): 4.18°. KITTI-360's camera 0 is
+#: pitched 4.8° down against its Velodyne, so a bottom band would show the street from 0.6°
+#: above the level instead, everything about 21 network rows higher than a KITTI-trained model saw;
+#: its band is placed so that its top edge looks this high instead (data_spec.md §3.1).
+KITTI_CAMERA2_TOP_ELEVATION_DEG = math.degrees(math.atan((185.2157 - 127.5) / 718.856) - math.asin(0.0072069))
 
 
 @dataclass(frozen=True)

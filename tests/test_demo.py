@@ -144,6 +144,36 @@ def test_verdict_names_hub_clouds_when_r5_falls_below_chance():
     assert "NOT clearly" in v and "short at R@5" in v
 
 
+def test_table3_verdict_per_length():
+    """Table III's line per drive length: the demo's rule (5 points of R@1 and R@5 over the better of
+    untrained and random), with the margins over the random ranking written out."""
+    from kitti_xmodal.demo.kitti360 import table3_verdict
+
+    chance = {"R@1": 0.062, "R@5": 0.273, "R@10": 0.472}
+    untrained = {"standard": {"R@1": 0.062, "R@5": 0.26, "R@10": 0.417}}
+    results = {
+        "sequences": {
+            "kitti360/0000": {
+                "trained": {"standard": {"R@1": 0.15, "R@5": 0.327, "R@10": 0.478}},
+                "untrained": untrained,
+            },
+            "kitti360/0000@third": {
+                "trained": {"standard": {"R@1": 0.17, "R@5": 0.37, "R@10": 0.51}},
+                "untrained": untrained,
+            },
+        },
+        "chance": {"kitti360/0000": chance, "kitti360/0000@third": {"R@1": 0.093, "R@5": 0.39, "R@10": 0.631}},
+    }
+    full = table3_verdict(results, "kitti360/0000")
+    assert "carries over**" in full and "NOT" not in full
+    assert "+8.8 points of R@1, +5.4 points of R@5, +0.6 points of R@10" in full
+    third = table3_verdict(results, "kitti360/0000@third")  # R@5 2 points under chance
+    assert "NOT clearly carry over** (short at R@5)" in third and "-2.0 points of R@5" in third
+    # untrained weights above chance raise the bar: 0.327 < 0.30 + 0.05
+    results["sequences"]["kitti360/0000"]["untrained"] = {"standard": {"R@1": 0.062, "R@5": 0.30, "R@10": 0.4}}
+    assert "(short at R@5)" in table3_verdict(results, "kitti360/0000")
+
+
 def _entry(r1, yaw_r1, views):
     st = {"R@1": r1, "R@5": min(1.0, r1 + 0.2), "R@1%": r1}
     return {

@@ -210,7 +210,9 @@ def test_store_groups_and_attributes(tiny_store):
     assert fid[:6].tolist() == [0, 1, 2, 3, 4, 7] and fid[-1] == 31  # KITTI-360's own frame numbers
     a = q.attrs
     # KITTI camera 2's 81.59° about cx = 682.05: edges 682.05 ∓ 552.55·tan(40.79°) = 205.2, 1158.9 (§3.1)
-    assert a["raw_image_size"] == [376, 1408] and a["crop_box_raw_px"] == [206, 185, 1159, 376]  # 953/5 -> 191 rows
+    # and the band whose top edge looks 4.18° above the Velodyne's level, camera 0 pitched 4.81° down:
+    # v = 238.77 - 552.55·tan(8.98°) = 151.4, y0 = 152; 953/5 -> 191 rows
+    assert a["raw_image_size"] == [376, 1408] and a["crop_box_raw_px"] == [206, 152, 1159, 343]
     assert a["layout"] == "kitti360" and a["drive"] == DRIVE and a["unposed_frames"] == 2
     calib, _, _ = load_kitti360_calib(Path(a["poses_file"]).parents[2] / "calibration")
     np.testing.assert_allclose(q.T_L_C2, calib.T_L_C2, atol=1e-12)
@@ -650,7 +652,7 @@ def test_crop_spans_kitti_camera2_field_closed_form():
         K = np.array([[fx, 0, cx], [0, fx, cy], [0, 0, 1.0]])
         assert _field(fx, cx, 0, 1408) > target + 10  # camera 0's full width is wider
         x0, y0, x1, y1 = field_crop_box(K, 376, 1408, 120, 600, target)
-        assert 0 <= x0 < x1 <= 1408 and y1 == 376  # bottom band
+        assert 0 <= x0 < x1 <= 1408 and y1 == 376  # bottom band unless a band is asked for
         assert abs(_field(fx, cx, x0, x1) - target) < 0.1
         assert abs((x1 - x0) - 5 * (y1 - y0)) <= 2.5  # 5:1 up to the rounding of the height
         if cx > 600:  # room for both halves: θ/2 either side of the optical axis, to a pixel
@@ -667,6 +669,58 @@ def test_crop_spans_kitti_camera2_field_closed_form():
         field_crop_box(narrow, 376, 1241, 120, 600, target)
 
 
+def _elevation_deg(T_L_C: np.ndarray, K: np.ndarray, v: float) -> float:
+    """Degrees above the LiDAR's horizontal plane of the ray through (cx, v) of a camera at T_L_C."""
+    ray = np.array([0.0, (v - K[1, 2]) / K[1, 1], 1.0])
+    d = T_L_C[:3, :3] @ ray
+    return float(np.degrees(np.arcsin(d[2] / np.linalg.norm(d))))
+
+
+def test_crop_band_looks_as_high_as_kittis_closed_form():
+    """The band's top edge looks KITTI_CAMERA2_TOP_ELEVATION_DEG above the LiDAR's level, to half a
+    pixel, for cameras pitched up, level and down; at KITTI's own camera 2 the rule gives KITTI's
+    bottom band (the constant is that band's edge); a band that would leave the image is refused."""
+    from kitti_xmodal.config import KITTI_CAMERA2_FIELD_DEG
+    from kitti_xmodal.config import KITTI_CAMERA2_TOP_ELEVATION_DEG as top
+    from kitti_xmodal.geometry.pinhole import camera_pitch_deg, field_crop_box
+
+    assert 4.1 < top < 4.3
+
+    def pitched(deg):  # camera -> LiDAR: optical axis along LiDAR x, tilted `deg` below the level
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0.0, -s_, c], [-1.0, 0.0, 0.0], [0.0, -c, -s_]])
+        return T
+
+    K360 = np.array([[552.55, 0, 682.05], [0, 552.55, 238.77], [0, 0, 1.0]])
+    centred = np.array([[552.55, 0, 682.05], [0, 552.55, 188.0], [0, 0, 1.0]])
+    for K, deg in ((centred, -2.0), (centred, 0.0), (K360, 3.0), (K360, 4.8052), (K360, 9.0)):
+        T = pitched(deg)
+        assert camera_pitch_deg(T) == pytest.approx(deg, abs=1e-9)
+        x0, y0, x1, y1 = field_crop_box(
+            K, 376, 1408, 120, 600, KITTI_CAMERA2_FIELD_DEG, top_elevation_deg=top, pitch_deg=deg
+        )
+        half_px = np.degrees(0.5 / K[1, 1])
+        assert abs(_elevation_deg(T, K, y0 - 0.5) - top) <= half_px + 1e-9
+        assert y1 - y0 == round((x1 - x0) / 5)
+    # KITTI sequence 00's camera 2 (Tr's axis 0.41° below the level): its own bottom band, rows 128-375
+    Tr = np.array(
+        [
+            [4.276802e-04, -9.999672e-01, -8.084491e-03, -1.198459e-02],
+            [-7.210626e-03, 8.081198e-03, -9.999413e-01, -5.403984e-02],
+            [9.999738e-01, 4.859485e-04, -7.206933e-03, -2.921968e-01],
+            [0, 0, 0, 1],
+        ]
+    )
+    K2 = np.array([[718.856, 0, 607.1928], [0, 718.856, 185.2157], [0, 0, 1.0]])
+    p2 = camera_pitch_deg(np.linalg.inv(Tr))
+    assert p2 == pytest.approx(0.413, abs=1e-3)
+    band = field_crop_box(K2, 376, 1241, 120, 600, KITTI_CAMERA2_FIELD_DEG, top_elevation_deg=top, pitch_deg=p2)
+    assert band == (0, 128, 1241, 376)
+    with pytest.raises(ValueError, match=r"would span rows -\d+ to"):  # looking far down: the band is above the image
+        field_crop_box(K360, 376, 1408, 120, 600, KITTI_CAMERA2_FIELD_DEG, top_elevation_deg=top, pitch_deg=25.0)
+
+
 def test_store_network_image_and_camera_columns_at_kitti_scale(tiny_root, tiny_store, kitti_store):
     """Prep applies the crop: the stored image is the recorded box resized, K_net spans KITTI's
     field, the correspondences project through that K_net, and the camera covers the range
@@ -679,7 +733,7 @@ def test_store_network_image_and_camera_columns_at_kitti_scale(tiny_root, tiny_s
     a = q.attrs
     x0, y0, x1, y1 = a["crop_box_raw_px"]
     crop = a["image_crop"]
-    assert crop["rule"] == "kitti_camera2_field" and crop["field_deg"] == target
+    assert crop["rule"] == "kitti_camera2_view" and crop["field_deg"] == target
     K = q.K_raw
     assert abs(crop["crop_field_deg"] - _field(K[0, 0], K[0, 2], x0, x1)) < 1e-9
     assert abs(crop["camera_field_deg"] - _field(K[0, 0], K[0, 2], 0, 1408)) < 1e-9

@@ -283,6 +283,40 @@ def test_without_the_scene_term_the_far_cloud_is_not_encoded(store, tmp_path, mo
         train(store, tmp_path / "nofar", mc, dataclasses.replace(tc, require_far=False), progress=False)
 
 
+def _branch(params: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in params.items() if k.startswith(prefix)}
+
+
+def test_staged_training_freezes_the_range_branch_from_its_step(store, tmp_path):
+    """train.freeze_range_at=2: steps 1-2 train both branches, steps 3-4 the image branch alone.
+    The range branch then ends exactly where a 2-step joint run left it (weight decay included),
+    while the image branch goes on changing; resuming across the switch changes nothing."""
+    mc, _ = _cfgs()
+    joint2 = _params(train(store, tmp_path / "joint2", mc, _cfgs(steps=2)[1], progress=False))
+    joint4 = _params(train(store, tmp_path / "joint4", mc, _cfgs(steps=4)[1], progress=False))
+    staged = _params(train(store, tmp_path / "staged", mc, _cfgs(steps=4, freeze_range_at=2)[1], progress=False))
+    ranges = ("range_backbone.", "range_vlad.")
+    frozen = {k: v for p in ranges for k, v in _branch(staged, p).items()}
+    assert frozen and all(torch.equal(v, joint2[k]) for k, v in frozen.items())
+    # image-only steps are real steps: the image branch moves on from the joint run's step 2 ...
+    image = _branch(staged, "image_")
+    assert any(not torch.equal(v, joint2[k]) for k, v in image.items())
+    # ... and differently from joint steps 3-4, whose gradients came through both branches' loss
+    assert any(not torch.equal(v, joint4[k]) for k, v in image.items())
+    # the stage follows the step count, so a run resumed past the switch is the same run
+    train(store, tmp_path / "resumed", mc, _cfgs(steps=3, freeze_range_at=2)[1], progress=False)
+    resumed = train(store, tmp_path / "resumed", mc, _cfgs(steps=4, freeze_range_at=2)[1], resume=True, progress=False)
+    for k, v in _params(resumed).items():
+        torch.testing.assert_close(v, staged[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_staged_training_is_refused_for_liploc(store, tmp_path):
+    mc = ModelConfig.preset("tiny").with_overrides(["method=liploc"])
+    tc = _cfgs(freeze_range_at=2, yaw_roll=False, splice=0.0)[1]
+    with pytest.raises(ValueError, match="freeze_range_at"):
+        train(store, tmp_path / "liploc", mc, tc, progress=False)
+
+
 # ------------------------------------------------------------------ DDP
 @pytest.mark.slow
 def test_ddp_two_gloo_processes(store, tmp_path):
@@ -336,6 +370,19 @@ def test_ddp_two_gloo_processes(store, tmp_path):
     assert ours.keys() == theirs.keys()
     for k in ours:
         assert torch.equal(ours[k], theirs[k]), k
+    # staged training under DDP: the frozen range branch gets no gradient on either rank, so the
+    # all-reduce neither waits for it nor hands it zeros that weight decay would act on
+    staged = _params(
+        train_processes(
+            store, tmp_path / "staged", mc, dataclasses.replace(tc, freeze_range_at=2), processes=2, progress=False
+        )
+    )
+    joint2 = _params(
+        train_processes(store, tmp_path / "joint2", mc, dataclasses.replace(tc, steps=2), processes=2, progress=False)
+    )
+    frozen = {k: v for k, v in staged.items() if k.startswith(("range_backbone.", "range_vlad."))}
+    assert frozen and all(torch.equal(v, joint2[k]) for k, v in frozen.items())
+    assert any(not torch.equal(v, joint2[k]) for k, v in _branch(staged, "image_").items())
     # an error in the ranks comes back as itself, not as the launcher's summary
     with pytest.raises(StoreError):
         train_processes(tmp_path / "missing.zarr", tmp_path / "bad", mc, tc, processes=2, progress=False)

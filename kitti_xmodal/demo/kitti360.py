@@ -142,8 +142,9 @@ def write_kitti360_report(out: Path, cfg: DemoConfig, results: dict, total_s: fl
         f"Trained on {cfg.train_towns} KITTI-layout town(s) ({cfg.towns_text()}, {cfg.train_frames} frames each, "
         f"KITTI-00's rig: 1241x376 camera 2, the HDL-64E at Tr); tested on a held-out KITTI-360-layout drive "
         f"(drive {TEST_DRIVE}, seed {cfg.test_seed}, {cfg.test_frames} posed frames and a {STOP_FRAMES}-frame stop "
-        f"without poses; 1408x376 rectified camera 0, its network image cut to KITTI camera 2's 81.6° of its 104° "
-        f"as for real KITTI-360, the Velodyne mounted as KITTI-360's).",
+        f"without poses; 1408x376 rectified camera 0, its network image cut to KITTI camera 2's 81.6° of its 104°, "
+        f"in the band that looks as high above the Velodyne's level as KITTI's, as for real KITTI-360; the Velodyne "
+        f"mounted as KITTI-360's).",
         "",
         "Rows: the whole drive, and its first third in recording order (`@third`: store rows 0 .. ceil(N/3) - 1, "
         "queries and database alike; the paper does not say which third).",
@@ -151,7 +152,30 @@ def write_kitti360_report(out: Path, cfg: DemoConfig, results: dict, total_s: fl
     ]
     for key, info in lengths.items():
         lines.append(f"- `{key}`: {info['frames']} frames (frame ids {info['frame_ids'][0]}..{info['frame_ids'][1]})")
-    lines += ["", markdown_table(results), "", f"Total {total_s:.0f} s (stages reused from an earlier run count 0)."]
+    lines += ["", markdown_table(results), ""]
+    lines += [table3_verdict(results, seq) for seq in results["sequences"]]
+    lines += ["", f"Total {total_s:.0f} s (stages reused from an earlier run count 0)."]
     path = out / "report-kitti360.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def table3_verdict(results: dict, seq: str) -> str:
+    """One line on ``seq`` (a drive or its ``@third``): does the KITTI-trained model carry over?
+
+    The main demo's rule (`report._verdict`): at least 5 points of R@1 and of R@5 over the better
+    of the untrained weights and the random ranking; the margins over the random ranking are
+    given either way."""
+    by, chance = results["sequences"][seq], results["chance"][seq]
+    trained, untrained = (by[k]["standard"] for k in list(by)[:2])
+    floor = {k: max(untrained[k], chance[k]) for k in ("R@1", "R@5")}
+    short = [k for k in ("R@1", "R@5") if trained[k] < floor[k] + 0.05]
+    margins = ", ".join(f"{100 * (trained[k] - chance[k]):+.1f} points of {k}" for k in ("R@1", "R@5", "R@10"))
+    if short:
+        head = f"**`{seq}`: the KITTI-trained model does NOT clearly carry over** (short at {', '.join(short)})"
+    else:
+        head = f"**`{seq}`: the KITTI-trained model carries over**"
+    return (
+        f"- {head}: {margins} over the random ranking; the rule asks 5 points of R@1 and of R@5 over the "
+        "better of the untrained weights and the random ranking."
+    )

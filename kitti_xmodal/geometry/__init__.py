@@ -8,6 +8,7 @@ from .correspondences import candidates, correspondences, depth_test, sample_vis
 from .pinhole import (
     adjust_intrinsics,
     camera_fov_points,
+    camera_pitch_deg,
     crop_and_resize,
     crop_box,
     field_crop_box,
@@ -27,6 +28,7 @@ __all__ = [
     "sample_visible_correspondences",
     "seed_state",
     "camera_fov_points",
+    "camera_pitch_deg",
     "camera_t1_from_lidar_t2",
     "correspondences",
     "count_visible_columns",

@@ -6,7 +6,8 @@ u in [i - 0.5, i + 0.5) and the integer pixel of u is floor(u + 0.5).
 
 The crop (docs/paper-notes.md §9) is a band of the raw image with the aspect of the network input
 (w/h, 5:1 by default) at full width, anchored at the bottom (or centre); `field_crop_box` cuts it
-to a given horizontal field of view instead (KITTI-360: KITTI camera 2's). Resizing the crop by
+to a given horizontal field of view instead, optionally in the band whose top edge looks a given
+angle above the level (KITTI-360: KITTI camera 2's field and band, `camera_pitch_deg`). Resizing the crop by
 s_x = w / crop_w, s_y = h / crop_h with cv2.INTER_AREA maps a raw pixel centre u to
 (u - x0 + 0.5) s_x - 0.5, hence fx' = fx s_x, cx' = (cx - x0 + 0.5) s_x - 0.5 (same for y).
 """
@@ -64,6 +65,9 @@ def field_crop_box(
     net_width: int,
     field_deg: float,
     anchor: str = "bottom",
+    *,
+    top_elevation_deg: float | None = None,
+    pitch_deg: float = 0.0,
 ) -> tuple[int, int, int, int]:
     """Crop (x0, y0, x1, y1) in raw pixels whose horizontal field of view is ``field_deg``.
 
@@ -73,8 +77,11 @@ def field_crop_box(
     point is off-centre: KITTI's own camera 2 spans exactly its full width). Each edge is rounded
     to the nearest pixel boundary, so the field is within half a pixel per edge of θ (within
     0.06° for KITTI-360's camera 0). The crop's height is round(width·h/w) (the network aspect,
-    as `crop_box`), the band anchored at the bottom (or centre). A ValueError says why there is
-    no such crop: a camera narrower than θ, or an image too low for the band.
+    as `crop_box`), the band anchored at the bottom (or centre), or, with ``top_elevation_deg``
+    (ε), placed so that its top edge looks ε above the level for a camera whose axis points
+    ``pitch_deg`` (p) below it: the edge at v = cy − fy·tan(ε + p) on the principal column, rounded
+    to the nearest pixel boundary, y0 = ⌊v + 1⌋. A ValueError says why there is no such crop: a
+    camera narrower than θ, or an image too low for the band, or a band that would leave it.
     """
     if not 0.0 < field_deg < 180.0:
         raise ValueError(f"a crop's horizontal field must lie in (0°, 180°), got {field_deg:g}°")
@@ -100,8 +107,30 @@ def field_crop_box(
             f"a {x1 - x0} px wide crop at the network aspect {net_width}:{net_height} needs {crop_h} rows, "
             f"the image has {raw_height}"
         )
-    y0 = raw_height - crop_h if anchor == "bottom" else (raw_height - crop_h) // 2
+    if top_elevation_deg is None:
+        y0 = raw_height - crop_h if anchor == "bottom" else (raw_height - crop_h) // 2
+        return x0, y0, x1, y0 + crop_h
+    fy, cy = float(K[1, 1]), float(K[1, 2])
+    angle = top_elevation_deg + pitch_deg
+    if not -90.0 < angle < 90.0:
+        raise ValueError(
+            f"a band's top edge {top_elevation_deg:g}° above the level of a camera pitched {pitch_deg:g}° down lies outside its view"
+        )
+    y0 = int(math.floor(cy - fy * math.tan(math.radians(angle)) + 1.0))
+    if y0 < 0 or y0 + crop_h > raw_height:
+        raise ValueError(
+            f"the {crop_h}-row band whose top edge looks {top_elevation_deg:.2f}° above the level (a camera "
+            f"pitched {pitch_deg:.2f}° down) would span rows {y0} to {y0 + crop_h - 1}, outside the image's "
+            f"0 to {raw_height - 1}"
+        )
     return x0, y0, x1, y0 + crop_h
+
+
+def camera_pitch_deg(T_L_C: np.ndarray) -> float:
+    """How far the optical axis of a camera at pose ``T_L_C`` (camera to LiDAR, 4x4) points below
+    the LiDAR's horizontal plane, degrees (negative: above it)."""
+    axis = np.asarray(T_L_C, dtype=np.float64)[:3, 2]
+    return -math.degrees(math.asin(float(np.clip(axis[2] / np.linalg.norm(axis), -1.0, 1.0))))
 
 
 def crop_and_resize(image: np.ndarray, box: tuple[int, int, int, int], net_height: int, net_width: int) -> np.ndarray:

@@ -24,9 +24,11 @@ the place of KITTI's camera 2 ("C2": the camera whose images the store holds): `
 P2 = P_rect_00 (no baseline offset) and T_C0_L = T_C0rect_L, so T_C0_C2 is the identity.
 
 The network image is cut to KITTI camera 2's horizontal field (81.6° of camera 0's 104°), about
-the optical axis, at the network aspect (`Kitti360Sequence.network_crop`; KITTI keeps its full
-width, which spans that field): a model trained on KITTI sees the same angular scale, and the
-camera spans the same range columns as on KITTI (about 204 of 900, against L = 200).
+the optical axis, at the network aspect, in the band that looks as high above the Velodyne's level
+as KITTI's does (`Kitti360Sequence.network_crop`; KITTI keeps its full-width bottom band, which is
+that crop of its own camera): a model trained on KITTI sees the same angular scale and the street
+at the same rows, and the camera spans the same range columns as on KITTI (about 204 of 900,
+against L = 200).
 
 Which frames a drive has: the frames of ``cam0_to_world.txt``. KITTI-360 has no pose while the car
 stands, so scans and images without a pose are normal and are not used (their count is recorded
@@ -43,17 +45,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import KITTI_CAMERA2_FIELD_DEG, ImageConfig, PrepConfig
+from ..config import KITTI_CAMERA2_FIELD_DEG, KITTI_CAMERA2_TOP_ELEVATION_DEG, ImageConfig, PrepConfig
 from ..errors import InputError
-from ..geometry.pinhole import field_crop_box, horizontal_field_deg
+from ..geometry.pinhole import camera_pitch_deg, field_crop_box, horizontal_field_deg
 from ..geometry.transforms import invert_se3
 from .calib import Calibration, _check_projection, _check_rigid, _need, parse_calib_text
 from .kitti import FileRecord, SequenceBase
 
 DRIVE_DATE = "2013_05_28"
 CALIB_FILES = ("perspective.txt", "calib_cam_to_velo.txt")
-#: The name of the crop rule in the ``image_crop`` attribute: the network image spans KITTI camera 2's field.
-CROP_RULE = "kitti_camera2_field"
+#: The name of the crop rule in the ``image_crop`` attribute: the network image spans KITTI camera 2's
+#: field, in the band that looks as high above the LiDAR's level as KITTI camera 2's.
+CROP_RULE = "kitti_camera2_view"
 
 
 def drive_name(seq: str) -> str:
@@ -251,20 +254,38 @@ class Kitti360Sequence(SequenceBase):
         self._hash_inputs(h)
         return h.hexdigest()
 
+    @property
+    def camera_pitch_deg(self) -> float:
+        """How far camera 0's axis points below the Velodyne's level (4.8° on KITTI-360)."""
+        return camera_pitch_deg(self.calib.T_L_C2)
+
     def network_crop(self, image: ImageConfig) -> tuple[int, int, int, int]:
         """The raw-pixel crop (x0, y0, x1, y1) of the network image: KITTI camera 2's horizontal
-        field (`KITTI_CAMERA2_FIELD_DEG`) about the optical axis, at the network aspect, anchored
-        as ``image.anchor`` says (`field_crop_box`, closed form in the intrinsics; data_spec.md §3.1).
+        field (`KITTI_CAMERA2_FIELD_DEG`) about the optical axis, at the network aspect, in the
+        band whose top edge looks `KITTI_CAMERA2_TOP_ELEVATION_DEG` above the Velodyne's level
+        (`field_crop_box`, closed form in the intrinsics and the camera's pitch; data_spec.md §3.1).
 
         Camera 0's full 1408 px span 104°; at KITTI's 81.6° a model trained on KITTI sees objects
-        at the scale it learned, and the camera spans the range columns it spans on KITTI.
+        at the scale it learned, and the camera spans the range columns it spans on KITTI. Camera 0
+        looks 4.8° further down than KITTI's camera 2: in the image's bottom band the street
+        would sit about 21 network rows higher than in every image the model was trained on.
         """
         h, w = self.declared_image_size
         try:
-            return field_crop_box(self.calib.K, h, w, image.height, image.width, KITTI_CAMERA2_FIELD_DEG, image.anchor)
+            return field_crop_box(
+                self.calib.K,
+                h,
+                w,
+                image.height,
+                image.width,
+                KITTI_CAMERA2_FIELD_DEG,
+                top_elevation_deg=KITTI_CAMERA2_TOP_ELEVATION_DEG,
+                pitch_deg=self.camera_pitch_deg,
+            )
         except ValueError as exc:
+            # the field comes from perspective.txt, the pitch from calib_cam_to_velo.txt
             raise InputError(
-                self.calib_dir / "perspective.txt", f"no network crop spans KITTI camera 2's field: {exc}"
+                self.calib_dir, f"no network crop looks as KITTI camera 2 does ({', '.join(CALIB_FILES)}): {exc}"
             ) from None
 
     def extra_attrs(self, cfg: PrepConfig) -> dict:
@@ -281,6 +302,8 @@ class Kitti360Sequence(SequenceBase):
                 "field_deg": KITTI_CAMERA2_FIELD_DEG,
                 "crop_field_deg": horizontal_field_deg(self.calib.K, x0, x1),
                 "camera_field_deg": horizontal_field_deg(self.calib.K, 0, self.declared_image_size[1]),
+                "top_elevation_deg": KITTI_CAMERA2_TOP_ELEVATION_DEG,
+                "camera_pitch_deg": self.camera_pitch_deg,
             },
         }
 

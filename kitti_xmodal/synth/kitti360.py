@@ -14,7 +14,8 @@ small rectifying rotation, and the Velodyne about 0.8 m behind and 0.18 m above 
 pitched by about 5° relative to it. (The numbers are of the order of KITTI-360's published
 calibration; they are the toolkit's own, not a copy of it.) Its camera spans 103.7° across the
 1408 px; `xmodal-prep kitti360` cuts the network image to KITTI camera 2's 81.6°, as for a real
-drive (`kitti_xmodal.readers.kitti360.Kitti360Sequence.network_crop`): 953x191 px of it.
+drive (`kitti_xmodal.readers.kitti360.Kitti360Sequence.network_crop`): 953x191 px of it, in the
+band that looks as high above the Velodyne's level as KITTI's (the camera looks 4.8° down).
 
 **Stops.** KITTI-360 has no pose while the car stands. The route stops once, after route frame
 ``stop_at`` (default: the middle), for ``stop_frames`` frames: those frames get a scan and an

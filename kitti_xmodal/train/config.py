@@ -45,6 +45,11 @@ class TrainConfig(DataConfig):
     # (this decay per step), which evaluation uses: short runs on little data end wherever the
     # last few noisy batches left them, the average smooths that out.
     ema_decay: float = 0.0
+    # 0 = off (the paper's joint run); otherwise staged training: from this step on the range
+    # branch (its pyramid and xNetVLAD) is frozen and runs without gradients, so the remaining
+    # steps train the image branch alone against fixed cloud descriptors, for about 0.7 of a
+    # joint step's cost (docs/training.md, "Staged training")
+    freeze_range_at: int = 0
     # data: the fields of DataConfig (n_s, view_width, ..., preload, seed) come first; then the loader's
     shuffle: bool = True
     num_workers: int = 0
@@ -175,6 +180,7 @@ TRAIN_BOUNDS: dict[str, Bound] = {
     "memory_size": non_negative("clouds; 0 = off", integer=True),
     "memory_k": non_negative("views per image", integer=True),
     "ema_decay": Bound(0, 1, hi_open=True, note="0 = off"),
+    "freeze_range_at": non_negative("step; 0 = never", integer=True),
     **DATA_BOUNDS,
     "num_workers": non_negative(integer=True),
     "log_every": at_least(1),

@@ -76,15 +76,24 @@ class _TrainStep(nn.Module):
         self.model = model
         self.view_width, self.view_stride = view_width, view_stride
         self.with_far = with_far
+        # Staged training's second phase (train.freeze_range_at): the range branch runs without
+        # gradients. Its outputs are not cached: yaw rolls, mirrors and splices give every step
+        # clouds it has not seen in that form, and a roll by a view stride is not a whole number
+        # of the pyramid's column strides, so no stored descriptor would be exact.
+        self.range_frozen = False
+
+    def _encode_range(self, clouds):
+        with torch.no_grad() if self.range_frozen else nullcontext():
+            return self.model.encode_range(clouds, self.view_width, self.view_stride)
 
     def forward(self, image, range_pos, range_neg):
         out_img = self.model.encode_image(image)
         if not self.with_far:  # the scene term is off: t3 would be encoded for nothing
-            return out_img, self.model.encode_range(range_pos, self.view_width, self.view_stride), None
+            return out_img, self._encode_range(range_pos), None
         # One encoder call for both clouds halves the per-call overhead and keeps batch
         # statistics (if the backbone has any) shared between positive and negative clouds.
         B = range_pos.shape[0]
-        out_r = self.model.encode_range(torch.cat([range_pos, range_neg]), self.view_width, self.view_stride)
+        out_r = self._encode_range(torch.cat([range_pos, range_neg]))
         out_pos = {k: v[:B] for k, v in out_r.items()}
         out_neg = {k: v[B:] for k, v in out_r.items()}
         return out_img, out_pos, out_neg
@@ -122,6 +131,12 @@ def _xmodal_fit(model_cfg, dataset, train_cfg: TrainConfig):
 
 def _liploc_fit(model_cfg, dataset, train_cfg: TrainConfig):
     from ..data.adapters import camera_columns, check_same_camera
+
+    if train_cfg.freeze_range_at:
+        raise ValueError(
+            "train.freeze_range_at is staged training of the multi-view model (model.method=xmodal); "
+            "model.method=liploc trains both encoders throughout: set train.freeze_range_at=0"
+        )
 
     if train_cfg.yaw_roll:
         raise ValueError(
@@ -541,6 +556,7 @@ def _run_steps(
                 sampler.set_epoch(epoch, skip=offset * cfg.batch_size)
                 dataset.set_epoch(epoch)
                 for batch in loader:
+                    _set_stage(run)
                     lr = run.opt.param_groups[0]["lr"]
                     losses = _one_step(run, method, batch)
                     if run.ema is not None:
@@ -565,6 +581,18 @@ def _run_steps(
             logger.close()
     if run.distributed:
         dist.barrier()
+
+
+def _set_stage(run: _Run) -> None:
+    """Staged training (train.freeze_range_at): from that step on, the range branch is frozen.
+
+    It follows the step count alone, so a resumed run is in the same stage as the run it resumes.
+    Frozen parameters get no gradient, so AdamW leaves them (and their weight decay) alone, and
+    DDP, which looks for unused parameters, does not wait for theirs."""
+    at = run.train_cfg.freeze_range_at
+    inner = run.step_mod.module if run.distributed else run.step_mod
+    if isinstance(inner, _TrainStep):
+        inner.range_frozen = at > 0 and run.step >= at
 
 
 def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
