@@ -172,6 +172,12 @@ def test_table3_verdict_per_length():
     # untrained weights above chance raise the bar: 0.327 < 0.30 + 0.05
     results["sequences"]["kitti360/0000"]["untrained"] = {"standard": {"R@1": 0.062, "R@5": 0.30, "R@10": 0.4}}
     assert "(short at R@5)" in table3_verdict(results, "kitti360/0000")
+    # a drive of fewer clouds than N has no R@N: the margins it has, and no verdict without R@5
+    for d in (results["sequences"]["kitti360/0000"]["trained"]["standard"], chance):
+        d["R@10"] = None
+    assert "R@10" not in table3_verdict(results, "kitti360/0000")
+    chance["R@5"] = None
+    assert "too few clouds to judge" in table3_verdict(results, "kitti360/0000")
 
 
 def _entry(r1, yaw_r1, views):

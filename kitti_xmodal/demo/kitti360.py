@@ -168,9 +168,16 @@ def table3_verdict(results: dict, seq: str) -> str:
     given either way."""
     by, chance = results["sequences"][seq], results["chance"][seq]
     trained, untrained = (by[k]["standard"] for k in list(by)[:2])
-    floor = {k: max(untrained[k], chance[k]) for k in ("R@1", "R@5")}
-    short = [k for k in ("R@1", "R@5") if trained[k] < floor[k] + 0.05]
-    margins = ", ".join(f"{100 * (trained[k] - chance[k]):+.1f} points of {k}" for k in ("R@1", "R@5", "R@10"))
+
+    def known(k: str) -> bool:  # R@N is None where the database holds fewer than N clouds
+        return all(d.get(k) is not None for d in (trained, untrained, chance))
+
+    margins = ", ".join(
+        f"{100 * (trained[k] - chance[k]):+.1f} points of {k}" for k in ("R@1", "R@5", "R@10") if known(k)
+    )
+    if not (known("R@1") and known("R@5")):
+        return f"- **`{seq}`: too few clouds to judge** (R@5 needs 5 or more): {margins or 'no margin'}."
+    short = [k for k in ("R@1", "R@5") if trained[k] < max(untrained[k], chance[k]) + 0.05]
     if short:
         head = f"**`{seq}`: the KITTI-trained model does NOT clearly carry over** (short at {', '.join(short)})"
     else:
