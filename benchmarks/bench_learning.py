@@ -2,7 +2,7 @@
 
     python benchmarks/bench_learning.py [--out bench_learning_out] [--seeds 0 1] [--steps N]
 
-Builds (once; reruns reuse finished stages, like the demo) the demo's training store and six
+Builds (once; reruns reuse finished stages, like the demo) the demo's training store and seven
 held-out towns, none of which any training town shares a seed with:
 - A: the demo's own test town (its route with its hills, seed 29, its sequence name: the
   synthesiser lights a town by its sequence name, so with sixteen training towns this is sequence 16);
@@ -11,12 +11,14 @@ held-out towns, none of which any training town shares a seed with:
   KITTI-07 poses beside the project in ../shared, seed 53; of ``--real-route-d``, default
   KITTI-05's, seed 67; of KITTI-00's, seed 71; of KITTI-08's, seed 73), each skipped where its
   poses file is absent. A town on a real route has
-  no U-turn and no way back, and its streets bend as a real town's do.
+  no U-turn and no way back, and its streets bend as a real town's do;
+- K: the demo's KITTI-360-layout drive (`xmodal-demo --kitti360`'s: A's route and seed in
+  KITTI-360's layout and rig, prepared by `xmodal-prep kitti360`), the paper's Table III.
 Then trains the demo's recipe once per seed and evaluates every run on every town (no random
 yaw: the demo's report gives that). It prints each run's R@1 / R@5 / R@10, the mean and the range
 over the seeds, the random ranking's recall, and whether the mean clears the recall targets
-(R@1 >= 40, R@5 >= 65, R@10 >= 75 on towns A and B; above the random ranking at every N up to 25),
-and writes the same into OUT/bench_learning.md and OUT/bench_learning.json. It takes about
+(R@1 >= 40, R@5 >= 65, R@10 >= 75 on towns A and B; above the random ranking at every N up to 25;
+on K, Table III's: R@5 at least 10 points above the random ranking), and writes the same into OUT/bench_learning.md and OUT/bench_learning.json. It takes about
 (seeds + 1) demos' time: over an hour on a 2-core machine for two seeds.
 """
 
@@ -30,6 +32,8 @@ from pathlib import Path
 import numpy as np
 
 TARGETS = {"R@1": 0.40, "R@5": 0.65, "R@10": 0.75}
+#: Table III's target on the KITTI-360-layout drive K: R@5 this far above the random ranking.
+TABLE3_R5_MARGIN = 0.10
 N_MAX = 25
 POSES_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "kitti-samples" / "odometry" / "poses"
 #: The towns along real KITTI routes: name -> (poses file, seed, sequence name), each skipped where
@@ -62,6 +66,7 @@ def main(argv=None) -> int:
 
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig, held_out_route
+    from kitti_xmodal.demo.kitti360 import TEST_DRIVE, prep_kitti360, synth_kitti360
     from kitti_xmodal.demo.routes import _write_poses
     from kitti_xmodal.demo.runner import _Stages
     from kitti_xmodal.demo.stages import DemoRun, prep_train, synth_train
@@ -120,6 +125,12 @@ def main(argv=None) -> int:
             deps=(f"synth_{name}",),
         )
 
+    # K: the KITTI-360 demo's own stages, so the drive and its store are the demo's
+    synth_kitti360(demo, "town K")
+    prep_kitti360(demo, "store K")
+    evals = {name: (out / "stores" / f"{name}.zarr", seq) for name, (_, _, seq) in towns.items()}
+    evals["K"] = (out / "stores" / "test-kitti360.zarr", f"kitti360/{TEST_DRIVE}")
+
     rows: dict[int, dict[str, dict[str, float]]] = {}
     chance: dict[str, dict[str, float]] = {}
     eval_cfg = dataclasses.replace(base.eval_config(), random_yaw=False)
@@ -139,9 +150,9 @@ def main(argv=None) -> int:
             deps=("prep_train",),
         )
         rows[seed] = {}
-        for name, (_, _, seq) in towns.items():
+        for name, (store, seq) in evals.items():
             res = evaluate(
-                out / "stores" / f"{name}.zarr",
+                store,
                 seq,
                 [f"m={run_dir / 'last.pt'}"],
                 out / f"eval-seed{seed}-{name}",
@@ -155,7 +166,7 @@ def main(argv=None) -> int:
             chance[name] = {k: ch[k] for k in ("R@1", "R@5", "R@10")}
             chance[name]["curve"] = ch.get("curve")
 
-    text = _report(rows, chance, towns, a.seeds, base, _cpu_name())
+    text = _report(rows, chance, list(evals), a.seeds, base, _cpu_name())
     print(text)
     (out / "bench_learning.md").write_text(text)
     (out / "bench_learning.json").write_text(json.dumps({"runs": rows, "chance": chance}, indent=2, default=float))
@@ -175,7 +186,7 @@ def _report(rows, chance, towns, seeds, base, cpu) -> str:
     lines = [
         f"# Learning spread: {len(seeds)} training seeds x {len(towns)} held-out towns",
         "",
-        f"The demo's recipe ({base.steps} steps of {base.batch_size}, {base.train_towns} training towns), {cpu}.",
+        f"The demo's recipe ({base.steps} steps of {base.batch_text()}, {base.train_towns} training towns), {cpu}.",
         "R@1 / R@5 / R@10 in %, at 10 m, without random yaw.",
         "",
         "| town | "
@@ -197,6 +208,15 @@ def _report(rows, chance, towns, seeds, base, cpu) -> str:
             + f" | {' / '.join(f'{100 * chance[name][k]:.1f}' for k in keys)}"
             + f" | {'yes' if met else 'no'} | {_above_chance([r.get('curve') for r in runs], chance[name].get('curve'))} |"
         )
+    if "K" in towns:
+        r5 = float(np.mean([rows[s]["K"]["R@5"] for s in seeds]))
+        margin = r5 - chance["K"]["R@5"]
+        met = "met" if margin >= TABLE3_R5_MARGIN else "not met"
+        lines += [
+            "",
+            f"Table III on K (the KITTI-360-layout drive): mean R@5 {100 * margin:+.1f} points over the random "
+            f"ranking; the target of +{100 * TABLE3_R5_MARGIN:.0f}: {met}.",
+        ]
     return "\n".join(lines) + "\n"
 
 
