@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import DemoConfig
-from .report import plot_loss
+from .report import plot_loss, verdict_shortfall
 from .runner import _Stages
 from .stages import DemoRun, Stage, prep_stage, prep_train, run_evaluation, synth_held_out, synth_train, train_model
 
@@ -163,7 +163,7 @@ def write_kitti360_report(out: Path, cfg: DemoConfig, results: dict, total_s: fl
 def table3_verdict(results: dict, seq: str) -> str:
     """One line on ``seq`` (a drive or its ``@third``): does the KITTI-trained model carry over?
 
-    The main demo's rule (`report._verdict`): at least 5 points of R@1 and of R@5 over the better
+    The main demo's rule (`report.verdict_shortfall`): at least 5 points of R@1 and of R@5 over the better
     of the untrained weights and the random ranking; the margins over the random ranking are
     given either way."""
     by, chance = results["sequences"][seq], results["chance"][seq]
@@ -177,7 +177,7 @@ def table3_verdict(results: dict, seq: str) -> str:
     )
     if not (known("R@1") and known("R@5")):
         return f"- **`{seq}`: too few clouds to judge** (R@5 needs 5 or more): {margins or 'no margin'}."
-    short = [k for k in ("R@1", "R@5") if trained[k] < max(untrained[k], chance[k]) + 0.05]
+    short = verdict_shortfall(trained, untrained, chance)
     if short:
         head = f"**`{seq}`: the KITTI-trained model does NOT clearly carry over** (short at {', '.join(short)})"
     else:

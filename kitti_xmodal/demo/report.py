@@ -46,13 +46,19 @@ def plot_loss(log_csv: Path, png: Path) -> Path | None:
     return png
 
 
-def _verdict(tr: dict, un: dict, chance: dict) -> str:
-    """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
-    t, u = tr["standard"], un["standard"]
+def verdict_shortfall(trained: dict, untrained: dict, chance: dict) -> list[str]:
+    """The demo's rule: the recalls (of R@1, R@5) at which ``trained`` does not beat the better of
+    ``untrained`` and ``chance`` (dicts of recall by key) by five points; empty when it does."""
     margin = 0.05  # five points of R@1 and of R@5 count as "clearly"
     # Untrained weights can rank below chance (hub clouds), so beating them alone proves little:
     # the bar is the better of the two.
-    short = [k for k in ("R@1", "R@5") if t[k] < max(u[k], chance[k]) + margin]
+    return [k for k in ("R@1", "R@5") if trained[k] < max(untrained[k], chance[k]) + margin]
+
+
+def _verdict(tr: dict, un: dict, chance: dict) -> str:
+    """A plain sentence on whether training helped, with the collapse diagnosis when it did not."""
+    t = tr["standard"]
+    short = verdict_shortfall(t, un["standard"], chance)
     if not short:
         msg = (
             "**Verdict: the trained model clearly beats the untrained weights and the random ranking on the "
