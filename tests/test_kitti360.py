@@ -805,3 +805,52 @@ def test_synthetic_kitti360_rig_is_cut_to_kitti_field(tmp_path):
             assert box == want
         else:
             assert box[2] - box[0] < 0.7 * rig.width
+
+
+def _road_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """(unit normal pointing from the road to the sensor, the sensor's height above it) of road points
+    in a sensor's frame: the least-squares plane."""
+    n = np.linalg.svd(points - points.mean(0), full_matrices=False)[2][-1]
+    n = n if n @ -points.mean(0) > 0 else -n
+    return n, float(-(points @ n).mean())
+
+
+@pytest.mark.parametrize("rig_name", ["kitti360", "kitti"])
+def test_synthetic_car_drives_level_and_kitti360s_camera_looks_down(rig_name):
+    """On a level road the Velodyne drives level and camera 0 looks down by its mounting, as on
+    KITTI-360's car (its Velodyne lies within 0.6° of the IMU's level, its camera 5.6° below it),
+    not the camera level and the Velodyne tilted: the road measured in the rendered scan and
+    image, against the pitch the reader takes from the written calibration."""
+    from kitti_xmodal.geometry.pinhole import camera_pitch_deg
+    from kitti_xmodal.synth.kitti360 import kitti360_rig
+    from kitti_xmodal.synth.routes import default_route
+    from kitti_xmodal.synth.scene import GROUND
+    from kitti_xmodal.synth.sensors import CAMERA_HEIGHT, kitti_sensor_rig, pixel_rays
+    from kitti_xmodal.synth.writer import SynthWorld
+
+    rig = kitti360_rig() if rig_name == "kitti360" else kitti_sensor_rig()
+    world = SynthWorld(default_route(2), seed=4, seq="0000", rig=rig)
+    frame = world.render(0)
+    kinds = np.asarray(world.scene.kinds)
+
+    def road(obj, near):
+        keep = (obj >= 0) & near
+        keep[keep] &= kinds[obj[keep]] == GROUND
+        return keep
+
+    dist = frame["image_distance"].ravel()
+    px = road(frame["image_object"].ravel(), dist < 15)
+    n_cam, h_cam = _road_plane(pixel_rays(world.K, rig.width, rig.height)[px] * dist[px, None])
+    pts = frame["points"][:, :3].astype(np.float64)
+    pt = road(frame["point_object"], np.hypot(pts[:, 0], pts[:, 1]) < 15)
+    n_lidar, _ = _road_plane(pts[pt])
+    assert px.sum() > 10_000 and pt.sum() > 10_000
+    assert np.degrees(np.arccos(n_lidar[2])) < 0.7  # the Velodyne's z axis is the road's up
+    assert abs(h_cam - CAMERA_HEIGHT) < 0.01
+    look_down = np.degrees(np.arcsin(-n_cam[2]))  # the optical axis (z) against the road's plane
+    T_C_L = invert_se3(world.T_C0_C2) @ world.Tr
+    assert abs(look_down - camera_pitch_deg(invert_se3(T_C_L))) < 0.7
+    if rig_name == "kitti360":
+        assert 4.0 < look_down < 5.5
+    else:
+        assert abs(look_down) < 0.1  # KITTI's camera 0 is the route's level frame

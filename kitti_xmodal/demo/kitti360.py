@@ -3,7 +3,8 @@ test on a KITTI-360-layout drive, at full length and on its first third.
 
     synthesise the training towns (KITTI layout) -> prepare -> train (the main demo's stages)
       -> synthesise a held-out drive in the KITTI-360 layout (its own rig: 1408x376 images, the
-         Velodyne pitched and mounted elsewhere, a stop without poses) -> xmodal-prep kitti360
+         camera 0.8 m ahead of the level Velodyne and looking 4.8° down, a stop without poses)
+      -> xmodal-prep kitti360
       -> evaluate trained and untrained weights, lengths full and third
       -> DEMO_OUT/report-kitti360.md
 
@@ -52,7 +53,15 @@ def synth_kitti360(run: DemoRun, step: str) -> None:
         f"frames, seed {cfg.test_seed}, a {STOP_FRAMES}-frame stop)",
         _test_root(run),
         TEST_DRIVE,
-        {"frames": cfg.test_frames, "seed": cfg.test_seed, "drive": TEST_DRIVE, "stop": STOP_FRAMES},
+        # "mount": the rig rides a level car (its Velodyne level, camera 0 looking down), so a
+        # drive synthesised with the camera level and the Velodyne tilted is made again.
+        {
+            "frames": cfg.test_frames,
+            "seed": cfg.test_seed,
+            "drive": TEST_DRIVE,
+            "stop": STOP_FRAMES,
+            "mount": "level_car",
+        },
         layout="kitti360",
         stop_frames=STOP_FRAMES,
     )

@@ -11,7 +11,9 @@ Written under ROOT for drive ``D = 2013_05_28_drive_<seq>_sync`` (the layout
 
 The rig is KITTI-360-like: its perspective camera 0 (focal length 552.55 px, 1408x376) with a
 small rectifying rotation, and the Velodyne about 0.8 m behind and 0.18 m above the camera,
-pitched by about 5° relative to it. (The numbers are of the order of KITTI-360's published
+pitched by about 5° relative to it. As on KITTI-360's car, the Velodyne is the level sensor and
+the camera looks down: the route gives the car's level frame at camera 0, and the road is
+built under it (`kitti360_rig`). (The numbers are of the order of KITTI-360's published
 calibration; they are the toolkit's own, not a copy of it.) Its camera spans 103.7° across the
 1408 px; `xmodal-prep kitti360` cuts the network image to KITTI camera 2's 81.6°, as for a real
 drive (`kitti_xmodal.readers.kitti360.Kitti360Sequence.network_crop`): 953x191 px of it, in the
@@ -67,14 +69,25 @@ KITTI360_T_IMU_C0[:3, :3] = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.
 KITTI360_T_IMU_C0[:3, 3] = [1.55, 0.0, -0.65]
 
 
+#: The IMU's axes (x forward, y right, z down) as a route frame's (x right, y down, z forward).
+_IMU_AXES_IN_ROUTE = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+
 def kitti360_rig() -> Rig:
-    """The KITTI-360-like rig: the route's reference camera is rectified camera 0, which takes the images."""
+    """The KITTI-360-like rig: rectified camera 0 takes the images, mounted on a level car.
+
+    The route gives the car's level frame at camera 0 (the IMU's axes, `Rig.T_R_C0`), so the
+    car and the Velodyne on it drive level, as in KITTI-360, and camera 0 looks 5° down from it.
+    """
+    T_R_C0 = np.eye(4)
+    T_R_C0[:3, :3] = _IMU_AXES_IN_ROUTE @ KITTI360_T_IMU_C0[:3, :3] @ KITTI360_R_RECT.T
     return Rig(
         K=KITTI360_K.copy(),
         width=KITTI360_WIDTH,
         height=KITTI360_HEIGHT,
         T_C0_L=kitti360_rectified_T_C_L(KITTI360_T_L_C0, KITTI360_R_RECT),
         T_C0_C=np.eye(4),
+        T_R_C0=T_R_C0,
     )
 
 

@@ -123,6 +123,10 @@ class Rig:
 
     ``T_C0_L``: LiDAR -> reference camera 0 (rectified); ``T_C0_C``: image camera -> camera 0;
     ``K``, ``width``, ``height``: the image camera's intrinsics and image size.
+    ``T_R_C0``: camera 0 -> the route's frame R, the car's level frame in camera axes (x right, y
+    down, z forward) whose poses a route gives, and under which the road is built. None: camera
+    0 is R, as KITTI's camera 0 looks level along the car; a camera mounted looking down (as
+    KITTI-360's) has its pitch here, so that the car, and the LiDAR on it, stay level.
     """
 
     K: np.ndarray
@@ -130,6 +134,7 @@ class Rig:
     height: int
     T_C0_L: np.ndarray
     T_C0_C: np.ndarray
+    T_R_C0: np.ndarray | None = None
 
 
 def kitti_sensor_rig() -> Rig:

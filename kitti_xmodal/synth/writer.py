@@ -65,15 +65,14 @@ class SynthWorld:
 
     Parameters
     ----------
-    T_W_C0: (N, 4, 4) camera-0 poses (KITTI world frame), first = identity.
+    T_W_R: (N, 4, 4) route poses (KITTI world frame), first = identity: KITTI camera-0 poses,
+        which for another rig are the poses of its car's level frame (`Rig.T_R_C0`).
     seed: town layout and sensor noise; ``seq`` also selects the lighting, so two sequences with
         the same seed and route show the same town under different light.
     """
 
-    def __init__(
-        self, T_W_C0: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS, rig: Rig | None = None
-    ):
-        self.T_W_C0 = np.asarray(T_W_C0, dtype=np.float64)
+    def __init__(self, T_W_R: np.ndarray, seed: int = 0, seq: str = "00", epochs: int = EPOCHS, rig: Rig | None = None):
+        T_W_R = np.asarray(T_W_R, dtype=np.float64)
         self.seed, self.seq = int(seed), str(seq)
         self.P, self.Tr = kitti_rig()  # what the KITTI layout's calib.txt holds
         # ``rig``: another mounting of the sensors on the same route (the KITTI-360 layout's).
@@ -81,7 +80,10 @@ class SynthWorld:
         self.K = np.asarray(self.rig.K, dtype=np.float64)
         self.T_C0_C2 = np.asarray(self.rig.T_C0_C, dtype=np.float64)
         self.Tr = np.asarray(self.rig.T_C0_L, dtype=np.float64)
-        self.T_S_W, ground = scene_frame_poses(self.T_W_C0)
+        mount = self.rig.T_R_C0
+        self.T_W_C0 = T_W_R.copy() if mount is None else T_W_R @ np.asarray(mount, dtype=np.float64)
+        # The road lies under the car, not under a camera that looks down from it.
+        self.T_S_W, ground = scene_frame_poses(T_W_R)
         self.scene = build_town(extend_path(ground), self.seed, epochs=epochs)
         self.appearance = Appearance.random(np.random.default_rng([self.seed, _seq_salt(self.seq), 0xA99]))
         self.lidar = LidarModel()
