@@ -99,6 +99,10 @@ def main(argv=None):
 
     t_frame_ref = best_of(ref_frame, scans[:4], max(2, reps // 2))
     rows.append(("compute_frame (range image, crop, P'_t, z-buffer)", t_frame, t_frame_ref))
+    # Like for like: the reference makes no network image (OpenCV's INTER_AREA resize, about a
+    # third of a frame), so the labels alone are what its time compares with.
+    t_frame_labels = best_of(lambda s: compute_frame(s, image, calib, cfg, network_image=False), scans, reps)
+    frame_like = ("compute_frame, labels only (what the reference does)", t_frame_labels, t_frame_ref)
 
     real = ROOT.parent / "shared" / "kitti-samples" / "raw" / "2011_09_26"
     if real.is_dir():
@@ -219,6 +223,7 @@ def main(argv=None):
         ("kernel count_visible_columns", best_of(k_vis, pairs, reps), best_of(k_vis_clip, pairs, reps)),
     ]
 
+    rows.append(frame_like)
     print()
     print(f"{'what':56s} {'numba':>10s} {'numpy':>10s} {'speed-up':>9s}")
     for name, fast, slow in rows:

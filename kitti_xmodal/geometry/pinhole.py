@@ -196,6 +196,43 @@ def fov_mask(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarr
     return out
 
 
+#: Points per block of `camera_fov_points`: the block's temporaries stay in L1 cache.
+BLOCK = 512
+
+
+@njit(cache=True, error_model="numpy")
+def _camera_block(flat, s0, n, T, K, height, width, min_range, max_range, X, Y, Z, U, V, ok):
+    """Camera coordinates X, Y, Z, pixel u, v and "in range, in front and in the image" of points
+    s0 .. s0+n-1 of ``flat`` (the (N, 3) points as one C-contiguous 1-D array).
+
+    One branch-free loop over a slice indexed from 0, so LLVM vectorises it; the arithmetic is
+    the per-point loop's, expression for expression, so the same points pass with the same values
+    (a NaN fails every comparison, as it failed the per-point tests)."""
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    u_hi = width - 0.5
+    v_hi = height - 0.5
+    f = flat[3 * s0 : 3 * (s0 + n)]
+    for k in range(n):
+        x = float(f[3 * k])
+        y = float(f[3 * k + 1])
+        z = float(f[3 * k + 2])
+        r = math.sqrt(x * x + y * y + z * z)
+        cx = t00 * x + t01 * y + t02 * z + t03
+        cy = t10 * x + t11 * y + t12 * z + t13
+        cz = t20 * x + t21 * y + t22 * z + t23
+        u = (k00 * cx + k01 * cy) / cz + k02
+        v = k11 * cy / cz + k12
+        X[k] = cx
+        Y[k] = cy
+        Z[k] = cz
+        U[k] = u
+        V[k] = v
+        ok[k] = (r >= min_range) & (r <= max_range) & (cz > 0.0) & (u >= -0.5) & (u < u_hi) & (v >= -0.5) & (v < v_hi)
+
+
 @njit(cache=True)
 def camera_fov_points(
     xyz_lidar: np.ndarray,
@@ -231,36 +268,38 @@ def camera_fov_points(
     depth = np.zeros((height, width), np.float32)
     fu = math.radians(fov_up_deg)
     fd = math.radians(fov_down_deg)
+    flat = np.ascontiguousarray(xyz_lidar[:, :3]).reshape(-1)
+    X = np.empty(BLOCK)
+    Y = np.empty(BLOCK)
+    Z = np.empty(BLOCK)
+    U = np.empty(BLOCK)
+    V = np.empty(BLOCK)
+    ok = np.empty(BLOCK, np.bool_)
     m = 0
-    for i in range(n):
-        x = float(xyz_lidar[i, 0])
-        y = float(xyz_lidar[i, 1])
-        z = float(xyz_lidar[i, 2])
-        r = math.sqrt(x * x + y * y + z * z)
-        if not (r >= min_range and r <= max_range):
-            continue
-        X = T_C_L[0, 0] * x + T_C_L[0, 1] * y + T_C_L[0, 2] * z + T_C_L[0, 3]
-        Y = T_C_L[1, 0] * x + T_C_L[1, 1] * y + T_C_L[1, 2] * z + T_C_L[1, 3]
-        Z = T_C_L[2, 0] * x + T_C_L[2, 1] * y + T_C_L[2, 2] * z + T_C_L[2, 3]
-        if not Z > 0.0:
-            continue
-        u = (K[0, 0] * X + K[0, 1] * Y) / Z + K[0, 2]
-        v = K[1, 1] * Y / Z + K[1, 2]
-        if not in_image(u, v, height, width):
-            continue
-        if range_height > 0:
-            row = spherical_row(x, y, z, r, range_height, fu, fd)
-            if row < 0 or row >= range_height:
+    for s0 in range(0, n, BLOCK):
+        nb = min(BLOCK, n - s0)
+        _camera_block(flat, s0, nb, T_C_L, K, height, width, min_range, max_range, X, Y, Z, U, V, ok)
+        for k in range(nb):
+            if not ok[k]:
                 continue
-        keep[m] = i
-        pts[m, 0] = X
-        pts[m, 1] = Y
-        pts[m, 2] = Z
-        m += 1
-        pu = int(math.floor(u + 0.5))
-        pv = int(math.floor(v + 0.5))
-        zf = np.float32(Z)
-        d = depth[pv, pu]
-        if d == 0.0 or zf < d:
-            depth[pv, pu] = zf
+            i = s0 + k
+            if range_height > 0:
+                x = float(flat[3 * i])
+                y = float(flat[3 * i + 1])
+                z = float(flat[3 * i + 2])
+                r = math.sqrt(x * x + y * y + z * z)
+                row = spherical_row(x, y, z, r, range_height, fu, fd)
+                if row < 0 or row >= range_height:
+                    continue
+            keep[m] = i
+            pts[m, 0] = X[k]
+            pts[m, 1] = Y[k]
+            pts[m, 2] = Z[k]
+            m += 1
+            pu = int(math.floor(U[k] + 0.5))
+            pv = int(math.floor(V[k] + 0.5))
+            zf = np.float32(Z[k])
+            d = depth[pv, pu]
+            if d == 0.0 or zf < d:
+                depth[pv, pu] = zf
     return pts[:m].copy(), keep[:m].copy(), depth

@@ -342,20 +342,29 @@ def range_projection(
     # float64 ranges decide "nearest", so the winner does not depend on float32 rounding.
     best = np.full((height, width), np.inf)
     index = np.full((height, width), -1, np.int32)
+    # The fused, vectorised block of the visibility test with the identity: the same float64
+    # arithmetic as `load_block` + `project_block` (x = 1·x + 0·y + 0·z + 0 in both), so the
+    # same pixels and ranges, bit for bit, at a fraction of the scalar load's cost.
     eye = np.eye(4)
     flat = np.ascontiguousarray(xyz[:, :3]).reshape(-1)
-    X, Y, Z, rb, exact, rowb, colb = block_buffers()
+    rb = np.empty(BLOCK)
+    slow = np.empty(BLOCK, np.bool_)
+    rowb = np.empty(BLOCK, np.int32)
+    colb = np.empty(BLOCK, np.int32)
     n = xyz.shape[0]
     for s0 in range(0, n, BLOCK):
         m = min(BLOCK, n - s0)
-        load_block(flat, eye, s0, m, X, Y, Z)
-        project_block(X, Y, Z, m, height, width, fu, fd, fov_clip, rowb, colb, rb, exact)
+        project_moved_block(flat, eye, s0, m, height, width, fu, fd, fov_clip, rowb, colb, rb, slow)
         for k in range(m):
             r = rb[k]
-            row = rowb[k]
-            if not (r >= min_range and r <= max_range) or r == 0.0 or row < 0:
+            if not (r >= min_range and r <= max_range) or r == 0.0:
                 continue
-            col = colb[k]
+            row = np.int64(rowb[k])
+            col = np.int64(colb[k])
+            if slow[k]:
+                row, col = moved_point_pixel(flat, eye, s0 + k, r, height, width, fu, fd, fov_clip)
+            if row < 0:
+                continue
             if r < best[row, col]:
                 best[row, col] = r
                 index[row, col] = s0 + k
