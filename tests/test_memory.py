@@ -6,6 +6,8 @@ read with zarr directly (not through the Dataset).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -216,3 +218,117 @@ def test_a_spliced_items_far_cloud_is_redrawn_away_from_every_piece():
         assert t3 >= 15
     assert XModalDataset._far_from_pieces(fake, 0, 0, 20, pieces) == 20  # already far from both: kept
     assert XModalDataset._far_from_pieces(fake, 0, 0, 9, [(0, 0), (1, 3)]) == 9  # another sequence's piece
+
+
+def _rank_clouds(rank: int, width: int) -> dict[str, torch.Tensor]:
+    """Two clouds of one rank, ``width`` pieces each (the first piece at x = 100·rank, 0 m or 50 m on)."""
+    g = torch.Generator().manual_seed(rank)
+    seq = torch.full((2, width), -1, dtype=torch.long)
+    seq[:, 0] = rank
+    xyz = torch.zeros(2, width, 3, dtype=torch.float64)
+    xyz[:, 0, 0] = torch.tensor([100.0 * rank, 100.0 * rank + 50.0])
+    return {
+        "views": torch.nn.functional.normalize(torch.randn(2, 5, 6, generator=g), dim=-1),
+        "seq": seq,
+        "t": torch.where(seq >= 0, torch.tensor([[3], [4]]), -1),
+        "xyz": xyz,
+        "roll": torch.tensor([rank, 0]),
+        "mirrored": torch.tensor([False, bool(rank)]),
+    }
+
+
+def test_peer_clouds_are_the_other_ranks_clouds_labelled_as_the_memory_labels_them():
+    from kitti_xmodal.train.peers import Candidates, PeerClouds, gather_clouds
+
+    # three ranks whose batches splice differently (1, 2 and 1 pieces), seen from rank 1
+    ranks = [_rank_clouds(0, 1), _rank_clouds(1, 2), _rank_clouds(2, 1)]
+
+    # all_gather stood in by threads, one a rank: each deposits its tensor, then reads everyone's
+    slots, barrier, results = [None] * 3, threading.Barrier(3), [None] * 3
+
+    def gather_of(rank):
+        def gather(t):
+            slots[rank] = t.clone()
+            barrier.wait()
+            out = [x.clone() for x in slots]
+            barrier.wait()
+            return out
+
+        return gather
+
+    def run(rank):
+        results[rank] = gather_clouds(ranks[rank], gather=gather_of(rank), rank=rank)
+
+    threads = [threading.Thread(target=run, args=(r,)) for r in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    got = results[1]
+    assert got["views"].shape == (4, 5, 6) and got["seq"].shape == (4, 2)
+    torch.testing.assert_close(got["views"], torch.cat([ranks[0]["views"], ranks[2]["views"]]))
+    assert got["seq"].tolist() == [[0, -1], [0, -1], [2, -1], [2, -1]]  # padded to rank 1's two pieces
+    assert got["t"].tolist() == [[3, -1], [4, -1], [3, -1], [4, -1]]
+    assert got["mirrored"].tolist() == [False, False, False, True] and got["mirrored"].dtype == torch.bool
+    assert got["roll"].tolist() == [0, 0, 2, 0]
+    assert results[0]["views"].shape[0] == 4 and results[0]["seq"].shape == (4, 2)  # every rank pads alike
+
+    class _NoPairs:
+        def pair_view_sim(self, *a):
+            return None
+
+    peers = PeerClouds(_NoPairs(), far_distance=20.0, view_thresholds=(0.6, 0.2), distinct=True)
+    assert peers.candidates(torch.zeros(1, 6), {}) is None  # nothing before the first step
+    peers.refill(got)
+    # an image of sequence 0 at x = 45: rank 0's first cloud (x = 0) is far, its second (x = 50)
+    # is near and has no stored pair (no label), rank 2's clouds are another town (far)
+    img = torch.nn.functional.normalize(torch.randn(1, 6, generator=torch.Generator().manual_seed(9)), dim=-1)
+    batch = {
+        "piece_seq_id": torch.tensor([[0]]),
+        "piece_xyz": torch.tensor([[[45.0, 0.0, 0.0]]]),
+        "piece_t": torch.tensor([[7]]),
+        "mirrored": torch.tensor([False]),
+    }
+    dist, pos, neg = peers.candidates(img, batch)
+    far_views = torch.cat([got["views"][0], got["views"][2], got["views"][3]])  # 15 views, every one negative
+    assert not pos.any() and int(neg.sum()) == 15
+    np.testing.assert_allclose(np.sort(dist[neg].numpy()), np.sort(torch.cdist(img, far_views)[0].numpy()), rtol=1e-5)
+    # with the memory beside it, both sources' candidates go into the loss side by side
+    both = Candidates(None, peers, peers).candidates(img, batch)
+    assert both[0].shape[1] == 2 * dist.shape[1] and int(both[2].sum()) == 30
+
+
+def _gather_grad_rank(rank: int, init: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from kitti_xmodal.train.peers import gather_clouds
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        w = torch.tensor([1.0 + rank, 2.0 - rank], requires_grad=True)
+        mine = _rank_clouds(rank, 1)
+        mine["views"] = (mine["views"] * w[:, None, None]).requires_grad_(True)  # (2, 5, 6), depends on w
+        group = dist.new_group(backend="gloo")
+        peers = gather_clouds(mine, group=group)
+        # each rank's loss: its weights 3 + rank times the sum of the other rank's views
+        ((3.0 + rank) * peers["views"].sum()).backward()
+        torch.save({"grad": w.grad, "views": peers["views"].detach()}, f"{out}/{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_peer_views_gathered_with_gradients_send_each_process_the_other_losses_gradient(tmp_path):
+    """Two gloo processes: rank r's views v_r = w_r · base_r enter only the other rank's loss,
+    (3 + s) · Σ v_r for s ≠ r, so dL/dw_r = (3 + s) · Σ base_r (row by row), and nothing else."""
+    import torch.multiprocessing as mp
+
+    init = f"file://{tmp_path / 'rendezvous'}"
+    mp.spawn(_gather_grad_rank, args=(init, str(tmp_path)), nprocs=2, join=True)
+    for rank in (0, 1):
+        got = torch.load(tmp_path / f"{rank}.pt")
+        other = 1 - rank
+        base = _rank_clouds(rank, 1)["views"]
+        torch.testing.assert_close(got["grad"], (3.0 + other) * base.sum((1, 2)))
+        w_other = torch.tensor([1.0 + other, 2.0 - other])
+        torch.testing.assert_close(got["views"], _rank_clouds(other, 1)["views"] * w_other[:, None, None])

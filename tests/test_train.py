@@ -317,6 +317,13 @@ def test_staged_training_is_refused_for_liploc(store, tmp_path):
         train(store, tmp_path / "liploc", mc, tc, progress=False)
 
 
+def test_peer_negatives_are_refused_in_one_process(store, tmp_path):
+    """Without other processes there are no peers' clouds: the setting would do nothing, so it is refused."""
+    mc, tc = _cfgs(peer_negatives=True)
+    with pytest.raises(ValueError, match="peer_negatives needs several training processes"):
+        train(store, tmp_path / "one", mc, tc, progress=False)
+
+
 # ------------------------------------------------------------------ DDP
 @pytest.mark.slow
 def test_ddp_two_gloo_processes(store, tmp_path):
@@ -383,6 +390,13 @@ def test_ddp_two_gloo_processes(store, tmp_path):
     frozen = {k: v for k, v in staged.items() if k.startswith(("range_backbone.", "range_vlad."))}
     assert frozen and all(torch.equal(v, joint2[k]) for k, v in frozen.items())
     assert any(not torch.equal(v, joint2[k]) for k, v in _branch(staged, "image_").items())
+    # peer negatives: each rank gathers the other's clouds (with their gradients) over gloo, and they change the image branch
+    peer = _params(
+        train_processes(
+            store, tmp_path / "peers", mc, dataclasses.replace(tc, peer_negatives=True), processes=2, progress=False
+        )
+    )
+    assert any(not torch.equal(v, ours[k]) for k, v in _branch(peer, "image_").items())
     # an error in the ranks comes back as itself, not as the launcher's summary
     with pytest.raises(StoreError):
         train_processes(tmp_path / "missing.zarr", tmp_path / "bad", mc, tc, processes=2, progress=False)

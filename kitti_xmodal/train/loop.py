@@ -286,6 +286,7 @@ class _Run:
     resolved: dict[str, Any]  # what config.json holds
     sched_per_step: bool = False  # the schedule steps every step (cosine), else every epoch (StepLR)
     memory: Any = None  # CloudMemory when train.memory_size > 0 (the main model only)
+    peers: Any = None  # PeerClouds when train.peer_negatives (under DDP)
     step: int = 0
 
 
@@ -425,6 +426,25 @@ def _build_run(
         resolved,
         sched_per_step=per_step,
         memory=_build_memory(model_cfg, train_cfg, dataset),
+        peers=_build_peers(model_cfg, train_cfg, dataset, distributed),
+    )
+
+
+def _build_peers(model_cfg, train_cfg: TrainConfig, dataset, distributed: bool):
+    """The other processes' clouds of each step (train.peer_negatives), or None."""
+    if not train_cfg.peer_negatives:
+        return None
+    if model_cfg.method != "xmodal":
+        raise ValueError(f"train.peer_negatives is for model.method=xmodal, not {model_cfg.method!r}")
+    if not distributed:
+        raise ValueError("train.peer_negatives needs several training processes (torchrun or train_processes)")
+    from .peers import PeerClouds
+
+    # A group of its own (every rank creates it, in the same order): DDP's all-reduces run on
+    # the default group from another thread, and two collectives on one group must not interleave.
+    group = dist.new_group(backend=dist.get_backend())
+    return PeerClouds(
+        dataset, train_cfg.far_distance, model_cfg.view_thresholds, model_cfg.loss_distinct_sequences, group
     )
 
 
@@ -600,7 +620,14 @@ def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
     ctx = torch.autocast(run.device.type, dtype=run.amp_dtype) if run.use_amp else nullcontext()
     with ctx:
         out = method.forward(run.step_mod, batch)
-    losses = method.loss(out, batch, run.model_cfg, run.train_cfg, run.memory)
+    candidates = run.memory
+    if run.peers is not None:
+        from .peers import Candidates, gather_clouds, local_clouds
+
+        mine = local_clouds(out[1], batch, grad=run.train_cfg.peer_gradients)
+        run.peers.refill(gather_clouds(mine, group=run.peers.group))
+        candidates = Candidates(run.memory, run.peers)
+    losses = method.loss(out, batch, run.model_cfg, run.train_cfg, candidates)
     total = losses["total"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"loss is {float(total)}; terms: { {k: float(v) for k, v in losses.items()} }")
