@@ -359,8 +359,8 @@ def range_projection(
             r = rb[k]
             if not (r >= min_range and r <= max_range) or r == 0.0:
                 continue
-            row = np.int64(rowb[k])
-            col = np.int64(colb[k])
+            row = int(rowb[k])
+            col = int(colb[k])
             if slow[k]:
                 row, col = moved_point_pixel(flat, eye, s0 + k, r, height, width, fu, fd, fov_clip)
             if row < 0:
