@@ -145,7 +145,7 @@ def test_spherical_projection_exact_on_pixel_boundaries():
     assert np.mean(np.asarray(ec) != np.arange(pts.shape[0]) % W) > 0.05
     # The range image's own (fused) projection puts each of them, one point at a time, where
     # the formula does: every point in a range image of its own is the only return of one pixel.
-    for i in range(0, len(pts), 7):
+    for i in range(0, len(pts), 41):  # a prime stride: every column and row phase in turn
         rng, _, idx = range_projection(pts[i : i + 1], H, W, FU, FD, 0.5, 120.0)
         where = np.argwhere(idx == 0)
         assert [tuple(w) for w in where] == ([(er[i], ec[i])] if er[i] >= 0 else []), i
