@@ -7,8 +7,10 @@ other processes encoded in this step, with what their labels need (pieces, yaw r
 flag), and labels them for its images exactly as the cloud memory does (`memory.CloudMemory`:
 far clouds all-negative, near same-sequence single frames by the store's ``visible_columns``,
 anything else unlabelled). Every labelled view joins the view term, as the batch's own clouds
-do. The gathered descriptors are detached: like the memory's, they move the image branch only,
-and each process's own clouds still get their gradients from its own images.
+do. With ``train.peer_gradients`` (the default) the gathered descriptors keep their gradients,
+so each process's clouds also learn from the other processes' images, as in one process with the
+step's whole batch; without it they are detached, like the memory's, and move the image branch
+only (which broke the model: docs/experiments.md, E25).
 """
 
 from __future__ import annotations
@@ -106,6 +108,7 @@ class PeerClouds:
     def __init__(self, dataset, far_distance: float, view_thresholds: tuple[float, float], distinct: bool, group=None):
         self._args = (dataset, far_distance, view_thresholds, distinct)
         self._memory: CloudMemory | None = None
+        self._views: torch.Tensor | None = None
         self.group = group  # the process group the clouds are gathered over (`gather_clouds`)
 
     def refill(self, peers: dict[str, torch.Tensor]) -> None:
@@ -118,7 +121,7 @@ class PeerClouds:
     def candidates(self, image_global: torch.Tensor, batch: dict):
         """(dist, pos, neg), each (B, n·n_v): every peer view, labelled for each image, for `view_loss`;
         None before the first refill. Gradients reach the peers' clouds where their views carry them."""
-        if self._memory is None:
+        if self._memory is None or self._views is None:
             return None
         pos, neg = (torch.from_numpy(a).to(image_global.device).flatten(1) for a in self._memory.labels(batch))
         views = self._views.flatten(0, 1).to(image_global.device, image_global.dtype)
