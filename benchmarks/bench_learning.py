@@ -1,6 +1,12 @@
 """Learning judged with its spread: the demo's recipe trained with several seeds, tested on several towns.
 
     python benchmarks/bench_learning.py [--out bench_learning_out] [--seeds 0 1] [--steps N]
+        [--set FIELD=VALUE ...] [--name NAME]
+
+``--set`` lays `DemoConfig` fields over the demo's recipe (``--set train_route=default``, as
+``xmodal-demo --train-route default`` would), to judge a variant with the same spread; stages
+whose settings change are built again, the others reused. ``--name`` keeps a variant's runs
+apart (OUT/run-NAME-seedS; without it OUT/run-seedS).
 
 Builds (once; reruns reuse finished stages, like the demo) the demo's training store and seven
 held-out towns, none of which any training town shares a seed with:
@@ -60,16 +66,27 @@ def main(argv=None) -> int:
     ap.add_argument("--real-route", type=Path, default=None, help="KITTI poses file of town C (default: KITTI-07's)")
     ap.add_argument("--real-route-d", type=Path, default=None, help="KITTI poses file of town D (default: KITTI-05's)")
     ap.add_argument("--test-frames", type=int, default=None, help="frames of each test town (default: the demo's)")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a DemoConfig field laid over the demo's recipe (repeatable), e.g. train_route=default",
+    )
+    ap.add_argument("--name", default="", help="a variant's name: its runs go to OUT/run-NAME-seedS")
     a = ap.parse_args(argv)
 
     import dataclasses
 
     from kitti_xmodal.config import PrepConfig
     from kitti_xmodal.demo import DemoConfig, held_out_route
+    from kitti_xmodal.demo.config import lay_over
     from kitti_xmodal.demo.kitti360 import TEST_DRIVE, prep_kitti360, synth_kitti360
     from kitti_xmodal.demo.routes import _write_poses
     from kitti_xmodal.demo.runner import _Stages
     from kitti_xmodal.demo.stages import DemoRun, prep_train, synth_train
+    from kitti_xmodal.errors import ConfigError
     from kitti_xmodal.eval import evaluate
     from kitti_xmodal.prep import PrepOptions, prepare
     from kitti_xmodal.synth import generate
@@ -79,6 +96,11 @@ def main(argv=None) -> int:
     base = DemoConfig()
     if a.steps:
         base = dataclasses.replace(base, steps=a.steps)
+    try:
+        base = lay_over(base, _demo_settings(a.sets), "demo")
+    except (ConfigError, ValueError) as e:
+        print(f"bench_learning: {e}", file=sys.stderr)
+        return 2
     frames = a.test_frames or base.test_frames
     out = a.out
     st = _Stages(out, progress=True)
@@ -137,9 +159,9 @@ def main(argv=None) -> int:
     for seed in a.seeds:
         cfg = dataclasses.replace(base, seed=seed)
         model_cfg, train_cfg = cfg.train_configs()
-        run_dir = out / f"run-seed{seed}"
+        run_dir = out / (f"run-{a.name}-seed{seed}" if a.name else f"run-seed{seed}")
         st.run(
-            f"train_{seed}",
+            f"train_{a.name}_{seed}" if a.name else f"train_{seed}",
             f"train, seed {seed}",
             {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "processes": cfg.train_processes},
             # as the demo trains: its processes of one torch thread each (DemoConfig.train_processes)
@@ -155,7 +177,7 @@ def main(argv=None) -> int:
                 store,
                 seq,
                 [f"m={run_dir / 'last.pt'}"],
-                out / f"eval-seed{seed}-{name}",
+                out / (f"eval-{a.name}-seed{seed}-{name}" if a.name else f"eval-seed{seed}-{name}"),
                 eval_cfg,
                 progress=False,
             )
@@ -166,11 +188,27 @@ def main(argv=None) -> int:
             chance[name] = {k: ch[k] for k in ("R@1", "R@5", "R@10")}
             chance[name]["curve"] = ch.get("curve")
 
-    text = _report(rows, chance, list(evals), a.seeds, base, _cpu_name())
+    text = _report(rows, chance, list(evals), a.seeds, base, _cpu_name(), a.sets)
     print(text)
     (out / "bench_learning.md").write_text(text)
     (out / "bench_learning.json").write_text(json.dumps({"runs": rows, "chance": chance}, indent=2, default=float))
     return 0
+
+
+def _demo_settings(sets: list[str]) -> dict:
+    """``FIELD=VALUE`` strings as DemoConfig settings: JSON where the value parses as JSON
+    (numbers, true/false, lists), the text itself otherwise (``train_route=default``)."""
+    out = {}
+    for item in sets:
+        key, eq, text = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
 
 
 def _above_chance(curves: list, chance_curve) -> str:
@@ -181,12 +219,14 @@ def _above_chance(curves: list, chance_curve) -> str:
     return "yes" if np.all(mean > np.asarray(chance_curve[:N_MAX], float)) else "no"
 
 
-def _report(rows, chance, towns, seeds, base, cpu) -> str:
+def _report(rows, chance, towns, seeds, base, cpu, sets=()) -> str:
     keys = ("R@1", "R@5", "R@10")
     lines = [
         f"# Learning spread: {len(seeds)} training seeds x {len(towns)} held-out towns",
         "",
-        f"The demo's recipe ({base.steps} steps of {base.batch_text()}, {base.train_towns} training towns), {cpu}.",
+        f"The demo's recipe ({base.steps} steps of {base.batch_text()}, {base.train_towns} training towns"
+        + (f"; with {', '.join(sets)}" if sets else "")
+        + f"), {cpu}.",
         "R@1 / R@5 / R@10 in %, at 10 m, without random yaw.",
         "",
         "| town | "
