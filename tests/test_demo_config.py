@@ -153,14 +153,16 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 22.8% and 16.0%: a default run at 16.5% lies within, one at 30%
+    """Town A's measured R@1 runs are 22.8%, 16.0% and 16.7%: a default run at 16.5% lies within, one at 30%
     above, one at 10% below; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
     assert RECIPE_SPREAD[0].low_high(0) == (0.1600, 0.2283)
     inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.165}))
     assert "lies within the range measured on town A (16.0-22.8%)" in inside
-    assert "| A: the demo's own test town | 22.8 / 43.8 / 56.2 | 16.0 / 36.7 / 52.8 | 19.4 / 40.2 / 54.5 |" in inside
+    row = "| A: the demo's own test town | 22.8 / 43.8 / 56.2 | 16.0 / 36.7 / 52.8 | 16.7 / 37.2 / 49.0 | 18.5 / 39.2 / 52.7 |"
+    assert row in inside
+    assert "| town | seed 0 | seed 1 | seed 2 | mean | R@1 range | random ranking |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
     assert "lies below" in "\n".join(spread_lines(DemoConfig(seed=3), {"R@1": 0.10}))  # another seed: same recipe
     for changed in (
