@@ -73,7 +73,9 @@ RECIPE_SPREAD = (
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
-SPREAD_SOURCE = "3 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E22 and E28"
+SPREAD_SOURCE = (
+    "3 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E22 and E28"
+)
 
 
 def same_recipe(cfg: DemoConfig) -> bool:
