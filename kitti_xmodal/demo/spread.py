@@ -1,5 +1,5 @@
 """How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
-held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20-E22), set beside the run.
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20-E22, E28), set beside the run.
 
 One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
 the same town (E17, E20), and the towns differ more than the seeds. The report prints the measured spread so
