@@ -79,9 +79,8 @@ def main(argv=None) -> int:
 
     import dataclasses
 
-    from kitti_xmodal.config import PrepConfig
+    from kitti_xmodal.config import PrepConfig, apply_overrides
     from kitti_xmodal.demo import DemoConfig, held_out_route
-    from kitti_xmodal.demo.config import lay_over
     from kitti_xmodal.demo.kitti360 import TEST_DRIVE, prep_kitti360, synth_kitti360
     from kitti_xmodal.demo.routes import _write_poses
     from kitti_xmodal.demo.runner import _Stages
@@ -97,8 +96,8 @@ def main(argv=None) -> int:
     if a.steps:
         base = dataclasses.replace(base, steps=a.steps)
     try:
-        base = lay_over(base, _demo_settings(a.sets), "demo")
-    except (ConfigError, ValueError) as e:
+        base = apply_overrides(base, a.sets)  # typed by each field, checked by DemoConfig itself
+    except ConfigError as e:
         print(f"bench_learning: {e}", file=sys.stderr)
         return 2
     frames = a.test_frames or base.test_frames
@@ -156,12 +155,13 @@ def main(argv=None) -> int:
     rows: dict[int, dict[str, dict[str, float]]] = {}
     chance: dict[str, dict[str, float]] = {}
     eval_cfg = dataclasses.replace(base.eval_config(), random_yaw=False)
+    tag = f"{a.name}-" if a.name else ""  # a variant's runs and evaluations beside the recipe's
     for seed in a.seeds:
         cfg = dataclasses.replace(base, seed=seed)
         model_cfg, train_cfg = cfg.train_configs()
-        run_dir = out / (f"run-{a.name}-seed{seed}" if a.name else f"run-seed{seed}")
+        run_dir = out / f"run-{tag}seed{seed}"
         st.run(
-            f"train_{a.name}_{seed}" if a.name else f"train_{seed}",
+            f"train_{tag}{seed}",
             f"train, seed {seed}",
             {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "processes": cfg.train_processes},
             # as the demo trains: its processes of one torch thread each (DemoConfig.train_processes)
@@ -177,7 +177,7 @@ def main(argv=None) -> int:
                 store,
                 seq,
                 [f"m={run_dir / 'last.pt'}"],
-                out / (f"eval-{a.name}-seed{seed}-{name}" if a.name else f"eval-seed{seed}-{name}"),
+                out / f"eval-{tag}seed{seed}-{name}",
                 eval_cfg,
                 progress=False,
             )
@@ -193,22 +193,6 @@ def main(argv=None) -> int:
     (out / "bench_learning.md").write_text(text)
     (out / "bench_learning.json").write_text(json.dumps({"runs": rows, "chance": chance}, indent=2, default=float))
     return 0
-
-
-def _demo_settings(sets: list[str]) -> dict:
-    """``FIELD=VALUE`` strings as DemoConfig settings: JSON where the value parses as JSON
-    (numbers, true/false, lists), the text itself otherwise (``train_route=default``)."""
-    out = {}
-    for item in sets:
-        key, eq, text = item.partition("=")
-        if not eq or not key:
-            raise ValueError(f"--set takes FIELD=VALUE, got {item!r}")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
 
 
 def _above_chance(curves: list, chance_curve) -> str:

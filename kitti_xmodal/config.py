@@ -11,7 +11,7 @@ import contextvars
 import dataclasses
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -325,6 +325,11 @@ def _coerce(text: str, like: Any) -> Any:
         return float(text)
     if isinstance(like, (list, tuple)):
         return type(like)(json.loads(text))
+    if isinstance(like, Mapping):  # a whole mapping at once, as a JSON object
+        value = json.loads(text)
+        if not isinstance(value, dict):
+            raise ValueError(f"expected a JSON object, got {text!r}")
+        return value
     return text
 
 

@@ -1,6 +1,5 @@
 """benchmarks/bench_learning.py's ``--set``: a variant of the demo's recipe, checked before anything is built."""
 
-import importlib.util
 import os
 import subprocess
 import sys
@@ -12,32 +11,48 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "bench_learning.py"
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("bench_learning", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_settings_are_read_as_json_where_they_parse_and_as_text_otherwise():
-    got = _module()._demo_settings(["train_route=default", "train_attitude=1.5", "steps=10", 'ablations=["cnn"]'])
-    assert got == {"train_route": "default", "train_attitude": 1.5, "steps": 10, "ablations": ("cnn",)}
-    with pytest.raises(ValueError, match="FIELD=VALUE"):
-        _module()._demo_settings(["train_route"])
-
-
-def test_the_settings_reach_the_demo_config_as_its_own_fields():
+def test_settings_take_each_demo_fields_type():
+    """``--set`` goes through the project's ``apply_overrides``: text, numbers, a tuple and a mapping,
+    each typed by the field it sets (an integer for a float field becomes a float)."""
+    from kitti_xmodal.config import apply_overrides
     from kitti_xmodal.demo import DemoConfig
-    from kitti_xmodal.demo.config import lay_over
 
-    cfg = lay_over(DemoConfig(), _module()._demo_settings(["train_route=default", "train_attitude=1"]), "demo")
-    assert (cfg.train_route, cfg.train_attitude) == ("default", 1.0)
-    assert isinstance(cfg.train_attitude, float)  # an integer for a float field, as the demo's own CLI makes it
+    cfg = apply_overrides(
+        DemoConfig(),
+        [
+            "train_route=default",
+            "train_attitude=1",
+            "steps=10",
+            'ablations=["cnn"]',
+            'train_overrides={"splice": 0.5, "peer_negatives": true}',
+        ],
+    )
+    assert (cfg.train_route, cfg.train_attitude, cfg.steps, cfg.ablations) == ("default", 1.0, 10, ("cnn",))
+    assert isinstance(cfg.train_attitude, float)
+    assert cfg.train_overrides == {"splice": 0.5, "peer_negatives": True}
 
 
 @pytest.mark.parametrize(
     ("setting", "message"),
-    [("bogus=1", "unknown demo setting(s) ['bogus']"), ("train_route=nowhere", "train_route='nowhere' must be one of")],
+    [
+        ("train_route", "--set expects key=value, got 'train_route'"),
+        ("train_overrides=[1, 2]", "bad value for 'train_overrides': expected a JSON object"),
+        ("train_overrides={splice", "bad value for 'train_overrides'"),
+    ],
+)
+def test_a_malformed_setting_is_refused_by_name(setting, message):
+    from kitti_xmodal.config import apply_overrides
+    from kitti_xmodal.demo import DemoConfig
+    from kitti_xmodal.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(DemoConfig(), [setting])
+    assert message in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [("bogus=1", "unknown setting 'bogus'"), ("train_route=nowhere", "train_route='nowhere' must be one of")],
 )
 def test_a_bad_setting_exits_2_naming_it_and_builds_nothing(tmp_path, setting, message):
     out = subprocess.run(
