@@ -24,7 +24,10 @@ STRING_ABLATIONS = {
     "single-360": ([], ["view_width=900", "view_stride=900"]),
     "no-geoc": (["geo_compensation=false"], []),
     "cnn": (["backbone=cnn"], []),
-    "liploc": (["method=liploc"], ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0"]),
+    "liploc": (
+        ["method=liploc"],
+        ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0", "peer_negatives=false"],
+    ),
 }
 
 
@@ -36,6 +39,7 @@ def _string_arguments(cfg: DemoConfig, ablation: str | None) -> list[str]:
         f"train.n_s={cfg.n_s}",
         f"train.seed={cfg.seed}",
         f"train.ckpt_every={max(1, cfg.steps)}",
+        f"train.peer_negatives={'true' if cfg.train_processes > 1 and cfg.peer_negatives else 'false'}",  # one process has no peers
     ]
     sets += [f"train.{a}" for a in STRING_TRAIN_SET]
     if ablation is not None:
@@ -49,6 +53,7 @@ CONFIGS = {
     "quick": DemoConfig.quick(),
     "compare": DemoConfig(compare=True),
     "other-numbers": DemoConfig(steps=7, batch_size=3, lr=1e-3, n_s=100, seed=4),
+    "no-peers": DemoConfig(peer_negatives=False),
 }
 
 
@@ -103,6 +108,7 @@ BAD_VALUES = {
     "workers": 0,
     "threshold": -1.0,
     "compare": "yes",
+    "peer_negatives": "on",
 }
 
 
@@ -153,14 +159,14 @@ def test_replace_checks_the_new_values_too():
 
 # ----------------------------------------------------------------- the recipe's spread in the report
 def test_the_report_places_a_run_within_or_outside_the_measured_spread():
-    """Town A's measured R@1 runs are 22.8%, 16.0% and 16.7%: a default run at 16.5% lies within, one at 30%
+    """Town A's measured R@1 runs are 20.3%, 22.8% and 22.7%: a default run at 21.5% lies within, one at 30%
     above, one at 10% below; a run of other settings is told the spread is for comparison only."""
     from kitti_xmodal.demo.spread import RECIPE_SPREAD, spread_lines
 
-    assert RECIPE_SPREAD[0].low_high(0) == (0.1600, 0.2283)
-    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.165}))
-    assert "lies within the range measured on town A (16.0-22.8%)" in inside
-    row = "| A: the demo's own test town | 22.8 / 43.8 / 56.2 | 16.0 / 36.7 / 52.8 | 16.7 / 37.2 / 49.0 | 18.5 / 39.2 / 52.7 |"
+    assert RECIPE_SPREAD[0].low_high(0) == (0.2033, 0.2283)
+    inside = "\n".join(spread_lines(DemoConfig(), {"R@1": 0.215}))
+    assert "lies within the range measured on town A (20.3-22.8%)" in inside
+    row = "| A: the demo's own test town | 20.3 / 50.2 / 61.7 | 22.8 / 47.0 / 57.5 | 22.7 / 43.0 / 56.0 | 21.9 / 46.7 / 58.4 |"
     assert row in inside
     assert "| town | seed 0 | seed 1 | seed 2 | mean | R@1 range | random ranking |" in inside
     assert "lies above" in "\n".join(spread_lines(DemoConfig(), {"R@1": 0.30}))
@@ -171,6 +177,7 @@ def test_the_report_places_a_run_within_or_outside_the_measured_spread():
         DemoConfig(train_attitude_share=0.5),
         DemoConfig(test_attitude=0.0),
         DemoConfig(train_processes=1),
+        DemoConfig(peer_negatives=False),
     ):
         other = "\n".join(spread_lines(changed, {"R@1": 0.15}))
         assert "differ from the measured recipe" in other and "lies within" not in other

@@ -49,6 +49,12 @@ def demo_cmd(
         "--train-processes",
         help="training processes of one torch thread each, averaging their gradients (1: one process on all threads)",
     ),
+    peer_negatives: bool | None = typer.Option(
+        None,
+        "--peer-negatives/--no-peer-negatives",
+        help="with several training processes, the other processes' clouds of each step as further "
+        "negatives of the view term (on by default; one process has none)",
+    ),
     lr: float | None = typer.Option(None, "--lr", help="learning rate"),
     workers: int | None = typer.Option(None, "--workers", help="xmodal-prep worker processes"),
     seed: int | None = typer.Option(None, "--seed", help="training, evaluation and random-yaw seed"),
@@ -89,6 +95,7 @@ def demo_cmd(
         "steps": steps,
         "batch_size": batch_size,
         "train_processes": train_processes,
+        "peer_negatives": peer_negatives,
         "lr": lr,
         "workers": workers,
         "seed": seed,

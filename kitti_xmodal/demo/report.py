@@ -222,10 +222,19 @@ def _header_lines(cfg: DemoConfig, seq: str, threads: int) -> list[str]:
         + (f", hills and about {cfg.test_attitude:g}° of body roll and pitch" if cfg.test_attitude else "")
         + " (see `routes/held_out_route.txt`). "
         f"Model: `{cfg.preset}` preset, {cfg.steps} steps of batch {cfg.batch_text()}"
-        + (f" ({cfg.train_processes} training processes of one torch thread, DDP)" if cfg.train_processes > 1 else "")
+        + (_processes_text(cfg) if cfg.train_processes > 1 else "")
         + f", lr {cfg.lr:g}.",
         "",
     ]
+
+
+def _processes_text(cfg: DemoConfig) -> str:
+    peers = (
+        "; each process's view term also meets the other processes' clouds of the step"
+        if cfg.peers_on
+        else "; without the other processes' clouds as negatives"
+    )
+    return f" ({cfg.train_processes} training processes of one torch thread, DDP{peers})"
 
 
 def _recall_lines(cfg: DemoConfig, results: dict, seq: str) -> list[str]:

@@ -1,5 +1,5 @@
 """How far one demo run can be trusted: the recall the demo's recipe reached over training seeds and
-held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20-E22, E28), set beside the run.
+held-out towns (`benchmarks/bench_learning.py`, docs/experiments.md E17, E20-E22, E25, E28), set beside the run.
 
 One checkpoint is one draw: two training seeds of the same recipe differ by up to 8 points of R@1 on
 the same town (E17, E20), and the towns differ more than the seeds. The report prints the measured spread so
@@ -31,50 +31,51 @@ class TownSpread:
 
 
 #: Measured by `benchmarks/bench_learning.py`'s protocol (2026-12-25, 2-core AMD EPYC, docs/experiments.md
-#: E22 and E28): the default DemoConfig's training (two processes of batch 4), seeds 0, 1 and 2, evaluated without random yaw; town A is
-#: the demo's own test town (its route with hills, seed 29, sequence 16), B the same route level
-#: with seed 31, C to F towns along real KITTI routes.
+#: E25 and E28): the default DemoConfig's training (two processes of batch 4, each meeting the
+#: other's clouds), seeds 0, 1 and 2, evaluated without random yaw; town A is the demo's own test
+#: town (its route with hills, seed 29, sequence 16), B the same route level with seed 31, C to F
+#: towns along real KITTI routes.
 RECIPE_SPREAD = (
     TownSpread(
         "A",
         "the demo's own test town",
-        ((0.2283, 0.4383, 0.5617), (0.1600, 0.3667, 0.5283), (0.1667, 0.3717, 0.4900)),
+        ((0.2033, 0.5017, 0.6167), (0.2283, 0.4700, 0.5750), (0.2267, 0.4300, 0.5600)),
         (0.0629, 0.2780, 0.4798),
     ),
     TownSpread(
         "B",
         "the same route level, seed 31",
-        ((0.2167, 0.4233, 0.6450), (0.2150, 0.3383, 0.4417), (0.1500, 0.2767, 0.3517)),
+        ((0.2650, 0.4367, 0.5567), (0.2467, 0.4317, 0.5383), (0.1950, 0.3617, 0.4933)),
         (0.0629, 0.2780, 0.4799),
     ),
     TownSpread(
         "C",
         "the real KITTI-07 route, seed 53",
-        ((0.2600, 0.4167, 0.5367), (0.2483, 0.4033, 0.5350), (0.2233, 0.4467, 0.5933)),
+        ((0.2150, 0.4000, 0.5300), (0.2633, 0.5017, 0.6483), (0.3483, 0.5483, 0.7217)),
         (0.0510, 0.2278, 0.3990),
     ),
     TownSpread(
         "D",
         "the real KITTI-05 route, seed 67",
-        ((0.3567, 0.5450, 0.6467), (0.2917, 0.5550, 0.7000), (0.2467, 0.4867, 0.5850)),
+        ((0.3333, 0.4867, 0.6167), (0.3400, 0.5967, 0.6917), (0.1950, 0.4033, 0.5717)),
         (0.0505, 0.2267, 0.3991),
     ),
     TownSpread(
         "E",
         "the real KITTI-00 route, seed 71",
-        ((0.3833, 0.6200, 0.7233), (0.3017, 0.5917, 0.6983), (0.2683, 0.4583, 0.5817)),
+        ((0.4700, 0.6700, 0.7833), (0.3750, 0.5750, 0.6867), (0.3433, 0.5517, 0.6600)),
         (0.0598, 0.2582, 0.4386),
     ),
     TownSpread(
         "F",
         "the real KITTI-08 route, seed 73",
-        ((0.2450, 0.5067, 0.6117), (0.2133, 0.4050, 0.5050), (0.2217, 0.4400, 0.5533)),
+        ((0.2917, 0.5017, 0.6433), (0.1950, 0.3900, 0.5150), (0.2167, 0.4233, 0.5517)),
         (0.0409, 0.1845, 0.3281),
     ),
 )
 #: The CPU and the number of seeds behind RECIPE_SPREAD, for the report's sentence.
 SPREAD_SOURCE = (
-    "3 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E22 and E28"
+    "3 training seeds on a 2-core AMD EPYC, by `benchmarks/bench_learning.py`; docs/experiments.md, E25 and E28"
 )
 
 
