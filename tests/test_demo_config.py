@@ -26,7 +26,7 @@ STRING_ABLATIONS = {
     "cnn": (["backbone=cnn"], []),
     "liploc": (
         ["method=liploc"],
-        ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0", "peer_negatives=false"],
+        ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0"],
     ),
 }
 

@@ -4,6 +4,7 @@ with `model.method=liploc`, and evaluating it next to the paper's model."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -305,3 +306,109 @@ def test_a_run_recorded_before_a_model_setting_existed_resumes(store, tmp_path, 
 
     with pytest.raises(CheckpointError, match="other model"):
         train(store, run, mc, TrainConfig(steps=3, batch_size=2, n_s=16, limit=2), resume=True, progress=False)
+
+
+# ------------------------------------------------------------------ every process's batch (train.peer_negatives)
+def _peer_rank_batch(rank: int):
+    """Rank ``rank``'s 3 items: descriptors, camera centres along one street of town 00, and one
+    item of town 01 on rank 1 (its positions say nothing there)."""
+    rng = np.random.default_rng(40 + rank)
+    xyz1 = torch.tensor([[0.0 + 25 * rank, 0, 0], [8 + 25 * rank, 0, 0], [60.0 * rank, 5, 0]], dtype=torch.float64)
+    batch = {
+        "xyz_t1": xyz1,
+        "xyz_t2": xyz1 + torch.tensor([[1.0, 0, 0], [0, 2, 0], [2, 0, 0]], dtype=torch.float64),
+        "piece_seq_id": torch.tensor([[0, -1], [0, -1], [rank, -1]]),
+    }
+    d0, d1 = (torch.tensor(rng.normal(size=(3, 6)), dtype=torch.float32) for _ in range(2))
+    return batch, d0, d1
+
+
+def _peer_batch_rank(rank: int, init: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from kitti_xmodal.train.peers import PeerBatch
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        cfg = ModelConfig.preset("tiny").with_overrides(["method=liploc", "loss_distinct_sequences=true"])
+        batch, d0, d1 = _peer_rank_batch(rank)
+        d0.requires_grad_(True)
+        d1.requires_grad_(True)
+        everyone = PeerBatch(dist.new_group(backend="gloo")).step((d0, d1), batch, None, grad=True)
+        loss = liploc_loss((d0, d1), batch, cfg, 3.0, 20.0, everyone)
+        loss["total"].backward()
+        torch.save({"loss": loss["total"].detach(), "g0": d0.grad, "g1": d1.grad}, f"{out}/{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_the_infonce_over_every_process_batch_is_the_step_s_whole_batch(tmp_path):
+    """Two gloo processes of 3 items each: each process's loss is the InfoNCE of its own rows and
+    columns against all 6 items (by hand), and its descriptors' gradients are those of the sum of
+    both processes' losses, so that DDP's average trains as one process with the 6 items would."""
+    import torch.multiprocessing as mp
+
+    init = f"file://{tmp_path / 'rendezvous'}"
+    mp.spawn(_peer_batch_rank, args=(init, str(tmp_path)), nprocs=2, join=True)
+    cfg = ModelConfig.preset("tiny").with_overrides(["method=liploc", "loss_distinct_sequences=true"])
+    parts = [_peer_rank_batch(r) for r in (0, 1)]
+    xyz1 = torch.cat([p[0]["xyz_t1"] for p in parts]).numpy()
+    xyz2 = torch.cat([p[0]["xyz_t2"] for p in parts]).numpy()
+    seqs = [int(s) for p in parts for s in p[0]["piece_seq_id"][:, 0]]
+    pos, neg = _np_labels(xyz1, seqs, xyz2, seqs, 3.0, 20.0, True)
+    np.fill_diagonal(pos, True)
+    neg &= ~np.eye(6, dtype=bool)
+    a = torch.cat([p[1] for p in parts]).double().requires_grad_(True)
+    b = torch.cat([p[2] for p in parts]).double().requires_grad_(True)
+    T = cfg.infonce_temperature
+    s = (a @ b.T / T).detach().numpy()
+
+    def by_hand(sm, pm, nm, rows):
+        terms = [
+            -math.log(np.exp(sm[i][pm[i]]).sum() / np.exp(sm[i][pm[i] | nm[i]]).sum()) for i in rows if nm[i].any()
+        ]
+        return sum(terms) / max(1, len(terms))
+
+    total = 0.0
+    for r in (0, 1):
+        rows = range(3 * r, 3 * r + 3)
+        want = 0.5 * (by_hand(s, pos, neg, rows) + by_hand(s.T, pos.T, neg.T, rows))
+        got = torch.load(tmp_path / f"{r}.pt")
+        assert float(got["loss"]) == pytest.approx(want, rel=1e-5)
+        total = total + info_nce(a, b, torch.tensor(pos), T, torch.tensor(neg), slice(3 * r, 3 * r + 3))["total"]
+    total.backward()
+    for r in (0, 1):
+        got = torch.load(tmp_path / f"{r}.pt")
+        torch.testing.assert_close(got["g0"].double(), a.grad[3 * r : 3 * r + 3], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(got["g1"].double(), b.grad[3 * r : 3 * r + 3], rtol=1e-4, atol=1e-6)
+    # every row has a negative here, so the two processes' mean is the InfoNCE of all 6 items
+    whole = info_nce(a, b, torch.tensor(pos), T, torch.tensor(neg))["total"]
+    assert float(whole.detach()) == pytest.approx(0.5 * float(total.detach()), rel=1e-9)
+
+
+@pytest.mark.slow
+def test_two_processes_with_peer_negatives_meet_the_other_batch(store, tmp_path):
+    """Two training processes of 4 items each, frames 1 m apart: with the other process's batch,
+    each image meets its negatives among all 8 clouds, not its own 4, and the run trains otherwise."""
+    from kitti_xmodal.train.processes import train_processes
+
+    mc = ModelConfig.preset("tiny").with_overrides(FAST)
+    tc = TrainConfig(
+        steps=2,
+        batch_size=4,
+        n_s=16,
+        limit=8,
+        seed=0,
+        shuffle=False,
+        positive_distance=1,
+        far_distance=2.5,
+        log_every=1,
+    )
+    runs = {}
+    for peers in (False, True):
+        cfg = dataclasses.replace(tc, peer_negatives=peers)
+        runs[peers] = torch.load(train_processes(store, tmp_path / f"p{peers}", mc, cfg, processes=2, progress=False))
+    negatives = {p: [float(r["negatives"]) for r in _log(tmp_path / f"p{p}")] for p in runs}
+    assert all(b > a for a, b in zip(negatives[False], negatives[True])), negatives
+    assert any(not torch.equal(v, runs[False]["model"][k]) for k, v in runs[True]["model"].items())

@@ -52,8 +52,8 @@ def demo_cmd(
     peer_negatives: bool | None = typer.Option(
         None,
         "--peer-negatives/--no-peer-negatives",
-        help="with several training processes, the other processes' clouds of each step as further "
-        "negatives of the view term (on by default; one process has none)",
+        help="with several training processes, the other processes' items of each step as further "
+        "negatives (of the view term; of the single-view baseline's InfoNCE); on by default, one process has none",
     ),
     lr: float | None = typer.Option(None, "--lr", help="learning rate"),
     workers: int | None = typer.Option(None, "--workers", help="xmodal-prep worker processes"),

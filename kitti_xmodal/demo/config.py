@@ -28,8 +28,8 @@ class Ablation:
 #: multi-view matching); "no-geoc": vanilla NetVLAD (no geometric compensation branch); "cnn":
 #: the CNN backbone of Table VI instead of VMamba; "liploc": the single-view LIP-Loc-style
 #: baseline (its cloud crop stays at the forward camera columns, so it trains without the yaw
-#: roll; batch 32 of its cheap items, no splicing, no cloud memory and no other processes'
-#: clouds, which its InfoNCE has no view term for; every other setting as for the main model).
+#: roll; batch 32 of its cheap items, no splicing, no cloud memory; every other setting as for
+#: the main model, the other processes' items included: its InfoNCE then spans every process's batch).
 ABLATIONS: dict[str, Ablation] = {
     "single-360": Ablation(train={"view_width": 900, "view_stride": 900}),
     "no-geoc": Ablation(model={"geo_compensation": False}),
@@ -39,7 +39,7 @@ ABLATIONS: dict[str, Ablation] = {
     # position per item, so no splicing
     "liploc": Ablation(
         model={"method": "liploc"},
-        train={"yaw_roll": False, "splice": 0.0, "batch_size": 32, "memory_size": 0, "peer_negatives": False},
+        train={"yaw_roll": False, "splice": 0.0, "batch_size": 32, "memory_size": 0},
     ),
 }
 #: The baseline `compare` trains next to the main model.
@@ -121,8 +121,8 @@ class DemoConfig:
     # processes encoded in the same step, with their gradients (`train.peer_negatives`): an image
     # then meets the step's 7 other places instead of its own batch's 3. Over three training seeds
     # that raised mean R@1 on both test towns (A +3.4, B +4.2 points) and over six towns by 3.1
-    # (docs/experiments.md, E25, E28). Off where it cannot apply: one training process, or the
-    # single-view baseline (its loss has no view term).
+    # (docs/experiments.md, E25, E28). The single-view baseline's InfoNCE then spans every
+    # process's batch, as CLIP's does across devices. One training process has no peers: off.
     peer_negatives: bool = True
     lr: float = 3e-4  # 3x the paper's: a few hundred steps instead of tens of epochs (1e-3 collapsed fastest)
     # ModelConfig and TrainConfig fields laid over the preset and the training settings above
@@ -228,8 +228,8 @@ class DemoConfig:
 
     @property
     def peers_on(self) -> bool:
-        """Whether the main model trains with the other processes' clouds (``peer_negatives``,
-        which one process cannot have)."""
+        """Whether the runs train with the other processes' items (``peer_negatives``, which one
+        process cannot have)."""
         return self.peer_negatives and self.train_processes > 1
 
     def train_arguments(self, ablation: str | None = None) -> tuple[str, list[str], int]:

@@ -230,7 +230,7 @@ def _header_lines(cfg: DemoConfig, seq: str, threads: int) -> list[str]:
 
 def _processes_text(cfg: DemoConfig) -> str:
     peers = (
-        "; each process's view term also meets the other processes' clouds of the step"
+        "; each process's loss also meets the other processes' items of the step"
         if cfg.peers_on
         else "; without the other processes' clouds as negatives"
     )

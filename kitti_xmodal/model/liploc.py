@@ -136,6 +136,7 @@ def info_nce(
     positive: torch.Tensor,
     temperature: float,
     negative: torch.Tensor | None = None,
+    rows: slice | None = None,
 ) -> dict[str, torch.Tensor]:
     """Symmetric InfoNCE with several positives per row (CLIP's loss, LIP-Loc's training objective).
 
@@ -145,6 +146,8 @@ def info_nce(
     "every other entry". Entries neither positive nor negative are left out of the denominator.
     Each direction averages over the rows that have a negative (a row without one says nothing:
     its term is 0); ``total`` is the mean of both directions, 0 when no row has a negative.
+    ``rows``: only these images' and these clouds' terms (one process's share of a batch gathered
+    from several; the others' terms are theirs), each still over every column.
     """
     logits = desc0 @ desc1.T / temperature
     neg_inf = torch.finfo(logits.dtype).min
@@ -160,7 +163,9 @@ def info_nce(
         )
         return (term * rows).sum() / rows.sum().clamp(min=1)
 
-    i2c, c2i = one_way(logits, positive, negative), one_way(logits.T, positive.T, negative.T)
+    rows = slice(None) if rows is None else rows
+    i2c = one_way(logits[rows], positive[rows], negative[rows])
+    c2i = one_way(logits.T[rows], positive.T[rows], negative.T[rows])
     return {"image_to_cloud": i2c, "cloud_to_image": c2i, "total": 0.5 * (i2c + c2i)}
 
 
@@ -176,19 +181,32 @@ class LipLocStep(nn.Module):
 
 
 def liploc_loss(
-    out, batch: dict, cfg: ModelConfig, positive_distance: float, far_distance: float
+    out,
+    batch: dict,
+    cfg: ModelConfig,
+    positive_distance: float,
+    far_distance: float,
+    everyone: dict | None = None,
 ) -> dict[str, torch.Tensor]:
     """`info_nce` of a training batch (XModalDataset's: image t1, positive cloud t2, camera centres)
     with `pair_labels`' positives and negatives (``cfg.loss_distinct_sequences``: other sequences
     are negatives); each item's own pair is a positive. Also returns ``negatives``, the mean count
-    per image (a batch too small or too local to teach anything shows there)."""
-    d0, d1 = (o.float() for o in out)
-    seqs = list(batch["seq"])
-    pos, neg = pair_labels(
-        batch["xyz_t1"], seqs, batch["xyz_t2"], seqs, positive_distance, far_distance, cfg.loss_distinct_sequences
-    )
+    per image (a batch too small or too local to teach anything shows there).
+
+    ``everyone``: the step's batch over all training processes (`train.peers.PeerBatch`), so that
+    this batch's images and clouds meet every process's items, labelled by the same rules."""
+    if everyone is None:
+        d0, d1 = (o.float() for o in out)
+        seqs = list(batch["seq"])
+        xyz0, xyz1, rows = batch["xyz_t1"], batch["xyz_t2"], None
+    else:
+        d0, d1 = everyone["image"], everyone["cloud"]
+        seqs = everyone["seq"].tolist()
+        xyz0, xyz1, rows = everyone["xyz_t1"], everyone["xyz_t2"], everyone["rows"]
+    pos, neg = pair_labels(xyz0, seqs, xyz1, seqs, positive_distance, far_distance, cfg.loss_distinct_sequences)
     eye = torch.eye(len(d0), dtype=torch.bool, device=pos.device)
     pos, neg = pos | eye, neg & ~eye  # an item's own pair is its positive
-    out = info_nce(d0, d1, pos, cfg.infonce_temperature, neg)
-    out["negatives"] = neg.sum(1).double().mean().to(out["total"].dtype)
+    out = info_nce(d0, d1, pos, cfg.infonce_temperature, neg, rows)
+    mine = neg if rows is None else neg[rows]
+    out["negatives"] = mine.sum(1).double().mean().to(out["total"].dtype)
     return out

@@ -42,11 +42,12 @@ class TrainConfig(DataConfig):
     memory_size: int = 0
     memory_k: int = 64
     # under DDP: the view term also takes the clouds the other processes encoded in the same
-    # step, labelled as the memory labels its clouds (kitti_xmodal/train/peers.py); one process: refused
+    # step, labelled as the memory labels its clouds (kitti_xmodal/train/peers.py); the single-view
+    # baseline's InfoNCE spans every process's batch instead; one process: refused
     peer_negatives: bool = False
-    # with peer_negatives: the gathered views keep their gradients (each process's clouds then
-    # also learn from the other processes' images); off: detached, the image branch alone
-    # learns from them, which broke the model in docs/experiments.md, E25
+    # with peer_negatives: the gathered descriptors keep their gradients (each process's clouds
+    # then also learn from the other processes' images); off: detached, so that only this
+    # process's own items learn from them, which broke the multi-view model (docs/experiments.md, E25)
     peer_gradients: bool = True
     # 0 = off; otherwise the checkpoint also holds an exponential moving average of the weights
     # (this decay per step), which evaluation uses: short runs on little data end wherever the

@@ -107,7 +107,9 @@ class _Method:
     fit: Callable  # (model_cfg, dataset, train_cfg) -> model_cfg with what it needs from the store; raises ValueError
     step_module: Callable  # (model, dataset, model_cfg) -> nn.Module running every encoder the loss needs
     forward: Callable  # (step_module, batch) -> outputs
-    loss: Callable  # (outputs, batch, model_cfg, train_cfg, memory) -> dict of loss terms with "total"
+    # (outputs, batch, model_cfg, train_cfg, others) -> dict of loss terms with "total"; others:
+    # what the step has beyond its own batch (the cloud memory, the other processes' items) or None
+    loss: Callable
 
 
 def _xmodal_loss(out, batch, model_cfg, train_cfg, memory=None):
@@ -169,10 +171,10 @@ def _liploc_step(model, dataset, model_cfg):
     return LipLocStep(model)
 
 
-def _liploc_loss(out, batch, model_cfg, train_cfg, memory=None):
+def _liploc_loss(out, batch, model_cfg, train_cfg, everyone=None):
     from ..model.liploc import liploc_loss
 
-    return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance, train_cfg.far_distance)
+    return liploc_loss(out, batch, model_cfg, train_cfg.positive_distance, train_cfg.far_distance, everyone)
 
 
 METHODS: dict[str, _Method] = {
@@ -286,7 +288,7 @@ class _Run:
     resolved: dict[str, Any]  # what config.json holds
     sched_per_step: bool = False  # the schedule steps every step (cosine), else every epoch (StepLR)
     memory: Any = None  # CloudMemory when train.memory_size > 0 (the main model only)
-    peers: Any = None  # PeerClouds when train.peer_negatives (under DDP)
+    peers: Any = None  # PeerClouds (PeerBatch for liploc) when train.peer_negatives (under DDP)
     step: int = 0
 
 
@@ -431,18 +433,19 @@ def _build_run(
 
 
 def _build_peers(model_cfg, train_cfg: TrainConfig, dataset, distributed: bool):
-    """The other processes' clouds of each step (train.peer_negatives), or None."""
+    """The other processes' items of each step (train.peer_negatives), or None: their clouds for
+    the multi-view model's view term, their whole batch for the single-view baseline's InfoNCE."""
     if not train_cfg.peer_negatives:
         return None
-    if model_cfg.method != "xmodal":
-        raise ValueError(f"train.peer_negatives is for model.method=xmodal, not {model_cfg.method!r}")
     if not distributed:
         raise ValueError("train.peer_negatives needs several training processes (torchrun or train_processes)")
-    from .peers import PeerClouds
+    from .peers import PeerBatch, PeerClouds
 
     # A group of its own (every rank creates it, in the same order): DDP's all-reduces run on
     # the default group from another thread, and two collectives on one group must not interleave.
     group = dist.new_group(backend=dist.get_backend())
+    if model_cfg.method == "liploc":
+        return PeerBatch(group)
     return PeerClouds(
         dataset, train_cfg.far_distance, model_cfg.view_thresholds, model_cfg.loss_distinct_sequences, group
     )
@@ -620,14 +623,10 @@ def _one_step(run: _Run, method: _Method, batch) -> dict[str, torch.Tensor]:
     ctx = torch.autocast(run.device.type, dtype=run.amp_dtype) if run.use_amp else nullcontext()
     with ctx:
         out = method.forward(run.step_mod, batch)
-    candidates = run.memory
+    others = run.memory
     if run.peers is not None:
-        from .peers import Candidates, gather_clouds, local_clouds
-
-        mine = local_clouds(out[1], batch, grad=run.train_cfg.peer_gradients)
-        run.peers.refill(gather_clouds(mine, group=run.peers.group))
-        candidates = Candidates(run.memory, run.peers)
-    losses = method.loss(out, batch, run.model_cfg, run.train_cfg, candidates)
+        others = run.peers.step(out, batch, run.memory, run.train_cfg.peer_gradients)
+    losses = method.loss(out, batch, run.model_cfg, run.train_cfg, others)
     total = losses["total"]
     if not torch.isfinite(total):
         raise FloatingPointError(f"loss is {float(total)}; terms: { {k: float(v) for k, v in losses.items()} }")

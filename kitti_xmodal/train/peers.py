@@ -1,4 +1,4 @@
-"""The other training processes' clouds of the same step: batch negatives across processes.
+"""The other training processes' items of the same step: batch negatives across processes.
 
 Under DDP each process draws its own batch, so with two processes of batch 4 an image meets the
 3 other places of its own batch (``loss_batch_negatives``), while the step as a whole has 7.
@@ -11,6 +11,10 @@ do. With ``train.peer_gradients`` (the default) the gathered descriptors keep th
 so each process's clouds also learn from the other processes' images, as in one process with the
 step's whole batch; without it they are detached, like the memory's, and move the image branch
 only (which broke the model: docs/experiments.md, E25).
+
+The single-view baseline (`model.method=liploc`) gathers its whole batch instead, image and
+cloud descriptors with their camera centres and sequences (`PeerBatch`), so that its InfoNCE
+spans the step's items as CLIP's does across devices.
 """
 
 from __future__ import annotations
@@ -126,6 +130,51 @@ class PeerClouds:
         pos, neg = (torch.from_numpy(a).to(image_global.device).flatten(1) for a in self._memory.labels(batch))
         views = self._views.flatten(0, 1).to(image_global.device, image_global.dtype)
         return feature_distance(image_global, views), pos, neg
+
+    def step(self, out, batch: dict, memory, grad: bool):
+        """Refill with this step's clouds of every other process (``out``: the training step's
+        outputs); returns the view term's candidates: the memory's and these."""
+        self.refill(gather_clouds(local_clouds(out[1], batch, grad=grad), group=self.group))
+        return Candidates(memory, self)
+
+
+def gather_rows(t: torch.Tensor, group=None, grad: bool = True) -> torch.Tensor:
+    """Every process's ``t`` (all the same shape), concatenated along dim 0 in rank order. This
+    process's part is ``t`` itself, with its graph; the others' carry their gradients back to
+    their processes when ``grad`` (an all-gather whose backward sums every process's gradients)."""
+    if grad and t.requires_grad:
+        return torch.cat(_GatherWithGrad.apply(t, group))
+    parts = _gather(t.detach(), group)
+    parts[dist.get_rank(group)] = t
+    return torch.cat(parts)
+
+
+class PeerBatch:
+    """Per step: every process's batch of the single-view baseline, for an InfoNCE over the step."""
+
+    def __init__(self, group=None):
+        self.group = group
+
+    def step(self, out, batch: dict, memory, grad: bool) -> dict[str, torch.Tensor]:
+        """The step's image and cloud descriptors, camera centres and sequence ids of every
+        process, in rank order, and ``rows``: the slice that is this process's batch."""
+        image, cloud = (o.float() for o in out)
+        n = image.shape[0]
+        sizes = _gather(torch.tensor([n]), self.group)
+        if any(int(k) != n for k in sizes):
+            raise RuntimeError(
+                f"train.peer_negatives: the processes' batches differ in size ({[int(k) for k in sizes]})"
+            )
+        rank = dist.get_rank(self.group)
+        seq = batch["piece_seq_id"][:, 0].long()
+        return {
+            "image": gather_rows(image, self.group, grad),
+            "cloud": gather_rows(cloud, self.group, grad),
+            "xyz_t1": torch.cat(_gather(batch["xyz_t1"].double(), self.group)),
+            "xyz_t2": torch.cat(_gather(batch["xyz_t2"].double(), self.group)),
+            "seq": torch.cat(_gather(seq, self.group)),
+            "rows": slice(rank * n, (rank + 1) * n),
+        }
 
 
 class Candidates:
