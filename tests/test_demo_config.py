@@ -44,6 +44,8 @@ def _string_arguments(cfg: DemoConfig, ablation: str | None) -> list[str]:
     sets += [f"train.{a}" for a in STRING_TRAIN_SET]
     if ablation is not None:
         m_set, t_set = STRING_ABLATIONS[ablation]
+        if ablation == "liploc":  # batch 32: the lr period in epochs scaled so that it falls at the same steps
+            t_set = [*t_set, f"lr_step_epochs={round(5 * 32 / cfg.batch_size)}"]
         sets += [f"model.{a}" for a in m_set] + [f"train.{a}" for a in t_set]
     return sets
 
@@ -69,6 +71,19 @@ def test_typed_settings_resolve_to_the_configs_of_the_string_form(name, ablation
     assert got_model.to_json() == want_model.to_json() and got_train.to_json() == want_train.to_json()
     # and the command line shown for xmodal-train is the string form itself
     assert cfg.train_arguments(ablation) == (cfg.preset, sets, cfg.steps)
+
+
+def test_the_baseline_s_lr_falls_at_the_main_model_s_steps():
+    """960 training items on two processes: batch 4 gives 120 steps an epoch, batch 32 fifteen;
+    the main model's lr falls every 5 epochs (600 steps), the baseline's every 40 (600 steps)."""
+    cfg = DemoConfig()
+    main, base = cfg.train_configs()[1], cfg.train_configs("liploc")[1]
+    per_epoch = {t.batch_size: 960 // (cfg.train_processes * t.batch_size) for t in (main, base)}
+    assert main.lr_step_epochs * per_epoch[main.batch_size] == base.lr_step_epochs * per_epoch[base.batch_size] == 600
+    # a cosine counts steps already, and a baseline at the main model's batch keeps its period
+    cosine = DemoConfig(train_overrides={**cfg.train_overrides, "lr_schedule": "cosine"})
+    assert cosine.train_configs("liploc")[1].lr_step_epochs == TrainConfig().lr_step_epochs
+    assert cfg.train_configs("cnn")[1].lr_step_epochs == main.lr_step_epochs
 
 
 def test_the_ablations_and_the_compare_baseline_are_the_string_forms():

@@ -29,7 +29,8 @@ class Ablation:
 #: the CNN backbone of Table VI instead of VMamba; "liploc": the single-view LIP-Loc-style
 #: baseline (its cloud crop stays at the forward camera columns, so it trains without the yaw
 #: roll; batch 32 of its cheap items, no splicing, no cloud memory; every other setting as for
-#: the main model, the other processes' items included: its InfoNCE then spans every process's batch).
+#: the main model, the other processes' items included: its InfoNCE then spans every process's
+#: batch; its StepLR period is scaled to its batch, `DemoConfig._ablation_train`).
 ABLATIONS: dict[str, Ablation] = {
     "single-360": Ablation(train={"view_width": 900, "view_stride": 900}),
     "no-geoc": Ablation(model={"geo_compensation": False}),
@@ -240,8 +241,22 @@ class DemoConfig:
         sets += [f"train.{a}" for a in assignments({**self._train_base(), **self.train_overrides})]
         if ablation is not None:
             sets += [f"model.{a}" for a in assignments(ABLATIONS[ablation].model)]
-            sets += [f"train.{a}" for a in assignments(ABLATIONS[ablation].train)]
+            sets += [f"train.{a}" for a in assignments(self._ablation_train(ABLATIONS[ablation]))]
         return self.preset, sets, self.steps
+
+    def _ablation_train(self, extra: Ablation) -> dict[str, Any]:
+        """``extra``'s train settings; where it trains at another batch under the StepLR schedule,
+        also its lr period scaled by the batch's ratio, so that its lr falls at the same steps as
+        the main model's: an epoch of batch 32 is an eighth of the steps of one of batch 4, and
+        the lr would otherwise be 0.8^44 of its start by the demo's last step instead of 0.8^5."""
+        from ..train.config import TrainConfig
+
+        train = dict(extra.train)
+        base = {**dataclasses.asdict(TrainConfig()), **self._train_base(), **self.train_overrides}
+        batch = train.get("batch_size", base["batch_size"])
+        if batch != base["batch_size"] and base["lr_schedule"] == "step" and "lr_step_epochs" not in train:
+            train["lr_step_epochs"] = max(1, round(base["lr_step_epochs"] * batch / base["batch_size"]))
+        return train
 
     def train_configs(self, ablation: str | None = None):
         """(ModelConfig, TrainConfig) of the training run (with ``ablation``'s settings laid over
@@ -251,7 +266,7 @@ class DemoConfig:
 
         extra = ABLATIONS[ablation] if ablation is not None else Ablation()
         model = {**self.model_overrides, **extra.model}
-        train = {**self._train_base(), **self.train_overrides, **extra.train, "steps": self.steps}
+        train = {**self._train_base(), **self.train_overrides, **self._ablation_train(extra), "steps": self.steps}
         model_cfg = lay_over(ModelConfig.preset(self.preset), model, "model")
         train_cfg = lay_over(TrainConfig(), train, "train")
         return model_cfg, train_cfg
