@@ -30,7 +30,7 @@ class Ablation:
 #: baseline (its cloud crop stays at the forward camera columns, so it trains without the yaw
 #: roll; batch 32 of its cheap items, no splicing, no cloud memory; every other setting as for
 #: the main model, the other processes' items included: its InfoNCE then spans every process's
-#: batch; its StepLR period is scaled to its batch, `DemoConfig._ablation_train`).
+#: batch; its StepLR period is scaled to its batch, `DemoConfig.ablation_train`).
 ABLATIONS: dict[str, Ablation] = {
     "single-360": Ablation(train={"view_width": 900, "view_stride": 900}),
     "no-geoc": Ablation(model={"geo_compensation": False}),
@@ -241,10 +241,10 @@ class DemoConfig:
         sets += [f"train.{a}" for a in assignments({**self._train_base(), **self.train_overrides})]
         if ablation is not None:
             sets += [f"model.{a}" for a in assignments(ABLATIONS[ablation].model)]
-            sets += [f"train.{a}" for a in assignments(self._ablation_train(ABLATIONS[ablation]))]
+            sets += [f"train.{a}" for a in assignments(self.ablation_train(ABLATIONS[ablation]))]
         return self.preset, sets, self.steps
 
-    def _ablation_train(self, extra: Ablation) -> dict[str, Any]:
+    def ablation_train(self, extra: Ablation) -> dict[str, Any]:
         """``extra``'s train settings; where it trains at another batch under the StepLR schedule,
         also its lr period scaled by the batch's ratio, so that its lr falls at the same steps as
         the main model's: an epoch of batch 32 is an eighth of the steps of one of batch 4, and
@@ -266,7 +266,7 @@ class DemoConfig:
 
         extra = ABLATIONS[ablation] if ablation is not None else Ablation()
         model = {**self.model_overrides, **extra.model}
-        train = {**self._train_base(), **self.train_overrides, **self._ablation_train(extra), "steps": self.steps}
+        train = {**self._train_base(), **self.train_overrides, **self.ablation_train(extra), "steps": self.steps}
         model_cfg = lay_over(ModelConfig.preset(self.preset), model, "model")
         train_cfg = lay_over(TrainConfig(), train, "train")
         return model_cfg, train_cfg

@@ -311,7 +311,7 @@ def _ablation_lines(cfg: DemoConfig) -> list[str]:
     if not cfg.extra_runs:
         return []
     said = (
-        f"`{a}`: model {assignments(ABLATIONS[a].model) or '-'}, training {assignments(ABLATIONS[a].train) or '-'}"
+        f"`{a}`: model {assignments(ABLATIONS[a].model) or '-'}, training {assignments(cfg.ablation_train(ABLATIONS[a])) or '-'}"
         for a in cfg.extra_runs
     )
     return ["Ablations (same training): " + "; ".join(said), ""]
