@@ -26,7 +26,7 @@ STRING_ABLATIONS = {
     "cnn": (["backbone=cnn"], []),
     "liploc": (
         ["method=liploc"],
-        ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0"],
+        ["yaw_roll=false", "splice=0", "batch_size=32", "memory_size=0", "mirror=true", "colour_jitter=0.3"],
     ),
 }
 

@@ -28,7 +28,8 @@ class Ablation:
 #: multi-view matching); "no-geoc": vanilla NetVLAD (no geometric compensation branch); "cnn":
 #: the CNN backbone of Table VI instead of VMamba; "liploc": the single-view LIP-Loc-style
 #: baseline (its cloud crop stays at the forward camera columns, so it trains without the yaw
-#: roll; batch 32 of its cheap items, no splicing, no cloud memory; every other setting as for
+#: roll; batch 32 of its cheap items, no splicing, no cloud memory, mirroring and colour jitter
+#: in place of the yaw roll and splicing it cannot take; every other setting as for
 #: the main model, the other processes' items included: its InfoNCE then spans every process's
 #: batch; its StepLR period is scaled to its batch, `DemoConfig.ablation_train`).
 ABLATIONS: dict[str, Ablation] = {
@@ -37,10 +38,19 @@ ABLATIONS: dict[str, Ablation] = {
     "cnn": Ablation(model={"backbone": "cnn"}),
     # its items are one image and one cloud crop: 32 of them cost about half a main step of 4
     # (benchmarks/bench_liploc_step.py), and InfoNCE needs the negatives; its labels need one
-    # position per item, so no splicing
+    # position per item, so no splicing. Without the main model's yaw rolls and splices it
+    # memorised its training towns (its loss 0.003 at the end, 11.5 % R@1 on the demo's town);
+    # with the augmentations it can take, mirroring and colour jitter, 26.3 % (E29).
     "liploc": Ablation(
         model={"method": "liploc"},
-        train={"yaw_roll": False, "splice": 0.0, "batch_size": 32, "memory_size": 0},
+        train={
+            "yaw_roll": False,
+            "splice": 0.0,
+            "batch_size": 32,
+            "memory_size": 0,
+            "mirror": True,
+            "colour_jitter": 0.3,
+        },
     ),
 }
 #: The baseline `compare` trains next to the main model.
