@@ -222,9 +222,13 @@ def test_compare_trains_the_baseline_once():
     mc, tc = DemoConfig().train_configs("liploc")
     ref_m, ref_t = DemoConfig().train_configs()
     assert mc.method == "liploc" and not tc.yaw_roll and ref_t.yaw_roll
-    # Everything else is the main model's training: same steps, seed, batch, augmentations.
-    own = {"yaw_roll", "splice", "batch_size", "memory_size"}
-    assert (tc.splice, tc.batch_size, tc.memory_size) == (0.0, 32, 0)
+    # Its own: no splicing, batch 32, no memory, mirroring and colour jitter in place of the yaw
+    # roll and splices, and the lr period of batch 32 (the main model's steps). Everything else is
+    # the main model's training: same steps, seed, the other process's items.
+    own = {"yaw_roll", "splice", "batch_size", "memory_size", "mirror", "colour_jitter", "lr_step_epochs"}
+    assert (tc.splice, tc.batch_size, tc.memory_size, tc.mirror, tc.colour_jitter) == (0.0, 32, 0, True, 0.3)
+    assert tc.lr_step_epochs == ref_t.lr_step_epochs * 32 // ref_t.batch_size
+    assert tc.peer_negatives and ref_t.peer_negatives
     assert {k: v for k, v in tc.to_dict().items() if k not in own} == {
         k: v for k, v in ref_t.to_dict().items() if k not in own
     }
