@@ -232,7 +232,7 @@ def _processes_text(cfg: DemoConfig) -> str:
     peers = (
         "; each process's loss also meets the other processes' items of the step"
         if cfg.peers_on
-        else "; without the other processes' clouds as negatives"
+        else "; without the other processes' items as negatives"
     )
     return f" ({cfg.train_processes} training processes of one torch thread, DDP{peers})"
 
